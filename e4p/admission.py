@@ -1,0 +1,122 @@
+"""Admission windows: the part of the flow-time axis each source may train on.
+
+    T_pt = [0, 1],   T_pm = [t_pm, 1],   T_tm = [0, t_tm]
+
+Training draws s ~ π, an example of s, then t ~ U(T_s) (or the base Beta law
+truncated to T_s). The windows are the only change: π, architecture and loss
+are untouched, which is what lets the sampler slot into any flow-matching
+trainer's `sample_time` hook.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from .flow import beta_cdf, beta_cdf_inv
+
+SOURCES = ("pt", "pm", "tm")
+
+
+@dataclass(frozen=True)
+class AdmissionWindows:
+    windows: Mapping[str, tuple[float, float]]
+
+    def __post_init__(self) -> None:
+        clean = {}
+        for s, w in self.windows.items():
+            try:
+                lo, hi = (float(x) for x in w)
+            except (TypeError, ValueError):
+                raise ValueError(f"window for {s!r} must be a pair [lo, hi], got {w!r}") from None
+            if not (0.0 <= lo <= 1.0 and 0.0 <= hi <= 1.0):
+                raise ValueError(f"window for {s!r} is [{lo}, {hi}]; both ends must lie inside [0, 1]")
+            if not hi > lo:
+                raise ValueError(f"window for {s!r} is [{lo}, {hi}], which is empty; a source needs hi > lo "
+                                 "(drop the source instead of giving it no flow time)")
+            clean[s] = (lo, hi)
+        object.__setattr__(self, "windows", clean)
+
+    @classmethod
+    def native(cls, sources: Sequence[str] = SOURCES) -> "AdmissionWindows":
+        return cls({s: (0.0, 1.0) for s in sources})
+
+    @classmethod
+    def e4p(cls, t_pm: float | None = None, t_tm: float | None = None, sources: Sequence[str] = SOURCES
+            ) -> "AdmissionWindows":
+        w = {"pt": (0.0, 1.0)}
+        if "pm" in sources:
+            if t_pm is None:
+                raise ValueError("ε4P admission of pm needs t_pm")
+            w["pm"] = (t_pm, 1.0)
+        if "tm" in sources:
+            if t_tm is None:
+                raise ValueError("ε4P admission of tm needs t_tm")
+            w["tm"] = (0.0, t_tm)
+        return cls(w)
+
+    @classmethod
+    def opposite(cls, t_pm: float | None = None, t_tm: float | None = None, sources: Sequence[str] = SOURCES
+                 ) -> "AdmissionWindows":
+        """The ablation: pm at low noise [0, t_pm], tm at high noise [t_tm, 1]."""
+        w = {"pt": (0.0, 1.0)}
+        if "pm" in sources:
+            w["pm"] = (0.0, t_pm)
+        if "tm" in sources:
+            w["tm"] = (t_tm, 1.0)
+        return cls(w)
+
+    def __getitem__(self, source: str) -> tuple[float, float]:
+        return self.windows[source]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {s: [lo, hi] for s, (lo, hi) in self.windows.items()}
+
+
+class TimeSampler:
+    """Vectorised per-source flow-time sampler.
+
+    `law="uniform"`: t ~ U(T_s), the paper's rule. `law="beta"`: openpi's
+    Beta(1.5, 1)·0.999 + 0.001 truncated to T_s, by inverting its CDF on the
+    window's CDF range (exact, no rejection).
+    """
+
+    def __init__(self, windows: AdmissionWindows, sources: Sequence[str], law: str = "uniform"):
+        if law not in ("uniform", "beta"):
+            raise ValueError("law must be 'uniform' or 'beta'")
+        missing = [s for s in sources if s not in windows.windows]
+        if missing:
+            raise ValueError(f"no admission window for source(s) {missing}")
+        self.sources = list(sources)
+        self.law = law
+        self.lo = torch.tensor([windows[s][0] for s in sources])
+        self.hi = torch.tensor([windows[s][1] for s in sources])
+        if law == "beta":
+            self.u_lo, self.u_hi = beta_cdf(self.lo), beta_cdf(self.hi)
+            empty = self.u_hi <= self.u_lo
+            if empty.any():
+                bad = [self.sources[i] for i in torch.flatnonzero(empty).tolist()]
+                raise ValueError(f"the Beta time law puts no mass on the window of {bad}")
+
+    def sample(self, source_index: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        u = torch.rand(source_index.shape, generator=generator)
+        if self.law == "uniform":
+            return self.lo[source_index] + (self.hi - self.lo)[source_index] * u
+        u = self.u_lo[source_index] + (self.u_hi - self.u_lo)[source_index] * u
+        return beta_cdf_inv(u).clamp(self.lo[source_index], self.hi[source_index])
+
+
+def source_weights(sizes: Mapping[str, int], weights: Mapping[str, float] | None = None) -> dict[str, float]:
+    """π: proportional to dataset size unless given; normalised to sum to 1."""
+    raw = dict(weights) if weights is not None else {s: float(n) for s, n in sizes.items()}
+    unknown = set(raw) - set(sizes)
+    if unknown:
+        raise ValueError(f"source weights name sources without data: {sorted(unknown)}")
+    raw = {s: float(raw.get(s, 0.0)) for s in sizes}
+    if any(v < 0 or not np.isfinite(v) for v in raw.values()) or sum(raw.values()) <= 0:
+        raise ValueError(f"source weights must be non-negative and not all zero, got {raw}")
+    total = sum(raw.values())
+    return {s: v / total for s, v in raw.items()}

@@ -1,0 +1,15 @@
+"""The one error a dataset reader raises: it names the file, column and row at fault."""
+
+from __future__ import annotations
+
+
+class DatasetError(ValueError):
+    def __init__(self, message: str, *, file: str | None = None, column: str | None = None,
+                 row: int | None = None):
+        self.message, self.file, self.column, self.row = message, file, column, row
+        where = ", ".join(f"{k} {v!r}" if k != "row" else f"row {v}"
+                          for k, v in (("file", file), ("column", column), ("row", row)) if v is not None)
+        super().__init__(f"{message} ({where})" if where else message)
+
+    def to_dict(self) -> dict:
+        return {"msg": str(self), "file": self.file, "column": self.column, "row": self.row}

@@ -1,0 +1,97 @@
+"""Normalisation statistics, computed from pt and applied to every source.
+
+The flow path, the diagnostics and training all live in pt's normalised action
+space: a pm chunk whose actions are noisier than pt's must stay noisier after
+normalisation, so every source is normalised with the *pt* statistics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Per-dimension statistics; `mode` picks mean/std or openpi's q01/q99 scaling."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    q01: np.ndarray
+    q99: np.ndarray
+    mode: str = "meanstd"
+    count: int = field(default=0, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("meanstd", "quantile"):
+            raise ValueError(f"unknown normalisation mode {self.mode!r}: use 'meanstd' or 'quantile'")
+
+    @classmethod
+    def fit(cls, values: np.ndarray, mode: str = "meanstd") -> "Normalizer":
+        """Statistics over all leading axes of `values` ([..., d])."""
+        flat = np.asarray(values, np.float64).reshape(-1, np.shape(values)[-1])
+        if len(flat) == 0:
+            raise ValueError("cannot fit normalisation statistics on no data")
+        q01, q99 = np.quantile(flat, [0.01, 0.99], axis=0)
+        return cls(flat.mean(0), flat.std(0), q01, q99, mode, len(flat))
+
+    @classmethod
+    def identity(cls, dim: int) -> "Normalizer":
+        z, o = np.zeros(dim), np.ones(dim)
+        return cls(z, o, -o, o)
+
+    def _shift_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.mode == "meanstd":
+            return self.mean, np.maximum(self.std, _EPS)
+        # openpi maps [q01, q99] to [-1, 1]
+        return (self.q99 + self.q01) / 2, np.maximum((self.q99 - self.q01) / 2, _EPS)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        shift, scale = self._shift_scale()
+        return ((np.asarray(x) - shift) / scale).astype(np.float32)
+
+    def denormalize(self, x: np.ndarray) -> np.ndarray:
+        shift, scale = self._shift_scale()
+        return (np.asarray(x) * scale + shift).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"mode": self.mode, "count": self.count,
+                **{k: getattr(self, k).tolist() for k in ("mean", "std", "q01", "q99")}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normalizer":
+        return cls(*(np.asarray(d[k], np.float64) for k in ("mean", "std", "q01", "q99")),
+                   mode=d.get("mode", "meanstd"), count=d.get("count", 0))
+
+
+class RunningStats:
+    """Streaming count/mean/variance/min/max per dimension (Chan et al. merge),
+    so a dataset larger than memory can be described row group by row group."""
+
+    def __init__(self, dim: int):
+        self.n = 0
+        self.mean = np.zeros(dim)
+        self.m2 = np.zeros(dim)
+        self.min = np.full(dim, np.inf)
+        self.max = np.full(dim, -np.inf)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        if len(x) == 0:
+            return
+        n_b, mean_b = len(x), x.mean(0)
+        m2_b = ((x - mean_b) ** 2).sum(0)
+        delta, n = mean_b - self.mean, self.n + n_b
+        self.mean = self.mean + delta * n_b / n
+        self.m2 = self.m2 + m2_b + delta**2 * self.n * n_b / n
+        self.n = n
+        self.min = np.minimum(self.min, x.min(0))
+        self.max = np.maximum(self.max, x.max(0))
+
+    def summary(self) -> dict:
+        std = np.sqrt(self.m2 / max(self.n, 1))
+        return {"count": self.n, "mean": self.mean.tolist(), "std": std.tolist(),
+                "min": self.min.tolist(), "max": self.max.tolist()}

@@ -1,0 +1,387 @@
+"""One reader per upload format, all streaming into the same validated form.
+
+Formats (detected from content, not file names):
+
+- one Parquet file of frames in LeRobot's column layout;
+- a LeRobot dataset folder, v2.1 (`data/chunk-XXX/episode_XXXXXX.parquet`) or
+  v3.0 (`data/chunk-XXX/file-XXX.parquet`), or a zip/tar of one;
+- a diffusion_policy / UMI zarr replay buffer (`data/<key>`, `meta/episode_ends`),
+  as a folder or zipped (`dataset.zarr.zip`).
+
+Every reader yields `Batch`es of at most `BATCH_ROWS` frames, so `scan` can
+validate and describe a dataset far larger than memory; `read_frames` keeps them.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
+from .chunks import Frames
+from .errors import DatasetError
+from .normalize import RunningStats
+
+BATCH_ROWS = 65536
+EPISODE_KEY, FRAME_KEY, TASK_KEY = "episode_index", "frame_index", "task_index"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Which columns hold the action and the context (the project's settings)."""
+
+    action: str = "action"
+    context: tuple[str, ...] = ("observation.state",)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "context", tuple(self.context))
+
+
+@dataclass
+class Batch:
+    actions: np.ndarray  # [n, d]
+    context: np.ndarray  # [n, k]
+    episode: np.ndarray  # [n]
+    frame_index: np.ndarray  # [n]
+    file: str
+    row0: int  # row of the first frame within `file`
+
+
+@dataclass
+class Description:
+    format: str
+    n_episodes: int
+    n_frames: int
+    action_dim: int
+    context_dim: int
+    features: dict
+    action_stats: dict
+    context_stats: dict
+    episode_length: dict
+    has_task_index: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+# ---------------------------------------------------------------- Parquet
+
+def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
+    """A Parquet column as a float [n, dim] matrix: list columns are vectors, scalars dim 1."""
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    if col.null_count:
+        bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
+        raise DatasetError("missing value", file=file, column=name, row=row0 + bad)
+    t = col.type
+    if pa.types.is_fixed_size_list(t):
+        width = t.list_size
+        values = col.flatten()
+    elif pa.types.is_list(t) or pa.types.is_large_list(t):
+        lengths = np.asarray(col.value_lengths())
+        if len(lengths) and (lengths != lengths[0]).any():
+            bad = int(np.flatnonzero(lengths != lengths[0])[0])
+            raise DatasetError(f"vector of length {lengths[bad]} where earlier rows have {lengths[0]}",
+                               file=file, column=name, row=row0 + bad)
+        width = int(lengths[0]) if len(lengths) else 0
+        values = col.flatten()
+    elif pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t):
+        width, values = 1, col
+    else:
+        raise DatasetError(f"column has type {t}; expected numbers or lists of numbers", file=file, column=name)
+    if values.null_count:
+        bad = int(np.flatnonzero(np.asarray(values.is_null()))[0]) // max(width, 1)
+        raise DatasetError("missing value inside a vector", file=file, column=name, row=row0 + bad)
+    if not (pa.types.is_integer(values.type) or pa.types.is_floating(values.type) or pa.types.is_boolean(values.type)):
+        raise DatasetError(f"vector elements have type {values.type}; expected numbers", file=file, column=name)
+    return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
+
+
+def _parquet_features(schema: pa.Schema, first: pa.RecordBatch | None) -> dict:
+    feats = {}
+    for f in schema:
+        t = f.type
+        if pa.types.is_fixed_size_list(t):
+            feats[f.name] = {"dtype": str(t.value_type), "shape": [t.list_size]}
+        elif pa.types.is_list(t) or pa.types.is_large_list(t):
+            width = len(first.column(f.name)[0]) if first is not None and first.num_rows else None
+            feats[f.name] = {"dtype": str(t.value_type), "shape": [width]}
+        else:
+            feats[f.name] = {"dtype": str(t), "shape": [1]}
+    return feats
+
+
+def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
+    try:
+        return pq.ParquetFile(path)
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(f"not a readable Parquet file ({e})", file=label) from None
+
+
+def _parquet_batches(path: Path, keys: Keys, label: str) -> tuple[dict, bool, Iterator[Batch]]:
+    pf = _open_parquet(path, label)
+    names = set(pf.schema_arrow.names)
+    for col in (keys.action, *keys.context, EPISODE_KEY, FRAME_KEY):
+        if col not in names:
+            raise DatasetError(f"required column is missing; the file has {sorted(names)}", file=label, column=col)
+    has_task = TASK_KEY in names
+    cols = [keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
+    features = _parquet_features(pf.schema_arrow, None)
+
+    def gen() -> Iterator[Batch]:
+        row0 = 0
+        try:
+            for rb in pf.iter_batches(batch_size=BATCH_ROWS, columns=cols):
+                n = rb.num_rows
+                acts = _to_matrix(rb.column(keys.action), keys.action, label, row0)
+                ctx = [_to_matrix(rb.column(k), k, label, row0) for k in keys.context]
+                if has_task:
+                    ctx.append(_to_matrix(rb.column(TASK_KEY), TASK_KEY, label, row0))
+                context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
+                ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
+                fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
+                yield Batch(acts, context, ep, fr, label, row0)
+                row0 += n
+        except (pa.ArrowException, OSError) as e:
+            raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=row0) from None
+
+    return features, has_task, gen()
+
+
+# ---------------------------------------------------------------- LeRobot folder
+
+def _lerobot_files(root: Path) -> list[Path]:
+    return sorted(p for p in (root / "data").rglob("*.parquet")) if (root / "data").is_dir() else []
+
+
+def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[Batch]]:
+    files = _lerobot_files(root)
+    info_path = root / "meta" / "info.json"
+    version = "lerobot"
+    if info_path.exists():
+        try:
+            info = json.loads(info_path.read_text())
+            version = f"lerobot-{info.get('codebase_version', 'unknown')}"
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"meta/info.json is not valid JSON ({e})", file="meta/info.json") from None
+    if not files:
+        raise DatasetError("no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder", file=root.name)
+    opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)))) for f in files]
+    features = opened[0][1]
+    has_task = opened[0][2]
+    for f, feats, task, _ in opened[1:]:
+        if task != has_task:
+            raise DatasetError("some data files have task_index and others do not", file=str(f.relative_to(root)))
+
+    def gen() -> Iterator[Batch]:
+        for _, _, _, batches in opened:
+            yield from batches
+
+    return version, features, has_task, gen()
+
+
+# ---------------------------------------------------------------- zarr replay buffer
+
+def _is_zarr(root: Path) -> bool:
+    return any((root / m).exists() for m in (".zgroup", "zarr.json")) and (root / "meta").is_dir()
+
+
+def _zarr_batches(root: Path, keys: Keys) -> tuple[dict, Iterator[Batch]]:
+    import zarr  # imported here: only zarr uploads pay for it
+
+    label = root.name
+    try:
+        g = zarr.open_group(str(root), mode="r")
+        data, meta = g["data"], g["meta"]
+        ends = np.asarray(meta["episode_ends"][:], np.int64)
+    except Exception as e:  # zarr raises many types for a malformed store
+        raise DatasetError(f"not a zarr replay buffer with data/ and meta/episode_ends ({e})", file=label) from None
+
+    def find(key: str):
+        # diffusion_policy names keys without LeRobot's "observation." prefix
+        for k in (key, key.removeprefix("observation."), key.replace(".", "_")):
+            if k in data:
+                return k, data[k]
+        raise DatasetError(f"replay buffer has no data/{key}; it has {sorted(data.keys())}", file=label, column=key)
+
+    arrays = [find(keys.action)] + [find(k) for k in keys.context]
+    n = int(ends[-1]) if len(ends) else 0
+    features = {}
+    for name, arr in arrays:
+        if arr.shape[0] != n:
+            raise DatasetError(f"data/{name} has {arr.shape[0]} rows but meta/episode_ends ends at {n}",
+                               file=label, column=name)
+        features[name] = {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]) or [1]}
+    if (np.diff(np.concatenate([[0], ends])) <= 0).any():
+        raise DatasetError("meta/episode_ends must be strictly increasing", file=label, column="episode_ends")
+    episode = np.repeat(np.arange(len(ends)), np.diff(np.concatenate([[0], ends])))
+    starts = np.concatenate([[0], ends[:-1]])
+    frame = np.arange(n) - np.repeat(starts, np.diff(np.concatenate([[0], ends])))
+
+    def gen() -> Iterator[Batch]:
+        for lo in range(0, n, BATCH_ROWS):
+            hi = min(lo + BATCH_ROWS, n)
+            mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
+            yield Batch(mats[0], np.concatenate(mats[1:], 1) if len(mats) > 1 else np.zeros((hi - lo, 0), np.float32),
+                        episode[lo:hi], frame[lo:hi], label, lo)
+
+    return features, gen()
+
+
+# ---------------------------------------------------------------- dispatch
+
+@contextmanager
+def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
+                 max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED):
+    """Yield (format, features, has_task_index, batch iterator) for any supported upload.
+
+    Archives are unpacked (after safety checks) into a scratch folder under
+    `workdir`, removed when the block exits.
+    """
+    path = Path(path)
+    scratch = None
+    try:
+        if path.is_file():
+            with open(path, "rb") as f:
+                head = f.read(4)
+            if not head:
+                raise DatasetError("the file is empty", file=path.name)
+            if head == b"PAR1":
+                features, has_task, batches = _parquet_batches(path, keys, path.name)
+                yield "parquet", features, has_task, batches
+                return
+            if archive_kind(path) is None:
+                raise DatasetError("not a Parquet file, zip or tar archive", file=path.name)
+            scratch = Path(tempfile.mkdtemp(prefix="unpack-", dir=workdir))
+            root = unpack(path, scratch / "root", max_bytes=max_unpacked_bytes)
+        elif path.is_dir():
+            root = path
+        else:
+            raise DatasetError("no such file or folder", file=str(path))
+        if _is_zarr(root) or _is_zarr(root.parent):
+            features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys)
+            yield "zarr", features, False, batches
+        else:
+            fmt, features, has_task, batches = _lerobot_batches(root, keys)
+            yield fmt, features, has_task, batches
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+class _Validator:
+    """Checks the rules every upload must meet, one batch at a time."""
+
+    def __init__(self, keys: Keys):
+        self.keys = keys
+        self.dims: tuple[int, int] | None = None
+        self.seen: set[int] = set()
+        self.cur: tuple[int, int] | None = None  # (episode, last frame index)
+        self.lengths: dict[int, int] = {}
+        self.first_row: dict[int, tuple[str, int]] = {}
+        self.n_frames = 0
+
+    def check(self, b: Batch) -> None:
+        dims = (b.actions.shape[1], b.context.shape[1])
+        if self.dims is None:
+            if dims[0] == 0:
+                raise DatasetError("action vectors are empty", file=b.file, column=self.keys.action, row=b.row0)
+            self.dims = dims
+        elif dims != self.dims:
+            raise DatasetError(f"action/context width {dims} differs from earlier rows {self.dims}",
+                               file=b.file, row=b.row0)
+        for arr, col in ((b.actions, self.keys.action), (b.context, ",".join(self.keys.context) or "context")):
+            finite = np.isfinite(arr).all(axis=1)
+            if not finite.all():
+                bad = int(np.flatnonzero(~finite)[0])
+                raise DatasetError("value is NaN or infinite", file=b.file, column=col, row=b.row0 + bad)
+        self._check_order(b)
+        self.n_frames += len(b.actions)
+
+    def _check_order(self, b: Batch) -> None:
+        ep, fr = b.episode, b.frame_index
+        if len(ep) == 0:
+            return
+        prev_ep = np.concatenate([[self.cur[0] if self.cur else ep[0] - 1], ep[:-1]])
+        prev_fr = np.concatenate([[self.cur[1] if self.cur else 0], fr[:-1]])
+        same = ep == prev_ep
+        gap = same & (fr != prev_fr + 1)
+        if gap.any():
+            i = int(np.flatnonzero(gap)[0])
+            raise DatasetError(f"frame gap in episode {ep[i]}: frame {fr[i]} follows frame {prev_fr[i]}",
+                               file=b.file, column=FRAME_KEY, row=b.row0 + i)
+        for i in np.flatnonzero(~same):
+            e = int(ep[i])
+            if e in self.seen:
+                raise DatasetError(f"episode {e} continues after other episodes; frames of one episode must be "
+                                   "contiguous", file=b.file, column=EPISODE_KEY, row=b.row0 + int(i))
+            self.seen.add(e)
+            self.first_row[e] = (b.file, b.row0 + int(i))
+        uniq, counts = np.unique(ep, return_counts=True)
+        for e, c in zip(uniq.tolist(), counts.tolist()):
+            self.lengths[e] = self.lengths.get(e, 0) + c
+        self.cur = (int(ep[-1]), int(fr[-1]))
+
+    def finish(self, horizon: int) -> None:
+        if self.n_frames == 0:
+            raise DatasetError("the dataset has no frames")
+        for e, n in self.lengths.items():
+            if n < horizon:
+                f, r = self.first_row[e]
+                raise DatasetError(f"episode {e} has {n} frames, fewer than one action chunk of {horizon}",
+                                   file=f, column=EPISODE_KEY, row=r)
+
+
+def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bool = False,
+         workdir: str | Path | None = None, max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED
+         ) -> tuple[Description, Frames | None]:
+    """Validate a dataset and describe it, streaming; with `collect`, also return its frames.
+
+    Raises `DatasetError` naming the file, column and row of the first problem.
+    """
+    v = _Validator(keys)
+    act_stats = ctx_stats = None
+    kept: list[Batch] = []
+    with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes) as (fmt, feats, task, batches):
+        for b in batches:
+            v.check(b)
+            if act_stats is None:
+                act_stats, ctx_stats = RunningStats(b.actions.shape[1]), RunningStats(b.context.shape[1])
+            act_stats.update(b.actions)
+            ctx_stats.update(b.context)
+            if collect:
+                kept.append(b)
+    v.finish(horizon)
+    lengths = np.asarray(list(v.lengths.values()))
+    desc = Description(
+        format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
+        features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
+        episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
+        has_task_index=task)
+    frames = None
+    if collect:
+        frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),
+                        np.concatenate([b.episode for b in kept]), np.concatenate([b.frame_index for b in kept]))
+    return desc, frames
+
+
+def read_frames(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, **kw) -> Frames:
+    """Validated frames of one dataset (any supported format)."""
+    return scan(path, keys, horizon=horizon, collect=True, **kw)[1]
+
+
+def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, **kw):
+    """Chunks of several datasets of one source, episode ids kept distinct across them."""
+    from .chunks import Chunks, make_chunks
+
+    return Chunks.concat([make_chunks(read_frames(p, keys, horizon=horizon, **kw), horizon) for p in paths])

@@ -1,0 +1,42 @@
+"""Small building blocks shared by the classifier and the policy."""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import nn
+
+Progress = Callable[[float, str], None]
+
+
+def default_device(device: str | torch.device | None = None) -> torch.device:
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+class SinusoidalTime(nn.Module):
+    """Fixed sinusoidal features of t ∈ [0, 1] (transformer-style frequencies)."""
+
+    def __init__(self, dim: int, max_period: float = 100.0):
+        super().__init__()
+        half = dim // 2
+        freqs = torch.exp(-math.log(max_period) * torch.arange(half) / max(half - 1, 1))
+        self.register_buffer("freqs", freqs * 2 * math.pi, persistent=False)
+        self.dim = dim
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        arg = t.float()[:, None] * self.freqs[None, :]
+        out = torch.cat([torch.sin(arg), torch.cos(arg)], dim=-1)
+        return out if out.shape[-1] == self.dim else torch.cat([out, t.float()[:, None]], dim=-1)
+
+
+def mlp(sizes: list[int], act: type[nn.Module] = nn.SiLU, last_act: bool = False) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(act())
+    return nn.Sequential(*layers)

@@ -1,0 +1,144 @@
+"""The built-in flow-matching action-chunk policy, and adapters that let the
+reliance probe run on other policies (a `torch.export` file, any callable).
+
+The policy works in pt's normalised action space (its `normalizer`); contexts
+are normalised inside, so callers pass raw contexts and normalised actions to
+`velocity`, and `sample` returns raw actions.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from .data import Normalizer
+from .flow import euler_sample
+from .nn import SinusoidalTime, mlp
+
+
+@dataclass
+class PolicyConfig:
+    horizon: int
+    action_dim: int
+    context_dim: int
+    hidden: int = 256
+    depth: int = 3
+    time_dim: int = 64
+    context_emb: int = 128
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "action_dim", "hidden", "depth", "time_dim", "context_emb"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PolicyConfig.{name} must be positive")
+        if self.context_dim < 0:
+            raise ValueError("PolicyConfig.context_dim must be non-negative")
+
+
+class FlowPolicy(nn.Module):
+    """Context encoder + time embedding + an MLP denoiser over the flattened chunk."""
+
+    def __init__(self, config: PolicyConfig, normalizer: Normalizer | None = None,
+                 context_normalizer: Normalizer | None = None):
+        super().__init__()
+        self.config = config
+        c = config
+        self.time = SinusoidalTime(c.time_dim)
+        self.context_encoder = mlp([max(c.context_dim, 1), c.context_emb, c.context_emb], last_act=True)
+        self.denoiser = mlp([c.horizon * c.action_dim + c.context_emb + c.time_dim] + [c.hidden] * c.depth
+                            + [c.horizon * c.action_dim])
+        self.normalizer = normalizer or Normalizer.identity(c.action_dim)
+        self.context_normalizer = context_normalizer or Normalizer.identity(c.context_dim)
+        shift, scale = self.context_normalizer._shift_scale()
+        self.register_buffer("ctx_shift", torch.tensor(shift, dtype=torch.float32))
+        self.register_buffer("ctx_scale", torch.tensor(scale, dtype=torch.float32))
+
+    def velocity(self, x_t: torch.Tensor, context: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """v̂(x_t, c, t): x_t [B,H,d] normalised, context [B,k] raw, t [B]."""
+        b = x_t.shape[0]
+        ctx = (context - self.ctx_shift) / self.ctx_scale if self.config.context_dim else torch.zeros(b, 1, device=x_t.device)
+        h = torch.cat([x_t.reshape(b, -1), self.context_encoder(ctx), self.time(t)], dim=-1)
+        return self.denoiser(h).reshape(x_t.shape)
+
+    forward = velocity
+
+    @torch.no_grad()
+    def sample(self, context: np.ndarray | torch.Tensor, *, steps: int = 10, seed: int | None = None) -> np.ndarray:
+        """Raw action chunks [B,H,d] for raw contexts [B,k], by Euler integration."""
+        ctx = torch.as_tensor(np.asarray(context, np.float32), device=self.ctx_shift.device)
+        gen = torch.Generator(device=ctx.device).manual_seed(seed) if seed is not None else None
+        x = euler_sample(self.velocity, ctx, (len(ctx), self.config.horizon, self.config.action_dim),
+                         steps=steps, generator=gen)
+        return self.normalizer.denormalize(x.cpu().numpy())
+
+    # ---- persistence: safetensors weights, config and normalisers in its metadata
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        meta = {"config": json.dumps(asdict(self.config)), "normalizer": json.dumps(self.normalizer.to_dict()),
+                "context_normalizer": json.dumps(self.context_normalizer.to_dict()), "format": "e4p.FlowPolicy/1"}
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        tmp = path.with_name(path.name + ".tmp")
+        save_file(state, str(tmp), metadata=meta)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> "FlowPolicy":
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata()
+        if not meta or meta.get("format") != "e4p.FlowPolicy/1":
+            raise ValueError(f"{path} is not an e4p policy checkpoint")
+        policy = cls(PolicyConfig(**json.loads(meta["config"])), Normalizer.from_dict(json.loads(meta["normalizer"])),
+                     Normalizer.from_dict(json.loads(meta["context_normalizer"])))
+        policy.load_state_dict(load_file(str(path), device=str(device)))
+        return policy.to(device).eval()
+
+
+def export_velocity(policy: FlowPolicy, path: str | Path, batch: int = 4) -> Path:
+    """Save `policy.velocity` as a `torch.export` program (dynamic batch size)."""
+    c = policy.config
+
+    class _V(nn.Module):
+        def __init__(self, p):
+            super().__init__()
+            self.p = p
+
+        def forward(self, x, ctx, t):
+            return self.p.velocity(x, ctx, t)
+
+    ex = (torch.zeros(batch, c.horizon, c.action_dim), torch.zeros(batch, c.context_dim), torch.zeros(batch))
+    b = torch.export.Dim("batch", min=1)
+    prog = torch.export.export(_V(policy).eval(), ex, dynamic_shapes=({0: b}, {0: b}, {0: b}))
+    torch.export.save(prog, str(path))
+    return Path(path)
+
+
+def load_exported_velocity(path: str | Path) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """A velocity callable from a `torch.export` program with signature (x_t, context, t) -> v."""
+    module = torch.export.load(str(path)).module()
+
+    def velocity(x, ctx, t):
+        return module(x.float(), ctx.float(), t.float())
+
+    return velocity
+
+
+def callable_velocity(fn: Callable, *, numpy: bool = False) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """Wrap any Python callable as a probe velocity; with `numpy=True` it is
+    called with numpy arrays and may return one (e.g. a JAX or numpy policy)."""
+
+    def velocity(x, ctx, t):
+        if numpy:
+            out = fn(x.cpu().numpy(), ctx.cpu().numpy(), t.cpu().numpy())
+            return torch.as_tensor(np.asarray(out), dtype=x.dtype, device=x.device).reshape(x.shape)
+        return torch.as_tensor(fn(x, ctx, t), dtype=x.dtype, device=x.device).reshape(x.shape)
+
+    return velocity

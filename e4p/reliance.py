@@ -1,0 +1,158 @@
+"""The tm boundary t_tm: where a policy's reliance on its noised action input
+stops dominating its reliance on context (the interventional swap probe).
+
+For chunk i and a partner j from a different episode, at flow time t:
+
+    δ_act  = ‖â(x_i, c_i) − â(x_j, c_i)‖²      (swap the noised action)
+    δ_ctx  = ‖â(x_i, c_i) − â(x_i, c_j)‖²      (swap the context)
+    δ_both = ‖â(x_i, c_i) − â(x_j, c_j)‖²      (swap both: the normaliser)
+
+d_act(t) = mean δ_act / mean δ_both and d_ctx(t) = mean δ_ctx / mean δ_both,
+means over chunks and partner maps; t_tm = max{t : d_act(t) ≥ d_ctx(t)}.
+Swapping in a real partner keeps each input marginally in-distribution, which a
+synthetic perturbation would not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .data import Chunks
+from .flow import action_readout, interpolate
+from .nn import Progress
+from .stats import last_nonnegative, percentile_band
+
+VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class RelianceResult:
+    t: np.ndarray
+    d_act: np.ndarray
+    d_ctx: np.ndarray
+    d_act_low: np.ndarray
+    d_act_high: np.ndarray
+    d_ctx_low: np.ndarray
+    d_ctx_high: np.ndarray
+    t_tm: float
+    t_tm_ci: tuple[float, float]
+    t_tm_per_map: list[float]
+    n_chunks: int
+    n_partner_maps: int
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(self).items()}
+
+
+def partner_map(episode: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """For each chunk a partner index drawn uniformly from the chunks of *other* episodes."""
+    n = len(episode)
+    if len(np.unique(episode)) < 2:
+        raise ValueError("the reliance probe needs chunks from at least 2 episodes to pick partners")
+    order = np.argsort(episode, kind="stable")
+    ep_sorted = episode[order]
+    uniq, start, count = np.unique(ep_sorted, return_index=True, return_counts=True)
+    pos = np.searchsorted(uniq, episode)
+    # draw among the n - count(own) others, then skip over the own-episode block
+    k = (rng.random(n) * (n - count[pos])).astype(np.int64)
+    k = np.where(k >= start[pos], k + count[pos], k)
+    return order[k]
+
+
+def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_both: np.ndarray, *,
+                       n_bootstrap: int = 200, seed: int = 0) -> RelianceResult:
+    """Reliance curves, bands and t_tm from per-sample deltas of shape [maps, chunks, T].
+
+    Exposed so that curves measured elsewhere (a lab's own probe on its GPUs)
+    are turned into t_tm by exactly the same rule.
+    """
+    d_act, d_ctx, d_both = (np.asarray(x, np.float64) for x in (d_act, d_ctx, d_both))
+    rng = np.random.default_rng(seed)
+    n_maps, n = d_act.shape[:2]
+
+    def ratios(w: np.ndarray | None = None):
+        # w: [B, n] chunk weights of bootstrap resamples
+        if w is None:
+            den = d_both.mean((0, 1))
+            return d_act.mean((0, 1)) / np.maximum(den, 1e-30), d_ctx.mean((0, 1)) / np.maximum(den, 1e-30)
+        sa, sc, sb = (np.einsum("bn,mnt->bt", w, x) for x in (d_act, d_ctx, d_both))
+        return sa / np.maximum(sb, 1e-30), sc / np.maximum(sb, 1e-30)
+
+    act, ctx = ratios()
+    t_tm, warning = last_nonnegative(t, act - ctx)
+    w = rng.multinomial(n, np.full(n, 1 / n), size=n_bootstrap).astype(np.float64)
+    b_act, b_ctx = ratios(w)
+    a_lo, a_hi = percentile_band(b_act)
+    c_lo, c_hi = percentile_band(b_ctx)
+    t_lo, t_hi = percentile_band(np.array([last_nonnegative(t, a - c)[0] for a, c in zip(b_act, b_ctx)]))
+    per_map = []
+    for m in range(n_maps):
+        den = np.maximum(d_both[m].mean(0), 1e-30)
+        per_map.append(last_nonnegative(t, (d_act[m].mean(0) - d_ctx[m].mean(0)) / den)[0])
+    return RelianceResult(t=np.asarray(t), d_act=act, d_ctx=ctx, d_act_low=a_lo, d_act_high=a_hi, d_ctx_low=c_lo,
+                          d_ctx_high=c_hi, t_tm=t_tm, t_tm_ci=(float(t_lo), float(t_hi)), t_tm_per_map=per_map,
+                          n_chunks=n, n_partner_maps=n_maps, warnings=[warning] if warning else [])
+
+
+def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_partner_maps: int = 5,
+                n_flow_times: int = 24, seed: int = 0, n_bootstrap: int = 200, batch_size: int = 8192,
+                device=None, progress: Progress | None = None) -> RelianceResult:
+    """Reliance curves d_act(t), d_ctx(t) of `velocity` on `chunks`, and t_tm.
+
+    `velocity(x_t [B,H,d], context [B,k], t [B]) -> [B,H,d]`; x_t is built from
+    `chunks.actions` exactly as given, so pass them in the space the callable
+    works in (the built-in policy's `normalizer`). Partners are drawn among all
+    of `chunks` from other episodes. The four readouts per (chunk, partner map,
+    t) go through `velocity` in batches of up to `batch_size`.
+    """
+    report = progress or (lambda f, m: None)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    n_all = len(chunks)
+    if n_all == 0:
+        raise ValueError("no chunks to probe")
+    probe = np.sort(rng.choice(n_all, min(n_chunks, n_all), replace=False))
+    partners = np.stack([partner_map(chunks.episode, rng)[probe] for _ in range(n_partner_maps)])  # [M, n]
+    dev = torch.device(device) if device is not None else None
+    A = torch.from_numpy(chunks.actions)
+    C = torch.from_numpy(chunks.context)
+    grid = np.linspace(0.0, 1.0, n_flow_times)
+    n = len(probe)
+    deltas = np.zeros((3, n_partner_maps, n, n_flow_times))
+    i_idx = torch.from_numpy(np.tile(probe, n_partner_maps))
+    j_idx = torch.from_numpy(partners.reshape(-1))
+    for k, tk in enumerate(grid):
+        a_i, a_j = A[i_idx], A[j_idx]
+        # fresh noise per (map, chunk): x_t^j is j's own noised action
+        x_i = interpolate(a_i, torch.randn(a_i.shape, generator=gen), torch.full((len(a_i),), float(tk)))
+        x_j = interpolate(a_j, torch.randn(a_j.shape, generator=gen), torch.full((len(a_j),), float(tk)))
+        c_i, c_j = C[i_idx], C[j_idx]
+        # one batched call: [(x_i,c_i), (x_j,c_i), (x_i,c_j), (x_j,c_j)]
+        X = torch.cat([x_i, x_j, x_i, x_j])
+        Cc = torch.cat([c_i, c_i, c_j, c_j])
+        ahat = _readout(velocity, X, Cc, float(tk), batch_size, dev).reshape(4, n_partner_maps, n, -1)
+        base = ahat[0]
+        deltas[0, :, :, k] = ((base - ahat[1]) ** 2).sum(-1).numpy()
+        deltas[1, :, :, k] = ((base - ahat[2]) ** 2).sum(-1).numpy()
+        deltas[2, :, :, k] = ((base - ahat[3]) ** 2).sum(-1).numpy()
+        report((k + 1) / n_flow_times * 0.9, f"reliance probe t={tk:.3f} ({k + 1}/{n_flow_times})")
+    result = curves_from_deltas(grid, deltas[0], deltas[1], deltas[2], n_bootstrap=n_bootstrap, seed=seed)
+    report(1.0, f"t_tm = {result.t_tm:.4f}")
+    return result
+
+
+@torch.no_grad()
+def _readout(velocity: VelocityFn, x: torch.Tensor, c: torch.Tensor, t: float, batch_size: int, dev) -> torch.Tensor:
+    out = []
+    for xb, cb in zip(x.split(batch_size), c.split(batch_size)):
+        tb = torch.full((len(xb),), t)
+        if dev is not None:
+            xb, cb, tb = xb.to(dev), cb.to(dev), tb.to(dev)
+        v = velocity(xb, cb, tb)
+        out.append(action_readout(xb, v, tb).double().flatten(1).cpu())
+    return torch.cat(out)

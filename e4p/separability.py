@@ -1,0 +1,227 @@
+"""The pm boundary t_pm: where a flow-time-conditioned source classifier can no
+longer tell pm's noised actions from pt's.
+
+A classifier f(x_t, t) is trained on random t to separate x_t built from pm
+chunks (label 1) from x_t built from pt chunks (label 0), with episodes split
+into train and held-out sets so that no episode is seen on both sides. Its
+held-out AUC on a grid of flow times gives AUC(t); t_pm is the earliest t with
+|AUC(t) − 0.5| ≤ σ on the piecewise-linear curve through the grid.
+
+Uncertainty is over held-out *episodes* (chunks of one episode are not
+independent): bands are a cluster bootstrap, p-values an episode-level
+permutation test in the manner of classifier two-sample tests (Lopez-Paz &
+Oquab, 2017).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from .data import Chunks, Normalizer
+from .flow import interpolate
+from .nn import Progress, SinusoidalTime, default_device, mlp
+from .stats import cluster_bootstrap_weights, first_within, isotonic_nonincreasing, percentile_band, weighted_auc
+
+
+@dataclass
+class SeparabilityResult:
+    t: np.ndarray
+    auc: np.ndarray  # raw held-out AUC(t)
+    auc_fit: np.ndarray  # the curve t_pm is read from (monotone fit by default)
+    ci_low: np.ndarray
+    ci_high: np.ndarray
+    p_value: np.ndarray
+    sigma: float
+    fit: str
+    t_pm: float
+    t_pm_ci: tuple[float, float]
+    n_episodes: dict
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+
+class TimeConditionedClassifier(nn.Module):
+    """MLP on [x_t, x_t², sinusoidal embedding of t] → logit of 'pm'.
+
+    Precision mismatch is mostly excess variance (jitter, calibration offsets),
+    which an MLP on x_t alone learns slowly; the squares make it first-order.
+    """
+
+    def __init__(self, in_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
+        super().__init__()
+        self.time = SinusoidalTime(time_dim)
+        self.net = mlp([2 * in_dim + time_dim] + [hidden] * depth + [1])
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        x = x.flatten(1)
+        return self.net(torch.cat([x, x * x, self.time(t)], dim=-1)).squeeze(-1)
+
+    def train_on(self, X0, X1, fit0, fit1, val0, val1, *, steps: int, batch_size: int, lr: float,
+                 gen: torch.Generator, report: Progress, eval_every: int = 100) -> float:
+        """Train on balanced batches (each class half of every batch, whatever the
+        dataset sizes) at random t; keep the weights with the best validation loss."""
+        dev = X0.device
+        opt = torch.optim.AdamW(self.parameters(), lr=lr, weight_decay=1e-4)
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+        loss_fn = nn.BCEWithLogitsLoss()
+        half = batch_size // 2
+        fit0, fit1 = torch.from_numpy(fit0), torch.from_numpy(fit1)
+        labels = torch.cat([torch.zeros(half), torch.ones(half)]).to(dev)
+        # a fixed validation draw so successive evaluations are comparable
+        va = torch.cat([X0[torch.from_numpy(val0)], X1[torch.from_numpy(val1)]])
+        vy = torch.cat([torch.zeros(len(val0)), torch.ones(len(val1))]).to(dev)
+        vw = torch.cat([torch.full((len(val0),), 0.5 / len(val0)), torch.full((len(val1),), 0.5 / len(val1))]).to(dev)
+        vt = torch.rand(len(va), generator=gen).to(dev)
+        vx = interpolate(va, torch.randn(va.shape, generator=gen).to(dev), vt)
+        best, best_state = float("inf"), None
+        for step in range(steps + 1):
+            if step % eval_every == 0 or step == steps:
+                self.eval()
+                with torch.no_grad():
+                    vl = (nn.functional.binary_cross_entropy_with_logits(self(vx, vt), vy, reduction="none") * vw).sum()
+                if vl.item() < best:
+                    best, best_state = vl.item(), {k: v.clone() for k, v in self.state_dict().items()}
+                report(step / steps, f"classifier step {step}/{steps}, validation loss {vl.item():.4f}")
+                self.train()
+            if step == steps:
+                break
+            i = fit0[torch.randint(len(fit0), (half,), generator=gen)]
+            j = fit1[torch.randint(len(fit1), (half,), generator=gen)]
+            a = torch.cat([X0[i], X1[j]])
+            t = torch.rand(len(a), generator=gen).to(dev)
+            x = interpolate(a, torch.randn(a.shape, generator=gen).to(dev), t)
+            loss = loss_fn(self(x, t), labels)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+        self.load_state_dict(best_state)
+        self.eval()
+        return best
+
+
+def _split_episodes(episodes: np.ndarray, frac: float, rng: np.random.Generator, name: str):
+    uniq = np.unique(episodes)
+    if len(uniq) < 2:
+        raise ValueError(f"{name} has {len(uniq)} episode(s); a held-out split by episode needs at least 2")
+    perm = rng.permutation(uniq)
+    n_test = min(max(1, int(round(frac * len(uniq)))), len(uniq) - 1)
+    test = np.isin(episodes, perm[:n_test])
+    return np.flatnonzero(~test), np.flatnonzero(test)
+
+
+def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
+                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
+                n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
+                lr: float = 1e-3, max_eval_chunks: int = 20000, device=None,
+                progress: Progress | None = None) -> SeparabilityResult:
+    """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.
+
+    `fit="monotone"` (the default) reads t_pm from the least-squares
+    non-increasing fit of AUC(t): the Bayes-optimal AUC cannot rise with t, so
+    pooling adjacent violators removes held-out noise without bias. On the exact
+    Gaussian cases in tests/e4p/test_separability.py and `bench/diagnose.py
+    --fit-accuracy` it gives a t_pm at least as close to the closed form as the
+    raw curve; `fit="raw"` reads the raw estimate instead.
+    """
+    if fit not in ("monotone", "raw"):
+        raise ValueError("fit must be 'monotone' or 'raw'")
+    if pt.actions.shape[1:] != pm.actions.shape[1:]:
+        raise ValueError(f"pt chunks are {pt.actions.shape[1:]} but pm chunks are {pm.actions.shape[1:]}; "
+                         "both need the same horizon and action dimension")
+    if not 0 < sigma < 0.5:
+        raise ValueError("sigma must be in (0, 0.5)")
+    report = progress or (lambda f, m: None)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    dev = default_device(device)
+
+    a_pt, a_pm = pt.actions, pm.actions
+    if normalize:
+        norm = Normalizer.fit(pt.actions[pt.mask])
+        a_pt, a_pm = norm.normalize(a_pt), norm.normalize(a_pm)
+    tr_pt, te_pt = _split_episodes(pt.episode, test_fraction, rng, "pt")
+    tr_pm, te_pm = _split_episodes(pm.episode, test_fraction, rng, "pm")
+
+    X_pt, X_pm = torch.from_numpy(a_pt).to(dev), torch.from_numpy(a_pm).to(dev)
+    # early stopping on a validation split of the *training* episodes: at low t the
+    # classifier can memorise individual chunks, which lowers its held-out AUC
+    fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
+    fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
+    model = TimeConditionedClassifier(int(np.prod(a_pt.shape[1:])), hidden).to(dev)
+    model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
+                   batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
+
+    # held-out evaluation: a fixed subsample (for cost), several noise draws per grid point
+    te_pt = _cap(te_pt, pt.episode, max_eval_chunks // 2, rng)
+    te_pm = _cap(te_pm, pm.episode, max_eval_chunks // 2, rng)
+    A = torch.cat([X_pt[torch.from_numpy(te_pt)], X_pm[torch.from_numpy(te_pm)]])
+    y = np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])
+    groups = np.concatenate([pt.episode[te_pt], pm.episode[te_pm] + pt.episode.max() + 1])
+    grid = np.linspace(0.0, 1.0, n_flow_times)
+    scores = np.zeros((n_flow_times, n_noise_draws, len(A)), np.float32)
+
+    with torch.no_grad():
+        for k, tk in enumerate(grid):
+            for r in range(n_noise_draws):
+                t = torch.full((len(A),), float(tk), device=dev)
+                x = interpolate(A, torch.randn(A.shape, generator=gen).to(dev), t)
+                scores[k, r] = torch.cat([model(xb, tb) for xb, tb in zip(x.split(8192), t.split(8192))]).cpu().numpy()
+            report(0.6 + 0.2 * (k + 1) / n_flow_times, f"held-out AUC at t={tk:.3f} ({k + 1}/{n_flow_times})")
+
+    y_rep, g_rep = np.tile(y, n_noise_draws), np.tile(groups, n_noise_draws)
+    auc = np.array([weighted_auc(scores[k].reshape(-1), y_rep) for k in range(n_flow_times)])
+    boot_w = cluster_bootstrap_weights(groups, n_bootstrap, rng, strata=y)
+    boot_w = np.tile(boot_w, (1, n_noise_draws))
+    boot = np.zeros((n_bootstrap, n_flow_times))
+    perm_dev = np.zeros((n_bootstrap, n_flow_times))
+    perm_labels = _episode_permutations(groups, y, n_bootstrap, rng)
+    for k in range(n_flow_times):
+        s = scores[k].reshape(-1)
+        boot[:, k] = weighted_auc(s, y_rep, boot_w)
+        perm_dev[:, k] = np.abs(np.array([weighted_auc(s, np.tile(pl, n_noise_draws)) for pl in perm_labels]) - 0.5)
+        report(0.8 + 0.2 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
+    ci_low, ci_high = percentile_band(boot)
+    p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
+
+    curve = isotonic_nonincreasing(auc) if fit == "monotone" else auc
+    warnings: list[str] = []
+    t_pm = first_within(grid, np.abs(curve - 0.5), sigma)
+    if t_pm is None:
+        warnings.append(f"AUC never comes within {sigma} of chance on the grid: pm is separable at every "
+                        "flow time, so t_pm = 1 admits it nowhere")
+        t_pm = 1.0
+    boot_t = []
+    for b in boot:
+        c = isotonic_nonincreasing(b) if fit == "monotone" else b
+        tb = first_within(grid, np.abs(c - 0.5), sigma)
+        boot_t.append(1.0 if tb is None else tb)
+    lo, hi = percentile_band(np.asarray(boot_t))
+    return SeparabilityResult(
+        t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
+        t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
+        n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": len(np.unique(pt.episode[te_pt])),
+                    "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": len(np.unique(pm.episode[te_pm]))},
+        warnings=warnings)
+
+
+def _cap(index: np.ndarray, episodes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    if len(index) <= n:
+        return index
+    return np.sort(rng.choice(index, n, replace=False))
+
+
+def _episode_permutations(groups: np.ndarray, y: np.ndarray, n: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Labels with whole held-out episodes reassigned between the classes (class sizes kept)."""
+    uniq, inv = np.unique(groups, return_inverse=True)
+    ep_label = np.zeros(len(uniq))
+    ep_label[inv] = y
+    return [rng.permutation(ep_label)[inv] for _ in range(n)]

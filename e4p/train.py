@@ -1,0 +1,253 @@
+"""Admission-controlled flow-matching training over several sources.
+
+One step: draw each batch element's source s ~ π, an example of s, a flow time
+t from s's admission window, build x_t and regress the velocity ε − a. The
+only ε4P-specific line is the time sampler; native co-training is the same
+loop with every window [0, 1].
+
+Data-parallel under `torchrun`: each rank draws its own batch share with a
+generator seeded by (seed, rank) and DDP averages gradients, so the global
+batch, and so the loss curve, match a single process.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from .admission import AdmissionWindows, TimeSampler, source_weights as normalise_weights
+from .data import Chunks, Normalizer
+from .flow import interpolate, target_velocity
+from .nn import default_device
+from .policy import FlowPolicy, PolicyConfig
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup: int = 100
+    ema_decay: float = 0.995
+    seed: int = 0
+    time_law: str = "uniform"  # or "beta": openpi's law truncated to each window
+    val_every: int = 200
+    checkpoint_every: int = 500
+    log_every: int = 50
+    hist_bins: int = 20
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("steps and batch_size must be positive")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError("ema_decay must be in [0, 1)")
+
+
+@dataclass
+class TrainResult:
+    policy: FlowPolicy  # EMA weights
+    windows: dict
+    pi: dict
+    loss_weights: dict
+    losses: list  # [(step, loss)]
+    val_losses: list  # [(step, val loss)]
+    t_histograms: dict  # source -> counts over `hist_bins` equal bins of [0, 1]
+    step: int
+    stopped: bool = False
+    config: dict = field(default_factory=dict)
+
+
+def _rank_world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _mean_over_ranks(x: torch.Tensor) -> torch.Tensor:
+    _, world = _rank_world()
+    if world > 1:
+        x = x.clone()
+        dist.all_reduce(x)
+        x /= world
+    return x
+
+
+def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, config: TrainConfig = TrainConfig(),
+                 policy_config: PolicyConfig | None = None, source_weights: Mapping[str, float] | None = None,
+                 loss_weights: Mapping[str, float] | None = None, val: Chunks | None = None,
+                 checkpoint: str | Path | None = None, callback: Callable[[dict], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None, device=None) -> TrainResult:
+    """Train the built-in policy on `sources` (name → chunks, 'pt' required).
+
+    Every source is normalised with pt's statistics. `checkpoint`, when given,
+    is written every `checkpoint_every` steps and at the end; if it exists at
+    start, training resumes from it (same loss curve, same sampler state).
+    `callback` gets {step, loss, lr, val_loss?} every `log_every` steps;
+    `should_stop()` is polled every step and stops after saving a checkpoint.
+    """
+    if "pt" not in sources:
+        raise ValueError("training needs the pt source")
+    names = [s for s in sources if len(sources[s])]
+    empty = [s for s in sources if not len(sources[s])]
+    if empty:
+        raise ValueError(f"source(s) {empty} have no chunks")
+    shapes = {s: sources[s].actions.shape[1:] for s in names}
+    if len(set(shapes.values())) != 1:
+        raise ValueError(f"sources disagree on chunk shape (horizon, action dim): {shapes}")
+    ctx_dims = {s: sources[s].context_dim for s in names}
+    if len(set(ctx_dims.values())) != 1:
+        raise ValueError(f"sources disagree on context width: {ctx_dims}")
+    sampler = TimeSampler(windows, names, config.time_law)
+    pi = normalise_weights({s: len(sources[s]) for s in names}, source_weights)
+    lw = {s: float((loss_weights or {}).get(s, 1.0)) for s in names}
+    rank, world = _rank_world()
+    dev = default_device(device)
+
+    pt = sources["pt"]
+    norm = Normalizer.fit(pt.actions[pt.mask])
+    ctx_norm = Normalizer.fit(pt.context) if pt.context_dim else Normalizer.identity(0)
+    H, d = shapes["pt"]
+    pc = policy_config or PolicyConfig(horizon=H, action_dim=d, context_dim=ctx_dims["pt"])
+    torch.manual_seed(config.seed)
+    policy = FlowPolicy(pc, norm, ctx_norm).to(dev)
+    ema = FlowPolicy(pc, norm, ctx_norm).to(dev)
+    ema.load_state_dict(policy.state_dict())
+    ema.requires_grad_(False)
+
+    # all sources in one tensor; an example of source s is offset[s] + U{0..size[s]-1}
+    A = torch.from_numpy(np.concatenate([norm.normalize(sources[s].actions) for s in names])).to(dev)
+    C = torch.from_numpy(np.concatenate([sources[s].context for s in names])).to(dev)
+    M = torch.from_numpy(np.concatenate([sources[s].mask for s in names])).to(dev)
+    sizes = torch.tensor([len(sources[s]) for s in names])
+    offsets = torch.cumsum(sizes, 0) - sizes
+    pi_t = torch.tensor([pi[s] for s in names])
+    lw_t = torch.tensor([lw[s] for s in names], device=dev)
+
+    model = policy
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(policy)
+    opt = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+
+    def lr_at(step: int) -> float:
+        warm = min(1.0, (step + 1) / max(config.warmup, 1))
+        return warm * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(step, config.steps) / config.steps)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    gen = torch.Generator().manual_seed(config.seed * 1000 + rank)
+    hist = torch.zeros(len(names), config.hist_bins, dtype=torch.long)
+    losses: list = []
+    val_losses: list = []
+    step = 0
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt is not None and ckpt.exists():
+        state = torch.load(ckpt, map_location=dev, weights_only=False)
+        policy.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        gen.set_state(state["generators"][rank] if rank < len(state["generators"]) else state["generators"][0])
+        hist = state["hist"]
+        losses, val_losses, step = state["losses"], state["val_losses"], state["step"]
+
+    val_batch = _fixed_val_batch(val, norm, config.seed, dev) if val is not None and len(val) else None
+    per_rank = max(1, config.batch_size // world)
+
+    def save() -> None:
+        if ckpt is None:
+            return
+        gens = [gen.get_state()]
+        if world > 1:
+            gathered = [None] * world
+            dist.all_gather_object(gathered, gen.get_state())
+            gens = gathered
+        if rank == 0:
+            tmp = ckpt.with_name(ckpt.name + ".tmp")
+            torch.save({"model": policy.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
+                        "scheduler": sched.state_dict(), "generators": gens, "hist": hist, "losses": losses,
+                        "val_losses": val_losses, "step": step, "config": asdict(config)}, tmp)
+            os.replace(tmp, ckpt)
+
+    stopped = False
+    policy.train()
+    while step < config.steps:
+        if should_stop is not None and should_stop():
+            stopped = True
+            break
+        src = torch.multinomial(pi_t, per_rank, replacement=True, generator=gen)
+        idx = offsets[src] + (torch.rand(per_rank, generator=gen) * sizes[src]).long()
+        t = sampler.sample(src, gen)
+        hist += torch.bincount(src * config.hist_bins + (t * config.hist_bins).long().clamp_max(config.hist_bins - 1),
+                               minlength=len(names) * config.hist_bins).reshape(len(names), -1)
+        a, c, m = A[idx], C[idx], M[idx]
+        noise = torch.randn(a.shape, generator=gen).to(dev)
+        t = t.to(dev)
+        v = model(interpolate(a, noise, t), c, t)
+        per_sample = (((v - target_velocity(a, noise)) ** 2).mean(-1) * m).sum(1) / m.sum(1).clamp_min(1)
+        loss = (per_sample * lw_t[src.to(dev)]).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            for pe, pp in zip(ema.parameters(), policy.parameters()):
+                pe.lerp_(pp, 1 - config.ema_decay)
+        step += 1
+        if step % config.log_every == 0 or step == config.steps:
+            # .item() is a device sync point: only on log steps
+            lv = float(_mean_over_ranks(loss.detach()).item())
+            losses.append((step, lv))
+            event = {"step": step, "steps": config.steps, "loss": lv, "lr": sched.get_last_lr()[0]}
+            if val_batch is not None and (step % config.val_every == 0 or step == config.steps):
+                vl = _val_loss(ema, val_batch)
+                val_losses.append((step, vl))
+                event["val_loss"] = vl
+            if callback is not None and rank == 0:
+                callback(event)
+        if step % config.checkpoint_every == 0:
+            save()
+    save()
+    ema.eval()
+    counts = hist.clone()
+    if world > 1:
+        dist.all_reduce(counts)
+    return TrainResult(policy=ema, windows=windows.to_dict(), pi=pi, loss_weights=lw, losses=losses,
+                       val_losses=val_losses, t_histograms={s: counts[i].tolist() for i, s in enumerate(names)},
+                       step=step, stopped=stopped, config=asdict(config))
+
+
+def _fixed_val_batch(val: Chunks, norm: Normalizer, seed: int, dev, n: int = 2048):
+    g = torch.Generator().manual_seed(seed + 7919)
+    idx = torch.randperm(len(val), generator=g)[:n]
+    a = torch.from_numpy(norm.normalize(val.actions))[idx].to(dev)
+    noise = torch.randn(a.shape, generator=g).to(dev)
+    t = torch.rand(len(a), generator=g).to(dev)
+    return a, torch.from_numpy(val.context)[idx].to(dev), torch.from_numpy(val.mask)[idx].to(dev), noise, t
+
+
+@torch.no_grad()
+def _val_loss(policy: FlowPolicy, batch) -> float:
+    a, c, m, noise, t = batch
+    v = policy.velocity(interpolate(a, noise, t), c, t)
+    per = (((v - target_velocity(a, noise)) ** 2).mean(-1) * m).sum(1) / m.sum(1).clamp_min(1)
+    return float(per.mean().item())
+
+
+@torch.no_grad()
+def action_error(policy: FlowPolicy, chunks: Chunks, *, steps: int = 10, seed: int = 0, n: int = 1024) -> dict:
+    """Offline evaluation: error of sampled chunks against held-out demonstrations (raw units)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(chunks), min(n, len(chunks)), replace=False)
+    pred = policy.sample(chunks.context[idx], steps=steps, seed=seed)
+    err = ((pred - chunks.actions[idx]) ** 2).mean(-1)
+    m = chunks.mask[idx]
+    mse = float((err * m).sum() / m.sum())
+    first = float(np.sqrt(((pred[:, 0] - chunks.actions[idx, 0]) ** 2).sum(-1)).mean())
+    return {"action_mse": mse, "first_action_l2": first, "n_chunks": int(len(idx))}
