@@ -48,14 +48,14 @@ def zip_names(path: Path) -> list[str]:
         return zf.namelist()
 
 
-def unpack(path: Path, dest: Path, *, max_bytes: int = DEFAULT_MAX_UNPACKED) -> Path:
+def unpack(path: Path, dest: Path, *, max_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None) -> Path:
     """Unpack archive `path` into the new folder `dest`, after checking every entry.
 
     Returns the dataset root: `dest` itself, or its single top-level folder when
     the archive wraps everything in one (as `zip -r name.zip name/` does).
     """
     kind = archive_kind(path)
-    label = path.name
+    label = label or path.name
     dest.mkdir(parents=True, exist_ok=False)
     try:
         if kind == "zip":

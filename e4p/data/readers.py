@@ -242,28 +242,30 @@ def _zarr_batches(root: Path, keys: Keys) -> tuple[dict, Iterator[Batch]]:
 
 @contextmanager
 def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
-                 max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED):
+                 max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None):
     """Yield (format, features, has_task_index, batch iterator) for any supported upload.
 
     Archives are unpacked (after safety checks) into a scratch folder under
-    `workdir`, removed when the block exits.
+    `workdir`, removed when the block exits. `label` names the file in errors
+    (the uploader's file name rather than a temporary one).
     """
     path = Path(path)
+    label = label or path.name
     scratch = None
     try:
         if path.is_file():
             with open(path, "rb") as f:
                 head = f.read(4)
             if not head:
-                raise DatasetError("the file is empty", file=path.name)
+                raise DatasetError("the file is empty", file=label)
             if head == b"PAR1":
-                features, has_task, batches = _parquet_batches(path, keys, path.name)
+                features, has_task, batches = _parquet_batches(path, keys, label)
                 yield "parquet", features, has_task, batches
                 return
             if archive_kind(path) is None:
-                raise DatasetError("not a Parquet file, zip or tar archive", file=path.name)
+                raise DatasetError("not a Parquet file, zip or tar archive", file=label)
             scratch = Path(tempfile.mkdtemp(prefix="unpack-", dir=workdir))
-            root = unpack(path, scratch / "root", max_bytes=max_unpacked_bytes)
+            root = unpack(path, scratch / "root", max_bytes=max_unpacked_bytes, label=label)
         elif path.is_dir():
             root = path
         else:
@@ -343,8 +345,8 @@ class _Validator:
 
 
 def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bool = False,
-         workdir: str | Path | None = None, max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED
-         ) -> tuple[Description, Frames | None]:
+         workdir: str | Path | None = None, max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED,
+         label: str | None = None) -> tuple[Description, Frames | None]:
     """Validate a dataset and describe it, streaming; with `collect`, also return its frames.
 
     Raises `DatasetError` naming the file, column and row of the first problem.
@@ -352,7 +354,8 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     v = _Validator(keys)
     act_stats = ctx_stats = None
     kept: list[Batch] = []
-    with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes) as (fmt, feats, task, batches):
+    with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes,
+                      label=label) as (fmt, feats, task, batches):
         for b in batches:
             v.check(b)
             if act_stats is None:

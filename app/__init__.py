@@ -1,0 +1,1 @@
+"""The e4p HTTP service: settings, database, models, routers, storage, auth."""

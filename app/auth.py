@@ -1,0 +1,79 @@
+"""API keys: random, shown once, stored as SHA-256 hashes, with scopes and project limits.
+
+Scopes: `read` (every GET in its projects), `upload` (datasets and uploads in
+its projects), `admin` (keys, projects, jobs; implies the others).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from .models import ApiKey, utcnow
+
+SCOPES = ("read", "upload", "admin")
+
+
+def hash_key(key: str) -> str:
+    # keys carry 256 random bits, so a fast unsalted hash is enough to make a leaked table useless
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def create_key(session: Session, name: str, scopes: list[str], projects: list[str] | None = None,
+               key: str | None = None) -> tuple[str, ApiKey]:
+    bad = [s for s in scopes if s not in SCOPES]
+    if bad or not scopes:
+        raise ValueError(f"scopes must be a non-empty subset of {list(SCOPES)}, got {scopes}")
+    key = key or "e4p_" + secrets.token_urlsafe(32)
+    row = ApiKey(name=name, prefix=key[:10], key_hash=hash_key(key), scopes=list(scopes), projects=projects)
+    session.add(row)
+    session.flush()
+    return key, row
+
+
+def revoke_key(session: Session, key_id: int) -> bool:
+    row = session.get(ApiKey, key_id)
+    if row is None or row.revoked_at is not None:
+        return False
+    row.revoked_at = utcnow()
+    return True
+
+
+@dataclass(frozen=True)
+class Principal:
+    key_id: int
+    name: str
+    scopes: frozenset[str]
+    projects: tuple[str, ...] | None
+
+    def has(self, scope: str) -> bool:
+        return "admin" in self.scopes or scope in self.scopes
+
+    def sees(self, project: str) -> bool:
+        return self.projects is None or project in self.projects
+
+
+def lookup(session: Session, key: str) -> Principal | None:
+    row = session.scalars(select(ApiKey).where(ApiKey.key_hash == hash_key(key))).first()
+    if row is None or row.revoked_at is not None:
+        return None
+    return Principal(row.id, row.name, frozenset(row.scopes), tuple(row.projects) if row.projects is not None else None)
+
+
+def bootstrap_admin(session: Session, settings) -> str | None:
+    """Ensure an admin key exists. Returns a newly generated key (to print once), else None.
+
+    With E4P_ADMIN_KEY set, that key is made the admin key if it is not stored yet.
+    """
+    if settings.admin_key:
+        if lookup(session, settings.admin_key) is None:
+            create_key(session, "admin (E4P_ADMIN_KEY)", ["admin"], key=settings.admin_key)
+        return None
+    if session.scalars(select(ApiKey).where(ApiKey.revoked_at.is_(None))).first() is not None:
+        return None
+    key, _ = create_key(session, "admin (bootstrap)", ["admin"])
+    return key

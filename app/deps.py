@@ -1,0 +1,68 @@
+"""Dependencies, as Annotated aliases so a handler's signature says what it needs."""
+
+from __future__ import annotations
+
+from typing import Annotated, Iterator
+
+from fastapi import Depends, Header, HTTPException, Request
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from .auth import Principal, lookup
+from .db import Database
+from .models import Project
+from .settings import Settings
+
+
+def get_db(request: Request) -> Database:
+    return request.app.state.db
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+DbDep = Annotated[Database, Depends(get_db)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+
+
+def read_session(db: DbDep) -> Iterator[Session]:
+    with db.read() as s:
+        yield s
+
+
+ReadSession = Annotated[Session, Depends(read_session)]
+
+
+def current_principal(request: Request, db: DbDep,
+                      authorization: Annotated[str | None, Header()] = None) -> Principal:
+    if not authorization or not authorization.lower().startswith("bearer "):
+        raise HTTPException(401, "missing API key: send 'Authorization: Bearer <key>'",
+                            headers={"WWW-Authenticate": "Bearer"})
+    cache = request.app.state.key_cache
+    key = authorization[7:].strip()
+    principal = cache.get(key)
+    if principal is None:
+        with db.read() as s:
+            principal = lookup(s, key)
+        if principal is None:
+            raise HTTPException(401, "invalid or revoked API key", headers={"WWW-Authenticate": "Bearer"})
+        cache.put(key, principal)
+    return principal
+
+
+CurrentKey = Annotated[Principal, Depends(current_principal)]
+
+
+def require(principal: Principal, scope: str, project: str | None = None) -> None:
+    if not principal.has(scope):
+        raise HTTPException(403, f"this key ({principal.name!r}) lacks the {scope!r} scope needed for this call")
+    if project is not None and not principal.sees(project):
+        raise HTTPException(403, f"this key ({principal.name!r}) is not allowed on project {project!r}")
+
+
+def get_project(session: Session, name: str) -> Project:
+    project = session.scalars(select(Project).where(Project.name == name)).first()
+    if project is None:
+        raise HTTPException(404, f"no project named {name!r}; create it with POST /api/v1/projects")
+    return project

@@ -1,0 +1,76 @@
+"""A received file becomes a dataset: validate with e4p's readers, then store.
+
+Shared by the one-shot upload and the tus upload, so both go through exactly
+the same validation. Runs in a worker thread (it reads the whole file once).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from e4p.data import DatasetError, Keys, scan
+
+from .db import Database
+from .models import Dataset, Project
+from .settings import Settings
+from .storage import BlobStore
+
+
+@dataclass
+class Ingested:
+    dataset: Dataset
+    created: bool
+
+
+def find_existing(db: Database, project_id: int, source: str, sha256: str) -> Dataset | None:
+    with db.read() as s:
+        return s.scalars(select(Dataset).where(Dataset.project_id == project_id, Dataset.source == source,
+                                               Dataset.sha256 == sha256)).first()
+
+
+def ingest(db: Database, settings: Settings, project: Project, source: str, name: str, temp: Path, sha256: str,
+           size: int, key_id: int | None, *, on_created=None, label: str | None = None) -> Ingested:
+    """Validate `temp` and record it as a dataset of `project`; the same bytes for
+    the same project and source return the existing dataset. Raises DatasetError
+    (nothing kept) when the file is not a valid dataset. `temp` is consumed."""
+    store = BlobStore(settings)
+    try:
+        existing = find_existing(db, project.id, source, sha256)
+        if existing is not None:
+            return Ingested(existing, False)
+        desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
+                       workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
+                       label=label or name)
+        store.commit(temp, sha256)
+        row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
+                      format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
+                      features=desc.features, stats=desc.to_dict(), created_by=key_id)
+        try:
+            with db.write() as s:
+                s.add(row)
+                s.flush()
+                if on_created is not None:
+                    on_created(s, project, row)
+        except IntegrityError:
+            # a concurrent retry of the same bytes won the race: answer with its row
+            existing = find_existing(db, project.id, source, sha256)
+            if existing is None:
+                raise
+            return Ingested(existing, False)
+        return Ingested(row, True)
+    finally:
+        temp.unlink(missing_ok=True)
+
+
+def dataset_out(ds: Dataset, project_name: str) -> dict:
+    from .schemas import DatasetOut
+
+    return DatasetOut.model_validate({**{c: getattr(ds, c) for c in DatasetOut.model_fields if c != "project"},
+                                      "project": project_name}).model_dump(mode="json")
+
+
+__all__ = ["DatasetError", "Ingested", "dataset_out", "find_existing", "ingest"]

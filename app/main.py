@@ -1,0 +1,61 @@
+"""Build the FastAPI app: settings, database, middleware, routers, dashboard."""
+
+from __future__ import annotations
+
+import json
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request
+from fastapi.responses import FileResponse, JSONResponse
+
+from worker.registry import load_plugins
+
+from .db import Database
+from .keycache import KeyCache
+from .metrics import REGISTRY, MetricsMiddleware, QueueCollector
+from .routers import datasets, jobs, keys, ops, projects, uploads
+from .settings import Settings, get_settings
+
+log = logging.getLogger("e4p.api")
+STATIC = Path(__file__).parent / "static"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    settings.ensure_dirs()
+    load_plugins(settings.plugins)
+    db = Database(settings.db_url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        db.dispose()
+
+    app = FastAPI(title="e4p", version="0.1.0", lifespan=lifespan,
+                  description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
+                              "boundaries, train admission-controlled policies.")
+    app.state.settings, app.state.db, app.state.key_cache = settings, db, KeyCache()
+    collector = QueueCollector(db)
+    app.state.collector = collector
+    for old in list(getattr(REGISTRY, "_e4p_collectors", [])):
+        REGISTRY.unregister(old)
+    REGISTRY.register(collector)
+    REGISTRY._e4p_collectors = [collector]
+    app.add_middleware(MetricsMiddleware)
+
+    @app.exception_handler(Exception)
+    async def _unhandled(request: Request, exc: Exception):
+        log.exception(json.dumps({"event": "unhandled", "path": request.url.path}))
+        return JSONResponse({"detail": "internal error; the server logged it and is still serving"}, status_code=500)
+
+    for r in (projects.router, datasets.router, uploads.router, jobs.router, keys.router, ops.router):
+        app.include_router(r, prefix="/api/v1")
+    app.include_router(ops.router)  # /healthz and /metrics at the root too, where probes look
+
+    @app.get("/", include_in_schema=False)
+    def dashboard() -> FileResponse:
+        return FileResponse(STATIC / "index.html")
+
+    return app

@@ -1,0 +1,58 @@
+"""Prometheus metrics: requests, latencies, upload bytes, and queue depth read at scrape time."""
+
+from __future__ import annotations
+
+import time
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import GaugeMetricFamily
+
+REGISTRY = CollectorRegistry()
+REQUESTS = Counter("e4p_http_requests_total", "HTTP requests", ["method", "route", "status"], registry=REGISTRY)
+LATENCY = Histogram("e4p_http_request_seconds", "HTTP request latency", ["method", "route"], registry=REGISTRY,
+                    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30))
+UPLOAD_BYTES = Counter("e4p_upload_bytes_total", "Bytes received in dataset uploads", registry=REGISTRY)
+
+
+class QueueCollector:
+    """Jobs by status, counted when Prometheus scrapes (one cheap GROUP BY)."""
+
+    def __init__(self, db):
+        self.db = db
+
+    def collect(self):
+        from sqlalchemy import func, select
+
+        from .models import JOB_STATUSES, Job
+
+        g = GaugeMetricFamily("e4p_jobs", "Jobs by status", labels=["status"])
+        with self.db.read() as s:
+            counts = dict(s.execute(select(Job.status, func.count()).group_by(Job.status)).all())
+        for st in JOB_STATUSES:
+            g.add_metric([st], counts.get(st, 0))
+        yield g
+
+
+class MetricsMiddleware:
+    """Pure ASGI (no BaseHTTPMiddleware): it must not buffer streamed upload bodies."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = {"code": 500}
+
+        async def _send(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, _send)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            REQUESTS.labels(scope["method"], route, str(status["code"])).inc()
+            LATENCY.labels(scope["method"], route).observe(time.perf_counter() - start)

@@ -1,0 +1,53 @@
+"""Helpers the upload routes share: names, digests, errors."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import re
+import unicodedata
+
+from fastapi import HTTPException
+
+from ..models import SOURCES
+
+_DIGEST = re.compile(r"^\s*sha-256\s*=\s*:([A-Za-z0-9+/=]+):\s*$", re.I)
+
+
+def check_source(source: str | None) -> str:
+    if source not in SOURCES:
+        raise HTTPException(422, f"source must be one of pt, pm, tm (got {source!r}): pt = precise target-task "
+                                 "teleop, pm = precision-mismatched same task, tm = precise other task")
+    return source
+
+
+def check_name(name: str | None, what: str = "name") -> str | None:
+    if name is None:
+        return None
+    if not name.strip() or len(name) > 300:
+        raise HTTPException(422, f"{what} must be 1 to 300 characters")
+    # U+FFFD is what undecodable bytes turn into: the sender's text was not UTF-8
+    if "\ufffd" in name or any(unicodedata.category(c) in ("Cc", "Cs") for c in name):
+        raise HTTPException(422, f"{what} must be UTF-8 text without control characters")
+    return name
+
+
+def expected_sha256(content_digest: str | None) -> str | None:
+    """The hex SHA-256 a `Content-Digest: sha-256=:<base64>:` header promises."""
+    if content_digest is None:
+        return None
+    for part in content_digest.split(","):
+        m = _DIGEST.match(part)
+        if m:
+            try:
+                raw = base64.b64decode(m.group(1), validate=True)
+            except binascii.Error:
+                break
+            if len(raw) == 32:
+                return raw.hex()
+            break
+    raise HTTPException(400, "Content-Digest must be 'sha-256=:<base64 of the 32-byte digest>:'")
+
+
+def dataset_error(e) -> HTTPException:
+    return HTTPException(422, e.to_dict())

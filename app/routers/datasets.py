@@ -1,0 +1,122 @@
+"""Datasets: one-shot uploads (the body is the file), listing, deletion."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from sqlalchemy import func, select
+from starlette.requests import ClientDisconnect
+
+from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..idempotency import remember, replay
+from ..ingest import DatasetError, dataset_out, ingest
+from ..metrics import UPLOAD_BYTES
+from ..models import Dataset, Project
+from ..storage import BlobStore, BodyTooLarge
+from .common import check_name, check_source, dataset_error, expected_sha256
+
+router = APIRouter(tags=["datasets"])
+
+UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset file itself: Parquet, a zip/tar of a "
+               "LeRobot dataset folder, or a zipped zarr replay buffer",
+               "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
+
+
+def on_dataset_created(session, project: Project, ds: Dataset) -> None:
+    """Hook for what a new dataset sets off (diagnosis jobs); see app.autodiag."""
+    hook = getattr(on_dataset_created, "hook", None)
+    if hook is not None:
+        hook(session, project, ds)
+
+
+@router.post("/projects/{project}/datasets", status_code=201, openapi_extra=UPLOAD_BODY,
+             responses={200: {"description": "the same bytes were already uploaded: the existing dataset"}})
+async def upload_dataset(project: str, request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
+                         source: Annotated[str | None, Query()] = None, name: Annotated[str | None, Query()] = None,
+                         content_digest: Annotated[str | None, Header()] = None,
+                         idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+                         content_length: Annotated[str | None, Header()] = None):
+    """Upload one dataset file as the request body; 201 once stored and validated."""
+    require(key, "upload", project)
+    with db.read() as s:
+        proj = get_project(s, project)
+    source = check_source(source)
+    name = check_name(name)
+    want = expected_sha256(content_digest)
+    route = f"POST /projects/{project}/datasets?source={source}&name={name}"
+    if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
+        return replayed
+    limit = settings.max_upload_bytes
+    if content_length is not None and content_length.isdigit() and int(content_length) > limit:
+        raise HTTPException(413, f"body of {content_length} bytes is over the upload limit of {limit} bytes "
+                                 "(E4P_MAX_UPLOAD_BYTES)")
+    store = BlobStore(settings)
+    try:
+        got = await store.receive(request.stream(), limit)
+    except BodyTooLarge:
+        raise HTTPException(413, f"body is over the upload limit of {limit} bytes (E4P_MAX_UPLOAD_BYTES)") from None
+    except ClientDisconnect:
+        raise HTTPException(400, "the client disconnected before the body was complete; nothing was kept") from None
+    UPLOAD_BYTES.inc(got.size)
+    if got.size == 0:
+        got.path.unlink(missing_ok=True)
+        raise HTTPException(422, "the request body is empty: send the dataset file itself as the body")
+    if want is not None and want != got.sha256:
+        got.path.unlink(missing_ok=True)
+        raise HTTPException(400, f"Content-Digest says sha-256 {want} but the body hashes to {got.sha256}; "
+                                 "the upload was corrupted in transit and nothing was kept")
+    try:
+        res = await run_in_threadpool(ingest, db, settings, proj, source, name or f"{source}-{got.sha256[:12]}",
+                                      got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created)
+    except DatasetError as e:
+        raise dataset_error(e) from None
+    body = dataset_out(res.dataset, project)
+    status = 201 if res.created else 200
+    remember(db, key.key_id, idempotency_key, route, status, body)
+    return JSONResponse(body, status_code=status)
+
+
+@router.get("/projects/{project}/datasets")
+def list_datasets(project: str, key: CurrentKey, session: ReadSession,
+                  source: Annotated[str | None, Query()] = None) -> list[dict]:
+    require(key, "read", project)
+    proj = get_project(session, project)
+    q = select(Dataset).where(Dataset.project_id == proj.id).order_by(Dataset.id)
+    if source is not None:
+        q = q.where(Dataset.source == check_source(source))
+    return [dataset_out(d, project) for d in session.scalars(q)]
+
+
+def _dataset_and_project(session, dataset_id: int) -> tuple[Dataset, Project]:
+    ds = session.get(Dataset, dataset_id)
+    if ds is None:
+        raise HTTPException(404, f"no dataset with id {dataset_id}")
+    return ds, session.get(Project, ds.project_id)
+
+
+@router.get("/datasets/{dataset_id}")
+def read_dataset(dataset_id: int, key: CurrentKey, session: ReadSession) -> dict:
+    ds, proj = _dataset_and_project(session, dataset_id)
+    require(key, "read", proj.name)
+    return dataset_out(ds, proj.name)
+
+
+@router.delete("/datasets/{dataset_id}", status_code=204)
+def delete_dataset(dataset_id: int, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
+    """Delete a dataset (admin); its blob goes when no other dataset holds the same bytes."""
+    with db.read() as s:
+        _, proj = _dataset_and_project(s, dataset_id)
+    require(key, "admin", proj.name)
+    with db.write() as s:
+        ds = s.get(Dataset, dataset_id)
+        if ds is None:
+            raise HTTPException(404, f"no dataset with id {dataset_id}")
+        sha = ds.sha256
+        s.delete(ds)
+        s.flush()
+        still_used = s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha))
+    if not still_used:
+        BlobStore(settings).delete(sha)

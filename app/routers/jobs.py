@@ -1,0 +1,109 @@
+"""Jobs: queue work for the worker, poll it, cancel it."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Query
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+
+from worker.registry import ParamError, get_kind
+
+from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..idempotency import remember, replay
+from ..models import JOB_STATUSES, Job, Project, utcnow
+from ..schemas import JobCreate, JobOut
+
+router = APIRouter(tags=["jobs"])
+
+
+def job_out(job: Job, project: str | None) -> dict:
+    return JobOut.model_validate({**{c: getattr(job, c) for c in JobOut.model_fields if c != "project"},
+                                  "project": project}).model_dump(mode="json")
+
+
+def enqueue(session, project: Project, kind: str, params: dict, *, priority: int = 0,
+            max_attempts: int = 3) -> Job:
+    job = Job(project_id=project.id, kind=kind, params=params, priority=priority, max_attempts=max_attempts,
+              message="queued")
+    session.add(job)
+    session.flush()
+    return job
+
+
+@router.post("/projects/{project}/jobs", status_code=202)
+def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settings: SettingsDep,
+               idempotency_key: Annotated[str | None, Header(max_length=200)] = None):
+    """Queue a job (admin). Params are checked now; a bad one is a 422 and nothing is queued."""
+    require(key, "admin", project)
+    route = f"POST /projects/{project}/jobs"
+    if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
+        return replayed
+    with db.write() as s:
+        proj = get_project(s, project)
+        try:
+            kind = get_kind(body.kind)
+            params = kind.validate(s, proj, dict(body.params))
+        except ParamError as e:
+            raise HTTPException(409 if e.conflict else 422, str(e)) from None
+        job = enqueue(s, proj, body.kind, params, priority=body.priority,
+                      max_attempts=body.max_attempts or settings.max_attempts)
+        out = job_out(job, project)
+    remember(db, key.key_id, idempotency_key, route, 202, out)
+    return JSONResponse(out, status_code=202)
+
+
+def _job_and_project(session, job_id: int) -> tuple[Job, str | None]:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise HTTPException(404, f"no job with id {job_id}")
+    proj = session.get(Project, job.project_id) if job.project_id else None
+    return job, proj.name if proj else None
+
+
+@router.get("/jobs/{job_id}")
+def read_job(job_id: int, key: CurrentKey, session: ReadSession) -> dict:
+    job, project = _job_and_project(session, job_id)
+    require(key, "read", project)
+    return job_out(job, project)
+
+
+@router.get("/jobs")
+def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | None, Query()] = None,
+              status: Annotated[str | None, Query()] = None, kind: Annotated[str | None, Query()] = None,
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+              before_id: Annotated[int | None, Query(ge=1)] = None) -> list[dict]:
+    """Jobs newest first, filtered; a key limited to projects sees only theirs."""
+    require(key, "read", project)
+    q = select(Job, Project.name).outerjoin(Project, Project.id == Job.project_id).order_by(Job.id.desc()).limit(limit)
+    if project is not None:
+        q = q.where(Job.project_id == get_project(session, project).id)
+    elif key.projects is not None:
+        q = q.where(Project.name.in_(key.projects))
+    if status is not None:
+        if status not in JOB_STATUSES:
+            raise HTTPException(422, f"status must be one of {list(JOB_STATUSES)}")
+        q = q.where(Job.status == status)
+    if kind is not None:
+        q = q.where(Job.kind == kind)
+    if before_id is not None:
+        q = q.where(Job.id < before_id)
+    return [job_out(j, p) for j, p in session.execute(q)]
+
+
+@router.post("/jobs/{job_id}/cancel")
+def cancel_job(job_id: int, key: CurrentKey, db: DbDep) -> dict:
+    """A queued job never starts; a running one is asked to stop and does within seconds."""
+    with db.write() as s:
+        job, project = _job_and_project(s, job_id)
+        require(key, "admin", project)
+        if job.status in ("succeeded", "failed", "cancelled"):
+            raise HTTPException(409, f"job {job_id} already {job.status}; there is nothing to cancel")
+        job.cancel_requested = True
+        if job.status == "queued":
+            job.status, job.finished_at, job.message = "cancelled", utcnow(), "cancelled before it started"
+        else:
+            job.message = "cancel requested"
+        out = job_out(job, project)
+    return out

@@ -1,0 +1,41 @@
+"""API keys (admin): create (shown once), list, revoke."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Request
+from sqlalchemy import select
+
+from ..auth import create_key, revoke_key
+from ..deps import CurrentKey, DbDep, ReadSession, require
+from ..models import ApiKey
+from ..schemas import KeyCreate, KeyOut
+
+router = APIRouter(prefix="/keys", tags=["keys"])
+
+
+@router.post("", status_code=201)
+def new_key(body: KeyCreate, key: CurrentKey, db: DbDep) -> dict:
+    """Create a key; the response is the only time its secret is shown."""
+    require(key, "admin")
+    with db.write() as s:
+        secret, row = create_key(s, body.name, list(body.scopes), body.projects)
+        out = KeyOut.model_validate(row).model_dump(mode="json")
+    return {**out, "key": secret}
+
+
+@router.get("", response_model=list[KeyOut])
+def list_keys(key: CurrentKey, session: ReadSession) -> list[ApiKey]:
+    require(key, "admin")
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
+
+
+@router.post("/{key_id}/revoke", response_model=KeyOut)
+def revoke(key_id: int, request: Request, key: CurrentKey, db: DbDep) -> ApiKey:
+    require(key, "admin")
+    with db.write() as s:
+        if s.get(ApiKey, key_id) is None:
+            raise HTTPException(404, f"no key with id {key_id}")
+        revoke_key(s, key_id)
+        row = s.get(ApiKey, key_id)
+    request.app.state.key_cache.clear()
+    return row

@@ -1,0 +1,28 @@
+"""Liveness and Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import text
+
+from ..deps import DbDep
+from ..metrics import REGISTRY
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/healthz")
+def healthz(db: DbDep) -> dict:
+    try:
+        with db.read() as s:
+            s.execute(text("SELECT 1"))
+    except Exception as e:
+        raise HTTPException(503, f"database unreachable: {e}") from None
+    return {"status": "ok"}
+
+
+@router.get("/metrics")
+def metrics() -> Response:
+    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,230 @@
+"""Resumable uploads by the tus 1.0 protocol: core, creation, checksum, termination.
+
+The bytes of an open upload live in `uploads/<id>.part`; the file's size *is*
+the upload's offset, so an upload survives a server restart and resumes where
+the last fsynced PATCH left it. When the last byte arrives the file goes
+through the same validation as a one-shot upload and becomes a dataset.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import fcntl
+import hashlib
+import os
+import uuid
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
+from ..ingest import DatasetError, ingest
+from ..metrics import UPLOAD_BYTES
+from ..models import Project, Upload
+from ..storage import file_sha256
+from .common import check_name, check_source, dataset_error
+from .datasets import on_dataset_created
+
+router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
+
+TUS_VERSION = "1.0.0"
+EXTENSIONS = "creation,checksum,termination"
+CHECKSUMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
+
+
+def _tus_headers(**extra) -> dict:
+    return {"Tus-Resumable": TUS_VERSION, **{k.replace("_", "-"): str(v) for k, v in extra.items()}}
+
+
+def _check_resumable(value: str | None) -> None:
+    if value != TUS_VERSION:
+        raise HTTPException(412, f"Tus-Resumable must be {TUS_VERSION}", headers=_tus_headers(Tus_Version=TUS_VERSION))
+
+
+def _metadata(header: str | None) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for pair in filter(None, (p.strip() for p in (header or "").split(","))):
+        k, _, v = pair.partition(" ")
+        try:
+            out[k] = base64.b64decode(v.strip(), validate=True).decode("utf-8") if v else ""
+        except (binascii.Error, UnicodeDecodeError):
+            raise HTTPException(422, f"Upload-Metadata value for {k!r} is not base64 of UTF-8 text") from None
+    return out
+
+
+def _part(settings, upload_id: str) -> Path:
+    return settings.uploads_dir / f"{upload_id}.part"
+
+
+def _load(db, upload_id: str) -> tuple[Upload, Project]:
+    with db.read() as s:
+        up = s.get(Upload, upload_id)
+        if up is None:
+            raise HTTPException(404, f"no upload {upload_id!r} (never created, or terminated)",
+                                headers=_tus_headers())
+        return up, s.get(Project, up.project_id)
+
+
+@router.options("", status_code=204)
+def tus_options(settings: SettingsDep) -> Response:
+    return Response(status_code=204, headers=_tus_headers(Tus_Version=TUS_VERSION, Tus_Extension=EXTENSIONS,
+                                                          Tus_Max_Size=settings.max_upload_bytes,
+                                                          Tus_Checksum_Algorithm=",".join(CHECKSUMS)))
+
+
+@router.post("", status_code=201)
+def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
+                  tus_resumable: Annotated[str | None, Header()] = None,
+                  upload_length: Annotated[str | None, Header()] = None,
+                  upload_metadata: Annotated[str | None, Header()] = None) -> Response:
+    """Create an upload; metadata `project`, `source`, `name`, `filename`."""
+    _check_resumable(tus_resumable)
+    meta = _metadata(upload_metadata)
+    project = meta.get("project")
+    if not project:
+        raise HTTPException(422, "Upload-Metadata must name the project (key 'project')")
+    require(key, "upload", project)
+    source = check_source(meta.get("source"))
+    name = check_name(meta.get("name"))
+    filename = check_name(meta.get("filename"), "filename") or "upload"
+    if upload_length is None or not upload_length.isdigit():
+        raise HTTPException(400, "Upload-Length must be the total size in bytes (deferred length is not supported)")
+    length = int(upload_length)
+    if length == 0:
+        raise HTTPException(422, "Upload-Length is 0: an empty file is not a dataset")
+    if length > settings.max_upload_bytes:
+        raise HTTPException(413, f"Upload-Length {length} is over the limit of {settings.max_upload_bytes} bytes")
+    with db.write() as s:
+        proj = get_project(s, project)
+        up = Upload(id=uuid.uuid4().hex, project_id=proj.id, source=source, name=name or filename,
+                    filename=filename, length=length, created_by=key.key_id)
+        s.add(up)
+    _part(settings, up.id).touch()
+    location = str(request.url_for("head_upload", upload_id=up.id))
+    return Response(status_code=201, headers=_tus_headers(Location=location, Upload_Offset=0))
+
+
+@router.head("/{upload_id}", name="head_upload")
+def head_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> Response:
+    up, proj = _load(db, upload_id)
+    require(key, "upload", proj.name)
+    part = _part(settings, upload_id)
+    offset = up.length if up.status == "finished" else (part.stat().st_size if part.exists() else 0)
+    return Response(status_code=200, headers=_tus_headers(Upload_Offset=offset, Upload_Length=up.length,
+                                                          Cache_Control="no-store"))
+
+
+@router.get("/{upload_id}")
+def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> dict:
+    """The upload's state as JSON (not part of tus): offset, status, the dataset it became."""
+    up, proj = _load(db, upload_id)
+    require(key, "upload", proj.name)
+    part = _part(settings, upload_id)
+    offset = up.length if up.status == "finished" else (part.stat().st_size if part.exists() else 0)
+    return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
+            "length": up.length, "offset": offset, "status": up.status, "dataset_id": up.dataset_id,
+            "error": up.error}
+
+
+def _parse_checksum(header: str | None):
+    if header is None:
+        return None
+    algo, _, value = header.strip().partition(" ")
+    if algo not in CHECKSUMS:
+        raise HTTPException(400, f"Upload-Checksum algorithm {algo!r} is not supported; use one of {list(CHECKSUMS)}")
+    try:
+        return CHECKSUMS[algo](), base64.b64decode(value, validate=True)
+    except binascii.Error:
+        raise HTTPException(400, "Upload-Checksum value must be base64") from None
+
+
+@router.patch("/{upload_id}", status_code=204, openapi_extra={"requestBody": {"content": {
+    "application/offset+octet-stream": {"schema": {"type": "string", "format": "binary"}}}}})
+async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
+                       tus_resumable: Annotated[str | None, Header()] = None,
+                       upload_offset: Annotated[str | None, Header()] = None,
+                       upload_checksum: Annotated[str | None, Header()] = None,
+                       content_type: Annotated[str | None, Header()] = None) -> Response:
+    _check_resumable(tus_resumable)
+    up, proj = _load(db, upload_id)
+    require(key, "upload", proj.name)
+    if content_type != "application/offset+octet-stream":
+        raise HTTPException(415, "PATCH body must have Content-Type application/offset+octet-stream")
+    if up.status != "open":
+        raise HTTPException(409, f"upload {upload_id} is already {up.status}", headers=_tus_headers())
+    if upload_offset is None or not upload_offset.isdigit():
+        raise HTTPException(400, "Upload-Offset header must be the byte offset this chunk starts at")
+    checksum = _parse_checksum(upload_checksum)
+    part = _part(settings, upload_id)
+    with open(part, "r+b") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise HTTPException(423, "another PATCH to this upload is in progress") from None
+        start = os.fstat(f.fileno()).st_size
+        if int(upload_offset) != start:
+            raise HTTPException(409, f"Upload-Offset {upload_offset} does not match the server's offset {start}; "
+                                     "HEAD the upload and resume from there", headers=_tus_headers(Upload_Offset=start))
+        f.seek(start)
+        offset, complete_chunk = start, True
+        try:
+            async for chunk in request.stream():
+                if offset + len(chunk) > up.length:
+                    f.truncate(start)
+                    raise HTTPException(413, f"chunk runs past the declared Upload-Length {up.length}")
+                f.write(chunk)
+                if checksum:
+                    checksum[0].update(chunk)
+                offset += len(chunk)
+        except ClientDisconnect:
+            complete_chunk = False
+        if checksum and (not complete_chunk or checksum[0].digest() != checksum[1]):
+            f.truncate(start)  # an unverifiable or corrupt chunk is dropped whole
+            f.flush()
+            if complete_chunk:
+                raise HTTPException(460, "Upload-Checksum does not match the chunk; it was discarded, resend it",
+                                    headers=_tus_headers(Upload_Offset=start))
+            return Response(status_code=204, headers=_tus_headers(Upload_Offset=start))
+        f.flush()
+        os.fsync(f.fileno())
+        UPLOAD_BYTES.inc(offset - start)
+    if offset < up.length:
+        return Response(status_code=204, headers=_tus_headers(Upload_Offset=offset))
+    return await _finish(up, proj, part, db, settings, key.key_id)
+
+
+async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -> Response:
+    sha = await run_in_threadpool(file_sha256, part)
+    # move out of uploads/ first: ingest consumes its temp file whatever the outcome
+    temp = settings.tmp_dir / f"tus-{up.id}.part"
+    os.replace(part, temp)
+    try:
+        res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, sha, up.length, key_id,
+                                      on_created=on_dataset_created, label=up.filename)
+    except DatasetError as e:
+        with db.write() as s:
+            row = s.get(Upload, up.id)
+            row.status, row.error = "failed", e.to_dict()
+        raise dataset_error(e) from None
+    with db.write() as s:
+        row = s.get(Upload, up.id)
+        row.status, row.dataset_id = "finished", res.dataset.id
+    return Response(status_code=204, headers=_tus_headers(Upload_Offset=up.length, E4P_Dataset_Id=res.dataset.id))
+
+
+@router.delete("/{upload_id}", status_code=204)
+def terminate_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep,
+                     tus_resumable: Annotated[str | None, Header()] = None) -> Response:
+    _check_resumable(tus_resumable)
+    up, proj = _load(db, upload_id)
+    require(key, "upload", proj.name)
+    with db.write() as s:
+        row = s.get(Upload, upload_id)
+        if row is not None:
+            s.delete(row)
+    _part(settings, upload_id).unlink(missing_ok=True)
+    return Response(status_code=204, headers=_tus_headers())

@@ -1,0 +1,102 @@
+"""Request and response bodies of the public HTTP contract."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_serializer
+
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$"
+Source = Literal["pt", "pm", "tm"]
+
+
+class Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    @field_serializer("*", when_used="json", check_fields=False)
+    def _times(self, v: Any):
+        # timestamps are stored as naive UTC; say so on the wire
+        return v.isoformat() + "Z" if isinstance(v, datetime) else v
+
+
+class ProjectCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(pattern=NAME_PATTERN, description="letters, digits, '_', '.', '-'; starts with a letter or digit")
+    action_key: str = Field("action", min_length=1, max_length=200)
+    context_keys: list[str] = Field(default_factory=lambda: ["observation.state"], max_length=32)
+    action_horizon: int = Field(50, ge=1, le=1000)
+    sigma: float = Field(0.05, gt=0, lt=0.5)
+    n_flow_times: int = Field(24, ge=2, le=256)
+    auto_diagnose: bool = True
+
+
+class ProjectOut(Out):
+    id: int
+    name: str
+    action_key: str
+    context_keys: list[str]
+    action_horizon: int
+    sigma: float
+    n_flow_times: int
+    auto_diagnose: bool
+    created_at: datetime
+
+
+class DatasetOut(Out):
+    id: int
+    project: str
+    source: str
+    name: str
+    sha256: str
+    size_bytes: int
+    format: str
+    n_episodes: int
+    n_frames: int
+    features: dict
+    stats: dict
+    created_at: datetime
+
+
+class JobCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: str = Field(min_length=1, max_length=40)
+    params: dict = Field(default_factory=dict)
+    priority: int = Field(0, ge=-1000, le=1000)
+    max_attempts: int | None = Field(None, ge=1, le=20)
+
+
+class JobOut(Out):
+    id: int
+    project: str | None = None
+    kind: str
+    status: str
+    params: dict
+    progress: float
+    message: str
+    attempts: int
+    max_attempts: int
+    worker_id: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    result: dict | None
+    error: str | None
+    cancel_requested: bool
+
+
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=200)
+    scopes: list[Literal["read", "upload", "admin"]] = Field(min_length=1)
+    projects: list[str] | None = None
+
+
+class KeyOut(Out):
+    id: int
+    name: str
+    prefix: str
+    scopes: list[str]
+    projects: list[str] | None
+    created_at: datetime
+    revoked_at: datetime | None

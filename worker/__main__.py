@@ -1,0 +1,3 @@
+from app.cli import main
+
+main(["worker", *__import__("sys").argv[1:]])

@@ -1,0 +1,24 @@
+"""`describe`: re-read a stored dataset and recompute its description and statistics."""
+
+from __future__ import annotations
+
+from app.models import Dataset
+from e4p.data import scan
+
+from .common import blob_path, load_dataset, project_keys
+
+
+def run(ctx) -> dict:
+    ds, project = load_dataset(ctx, ctx.params["dataset_id"])
+    ctx.progress(0.1, f"reading dataset {ds.id} ({ds.size_bytes} bytes)")
+    desc, _ = scan(blob_path(ctx, ds), project_keys(project), horizon=project.action_horizon,
+                   workdir=ctx.settings.tmp_dir)
+    ctx.check()
+    d = desc.to_dict()
+    # idempotent: a re-run after a crash overwrites the same fields with the same values
+    with ctx.db.write() as s:
+        row = s.get(Dataset, ds.id)
+        if row is not None:
+            row.n_episodes, row.n_frames, row.features, row.stats = desc.n_episodes, desc.n_frames, desc.features, d
+    ctx.progress(1.0, f"{desc.n_episodes} episodes, {desc.n_frames} frames")
+    return {"dataset_id": ds.id, "description": d}

@@ -1,0 +1,123 @@
+"""The durable job queue on the `jobs` table.
+
+Claiming is one UPDATE … RETURNING of the best queued (or lease-expired) row:
+inside BEGIN IMMEDIATE on SQLite, which serialises writers, and with the
+candidate row picked FOR UPDATE SKIP LOCKED on Postgres, so concurrent workers
+never block on, or double-claim, the same row. Every later write by a worker
+is conditioned on `worker_id` and `status = 'running'`: once a lease has
+expired and another worker holds the job, the first one can no longer finish it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import timedelta
+
+from sqlalchemy import and_, func, or_, select, update
+
+from app.db import Database
+from app.models import Job, utcnow
+
+
+@dataclass
+class Claimed:
+    id: int
+    kind: str
+    params: dict
+    project_id: int | None
+    attempts: int
+    max_attempts: int
+
+
+class Queue:
+    def __init__(self, db: Database, lease_seconds: float = 30.0):
+        self.db = db
+        self.lease = timedelta(seconds=lease_seconds)
+
+    def reap(self) -> int:
+        """Settle expired leases that may not be retried: cancelled if cancel
+        was asked, failed once attempts are used up. Returns rows changed."""
+        now = utcnow()
+        expired = and_(Job.status == "running", Job.lease_expires_at < now,
+                       or_(Job.cancel_requested.is_(True), Job.attempts >= Job.max_attempts))
+        with self.db.write() as s:
+            jobs = s.scalars(select(Job).where(expired)).all()
+            for job in jobs:
+                job.finished_at, job.worker_id, job.lease_expires_at = now, None, None
+                if job.cancel_requested:
+                    job.status, job.message = "cancelled", "cancelled (its worker was lost)"
+                else:
+                    job.status = "failed"
+                    job.error = (f"lease expired on attempt {job.attempts} of {job.max_attempts}: the worker "
+                                 "stopped heartbeating (killed, or its machine lost); giving up")
+        return len(jobs)
+
+    def claim(self, worker_id: str, kinds: list[str] | None = None) -> Claimed | None:
+        now = utcnow()
+        ready = or_(and_(Job.status == "queued", Job.cancel_requested.is_(False)),
+                    and_(Job.status == "running", Job.lease_expires_at < now, Job.attempts < Job.max_attempts,
+                         Job.cancel_requested.is_(False)))
+        cond = [ready] + ([Job.kind.in_(kinds)] if kinds else [])
+        pick = select(Job.id).where(*cond).order_by(Job.priority.desc(), Job.id).limit(1)
+        if not self.db.sqlite:
+            pick = pick.with_for_update(skip_locked=True)
+        stmt = (update(Job).where(Job.id == pick.scalar_subquery())
+                .values(status="running", worker_id=worker_id, attempts=Job.attempts + 1,
+                        lease_expires_at=now + self.lease, heartbeat_at=now,
+                        started_at=func.coalesce(Job.started_at, now), message="claimed")
+                .returning(Job.id, Job.kind, Job.params, Job.project_id, Job.attempts, Job.max_attempts))
+        with self.db.write() as s:
+            row = s.execute(stmt).first()
+        return Claimed(*row) if row else None
+
+    def _mine(self, job_id: int, worker_id: str):
+        return and_(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+
+    def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
+                  message: str | None = None) -> tuple[bool, bool]:
+        """Renew the lease (and store progress). Returns (still ours, cancel requested)."""
+        now = utcnow()
+        values: dict = {"lease_expires_at": now + self.lease, "heartbeat_at": now}
+        if progress is not None:
+            values["progress"] = max(0.0, min(1.0, float(progress)))
+        if message is not None:
+            values["message"] = message[:2000]
+        with self.db.write() as s:
+            row = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)
+                            .returning(Job.cancel_requested)).first()
+        return (row is not None, bool(row[0]) if row else False)
+
+    def finish(self, job_id: int, worker_id: str, status: str, *, result: dict | None = None,
+               error: str | None = None, message: str | None = None) -> bool:
+        values: dict = {"status": status, "finished_at": utcnow(), "lease_expires_at": None}
+        if status == "succeeded":
+            values["progress"] = 1.0
+        if result is not None:
+            values["result"] = result
+        if error is not None:
+            values["error"] = error[:10000]
+        if message is not None:
+            values["message"] = message[:2000]
+        with self.db.write() as s:
+            return s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)).rowcount == 1
+
+    def retry(self, job_id: int, worker_id: str, error: str) -> bool:
+        """Put a failed attempt back in the queue (or fail it when attempts are used up)."""
+        with self.db.write() as s:
+            job = s.get(Job, job_id)
+            if job is None or job.worker_id != worker_id or job.status != "running":
+                return False
+            job.error = error[:10000]
+            if job.attempts >= job.max_attempts:
+                job.status, job.finished_at = "failed", utcnow()
+            else:
+                job.status, job.worker_id, job.lease_expires_at = "queued", None, None
+                job.message = f"attempt {job.attempts} failed; queued again"
+            return True
+
+    def release(self, job_id: int, worker_id: str) -> bool:
+        """Give a claim back on shutdown without spending an attempt."""
+        with self.db.write() as s:
+            return s.execute(update(Job).where(self._mine(job_id, worker_id)).values(
+                status="queued", worker_id=None, lease_expires_at=None, attempts=Job.attempts - 1,
+                message="released by a stopping worker; queued again")).rowcount == 1

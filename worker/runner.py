@@ -1,0 +1,139 @@
+"""The worker loop and the process that runs N of them.
+
+Each worker process claims one job at a time, runs its handler with a
+heartbeat thread, and finishes it only while it still holds the lease. On
+SIGTERM it stops claiming; a running handler is asked to stop (ctx.stopping)
+and its claim is released back to the queue without spending an attempt.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+import uuid
+
+from app.db import get_database
+from app.settings import Settings, get_settings
+
+from .context import Heartbeat, JobContext, Stop
+from .queue import Queue
+from .registry import KINDS, load_plugins
+
+log = logging.getLogger("e4p.worker")
+
+
+class JobFailed(Exception):
+    """A handler's permanent failure (bad input): fail now, do not retry."""
+
+
+def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown: threading.Event) -> str:
+    ctx = JobContext(claimed.id, claimed.kind, claimed.params or {}, claimed.project_id, claimed.attempts,
+                     settings, queue.db, shutdown=shutdown)
+    hb = Heartbeat(queue, ctx, worker_id, settings.heartbeat_seconds)
+    hb.start()
+    outcome = "failed"
+    try:
+        handler = KINDS[claimed.kind].load()
+        result = handler(ctx)
+        hb.done.set()
+        hb.join()
+        p = ctx.take_progress()
+        queue.finish(claimed.id, worker_id, "succeeded", result=result or {},
+                     message=p[1] if p else "done")
+        outcome = "succeeded"
+    except Stop:
+        hb.done.set()
+        hb.join()
+        if ctx.lost.is_set():
+            outcome = "lost"
+        elif ctx.cancel.is_set():
+            queue.finish(claimed.id, worker_id, "cancelled", message="cancelled")
+            outcome = "cancelled"
+        else:
+            queue.release(claimed.id, worker_id)
+            outcome = "released"
+    except JobFailed as e:
+        hb.done.set()
+        hb.join()
+        queue.finish(claimed.id, worker_id, "failed", error=str(e), message="failed")
+    except Exception as e:
+        hb.done.set()
+        hb.join()
+        queue.retry(claimed.id, worker_id, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}")
+    finally:
+        hb.done.set()
+    log.info(json.dumps({"event": "job", "job_id": claimed.id, "kind": claimed.kind, "attempt": claimed.attempts,
+                         "outcome": outcome, "worker": worker_id}))
+    return outcome
+
+
+def work(settings: Settings | None = None, *, worker_id: str | None = None, stop: threading.Event | None = None,
+         max_jobs: int | None = None) -> int:
+    """Claim and run jobs until `stop` is set (or `max_jobs` have run). Returns jobs run."""
+    settings = settings or get_settings()
+    load_plugins(settings.plugins)
+    db = get_database(settings.db_url)
+    queue = Queue(db, settings.lease_seconds)
+    worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+    stop = stop or threading.Event()
+    done = 0
+    last_reap = 0.0
+    while not stop.is_set() and (max_jobs is None or done < max_jobs):
+        try:
+            if time.monotonic() - last_reap > settings.heartbeat_seconds:
+                queue.reap()
+                last_reap = time.monotonic()
+            claimed = queue.claim(worker_id, sorted(KINDS))
+        except Exception as e:  # database unavailable for a moment: wait and retry
+            log.warning(json.dumps({"event": "claim_error", "error": str(e)}))
+            stop.wait(settings.poll_seconds * 4)
+            continue
+        if claimed is None:
+            stop.wait(settings.poll_seconds)
+            continue
+        execute(queue, claimed, worker_id, settings, stop)
+        done += 1
+    return done
+
+
+def _child(index: int) -> None:
+    logging.basicConfig(level=get_settings().log_level, format="%(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    work(stop=stop)
+
+
+def run_workers(concurrency: int = 1) -> None:
+    """Run `concurrency` worker processes until SIGINT/SIGTERM, then stop them all."""
+    if concurrency < 1:
+        raise ValueError("concurrency must be at least 1")
+    logging.basicConfig(level=get_settings().log_level, format="%(message)s")
+    ctx = mp.get_context("spawn")  # fresh interpreters: no torch or DB state shared through fork
+    procs = [ctx.Process(target=_child, args=(i,), name=f"e4p-worker-{i}") for i in range(concurrency)]
+    for p in procs:
+        p.start()
+    stopping = threading.Event()
+
+    def _stop(*_):
+        stopping.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency, "pids": [p.pid for p in procs]}))
+    while not stopping.is_set() and any(p.is_alive() for p in procs):
+        stopping.wait(0.5)
+    for p in procs:
+        if p.is_alive():
+            os.kill(p.pid, signal.SIGTERM)
+    for p in procs:
+        p.join(timeout=30)
+        if p.is_alive():
+            p.kill()
