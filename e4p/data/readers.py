@@ -264,6 +264,8 @@ def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path |
                 return
             if archive_kind(path) is None:
                 raise DatasetError("not a Parquet file, zip or tar archive", file=label)
+            if workdir is not None:
+                Path(workdir).mkdir(parents=True, exist_ok=True)
             scratch = Path(tempfile.mkdtemp(prefix="unpack-", dir=workdir))
             root = unpack(path, scratch / "root", max_bytes=max_unpacked_bytes, label=label)
         elif path.is_dir():

@@ -1,0 +1,162 @@
+import tarfile
+import zipfile
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from e4p.data import (Chunks, DatasetError, Keys, Normalizer, make_chunks, read_frames, scan, write_lerobot,
+                      write_parquet, write_zarr, zip_folder)
+
+from ..helpers import make_frames
+
+
+@pytest.fixture
+def frames():
+    return make_frames(lengths=[20, 30, 25])
+
+
+def test_parquet_roundtrip_and_description(tmp_path, frames):
+    write_parquet(frames, tmp_path / "a.parquet")
+    desc, got = scan(tmp_path / "a.parquet", horizon=5, collect=True)
+    assert (desc.format, desc.n_episodes, desc.n_frames, desc.action_dim, desc.context_dim) == ("parquet", 3, 75, 3, 2)
+    np.testing.assert_allclose(got.actions, frames.actions)
+    np.testing.assert_allclose(desc.action_stats["mean"], frames.actions.mean(0), atol=1e-5)
+    np.testing.assert_allclose(desc.action_stats["std"], frames.actions.std(0), atol=1e-5)
+    assert desc.features["action"] == {"dtype": "float", "shape": [3]}
+    assert desc.episode_length == {"min": 20, "max": 30, "mean": 25.0}
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+@pytest.mark.parametrize("pack", ["folder", "zip", "tar"])
+def test_lerobot_folders_and_archives(tmp_path, frames, version, pack):
+    root = write_lerobot(frames, tmp_path / "ds", version=version, episodes_per_file=2, task_id=3)
+    path = root
+    if pack == "zip":
+        path = zip_folder(root, tmp_path / "ds.zip")
+    elif pack == "tar":
+        path = tmp_path / "ds.tar.gz"
+        with tarfile.open(path, "w:gz") as t:
+            t.add(root, arcname="ds")
+    desc, got = scan(path, horizon=5, collect=True, workdir=tmp_path)
+    assert desc.format == f"lerobot-{version}" and desc.n_episodes == 3 and desc.has_task_index
+    np.testing.assert_allclose(got.actions, frames.actions)
+    # context = observation.state then the task index
+    np.testing.assert_allclose(got.context[:, :2], frames.context)
+    assert (got.context[:, 2] == 3).all()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("unpack-")] == []  # scratch removed
+
+
+def test_zarr_replay_buffer_zip(tmp_path, frames):
+    path = write_zarr(frames, tmp_path / "dataset.zarr.zip")
+    desc, got = scan(path, Keys("action", ("observation.state",)), horizon=5, collect=True, workdir=tmp_path)
+    assert desc.format == "zarr" and desc.n_episodes == 3
+    np.testing.assert_allclose(got.actions, frames.actions)
+    np.testing.assert_array_equal(got.frame_index[:21], np.r_[np.arange(20), 0])
+
+
+def _write_table(path, **cols):
+    pq.write_table(pa.table(cols), path)
+
+
+@pytest.mark.parametrize("case,expect", [
+    ("nan", ("value is NaN or infinite", "action", 7)),
+    ("inf_ctx", ("value is NaN or infinite", "observation.state", 3)),
+    ("gap", ("frame gap in episode 0", "frame_index", 5)),
+    ("no_action", ("required column is missing", "action", None)),
+    ("short", ("episode 0 has 10 frames, fewer than one action chunk", "episode_index", 0)),
+    ("interleaved", ("continues after other episodes", "episode_index", 15)),
+    ("ragged", ("vector of length 2", "action", 4)),
+])
+def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
+    n = 20
+    act = np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32)
+    ctx = np.zeros((n, 2), np.float32)
+    ep = np.r_[np.zeros(10), np.ones(10)].astype(np.int64)
+    fr = np.r_[np.arange(10), np.arange(10)].astype(np.int64)
+    horizon = 5
+    if case == "nan":
+        act[7, 1] = np.nan
+    if case == "inf_ctx":
+        ctx[3, 0] = np.inf
+    if case == "gap":
+        fr[5:10] += 1
+    if case == "short":
+        horizon = 12
+    if case == "interleaved":
+        ep[15:] = 0
+        fr[15:] = np.arange(10, 15)
+    cols = {"action": [list(a) for a in act], "observation.state": [list(c) for c in ctx],
+            "episode_index": ep, "frame_index": fr}
+    if case == "ragged":
+        cols["action"][4] = [1.0, 2.0]
+    if case == "no_action":
+        cols.pop("action")
+    _write_table(tmp_path / "bad.parquet", **cols)
+    with pytest.raises(DatasetError) as e:
+        scan(tmp_path / "bad.parquet", horizon=horizon)
+    msg, column, row = expect
+    assert msg in str(e.value) and e.value.column == column and e.value.row == row and e.value.file == "bad.parquet"
+
+
+def test_truncated_and_garbage_files(tmp_path, frames):
+    write_parquet(frames, tmp_path / "a.parquet")
+    data = (tmp_path / "a.parquet").read_bytes()
+    (tmp_path / "t.parquet").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="not a readable Parquet file"):
+        scan(tmp_path / "t.parquet")
+    (tmp_path / "g.bin").write_bytes(b"hello world")
+    with pytest.raises(DatasetError, match="not a Parquet file, zip or tar"):
+        scan(tmp_path / "g.bin")
+    (tmp_path / "e.bin").write_bytes(b"")
+    with pytest.raises(DatasetError, match="empty"):
+        scan(tmp_path / "e.bin")
+
+
+@pytest.mark.parametrize("member", ["../evil.parquet", "/etc/evil.parquet", "a/../../evil.parquet"])
+def test_zip_with_escaping_paths_is_refused(tmp_path, member):
+    with zipfile.ZipFile(tmp_path / "x.zip", "w") as zf:
+        zf.writestr(member, b"x")
+    with pytest.raises(DatasetError, match="absolute path|climbs out"):
+        scan(tmp_path / "x.zip", workdir=tmp_path / "w")
+    assert not (tmp_path / "evil.parquet").exists()
+
+
+def test_zip_bomb_is_refused_before_unpacking(tmp_path):
+    with zipfile.ZipFile(tmp_path / "bomb.zip", "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("data/chunk-000/file-000.parquet", b"\0" * (50 * 2**20))
+    (tmp_path / "w").mkdir()
+    with pytest.raises(DatasetError, match="zip bomb|above the limit"):
+        scan(tmp_path / "bomb.zip", workdir=tmp_path / "w", max_unpacked_bytes=10 * 2**20)
+    assert list((tmp_path / "w").iterdir()) == []
+
+
+def test_chunks_pad_with_last_action_and_mask(frames):
+    c = make_chunks(frames, horizon=4)
+    assert c.actions.shape == (75, 4, 3) and c.context.shape == (75, 2)
+    last = 19  # last frame of episode 0
+    np.testing.assert_array_equal(c.actions[last], np.repeat(frames.actions[last][None], 4, 0))
+    np.testing.assert_array_equal(c.mask[last], [True, False, False, False])
+    np.testing.assert_array_equal(c.actions[3], frames.actions[3:7])
+    assert c.mask[:17].all()
+
+
+def test_chunks_concat_keeps_episodes_distinct():
+    a = Chunks.from_arrays(np.zeros((4, 2, 1)), episode=[0, 0, 1, 1])
+    b = Chunks.from_arrays(np.ones((2, 2, 1)), episode=[0, 1])
+    c = Chunks.concat([a, b])
+    assert len(np.unique(c.episode)) == 4
+
+
+def test_normalizer_modes():
+    x = np.random.default_rng(0).normal(3, 2, (10000, 2))
+    n = Normalizer.fit(x)
+    z = n.normalize(x)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-5)
+    np.testing.assert_allclose(z.std(0), 1, atol=1e-4)
+    np.testing.assert_allclose(n.denormalize(z), x, atol=1e-4)
+    q = Normalizer.fit(x, mode="quantile")
+    zq = q.normalize(x)
+    np.testing.assert_allclose(np.quantile(zq, [0.01, 0.99], axis=0), [[-1, -1], [1, 1]], atol=1e-5)
+    assert Normalizer.from_dict(q.to_dict()).to_dict() == q.to_dict()

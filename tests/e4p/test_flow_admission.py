@@ -1,0 +1,70 @@
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from e4p.admission import AdmissionWindows, TimeSampler, source_weights
+from e4p.flow import action_readout, euler_sample, interpolate, sample_beta, target_velocity
+
+
+def test_path_velocity_and_readout_are_consistent():
+    g = torch.Generator().manual_seed(0)
+    a, eps, t = torch.randn(8, 5, 2, generator=g), torch.randn(8, 5, 2, generator=g), torch.rand(8, generator=g)
+    x = interpolate(a, eps, t)
+    # the exact velocity reads back the clean action at every t
+    torch.testing.assert_close(action_readout(x, target_velocity(a, eps), t), a)
+    torch.testing.assert_close(interpolate(a, eps, torch.zeros(8)), a)
+    torch.testing.assert_close(interpolate(a, eps, torch.ones(8)), eps)
+
+
+def test_euler_integrates_a_constant_velocity_field_exactly():
+    target = torch.tensor([[1.0, -2.0]])
+    noise = torch.zeros(1, 2)
+    # v = ε − a with ε = x_1 = 0: straight line to the target
+    out = euler_sample(lambda x, c, t: noise - target, torch.zeros(1, 0), (1, 2), steps=10, noise=noise)
+    torch.testing.assert_close(out, target)
+
+
+def test_beta_time_law_matches_openpi():
+    t = sample_beta(200_000, generator=torch.Generator().manual_seed(0)).numpy()
+    x = (t - 0.001) / 0.999
+    assert stats.kstest(x, stats.beta(1.5, 1).cdf).pvalue > 0.01
+    assert t.min() >= 0.001 and t.max() <= 1.0
+
+
+@pytest.mark.parametrize("law", ["uniform", "beta"])
+def test_each_source_samples_only_its_window(law):
+    w = AdmissionWindows.e4p(t_pm=0.6, t_tm=0.35)
+    sampler = TimeSampler(w, ["pt", "pm", "tm"], law)
+    g = torch.Generator().manual_seed(1)
+    src = torch.randint(0, 3, (300_000,), generator=g)
+    t = sampler.sample(src, g).numpy()
+    src = src.numpy()
+    for i, (lo, hi) in enumerate([(0, 1), (0.6, 1), (0, 0.35)]):
+        ts = t[src == i]
+        assert ts.min() >= lo and ts.max() <= hi
+        if law == "uniform":
+            assert stats.kstest(ts, stats.uniform(lo, hi - lo).cdf).pvalue > 0.01
+        else:
+            # truncated Beta: CDF renormalised on the window
+            b = stats.beta(1.5, 1, loc=0.001, scale=0.999)
+            cdf = lambda x: (b.cdf(x) - b.cdf(lo)) / (b.cdf(hi) - b.cdf(lo))
+            assert stats.kstest(ts, cdf).pvalue > 0.01
+
+
+@pytest.mark.parametrize("window,msg", [((0.5, 0.5), "empty"), ((0.7, 0.2), "empty"), ((-0.1, 0.5), "inside"),
+                                        ((0.2, 1.5), "inside"), (("a", 1), "pair")])
+def test_bad_windows_are_refused_with_a_reason(window, msg):
+    with pytest.raises(ValueError, match=msg):
+        AdmissionWindows({"pt": (0, 1), "pm": window})
+
+
+def test_window_constructors_and_source_weights():
+    assert AdmissionWindows.native(["pt", "pm"]).to_dict() == {"pt": [0, 1], "pm": [0, 1]}
+    assert AdmissionWindows.opposite(0.6, 0.4).to_dict() == {"pt": [0, 1], "pm": [0, 0.6], "tm": [0.4, 1]}
+    with pytest.raises(ValueError, match="needs t_tm"):
+        AdmissionWindows.e4p(t_pm=0.5)
+    assert source_weights({"pt": 300, "pm": 100}) == {"pt": 0.75, "pm": 0.25}
+    assert source_weights({"pt": 300, "pm": 100}, {"pt": 1, "pm": 1}) == {"pt": 0.5, "pm": 0.5}
+    with pytest.raises(ValueError, match="without data"):
+        source_weights({"pt": 1}, {"tm": 1})

@@ -1,0 +1,95 @@
+"""t_tm against exact answers: the optimal denoiser for Gaussian actions given context."""
+
+import numpy as np
+import pytest
+import torch
+
+from e4p.data import Chunks
+from e4p.reliance import curves_from_deltas, diagnose_tm, partner_map
+
+H, D_ACT, K, S = 4, 2, 3, 0.5
+
+
+def gaussian_task(n_episodes=400, per=10, seed=0, w_scale=0.4):
+    """a | c ~ N(W c, S² I), one context per episode."""
+    rng = np.random.default_rng(seed)
+    W = rng.normal(size=(H * D_ACT, K)) * w_scale
+    c = np.repeat(rng.normal(size=(n_episodes, K)), per, 0)
+    a = c @ W.T + S * rng.normal(size=(len(c), H * D_ACT))
+    return Chunks.from_arrays(a.reshape(-1, H, D_ACT), c, np.repeat(np.arange(n_episodes), per)), W
+
+
+def optimal_velocity(W):
+    Wt = torch.tensor(W, dtype=torch.float32)
+
+    def velocity(x, c, t):
+        tt = t[:, None]
+        v = (1 - tt) ** 2 * S**2 + tt**2
+        k = (1 - tt) * S**2 / v  # posterior gain of E[a | x_t, c]
+        mu = c @ Wt.T
+        ahat = (1 - k * (1 - tt)) * mu + k * x.flatten(1)
+        return ((x.flatten(1) - ahat) / tt.clamp_min(1e-6)).reshape(x.shape)
+
+    return velocity
+
+
+def exact_curves(t, W):
+    """E δ_act / E δ_both and E δ_ctx / E δ_both in closed form (ratio of expectations)."""
+    D = H * D_ACT
+    M = 2 * (W**2).sum()  # E‖μ_i − μ_j‖² for independent contexts
+    v = (1 - t) ** 2 * S**2 + t**2
+    k = (1 - t) * S**2 / v
+    alpha = 1 - k * (1 - t)
+    e_act = k**2 * (2 * D * v + (1 - t) ** 2 * M)
+    e_ctx = alpha**2 * M
+    e_both = (alpha + k * (1 - t)) ** 2 * M + k**2 * 2 * D * v
+    return e_act / e_both, e_ctx / e_both
+
+
+@pytest.mark.parametrize("w_scale", [0.4, 0.8])
+def test_probe_recovers_exact_curves_and_crossing(w_scale):
+    chunks, W = gaussian_task(w_scale=w_scale)
+    res = diagnose_tm(optimal_velocity(W), chunks, n_chunks=4000, seed=0)
+    d_act, d_ctx = exact_curves(res.t, W)
+    assert np.abs(res.d_act - d_act).max() < 0.02
+    assert np.abs(res.d_ctx - d_ctx).max() < 0.02
+    fine = np.linspace(0, 1, 200001)
+    a, c = exact_curves(fine, W)
+    t_exact = fine[np.flatnonzero(a >= c)[-1]]
+    assert abs(res.t_tm - t_exact) < 0.02, (res.t_tm, t_exact)
+    assert res.t_tm_ci[0] - 0.01 <= t_exact <= res.t_tm_ci[1] + 0.01
+    assert len(res.t_tm_per_map) == 5 and not res.warnings
+
+
+def test_default_protocol_is_batched_and_close():
+    chunks, W = gaussian_task()
+    calls = []
+    vel = optimal_velocity(W)
+
+    def counting(x, c, t):
+        calls.append(len(x))
+        return vel(x, c, t)
+
+    res = diagnose_tm(counting, chunks, seed=1)  # the paper's 256 chunks, 5 maps, 24 points
+    assert len(calls) == 24  # one batched forward pass per grid point
+    assert res.n_chunks == 256 and res.n_partner_maps == 5
+    fine = np.linspace(0, 1, 20001)
+    a, c = exact_curves(fine, W)
+    assert abs(res.t_tm - fine[np.flatnonzero(a >= c)[-1]]) < 0.05
+
+
+def test_partners_come_from_other_episodes():
+    ep = np.repeat(np.arange(7), [1, 5, 2, 9, 3, 3, 1])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        j = partner_map(ep, rng)
+        assert (ep[j] != ep).all()
+
+
+def test_never_crossing_is_reported():
+    t = np.linspace(0, 1, 5)
+    ones = np.ones((1, 10, 5))
+    res = curves_from_deltas(t, 2 * ones, ones, 3 * ones)
+    assert res.t_tm == 1.0 and "action reliance dominates" in res.warnings[0]
+    res = curves_from_deltas(t, ones, 2 * ones, 3 * ones)
+    assert res.t_tm == 0.0 and "context reliance dominates" in res.warnings[0]

@@ -1,0 +1,88 @@
+"""t_pm against exact answers: Gaussian actions whose AUC(t) has a closed form."""
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from e4p.data import Chunks
+from e4p.separability import diagnose_pm
+
+from ..helpers import gaussian_chunks
+
+GRID_FINE = np.linspace(0, 1, 200001)
+
+
+def exact_auc_variance(t, r, D):
+    """pt ~ N(0, I), pm ~ N(0, r²I) in D dims: AUC(t) = P(F(D, D) > v1/v2)."""
+    v1 = t**2 + (1 - t) ** 2
+    v2 = t**2 + (1 - t) ** 2 * r**2
+    return stats.f.sf(v1 / v2, D, D)
+
+
+def exact_t_pm(curve, sigma=0.05):
+    return float(GRID_FINE[np.argmax(np.abs(curve - 0.5) <= sigma)])
+
+
+@pytest.mark.parametrize("s1,s2,H,d", [(1.0, 1.5, 4, 2), (0.5, 1.0, 2, 2), (2.0, 2.6, 8, 2)])
+def test_variance_mismatch_matches_closed_form(s1, s2, H, d):
+    pt = gaussian_chunks(200, 20, H, d, s1, seed=1)
+    pm = gaussian_chunks(200, 20, H, d, s2, seed=2)
+    res = diagnose_pm(pt, pm, seed=0)
+    exact = exact_auc_variance(res.t, s2 / s1, H * d)
+    inside = (exact >= res.ci_low - 0.005) & (exact <= res.ci_high + 0.005)
+    assert inside.mean() >= 0.8, list(zip(res.t.round(2), res.auc.round(3), exact.round(3)))
+    assert np.abs(res.auc - exact).max() < 0.05
+    t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, s2 / s1, H * d))
+    assert abs(res.t_pm - t_exact) < 0.05, (res.t_pm, t_exact)
+    assert res.t_pm_ci[0] <= res.t_pm <= res.t_pm_ci[1]
+    # separable at t = 0, chance at t = 1: small p there, large p here
+    assert res.p_value[0] < 0.01 and res.p_value[-1] > 0.05
+    assert (np.diff(res.auc_fit) <= 1e-12).all()  # the monotone fit never rises
+
+
+def _mc_bayes_auc(t, H, d, m, tau, n=40000, seed=0):
+    """Bayes-optimal AUC by Monte Carlo: QDA with the true means and covariances."""
+    rng = np.random.default_rng(seed)
+    D = H * d
+    # offset shared by the H steps of a dimension: covariance τ²(J_H ⊗ I_d) on top of I
+    share = np.kron(np.ones((H, H)), np.eye(d))
+    out = []
+    for tk in t:
+        c_pt = np.eye(D)
+        c_pm = (1 - tk) ** 2 * (np.eye(D) + tau**2 * share) + tk**2 * np.eye(D)
+        c_pt = (1 - tk) ** 2 * c_pt + tk**2 * np.eye(D)
+        mu = np.full(D, (1 - tk) * m)
+        x0 = rng.multivariate_normal(np.zeros(D), c_pt, n)
+        x1 = rng.multivariate_normal(mu, c_pm, n)
+        l_pt, l_pm = stats.multivariate_normal(np.zeros(D), c_pt), stats.multivariate_normal(mu, c_pm)
+        s0, s1 = l_pm.logpdf(x0) - l_pt.logpdf(x0), l_pm.logpdf(x1) - l_pt.logpdf(x1)
+        out.append(stats.mannwhitneyu(s1, s0).statistic / n**2)
+    return np.array(out)
+
+
+def test_mean_shift_offsets_match_monte_carlo_bayes():
+    H, d, m, tau = 4, 2, 0.3, 0.4
+    pt = gaussian_chunks(200, 20, H, d, 1.0, seed=3)
+    pm = gaussian_chunks(200, 20, H, d, 1.0, seed=4, offset_scale=tau, offset_mean=m)
+    # the pt-normalised space is the raw one here (pt is standard normal): normalise off to match the exact law
+    res = diagnose_pm(pt, pm, seed=0, normalize=False)
+    bayes = _mc_bayes_auc(res.t, H, d, m, tau)
+    assert np.abs(res.auc - bayes).max() < 0.05, list(zip(res.auc.round(3), bayes.round(3)))
+    assert (res.auc <= bayes + 0.02).mean() > 0.9  # no classifier beats Bayes beyond noise
+    fine = np.interp(GRID_FINE, res.t, bayes)
+    assert abs(res.t_pm - exact_t_pm(fine)) < 0.05
+
+
+def test_identical_sources_are_at_chance_everywhere():
+    pt = gaussian_chunks(60, 10, 2, 2, 1.0, seed=5)
+    pm = gaussian_chunks(60, 10, 2, 2, 1.0, seed=6)
+    res = diagnose_pm(pt, pm, seed=0, n_bootstrap=50)
+    assert res.t_pm == 0.0 and np.abs(res.auc - 0.5).max() < 0.08
+
+
+def test_bad_inputs_are_refused():
+    a = gaussian_chunks(4, 5, 2, 2, 1.0, seed=0)
+    with pytest.raises(ValueError, match="same horizon"):
+        diagnose_pm(a, gaussian_chunks(4, 5, 3, 2, 1.0, seed=0))
+    with pytest.raises(ValueError, match="at least 2"):
+        diagnose_pm(a, Chunks.from_arrays(np.zeros((5, 2, 2)), episode=np.zeros(5)))

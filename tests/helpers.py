@@ -1,0 +1,145 @@
+"""Test data and real processes shared by the tests."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from e4p.data import Chunks, Frames
+
+ROOT = Path(__file__).resolve().parent.parent
+ADMIN = "e4p_test_admin_key"
+
+
+def make_frames(n_episodes: int = 4, length: int = 30, d: int = 3, k: int = 2, seed: int = 0,
+                lengths: list[int] | None = None) -> Frames:
+    rng = np.random.default_rng(seed)
+    lengths = lengths or [length] * n_episodes
+    ep = np.concatenate([np.full(n, i) for i, n in enumerate(lengths)])
+    fr = np.concatenate([np.arange(n) for n in lengths])
+    return Frames(rng.normal(size=(len(ep), d)).astype(np.float32), rng.normal(size=(len(ep), k)).astype(np.float32),
+                  ep.astype(np.int64), fr.astype(np.int64))
+
+
+def gaussian_chunks(n_episodes: int, per_episode: int, horizon: int, dim: int, scale: float, seed: int,
+                    offset_scale: float = 0.0, offset_mean: float = 0.0) -> Chunks:
+    """Chunks of N(0, scale²) actions; with an offset, each episode adds its own N(mean, offset_scale²) shift."""
+    rng = np.random.default_rng(seed)
+    n = n_episodes * per_episode
+    a = rng.normal(0, scale, (n, horizon, dim))
+    if offset_scale or offset_mean:
+        off = rng.normal(offset_mean, offset_scale, (n_episodes, 1, dim)) if offset_scale else \
+            np.full((n_episodes, 1, dim), offset_mean)
+        a = a + np.repeat(off, per_episode, 0)
+    return Chunks.from_arrays(a, episode=np.repeat(np.arange(n_episodes), per_episode))
+
+
+def gaussian_frames(n_episodes: int, length: int, dim: int, scale: float, seed: int, k: int = 2) -> Frames:
+    """Frames whose H-chunks are i.i.d. N(0, scale²) per step (for end-to-end t_pm checks)."""
+    rng = np.random.default_rng(seed)
+    n = n_episodes * length
+    return Frames(rng.normal(0, scale, (n, dim)).astype(np.float32), rng.normal(size=(n, k)).astype(np.float32),
+                  np.repeat(np.arange(n_episodes), length), np.tile(np.arange(length), n_episodes))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A real `e4p` process (server or workers) in its own process group."""
+
+    def __init__(self, args: list[str], env: dict, log: Path):
+        self.args, self.env, self.log = args, env, log
+        self.p: subprocess.Popen | None = None
+
+    def start(self) -> "Proc":
+        self._fh = open(self.log, "ab")
+        self.p = subprocess.Popen([sys.executable, "-m", *self.args], cwd=ROOT, env=self.env, stdout=self._fh,
+                                  stderr=subprocess.STDOUT, start_new_session=True)
+        return self
+
+    def signal(self, sig) -> None:
+        if self.p and self.p.poll() is None:
+            os.killpg(self.p.pid, sig)
+
+    def kill(self) -> None:
+        self.signal(signal.SIGKILL)
+        if self.p:
+            self.p.wait(10)
+
+    def stop(self, timeout: float = 30) -> int | None:
+        if self.p is None:
+            return None
+        self.signal(signal.SIGTERM)
+        try:
+            return self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            return None
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+
+class Service:
+    """The real server (uvicorn) and worker processes on one temporary data folder."""
+
+    def __init__(self, data_dir: Path, **env):
+        self.data_dir = data_dir
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.env = {**os.environ, "E4P_DATA_DIR": str(data_dir), "E4P_ADMIN_KEY": ADMIN,
+                    "PYTHONPATH": str(ROOT), **{k: str(v) for k, v in env.items()}}
+        self.server: Proc | None = None
+        self.workers: list[Proc] = []
+
+    def start_server(self, workers: int = 0) -> "Service":
+        self.server = Proc(["app.cli", "serve", "--port", str(self.port), "--workers", str(workers)], self.env,
+                           self.data_dir.parent / f"server-{self.port}.log").start()
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if self.server.p.poll() is not None:
+                raise RuntimeError("server exited:\n" + self.server.output())
+            time.sleep(0.2)
+        raise RuntimeError("server did not come up:\n" + self.server.output())
+
+    def start_worker(self, concurrency: int = 1) -> Proc:
+        w = Proc(["worker", "--concurrency", str(concurrency)], self.env,
+                 self.data_dir.parent / f"worker-{len(self.workers)}.log").start()
+        self.workers.append(w)
+        return w
+
+    def client(self, key: str = ADMIN) -> httpx.Client:
+        return httpx.Client(base_url=self.url + "/api/v1", headers={"Authorization": f"Bearer {key}"}, timeout=60)
+
+    def close(self) -> None:
+        for w in self.workers:
+            w.stop(10)
+        if self.server:
+            self.server.stop(20)
+
+
+def wait_job(client: httpx.Client, job_id: int, timeout: float = 120, until=("succeeded", "failed", "cancelled")):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = client.get(f"/jobs/{job_id}").json()
+        if job["status"] in until:
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} still {job['status']} after {timeout}s: {job}")

@@ -1,0 +1,28 @@
+"""A test plugin job kind, `sleep`: runs for params.seconds, honouring cancel, and
+records each attempt so the tests can count executions."""
+
+from __future__ import annotations
+
+import time
+
+from app.models import Job
+from worker.registry import JobKind, ParamError, register
+
+
+def _validate(session, project, params):
+    s = params.get("seconds", 1)
+    if not isinstance(s, (int, float)) or not 0 <= s <= 600:
+        raise ParamError("sleep needs params.seconds between 0 and 600")
+    return {"seconds": float(s)}
+
+
+def run(ctx) -> dict:
+    t0 = time.monotonic()
+    while (elapsed := time.monotonic() - t0) < ctx.params["seconds"]:
+        ctx.check()
+        ctx.progress(elapsed / ctx.params["seconds"], f"slept {elapsed:.1f}/{ctx.params['seconds']:.1f}s")
+        time.sleep(0.05)
+    return {"slept": ctx.params["seconds"], "attempt": ctx.attempt}
+
+
+register(JobKind("sleep", "tests.plugins.sleepy:run", _validate))
