@@ -1,0 +1,108 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from e4p.admission import AdmissionWindows
+from e4p.policy import FlowPolicy, PolicyConfig, callable_velocity, export_velocity, load_exported_velocity
+from e4p.reliance import diagnose_tm
+from e4p.train import TrainConfig, action_error, train_policy
+
+from ..helpers import ROOT
+from .ddp_train import task
+
+
+def small_config(**kw):
+    return TrainConfig(**{"steps": 200, "batch_size": 64, "log_every": 20, "val_every": 100, **kw})
+
+
+def test_policy_save_load_and_export_give_the_same_velocity(tmp_path):
+    torch.manual_seed(0)
+    p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
+    x, c, t = torch.randn(5, 4, 2), torch.randn(5, 3), torch.rand(5)
+    q = FlowPolicy.load(p.save(tmp_path / "p.safetensors"))
+    torch.testing.assert_close(q.velocity(x, c, t), p.velocity(x, c, t))
+    ex = load_exported_velocity(export_velocity(p, tmp_path / "v.pt2"))
+    torch.testing.assert_close(ex(x, c, t), p.velocity(x, c, t), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ex(torch.randn(9, 4, 2), torch.randn(9, 3), torch.rand(9)).shape, torch.Size([9, 4, 2]))
+    with pytest.raises(ValueError, match="not an e4p policy"):
+        (tmp_path / "junk.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ")
+        FlowPolicy.load(tmp_path / "junk.safetensors")
+
+
+def test_probe_runs_on_every_adapter_alike(tmp_path):
+    torch.manual_seed(0)
+    p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
+    chunks = task()
+    ex = load_exported_velocity(export_velocity(p, tmp_path / "v.pt2"))
+    numpy_fn = callable_velocity(lambda x, c, t: p.velocity(torch.from_numpy(x), torch.from_numpy(c),
+                                                            torch.from_numpy(t)).detach().numpy(), numpy=True)
+    r = [diagnose_tm(v, chunks, n_chunks=64, n_partner_maps=2, n_flow_times=6, n_bootstrap=20)
+         for v in (p.velocity, ex, numpy_fn)]
+    np.testing.assert_allclose(r[0].d_act, r[1].d_act, rtol=1e-4)
+    np.testing.assert_allclose(r[0].d_act, r[2].d_act, rtol=1e-4)
+
+
+def test_training_learns_and_is_deterministic():
+    pt, val = task(0), task(5, n_ep=10)
+    cfg = small_config(steps=400)
+    a = train_policy({"pt": pt}, AdmissionWindows.native(["pt"]), config=cfg, val=val)
+    b = train_policy({"pt": pt}, AdmissionWindows.native(["pt"]), config=cfg, val=val)
+    assert a.losses == b.losses
+    assert a.val_losses[-1][1] < 0.5 * a.val_losses[0][1]
+    err = action_error(a.policy, val)
+    baseline = float(((val.actions - pt.actions.mean(0)) ** 2).mean())  # predicting the mean chunk
+    assert err["action_mse"] < 0.5 * baseline
+
+
+def test_windows_and_loss_weights_are_honoured():
+    res = train_policy({"pt": task(0), "pm": task(1), "tm": task(2)}, AdmissionWindows.e4p(0.6, 0.3),
+                       config=small_config(hist_bins=10), source_weights={"pt": 2, "pm": 1, "tm": 1},
+                       loss_weights={"pm": 0.5})
+    h = {s: np.array(v) for s, v in res.t_histograms.items()}
+    assert h["pm"][:6].sum() == 0 and h["pm"][6:].min() > 0  # pm only in [0.6, 1]
+    assert h["tm"][3:].sum() == 0 and h["tm"][:3].min() > 0  # tm only in [0, 0.3]
+    assert h["pt"].min() > 0
+    total = sum(v.sum() for v in h.values())
+    assert abs(h["pt"].sum() / total - 0.5) < 0.03  # π as given
+    assert res.pi == {"pt": 0.5, "pm": 0.25, "tm": 0.25} and res.loss_weights["pm"] == 0.5
+
+
+def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):
+    srcs, w = {"pt": task(0)}, AdmissionWindows.native(["pt"])
+    cfg = small_config(steps=200, checkpoint_every=50)
+    full = train_policy(srcs, w, config=cfg)
+    calls = {"n": 0}
+
+    def stop_after_120():
+        calls["n"] += 1
+        return calls["n"] > 120
+
+    ck = tmp_path / "train.ckpt"
+    part = train_policy(srcs, w, config=cfg, checkpoint=ck, should_stop=stop_after_120)
+    assert part.stopped and part.step == 120 and ck.exists()
+    rest = train_policy(srcs, w, config=cfg, checkpoint=ck)
+    assert rest.step == 200 and not rest.stopped
+    assert [s for s, _ in rest.losses] == [s for s, _ in full.losses]
+    np.testing.assert_allclose([l for _, l in rest.losses], [l for _, l in full.losses], rtol=1e-5)
+
+
+def test_torchrun_two_cpu_processes_match_one(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    script = str(ROOT / "tests/e4p/ddp_train.py")
+    subprocess.run([sys.executable, script, str(tmp_path / "one.json"), "single"], check=True, env=env, timeout=300)
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                    str(29500 + os.getpid() % 1000), script, str(tmp_path / "two.json"), "ddp"],
+                   check=True, env=env, timeout=300, capture_output=True)
+    one = np.array([l for _, l in json.load(open(tmp_path / "one.json"))["losses"]])
+    two_run = json.load(open(tmp_path / "two.json"))
+    two = np.array([l for _, l in two_run["losses"]])
+    assert len(one) == len(two)
+    assert np.corrcoef(np.log(one), np.log(two))[0, 1] > 0.9
+    assert abs(np.log(two[-5:].mean() / one[-5:].mean())) < 0.3
+    # both ranks' samples are counted: the global batch matches one process
+    assert sum(map(sum, two_run["hist"].values())) == 300 * 128
