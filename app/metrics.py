@@ -7,6 +7,7 @@ import time
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from prometheus_client.core import GaugeMetricFamily
 
+API_PREFIX = "/api/v1"
 REGISTRY = CollectorRegistry()
 REQUESTS = Counter("e4p_http_requests_total", "HTTP requests", ["method", "route", "status"], registry=REGISTRY)
 LATENCY = Histogram("e4p_http_request_seconds", "HTTP request latency", ["method", "route"], registry=REGISTRY,
@@ -54,5 +55,8 @@ class MetricsMiddleware:
             await self.app(scope, receive, _send)
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
+            # FastAPI may report an included router's route without its prefix
+            if scope["path"].startswith(API_PREFIX) and not route.startswith(API_PREFIX) and route != "unmatched":
+                route = API_PREFIX + route
             REQUESTS.labels(scope["method"], route, str(status["code"])).inc()
             LATENCY.labels(scope["method"], route).observe(time.perf_counter() - start)

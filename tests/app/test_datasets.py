@@ -1,0 +1,173 @@
+"""One-shot uploads: formats, dedup, idempotency, and bad input as a new user sends it."""
+
+import base64
+import hashlib
+import io
+import zipfile
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
+
+from ..helpers import make_frames
+
+
+@pytest.fixture
+def project(api):
+    assert api.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+    return "p"
+
+
+def parquet_bytes(tmp_path, frames=None, name="a.parquet") -> bytes:
+    return write_parquet(frames or make_frames(), tmp_path / name).read_bytes()
+
+
+def stored(api):
+    s = api.app_settings
+    blobs = [p for p in (s.blobs_dir / "sha256").glob("*/*")]
+    tmp = list(s.tmp_dir.iterdir())
+    return len(api.get("/projects/p/datasets").json()), blobs, tmp
+
+
+def upload(api, body, source="pt", name="demo", headers=None, project="p"):
+    return api.post(f"/projects/{project}/datasets", params={"source": source, "name": name}, content=body,
+                    headers=headers or {})
+
+
+def test_parquet_upload_describes_and_dedups(api, project, tmp_path):
+    body = parquet_bytes(tmp_path)
+    r = upload(api, body)
+    assert r.status_code == 201, r.text
+    ds = r.json()
+    assert ds["sha256"] == hashlib.sha256(body).hexdigest() and ds["size_bytes"] == len(body)
+    assert (ds["n_episodes"], ds["n_frames"], ds["format"], ds["project"]) == (4, 120, "parquet", "p")
+    assert ds["features"]["action"]["shape"] == [3]
+    assert len(ds["stats"]["action_stats"]["mean"]) == 3
+    again = upload(api, body)
+    assert again.status_code == 200 and again.json()["id"] == ds["id"]
+    assert upload(api, body, source="pm").status_code == 201  # same bytes, other source: a new dataset
+    assert len(api.get("/projects/p/datasets").json()) == 2
+    assert api.get(f"/datasets/{ds['id']}").json()["name"] == "demo"
+    blob = api.app_settings.blobs_dir / "sha256" / ds["sha256"][:2] / ds["sha256"]
+    assert blob.read_bytes() == body
+
+
+@pytest.mark.parametrize("fmt", ["lerobot-v3.0", "lerobot-v2.1", "zarr"])
+def test_archive_formats(api, project, tmp_path, fmt):
+    frames = make_frames()
+    if fmt == "zarr":
+        path = write_zarr(frames, tmp_path / "dataset.zarr.zip")
+        api.post("/projects", json={"name": "z", "action_horizon": 5, "context_keys": ["state"]})
+        r = upload(api, path.read_bytes(), project="z")
+    else:
+        root = write_lerobot(frames, tmp_path / "ds", version=fmt.split("-")[1])
+        r = upload(api, zip_folder(root, tmp_path / "ds.zip").read_bytes())
+    assert r.status_code == 201, r.text
+    assert r.json()["format"] == fmt and r.json()["n_episodes"] == 4
+    assert list(api.app_settings.tmp_dir.iterdir()) == []
+
+
+def test_content_digest_and_idempotency_key(api, project, tmp_path):
+    body = parquet_bytes(tmp_path)
+    good = "sha-256=:" + base64.b64encode(hashlib.sha256(body).digest()).decode() + ":"
+    r = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})
+    assert r.status_code == 201
+    r2 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})
+    assert r2.status_code == 201 and r2.json() == r.json() and r2.headers["idempotent-replayed"] == "true"
+
+
+def _zip(entries: dict) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+def _bad_parquet(tmp_path, mutate) -> bytes:
+    f = make_frames()
+    cols = {"action": [list(a) for a in f.actions], "observation.state": [list(c) for c in f.context],
+            "episode_index": f.episode, "frame_index": f.frame_index}
+    mutate(cols)
+    pq.write_table(pa.table(cols), tmp_path / "bad.parquet")
+    return (tmp_path / "bad.parquet").read_bytes()
+
+
+def _nan(cols):
+    cols["action"][12][0] = float("nan")
+
+
+def _inf(cols):
+    cols["action"][3][2] = float("inf")
+
+
+def _gap(cols):
+    cols["frame_index"] = cols["frame_index"].copy()
+    cols["frame_index"][40:60] += 1
+
+
+BAD = {
+    "truncated parquet": (lambda tp: parquet_bytes(tp)[:700], {}, 422, "not a readable Parquet file"),
+    "zip with ../": (lambda tp: _zip({"../../evil.parquet": b"x"}), {}, 422, "climbs out"),
+    "zip with absolute path": (lambda tp: _zip({"/tmp/evil.parquet": b"x"}), {}, 422, "absolute path"),
+    "zip bomb": (lambda tp: _zip({"data/chunk-000/file-000.parquet": b"\0" * (60 * 2**20)}), {}, 422, "zip bomb"),
+    "no action column": (lambda tp: _bad_parquet(tp, lambda c: c.pop("action")), {}, 422, "required column"),
+    "nan action": (lambda tp: _bad_parquet(tp, _nan), {}, 422, "NaN or infinite"),
+    "inf action": (lambda tp: _bad_parquet(tp, _inf), {}, 422, "NaN or infinite"),
+    "frame gap": (lambda tp: _bad_parquet(tp, _gap), {}, 422, "frame gap in episode 1"),
+    "bad source": (lambda tp: parquet_bytes(tp), {"source": "px"}, 422, "source must be one of pt, pm, tm"),
+    "unknown project": (lambda tp: parquet_bytes(tp), {"project": "nope"}, 404, "no project named 'nope'"),
+    "digest mismatch": (lambda tp: parquet_bytes(tp), {"headers": {"Content-Digest": "sha-256=:" + base64.b64encode(
+        b"\0" * 32).decode() + ":"}}, 400, "the upload was corrupted in transit"),
+    "malformed digest": (lambda tp: parquet_bytes(tp), {"headers": {"Content-Digest": "md5=abc"}}, 400, "sha-256"),
+    "empty body": (lambda tp: b"", {}, 422, "body is empty"),
+    "non-utf8 name": (lambda tp: parquet_bytes(tp), {"name": b"caf\xe9".decode("latin-1").encode("latin-1")}, 422,
+                      "UTF-8"),
+    "not a dataset": (lambda tp: b"hello, this is text", {}, 422, "not a Parquet file, zip or tar"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_is_refused_and_leaves_nothing(api, project, tmp_path, case):
+    make_body, kw, status, message = BAD[case]
+    body = make_body(tmp_path)
+    if case == "non-utf8 name":
+        # raw percent-encoded Latin-1 byte in the query string, as a misconfigured station sends it
+        r = api.post("/projects/p/datasets?source=pt&name=caf%E9", content=body)
+    else:
+        r = upload(api, body, source=kw.get("source", "pt"), headers=kw.get("headers"),
+                   project=kw.get("project", "p"))
+    assert r.status_code == status, r.text
+    detail = r.json()["detail"]
+    assert message in (detail if isinstance(detail, str) else detail["msg"])
+    n, blobs, tmp = stored(api)
+    assert (n, blobs, tmp) == (0, [], [])
+    assert api.get("/healthz").status_code == 200
+
+
+def test_invalid_dataset_error_names_file_column_row(api, project, tmp_path):
+    r = upload(api, _bad_parquet(tmp_path, _nan), name="station-7.parquet")
+    d = r.json()["detail"]
+    assert (d["file"], d["column"], d["row"]) == ("station-7.parquet", "action", 12)
+
+
+def test_body_over_the_limit_is_413(api, project, tmp_path):
+    api.app_settings.max_upload_bytes = 1000  # the app reads its settings object per request
+    r = upload(api, parquet_bytes(tmp_path))
+    assert r.status_code == 413 and "upload limit" in r.json()["detail"]
+    assert stored(api) == (0, [], [])
+
+
+def test_delete_dataset_removes_unshared_blob(api, project, tmp_path):
+    body = parquet_bytes(tmp_path)
+    a = upload(api, body).json()
+    b = upload(api, body, source="pm").json()
+    blob = api.app_settings.blobs_dir / "sha256" / a["sha256"][:2] / a["sha256"]
+    assert api.delete(f"/datasets/{a['id']}").status_code == 204
+    assert blob.exists()  # still held by b
+    assert api.delete(f"/datasets/{b['id']}").status_code == 204
+    assert not blob.exists()
+    assert api.get(f"/datasets/{a['id']}").status_code == 404

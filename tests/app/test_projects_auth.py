@@ -1,0 +1,63 @@
+import pytest
+
+from ..helpers import ADMIN
+
+
+def make_key(api, scopes, projects=None):
+    r = api.post("/keys", json={"name": f"station-{'-'.join(scopes)}", "scopes": scopes, "projects": projects})
+    assert r.status_code == 201, r.text
+    return r.json()["key"]
+
+
+def test_project_lifecycle(api):
+    r = api.post("/projects", json={"name": "atx", "action_horizon": 10, "context_keys": ["observation.state"]})
+    assert r.status_code == 201
+    body = r.json()
+    assert body["name"] == "atx" and body["sigma"] == 0.05 and body["n_flow_times"] == 24
+    assert api.post("/projects", json={"name": "atx"}).status_code == 409
+    assert api.get("/projects/atx").json()["action_horizon"] == 10
+    assert [p["name"] for p in api.get("/projects").json()] == ["atx"]
+    r = api.get("/projects/nope")
+    assert r.status_code == 404 and "no project named 'nope'" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("body", [{"name": "../x"}, {"name": ""}, {"name": "a", "sigma": 0.7},
+                                  {"name": "a", "action_horizon": 0}, {"name": "a", "bogus": 1}])
+def test_bad_project_bodies_are_422(api, body):
+    assert api.post("/projects", json=body).status_code == 422
+    assert api.get("/projects").json() == []
+
+
+def test_keys_scopes_and_project_limits(api):
+    for name in ("a", "b"):
+        api.post("/projects", json={"name": name, "action_horizon": 5})
+    station = make_key(api, ["upload", "read"], ["a"])
+    reader = make_key(api, ["read"])
+    h = lambda k: {"Authorization": f"Bearer {k}"}  # noqa: E731
+    assert api.get("/projects", headers={"Authorization": ""}).status_code == 401
+    r = api.get("/projects", headers=h("e4p_wrong"))
+    assert r.status_code == 401 and "invalid" in r.json()["detail"]
+    assert [p["name"] for p in api.get("/projects", headers=h(station)).json()] == ["a"]
+    r = api.get("/projects/b", headers=h(station))
+    assert r.status_code == 403 and "not allowed on project 'b'" in r.json()["detail"]
+    r = api.get("/jobs?project=b", headers=h(station))
+    assert r.status_code == 403
+    r = api.post("/projects", json={"name": "c"}, headers=h(station))
+    assert r.status_code == 403 and "'admin' scope" in r.json()["detail"]
+    r = api.post("/projects/a/datasets?source=pt", content=b"x", headers=h(reader))
+    assert r.status_code == 403 and "'upload' scope" in r.json()["detail"]
+    keys = api.get("/keys").json()
+    assert {k["name"] for k in keys} >= {"station-upload-read", "station-read"}
+    assert all("key" not in k and "key_hash" not in k for k in keys)
+    sid = next(k["id"] for k in keys if k["name"] == "station-read")
+    assert api.post(f"/keys/{sid}/revoke").json()["revoked_at"] is not None
+    assert api.get("/projects", headers=h(reader)).status_code == 401
+
+
+def test_health_and_metrics(api):
+    assert api.get("/healthz").json() == {"status": "ok"}
+    api.get("/projects")
+    text = api.get("/metrics").text
+    assert 'e4p_http_requests_total{method="GET",route="/api/v1/projects",status="200"}' in text
+    assert 'e4p_jobs{status="queued"} 0.0' in text
+    assert "e4p_upload_bytes_total" in text
