@@ -143,3 +143,27 @@ def wait_job(client: httpx.Client, job_id: int, timeout: float = 120, until=("su
             return job
         time.sleep(0.2)
     raise AssertionError(f"job {job_id} still {job['status']} after {timeout}s: {job}")
+
+
+PG_ADMIN_URL = os.environ.get("E4P_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")
+
+
+def pg_database():
+    """Create a fresh PostgreSQL database for one test; returns (url, drop) or None if unreachable."""
+    import uuid
+
+    try:
+        import psycopg
+
+        conn = psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=3)
+    except Exception:
+        return None
+    name = f"e4p_test_{uuid.uuid4().hex[:10]}"
+    conn.execute(f'CREATE DATABASE "{name}"')
+    base = PG_ADMIN_URL.rsplit("/", 1)[0]
+
+    def drop():
+        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        conn.close()
+
+    return f"{base.replace('postgresql://', 'postgresql+psycopg://')}/{name}", drop

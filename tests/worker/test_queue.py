@@ -1,0 +1,148 @@
+"""The job queue across real processes: end to end, crashes, cancel, shutdown, concurrency."""
+
+import signal
+import time
+
+import pytest
+
+from e4p.data import write_parquet
+
+from ..helpers import Service, make_frames, pg_database, wait_job
+
+
+def _project(c, name="p"):
+    assert c.post("/projects", json={"name": name, "action_horizon": 5}).status_code == 201
+
+
+def _sleep_job(c, seconds, project="p", **kw):
+    r = c.post(f"/projects/{project}/jobs", json={"kind": "sleep", "params": {"seconds": seconds}, **kw})
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def _wait_status(c, job_id, status, timeout=30):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = c.get(f"/jobs/{job_id}").json()
+        if job["status"] == status:
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} never reached {status}: {job}")
+
+
+def test_upload_then_describe_end_to_end(service, tmp_path):
+    service.start_server(workers=1)
+    with service.client() as c:
+        _project(c)
+        body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
+        ds = c.post("/projects/p/datasets", params={"source": "pt", "name": "a"}, content=body).json()
+        r = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": ds["id"]}})
+        assert r.status_code == 202 and r.json()["status"] == "queued"
+        job = wait_job(c, r.json()["id"])
+        assert job["status"] == "succeeded" and job["attempts"] == 1 and job["progress"] == 1.0
+        assert job["result"]["description"]["n_frames"] == 120
+        assert job["message"] == "4 episodes, 120 frames"
+        r = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": 999}})
+        assert r.status_code == 422 and "does not exist" in r.json()["detail"]
+        r = c.post("/projects/p/jobs", json={"kind": "fly", "params": {}})
+        assert r.status_code == 422 and "unknown job kind 'fly'" in r.json()["detail"]
+
+
+def test_sigkilled_worker_job_is_reclaimed_with_one_result(service):
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        first = service.start_worker()
+        jid = _sleep_job(c, 4)
+        assert _wait_status(c, jid, "running")["attempts"] == 1
+        time.sleep(0.5)
+        first.kill()  # SIGKILL: no chance to release the claim
+        service.start_worker()
+        job = wait_job(c, jid, timeout=60)
+        assert job["status"] == "succeeded" and job["attempts"] == 2
+        assert job["result"] == {"slept": 4.0, "attempt": 2}
+
+
+def test_lease_expiry_past_max_attempts_fails_with_the_reason(service):
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        w = service.start_worker()
+        jid = _sleep_job(c, 30, max_attempts=1)
+        _wait_status(c, jid, "running")
+        w.kill()
+        service.start_worker()
+        job = wait_job(c, jid, timeout=30)
+        assert job["status"] == "failed" and job["attempts"] == 1
+        assert "lease expired on attempt 1 of 1" in job["error"]
+
+
+def test_cancel_queued_and_running_jobs(service):
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        queued = _sleep_job(c, 1)
+        r = c.post(f"/jobs/{queued}/cancel")
+        assert r.status_code == 200 and r.json()["status"] == "cancelled"
+        running = _sleep_job(c, 60)
+        service.start_worker()
+        _wait_status(c, running, "running")
+        t0 = time.time()
+        c.post(f"/jobs/{running}/cancel")
+        job = _wait_status(c, running, "cancelled", timeout=10)
+        assert time.time() - t0 < 5
+        assert c.get(f"/jobs/{queued}").json()["started_at"] is None  # never started
+        r = c.post(f"/jobs/{running}/cancel")
+        assert r.status_code == 409 and "already cancelled" in r.json()["detail"]
+        assert job["attempts"] == 1
+
+
+def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        w = service.start_worker()
+        jid = _sleep_job(c, 60)
+        _wait_status(c, jid, "running")
+        w.signal(signal.SIGTERM)
+        assert w.p.wait(20) == 0
+        job = c.get(f"/jobs/{jid}").json()
+        assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"]
+
+
+def _run_many(service, n_jobs=50, concurrency=4):
+    with service.client() as c:
+        _project(c)
+        ids = [_sleep_job(c, 0.05) for _ in range(n_jobs)]
+        service.start_worker(concurrency)
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            jobs = c.get("/jobs", params={"project": "p", "limit": 1000}).json()
+            if all(j["status"] == "succeeded" for j in jobs):
+                break
+            time.sleep(0.3)
+    assert sorted(j["id"] for j in jobs) == sorted(ids)
+    assert all(j["status"] == "succeeded" and j["attempts"] == 1 for j in jobs), jobs
+    log = "".join(w.output() for w in service.workers)
+    assert "database is locked" not in log and "claim_error" not in log
+    assert len({j["worker_id"] for j in jobs}) > 1  # the work really was shared
+
+
+def test_four_workers_fifty_jobs_each_exactly_once_sqlite(service):
+    service.start_server(workers=0)
+    _run_many(service)
+
+
+def test_four_workers_fifty_jobs_each_exactly_once_postgres(tmp_path):
+    pg = pg_database()
+    if pg is None:
+        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
+    url, drop = pg
+    svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_LEASE_SECONDS=3, E4P_HEARTBEAT_SECONDS=0.5,
+                  E4P_POLL_SECONDS=0.1, E4P_PLUGINS="tests.plugins.sleepy")
+    try:
+        svc.start_server(workers=0)
+        _run_many(svc)
+    finally:
+        svc.close()
+        drop()
