@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Iterator
 
-from fastapi import Depends, Header, HTTPException, Request
+from fastapi import Depends, Header, HTTPException, Path, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -22,6 +22,8 @@ def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
+# ids are 64-bit in both databases; larger path ids are a 422, not an overflow
+RowId = Annotated[int, Path(ge=1, le=2**63 - 1)]
 DbDep = Annotated[Database, Depends(get_db)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 

@@ -59,7 +59,7 @@ def _validate_describe(session: Session, project, params: dict) -> dict:
     from app.models import Dataset
 
     ds_id = params.get("dataset_id")
-    if not isinstance(ds_id, int) or isinstance(ds_id, bool):
+    if not isinstance(ds_id, int) or isinstance(ds_id, bool) or not 0 < ds_id < 2**63:
         raise ParamError("describe needs params.dataset_id, the integer id of one of the project's datasets")
     ds = session.get(Dataset, ds_id)
     if ds is None or ds.project_id != project.id:

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from starlette.requests import ClientDisconnect
 
-from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..deps import RowId, CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import remember, replay
 from ..ingest import DatasetError, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
@@ -98,14 +98,14 @@ def _dataset_and_project(session, dataset_id: int) -> tuple[Dataset, Project]:
 
 
 @router.get("/datasets/{dataset_id}")
-def read_dataset(dataset_id: int, key: CurrentKey, session: ReadSession) -> dict:
+def read_dataset(dataset_id: RowId, key: CurrentKey, session: ReadSession) -> dict:
     ds, proj = _dataset_and_project(session, dataset_id)
     require(key, "read", proj.name)
     return dataset_out(ds, proj.name)
 
 
 @router.delete("/datasets/{dataset_id}", status_code=204)
-def delete_dataset(dataset_id: int, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
+def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
     """Delete a dataset (admin); its blob goes when no other dataset holds the same bytes."""
     with db.read() as s:
         _, proj = _dataset_and_project(s, dataset_id)

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
 
-from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..deps import RowId, CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import remember, replay
 from ..models import JOB_STATUSES, Job, Project, utcnow
 from ..schemas import JobCreate, JobOut
@@ -63,7 +63,7 @@ def _job_and_project(session, job_id: int) -> tuple[Job, str | None]:
 
 
 @router.get("/jobs/{job_id}")
-def read_job(job_id: int, key: CurrentKey, session: ReadSession) -> dict:
+def read_job(job_id: RowId, key: CurrentKey, session: ReadSession) -> dict:
     job, project = _job_and_project(session, job_id)
     require(key, "read", project)
     return job_out(job, project)
@@ -73,7 +73,7 @@ def read_job(job_id: int, key: CurrentKey, session: ReadSession) -> dict:
 def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | None, Query()] = None,
               status: Annotated[str | None, Query()] = None, kind: Annotated[str | None, Query()] = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-              before_id: Annotated[int | None, Query(ge=1)] = None) -> list[dict]:
+              before_id: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None) -> list[dict]:
     """Jobs newest first, filtered; a key limited to projects sees only theirs."""
     require(key, "read", project)
     q = select(Job, Project.name).outerjoin(Project, Project.id == Job.project_id).order_by(Job.id.desc()).limit(limit)
@@ -93,7 +93,7 @@ def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
 
 
 @router.post("/jobs/{job_id}/cancel")
-def cancel_job(job_id: int, key: CurrentKey, db: DbDep) -> dict:
+def cancel_job(job_id: RowId, key: CurrentKey, db: DbDep) -> dict:
     """A queued job never starts; a running one is asked to stop and does within seconds."""
     with db.write() as s:
         job, project = _job_and_project(s, job_id)

@@ -6,7 +6,7 @@ from fastapi import APIRouter, HTTPException, Request
 from sqlalchemy import select
 
 from ..auth import create_key, revoke_key
-from ..deps import CurrentKey, DbDep, ReadSession, require
+from ..deps import RowId, CurrentKey, DbDep, ReadSession, require
 from ..models import ApiKey
 from ..schemas import KeyCreate, KeyOut
 
@@ -30,7 +30,7 @@ def list_keys(key: CurrentKey, session: ReadSession) -> list[ApiKey]:
 
 
 @router.post("/{key_id}/revoke", response_model=KeyOut)
-def revoke(key_id: int, request: Request, key: CurrentKey, db: DbDep) -> ApiKey:
+def revoke(key_id: RowId, request: Request, key: CurrentKey, db: DbDep) -> ApiKey:
     require(key, "admin")
     with db.write() as s:
         if s.get(ApiKey, key_id) is None:

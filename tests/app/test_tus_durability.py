@@ -1,0 +1,140 @@
+"""Resumable uploads with the real tuspy client, and uploads cut off by a server crash."""
+
+import base64
+import hashlib
+import time
+
+import httpx
+import pytest
+from tusclient import client as tus
+
+from e4p.data import write_parquet
+
+from ..helpers import ADMIN, make_frames
+
+
+@pytest.fixture
+def running(service):
+    service.start_server(workers=0)
+    with service.client() as c:
+        assert c.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+    return service
+
+
+def _tus(service):
+    return tus.TusClient(service.url + "/api/v1/uploads", headers={"Authorization": f"Bearer {ADMIN}"})
+
+
+def _meta(**kw):
+    return {"project": "p", "source": "pt", "name": "station-upload", "filename": "demo.parquet", **kw}
+
+
+def test_tus_upload_becomes_a_dataset(running, tmp_path):
+    path = write_parquet(make_frames(n_episodes=20), tmp_path / "demo.parquet")
+    up = _tus(running).uploader(str(path), chunk_size=4096, metadata=_meta(), upload_checksum=True)
+    up.upload()
+    with running.client() as c:
+        state = c.get("/uploads/" + up.url.rsplit("/", 1)[1]).json()
+        assert state["status"] == "finished" and state["offset"] == path.stat().st_size
+        ds = c.get(f"/datasets/{state['dataset_id']}").json()
+        assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_episodes"] == 20
+        assert ds["name"] == "station-upload"
+
+
+def test_tus_resumes_after_a_server_restart(running, tmp_path):
+    path = write_parquet(make_frames(n_episodes=40), tmp_path / "demo.parquet")
+    size = path.stat().st_size
+    chunk = size // 5
+    up = _tus(running).uploader(str(path), chunk_size=chunk, metadata=_meta())
+    up.upload_chunk()
+    up.upload_chunk()
+    url = up.url
+    running.server.kill()  # SIGKILL mid-upload
+    running.start_server(workers=0)
+    resumed = _tus(running).uploader(str(path), url=url, chunk_size=chunk)
+    assert resumed.offset == 2 * chunk  # from the server's offset, not from zero
+    resumed.upload()
+    with running.client() as c:
+        state = c.get("/uploads/" + url.rsplit("/", 1)[1]).json()
+        assert state["status"] == "finished"
+        ds = c.get(f"/datasets/{state['dataset_id']}").json()
+        assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _h(**kw):
+    return {"Authorization": f"Bearer {ADMIN}", "Tus-Resumable": "1.0.0", **kw}
+
+
+def _create(service, length, **meta):
+    enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in _meta(**meta).items())
+    r = httpx.post(service.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(length),
+                                                                     "Upload-Metadata": enc}))
+    assert r.status_code == 201, r.text
+    return r.headers["location"]
+
+
+def test_tus_protocol_errors(running, tmp_path):
+    body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
+    loc = _create(running, len(body))
+    patch = _h(**{"Content-Type": "application/offset+octet-stream", "Upload-Offset": "0"})
+    bad_sum = "sha1 " + base64.b64encode(hashlib.sha1(b"other").digest()).decode()
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Checksum": bad_sum})
+    assert r.status_code == 460
+    assert httpx.head(loc, headers=_h()).headers["upload-offset"] == "0"  # the bad chunk was dropped
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "50"})
+    assert r.status_code == 409 and "resume from there" in r.json()["detail"]
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Tus-Resumable": "0.2"})
+    assert r.status_code == 412
+    r = httpx.patch(loc, content=body + b"extra", headers=patch)
+    assert r.status_code == 413
+    opts = httpx.options(running.url + "/api/v1/uploads", headers=_h())
+    assert "checksum" in opts.headers["tus-extension"] and "termination" in opts.headers["tus-extension"]
+    r = httpx.delete(loc, headers=_h())
+    assert r.status_code == 204
+    assert httpx.head(loc, headers=_h()).status_code == 404
+    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(2**50), "Upload-Metadata":
+                   "project " + base64.b64encode(b"p").decode() + ",source " + base64.b64encode(b"pt").decode()}))
+    assert r.status_code == 413
+
+
+def test_tus_invalid_file_is_refused_at_the_end(running, tmp_path):
+    body = b"this is not a dataset" * 10
+    loc = _create(running, len(body))
+    r = httpx.patch(loc, content=body, headers=_h(**{"Content-Type": "application/offset+octet-stream",
+                                                      "Upload-Offset": "0"}))
+    assert r.status_code == 422 and r.json()["detail"]["file"] == "demo.parquet"
+    with running.client() as c:
+        assert c.get("/projects/p/datasets").json() == []
+        assert c.get("/uploads/" + loc.rsplit("/", 1)[1]).json()["status"] == "failed"
+    assert list((running.data_dir / "tmp").iterdir()) == []
+
+
+def test_server_killed_mid_upload_leaves_nothing(running):
+    def slow_body():
+        for _ in range(40):
+            yield b"\0" * 2**20
+            time.sleep(0.02)
+
+    import threading
+
+    def send():
+        try:
+            httpx.post(running.url + "/api/v1/projects/p/datasets?source=pt", content=slow_body(),
+                       headers={"Authorization": f"Bearer {ADMIN}"}, timeout=30)
+        except httpx.HTTPError:
+            pass
+
+    t = threading.Thread(target=send)
+    t.start()
+    tmp = running.data_dir / "tmp"
+    deadline = time.time() + 20
+    while time.time() < deadline and not any(p.stat().st_size > 4 * 2**20 for p in tmp.iterdir()):
+        time.sleep(0.05)
+    assert any(tmp.iterdir()), "the upload never started streaming"
+    running.server.kill()
+    t.join(30)
+    running.start_server(workers=0)  # the next start cleans tmp/
+    assert list(tmp.iterdir()) == []
+    assert not any(p.is_file() for p in (running.data_dir / "blobs").rglob("*"))
+    with running.client() as c:
+        assert c.get("/projects/p/datasets").json() == []
