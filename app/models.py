@@ -116,3 +116,78 @@ class IdempotencyRecord(Base):
     status_code: Mapped[int] = mapped_column(Integer)
     body: Mapped[dict] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Curve(Base):
+    """A diagnostic curve (AUC(t) for pm, reliance for tm) with its bands, one per producing job."""
+
+    __tablename__ = "curves"
+    __table_args__ = (UniqueConstraint("job_id", "kind", name="uq_curve_job"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(10))  # auc | reliance
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True)
+    data: Mapped[dict] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Boundary(Base):
+    """One version of t_pm or t_tm, with the exact inputs it came from. Never updated
+    but for `stale`; the current boundary is the newest of its kind."""
+
+    __tablename__ = "boundaries"
+    __table_args__ = (UniqueConstraint("job_id", "kind", name="uq_boundary_job"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(4))  # t_pm | t_tm
+    value: Mapped[float] = mapped_column(Float)
+    ci_low: Mapped[float | None] = mapped_column(Float, nullable=True)
+    ci_high: Mapped[float | None] = mapped_column(Float, nullable=True)
+    sigma: Mapped[float | None] = mapped_column(Float, nullable=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True)
+    curve_id: Mapped[int | None] = mapped_column(ForeignKey("curves.id", ondelete="SET NULL"), nullable=True)
+    run_id: Mapped[int | None] = mapped_column(Integer, nullable=True)  # the probed policy, for t_tm
+    dataset_ids: Mapped[list] = mapped_column(JSON)
+    settings: Mapped[dict] = mapped_column(JSON)
+    warnings: Mapped[list] = mapped_column(JSON, default=list)
+    stale: Mapped[bool] = mapped_column(Boolean, default=False)
+    computed_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Run(Base):
+    """A training run: the windows it used, π, where they came from, curves, checkpoint, evaluations."""
+
+    __tablename__ = "runs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), unique=True,
+                                               nullable=True)
+    purpose: Mapped[str] = mapped_column(String(20), default="train")  # train | probe (pt-only, for t_tm)
+    status: Mapped[str] = mapped_column(String(10), default="running")  # running | succeeded | stopped | failed
+    admission: Mapped[str] = mapped_column(String(20))
+    windows: Mapped[dict] = mapped_column(JSON)
+    pi: Mapped[dict] = mapped_column(JSON, default=dict)
+    loss_weights: Mapped[dict] = mapped_column(JSON, default=dict)
+    boundary_ids: Mapped[dict] = mapped_column(JSON, default=dict)
+    dataset_ids: Mapped[dict] = mapped_column(JSON)
+    config: Mapped[dict] = mapped_column(JSON)
+    step: Mapped[int] = mapped_column(Integer, default=0)
+    t_histograms: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    t_ranges: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    checkpoint_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    checkpoint_size: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    evaluation: Mapped[dict] = mapped_column(JSON, default=dict)  # evaluate job id -> figures
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+
+
+class RunMetric(Base):
+    __tablename__ = "run_metrics"
+    __table_args__ = (UniqueConstraint("run_id", "step", name="uq_metric_step"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    step: Mapped[int] = mapped_column(Integer)
+    loss: Mapped[float] = mapped_column(Float)
+    val_loss: Mapped[float | None] = mapped_column(Float, nullable=True)
+    lr: Mapped[float | None] = mapped_column(Float, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)

@@ -40,6 +40,8 @@ class SeparabilityResult:
     t_pm: float
     t_pm_ci: tuple[float, float]
     n_episodes: dict
+    t_pm_raw: float = float("nan")  # the rule read off the raw curve
+    t_pm_monotone: float = float("nan")  # ... and off the monotone fit
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -183,18 +185,20 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     boot_w = np.tile(boot_w, (1, n_noise_draws))
     boot = np.zeros((n_bootstrap, n_flow_times))
     perm_dev = np.zeros((n_bootstrap, n_flow_times))
-    perm_labels = _episode_permutations(groups, y, n_bootstrap, rng)
+    perm_labels = np.tile(_episode_permutations(groups, y, n_bootstrap, rng), (1, n_noise_draws))
     for k in range(n_flow_times):
         s = scores[k].reshape(-1)
         boot[:, k] = weighted_auc(s, y_rep, boot_w)
-        perm_dev[:, k] = np.abs(np.array([weighted_auc(s, np.tile(pl, n_noise_draws)) for pl in perm_labels]) - 0.5)
+        perm_dev[:, k] = np.abs(weighted_auc(s, perm_labels) - 0.5)
         report(0.8 + 0.2 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
 
-    curve = isotonic_nonincreasing(auc) if fit == "monotone" else auc
+    fitted = isotonic_nonincreasing(auc)
+    curve = fitted if fit == "monotone" else auc
+    by_fit = {name: first_within(grid, np.abs(c - 0.5), sigma) for name, c in (("raw", auc), ("monotone", fitted))}
     warnings: list[str] = []
-    t_pm = first_within(grid, np.abs(curve - 0.5), sigma)
+    t_pm = by_fit[fit]
     if t_pm is None:
         warnings.append(f"AUC never comes within {sigma} of chance on the grid: pm is separable at every "
                         "flow time, so t_pm = 1 admits it nowhere")
@@ -210,7 +214,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
         n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": len(np.unique(pt.episode[te_pt])),
                     "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": len(np.unique(pm.episode[te_pm]))},
-        warnings=warnings)
+        warnings=warnings, t_pm_raw=1.0 if by_fit["raw"] is None else by_fit["raw"],
+        t_pm_monotone=1.0 if by_fit["monotone"] is None else by_fit["monotone"])
 
 
 def _cap(index: np.ndarray, episodes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -219,9 +224,9 @@ def _cap(index: np.ndarray, episodes: np.ndarray, n: int, rng: np.random.Generat
     return np.sort(rng.choice(index, n, replace=False))
 
 
-def _episode_permutations(groups: np.ndarray, y: np.ndarray, n: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Labels with whole held-out episodes reassigned between the classes (class sizes kept)."""
+def _episode_permutations(groups: np.ndarray, y: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """[n, len(y)] labels with whole held-out episodes reassigned between the classes (class sizes kept)."""
     uniq, inv = np.unique(groups, return_inverse=True)
     ep_label = np.zeros(len(uniq))
     ep_label[inv] = y
-    return [rng.permutation(ep_label)[inv] for _ in range(n)]
+    return np.stack([rng.permutation(ep_label)[inv] for _ in range(n)])

@@ -8,14 +8,17 @@ import numpy as np
 def weighted_auc(scores: np.ndarray, labels: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """AUC of `scores` for `labels` (1 = positive) under per-sample `weights`.
 
-    `weights` may be [n] or [B, n] (B resamples at once); one sort serves all of
-    them, so a bootstrap of B resamples costs O(B·n) after an O(n log n) sort.
-    Tied scores count one half, as in the Mann-Whitney statistic.
+    `labels` and `weights` may each be [n] or [B, n] (B resamples or
+    permutations at once); one sort serves all of them, so B resamples cost
+    O(B·n) after an O(n log n) sort. Tied scores count one half, as in the
+    Mann-Whitney statistic. Returns a scalar, or [B] when either is 2-D.
     """
-    scores, labels = np.asarray(scores), np.asarray(labels).astype(bool)
+    scores = np.asarray(scores)
+    batched = np.ndim(labels) == 2 or (weights is not None and np.ndim(weights) == 2)
+    y = np.atleast_2d(np.asarray(labels).astype(bool))
     w = np.ones((1, len(scores))) if weights is None else np.atleast_2d(np.asarray(weights, np.float64))
     order = np.argsort(scores, kind="stable")
-    s, y, w = scores[order], labels[order], w[:, order]
+    s, y, w = scores[order], y[:, order], w[:, order]
     wpos, wneg = w * y, w * ~y
     # group tied scores so each positive sees negatives strictly below plus half of those tied
     starts = np.flatnonzero(np.concatenate([[True], s[1:] != s[:-1]]))
@@ -26,7 +29,7 @@ def weighted_auc(scores: np.ndarray, labels: np.ndarray, weights: np.ndarray | N
     num = (wpos * credit).sum(1)
     den = wpos.sum(1) * wneg.sum(1)
     out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.5)
-    return out if weights is not None and np.ndim(weights) == 2 else out[0]
+    return out if batched else out[0]
 
 
 def cluster_bootstrap_weights(groups: np.ndarray, n_boot: int, rng: np.random.Generator,

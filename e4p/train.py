@@ -60,6 +60,7 @@ class TrainResult:
     losses: list  # [(step, loss)]
     val_losses: list  # [(step, val loss)]
     t_histograms: dict  # source -> counts over `hist_bins` equal bins of [0, 1]
+    t_ranges: dict  # source -> [min, max] of every t drawn for it
     step: int
     stopped: bool = False
     config: dict = field(default_factory=dict)
@@ -143,6 +144,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
     gen = torch.Generator().manual_seed(config.seed * 1000 + rank)
     hist = torch.zeros(len(names), config.hist_bins, dtype=torch.long)
+    t_lo, t_hi = torch.full((len(names),), float("inf")), torch.full((len(names),), float("-inf"))
     losses: list = []
     val_losses: list = []
     step = 0
@@ -154,7 +156,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         gen.set_state(state["generators"][rank] if rank < len(state["generators"]) else state["generators"][0])
-        hist = state["hist"]
+        hist, t_lo, t_hi = state["hist"], state["t_lo"], state["t_hi"]
         losses, val_losses, step = state["losses"], state["val_losses"], state["step"]
 
     val_batch = _fixed_val_batch(val, norm, config.seed, dev) if val is not None and len(val) else None
@@ -171,21 +173,29 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
         if rank == 0:
             tmp = ckpt.with_name(ckpt.name + ".tmp")
             torch.save({"model": policy.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-                        "scheduler": sched.state_dict(), "generators": gens, "hist": hist, "losses": losses,
+                        "scheduler": sched.state_dict(), "generators": gens, "hist": hist, "t_lo": t_lo, "t_hi": t_hi, "losses": losses,
                         "val_losses": val_losses, "step": step, "config": asdict(config)}, tmp)
             os.replace(tmp, ckpt)
 
     stopped = False
     policy.train()
     while step < config.steps:
-        if should_stop is not None and should_stop():
-            stopped = True
-            break
+        if should_stop is not None:
+            stop = bool(should_stop())
+            if world > 1:  # every rank must leave the loop at the same step, or all_reduce deadlocks
+                flag = torch.tensor([float(stop)])
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                stop = flag.item() > 0
+            if stop:
+                stopped = True
+                break
         src = torch.multinomial(pi_t, per_rank, replacement=True, generator=gen)
         idx = offsets[src] + (torch.rand(per_rank, generator=gen) * sizes[src]).long()
         t = sampler.sample(src, gen)
         hist += torch.bincount(src * config.hist_bins + (t * config.hist_bins).long().clamp_max(config.hist_bins - 1),
                                minlength=len(names) * config.hist_bins).reshape(len(names), -1)
+        t_lo.scatter_reduce_(0, src, t, "amin")
+        t_hi.scatter_reduce_(0, src, t, "amax")
         a, c, m = A[idx], C[idx], M[idx]
         noise = torch.randn(a.shape, generator=gen).to(dev)
         t = t.to(dev)
@@ -215,11 +225,14 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
             save()
     save()
     ema.eval()
-    counts = hist.clone()
+    counts, lo, hi = hist.clone(), t_lo.clone(), t_hi.clone()
     if world > 1:
         dist.all_reduce(counts)
+        dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+        dist.all_reduce(hi, op=dist.ReduceOp.MAX)
     return TrainResult(policy=ema, windows=windows.to_dict(), pi=pi, loss_weights=lw, losses=losses,
                        val_losses=val_losses, t_histograms={s: counts[i].tolist() for i, s in enumerate(names)},
+                       t_ranges={s: [float(lo[i]), float(hi[i])] for i, s in enumerate(names)},
                        step=step, stopped=stopped, config=asdict(config))
 
 

@@ -106,3 +106,11 @@ def test_torchrun_two_cpu_processes_match_one(tmp_path):
     assert abs(np.log(two[-5:].mean() / one[-5:].mean())) < 0.3
     # both ranks' samples are counted: the global batch matches one process
     assert sum(map(sum, two_run["hist"].values())) == 300 * 128
+
+
+def test_sampled_time_ranges_stay_inside_windows():
+    res = train_policy({"pt": task(0), "pm": task(1)}, AdmissionWindows.e4p(t_pm=0.62, sources=["pt", "pm"]),
+                       config=small_config(steps=50))
+    lo, hi = res.t_ranges["pm"]
+    assert 0.62 <= lo < 0.65 and 0.97 < hi <= 1.0
+    assert res.t_ranges["pt"][0] < 0.05

@@ -1,0 +1,47 @@
+"""What the benchmarks share: a real server process, data files, peak RSS."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from tests.helpers import ADMIN, Service  # noqa: E402  (the same real-process harness the tests use)
+
+__all__ = ["ADMIN", "Service", "ROOT", "peak_rss_mb", "rss_tree_mb"]
+
+
+def peak_rss_mb(pid: int) -> float:
+    """VmHWM: the peak resident set of one process since it started."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def rss_tree_mb(pid: int) -> float:
+    total = 0.0
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            total += int(line.split()[1]) / 1024
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        try:
+            total += rss_tree_mb(int(child))
+        except (FileNotFoundError, ProcessLookupError):
+            pass
+    return total
+
+
+def server_pid(service: Service) -> int:
+    return service.server.p.pid
+
+
+def fmt_bytes(n: float) -> str:
+    return f"{n / 2**20:.0f} MiB" if n < 2**30 else f"{n / 2**30:.1f} GiB"
+
+
+if os.environ.get("OPENBLAS_CORETYPE"):
+    pass  # left as set: the benchmarks measure the service, not BLAS kernels

@@ -1,0 +1,90 @@
+"""Job polling under load: 64 concurrent pollers on GET /api/v1/jobs/{id} for 20 s
+while a worker keeps a core busy, against GET /healthz under the same load.
+
+Two client models are measured, since they answer different questions:
+closed-loop pollers (each sends its next request as soon as the last returns:
+the server's capacity, where latency ≈ pollers / throughput) and paced pollers
+(each polls every 100 ms, as a station's poll loop does: the latency a station sees).
+
+    .venv/bin/python bench/poll.py [--seconds 20] [--pollers 64] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import time
+
+import aiohttp
+import numpy as np
+
+from common import ADMIN, Service
+
+
+async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np.ndarray, int]:
+    lat: list[float] = []
+    errors = 0
+    deadline = time.perf_counter() + seconds
+    conn = aiohttp.TCPConnector(limit=n)
+    async with aiohttp.ClientSession(connector=conn, headers={"Authorization": f"Bearer {ADMIN}"}) as s:
+        async def one(i: int):
+            nonlocal errors
+            await asyncio.sleep((pace or 0) * i / n)  # spread paced pollers over the period
+            while time.perf_counter() < deadline:
+                t0 = time.perf_counter()
+                async with s.get(url) as r:
+                    await r.read()
+                    if r.status != 200:
+                        errors += 1
+                dt = time.perf_counter() - t0
+                lat.append(dt)
+                if pace:
+                    await asyncio.sleep(max(0.0, pace - dt))
+
+        await asyncio.gather(*(one(i) for i in range(n)))
+    return np.asarray(lat), errors
+
+
+def report(name: str, lat: np.ndarray, seconds: float, errors: int) -> dict:
+    p50, p99 = np.percentile(lat, [50, 99]) * 1000
+    rps = len(lat) / seconds
+    print(f"  {name:<22} {rps:8.0f} req/s   p50 {p50:6.1f} ms   p99 {p99:6.1f} ms   errors {errors}")
+    return {"rps": rps, "p50": p50, "p99": p99}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=20)
+    ap.add_argument("--pollers", type=int, default=64)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    seconds = 5 if args.quick else args.seconds
+    import tempfile
+    from pathlib import Path
+
+    svc = Service(Path(tempfile.mkdtemp(prefix="e4p-bench-poll-")) / "var", E4P_PLUGINS="bench.plugins.burn")
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            c.post("/projects", json={"name": "bench", "action_horizon": 5})
+            job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 4 * seconds + 30}}).json()
+            svc.start_worker()
+            while c.get(f"/jobs/{job['id']}").json()["status"] != "running":
+                time.sleep(0.1)
+        print(f"{args.pollers} pollers, {seconds:.0f} s each, worker busy with a CPU-heavy job (2-core machine):")
+        res = {}
+        for pace, label in ((None, "closed-loop"), (0.1, "paced 100 ms")):
+            for path, name in ((f"/api/v1/jobs/{job['id']}", "GET /jobs/{id}"), ("/healthz", "GET /healthz")):
+                lat, err = asyncio.run(poll(svc.url + path, args.pollers, seconds, pace))
+                res[(label, name)] = report(f"{label}: {name}", lat, seconds, err)
+        for label in ("closed-loop", "paced 100 ms"):
+            j, h = res[(label, "GET /jobs/{id}")], res[(label, "GET /healthz")]
+            print(f"  {label}: jobs/healthz throughput ratio {j['rps'] / h['rps']:.2f}, "
+                  f"p99 ratio {j['p99'] / h['p99']:.2f}")
+        print("goal: p99 < 50 ms for GET /jobs/{id}")
+    finally:
+        svc.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+# api + worker sharing one data folder; `--profile postgres` adds PostgreSQL.
+# With the postgres profile set E4P_DATABASE_URL=postgresql+psycopg://e4p:e4p@postgres:5432/e4p
+# (in .env or the shell) so that both services use it; by default they share SQLite in /data.
+x-e4p: &e4p
+  build: .
+  image: e4p:latest
+  volumes: ["e4p-data:/data"]
+  environment:
+    E4P_DATA_DIR: /data
+    E4P_DATABASE_URL: ${E4P_DATABASE_URL:-}
+    E4P_ADMIN_KEY: ${E4P_ADMIN_KEY:-}
+    E4P_MAX_UPLOAD_BYTES: ${E4P_MAX_UPLOAD_BYTES:-21474836480}
+
+services:
+  api:
+    <<: *e4p
+    command: ["e4p", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "0"]
+    ports: ["8000:8000"]
+  worker:
+    <<: *e4p
+    command: ["e4p", "worker", "--concurrency", "1"]
+    depends_on: [api]
+  postgres:
+    profiles: ["postgres"]
+    image: postgres:15
+    environment: {POSTGRES_USER: e4p, POSTGRES_PASSWORD: e4p, POSTGRES_DB: e4p}
+    volumes: ["pg-data:/var/lib/postgresql/data"]
+
+volumes:
+  e4p-data:
+  pg-data:
