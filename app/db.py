@@ -26,7 +26,9 @@ def is_sqlite(url: str) -> bool:
 def make_engine(url: str, *, immediate: bool = False) -> Engine:
     if not is_sqlite(url):
         return create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10)
-    engine = create_engine(url, connect_args={"timeout": 30, "check_same_thread": False})
+    # SQLite connections are cheap: enough for every threadpool worker to hold one
+    engine = create_engine(url, connect_args={"timeout": 30, "check_same_thread": False}, pool_size=20,
+                           max_overflow=40, pool_timeout=10)
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record):

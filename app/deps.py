@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Iterator
+from typing import Annotated, AsyncIterator
 
 from fastapi import Depends, Header, HTTPException, Path, Request
 from sqlalchemy import select
@@ -28,7 +28,10 @@ DbDep = Annotated[Database, Depends(get_db)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 
 
-def read_session(db: DbDep) -> Iterator[Session]:
+async def read_session(db: DbDep) -> AsyncIterator[Session]:
+    # async on purpose: set-up and tear-down run on the event loop, not in the
+    # threadpool, so a request never needs a second pool thread to give its
+    # connection back (64 pollers otherwise starved the pool and stalled for 30 s)
     with db.read() as s:
         yield s
 

@@ -15,7 +15,7 @@ from worker.registry import load_plugins
 from .db import Database
 from .keycache import KeyCache
 from .metrics import REGISTRY, MetricsMiddleware, QueueCollector
-from .routers import datasets, jobs, keys, ops, projects, uploads
+from .routers import datasets, jobs, keys, ops, projects, results, runs, uploads
 from .settings import Settings, get_settings
 
 log = logging.getLogger("e4p.api")
@@ -50,7 +50,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.exception(json.dumps({"event": "unhandled", "path": request.url.path}))
         return JSONResponse({"detail": "internal error; the server logged it and is still serving"}, status_code=500)
 
-    for r in (projects.router, datasets.router, uploads.router, jobs.router, keys.router, ops.router):
+    for r in (projects.router, datasets.router, uploads.router, jobs.router, results.router, runs.router,
+              keys.router, ops.router):
         app.include_router(r, prefix="/api/v1")
     app.include_router(ops.router)  # /healthz and /metrics at the root too, where probes look
 

@@ -24,7 +24,8 @@ from torch import nn
 from .data import Chunks, Normalizer
 from .flow import interpolate
 from .nn import Progress, SinusoidalTime, default_device, mlp
-from .stats import cluster_bootstrap_weights, first_within, isotonic_nonincreasing, percentile_band, weighted_auc
+from .stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
+                    isotonic_nonincreasing, percentile_band)
 
 
 @dataclass
@@ -122,7 +123,7 @@ def _split_episodes(episodes: np.ndarray, frac: float, rng: np.random.Generator,
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
                 seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
                 n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
-                lr: float = 1e-3, max_eval_chunks: int = 20000, device=None,
+                lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
                 progress: Progress | None = None) -> SeparabilityResult:
     """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.
 
@@ -179,17 +180,20 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                 scores[k, r] = torch.cat([model(xb, tb) for xb, tb in zip(x.split(8192), t.split(8192))]).cpu().numpy()
             report(0.6 + 0.2 * (k + 1) / n_flow_times, f"held-out AUC at t={tk:.3f} ({k + 1}/{n_flow_times})")
 
-    y_rep, g_rep = np.tile(y, n_noise_draws), np.tile(groups, n_noise_draws)
-    auc = np.array([weighted_auc(scores[k].reshape(-1), y_rep) for k in range(n_flow_times)])
-    boot_w = cluster_bootstrap_weights(groups, n_bootstrap, rng, strata=y)
-    boot_w = np.tile(boot_w, (1, n_noise_draws))
+    # every resample and permutation acts on whole episodes, so one episode-pair count
+    # matrix per grid point makes each of them an exact O(E²) sum instead of a re-sort
+    ep_ids = np.unique(groups)
+    positive = np.isin(ep_ids, np.unique(groups[y == 1]))
+    boot_c = cluster_bootstrap_counts(positive, n_bootstrap, rng)
+    perm_pos = np.stack([rng.permutation(positive) for _ in range(n_bootstrap)])
+    auc = np.zeros(n_flow_times)
     boot = np.zeros((n_bootstrap, n_flow_times))
     perm_dev = np.zeros((n_bootstrap, n_flow_times))
-    perm_labels = np.tile(_episode_permutations(groups, y, n_bootstrap, rng), (1, n_noise_draws))
     for k in range(n_flow_times):
-        s = scores[k].reshape(-1)
-        boot[:, k] = weighted_auc(s, y_rep, boot_w)
-        perm_dev[:, k] = np.abs(weighted_auc(s, perm_labels) - 0.5)
+        _, sizes, pairs = episode_pair_counts(scores[k].reshape(-1), np.tile(groups, n_noise_draws))
+        auc[k] = auc_from_pairs(pairs, sizes, positive)
+        boot[:, k] = auc_from_pairs(pairs, sizes, positive, boot_c)
+        perm_dev[:, k] = np.abs(auc_from_pairs(pairs, sizes, perm_pos) - 0.5)
         report(0.8 + 0.2 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
@@ -222,11 +226,3 @@ def _cap(index: np.ndarray, episodes: np.ndarray, n: int, rng: np.random.Generat
     if len(index) <= n:
         return index
     return np.sort(rng.choice(index, n, replace=False))
-
-
-def _episode_permutations(groups: np.ndarray, y: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """[n, len(y)] labels with whole held-out episodes reassigned between the classes (class sizes kept)."""
-    uniq, inv = np.unique(groups, return_inverse=True)
-    ep_label = np.zeros(len(uniq))
-    ep_label[inv] = y
-    return np.stack([rng.permutation(ep_label)[inv] for _ in range(n)])

@@ -5,45 +5,49 @@ from __future__ import annotations
 import numpy as np
 
 
-def weighted_auc(scores: np.ndarray, labels: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """AUC of `scores` for `labels` (1 = positive) under per-sample `weights`.
+def episode_pair_counts(scores: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mann-Whitney counts between every pair of groups (episodes).
 
-    `labels` and `weights` may each be [n] or [B, n] (B resamples or
-    permutations at once); one sort serves all of them, so B resamples cost
-    O(B·n) after an O(n log n) sort. Tied scores count one half, as in the
-    Mann-Whitney statistic. Returns a scalar, or [B] when either is 2-D.
+    Returns (ids, sizes, A) with A[e, f] = Σ_{i∈e, j∈f} ([s_i > s_j] + ½[s_i = s_j]).
+    Any AUC that weights or labels whole episodes is then exact and cheap:
+    AUC = Σ_{e pos, f neg} c_e c_f A[e, f] / (Σ_{e pos} c_e n_e · Σ_{f neg} c_f n_f)
+    (see `auc_from_pairs`), which is what a cluster bootstrap and an
+    episode-level permutation test need, thousands of times over.
     """
-    scores = np.asarray(scores)
-    batched = np.ndim(labels) == 2 or (weights is not None and np.ndim(weights) == 2)
-    y = np.atleast_2d(np.asarray(labels).astype(bool))
-    w = np.ones((1, len(scores))) if weights is None else np.atleast_2d(np.asarray(weights, np.float64))
+    scores, groups = np.asarray(scores), np.asarray(groups)
+    ids, inv, sizes = np.unique(groups, return_inverse=True, return_counts=True)
     order = np.argsort(scores, kind="stable")
-    s, y, w = scores[order], y[:, order], w[:, order]
-    wpos, wneg = w * y, w * ~y
-    # group tied scores so each positive sees negatives strictly below plus half of those tied
-    starts = np.flatnonzero(np.concatenate([[True], s[1:] != s[:-1]]))
-    neg_in_group = np.add.reduceat(wneg, starts, axis=1)
-    neg_below = np.cumsum(neg_in_group, axis=1) - neg_in_group
-    group = np.repeat(np.arange(len(starts)), np.diff(np.concatenate([starts, [len(s)]])))
-    credit = neg_below[:, group] + 0.5 * neg_in_group[:, group]
-    num = (wpos * credit).sum(1)
-    den = wpos.sum(1) * wneg.sum(1)
+    s_sorted, g_sorted = scores[order], inv[order]
+    ties = len(np.unique(s_sorted)) < len(s_sorted)
+    A = np.zeros((len(ids), len(ids)))
+    for f in range(len(ids)):
+        members = s_sorted[g_sorted == f]  # already sorted
+        below = np.searchsorted(members, s_sorted, side="left").astype(np.float64)
+        if ties:
+            below = 0.5 * (below + np.searchsorted(members, s_sorted, side="right"))
+        A[:, f] = np.bincount(g_sorted, weights=below, minlength=len(ids))
+    return ids, sizes, A
+
+
+def auc_from_pairs(A: np.ndarray, sizes: np.ndarray, positive: np.ndarray, weights: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """AUC for episode labels `positive` ([E] or [B, E] bool) and episode weights ([E] or [B, E])."""
+    pos = np.atleast_2d(np.asarray(positive, bool)).astype(np.float64)
+    c = np.ones_like(pos) if weights is None else np.atleast_2d(np.asarray(weights, np.float64))
+    cp, cn = c * pos, c * (1 - pos)
+    num = np.einsum("be,ef,bf->b", cp, A, cn)
+    den = (cp @ sizes) * (cn @ sizes)
     out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.5)
-    return out if batched else out[0]
+    return out if (np.ndim(positive) == 2 or (weights is not None and np.ndim(weights) == 2)) else out[0]
 
 
-def cluster_bootstrap_weights(groups: np.ndarray, n_boot: int, rng: np.random.Generator,
-                              strata: np.ndarray | None = None) -> np.ndarray:
-    """[n_boot, n] sample weights of a bootstrap that resamples whole groups
-    (episodes) with replacement, separately within each stratum (class)."""
-    groups = np.asarray(groups)
-    strata = np.zeros(len(groups), int) if strata is None else np.asarray(strata)
-    out = np.zeros((n_boot, len(groups)), np.float32)
+def cluster_bootstrap_counts(strata: np.ndarray, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    """[n_boot, E] multiplicities of E groups resampled with replacement within each stratum."""
+    strata = np.asarray(strata)
+    out = np.zeros((n_boot, len(strata)))
     for s in np.unique(strata):
         idx = np.flatnonzero(strata == s)
-        uniq, inv = np.unique(groups[idx], return_inverse=True)
-        counts = rng.multinomial(len(uniq), np.full(len(uniq), 1 / len(uniq)), size=n_boot)
-        out[:, idx] = counts[:, inv]
+        out[:, idx] = rng.multinomial(len(idx), np.full(len(idx), 1 / len(idx)), size=n_boot)
     return out
 
 

@@ -55,16 +55,5 @@ def get_kind(name: str) -> JobKind:
     return KINDS[name]
 
 
-def _validate_describe(session: Session, project, params: dict) -> dict:
-    from app.models import Dataset
-
-    ds_id = params.get("dataset_id")
-    if not isinstance(ds_id, int) or isinstance(ds_id, bool) or not 0 < ds_id < 2**63:
-        raise ParamError("describe needs params.dataset_id, the integer id of one of the project's datasets")
-    ds = session.get(Dataset, ds_id)
-    if ds is None or ds.project_id != project.id:
-        raise ParamError(f"dataset {ds_id} does not exist in project {project.name!r}")
-    return {"dataset_id": ds_id}
-
-
-register(JobKind("describe", "worker.handlers.describe:run", _validate_describe))
+# the built-in kinds register themselves
+from . import kinds  # noqa: E402,F401

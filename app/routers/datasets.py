@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from starlette.requests import ClientDisconnect
 
+from ..autodiag import on_dataset_created
 from ..deps import RowId, CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import remember, replay
 from ..ingest import DatasetError, dataset_out, ingest
@@ -23,13 +24,6 @@ router = APIRouter(tags=["datasets"])
 UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset file itself: Parquet, a zip/tar of a "
                "LeRobot dataset folder, or a zipped zarr replay buffer",
                "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
-
-
-def on_dataset_created(session, project: Project, ds: Dataset) -> None:
-    """Hook for what a new dataset sets off (diagnosis jobs); see app.autodiag."""
-    hook = getattr(on_dataset_created, "hook", None)
-    if hook is not None:
-        hook(session, project, ds)
 
 
 @router.post("/projects/{project}/datasets", status_code=201, openapi_extra=UPLOAD_BODY,

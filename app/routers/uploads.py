@@ -27,7 +27,7 @@ from ..metrics import UPLOAD_BYTES
 from ..models import Project, Upload
 from ..storage import file_sha256
 from .common import check_name, check_source, dataset_error
-from .datasets import on_dataset_created
+from ..autodiag import on_dataset_created
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
 

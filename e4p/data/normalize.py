@@ -30,13 +30,22 @@ class Normalizer:
             raise ValueError(f"unknown normalisation mode {self.mode!r}: use 'meanstd' or 'quantile'")
 
     @classmethod
-    def fit(cls, values: np.ndarray, mode: str = "meanstd") -> "Normalizer":
-        """Statistics over all leading axes of `values` ([..., d])."""
-        flat = np.asarray(values, np.float64).reshape(-1, np.shape(values)[-1])
+    def fit(cls, values: np.ndarray, mode: str = "meanstd", *, quantile_rows: int = 1_000_000,
+            seed: int = 0) -> "Normalizer":
+        """Statistics over all leading axes of `values` ([..., d]).
+
+        Mean and std use every row; the q01/q99 quantiles (a sort) use at most
+        `quantile_rows` rows drawn at random, which pins them to ~1e-4 in
+        probability at a fraction of the cost on large datasets.
+        """
+        flat = np.asarray(values).reshape(-1, np.shape(values)[-1])
         if len(flat) == 0:
             raise ValueError("cannot fit normalisation statistics on no data")
-        q01, q99 = np.quantile(flat, [0.01, 0.99], axis=0)
-        return cls(flat.mean(0), flat.std(0), q01, q99, mode, len(flat))
+        sample = flat
+        if len(flat) > quantile_rows:
+            sample = flat[np.random.default_rng(seed).choice(len(flat), quantile_rows, replace=False)]
+        q01, q99 = np.quantile(sample.astype(np.float64), [0.01, 0.99], axis=0)
+        return cls(flat.mean(0, dtype=np.float64), flat.std(0, dtype=np.float64), q01, q99, mode, len(flat))
 
     @classmethod
     def identity(cls, dim: int) -> "Normalizer":

@@ -1,16 +1,26 @@
-"""What handlers share: loading a project's datasets as e4p chunks."""
+"""What handlers share: loading datasets as e4p chunks, storing diagnoses idempotently."""
 
 from __future__ import annotations
 
-from app.models import Dataset, Project
+from sqlalchemy import delete, select
+
+from app.models import Boundary, Curve, Dataset, Project
 from app.storage import BlobStore
-from e4p.data import Keys
+from e4p.data import Chunks, Keys, read_chunks
 
 from ..runner import JobFailed
 
 
 def project_keys(project: Project) -> Keys:
     return Keys(project.action_key, tuple(project.context_keys))
+
+
+def load_project(ctx) -> Project:
+    with ctx.db.read() as s:
+        p = s.get(Project, ctx.project_id)
+    if p is None:
+        raise JobFailed("the job's project no longer exists")
+    return p
 
 
 def load_dataset(ctx, dataset_id: int) -> tuple[Dataset, Project]:
@@ -23,3 +33,47 @@ def load_dataset(ctx, dataset_id: int) -> tuple[Dataset, Project]:
 
 def blob_path(ctx, ds: Dataset):
     return BlobStore(ctx.settings).path_for(ds.sha256)
+
+
+def resolve_ids(ctx, project: Project, source: str, ids: list[int] | None) -> list[int]:
+    """The given ids, or every dataset of `source` in the project now."""
+    with ctx.db.read() as s:
+        if ids is None:
+            ids = list(s.scalars(select(Dataset.id).where(Dataset.project_id == project.id, Dataset.source == source)
+                                 .order_by(Dataset.id)))
+        missing = [i for i in ids if s.get(Dataset, i) is None]
+    if missing:
+        raise JobFailed(f"dataset(s) {missing} were deleted after the job was queued")
+    if not ids:
+        raise JobFailed(f"project {project.name!r} has no {source} dataset")
+    return ids
+
+
+def load_chunks(ctx, project: Project, ids: list[int]) -> Chunks:
+    with ctx.db.read() as s:
+        paths = [BlobStore(ctx.settings).path_for(s.get(Dataset, i).sha256) for i in ids]
+    return read_chunks(paths, project_keys(project), project.action_horizon, workdir=ctx.settings.tmp_dir)
+
+
+def progress_hook(ctx, lo: float, hi: float):
+    """An e4p progress callback mapped into [lo, hi] of the job, which also honours cancel."""
+
+    def report(fraction: float, message: str) -> None:
+        ctx.check()
+        ctx.progress(lo + (hi - lo) * fraction, message)
+
+    return report
+
+
+def store_diagnosis(ctx, project: Project, curve_kind: str, curve: dict, boundary: dict) -> tuple[int, int]:
+    """Replace this job's curve and boundary (a re-run after a crash never duplicates them)."""
+    with ctx.db.write() as s:
+        s.execute(delete(Boundary).where(Boundary.job_id == ctx.job_id))
+        s.execute(delete(Curve).where(Curve.job_id == ctx.job_id))
+        c = Curve(project_id=project.id, kind=curve_kind, job_id=ctx.job_id, data=curve)
+        s.add(c)
+        s.flush()
+        b = Boundary(project_id=project.id, job_id=ctx.job_id, curve_id=c.id, **boundary)
+        s.add(b)
+        s.flush()
+        return c.id, b.id

@@ -1,0 +1,41 @@
+"""auto_diagnose: boundaries follow the data a station uploads.
+
+A new pm dataset (or a new pt one, when pm exists) queues `diagnose_pm`; a new
+pt or tm dataset marks t_tm stale and queues `diagnose_tm`. At most one queued
+diagnosis per kind per project: a job already waiting will read every dataset
+present when it starts, so a second one would only repeat it.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+
+from worker.registry import ParamError, get_kind
+
+from .boundaries import mark_t_tm_stale
+from .models import Dataset, Job, Project
+
+
+def _queued(session, project: Project, kind: str) -> bool:
+    return session.scalars(select(Job.id).where(Job.project_id == project.id, Job.kind == kind,
+                                                Job.status == "queued").limit(1)).first() is not None
+
+
+def _enqueue(session, project: Project, kind: str) -> None:
+    if _queued(session, project, kind):
+        return
+    try:
+        params = get_kind(kind).validate(session, project, {"auto": True})
+    except ParamError:
+        return  # e.g. pm uploaded before any pt: nothing to diagnose yet
+    session.add(Job(project_id=project.id, kind=kind, params=params, message="queued by auto_diagnose"))
+
+
+def on_dataset_created(session, project: Project, ds: Dataset) -> None:
+    if not project.auto_diagnose:
+        return
+    if ds.source in ("pm", "pt"):
+        _enqueue(session, project, "diagnose_pm")
+    if ds.source in ("pt", "tm"):
+        mark_t_tm_stale(session, project)
+        _enqueue(session, project, "diagnose_tm")

@@ -1,0 +1,40 @@
+"""Reading the project's current boundaries and the windows they imply (API and worker alike)."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from .models import Boundary, Project
+
+KINDS = ("t_pm", "t_tm")
+
+
+def current(session: Session, project: Project) -> dict[str, Boundary | None]:
+    """The newest boundary of each kind (a stale one is still current until replaced)."""
+    out: dict[str, Boundary | None] = {}
+    for kind in KINDS:
+        out[kind] = session.scalars(select(Boundary).where(Boundary.project_id == project.id, Boundary.kind == kind)
+                                    .order_by(Boundary.id.desc()).limit(1)).first()
+    return out
+
+
+def boundary_out(b: Boundary | None) -> dict | None:
+    if b is None:
+        return None
+    return {"id": b.id, "value": b.value, "ci_low": b.ci_low, "ci_high": b.ci_high, "sigma": b.sigma,
+            "job_id": b.job_id, "curve_id": b.curve_id, "run_id": b.run_id, "dataset_ids": b.dataset_ids,
+            "settings": b.settings, "warnings": b.warnings, "stale": b.stale,
+            "computed_at": b.computed_at.isoformat() + "Z"}
+
+
+def windows(bounds: dict[str, Boundary | None]) -> dict[str, list[float] | None]:
+    """ε4P's windows: pt everywhere, pm at high noise, tm at low noise; None without a boundary."""
+    t_pm, t_tm = bounds.get("t_pm"), bounds.get("t_tm")
+    return {"pt": [0.0, 1.0], "pm": [t_pm.value, 1.0] if t_pm else None, "tm": [0.0, t_tm.value] if t_tm else None}
+
+
+def mark_t_tm_stale(session: Session, project: Project) -> None:
+    b = current(session, project)["t_tm"]
+    if b is not None:
+        b.stale = True

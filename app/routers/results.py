@@ -1,0 +1,119 @@
+"""Diagnosis results: boundaries (current and history), curves, admission windows."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import PlainTextResponse
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import select
+
+from e4p.reliance import t_tm_from_curves
+
+from ..boundaries import boundary_out, current, windows
+from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
+from ..models import Boundary, Curve
+
+router = APIRouter(prefix="/projects/{project}", tags=["boundaries"])
+
+
+@router.get("/boundaries")
+def read_boundaries(project: str, key: CurrentKey, session: ReadSession) -> dict:
+    """The current t_pm and t_tm (null until diagnosed), with intervals and provenance."""
+    require(key, "read", project)
+    b = current(session, get_project(session, project))
+    return {k: boundary_out(v) for k, v in b.items()}
+
+
+@router.get("/boundaries/history")
+def boundary_history(project: str, key: CurrentKey, session: ReadSession,
+                     kind: Annotated[Literal["t_pm", "t_tm"] | None, Query()] = None) -> list[dict]:
+    """Every boundary version, newest first, with the datasets and settings it came from."""
+    require(key, "read", project)
+    q = select(Boundary).where(Boundary.project_id == get_project(session, project).id).order_by(Boundary.id.desc())
+    if kind:
+        q = q.where(Boundary.kind == kind)
+    return [{"kind": b.kind, **boundary_out(b)} for b in session.scalars(q)]
+
+
+def _curve_out(c: Curve) -> dict:
+    return {"id": c.id, "kind": c.kind, "job_id": c.job_id, "created_at": c.created_at.isoformat() + "Z", **c.data}
+
+
+@router.get("/curves")
+def read_curves(project: str, key: CurrentKey, session: ReadSession, kind: Annotated[Literal["auc", "reliance"], Query()],
+                job_id: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None) -> dict:
+    """The latest curve of a kind (or the one a job produced), with its bands."""
+    require(key, "read", project)
+    q = select(Curve).where(Curve.project_id == get_project(session, project).id, Curve.kind == kind)
+    if job_id is not None:
+        q = q.where(Curve.job_id == job_id)
+    c = session.scalars(q.order_by(Curve.id.desc()).limit(1)).first()
+    if c is None:
+        raise HTTPException(404, f"no {kind} curve yet for project {project!r}"
+                                 + (f" from job {job_id}" if job_id else "; queue a diagnosis job first"))
+    return _curve_out(c)
+
+
+class RelianceCurves(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["reliance"] = "reliance"
+    t: list[float] = Field(min_length=2, max_length=1024)
+    d_act: list[float] = Field(min_length=2, max_length=1024)
+    d_ctx: list[float] = Field(min_length=2, max_length=1024)
+    d_act_low: list[float] | None = None
+    d_act_high: list[float] | None = None
+    d_ctx_low: list[float] | None = None
+    d_ctx_high: list[float] | None = None
+    source: str = Field("external", max_length=200, description="where the curves were measured, e.g. 'pi05 probe'")
+
+
+@router.post("/curves", status_code=201)
+def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep) -> dict:
+    """Store reliance curves measured elsewhere and derive t_tm from them by the same rule."""
+    require(key, "admin", project)
+    try:
+        t_tm, warning = t_tm_from_curves(body.t, body.d_act, body.d_ctx)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
+    with db.write() as s:
+        proj = get_project(s, project)
+        c = Curve(project_id=proj.id, kind="reliance", data=body.model_dump(exclude={"kind"}))
+        s.add(c)
+        s.flush()
+        b = Boundary(project_id=proj.id, kind="t_tm", value=t_tm, curve_id=c.id, dataset_ids={},
+                     settings={"source": body.source, "n_flow_times": len(body.t)},
+                     warnings=[warning] if warning else [])
+        s.add(b)
+        s.flush()
+        return {"curve": _curve_out(c), "t_tm": boundary_out(b)}
+
+
+SNIPPET = {
+    "lerobot": '''# LeRobot pi0 / SmolVLA: draw each sample's flow time from its source's window
+from e4p.admission import AdmissionWindows, TimeSampler
+sampler = TimeSampler(AdmissionWindows({windows}), {sources}, law="beta")
+# in the training step, with batch["source_index"] indexing {sources}:
+time = sampler.sample(batch["source_index"]).to(device)
+loss, _ = policy.forward(batch, time=time)
+''',
+    "openpi": '''# openpi (PyTorch): PI0Pytorch.forward(observation, actions, noise=None, time=None)
+from e4p.admission import AdmissionWindows, TimeSampler
+sampler = TimeSampler(AdmissionWindows({windows}), {sources}, law="beta")
+time = sampler.sample(source_index).to(actions.device)  # replaces sample_time()
+loss = model(observation, actions, time=time)
+''',
+}
+
+
+@router.get("/admission", responses={200: {"content": {"text/plain": {}}}})
+def admission(project: str, key: CurrentKey, session: ReadSession,
+              format: Annotated[Literal["json", "lerobot", "openpi"], Query()] = "json"):
+    """The windows to train with: pt [0,1], pm [t_pm,1], tm [0,t_tm] (null without a boundary)."""
+    require(key, "read", project)
+    w = windows(current(session, get_project(session, project)))
+    if format == "json":
+        return w
+    known = {s: v for s, v in w.items() if v is not None}
+    return PlainTextResponse(SNIPPET[format].format(windows=known, sources=list(known)))

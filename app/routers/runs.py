@@ -1,0 +1,110 @@
+"""Training runs: windows, π, loss curves, checkpoints, evaluations, and their comparison."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import FileResponse
+from sqlalchemy import select
+
+from ..deps import CurrentKey, ReadSession, RowId, SettingsDep, get_project, require
+from ..models import Project, Run, RunMetric
+from ..storage import BlobStore
+
+router = APIRouter(tags=["runs"])
+
+
+def run_out(r: Run, project: str) -> dict:
+    return {"id": r.id, "project": project, "job_id": r.job_id, "purpose": r.purpose, "status": r.status,
+            "admission": r.admission, "windows": r.windows, "pi": r.pi, "loss_weights": r.loss_weights,
+            "boundary_ids": r.boundary_ids, "dataset_ids": r.dataset_ids, "config": r.config, "step": r.step,
+            "t_histograms": r.t_histograms, "t_ranges": r.t_ranges, "checkpoint_sha256": r.checkpoint_sha256,
+            "checkpoint_size": r.checkpoint_size, "evaluation": r.evaluation or {},
+            "created_at": r.created_at.isoformat() + "Z",
+            "finished_at": r.finished_at.isoformat() + "Z" if r.finished_at else None}
+
+
+def _run(session, run_id: int, key) -> tuple[Run, str]:
+    r = session.get(Run, run_id)
+    if r is None:
+        raise HTTPException(404, f"no run with id {run_id}")
+    name = session.get(Project, r.project_id).name
+    require(key, "read", name)
+    return r, name
+
+
+@router.get("/runs")
+def list_runs(key: CurrentKey, session: ReadSession, project: Annotated[str | None, Query()] = None,
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
+    require(key, "read", project)
+    q = select(Run, Project.name).join(Project, Project.id == Run.project_id).order_by(Run.id.desc()).limit(limit)
+    if project is not None:
+        q = q.where(Run.project_id == get_project(session, project).id)
+    elif key.projects is not None:
+        q = q.where(Project.name.in_(key.projects))
+    return [run_out(r, p) for r, p in session.execute(q)]
+
+
+@router.get("/runs/{run_id}")
+def read_run(run_id: RowId, key: CurrentKey, session: ReadSession) -> dict:
+    return run_out(*_run(session, run_id, key))
+
+
+@router.get("/runs/{run_id}/metrics")
+def run_metrics(run_id: RowId, key: CurrentKey, session: ReadSession,
+                after_step: Annotated[int, Query(ge=0, le=2**62)] = 0,
+                limit: Annotated[int, Query(ge=1, le=10000)] = 1000) -> dict:
+    """The loss curve, in pages: pass the last step seen as `after_step` for the next page."""
+    _run(session, run_id, key)
+    rows = session.scalars(select(RunMetric).where(RunMetric.run_id == run_id, RunMetric.step > after_step)
+                           .order_by(RunMetric.step).limit(limit)).all()
+    return {"run_id": run_id, "step": [m.step for m in rows], "loss": [m.loss for m in rows],
+            "val_loss": [m.val_loss for m in rows], "lr": [m.lr for m in rows],
+            "next_after_step": rows[-1].step if len(rows) == limit else None}
+
+
+@router.get("/runs/{run_id}/checkpoint", response_class=FileResponse)
+def run_checkpoint(run_id: RowId, key: CurrentKey, session: ReadSession, settings: SettingsDep):
+    """The policy weights (safetensors, config and normalisers in its metadata), with their SHA-256."""
+    r, _ = _run(session, run_id, key)
+    if r.checkpoint_sha256 is None:
+        raise HTTPException(409, f"run {run_id} has no checkpoint yet (status {r.status})")
+    path = BlobStore(settings).path_for(r.checkpoint_sha256)
+    import base64
+
+    digest = base64.b64encode(bytes.fromhex(r.checkpoint_sha256)).decode()
+    return FileResponse(path, media_type="application/octet-stream", filename=f"run-{run_id}.safetensors",
+                        headers={"Content-Digest": f"sha-256=:{digest}:", "X-Checkpoint-SHA256": r.checkpoint_sha256})
+
+
+@router.get("/projects/{project}/runs/compare")
+def compare_runs(project: str, key: CurrentKey, session: ReadSession,
+                 ids: Annotated[str, Query(description="comma-separated run ids", max_length=2000)]) -> dict:
+    """Runs side by side: admission, windows, π, final losses and evaluation figures."""
+    require(key, "read", project)
+    proj = get_project(session, project)
+    try:
+        run_ids = [int(x) for x in ids.split(",") if x.strip()]
+    except ValueError:
+        raise HTTPException(422, "ids must be comma-separated integers, e.g. ids=3,4,7") from None
+    if not run_ids or len(run_ids) > 100 or any(not 0 < i < 2**63 for i in run_ids):
+        raise HTTPException(422, "ids must name 1 to 100 runs")
+    rows = []
+    for i in run_ids:
+        r = session.get(Run, i)
+        if r is None or r.project_id != proj.id:
+            raise HTTPException(404, f"run {i} does not exist in project {project!r}")
+        last = session.scalars(select(RunMetric).where(RunMetric.run_id == i).order_by(RunMetric.step.desc())
+                               .limit(1)).first()
+        val = session.scalars(select(RunMetric).where(RunMetric.run_id == i, RunMetric.val_loss.is_not(None))
+                              .order_by(RunMetric.step.desc()).limit(1)).first()
+        evals = list((r.evaluation or {}).values())
+        latest = evals[-1] if evals else {}
+        rows.append({"run_id": i, "status": r.status, "admission": r.admission, "windows": r.windows, "pi": r.pi,
+                     "loss_weights": r.loss_weights, "boundary_ids": r.boundary_ids, "step": r.step,
+                     "final_loss": last.loss if last else None, "final_val_loss": val.val_loss if val else None,
+                     "action_mse": latest.get("action_mse"), "first_action_l2": latest.get("first_action_l2"),
+                     "evaluation": latest})
+    return {"project": project, "columns": ["run_id", "admission", "windows", "pi", "final_val_loss", "action_mse"],
+            "runs": rows}

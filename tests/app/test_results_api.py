@@ -1,0 +1,93 @@
+"""Diagnosis and training job requests, boundaries from external curves, admission snippets."""
+
+import pytest
+
+from e4p.data import write_parquet
+
+from ..helpers import gaussian_frames
+
+
+@pytest.fixture
+def project(api, tmp_path):
+    api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+    ids = {}
+    for i, src in enumerate(["pt", "pm"]):
+        body = write_parquet(gaussian_frames(6, 20, 2, 1.0 + i, seed=i), tmp_path / f"{src}.parquet").read_bytes()
+        ids[src] = api.post("/projects/p/datasets", params={"source": src}, content=body).json()["id"]
+    return ids
+
+
+def _jobs(api):
+    return api.get("/jobs", params={"project": "p"}).json()
+
+
+@pytest.mark.parametrize("params,status,message", [
+    ({"datasets": {"pt": [999]}}, 422, "dataset 999 does not exist"),
+    ({"datasets": {"pt": ["pm"]}}, 422, "non-empty list of integer ids"),
+    ({"admission": "native", "datasets": {"pt": "PM"}}, 422, "non-empty list"),
+    ({"admission": {"pt": [0, 1], "pm": [0.5, 1.5]}}, 422, "must lie inside [0, 1]"),
+    ({"admission": {"pt": [0, 1], "pm": [0.6, 0.6]}}, 422, "empty"),
+    ({"admission": {"pt": [0, 1]}}, 422, "exactly the trained sources"),
+    ({"admission": "e4p"}, 409, "has no t_pm yet"),
+    ({"admission": "sideways"}, 422, "must be 'e4p', 'native', 'opposite'"),
+    ({"admission": "native", "source_weights": {"tm": 1}}, 422, "source_weights must map trained sources"),
+    ({"admission": "native", "steps": 0}, 422, "params.steps"),
+])
+def test_bad_train_requests_queue_nothing(api, project, params, status, message):
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": params})
+    assert r.status_code == status, r.text
+    assert message in r.json()["detail"]
+    assert _jobs(api) == []
+
+
+def test_a_pm_dataset_given_as_pt_is_refused(api, project):
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native",
+                                                                        "datasets": {"pt": [project["pm"]]}}})
+    assert r.status_code == 422 and f"dataset {project['pm']}" in r.json()["detail"]
+    assert "is a pm dataset, not pt" in r.json()["detail"]
+    r = api.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {"pm_dataset_ids": [project["pt"]]}})
+    assert r.status_code == 422 and "is a pt dataset, not pm" in r.json()["detail"]
+    assert _jobs(api) == []
+
+
+def test_train_params_are_resolved_when_queued(api, project):
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 10}})
+    assert r.status_code == 202
+    p = r.json()["params"]
+    assert p["datasets"] == {"pt": [project["pt"]], "pm": [project["pm"]]}
+    assert p["windows"] == {"pt": [0, 1], "pm": [0, 1]} and p["boundary_ids"] == {}
+
+
+def test_external_reliance_curves_give_t_tm_and_windows(api, project):
+    assert api.get("/projects/p/boundaries").json() == {"t_pm": None, "t_tm": None}
+    body = {"t": [0.0, 0.25, 0.5, 0.75, 1.0], "d_act": [1.0, 0.8, 0.5, 0.2, 0.1],
+            "d_ctx": [0.0, 0.2, 0.6, 0.8, 0.9], "source": "pi05 probe on the lab's GPUs"}
+    r = api.post("/projects/p/curves", json=body)
+    assert r.status_code == 201, r.text
+    t_tm = r.json()["t_tm"]["value"]
+    # d_act − d_ctx goes 0.6 → −0.1 between t = 0.25 and 0.5: crossing at 0.25 + 0.6/0.7·0.25
+    assert t_tm == pytest.approx(0.25 + 0.6 / 0.7 * 0.25)
+    b = api.get("/projects/p/boundaries").json()
+    assert b["t_pm"] is None and b["t_tm"]["value"] == t_tm
+    assert b["t_tm"]["settings"]["source"] == "pi05 probe on the lab's GPUs"
+    assert api.get("/projects/p/curves", params={"kind": "reliance"}).json()["d_act"] == body["d_act"]
+    w = api.get("/projects/p/admission").json()
+    assert w == {"pt": [0.0, 1.0], "pm": None, "tm": [0.0, t_tm]}
+    snippet = api.get("/projects/p/admission", params={"format": "openpi"}).text
+    assert "TimeSampler" in snippet and f"{t_tm}" in snippet and "'pm'" not in snippet
+    assert "policy.forward(batch, time=time)" in api.get("/projects/p/admission", params={"format": "lerobot"}).text
+    bad = {**body, "t": [0.0, 0.5, 0.25, 0.75, 1.0]}
+    assert api.post("/projects/p/curves", json=bad).status_code == 422
+    assert len(api.get("/projects/p/boundaries/history").json()) == 1
+
+
+def test_curves_and_runs_404_with_a_reason(api, project):
+    r = api.get("/projects/p/curves", params={"kind": "auc"})
+    assert r.status_code == 404 and "queue a diagnosis job first" in r.json()["detail"]
+    assert api.get("/runs/12345").status_code == 404
+    r = api.get("/projects/p/runs/compare", params={"ids": "a,b"})
+    assert r.status_code == 422
+    r = api.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": 5}})
+    assert r.status_code == 422 and "run 5 does not exist" in r.json()["detail"]
+    r = api.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": 5, "simulator": "peg"}})
+    assert r.status_code == 422 and "simulator" in r.json()["detail"]

@@ -1,0 +1,32 @@
+import numpy as np
+import pytest
+from sklearn.metrics import roc_auc_score
+
+from e4p.stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
+                       isotonic_nonincreasing, last_nonnegative)
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_episode_pair_auc_equals_weighted_mann_whitney(ties):
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=3000) + np.repeat(rng.normal(size=60) * 0.3, 50)
+    s = np.round(s, 1) if ties else s
+    g = np.repeat(np.arange(60), 50)
+    ids, sizes, A = episode_pair_counts(s, g)
+    pos = ids % 2 == 0
+    y = g % 2 == 0
+    assert auc_from_pairs(A, sizes, pos) == pytest.approx(roc_auc_score(y, s))
+    c = cluster_bootstrap_counts(pos, 5, rng)
+    got = auc_from_pairs(A, sizes, pos, c)
+    want = [roc_auc_score(y, s, sample_weight=cb[g]) for cb in c]
+    np.testing.assert_allclose(got, want)
+    # the multiplicities resample within each class: class sizes are kept
+    assert (c[:, pos].sum(1) == pos.sum()).all() and (c[:, ~pos].sum(1) == (~pos).sum()).all()
+
+
+def test_crossings_and_monotone_fit():
+    t = np.array([0.0, 0.5, 1.0])
+    assert first_within(t, np.array([0.3, 0.1, 0.0]), 0.05) == pytest.approx(0.5 + 0.05 / 0.1 * 0.5)
+    assert first_within(t, np.array([0.3, 0.2, 0.1]), 0.05) is None
+    assert last_nonnegative(t, np.array([1.0, -1.0, -2.0]))[0] == pytest.approx(0.25)
+    np.testing.assert_allclose(isotonic_nonincreasing(np.array([3, 1, 2, 0.0])), [3, 1.5, 1.5, 0])

@@ -1,0 +1,136 @@
+"""The ε4P pipeline through the real server and worker: upload → auto diagnose → train → evaluate."""
+
+import hashlib
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from e4p.data import write_parquet
+
+from ..e4p.test_separability import GRID_FINE, exact_auc_variance, exact_t_pm
+from ..helpers import ADMIN, gaussian_frames, wait_job
+
+
+def _upload(c, tmp_path, source, scale, seed, n_episodes=100, length=40):
+    body = write_parquet(gaussian_frames(n_episodes, length, 2, scale, seed), tmp_path / f"{source}.parquet")
+    r = c.post("/projects/p/datasets", params={"source": source, "name": f"{source}-gauss"},
+               content=body.read_bytes())
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _wait(predicate, timeout, what):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        got = predicate()
+        if got:
+            return got
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(service, tmp_path):
+    service.start_server(workers=1)
+    with service.client() as c:
+        assert c.post("/projects", json={"name": "p", "action_horizon": 2}).status_code == 201
+        _upload(c, tmp_path, "pt", 0.5, seed=1)
+        _upload(c, tmp_path, "pm", 1.0, seed=2)
+        queued = c.get("/jobs", params={"project": "p"}).json()
+        assert sorted(j["kind"] for j in queued) == ["diagnose_pm", "diagnose_tm"]  # coalesced: one of each
+        b = _wait(lambda: c.get("/projects/p/boundaries").json()["t_pm"], 300, "t_pm")
+        exact = exact_t_pm(exact_auc_variance(GRID_FINE, 2.0, 4))  # chunks of H=2 x d=2: D = 4, r = 2
+        assert abs(b["value"] - exact) < 0.05, (b, exact)
+        assert b["ci_low"] <= b["value"] <= b["ci_high"] and b["sigma"] == 0.05
+        assert b["dataset_ids"] == {"pt": [1], "pm": [2]}
+        curve = c.get("/projects/p/curves", params={"kind": "auc"}).json()
+        assert len(curve["t"]) == 24 and len(curve["ci_low"]) == 24 and curve["auc"][0] > 0.8
+        job = c.get(f"/jobs/{b['job_id']}").json()
+        assert job["status"] == "succeeded" and job["result"]["t_pm"] == b["value"]
+
+        r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "e4p", "sources": ["pt", "pm"], "steps": 300, "batch_size": 128, "log_every": 25}})
+        assert r.status_code == 202, r.text
+        assert r.json()["params"]["windows"]["pm"] == [b["value"], 1.0]
+        job = wait_job(c, r.json()["id"], timeout=300)
+        assert job["status"] == "succeeded", job
+        run = c.get(f"/runs/{job['result']['run_id']}").json()
+        assert run["windows"]["pm"] == [b["value"], 1.0] and run["boundary_ids"] == {"t_pm": b["id"]}
+        lo, hi = run["t_ranges"]["pm"]
+        assert b["value"] <= lo and hi <= 1.0  # pm drawn only from [t_pm, 1]
+        hist = np.array(run["t_histograms"]["pm"])
+        bins = len(hist)
+        assert hist[: int(np.floor(b["value"] * bins))].sum() == 0 and hist.sum() > 0
+        assert run["t_ranges"]["pt"][0] < 0.05
+        metrics = c.get(f"/runs/{run['id']}/metrics").json()
+        assert metrics["step"] == list(range(25, 301, 25))
+        ck = httpx.get(f"{service.url}/api/v1/runs/{run['id']}/checkpoint", headers={"Authorization": f"Bearer {ADMIN}"})
+        assert ck.status_code == 200 and hashlib.sha256(ck.content).hexdigest() == run["checkpoint_sha256"]
+
+        ev = wait_job(c, c.post("/projects/p/jobs", json={"kind": "evaluate",
+                                                           "params": {"run_id": run["id"]}}).json()["id"])
+        assert ev["status"] == "succeeded" and ev["result"]["action_mse"] > 0
+        table = c.get("/projects/p/runs/compare", params={"ids": str(run["id"])}).json()
+        assert table["runs"][0]["action_mse"] == ev["result"]["action_mse"]
+        assert table["runs"][0]["windows"]["pm"] == [b["value"], 1.0]
+
+        # the queued diagnose_tm trained a pt-only probe policy and found t_tm
+        t_tm = _wait(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")
+        assert 0.0 <= t_tm["value"] <= 1.0 and t_tm["run_id"] is not None
+        probe = c.get(f"/runs/{t_tm['run_id']}").json()
+        assert probe["purpose"] == "probe" and probe["windows"] == {"pt": [0.0, 1.0]}
+        rel = c.get("/projects/p/curves", params={"kind": "reliance"}).json()
+        assert len(rel["d_act"]) == 24 and rel["d_act"][0] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp_path):
+    service.start_server(workers=0)
+    with service.client() as c:
+        c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+        first = service.start_worker()
+        r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "steps": 4000, "batch_size": 64, "log_every": 50, "checkpoint_every": 250}})
+        jid = r.json()["id"]
+        _wait(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 1200], 120,
+              "training to pass step 1200")
+        first.kill()
+        service.start_worker()
+        job = wait_job(c, jid, timeout=300)
+        assert job["status"] == "succeeded" and job["attempts"] == 2
+        run = c.get(f"/runs/{job['result']['run_id']}").json()
+        metrics = c.get(f"/runs/{run['id']}/metrics", params={"limit": 10000}).json()
+        assert metrics["step"] == list(range(50, 4001, 50))  # no gap, no duplicate
+        assert len(c.get("/runs", params={"project": "p"}).json()) == 1
+
+
+def test_train_job_with_torchrun_two_processes(service, tmp_path):
+    service.start_server(workers=1)
+    with service.client() as c:
+        c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+        r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "steps": 120, "batch_size": 64, "log_every": 20, "nproc": 2}})
+        job = wait_job(c, r.json()["id"], timeout=300)
+        assert job["status"] == "succeeded", job
+        run = c.get(f"/runs/{job['result']['run_id']}").json()
+        assert sum(run["t_histograms"]["pt"]) == 120 * 64  # both ranks' halves of every global batch
+        assert c.get(f"/runs/{run['id']}/metrics").json()["step"] == list(range(20, 121, 20))
+
+
+def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):
+    service.start_server(workers=1)
+    with service.client() as c:
+        c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+        jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "steps": 100000, "batch_size": 64}}).json()["id"]
+        run = _wait(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 100], 60,
+                    "training to start")[0]
+        t0 = time.time()
+        c.post(f"/jobs/{jid}/cancel")
+        job = wait_job(c, jid, timeout=30)
+        assert job["status"] == "cancelled" and time.time() - t0 < 10
+        run = c.get(f"/runs/{run['id']}").json()
+        assert run["status"] == "stopped" and run["checkpoint_sha256"] and 0 < run["step"] < 100000

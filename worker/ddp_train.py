@@ -1,0 +1,42 @@
+"""Entry point of each `torchrun` rank of a data-parallel `train` job.
+
+    python -m torch.distributed.run --nproc_per_node N -m worker.ddp_train SPEC.json
+
+Rank 0 appends metric events to the spec's events file (the worker tails it
+into the database) and writes the policy and a result summary; every rank
+stops when the spec's stop file appears (cancel or shutdown).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import torch
+import torch.distributed as dist
+
+from .training import execute, summary, write_json
+
+
+def main(spec_path: str) -> None:
+    spec = json.load(open(spec_path))
+    dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    rank = dist.get_rank()
+    events = open(spec["events"], "a") if rank == 0 else None
+
+    def callback(event: dict) -> None:
+        events.write(json.dumps(event) + "\n")
+        events.flush()
+
+    res = execute(spec, callback=callback if rank == 0 else None,
+                  should_stop=lambda: os.path.exists(spec["stop_file"]))
+    if rank == 0:
+        res.policy.save(spec["policy_out"])
+        write_json(spec["result_out"], summary(res))
+        events.close()
+    dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])

@@ -1,0 +1,143 @@
+"""`train`: an admission-controlled training run, streamed into the database.
+
+The run row is keyed by the job id, so a job re-claimed after a crash finds
+its run, drops the metrics logged after the last checkpoint, and resumes from
+that checkpoint: one continuous loss curve.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sqlalchemy import delete, select
+
+from app.models import Dataset, Run, RunMetric, utcnow
+from app.storage import BlobStore, file_sha256
+from e4p.policy import FlowPolicy
+
+from ..context import Stop
+from ..training import checkpoint_step, execute, summary
+from .common import load_project
+
+
+def ensure_run(ctx, project, params: dict, purpose: str) -> int:
+    with ctx.db.write() as s:
+        run = s.scalars(select(Run).where(Run.job_id == ctx.job_id)).first()
+        if run is None:
+            run = Run(project_id=project.id, job_id=ctx.job_id, purpose=purpose, admission=params["admission"],
+                      windows=params["windows"], boundary_ids=params.get("boundary_ids", {}),
+                      dataset_ids=params["datasets"], config={k: v for k, v in params.items() if k != "datasets"})
+            s.add(run)
+            s.flush()
+        run.status = "running"
+        return run.id
+
+
+def _spec(ctx, project, params: dict, run_dir: Path) -> dict:
+    store = BlobStore(ctx.settings)
+    with ctx.db.read() as s:
+        paths = {src: [str(store.path_for(s.get(Dataset, i).sha256)) for i in ids]
+                 for src, ids in params["datasets"].items()}
+    return {"paths": paths, "action_key": project.action_key, "context_keys": list(project.context_keys),
+            "horizon": project.action_horizon, "windows": params["windows"],
+            "source_weights": params.get("source_weights"), "loss_weights": params.get("loss_weights"),
+            **{k: params[k] for k in ("steps", "batch_size", "lr", "seed", "time_law", "val_fraction",
+                                      "checkpoint_every", "log_every")},
+            "checkpoint": str(run_dir / "train.ckpt"), "workdir": str(ctx.settings.tmp_dir),
+            "events": str(run_dir / "events.jsonl"), "stop_file": str(run_dir / "STOP"),
+            "policy_out": str(run_dir / "policy.safetensors"), "result_out": str(run_dir / "result.json")}
+
+
+def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: float = 1.0) -> tuple[FlowPolicy, dict]:
+    """Train (or resume) run `run_id`; returns the EMA policy and a summary. Raises Stop when stopped."""
+    run_dir = ctx.settings.runs_dir / str(run_id)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    spec = _spec(ctx, project, params, run_dir)
+    resumed = checkpoint_step(spec["checkpoint"])
+    with ctx.db.write() as s:  # metrics after the checkpoint will be logged again
+        s.execute(delete(RunMetric).where(RunMetric.run_id == run_id, RunMetric.step > resumed))
+    if resumed:
+        ctx.progress(lo + (hi - lo) * resumed / params["steps"], f"resuming from step {resumed}")
+
+    def on_event(e: dict) -> None:
+        with ctx.db.write() as s:
+            if s.scalars(select(RunMetric.id).where(RunMetric.run_id == run_id, RunMetric.step == e["step"])).first() is None:
+                s.add(RunMetric(run_id=run_id, step=e["step"], loss=e["loss"], val_loss=e.get("val_loss"),
+                                lr=e.get("lr")))
+            s.get(Run, run_id).step = e["step"]
+        ctx.progress(lo + (hi - lo) * e["step"] / e["steps"], f"step {e['step']}/{e['steps']}, loss {e['loss']:.4f}"
+                     + (f", val {e['val_loss']:.4f}" if e.get("val_loss") is not None else ""))
+
+    if params.get("nproc", 1) > 1:
+        policy, result = _torchrun(ctx, spec, params["nproc"], on_event)
+    else:
+        res = execute(spec, callback=on_event, should_stop=lambda: ctx.stopping)
+        policy, result = res.policy, summary(res)
+        policy.save(spec["policy_out"])
+    sha = file_sha256(Path(spec["policy_out"]))
+    size = Path(spec["policy_out"]).stat().st_size
+    BlobStore(ctx.settings).commit(Path(spec["policy_out"]), sha)
+    with ctx.db.write() as s:
+        run = s.get(Run, run_id)
+        run.pi, run.loss_weights, run.windows = result["pi"], result["loss_weights"], result["windows"]
+        run.t_histograms, run.t_ranges, run.step = result["t_histograms"], result["t_ranges"], result["step"]
+        run.checkpoint_sha256, run.checkpoint_size = sha, size  # a stopped run keeps its last weights
+        run.status = "stopped" if result["stopped"] else "succeeded"
+        run.finished_at = utcnow()
+    if result["stopped"]:
+        raise Stop()
+    return policy, {**result, "run_id": run_id, "checkpoint_sha256": sha}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _torchrun(ctx, spec: dict, nproc: int, on_event) -> tuple[FlowPolicy, dict]:
+    run_dir = Path(spec["checkpoint"]).parent
+    for name in ("events", "stop_file", "result_out"):
+        Path(spec[name]).unlink(missing_ok=True)
+    spec_path = run_dir / "spec.json"
+    spec_path.write_text(json.dumps(spec))
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    log = open(run_dir / "torchrun.log", "ab")
+    proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc),
+                             "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
+                             "-m", "worker.ddp_train", str(spec_path)], env=env, stdout=log, stderr=subprocess.STDOUT)
+    seen = 0
+
+    def drain() -> None:
+        nonlocal seen
+        path = Path(spec["events"])
+        if path.exists():
+            lines = path.read_text().splitlines()
+            for line in lines[seen:]:
+                on_event(json.loads(line))
+            seen = len(lines)
+
+    while proc.poll() is None:
+        if ctx.stopping:
+            Path(spec["stop_file"]).touch()
+        drain()
+        time.sleep(0.5)
+    drain()
+    log.close()
+    if proc.returncode != 0:
+        tail = (run_dir / "torchrun.log").read_text(errors="replace")[-3000:]
+        raise RuntimeError(f"torchrun exited with {proc.returncode}:\n{tail}")
+    return FlowPolicy.load(spec["policy_out"]), json.loads(Path(spec["result_out"]).read_text())
+
+
+def run(ctx) -> dict:
+    project = load_project(ctx)
+    run_id = ensure_run(ctx, project, ctx.params, "train")
+    _, result = train_run(ctx, project, run_id, ctx.params)
+    return result

@@ -1,0 +1,205 @@
+"""The built-in job kinds and their params, checked in the API before anything is queued.
+
+Each validator returns the params the handler will run with: defaults filled
+in, dataset ids checked against the project and their sources, and for
+`train` the admission windows resolved from the current boundaries, so a run
+trains with exactly the windows (and boundary versions) it was queued with.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+
+from .registry import JobKind, ParamError, register
+
+SOURCES = ("pt", "pm", "tm")
+
+
+def _int(params: dict, name: str, default: int, lo: int, hi: int) -> int:
+    v = params.get(name, default)
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise ParamError(f"params.{name} must be an integer in [{lo}, {hi}], got {v!r}")
+    return v
+
+
+def _float(params: dict, name: str, default: float, lo: float, hi: float, *, open_lo=False) -> float:
+    v = params.get(name, default)
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not (lo < v if open_lo else lo <= v) or v > hi:
+        raise ParamError(f"params.{name} must be a number in {'(' if open_lo else '['}{lo}, {hi}], got {v!r}")
+    return float(v)
+
+
+def _dataset_ids(session, project, source: str, ids, *, required: bool = True) -> list[int]:
+    """Check ids (or take all of the project's datasets of `source` when None)."""
+    from app.models import Dataset
+
+    if ids is None:
+        rows = session.scalars(select(Dataset.id).where(Dataset.project_id == project.id, Dataset.source == source)
+                               .order_by(Dataset.id)).all()
+        if required and not rows:
+            raise ParamError(f"project {project.name!r} has no {source} dataset yet; upload one first")
+        return list(rows)
+    if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) and 0 < i < 2**63
+                                            for i in ids) or (required and not ids):
+        raise ParamError(f"{source} dataset ids must be a non-empty list of integer ids, got {ids!r}")
+    for i in ids:
+        ds = session.get(Dataset, i)
+        if ds is None or ds.project_id != project.id:
+            raise ParamError(f"dataset {i} does not exist in project {project.name!r}")
+        if ds.source != source:
+            raise ParamError(f"dataset {i} ({ds.name!r}) is a {ds.source} dataset, not {source}")
+    return list(ids)
+
+
+def validate_describe(session, project, params: dict) -> dict:
+    from app.models import Dataset
+
+    ds_id = params.get("dataset_id")
+    if not isinstance(ds_id, int) or isinstance(ds_id, bool) or not 0 < ds_id < 2**63:
+        raise ParamError("describe needs params.dataset_id, the integer id of one of the project's datasets")
+    ds = session.get(Dataset, ds_id)
+    if ds is None or ds.project_id != project.id:
+        raise ParamError(f"dataset {ds_id} does not exist in project {project.name!r}")
+    return {"dataset_id": ds_id}
+
+
+def validate_diagnose_pm(session, project, params: dict) -> dict:
+    # dataset ids left as None mean "all of the project's when the job starts", so a queued
+    # auto-diagnosis covers data that arrives while it waits; the boundary records the ids used
+    pt = params.get("pt_dataset_ids")
+    pm = params.get("pm_dataset_ids")
+    _dataset_ids(session, project, "pt", pt)
+    _dataset_ids(session, project, "pm", pm)
+    return {"pt_dataset_ids": pt, "pm_dataset_ids": pm,
+            "n_flow_times": _int(params, "n_flow_times", project.n_flow_times, 2, 256),
+            "sigma": _float(params, "sigma", project.sigma, 0, 0.5, open_lo=True),
+            "n_bootstrap": _int(params, "n_bootstrap", 200, 10, 5000),
+            "steps": _int(params, "steps", 800, 50, 100_000),
+            "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
+
+
+def _succeeded_run(session, project, run_id):
+    from app.models import Run
+
+    if not isinstance(run_id, int) or isinstance(run_id, bool) or not 0 < run_id < 2**63:
+        raise ParamError(f"params.run_id must be an integer run id, got {run_id!r}")
+    run = session.get(Run, run_id)
+    if run is None or run.project_id != project.id:
+        raise ParamError(f"run {run_id} does not exist in project {project.name!r}")
+    if run.checkpoint_sha256 is None:
+        raise ParamError(f"run {run_id} has no checkpoint yet (status {run.status})", conflict=True)
+    return run
+
+
+def validate_diagnose_tm(session, project, params: dict) -> dict:
+    run_id = params.get("run_id")
+    if run_id is not None:
+        _succeeded_run(session, project, run_id)
+    pt = params.get("pt_dataset_ids")
+    _dataset_ids(session, project, "pt", pt)
+    return {"run_id": run_id, "pt_dataset_ids": pt,
+            "n_chunks": _int(params, "n_chunks", 256, 8, 100_000),
+            "n_partner_maps": _int(params, "n_partner_maps", 5, 1, 100),
+            "n_flow_times": _int(params, "n_flow_times", project.n_flow_times, 2, 256),
+            "n_bootstrap": _int(params, "n_bootstrap", 200, 10, 5000),
+            "train_steps": _int(params, "train_steps", 2000, 10, 1_000_000),
+            "batch_size": _int(params, "batch_size", 256, 2, 65536),
+            "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
+
+
+def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
+    w = params.get(name)
+    if w is None:
+        return None
+    if not isinstance(w, dict) or not all(k in sources and isinstance(v, (int, float)) and not isinstance(v, bool)
+                                          and v >= 0 for k, v in w.items()):
+        raise ParamError(f"params.{name} must map trained sources {sources} to non-negative numbers, got {w!r}")
+    if name == "source_weights" and sum(w.values()) <= 0:
+        raise ParamError("params.source_weights must not all be zero")
+    return {k: float(v) for k, v in w.items()}
+
+
+def validate_train(session, project, params: dict) -> dict:
+    from app.boundaries import current
+    from e4p.admission import AdmissionWindows
+
+    datasets = params.get("datasets")
+    if datasets is None:
+        explicit = "sources" in params
+        sources = params["sources"] if explicit else list(SOURCES)
+        if not isinstance(sources, list) or not sources or not set(sources) <= set(SOURCES) or "pt" not in sources:
+            raise ParamError(f"params.sources must be a list of sources including 'pt', got {sources!r}")
+        datasets = {s: _dataset_ids(session, project, s, None, required=(s == "pt")) for s in sources}
+        if not explicit:  # the default: every source that has data
+            datasets = {s: ids for s, ids in datasets.items() if ids}
+    elif not isinstance(datasets, dict) or not set(datasets) <= set(SOURCES) or "pt" not in datasets:
+        raise ParamError("params.datasets must map sources (pt required) to lists of dataset ids")
+    else:
+        datasets = {s: _dataset_ids(session, project, s, ids) for s, ids in datasets.items()}
+    empty = [s for s, ids in datasets.items() if not ids]
+    if empty:
+        raise ParamError(f"project {project.name!r} has no {', '.join(empty)} dataset to train on")
+    sources = list(datasets)
+    admission = params.get("admission", "e4p")
+    bounds = current(session, project)
+    used: dict[str, int] = {}
+
+    def need(kind: str, source: str) -> float:
+        b = bounds[kind]
+        if b is None:
+            raise ParamError(f"admission {admission!r} needs {kind} for the {source} data, but project "
+                             f"{project.name!r} has no {kind} yet: queue diagnose_{source} (or upload {source} "
+                             "data with auto_diagnose on) and wait for it", conflict=True)
+        used[kind] = b.id
+        return b.value
+
+    try:
+        if admission == "native":
+            windows = AdmissionWindows.native(sources)
+        elif admission in ("e4p", "opposite"):
+            t_pm = need("t_pm", "pm") if "pm" in sources else None
+            t_tm = need("t_tm", "tm") if "tm" in sources else None
+            make = AdmissionWindows.e4p if admission == "e4p" else AdmissionWindows.opposite
+            windows = make(t_pm, t_tm, sources)
+        elif isinstance(admission, dict):
+            if set(admission) != set(sources):
+                raise ParamError(f"explicit admission windows must be given for exactly the trained sources "
+                                 f"{sources}, got {sorted(admission)}")
+            windows = AdmissionWindows(admission)
+        else:
+            raise ParamError("params.admission must be 'e4p', 'native', 'opposite' or {source: [lo, hi]}")
+    except ValueError as e:
+        if isinstance(e, ParamError):
+            raise
+        raise ParamError(f"admission windows: {e}") from None
+    time_law = params.get("time_law", "uniform")
+    if time_law not in ("uniform", "beta"):
+        raise ParamError("params.time_law must be 'uniform' or 'beta'")
+    return {"datasets": datasets, "admission": admission if isinstance(admission, str) else "explicit",
+            "windows": windows.to_dict(), "boundary_ids": used,
+            "source_weights": _weights(params, "source_weights", sources),
+            "loss_weights": _weights(params, "loss_weights", sources),
+            "steps": _int(params, "steps", 2000, 1, 10_000_000),
+            "batch_size": _int(params, "batch_size", 256, 2, 65536),
+            "lr": _float(params, "lr", 1e-3, 0, 1, open_lo=True),
+            "seed": _int(params, "seed", 0, 0, 2**31 - 1), "nproc": _int(params, "nproc", 1, 1, 64),
+            "time_law": time_law, "val_fraction": _float(params, "val_fraction", 0.1, 0, 0.5),
+            "checkpoint_every": _int(params, "checkpoint_every", 500, 1, 10_000_000),
+            "log_every": _int(params, "log_every", 50, 1, 100_000)}
+
+
+def validate_evaluate(session, project, params: dict) -> dict:
+    if params.get("simulator") is not None:
+        raise ParamError("simulator evaluation is not available in this version; evaluate offline on held-out "
+                         "pt datasets with params.dataset_ids")
+    run = _succeeded_run(session, project, params.get("run_id"))
+    ids = _dataset_ids(session, project, "pt", params.get("dataset_ids"))
+    return {"run_id": run.id, "dataset_ids": ids, "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
+            "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)}
+
+
+register(JobKind("describe", "worker.handlers.describe:run", validate_describe))
+register(JobKind("diagnose_pm", "worker.handlers.diagnose_pm:run", validate_diagnose_pm))
+register(JobKind("diagnose_tm", "worker.handlers.diagnose_tm:run", validate_diagnose_tm))
+register(JobKind("train", "worker.handlers.train:run", validate_train))
+register(JobKind("evaluate", "worker.handlers.evaluate:run", validate_evaluate))
