@@ -24,7 +24,7 @@ import torch
 from .data import Chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
-from .stats import last_nonnegative, percentile_band
+from .stats import last_nonnegative, percentile_band, t_tm_from_curves  # noqa: F401  (re-exported)
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -157,14 +157,3 @@ def _readout(velocity: VelocityFn, x: torch.Tensor, c: torch.Tensor, t: float, b
         out.append(action_readout(xb, v, tb).double().flatten(1).cpu())
     return torch.cat(out)
 
-
-def t_tm_from_curves(t, d_act, d_ctx) -> tuple[float, str | None]:
-    """t_tm from reliance curves measured elsewhere, by the same rule as `diagnose_tm`."""
-    t, d_act, d_ctx = (np.asarray(x, np.float64) for x in (t, d_act, d_ctx))
-    if not (t.ndim == d_act.ndim == d_ctx.ndim == 1 and len(t) == len(d_act) == len(d_ctx) >= 2):
-        raise ValueError("t, d_act and d_ctx must be 1-D lists of the same length (at least 2)")
-    if not (np.isfinite(t).all() and np.isfinite(d_act).all() and np.isfinite(d_ctx).all()):
-        raise ValueError("curves must be finite numbers")
-    if (np.diff(t) <= 0).any() or t[0] < 0 or t[-1] > 1:
-        raise ValueError("t must increase strictly within [0, 1]")
-    return last_nonnegative(t, d_act - d_ctx)

@@ -94,3 +94,16 @@ def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None) -> np.nda
             v1, w1, n1 = vals.pop(), wts.pop(), sizes.pop()
             vals.append((v1 * w1 + v2 * w2) / (w1 + w2)), wts.append(w1 + w2), sizes.append(n1 + n2)
     return np.repeat(vals, sizes)
+
+
+def t_tm_from_curves(t, d_act, d_ctx) -> tuple[float, str | None]:
+    """t_tm from reliance curves measured elsewhere, by the same rule as `diagnose_tm`
+    (here, not in e4p.reliance, so the API can use it without importing torch)."""
+    t, d_act, d_ctx = (np.asarray(x, np.float64) for x in (t, d_act, d_ctx))
+    if not (t.ndim == d_act.ndim == d_ctx.ndim == 1 and len(t) == len(d_act) == len(d_ctx) >= 2):
+        raise ValueError("t, d_act and d_ctx must be 1-D lists of the same length (at least 2)")
+    if not (np.isfinite(t).all() and np.isfinite(d_act).all() and np.isfinite(d_ctx).all()):
+        raise ValueError("curves must be finite numbers")
+    if (np.diff(t) <= 0).any() or t[0] < 0 or t[-1] > 1:
+        raise ValueError("t must increase strictly within [0, 1]")
+    return last_nonnegative(t, d_act - d_ctx)

@@ -9,7 +9,7 @@ from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 
-from e4p.reliance import t_tm_from_curves
+from e4p.stats import t_tm_from_curves
 
 from ..boundaries import boundary_out, current, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require

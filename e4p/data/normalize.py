@@ -88,11 +88,13 @@ class RunningStats:
         self.max = np.full(dim, -np.inf)
 
     def update(self, x: np.ndarray) -> None:
-        x = np.asarray(x, np.float64)
+        x = np.asarray(x)
         if len(x) == 0:
             return
-        n_b, mean_b = len(x), x.mean(0)
-        m2_b = ((x - mean_b) ** 2).sum(0)
+        # float64 sums without a float64 copy of the batch
+        n_b = len(x)
+        mean_b = x.sum(0, dtype=np.float64) / n_b
+        m2_b = np.maximum(np.einsum("ij,ij->j", x, x, dtype=np.float64) - n_b * mean_b**2, 0.0)
         delta, n = mean_b - self.mean, self.n + n_b
         self.mean = self.mean + delta * n_b / n
         self.m2 = self.m2 + m2_b + delta**2 * self.n * n_b / n

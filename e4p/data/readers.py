@@ -141,17 +141,22 @@ def _parquet_batches(path: Path, keys: Keys, label: str) -> tuple[dict, bool, It
     def gen() -> Iterator[Batch]:
         row0 = 0
         try:
-            for rb in pf.iter_batches(batch_size=BATCH_ROWS, columns=cols):
-                n = rb.num_rows
-                acts = _to_matrix(rb.column(keys.action), keys.action, label, row0)
-                ctx = [_to_matrix(rb.column(k), k, label, row0) for k in keys.context]
-                if has_task:
-                    ctx.append(_to_matrix(rb.column(TASK_KEY), TASK_KEY, label, row0))
-                context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
-                ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
-                fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
-                yield Batch(acts, context, ep, fr, label, row0)
-                row0 += n
+            # one row group at a time: pyarrow's iter_batches kept every decoded batch alive
+            # until the file was done (peak memory ≈ file size); this keeps one row group
+            for g in range(pf.num_row_groups):
+                table = pf.read_row_group(g, columns=cols)
+                for rb in table.to_batches(max_chunksize=BATCH_ROWS):
+                    n = rb.num_rows
+                    acts = _to_matrix(rb.column(keys.action), keys.action, label, row0)
+                    ctx = [_to_matrix(rb.column(k), k, label, row0) for k in keys.context]
+                    if has_task:
+                        ctx.append(_to_matrix(rb.column(TASK_KEY), TASK_KEY, label, row0))
+                    context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
+                    ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
+                    fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
+                    yield Batch(acts, context, ep, fr, label, row0)
+                    row0 += n
+                del table
         except (pa.ArrowException, OSError) as e:
             raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=row0) from None
 

@@ -61,3 +61,12 @@ def test_health_and_metrics(api):
     assert 'e4p_http_requests_total{method="GET",route="/api/v1/projects",status="200"}' in text
     assert 'e4p_jobs{status="queued"} 0.0' in text
     assert "e4p_upload_bytes_total" in text
+
+
+def test_the_api_process_does_not_load_torch():
+    # the API never computes; importing torch would cost ~200 MB of RSS and seconds of start-up
+    import subprocess
+    import sys
+
+    code = "import sys, app.main; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
