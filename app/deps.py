@@ -39,8 +39,10 @@ async def read_session(db: DbDep) -> AsyncIterator[Session]:
 ReadSession = Annotated[Session, Depends(read_session)]
 
 
-def current_principal(request: Request, db: DbDep,
-                      authorization: Annotated[str | None, Header()] = None) -> Principal:
+async def current_principal(request: Request, db: DbDep,
+                            authorization: Annotated[str | None, Header()] = None) -> Principal:
+    # async: a cache hit (every poll after the first) costs no threadpool hop; a miss is one
+    # indexed lookup by hash, short enough to run on the loop
     if not authorization or not authorization.lower().startswith("bearer "):
         raise HTTPException(401, "missing API key: send 'Authorization: Bearer <key>'",
                             headers={"WWW-Authenticate": "Bearer"})

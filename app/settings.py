@@ -20,6 +20,7 @@ class Settings(BaseSettings):
     heartbeat_seconds: float = 2.0
     poll_seconds: float = 0.5
     max_attempts: int = 3
+    worker_nice: int = 10  # worker processes run at this niceness, below the API
     plugins: str = ""  # comma-separated modules that register extra job kinds
     log_level: str = "INFO"
 

@@ -4,7 +4,8 @@ while a worker keeps a core busy, against GET /healthz under the same load.
 Two client models are measured, since they answer different questions:
 closed-loop pollers (each sends its next request as soon as the last returns:
 the server's capacity, where latency ≈ pollers / throughput) and paced pollers
-(each polls every 100 ms, as a station's poll loop does: the latency a station sees).
+(each polls every 100 ms, or every 1 s as a station's poll loop does: the latency a
+station sees). On 2 cores the client, the server and the busy worker share the machine.
 
     .venv/bin/python bench/poll.py [--seconds 20] [--pollers 64] [--quick]
 """
@@ -73,11 +74,12 @@ def main() -> None:
                 time.sleep(0.1)
         print(f"{args.pollers} pollers, {seconds:.0f} s each, worker busy with a CPU-heavy job (2-core machine):")
         res = {}
-        for pace, label in ((None, "closed-loop"), (0.1, "paced 100 ms")):
+        modes = ((None, "closed-loop"), (0.1, "paced 100 ms"), (1.0, "paced 1 s"))
+        for pace, label in modes:
             for path, name in ((f"/api/v1/jobs/{job['id']}", "GET /jobs/{id}"), ("/healthz", "GET /healthz")):
                 lat, err = asyncio.run(poll(svc.url + path, args.pollers, seconds, pace))
                 res[(label, name)] = report(f"{label}: {name}", lat, seconds, err)
-        for label in ("closed-loop", "paced 100 ms"):
+        for _, label in modes:
             j, h = res[(label, "GET /jobs/{id}")], res[(label, "GET /healthz")]
             print(f"  {label}: jobs/healthz throughput ratio {j['rps'] / h['rps']:.2f}, "
                   f"p99 ratio {j['p99'] / h['p99']:.2f}")

@@ -104,7 +104,10 @@ def work(settings: Settings | None = None, *, worker_id: str | None = None, stop
 
 
 def _child(index: int) -> None:
-    logging.basicConfig(level=get_settings().log_level, format="%(message)s")
+    settings = get_settings()
+    logging.basicConfig(level=settings.log_level, format="%(message)s")
+    # below the API's priority: a training job must not make station polls wait for a core
+    os.nice(settings.worker_nice)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

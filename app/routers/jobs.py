@@ -18,9 +18,21 @@ from ..schemas import JobCreate, JobOut
 router = APIRouter(tags=["jobs"])
 
 
+_FIELDS = [c for c in JobOut.model_fields if c != "project"]
+
+
+def _iso(v):
+    return v.isoformat() + "Z" if v is not None else None
+
+
 def job_out(job: Job, project: str | None) -> dict:
-    return JobOut.model_validate({**{c: getattr(job, c) for c in JobOut.model_fields if c != "project"},
-                                  "project": project}).model_dump(mode="json")
+    """The job as the contract shows it (JobOut's fields), built directly: this is the
+    hottest response in the service, polled by every station."""
+    out = {c: getattr(job, c) for c in _FIELDS}
+    for c in ("created_at", "started_at", "finished_at"):
+        out[c] = _iso(out[c])
+    out["project"] = project
+    return out
 
 
 def enqueue(session, project: Project, kind: str, params: dict, *, priority: int = 0,
@@ -62,11 +74,13 @@ def _job_and_project(session, job_id: int) -> tuple[Job, str | None]:
     return job, proj.name if proj else None
 
 
-@router.get("/jobs/{job_id}")
-def read_job(job_id: RowId, key: CurrentKey, session: ReadSession) -> dict:
-    job, project = _job_and_project(session, job_id)
-    require(key, "read", project)
-    return job_out(job, project)
+@router.get("/jobs/{job_id}", response_model=JobOut)
+async def read_job(job_id: RowId, key: CurrentKey, db: DbDep) -> JSONResponse:
+    # async with the two primary-key reads inline: a poll never waits for a threadpool thread
+    with db.read() as s:
+        job, project = _job_and_project(s, job_id)
+        require(key, "read", project)
+        return JSONResponse(job_out(job, project))
 
 
 @router.get("/jobs")
