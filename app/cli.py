@@ -39,6 +39,9 @@ def cmd_serve(args) -> None:
     from .main import create_app
 
     settings = get_settings()
+    import logging
+
+    logging.basicConfig(level=settings.log_level, format="%(message)s")  # JSON lines from e4p's loggers
     _bootstrap(settings)
     workers = None
     if args.workers > 0:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import time
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
@@ -34,6 +36,9 @@ class QueueCollector:
         yield g
 
 
+access_log = logging.getLogger("e4p.http")
+
+
 class MetricsMiddleware:
     """Pure ASGI (no BaseHTTPMiddleware): it must not buffer streamed upload bodies."""
 
@@ -58,5 +63,10 @@ class MetricsMiddleware:
             # FastAPI may report an included router's route without its prefix
             if scope["path"].startswith(API_PREFIX) and not route.startswith(API_PREFIX) and route != "unmatched":
                 route = API_PREFIX + route
+            elapsed = time.perf_counter() - start
             REQUESTS.labels(scope["method"], route, str(status["code"])).inc()
-            LATENCY.labels(scope["method"], route).observe(time.perf_counter() - start)
+            LATENCY.labels(scope["method"], route).observe(elapsed)
+            if access_log.isEnabledFor(logging.INFO):
+                access_log.info(json.dumps({"event": "request", "method": scope["method"], "path": scope["path"],
+                                            "route": route, "status": status["code"],
+                                            "ms": round(elapsed * 1000, 2)}))

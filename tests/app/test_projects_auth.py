@@ -70,3 +70,27 @@ def test_the_api_process_does_not_load_torch():
 
     code = "import sys, app.main; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_keys_on_the_command_line(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from ..helpers import ROOT
+
+    env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "PYTHONPATH": str(ROOT)}
+
+    def e4p(*args):
+        return subprocess.run([sys.executable, "-m", "app.cli", "keys", *args], env=env, capture_output=True,
+                              text=True, cwd=ROOT)
+
+    made = json.loads(e4p("create", "--name", "station-1", "--scopes", "upload,read", "--projects", "atx").stdout)
+    assert made["key"].startswith("e4p_") and made["scopes"] == ["upload", "read"] and made["projects"] == ["atx"]
+    listed = [json.loads(line) for line in e4p("list").stdout.splitlines()]
+    assert [k["name"] for k in listed] == ["station-1"] and "key" not in listed[0]
+    assert e4p("revoke", str(made["id"])).returncode == 0
+    assert json.loads(e4p("list").stdout)["revoked"] is True
+    again = e4p("revoke", str(made["id"]))
+    assert again.returncode != 0 and "no active key" in again.stderr
