@@ -73,3 +73,12 @@ def get_project(session: Session, name: str) -> Project:
     if project is None:
         raise HTTPException(404, f"no project named {name!r}; create it with POST /api/v1/projects")
     return project
+
+
+def visible(q, session: Session, key: Principal, project: str | None, project_id_column):
+    """Limit a listing query to one project (when named) or to the projects the key may see."""
+    if project is not None:
+        return q.where(project_id_column == get_project(session, project).id)
+    if key.projects is not None:
+        return q.where(Project.name.in_(key.projects))
+    return q

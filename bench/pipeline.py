@@ -51,7 +51,7 @@ def main() -> None:
     args = ap.parse_args()
     scale = 10 if args.quick else 1
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-pipeline-"))
-    files = {"pt": frames(300 // scale, 300, 1), "pm": frames(100 // scale, 300, 2, offset=0.05, jitter=0.05),
+    files = {"pt": frames(300 // scale, 300, 1), "pm": frames(100 // scale, 300, 2, offset=0.3, jitter=0.2),
              "tm": frames(100 // scale, 300, 3, task=1)}
     paths = {s: write_parquet(f, work / f"{s}.parquet") for s, f in files.items()}
     svc = Service(work / "var")

@@ -3,7 +3,9 @@ co-training: admission only changes where t is drawn, so it must cost nothing
 measurable (goal: steps/s ratio ≥ 0.98).
 
 Runs alternate (native, e4p, native, e4p, …) so that drift in machine load hits
-both alike; prints the median of each.
+both alike; prints the median of each. Whole-run rates on a shared 2-core VM
+wander by ±20 %, so it also times the one thing admission changes, the flow-time
+sampler, directly, as a fraction of a training step.
 
     .venv/bin/python bench/train.py [--steps 300] [--repeats 5] [--quick]
 """
@@ -12,11 +14,14 @@ from __future__ import annotations
 
 import argparse
 import time
+import timeit
 
 import numpy as np
 
 import common  # noqa: F401
-from e4p.admission import AdmissionWindows
+import torch
+
+from e4p.admission import AdmissionWindows, TimeSampler
 from e4p.data import Chunks
 from e4p.train import TrainConfig, train_policy
 
@@ -50,6 +55,14 @@ def main() -> None:
     for k, v in rates.items():
         print(f"{k:>7}: {med[k]:6.1f} steps/s (runs: {', '.join(f'{x:.1f}' for x in v)}), batch 256, H={H}, d={D}")
     print(f"e4p / native steps/s = {med['e4p'] / med['native']:.3f} (goal ≥ 0.98)")
+    src = torch.multinomial(torch.tensor([0.6, 0.2, 0.2]), 256, replacement=True)
+    gen = torch.Generator().manual_seed(0)
+    step_us = 1e6 / float(np.median(rates["native"] + rates["e4p"]))
+    for name, w in windows.items():
+        sampler = TimeSampler(w, ["pt", "pm", "tm"])
+        n = 20000
+        us = timeit.timeit(lambda: sampler.sample(src, gen), number=n) / n * 1e6
+        print(f"  time sampler, {name:>6} windows: {us:.1f} µs per batch of 256 = {us / step_us:.4%} of a step")
 
 
 if __name__ == "__main__":

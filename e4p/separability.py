@@ -51,20 +51,24 @@ class SeparabilityResult:
 
 
 class TimeConditionedClassifier(nn.Module):
-    """MLP on [x_t, x_t², sinusoidal embedding of t] → logit of 'pm'.
+    """MLP on [x_t, x_t², (Δ_h x_t)², sinusoidal embedding of t] → logit of 'pm'.
 
-    Precision mismatch is mostly excess variance (jitter, calibration offsets),
-    which an MLP on x_t alone learns slowly; the squares make it first-order.
+    Precision mismatch is mostly excess variance: calibration offsets (seen in
+    x_t²) and high-frequency jitter along the chunk (seen in the squared
+    differences between consecutive steps, Δ_h). An MLP on x_t alone learns
+    either slowly; these features make both first-order.
     """
 
-    def __init__(self, in_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
+    def __init__(self, horizon: int, action_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
         super().__init__()
         self.time = SinusoidalTime(time_dim)
-        self.net = mlp([2 * in_dim + time_dim] + [hidden] * depth + [1])
+        n = horizon * action_dim
+        self.net = mlp([2 * n + (horizon - 1) * action_dim + time_dim] + [hidden] * depth + [1])
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        dx = (x[:, 1:] - x[:, :-1]).flatten(1)
         x = x.flatten(1)
-        return self.net(torch.cat([x, x * x, self.time(t)], dim=-1)).squeeze(-1)
+        return self.net(torch.cat([x, x * x, torch.log(dx * dx + 1e-4), self.time(t)], dim=-1)).squeeze(-1)
 
     def train_on(self, X0, X1, fit0, fit1, val0, val1, *, steps: int, batch_size: int, lr: float,
                  gen: torch.Generator, report: Progress, eval_every: int = 100) -> float:
@@ -160,7 +164,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # classifier can memorise individual chunks, which lowers its held-out AUC
     fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
     fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
-    model = TimeConditionedClassifier(int(np.prod(a_pt.shape[1:])), hidden).to(dev)
+    model = TimeConditionedClassifier(a_pt.shape[1], a_pt.shape[2], hidden).to(dev)
     model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
                    batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
 

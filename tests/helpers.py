@@ -135,6 +135,17 @@ class Service:
             self.server.stop(20)
 
 
+def wait_until(predicate, timeout: float, what: str, interval: float = 0.2):
+    """Poll `predicate` until it returns something truthy; return that."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        got = predicate()
+        if got:
+            return got
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
 def wait_job(client: httpx.Client, job_id: int, timeout: float = 120, until=("succeeded", "failed", "cancelled")):
     deadline = time.time() + timeout
     while time.time() < deadline:

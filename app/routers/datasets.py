@@ -11,7 +11,7 @@ from sqlalchemy import func, select
 from starlette.requests import ClientDisconnect
 
 from ..autodiag import on_dataset_created
-from ..deps import RowId, CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import remember, replay
 from ..ingest import DatasetError, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES

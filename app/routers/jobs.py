@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
 
-from ..deps import RowId, CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..idempotency import remember, replay
 from ..models import JOB_STATUSES, Job, Project, utcnow
 from ..schemas import JobCreate, JobOut
@@ -91,10 +91,7 @@ def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
     """Jobs newest first, filtered; a key limited to projects sees only theirs."""
     require(key, "read", project)
     q = select(Job, Project.name).outerjoin(Project, Project.id == Job.project_id).order_by(Job.id.desc()).limit(limit)
-    if project is not None:
-        q = q.where(Job.project_id == get_project(session, project).id)
-    elif key.projects is not None:
-        q = q.where(Project.name.in_(key.projects))
+    q = visible(q, session, key, project, Job.project_id)
     if status is not None:
         if status not in JOB_STATUSES:
             raise HTTPException(422, f"status must be one of {list(JOB_STATUSES)}")

@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from ..deps import CurrentKey, ReadSession, RowId, SettingsDep, get_project, require
+from ..deps import CurrentKey, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..models import Project, Run, RunMetric
 from ..storage import BlobStore
 
@@ -39,10 +39,7 @@ def list_runs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
               limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
     require(key, "read", project)
     q = select(Run, Project.name).join(Project, Project.id == Run.project_id).order_by(Run.id.desc()).limit(limit)
-    if project is not None:
-        q = q.where(Run.project_id == get_project(session, project).id)
-    elif key.projects is not None:
-        q = q.where(Project.name.in_(key.projects))
+    q = visible(q, session, key, project, Run.project_id)
     return [run_out(r, p) for r, p in session.execute(q)]
 
 

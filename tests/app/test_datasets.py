@@ -5,7 +5,6 @@ import hashlib
 import io
 import zipfile
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest

@@ -1,7 +1,5 @@
 import pytest
 
-from ..helpers import ADMIN
-
 
 def make_key(api, scopes, projects=None):
     r = api.post("/keys", json={"name": f"station-{'-'.join(scopes)}", "scopes": scopes, "projects": projects})

@@ -6,7 +6,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from e4p.data import (Chunks, DatasetError, Keys, Normalizer, make_chunks, read_frames, scan, write_lerobot,
+from e4p.data import (Chunks, DatasetError, Keys, Normalizer, make_chunks, scan, write_lerobot,
                       write_parquet, write_zarr, zip_folder)
 
 from ..helpers import make_frames

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 
-from app.models import Job
 from worker.registry import JobKind, ParamError, register
 
 

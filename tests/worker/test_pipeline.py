@@ -10,7 +10,7 @@ import pytest
 from e4p.data import write_parquet
 
 from ..e4p.test_separability import GRID_FINE, exact_auc_variance, exact_t_pm
-from ..helpers import ADMIN, gaussian_frames, wait_job
+from ..helpers import ADMIN, gaussian_frames, wait_job, wait_until
 
 
 def _upload(c, tmp_path, source, scale, seed, n_episodes=100, length=40):
@@ -21,16 +21,6 @@ def _upload(c, tmp_path, source, scale, seed, n_episodes=100, length=40):
     return r.json()["id"]
 
 
-def _wait(predicate, timeout, what):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        got = predicate()
-        if got:
-            return got
-        time.sleep(0.3)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(service, tmp_path):
     service.start_server(workers=1)
     with service.client() as c:
@@ -39,7 +29,7 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         _upload(c, tmp_path, "pm", 1.0, seed=2)
         queued = c.get("/jobs", params={"project": "p"}).json()
         assert sorted(j["kind"] for j in queued) == ["diagnose_pm", "diagnose_tm"]  # coalesced: one of each
-        b = _wait(lambda: c.get("/projects/p/boundaries").json()["t_pm"], 300, "t_pm")
+        b = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_pm"], 300, "t_pm")
         exact = exact_t_pm(exact_auc_variance(GRID_FINE, 2.0, 4))  # chunks of H=2 x d=2: D = 4, r = 2
         assert abs(b["value"] - exact) < 0.05, (b, exact)
         assert b["ci_low"] <= b["value"] <= b["ci_high"] and b["sigma"] == 0.05
@@ -76,7 +66,7 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         assert table["runs"][0]["windows"]["pm"] == [b["value"], 1.0]
 
         # the queued diagnose_tm trained a pt-only probe policy and found t_tm
-        t_tm = _wait(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")
+        t_tm = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")
         assert 0.0 <= t_tm["value"] <= 1.0 and t_tm["run_id"] is not None
         probe = c.get(f"/runs/{t_tm['run_id']}").json()
         assert probe["purpose"] == "probe" and probe["windows"] == {"pt": [0.0, 1.0]}
@@ -93,7 +83,7 @@ def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp
         r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
             "admission": "native", "steps": 4000, "batch_size": 64, "log_every": 50, "checkpoint_every": 250}})
         jid = r.json()["id"]
-        _wait(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 1200], 120,
+        wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 1200], 120,
               "training to pass step 1200")
         first.kill()
         service.start_worker()
@@ -126,7 +116,7 @@ def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):
         _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
         jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
             "admission": "native", "steps": 100000, "batch_size": 64}}).json()["id"]
-        run = _wait(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 100], 60,
+        run = wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 100], 60,
                     "training to start")[0]
         t0 = time.time()
         c.post(f"/jobs/{jid}/cancel")

@@ -7,11 +7,12 @@ import pytest
 
 from e4p.data import write_parquet
 
-from ..helpers import Service, make_frames, pg_database, wait_job
+from ..helpers import Service, make_frames, pg_database, wait_job, wait_until
 
 
 def _project(c, name="p"):
-    assert c.post("/projects", json={"name": name, "action_horizon": 5}).status_code == 201
+    body = {"name": name, "action_horizon": 5, "auto_diagnose": False}
+    assert c.post("/projects", json=body).status_code == 201
 
 
 def _sleep_job(c, seconds, project="p", **kw):
@@ -21,13 +22,8 @@ def _sleep_job(c, seconds, project="p", **kw):
 
 
 def _wait_status(c, job_id, status, timeout=30):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        job = c.get(f"/jobs/{job_id}").json()
-        if job["status"] == status:
-            return job
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} never reached {status}: {job}")
+    return wait_until(lambda: (lambda j: j if j["status"] == status else None)(c.get(f"/jobs/{job_id}").json()),
+                      timeout, f"job {job_id} to be {status}", interval=0.1)
 
 
 def test_upload_then_describe_end_to_end(service, tmp_path):

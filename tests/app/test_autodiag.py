@@ -1,0 +1,40 @@
+"""auto_diagnose: uploads queue diagnoses (one per kind at a time) and mark t_tm stale."""
+
+from e4p.data import write_parquet
+
+from ..helpers import gaussian_frames
+
+
+def _upload(api, tmp_path, source, seed):
+    body = write_parquet(gaussian_frames(4, 20, 2, 1.0, seed), tmp_path / f"{source}{seed}.parquet").read_bytes()
+    r = api.post("/projects/p/datasets", params={"source": source}, content=body)
+    assert r.status_code == 201, r.text
+
+
+def _queued(api):
+    return sorted(j["kind"] for j in api.get("/jobs", params={"project": "p", "status": "queued"}).json())
+
+
+def test_uploads_queue_coalesced_diagnoses_and_mark_t_tm_stale(api, tmp_path):
+    api.post("/projects", json={"name": "p", "action_horizon": 2})
+    _upload(api, tmp_path, "pm", 1)
+    assert _queued(api) == []  # pm before any pt: nothing to compare it with yet
+    _upload(api, tmp_path, "pt", 2)
+    assert _queued(api) == ["diagnose_pm", "diagnose_tm"]
+    curves = {"t": [0, 0.5, 1], "d_act": [1, 0.5, 0], "d_ctx": [0, 0.4, 1]}
+    assert api.post("/projects/p/curves", json=curves).status_code == 201
+    assert api.get("/projects/p/boundaries").json()["t_tm"]["stale"] is False
+    _upload(api, tmp_path, "tm", 3)
+    _upload(api, tmp_path, "pm", 4)
+    _upload(api, tmp_path, "pt", 5)
+    assert _queued(api) == ["diagnose_pm", "diagnose_tm"]  # still one of each
+    assert api.get("/projects/p/boundaries").json()["t_tm"]["stale"] is True
+    job = api.get("/jobs", params={"project": "p", "kind": "diagnose_pm"}).json()[0]
+    assert job["params"]["pm_dataset_ids"] is None  # resolved when it runs: it covers later uploads
+
+
+def test_auto_diagnose_off_queues_nothing(api, tmp_path):
+    api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+    _upload(api, tmp_path, "pt", 1)
+    _upload(api, tmp_path, "pm", 2)
+    assert _queued(api) == []
