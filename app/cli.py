@@ -1,16 +1,37 @@
-"""The `e4p` command: serve, worker, keys, upgrade."""
+"""The `e4p` command.
+
+Running the service: `serve`, `worker`, `upgrade`, `keys` (these act on the
+database directly). A station's commands, over HTTP through `e4p.client`:
+`upload`, `jobs`, `job`, `cancel`, `diagnose`, `boundaries`, `train`, `runs`,
+`admission`. The server address and key come from --url/--key, else E4P_URL /
+E4P_API_KEY, else the config file (E4P_CONFIG, default ~/.config/e4p/config.json,
+`{"url": ..., "api_key": ...}`). Tables in a terminal; `--json` for scripts.
+"""
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
 
 from .settings import get_settings
 
+cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, add_completion=False,
+                  pretty_exceptions_enable=False)
+keys_cli = typer.Typer(help="manage API keys in the database (run on the server machine)", no_args_is_help=True)
+runs_cli = typer.Typer(help="training runs", no_args_is_help=True)
+cli.add_typer(keys_cli, name="keys")
+cli.add_typer(runs_cli, name="runs")
+
+
+# ---------------------------------------------------------------- running the service
 
 def _bootstrap(settings) -> None:
     from .auth import bootstrap_admin
@@ -33,105 +54,273 @@ def _bootstrap(settings) -> None:
         print(f"e4p: removed {cleaned} leftover temporary file(s) of interrupted uploads", flush=True)
 
 
-def cmd_serve(args) -> None:
+@cli.command()
+def serve(host: str = "127.0.0.1", port: int = 8000,
+          workers: Annotated[int, typer.Option(help="worker processes (0: API only)")] = 1) -> None:
+    """Upgrade the database, start the API and worker processes; stop all on SIGINT/SIGTERM."""
+    import logging
+
     import uvicorn
 
     from .main import create_app
 
     settings = get_settings()
-    import logging
-
     logging.basicConfig(level=settings.log_level, format="%(message)s")  # JSON lines from e4p's loggers
     _bootstrap(settings)
-    workers = None
-    if args.workers > 0:
-        workers = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(args.workers)])
-    base = f"http://{args.host}:{args.port}"
+    procs = None
+    if workers > 0:
+        procs = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(workers)])
+    base = f"http://{host}:{port}"
     print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "
-          f"database {settings.db_url.split('@')[-1]}   workers {args.workers}", flush=True)
+          f"database {settings.db_url.split('@')[-1]}   workers {workers}", flush=True)
     try:
-        uvicorn.run(create_app(settings), host=args.host, port=args.port, access_log=False,
+        uvicorn.run(create_app(settings), host=host, port=port, access_log=False,
                     log_level=settings.log_level.lower(), timeout_graceful_shutdown=10)
     finally:
-        if workers is not None and workers.poll() is None:
-            workers.send_signal(signal.SIGTERM)
+        if procs is not None and procs.poll() is None:
+            procs.send_signal(signal.SIGTERM)
             try:
-                workers.wait(timeout=40)
+                procs.wait(timeout=40)
             except subprocess.TimeoutExpired:
-                workers.kill()
+                procs.kill()
 
 
-def cmd_worker(args) -> None:
+@cli.command()
+def worker(concurrency: int = 1) -> None:
+    """Run job workers alone (any number, on any host sharing the database and data folder)."""
     from worker.runner import run_workers
 
-    settings = get_settings()
-    from .db import upgrade
-
-    upgrade(settings)
-    run_workers(args.concurrency)
-
-
-def cmd_upgrade(args) -> None:
     from .db import upgrade
 
     upgrade(get_settings())
+    run_workers(concurrency)
+
+
+@cli.command()
+def upgrade() -> None:
+    """Upgrade the database to the latest migration."""
+    from .db import upgrade as do_upgrade
+
+    do_upgrade(get_settings())
     print("e4p: database at the latest migration")
 
 
-def cmd_keys(args) -> None:
-    from sqlalchemy import select
-
-    from .auth import create_key, revoke_key
-    from .db import get_database, upgrade
-    from .models import ApiKey
+def _db():
+    from .db import get_database, upgrade as do_upgrade
 
     settings = get_settings()
-    upgrade(settings)
-    db = get_database(settings.db_url)
-    if args.keys_cmd == "create":
-        projects = [p for p in args.projects.split(",") if p] if args.projects else None
-        with db.write() as s:
-            key, row = create_key(s, args.name, args.scopes.split(","), projects)
+    do_upgrade(settings)
+    return get_database(settings.db_url)
+
+
+@keys_cli.command("create")
+def keys_create(name: Annotated[str, typer.Option()],
+                scopes: Annotated[str, typer.Option(help="comma-separated: read, upload, admin")] = "read,upload",
+                projects: Annotated[Optional[str], typer.Option(help="comma-separated project names")] = None) -> None:
+    from .auth import create_key
+
+    with _db().write() as s:
+        key, row = create_key(s, name, scopes.split(","), [p for p in projects.split(",") if p] if projects else None)
         print(json.dumps({"id": row.id, "name": row.name, "scopes": row.scopes, "projects": row.projects,
                           "key": key}))
-    elif args.keys_cmd == "list":
-        with db.read() as s:
-            for k in s.scalars(select(ApiKey).order_by(ApiKey.id)):
-                print(json.dumps({"id": k.id, "name": k.name, "prefix": k.prefix, "scopes": k.scopes,
-                                  "projects": k.projects, "revoked": k.revoked_at is not None}))
-    elif args.keys_cmd == "revoke":
-        with db.write() as s:
-            ok = revoke_key(s, args.id)
-        if not ok:
-            sys.exit(f"e4p: no active key with id {args.id}")
-        print(f"e4p: revoked key {args.id}")
+
+
+@keys_cli.command("list")
+def keys_list() -> None:
+    from sqlalchemy import select
+
+    from .models import ApiKey
+
+    with _db().read() as s:
+        for k in s.scalars(select(ApiKey).order_by(ApiKey.id)):
+            print(json.dumps({"id": k.id, "name": k.name, "prefix": k.prefix, "scopes": k.scopes,
+                              "projects": k.projects, "revoked": k.revoked_at is not None}))
+
+
+@keys_cli.command("revoke")
+def keys_revoke(key_id: int) -> None:
+    from .auth import revoke_key
+
+    with _db().write() as s:
+        ok = revoke_key(s, key_id)
+    if not ok:
+        print(f"e4p: no active key with id {key_id}", file=sys.stderr)
+        raise typer.Exit(1)
+    print(f"e4p: revoked key {key_id}")
+
+
+# ---------------------------------------------------------------- a station's commands
+
+UrlOpt = Annotated[Optional[str], typer.Option("--url", help="server address (else E4P_URL or the config file)")]
+KeyOpt = Annotated[Optional[str], typer.Option("--key", help="API key (else E4P_API_KEY or the config file)")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
+
+
+def _client(url: str | None, key: str | None):
+    from e4p.client import Client
+
+    cfg: dict = {}
+    path = Path(os.environ.get("E4P_CONFIG", Path.home() / ".config" / "e4p" / "config.json"))
+    if path.exists():
+        cfg = json.loads(path.read_text())
+    url = url or os.environ.get("E4P_URL") or cfg.get("url") or "http://127.0.0.1:8000"
+    key = key or os.environ.get("E4P_API_KEY") or cfg.get("api_key")
+    if not key:
+        print("e4p: no API key: pass --key, set E4P_API_KEY, or put api_key in " + str(path), file=sys.stderr)
+        raise typer.Exit(2)
+    return Client(url, key)
+
+
+def _run(fn):
+    """Call the server; print its message and exit 1 when it refuses."""
+    from e4p.client import E4PError
+
+    try:
+        return fn()
+    except E4PError as e:
+        print(f"e4p: {e}", file=sys.stderr)
+        raise typer.Exit(1)
+
+
+def _table(rows: list[dict], columns: list[str], title: str | None = None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title)
+    for c in columns:
+        t.add_column(c)
+    for r in rows:
+        t.add_row(*(_cell(r.get(c)) for c in columns))
+    Console().print(t)
+
+
+def _cell(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (dict, list)):
+        return json.dumps(v)
+    return "" if v is None else str(v)
+
+
+def _print(obj, as_json: bool, show) -> None:
+    if as_json:
+        print(json.dumps(obj, indent=2))
+    else:
+        show(obj)
+
+
+@cli.command()
+def upload(path: Path, project: Annotated[str, typer.Option()], source: Annotated[str, typer.Option()],
+           name: Optional[str] = None, resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None,
+           as_json: JsonOpt = False) -> None:
+    """Upload a dataset file or folder (a folder is packed on the fly), resumably."""
+    with _client(url, key) as c:
+        ds = _run(lambda: c.upload(path, project, source, name, resumable=resumable))
+    _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames",
+                                               "size_bytes", "sha256"], "dataset"))
+
+
+JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attempts"]
+
+
+@cli.command()
+def jobs(project: Optional[str] = None, status: Optional[str] = None, kind: Optional[str] = None,
+         watch: Annotated[bool, typer.Option(help="refresh every 2 s until interrupted")] = False,
+         url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """List jobs, newest first."""
+    with _client(url, key) as c:
+        while True:
+            rows = _run(lambda: c.jobs(project, status, kind))
+            if watch and not as_json:
+                print("\x1b[2J\x1b[H", end="")
+            _print(rows, as_json, lambda r: _table(r, JOB_COLUMNS, "jobs"))
+            if not watch:
+                return
+            time.sleep(2)
+
+
+@cli.command()
+def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """One job, with its result."""
+    with _client(url, key) as c:
+        j = _run(lambda: c.job(job_id))
+    _print(j, as_json, lambda x: _table([x], JOB_COLUMNS + ["error"], f"job {job_id}"))
+
+
+@cli.command()
+def cancel(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """Cancel a job: a queued one never starts, a running one stops within seconds."""
+    with _client(url, key) as c:
+        j = _run(lambda: c.cancel(job_id))
+    _print(j, as_json, lambda x: _table([x], JOB_COLUMNS, f"job {job_id}"))
+
+
+def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> None:
+    j = _run(submit)
+    if wait:
+        j = _run(lambda: c.wait(j))
+    _print(j, as_json, lambda x: _table([x], JOB_COLUMNS + ["error"], title))
+    if wait and j["status"] != "succeeded":
+        raise typer.Exit(1)
+
+
+@cli.command()
+def diagnose(project: str, which: Annotated[str, typer.Argument(help="pm or tm")] = "pm",
+             wait: bool = False, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """Queue diagnose_pm or diagnose_tm (and with --wait, follow it to the end)."""
+    with _client(url, key) as c:
+        _submit_and_maybe_wait(c, lambda: c.diagnose(project, which), wait, as_json, f"diagnose_{which}")
+
+
+@cli.command()
+def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """The current t_pm and t_tm with their intervals."""
+    with _client(url, key) as c:
+        b = _run(lambda: c.boundaries(project))
+    rows = [{"boundary": k, **(v or {"value": None})} for k, v in b.items()]
+    _print(b, as_json, lambda _: _table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id",
+                                               "computed_at"], project))
+
+
+@cli.command()
+def train(project: str, admission: str = "e4p", steps: int = 2000, seed: int = 0,
+          sources: Annotated[Optional[str], typer.Option(help="comma-separated, e.g. pt,pm")] = None,
+          nproc: int = 1, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+          as_json: JsonOpt = False) -> None:
+    """Queue a training run with ε4P ('e4p'), 'native' or 'opposite' admission."""
+    params = {"steps": steps, "seed": seed, "nproc": nproc, **({"sources": sources.split(",")} if sources else {})}
+    with _client(url, key) as c:
+        _submit_and_maybe_wait(c, lambda: c.train(project, admission, **params), wait, as_json, "train")
+
+
+@runs_cli.command("list")
+def runs_list(project: Optional[str] = None, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    with _client(url, key) as c:
+        rows = _run(lambda: c.runs(project))
+    _print(rows, as_json, lambda r: _table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))
+
+
+@runs_cli.command("compare")
+def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyOpt = None,
+                 as_json: JsonOpt = False) -> None:
+    """Runs side by side: windows, π, final losses, evaluation."""
+    with _client(url, key) as c:
+        table = _run(lambda: c.compare(project, run_ids))
+    _print(table, as_json, lambda t: _table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
+                                                        "action_mse"], f"{project}: runs compared"))
+
+
+@cli.command("admission")
+def admission_cmd(project: str, format: Annotated[str, typer.Option("--format", help="json, lerobot or openpi")] = "json",
+                  url: UrlOpt = None, key: KeyOpt = None) -> None:
+    """The windows to train with, or a snippet for a LeRobot or openpi training config."""
+    with _client(url, key) as c:
+        out = _run(lambda: c.admission(project, format))
+    print(json.dumps(out, indent=2) if format == "json" else out)
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="e4p", description="ε4P as a service")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("serve", help="upgrade the database, start the API and worker processes")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--workers", type=int, default=1, help="worker processes (0: API only)")
-    s.set_defaults(fn=cmd_serve)
-    w = sub.add_parser("worker", help="run job workers alone")
-    w.add_argument("--concurrency", type=int, default=1)
-    w.set_defaults(fn=cmd_worker)
-    u = sub.add_parser("upgrade", help="upgrade the database to the latest migration")
-    u.set_defaults(fn=cmd_upgrade)
-    k = sub.add_parser("keys", help="manage API keys")
-    ks = k.add_subparsers(dest="keys_cmd", required=True)
-    kc = ks.add_parser("create")
-    kc.add_argument("--name", required=True)
-    kc.add_argument("--scopes", default="read,upload", help="comma-separated: read, upload, admin")
-    kc.add_argument("--projects", default=None, help="comma-separated project names (default: all)")
-    ks.add_parser("list")
-    kr = ks.add_parser("revoke")
-    kr.add_argument("id", type=int)
-    k.set_defaults(fn=cmd_keys)
-    args = p.parse_args(argv)
-    args.fn(args)
+    cli(args=argv, prog_name="e4p")
 
 
 if __name__ == "__main__":

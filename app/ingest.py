@@ -32,6 +32,23 @@ def find_existing(db: Database, project_id: int, source: str, sha256: str) -> Da
                                                Dataset.sha256 == sha256)).first()
 
 
+def check_layout(db: Database, project: Project, desc, label: str) -> None:
+    """Every dataset of a project must share one action and context layout: the
+    sources are trained and diagnosed together, chunk against chunk."""
+    with db.read() as s:
+        other = s.scalars(select(Dataset).where(Dataset.project_id == project.id).order_by(Dataset.id).limit(1)).first()
+    if other is None:
+        return
+    have = (other.stats.get("action_dim"), other.stats.get("context_dim"), other.stats.get("has_task_index"))
+    got = (desc.action_dim, desc.context_dim, desc.has_task_index)
+    if have != got:
+        def say(a, c, t):
+            return f"{a} action values and {c} context values per frame ({'with' if t else 'without'} task_index)"
+        raise DatasetError(f"this dataset has {say(*got)} but project {project.name!r}'s datasets have {say(*have)}; "
+                           "every source of a project must share one layout (add or drop task_index, or check "
+                           "the project's context_keys)", file=label)
+
+
 def ingest(db: Database, settings: Settings, project: Project, source: str, name: str, temp: Path, sha256: str,
            size: int, key_id: int | None, *, on_created=None, label: str | None = None) -> Ingested:
     """Validate `temp` and record it as a dataset of `project`; the same bytes for
@@ -45,6 +62,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
                        workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
                        label=label or name)
+        check_layout(db, project, desc, label or name)
         store.commit(temp, sha256)
         row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
                       format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,

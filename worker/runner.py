@@ -59,10 +59,11 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         else:
             queue.release(claimed.id, worker_id)
             outcome = "released"
-    except JobFailed as e:
+    except (JobFailed, ValueError) as e:
+        # e4p raises ValueError for inputs it cannot use: retrying would fail the same way
         hb.done.set()
         hb.join()
-        queue.finish(claimed.id, worker_id, "failed", error=str(e), message="failed")
+        queue.finish(claimed.id, worker_id, "failed", error=f"{type(e).__name__}: {e}", message="failed")
     except Exception as e:
         hb.done.set()
         hb.join()

@@ -1,0 +1,389 @@
+"""A Python client for the e4p service, for stations and researchers.
+
+    from e4p.client import Client
+    c = Client("http://127.0.0.1:8000", api_key)
+    ds = c.upload("umi.zarr.zip", project="atx", source="pm")      # resumable, digest-checked
+    job = c.wait(c.diagnose("atx", "pm"))                           # polls with backoff
+    print(c.boundaries("atx")["t_pm"]["value"])
+
+Requests that fail to connect, or get a 5xx, are retried with exponential
+backoff; a 4xx never is, and raises `E4PError` carrying the server's message.
+POSTs carry an Idempotency-Key, so a retry after a lost answer never queues a
+job or creates a dataset twice. (This module is the one part of `e4p` that
+speaks HTTP; the method code never imports it.)
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import uuid
+import zipfile
+from pathlib import Path
+from typing import Any, Callable
+
+import httpx
+
+API = "/api/v1"
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+class E4PError(Exception):
+    """The server refused a request (4xx), or kept failing (5xx / no connection)."""
+
+    def __init__(self, status: int | None, detail: Any, method: str = "", path: str = ""):
+        self.status, self.detail, self.method, self.path = status, detail, method, path
+        msg = detail.get("msg", json.dumps(detail)) if isinstance(detail, dict) else str(detail)
+        super().__init__(f"{status or 'no answer'} from {method} {path}: {msg}")
+
+
+def _progress_bar(total: int, desc: str, enabled: bool | None):
+    from tqdm import tqdm
+
+    if enabled is None:
+        enabled = os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, unit="B", unit_scale=True, unit_divisor=1024, disable=not enabled,
+                file=sys.stderr)
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def pack_folder(folder: Path, dest_dir: Path) -> Path:
+    """Zip a dataset folder (a LeRobot dataset, a zarr store) with its name as the top entry."""
+    dest = dest_dir / f"{folder.name}.zip"
+    with zipfile.ZipFile(dest, "w", zipfile.ZIP_STORED) as zf:  # Parquet and zarr chunks are compressed already
+        for p in sorted(folder.rglob("*")):
+            if p.is_file():
+                zf.write(p, Path(folder.name) / p.relative_to(folder))
+    return dest
+
+
+class Client:
+    def __init__(self, base_url: str, api_key: str, *, timeout: float = 60.0, retries: int = 5,
+                 backoff: float = 0.5, state_dir: str | Path | None = None, transport=None):
+        self.base_url = base_url.rstrip("/")
+        self.retries, self.backoff = retries, backoff
+        self.state_dir = Path(state_dir or os.environ.get("E4P_STATE_DIR") or Path.home() / ".cache" / "e4p")
+        self.http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {api_key}"},
+                                 timeout=timeout, transport=transport)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ transport
+    def request(self, method: str, path: str, *, idempotent: bool | None = None, **kw) -> httpx.Response:
+        """One call with retries on connection errors and 5xx; raises E4PError on 4xx."""
+        url = path if path.startswith(("http://", "https://", "/healthz", "/metrics")) else API + path
+        if method == "POST" and idempotent is None:
+            kw.setdefault("headers", {}).setdefault("Idempotency-Key", uuid.uuid4().hex)
+        last: Exception | None = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                time.sleep(min(self.backoff * 2 ** (attempt - 1), 10.0))
+            try:
+                r = self.http.request(method, url, **kw)
+            except httpx.TransportError as e:
+                last = e
+                continue
+            if r.status_code >= 500:
+                last = E4PError(r.status_code, _detail(r), method, path)
+                continue
+            if r.status_code >= 400:
+                raise E4PError(r.status_code, _detail(r), method, path)
+            return r
+        if isinstance(last, E4PError):
+            raise last
+        raise E4PError(None, f"no answer after {self.retries + 1} tries: {last}", method, path)
+
+    def _json(self, method: str, path: str, **kw):
+        return self.request(method, path, **kw).json()
+
+    # ------------------------------------------------------------ projects and keys
+    def healthz(self) -> dict:
+        return self._json("GET", "/healthz")
+
+    def create_project(self, name: str, **settings) -> dict:
+        return self._json("POST", "/projects", json={"name": name, **settings})
+
+    def projects(self) -> list[dict]:
+        return self._json("GET", "/projects")
+
+    def project(self, name: str) -> dict:
+        return self._json("GET", f"/projects/{name}")
+
+    def create_key(self, name: str, scopes: list[str], projects: list[str] | None = None) -> dict:
+        return self._json("POST", "/keys", json={"name": name, "scopes": scopes, "projects": projects})
+
+    def keys(self) -> list[dict]:
+        return self._json("GET", "/keys")
+
+    def revoke_key(self, key_id: int) -> dict:
+        return self._json("POST", f"/keys/{key_id}/revoke")
+
+    # ------------------------------------------------------------ datasets
+    def upload(self, path: str | Path, project: str, source: str, name: str | None = None, *,
+               resumable: bool = True, chunk_size: int = 8 << 20, progress: bool | None = None) -> dict:
+        """Upload a dataset file or folder (a folder is zipped on the fly); returns the dataset.
+
+        Resumable uploads (tus) survive a dropped connection or a restarted
+        server, and pick up where they stopped if called again with the same
+        file; every chunk carries a SHA-256 checksum, and the dataset's digest is
+        checked against the file's.
+        """
+        path = Path(path)
+        tmp = None
+        try:
+            if path.is_dir():
+                tmp = Path(tempfile.mkdtemp(prefix="e4p-pack-"))
+                path = pack_folder(path, tmp)
+            digest = sha256_file(path)
+            name = name or path.name
+            if resumable:
+                ds = self._tus_upload(path, digest, project, source, name, chunk_size, progress)
+            else:
+                ds = self._post_upload(path, digest, project, source, name, progress)
+            if ds["sha256"] != digest:
+                raise E4PError(None, f"server stored sha256 {ds['sha256']} but the file hashes to {digest}",
+                               "POST", "upload")
+            return ds
+        finally:
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+
+    def _post_upload(self, path: Path, digest: str, project, source, name, progress) -> dict:
+        size = path.stat().st_size
+        bar = _progress_bar(size, f"upload {path.name}", progress)
+
+        class Body:
+            """Re-iterable, so that a retry sends the file again from its start."""
+
+            def __iter__(self):
+                bar.reset()
+                with open(path, "rb") as f:
+                    while block := f.read(1 << 20):
+                        bar.update(len(block))
+                        yield block
+
+        headers = {"Content-Digest": f"sha-256=:{base64.b64encode(bytes.fromhex(digest)).decode()}:",
+                   "Idempotency-Key": f"upload-{digest}-{project}-{source}", "Content-Length": str(size)}
+        try:
+            return self._json("POST", f"/projects/{project}/datasets", params={"source": source, "name": name},
+                              content=Body(), headers=headers, idempotent=True)
+        finally:
+            bar.close()
+
+    def _state_file(self) -> Path:
+        return self.state_dir / "uploads.json"
+
+    def _resume_urls(self) -> dict:
+        try:
+            return json.loads(self._state_file().read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return {}
+
+    def _remember(self, key: str, url: str | None) -> None:
+        state = self._resume_urls()
+        if url is None:
+            state.pop(key, None)
+        else:
+            state[key] = url
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self._state_file().with_suffix(".tmp")
+        tmp.write_text(json.dumps(state))
+        os.replace(tmp, self._state_file())
+
+    def _tus_upload(self, path: Path, digest: str, project, source, name, chunk_size, progress) -> dict:
+        size = path.stat().st_size
+        key = f"{self.base_url}|{project}|{source}|{digest}"
+        tus = {"Tus-Resumable": "1.0.0"}
+        url = self._resume_urls().get(key)
+        offset = None
+        if url:
+            try:
+                r = self.request("HEAD", url, headers=tus)
+                offset = int(r.headers["Upload-Offset"])
+            except E4PError as e:
+                if e.status not in (404, 410):
+                    raise
+                url = None  # the server forgot it (terminated, or finished and cleaned): start again
+        if url is None:
+            meta = {"project": project, "source": source, "name": name, "filename": path.name}
+            enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in meta.items())
+            r = self.request("POST", "/uploads", idempotent=False,
+                             headers={**tus, "Upload-Length": str(size), "Upload-Metadata": enc})
+            url, offset = r.headers["Location"], 0
+            self._remember(key, url)
+        bar = _progress_bar(size, f"upload {path.name}", progress)
+        bar.update(offset)
+        last: httpx.Response | None = None
+        try:
+            with open(path, "rb") as f:
+                while offset < size:
+                    f.seek(offset)
+                    chunk = f.read(chunk_size)
+                    check = base64.b64encode(hashlib.sha256(chunk).digest()).decode()
+                    try:
+                        last = self.http.patch(url, content=chunk, headers={
+                            **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
+                            "Upload-Checksum": f"sha256 {check}"})
+                    except httpx.TransportError:
+                        last = None
+                    if last is not None and last.status_code == 204:
+                        offset = int(last.headers["Upload-Offset"])
+                        bar.n = offset
+                        bar.refresh()
+                        continue
+                    if last is not None and 400 <= last.status_code < 500 and last.status_code not in (409, 423, 460):
+                        self._remember(key, None)
+                        raise E4PError(last.status_code, _detail(last), "PATCH", url)
+                    # lost connection, a 5xx, a wrong offset or a corrupted chunk: ask where we are, go on
+                    offset = self._tus_offset(url, tus)
+        finally:
+            bar.close()
+        self._remember(key, None)
+        ds_id = last.headers.get("E4P-Dataset-Id") if last is not None else None
+        if ds_id is None:
+            ds_id = self._json("GET", "/uploads/" + url.rstrip("/").rsplit("/", 1)[1])["dataset_id"]
+        return self.dataset(int(ds_id))
+
+    def _tus_offset(self, url: str, tus: dict) -> int:
+        return int(self.request("HEAD", url, headers=tus).headers["Upload-Offset"])
+
+    def datasets(self, project: str, source: str | None = None) -> list[dict]:
+        return self._json("GET", f"/projects/{project}/datasets", params={"source": source} if source else None)
+
+    def dataset(self, dataset_id: int) -> dict:
+        return self._json("GET", f"/datasets/{dataset_id}")
+
+    def delete_dataset(self, dataset_id: int) -> None:
+        self.request("DELETE", f"/datasets/{dataset_id}")
+
+    # ------------------------------------------------------------ jobs
+    def submit(self, project: str, kind: str, params: dict | None = None, **kw) -> dict:
+        return self._json("POST", f"/projects/{project}/jobs", json={"kind": kind, "params": params or {}, **kw})
+
+    def diagnose(self, project: str, which: str = "pm", **params) -> dict:
+        if which not in ("pm", "tm"):
+            raise ValueError("which must be 'pm' or 'tm'")
+        return self.submit(project, f"diagnose_{which}", params)
+
+    def train(self, project: str, admission: str | dict = "e4p", **params) -> dict:
+        return self.submit(project, "train", {"admission": admission, **params})
+
+    def evaluate(self, project: str, run_id: int, **params) -> dict:
+        return self.submit(project, "evaluate", {"run_id": run_id, **params})
+
+    def job(self, job_id: int) -> dict:
+        return self._json("GET", f"/jobs/{job_id}")
+
+    def jobs(self, project: str | None = None, status: str | None = None, kind: str | None = None,
+             limit: int = 100) -> list[dict]:
+        q = {k: v for k, v in {"project": project, "status": status, "kind": kind, "limit": limit}.items() if v}
+        return self._json("GET", "/jobs", params=q)
+
+    def cancel(self, job_id: int) -> dict:
+        return self._json("POST", f"/jobs/{job_id}/cancel", idempotent=False)
+
+    def wait(self, job: dict | int, *, timeout: float | None = None, poll: float = 0.5, max_poll: float = 5.0,
+             progress: bool | None = None, on_update: Callable[[dict], None] | None = None) -> dict:
+        """Poll a job until it ends (backing off to `max_poll` seconds); returns the final job."""
+        from tqdm import tqdm
+
+        job_id = job["id"] if isinstance(job, dict) else int(job)
+        enabled = (os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()) if progress is None else progress
+        bar = tqdm(total=100, desc=f"job {job_id}", disable=not enabled, file=sys.stderr,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        delay = poll
+        try:
+            while True:
+                j = self.job(job_id)
+                bar.n = round(100 * j["progress"])
+                bar.set_postfix_str(f"{j['status']}: {j['message']}"[:80])
+                if on_update:
+                    on_update(j)
+                if j["status"] in TERMINAL:
+                    return j
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"job {job_id} still {j['status']} after {timeout} s: {j['message']}")
+                time.sleep(delay)
+                delay = min(delay * 1.5, max_poll)
+        finally:
+            bar.close()
+
+    # ------------------------------------------------------------ results
+    def boundaries(self, project: str) -> dict:
+        return self._json("GET", f"/projects/{project}/boundaries")
+
+    def boundary_history(self, project: str, kind: str | None = None) -> list[dict]:
+        return self._json("GET", f"/projects/{project}/boundaries/history", params={"kind": kind} if kind else None)
+
+    def curves(self, project: str, kind: str, job_id: int | None = None) -> dict:
+        q = {"kind": kind, **({"job_id": job_id} if job_id else {})}
+        return self._json("GET", f"/projects/{project}/curves", params=q)
+
+    def post_reliance_curves(self, project: str, t, d_act, d_ctx, **extra) -> dict:
+        body = {"t": list(map(float, t)), "d_act": list(map(float, d_act)), "d_ctx": list(map(float, d_ctx)), **extra}
+        return self._json("POST", f"/projects/{project}/curves", json=body)
+
+    def admission(self, project: str, format: str = "json"):
+        r = self.request("GET", f"/projects/{project}/admission", params={"format": format})
+        return r.json() if format == "json" else r.text
+
+    def runs(self, project: str | None = None) -> list[dict]:
+        return self._json("GET", "/runs", params={"project": project} if project else None)
+
+    def run(self, run_id: int) -> dict:
+        return self._json("GET", f"/runs/{run_id}")
+
+    def metrics(self, run_id: int) -> dict:
+        """The whole loss curve, following the server's pages."""
+        out: dict[str, list] = {"step": [], "loss": [], "val_loss": [], "lr": []}
+        after = 0
+        while True:
+            page = self._json("GET", f"/runs/{run_id}/metrics", params={"after_step": after, "limit": 1000})
+            for k in out:
+                out[k] += page[k]
+            if page["next_after_step"] is None:
+                return {"run_id": run_id, **out}
+            after = page["next_after_step"]
+
+    def checkpoint(self, run_id: int, dest: str | Path) -> Path:
+        """Download a run's policy weights, checking them against the server's SHA-256."""
+        dest = Path(dest)
+        r = self.request("GET", f"/runs/{run_id}/checkpoint")
+        want = r.headers["X-Checkpoint-SHA256"]
+        if hashlib.sha256(r.content).hexdigest() != want:
+            raise E4PError(None, f"checkpoint of run {run_id} arrived corrupted (sha256 mismatch)", "GET", "checkpoint")
+        tmp = dest.with_name(dest.name + ".part")
+        tmp.write_bytes(r.content)
+        os.replace(tmp, dest)
+        return dest
+
+    def compare(self, project: str, run_ids: list[int]) -> dict:
+        return self._json("GET", f"/projects/{project}/runs/compare", params={"ids": ",".join(map(str, run_ids))})
+
+
+def _detail(r: httpx.Response):
+    try:
+        return r.json().get("detail", r.text)
+    except (ValueError, AttributeError):
+        return r.text or r.reason_phrase

@@ -1,0 +1,189 @@
+"""e4p.client.Client and the station CLI against the real server process."""
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import pytest
+
+from e4p.client import Client, E4PError
+from e4p.data import write_lerobot, write_parquet
+
+from ..helpers import ADMIN, ROOT, gaussian_frames, make_frames
+
+
+@pytest.fixture
+def live(service, tmp_path):
+    service.start_server(workers=1)
+    c = Client(service.url, ADMIN, state_dir=tmp_path / "state", backoff=0.2, retries=8)
+    yield service, c
+    c.close()
+
+
+def test_every_call_of_the_contract(live, tmp_path):
+    svc, c = live
+    assert c.healthz() == {"status": "ok"}
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    assert [p["name"] for p in c.projects()] == ["p"] and c.project("p")["action_horizon"] == 2
+    pt = c.upload(write_parquet(gaussian_frames(10, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "p", "pt")
+    folder = write_lerobot(gaussian_frames(6, 30, 2, 2.0, 2), tmp_path / "pm_lerobot")
+    with pytest.raises(E4PError) as e:  # a folder, packed on the fly, but with a task index pt lacks
+        c.upload(folder, "p", "pm")
+    assert e.value.status == 422 and "must share one layout" in str(e.value)
+    c.create_project("q", action_horizon=2)
+    assert c.upload(folder, "q", "pm", name="umi-day1", resumable=False)["format"] == "lerobot-v3.0"
+    pm = c.upload(write_parquet(gaussian_frames(6, 30, 2, 2.0, 2), tmp_path / "pm.parquet"), "p", "pm",
+                  name="umi-day1", resumable=False)
+    assert pm["name"] == "umi-day1"
+    assert {d["id"] for d in c.datasets("p")} == {pt["id"], pm["id"]} and c.dataset(pt["id"])["n_episodes"] == 10
+    assert [d["id"] for d in c.datasets("p", source="pm")] == [pm["id"]]
+
+    job = c.wait(c.submit("p", "describe", {"dataset_id": pt["id"]}), timeout=60)
+    assert job["status"] == "succeeded" and c.job(job["id"])["result"]["dataset_id"] == pt["id"]
+    assert [j["id"] for j in c.jobs(project="p", kind="describe")] == [job["id"]]
+
+    assert c.boundaries("p") == {"t_pm": None, "t_tm": None}
+    r = c.post_reliance_curves("p", [0, 0.5, 1], [1, 0.4, 0], [0, 0.6, 1], source="lab probe")
+    assert c.boundaries("p")["t_tm"]["value"] == pytest.approx(r["t_tm"]["value"])
+    assert c.curves("p", "reliance")["source"] == "lab probe"
+    assert len(c.boundary_history("p", "t_tm")) == 1
+    assert c.admission("p")["tm"] == [0.0, r["t_tm"]["value"]] and "TimeSampler" in c.admission("p", "lerobot")
+    pm_job = c.wait(c.diagnose("p", "pm", n_bootstrap=20, steps=100), timeout=120)
+    assert pm_job["status"] == "succeeded" and c.curves("p", "auc", job_id=pm_job["id"])["job_id"] == pm_job["id"]
+
+    run_job = c.wait(c.train("p", "e4p", sources=["pt", "pm"], steps=40, log_every=10), timeout=120)
+    assert run_job["status"] == "succeeded", run_job
+    run_id = run_job["result"]["run_id"]
+    assert c.run(run_id)["windows"]["pm"][0] == pytest.approx(c.boundaries("p")["t_pm"]["value"])
+    assert c.metrics(run_id)["step"] == [10, 20, 30, 40]
+    assert c.checkpoint(run_id, tmp_path / "policy.safetensors").stat().st_size == c.run(run_id)["checkpoint_size"]
+    ev = c.wait(c.evaluate("p", run_id), timeout=60)
+    assert c.compare("p", [run_id])["runs"][0]["action_mse"] == ev["result"]["action_mse"]
+    assert [r["id"] for r in c.runs("p")] == [run_id]
+
+    long = c.train("p", "native", steps=100000)
+    assert c.cancel(long["id"])["cancel_requested"] is True
+    assert c.wait(long, timeout=30)["status"] == "cancelled"
+
+    k = c.create_key("reader", ["read"], ["p"])
+    assert any(x["id"] == k["id"] for x in c.keys())
+    assert c.revoke_key(k["id"])["revoked_at"] is not None
+    c.delete_dataset(pm["id"])
+    with pytest.raises(E4PError) as e:
+        c.dataset(pm["id"])
+    assert e.value.status == 404
+
+
+def test_refusals_carry_the_servers_message(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    reader = Client(svc.url, c.create_key("reader", ["read"], ["p"])["key"], state_dir=tmp_path / "s2")
+    with pytest.raises(E4PError) as e:
+        reader.upload(write_parquet(make_frames(), tmp_path / "a.parquet"), "p", "pt")
+    assert e.value.status == 403 and "lacks the 'upload' scope" in str(e.value)
+    (tmp_path / "bad.bin").write_bytes(b"not a dataset at all")
+    with pytest.raises(E4PError) as e:
+        c.upload(tmp_path / "bad.bin", "p", "pt")
+    assert e.value.status == 422 and "not a Parquet file, zip or tar" in str(e.value)
+    for src, seed in (("pt", 1), ("pm", 2)):
+        c.upload(write_parquet(gaussian_frames(4, 20, 2, 1.0, seed), tmp_path / f"{src}.parquet"), "p", src)
+    with pytest.raises(E4PError) as e:
+        c.train("p", "e4p")
+    assert e.value.status == 409 and "has no t_pm yet" in str(e.value)
+
+
+class LoseFirstAnswer(httpx.HTTPTransport):
+    """A real connection whose first answer to a matching request is lost on the way back."""
+
+    def __init__(self, match: str):
+        super().__init__()
+        self.match, self.lost = match, 0
+
+    def handle_request(self, request):
+        response = super().handle_request(request)
+        if request.method == "POST" and self.match in request.url.path and not self.lost:
+            response.read()
+            self.lost += 1
+            raise httpx.ReadError("connection reset after the server answered", request=request)
+        return response
+
+
+def test_retries_after_a_lost_answer_do_not_duplicate(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    body = write_parquet(make_frames(), tmp_path / "a.parquet")
+    for match in ("/datasets", "/jobs"):
+        flaky = Client(svc.url, ADMIN, transport=LoseFirstAnswer(match), backoff=0.1, state_dir=tmp_path / "s")
+        if match == "/datasets":
+            ds = flaky.upload(body, "p", "pt", resumable=False)
+        else:
+            flaky.submit("p", "describe", {"dataset_id": ds["id"]})
+        assert flaky.http._transport.lost == 1
+    assert len(c.datasets("p")) == 1 and len(c.jobs(project="p")) == 1
+
+
+def test_resumable_upload_survives_a_server_restart(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(400, 300, 2, 1.0, 3), tmp_path / "big.parquet")
+    size = path.stat().st_size
+    part_dir = svc.data_dir / "uploads"
+
+    def crash_midway():
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            parts = list(part_dir.glob("*.part"))
+            if parts and parts[0].stat().st_size >= size // 3:
+                svc.server.kill()
+                svc.start_server(workers=0)
+                return
+            time.sleep(0.01)
+
+    t = threading.Thread(target=crash_midway)
+    t.start()
+    ds = c.upload(path, "p", "pt", chunk_size=256 * 1024)
+    t.join()
+    assert ds["size_bytes"] == size and ds["n_episodes"] == 400
+    # the restarted server received only the rest of the file, not all of it again
+    received = next(float(line.split()[-1]) for line in httpx.get(svc.url + "/metrics").text.splitlines()
+                    if line.startswith("e4p_upload_bytes_total"))
+    assert 0 < received < size
+
+
+def _cli(svc, *args, env_extra=None):
+    env = {**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT), "COLUMNS": "200",
+           **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], env=env, capture_output=True, text=True,
+                          cwd=ROOT, timeout=120)
+
+
+def test_station_cli(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(20, 30, 2, 1.0, 1), tmp_path / "pt.parquet")
+    r = _cli(svc, "upload", str(path), "--project", "p", "--source", "pt", env_extra={"E4P_PROGRESS": "1",
+                                                                                       "E4P_STATE_DIR": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    assert "100%" in r.stderr and "upload pt.parquet" in r.stderr  # the progress bar
+    assert "pt.parquet" in r.stdout  # the table
+    (tmp_path / "bad.bin").write_bytes(b"garbage")
+    r = _cli(svc, "upload", str(tmp_path / "bad.bin"), "--project", "p", "--source", "pt")
+    assert r.returncode == 1 and "422" in r.stderr and "not a Parquet file, zip or tar" in r.stderr
+    r = _cli(svc, "boundaries", "p", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout) == {"t_pm": None, "t_tm": None}
+    r = _cli(svc, "train", "p", "--admission", "native", "--steps", "20", "--wait", "--json")
+    assert r.returncode == 0, r.stderr
+    job = json.loads(r.stdout)
+    assert job["status"] == "succeeded"
+    r = _cli(svc, "runs", "compare", "p", str(job["result"]["run_id"]), "--json")
+    assert json.loads(r.stdout)["runs"][0]["admission"] == "native"
+    r = _cli(svc, "jobs", "--project", "p", "--json")
+    assert [j["kind"] for j in json.loads(r.stdout)] == ["train"]
+    r = _cli(svc, "admission", "p", "--format", "openpi")
+    assert r.returncode == 0 and "PI0Pytorch" in r.stdout
+    r = _cli(svc, "job", "999", "--json")
+    assert r.returncode == 1 and "no job with id 999" in r.stderr
