@@ -9,6 +9,7 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 from worker.registry import load_plugins
 
@@ -51,9 +52,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": "internal error; the server logged it and is still serving"}, status_code=500)
 
     for r in (projects.router, datasets.router, uploads.router, jobs.router, results.router, runs.router,
-              keys.router, ops.router):
+              keys.router, keys.whoami_router, ops.router):
         app.include_router(r, prefix="/api/v1")
     app.include_router(ops.router)  # /healthz and /metrics at the root too, where probes look
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/", include_in_schema=False)
     def dashboard() -> FileResponse:

@@ -55,6 +55,7 @@ class DatasetOut(Out):
     n_frames: int
     features: dict
     stats: dict
+    created_by: int | None = None  # the id of the key that uploaded it
     created_at: datetime
 
 

@@ -36,3 +36,11 @@ def service(tmp_path):
                   E4P_PLUGINS="tests.plugins.sleepy")
     yield svc
     svc.close()
+
+
+@pytest.hookimpl(tryfirst=True, hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    # lets fixtures see whether the test failed (the dashboard tests screenshot on failure)
+    outcome = yield
+    rep = outcome.get_result()
+    setattr(item, "rep_" + rep.when, rep)

@@ -39,3 +39,13 @@ def revoke(key_id: RowId, request: Request, key: CurrentKey, db: DbDep) -> ApiKe
         row = s.get(ApiKey, key_id)
     request.app.state.key_cache.clear()
     return row
+
+
+whoami_router = APIRouter(tags=["keys"])
+
+
+@whoami_router.get("/whoami")
+def whoami(key: CurrentKey) -> dict:
+    """The calling key's name, scopes and projects (the dashboard hides what it may not do)."""
+    return {"id": key.key_id, "name": key.name, "scopes": sorted(key.scopes),
+            "projects": list(key.projects) if key.projects is not None else None}

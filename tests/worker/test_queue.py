@@ -101,7 +101,7 @@ def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
         jid = _sleep_job(c, 60)
         _wait_status(c, jid, "running")
         w.signal(signal.SIGTERM)
-        assert w.p.wait(20) == 0
+        assert w.p.wait(60) == 0  # generous: a loaded CI machine once took over 20 s to exit
         job = c.get(f"/jobs/{jid}").json()
         assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"]
 

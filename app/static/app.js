@@ -1,0 +1,159 @@
+// The e4p dashboard: only the public API, with the user's key kept in sessionStorage.
+"use strict";
+const API = "/api/v1";
+const state = { key: sessionStorage.getItem("e4p-key") || "", me: null, project: null, runId: null };
+const charts = {};
+window.e4pCharts = charts; // the browser tests read the charts' points from here
+
+const $ = (id) => document.getElementById(id);
+const fmt = (v, d = 3) => (v === null || v === undefined ? "–" : typeof v === "number" ? v.toFixed(d) : String(v));
+const short = (o) => JSON.stringify(o, (k, v) => (typeof v === "number" ? +v.toFixed(3) : v));
+const esc = (s) => String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
+
+async function api(path, opts = {}) {
+  const r = await fetch(API + path, { ...opts, headers: { Authorization: "Bearer " + state.key, ...(opts.headers || {}) } });
+  if (!r.ok) {
+    let detail = r.statusText;
+    try { const j = await r.json(); detail = typeof j.detail === "string" ? j.detail : (j.detail.msg || JSON.stringify(j.detail)); } catch (e) {}
+    const err = new Error(`${r.status}: ${detail}`); err.status = r.status; throw err;
+  }
+  return r.json();
+}
+
+function showError(e) { const el = $("error"); el.hidden = !e; el.textContent = e ? String(e.message || e) : ""; }
+
+function table(el, columns, rows) {
+  el.innerHTML = "<tr>" + columns.map(([h]) => `<th>${esc(h)}</th>`).join("") + "</tr>" +
+    rows.map((r) => "<tr>" + columns.map(([, f]) => `<td>${f(r)}</td>`).join("") + "</tr>").join("");
+}
+
+function lineChart(id, datasets, yLabel) {
+  const cfg = {
+    type: "line", data: { datasets },
+    options: {
+      animation: false, parsing: false, responsive: true,
+      scales: { x: { type: "linear", min: 0, max: 1, title: { display: true, text: "flow time t" } },
+                y: { title: { display: true, text: yLabel } } },
+      plugins: { legend: { labels: { filter: (item) => !item.text.startsWith("_") } } },
+      elements: { point: { radius: 0 } },
+    },
+  };
+  if (charts[id]) { charts[id].data.datasets = datasets; charts[id].update(); return; }
+  charts[id] = new Chart($("chart-" + id), cfg);
+}
+
+const pts = (xs, ys) => xs.map((x, i) => ({ x, y: ys[i] }));
+const vline = (x, label, color) => ({ label, data: [{ x, y: 0 }, { x, y: 1 }], borderColor: color, borderDash: [6, 4], borderWidth: 2 });
+
+function drawAuc(c, tpm) {
+  if (!c) { lineChart("auc", [], "AUC"); return; }
+  const sigma = tpm ? tpm.sigma : 0.05;
+  lineChart("auc", [
+    { label: "AUC(t)", data: pts(c.t, c.auc), borderColor: "#2a6df4", borderWidth: 2 },
+    { label: "_band low", data: pts(c.t, c.ci_low), borderColor: "transparent" },
+    { label: "95% band", data: pts(c.t, c.ci_high), borderColor: "transparent", backgroundColor: "#2a6df433", fill: "-1" },
+    { label: "_sigma low", data: [{ x: 0, y: 0.5 - sigma }, { x: 1, y: 0.5 - sigma }], borderColor: "transparent" },
+    { label: "chance ± σ", data: [{ x: 0, y: 0.5 + sigma }, { x: 1, y: 0.5 + sigma }], borderColor: "transparent", backgroundColor: "#8884", fill: "-1" },
+    ...(tpm ? [vline(tpm.value, `t_pm = ${tpm.value.toFixed(3)}`, "#d12")] : []),
+  ], "AUC");
+}
+
+function drawReliance(c, ttm) {
+  if (!c) { lineChart("reliance", [], "reliance"); return; }
+  const band = (lo, hi, color) => lo && hi ? [
+    { label: "_lo", data: pts(c.t, lo), borderColor: "transparent" },
+    { label: "_hi", data: pts(c.t, hi), borderColor: "transparent", backgroundColor: color, fill: "-1" }] : [];
+  lineChart("reliance", [
+    { label: "d_act(t)", data: pts(c.t, c.d_act), borderColor: "#1f77b4", borderWidth: 2 },
+    ...band(c.d_act_low, c.d_act_high, "#1f77b433"),
+    { label: "d_ctx(t)", data: pts(c.t, c.d_ctx), borderColor: "#ff7f0e", borderWidth: 2 },
+    ...band(c.d_ctx_low, c.d_ctx_high, "#ff7f0e33"),
+    ...(ttm ? [vline(ttm.value, `t_tm = ${ttm.value.toFixed(3)}`, "#2a2")] : []),
+  ], "reliance");
+}
+
+async function optional(path) {
+  try { return await api(path); } catch (e) { if (e.status === 404) return null; throw e; }
+}
+
+function boundaryCard(kind, b) {
+  $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
+  $(kind + "-meta").innerHTML = b
+    ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ' · <span class="stale">stale</span>' : "")
+    : "not diagnosed yet";
+}
+
+async function refresh() {
+  if (!state.project) return;
+  const p = encodeURIComponent(state.project);
+  const [b, win, datasets, jobs, history, runs, auc, rel] = await Promise.all([
+    api(`/projects/${p}/boundaries`), api(`/projects/${p}/admission`), api(`/projects/${p}/datasets`),
+    api(`/jobs?project=${p}&limit=50`), api(`/projects/${p}/boundaries/history`), api(`/runs?project=${p}`),
+    optional(`/projects/${p}/curves?kind=auc`), optional(`/projects/${p}/curves?kind=reliance`)]);
+  boundaryCard("t_pm", b.t_pm); boundaryCard("t_tm", b.t_tm);
+  $("windows").innerHTML = Object.entries(win).map(([s, w]) => `${s}: ${w ? `[${fmt(w[0])}, ${fmt(w[1])}]` : "–"}`).join("<br>");
+  drawAuc(auc, b.t_pm); drawReliance(rel, b.t_tm);
+  table($("datasets"), [["id", (d) => d.id], ["source", (d) => d.source], ["name", (d) => esc(d.name)],
+    ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
+    ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")]],
+    [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
+  const admin = state.me && state.me.scopes.includes("admin");
+  table($("jobs"), [["id", (j) => j.id], ["kind", (j) => j.kind], ["status", (j) => j.status],
+    ["progress", (j) => `<progress max="1" value="${j.progress}"></progress> ${Math.round(100 * j.progress)}%`],
+    ["message", (j) => esc(j.message)], ["attempts", (j) => j.attempts],
+    ["", (j) => admin && (j.status === "queued" || j.status === "running") ? `<button class="cancel" data-job="${j.id}">cancel</button>` : ""]], jobs);
+  table($("history"), [["kind", (h) => h.kind], ["value", (h) => fmt(h.value)], ["interval", (h) => `[${fmt(h.ci_low)}, ${fmt(h.ci_high)}]`],
+    ["job", (h) => esc(h.job_id ?? "external")], ["datasets", (h) => esc(JSON.stringify(h.dataset_ids))], ["stale", (h) => (h.stale ? "yes" : "")],
+    ["computed", (h) => esc(h.computed_at)]], history);
+  let compare = { runs: [] };
+  if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
+  table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
+    ["admission", (r) => esc(r.admission)], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
+    ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)]], compare.runs);
+  const runId = state.runId || (runs[0] && runs[0].id);
+  if (runId) {
+    const m = await api(`/runs/${runId}/metrics?limit=10000`);
+    $("loss-caption").textContent = `Loss curve of run ${runId}`;
+    const lc = { animation: false, parsing: false, aspectRatio: 4, scales: { x: { type: "linear", title: { display: true, text: "step" } }, y: { type: "logarithmic" } }, elements: { point: { radius: 0 } } };
+    const data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4" },
+      { label: "validation loss", data: pts(m.step, m.val_loss).filter((q) => q.y !== null), borderColor: "#d12" }];
+    if (charts.loss) { charts.loss.data.datasets = data; charts.loss.update(); } else charts.loss = new Chart($("chart-loss"), { type: "line", data: { datasets: data }, options: lc });
+  }
+}
+
+async function selectProject(name) {
+  state.project = name;
+  $("project").hidden = false;
+  $("project-name").textContent = name;
+  document.querySelectorAll("#projects button").forEach((b) => b.classList.toggle("active", b.dataset.name === name));
+  await refresh();
+}
+
+async function start() {
+  showError(null);
+  try {
+    state.me = await api("/whoami");
+    $("whoami").textContent = `${state.me.name} (${state.me.scopes.join(", ")})`;
+    const projects = await api("/projects");
+    $("projects").innerHTML = projects.map((p) => `<button data-name="${esc(p.name)}">${esc(p.name)}</button>`).join("") || "no projects yet";
+    if (projects.length) await selectProject(state.project || projects[0].name);
+  } catch (e) { showError(e); }
+}
+
+$("login").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  state.key = $("key").value.trim();
+  sessionStorage.setItem("e4p-key", state.key);
+  start();
+});
+$("projects").addEventListener("click", (ev) => { if (ev.target.dataset.name) selectProject(ev.target.dataset.name).catch(showError); });
+$("jobs").addEventListener("click", async (ev) => {
+  const id = ev.target.dataset.job;
+  if (!id) return;
+  try { await api(`/jobs/${id}/cancel`, { method: "POST" }); await refresh(); } catch (e) { showError(e); }
+});
+$("runs").addEventListener("click", (ev) => { if (ev.target.dataset.run) { ev.preventDefault(); state.runId = +ev.target.dataset.run; refresh().catch(showError); } });
+
+$("key").value = state.key;
+if (state.key) start();
+setInterval(() => { if (state.project && !document.hidden) refresh().catch(showError); }, 2000); // live updates by polling

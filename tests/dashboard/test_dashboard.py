@@ -1,0 +1,90 @@
+"""The dashboard in a real browser: Playwright driving Debian's headless chromium."""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from e4p.client import Client
+from e4p.data import write_parquet
+
+from ..helpers import ADMIN, ROOT, gaussian_frames, wait_until
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = ROOT / "tests" / "artifacts"
+
+sync_api = pytest.importorskip("playwright.sync_api")
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian's chromium is not installed (.ci/run installs it)", allow_module_level=True)
+
+
+@pytest.fixture
+def browser():
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
+                               args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser, request):
+    ctx = browser.new_context(viewport={"width": 1400, "height": 1800})
+    pg = ctx.new_page()
+    yield pg
+    if getattr(request.node, "rep_call", None) is not None and request.node.rep_call.failed:
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        pg.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
+    ctx.close()
+
+
+@pytest.fixture
+def diagnosed(service, tmp_path):
+    """A project whose pt and pm datasets have been uploaded and diagnosed."""
+    service.start_server(workers=1)
+    c = Client(service.url, ADMIN, state_dir=tmp_path / "state")
+    c.create_project("atx", action_horizon=2)
+    for src, scale, seed in (("pt", 0.5, 1), ("pm", 1.0, 2)):
+        c.upload(write_parquet(gaussian_frames(40, 30, 2, scale, seed), tmp_path / f"{src}.parquet"), "atx", src)
+    wait_until(lambda: c.boundaries("atx")["t_pm"], 240, "t_pm")
+    yield service, c
+    c.close()
+
+
+def _login(page, url, key):
+    page.goto(url + "/")
+    page.fill("#key", key)
+    page.click("#login button")
+
+
+def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, page):
+    svc, c = diagnosed
+    _login(page, svc.url, ADMIN)
+    b = c.boundaries("atx")
+    page.wait_for_function("document.getElementById('t_pm-value').textContent !== '–'", timeout=15000)
+    assert page.text_content("#t_pm-value") == f"{b['t_pm']['value']:.3f}"
+    curve = c.curves("atx", "auc")
+    points = page.evaluate("window.e4pCharts.auc.data.datasets[0].data")
+    assert [p["x"] for p in points] == pytest.approx(curve["t"])
+    assert [p["y"] for p in points] == pytest.approx(curve["auc"])
+    marked = page.evaluate("window.e4pCharts.auc.data.datasets.find(d => d.label.startsWith('t_pm')).data[0].x")
+    assert marked == pytest.approx(b["t_pm"]["value"])
+    assert "pt" in page.text_content("#datasets") and "pm" in page.text_content("#datasets")
+    assert "diagnose_pm" in page.text_content("#jobs")
+    assert page.text_content("#windows").startswith("pt: [0.000, 1.000]")
+
+
+def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
+    svc, c = diagnosed
+    job = c.train("atx", "native", steps=100000)
+    reader = c.create_key("viewer", ["read"], ["atx"])["key"]
+    _login(page, svc.url, reader)
+    page.wait_for_selector(f"#jobs >> text=train", timeout=15000)
+    assert page.locator("button.cancel").count() == 0  # a read-only key sees no cancel button
+    admin_page = browser.new_page()
+    _login(admin_page, svc.url, ADMIN)
+    admin_page.wait_for_selector(f"button.cancel[data-job='{job['id']}']", timeout=15000)
+    admin_page.click(f"button.cancel[data-job='{job['id']}']")
+    assert c.wait(job, timeout=30)["status"] == "cancelled"
+    admin_page.close()
