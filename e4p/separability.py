@@ -51,24 +51,28 @@ class SeparabilityResult:
 
 
 class TimeConditionedClassifier(nn.Module):
-    """MLP on [x_t, x_t², (Δ_h x_t)², sinusoidal embedding of t] → logit of 'pm'.
+    """MLP on x_t, per-dimension chunk statistics of x_t, and an embedding of t → logit of 'pm'.
 
-    Precision mismatch is mostly excess variance: calibration offsets (seen in
-    x_t²) and high-frequency jitter along the chunk (seen in the squared
-    differences between consecutive steps, Δ_h). An MLP on x_t alone learns
-    either slowly; these features make both first-order.
+    Precision mismatch shows mostly as excess variance: calibration offsets
+    (a shift shared along the chunk: the squared chunk mean), imprecise
+    positions (the mean square) and high-frequency jitter (the log mean square
+    of step-to-step differences). Those 3·d statistics, pooled over the H
+    steps, make it first-order and generalise from few episodes; per-element
+    squares of all H·d inputs let the MLP memorise training chunks instead.
     """
 
     def __init__(self, horizon: int, action_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
         super().__init__()
         self.time = SinusoidalTime(time_dim)
         n = horizon * action_dim
-        self.net = mlp([2 * n + (horizon - 1) * action_dim + time_dim] + [hidden] * depth + [1])
+        self.net = mlp([n + 3 * action_dim + time_dim] + [hidden] * depth + [1])
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        dx = (x[:, 1:] - x[:, :-1]).flatten(1)
-        x = x.flatten(1)
-        return self.net(torch.cat([x, x * x, torch.log(dx * dx + 1e-4), self.time(t)], dim=-1)).squeeze(-1)
+        # x: [B, H, d]
+        mean_sq = (x * x).mean(1)
+        sq_mean = x.mean(1) ** 2
+        jitter = torch.log(((x[:, 1:] - x[:, :-1]) ** 2).mean(1) + 1e-4) if x.shape[1] > 1 else torch.zeros_like(mean_sq)
+        return self.net(torch.cat([x.flatten(1), mean_sq, sq_mean, jitter, self.time(t)], dim=-1)).squeeze(-1)
 
     def train_on(self, X0, X1, fit0, fit1, val0, val1, *, steps: int, batch_size: int, lr: float,
                  gen: torch.Generator, report: Progress, eval_every: int = 100) -> float:
@@ -165,8 +169,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
     fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
     model = TimeConditionedClassifier(a_pt.shape[1], a_pt.shape[2], hidden).to(dev)
-    model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
-                   batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
+    best_val = model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
+                              batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
 
     # held-out evaluation: a fixed subsample (for cost), several noise draws per grid point
     te_pt = _cap(te_pt, pt.episode, max_eval_chunks // 2, rng)
@@ -207,6 +211,12 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     curve = fitted if fit == "monotone" else auc
     by_fit = {name: first_within(grid, np.abs(c - 0.5), sigma) for name, c in (("raw", auc), ("monotone", fitted))}
     warnings: list[str] = []
+    if best_val >= np.log(2) - 0.002:
+        # early stopping kept (nearly) the untrained classifier: "chance everywhere" is then a
+        # statement about the classifier, not about the data, and t_pm = 0 would admit pm everywhere
+        warnings.append(f"the classifier never beat chance on held-out training episodes (validation loss "
+                        f"{best_val:.3f} ≥ ln 2): with this little data a low t_pm is not evidence that pm "
+                        "matches pt")
     t_pm = by_fit[fit]
     if t_pm is None:
         warnings.append(f"AUC never comes within {sigma} of chance on the grid: pm is separable at every "

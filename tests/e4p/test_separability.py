@@ -86,3 +86,13 @@ def test_bad_inputs_are_refused():
         diagnose_pm(a, gaussian_chunks(4, 5, 3, 2, 1.0, seed=0))
     with pytest.raises(ValueError, match="at least 2"):
         diagnose_pm(a, Chunks.from_arrays(np.zeros((5, 2, 2)), episode=np.zeros(5)))
+
+
+def test_a_classifier_that_never_beat_chance_says_so():
+    # a classifier left (nearly) untrained reads "chance everywhere", t_pm = 0: that must not pass
+    # silently for "pm matches pt", even when the sources really do differ
+    pt = gaussian_chunks(20, 10, 2, 2, 1.0, seed=7)
+    pm = gaussian_chunks(20, 10, 2, 2, 2.0, seed=8)
+    res = diagnose_pm(pt, pm, seed=0, n_bootstrap=20, steps=1)
+    assert any("never beat chance" in w for w in res.warnings)
+    assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=20).warnings
