@@ -51,28 +51,28 @@ class SeparabilityResult:
 
 
 class TimeConditionedClassifier(nn.Module):
-    """MLP on x_t, per-dimension chunk statistics of x_t, and an embedding of t → logit of 'pm'.
+    """MLP on per-dimension statistics of the chunk x_t and an embedding of t → logit of 'pm'.
 
-    Precision mismatch shows mostly as excess variance: calibration offsets
-    (a shift shared along the chunk: the squared chunk mean), imprecise
-    positions (the mean square) and high-frequency jitter (the log mean square
-    of step-to-step differences). Those 3·d statistics, pooled over the H
-    steps, make it first-order and generalise from few episodes; per-element
-    squares of all H·d inputs let the MLP memorise training chunks instead.
+    Precision mismatch shows as shifted or excess variance: calibration offsets
+    (the chunk mean and its square), imprecise positions (the mean square) and
+    high-frequency jitter (the log mean square of step-to-step differences).
+    These 4·d statistics, pooled over the H steps, make each first-order and
+    generalise from few episodes. Feeding the raw H·d chunk as well let the MLP
+    tell training *episodes* apart by their trajectories and memorise their
+    labels: its held-out loss rose above chance and t_pm read 0.
     """
 
     def __init__(self, horizon: int, action_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
         super().__init__()
         self.time = SinusoidalTime(time_dim)
-        n = horizon * action_dim
-        self.net = mlp([n + 3 * action_dim + time_dim] + [hidden] * depth + [1])
+        self.net = mlp([4 * action_dim + time_dim] + [hidden] * depth + [1])
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         # x: [B, H, d]
+        mean = x.mean(1)
         mean_sq = (x * x).mean(1)
-        sq_mean = x.mean(1) ** 2
-        jitter = torch.log(((x[:, 1:] - x[:, :-1]) ** 2).mean(1) + 1e-4) if x.shape[1] > 1 else torch.zeros_like(mean_sq)
-        return self.net(torch.cat([x.flatten(1), mean_sq, sq_mean, jitter, self.time(t)], dim=-1)).squeeze(-1)
+        jitter = torch.log(((x[:, 1:] - x[:, :-1]) ** 2).mean(1) + 1e-4) if x.shape[1] > 1 else torch.zeros_like(mean)
+        return self.net(torch.cat([mean, mean * mean, mean_sq, jitter, self.time(t)], dim=-1)).squeeze(-1)
 
     def train_on(self, X0, X1, fit0, fit1, val0, val1, *, steps: int, batch_size: int, lr: float,
                  gen: torch.Generator, report: Progress, eval_every: int = 100) -> float:
