@@ -138,8 +138,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     `fit="monotone"` (the default) reads t_pm from the least-squares
     non-increasing fit of AUC(t): the Bayes-optimal AUC cannot rise with t, so
     pooling adjacent violators removes held-out noise without bias. Measured on
-    four exact Gaussian cases × 5 seeds (`bench/diagnose.py --fit-accuracy`):
-    mean |t_pm − exact| 0.0056 monotone vs 0.0057 raw, never worse in any case,
+    four exact Gaussian cases × 3 seeds (`bench/diagnose.py --fit-accuracy`):
+    mean |t_pm − exact| 0.0054 monotone vs 0.0055 raw, never worse in any case,
     so monotone is the default; `fit="raw"` reads the raw curve instead. Both
     values are reported (`t_pm_monotone`, `t_pm_raw`).
     """
