@@ -100,11 +100,3 @@ class BlobStore:
 
     def orphans(self, known: set[str]) -> list[Path]:
         return [p for p in self.root.glob("*/*") if p.name not in known]
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()

@@ -30,6 +30,8 @@ from typing import Any, Callable
 
 import httpx
 
+from .hashing import sha256_file
+
 API = "/api/v1"
 TERMINAL = ("succeeded", "failed", "cancelled")
 
@@ -50,14 +52,6 @@ def _progress_bar(total: int, desc: str, enabled: bool | None):
         enabled = os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()
     return tqdm(total=total, desc=desc, unit="B", unit_scale=True, unit_divisor=1024, disable=not enabled,
                 file=sys.stderr)
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
 
 
 def pack_folder(folder: Path, dest_dir: Path) -> Path:

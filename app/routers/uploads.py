@@ -25,7 +25,7 @@ from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Project, Upload
-from ..storage import file_sha256
+from e4p.hashing import sha256_file as file_sha256
 from .common import check_name, check_source, dataset_error
 from ..autodiag import on_dataset_created
 

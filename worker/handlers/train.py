@@ -18,7 +18,8 @@ from pathlib import Path
 from sqlalchemy import delete, select
 
 from app.models import Dataset, Run, RunMetric, utcnow
-from app.storage import BlobStore, file_sha256
+from app.storage import BlobStore
+from e4p.hashing import sha256_file as file_sha256
 from e4p.policy import FlowPolicy
 
 from ..context import Stop
