@@ -5,7 +5,7 @@ from __future__ import annotations
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from .models import Boundary, Project
+from .models import Boundary, Project, iso
 
 KINDS = ("t_pm", "t_tm")
 
@@ -25,7 +25,7 @@ def boundary_out(b: Boundary | None) -> dict | None:
     return {"id": b.id, "value": b.value, "ci_low": b.ci_low, "ci_high": b.ci_high, "sigma": b.sigma,
             "job_id": b.job_id, "curve_id": b.curve_id, "run_id": b.run_id, "dataset_ids": b.dataset_ids,
             "settings": b.settings, "warnings": b.warnings, "stale": b.stale,
-            "computed_at": b.computed_at.isoformat() + "Z"}
+            "computed_at": iso(b.computed_at)}
 
 
 def windows(bounds: dict[str, Boundary | None]) -> dict[str, list[float] | None]:

@@ -13,6 +13,11 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc).replace(tzinfo=None)
 
 
+def iso(v: datetime | None) -> str | None:
+    """A stored (naive UTC) timestamp as the API shows it: ISO 8601 with 'Z'."""
+    return v.isoformat() + "Z" if v is not None else None
+
+
 class Base(DeclarativeBase):
     pass
 

@@ -7,6 +7,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_serializer
 
+from .models import iso
+
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$"
 Source = Literal["pt", "pm", "tm"]
 
@@ -17,7 +19,7 @@ class Out(BaseModel):
     @field_serializer("*", when_used="json", check_fields=False)
     def _times(self, v: Any):
         # timestamps are stored as naive UTC; say so on the wire
-        return v.isoformat() + "Z" if isinstance(v, datetime) else v
+        return iso(v) if isinstance(v, datetime) else v
 
 
 class ProjectCreate(BaseModel):

@@ -45,13 +45,16 @@ class E4PError(Exception):
         super().__init__(f"{status or 'no answer'} from {method} {path}: {msg}")
 
 
+def _show_progress(wanted: bool | None) -> bool:
+    """Progress bars in a terminal (or with E4P_PROGRESS=1), unless asked otherwise."""
+    return (os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()) if wanted is None else wanted
+
+
 def _progress_bar(total: int, desc: str, enabled: bool | None):
     from tqdm import tqdm
 
-    if enabled is None:
-        enabled = os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()
-    return tqdm(total=total, desc=desc, unit="B", unit_scale=True, unit_divisor=1024, disable=not enabled,
-                file=sys.stderr)
+    return tqdm(total=total, desc=desc, unit="B", unit_scale=True, unit_divisor=1024,
+                disable=not _show_progress(enabled), file=sys.stderr)
 
 
 def pack_folder(folder: Path, dest_dir: Path) -> Path:
@@ -302,8 +305,7 @@ class Client:
         from tqdm import tqdm
 
         job_id = job["id"] if isinstance(job, dict) else int(job)
-        enabled = (os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()) if progress is None else progress
-        bar = tqdm(total=100, desc=f"job {job_id}", disable=not enabled, file=sys.stderr,
+        bar = tqdm(total=100, desc=f"job {job_id}", disable=not _show_progress(progress), file=sys.stderr,
                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
         deadline = None if timeout is None else time.monotonic() + timeout
         delay = poll

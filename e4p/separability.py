@@ -62,7 +62,7 @@ class TimeConditionedClassifier(nn.Module):
     labels: its held-out loss rose above chance and t_pm read 0.
     """
 
-    def __init__(self, horizon: int, action_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
+    def __init__(self, action_dim: int, hidden: int = 256, depth: int = 3, time_dim: int = 32):
         super().__init__()
         self.time = SinusoidalTime(time_dim)
         self.net = mlp([4 * action_dim + time_dim] + [hidden] * depth + [1])
@@ -168,13 +168,13 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # classifier can memorise individual chunks, which lowers its held-out AUC
     fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
     fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
-    model = TimeConditionedClassifier(a_pt.shape[1], a_pt.shape[2], hidden).to(dev)
+    model = TimeConditionedClassifier(a_pt.shape[2], hidden).to(dev)
     best_val = model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
                               batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
 
     # held-out evaluation: a fixed subsample (for cost), several noise draws per grid point
-    te_pt = _cap(te_pt, pt.episode, max_eval_chunks // 2, rng)
-    te_pm = _cap(te_pm, pm.episode, max_eval_chunks // 2, rng)
+    te_pt = _cap(te_pt, max_eval_chunks // 2, rng)
+    te_pm = _cap(te_pm, max_eval_chunks // 2, rng)
     A = torch.cat([X_pt[torch.from_numpy(te_pt)], X_pm[torch.from_numpy(te_pm)]])
     y = np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])
     groups = np.concatenate([pt.episode[te_pt], pm.episode[te_pm] + pt.episode.max() + 1])
@@ -207,9 +207,14 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
 
-    fitted = isotonic_nonincreasing(auc)
-    curve = fitted if fit == "monotone" else auc
-    by_fit = {name: first_within(grid, np.abs(c - 0.5), sigma) for name, c in (("raw", auc), ("monotone", fitted))}
+    def read_t_pm(raw_curve: np.ndarray, how: str) -> float | None:
+        """The paper's rule on the raw curve or its monotone fit; None if never within σ."""
+        c = isotonic_nonincreasing(raw_curve) if how == "monotone" else raw_curve
+        return first_within(grid, np.abs(c - 0.5), sigma)
+
+    curve = isotonic_nonincreasing(auc) if fit == "monotone" else auc
+    # never within σ on the grid reads as t_pm = 1: pm admitted nowhere
+    by_fit = {how: read_t_pm(auc, how) for how in ("raw", "monotone")}
     warnings: list[str] = []
     if best_val >= np.log(2) - 0.002:
         # early stopping kept (nearly) the untrained classifier: "chance everywhere" is then a
@@ -217,27 +222,22 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(f"the classifier never beat chance on held-out training episodes (validation loss "
                         f"{best_val:.3f} ≥ ln 2): with this little data a low t_pm is not evidence that pm "
                         "matches pt")
-    t_pm = by_fit[fit]
-    if t_pm is None:
+    if by_fit[fit] is None:
         warnings.append(f"AUC never comes within {sigma} of chance on the grid: pm is separable at every "
                         "flow time, so t_pm = 1 admits it nowhere")
-        t_pm = 1.0
-    boot_t = []
-    for b in boot:
-        c = isotonic_nonincreasing(b) if fit == "monotone" else b
-        tb = first_within(grid, np.abs(c - 0.5), sigma)
-        boot_t.append(1.0 if tb is None else tb)
-    lo, hi = percentile_band(np.asarray(boot_t))
+    by_fit = {how: 1.0 if v is None else v for how, v in by_fit.items()}
+    t_pm = by_fit[fit]
+    boot_t = [read_t_pm(b, fit) for b in boot]
+    lo, hi = percentile_band(np.asarray([1.0 if v is None else v for v in boot_t]))
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
         n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": len(np.unique(pt.episode[te_pt])),
                     "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": len(np.unique(pm.episode[te_pm]))},
-        warnings=warnings, t_pm_raw=1.0 if by_fit["raw"] is None else by_fit["raw"],
-        t_pm_monotone=1.0 if by_fit["monotone"] is None else by_fit["monotone"])
+        warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"])
 
 
-def _cap(index: np.ndarray, episodes: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def _cap(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     if len(index) <= n:
         return index
     return np.sort(rng.choice(index, n, replace=False))

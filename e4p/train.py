@@ -173,8 +173,9 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
         if rank == 0:
             tmp = ckpt.with_name(ckpt.name + ".tmp")
             torch.save({"model": policy.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-                        "scheduler": sched.state_dict(), "generators": gens, "hist": hist, "t_lo": t_lo, "t_hi": t_hi, "losses": losses,
-                        "val_losses": val_losses, "step": step, "config": asdict(config)}, tmp)
+                        "scheduler": sched.state_dict(), "generators": gens, "hist": hist, "t_lo": t_lo,
+                        "t_hi": t_hi, "losses": losses, "val_losses": val_losses, "step": step,
+                        "config": asdict(config)}, tmp)
             os.replace(tmp, ckpt)
 
     stopped = False

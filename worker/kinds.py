@@ -29,16 +29,23 @@ def _float(params: dict, name: str, default: float, lo: float, hi: float, *, ope
     return float(v)
 
 
+def source_dataset_ids(session, project, source: str) -> list[int]:
+    """Every dataset id of `source` in the project, oldest first."""
+    from app.models import Dataset
+
+    return list(session.scalars(select(Dataset.id).where(Dataset.project_id == project.id, Dataset.source == source)
+                                .order_by(Dataset.id)))
+
+
 def _dataset_ids(session, project, source: str, ids, *, required: bool = True) -> list[int]:
     """Check ids (or take all of the project's datasets of `source` when None)."""
     from app.models import Dataset
 
     if ids is None:
-        rows = session.scalars(select(Dataset.id).where(Dataset.project_id == project.id, Dataset.source == source)
-                               .order_by(Dataset.id)).all()
+        rows = source_dataset_ids(session, project, source)
         if required and not rows:
             raise ParamError(f"project {project.name!r} has no {source} dataset yet; upload one first")
-        return list(rows)
+        return rows
     if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) and 0 < i < 2**63
                                             for i in ids) or (required and not ids):
         raise ParamError(f"{source} dataset ids must be a non-empty list of integer ids, got {ids!r}")
@@ -78,7 +85,7 @@ def validate_diagnose_pm(session, project, params: dict) -> dict:
             "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
 
 
-def _succeeded_run(session, project, run_id):
+def _run_with_checkpoint(session, project, run_id):
     from app.models import Run
 
     if not isinstance(run_id, int) or isinstance(run_id, bool) or not 0 < run_id < 2**63:
@@ -94,7 +101,7 @@ def _succeeded_run(session, project, run_id):
 def validate_diagnose_tm(session, project, params: dict) -> dict:
     run_id = params.get("run_id")
     if run_id is not None:
-        _succeeded_run(session, project, run_id)
+        _run_with_checkpoint(session, project, run_id)
     pt = params.get("pt_dataset_ids")
     _dataset_ids(session, project, "pt", pt)
     return {"run_id": run_id, "pt_dataset_ids": pt,
@@ -192,7 +199,7 @@ def validate_evaluate(session, project, params: dict) -> dict:
     if params.get("simulator") is not None:
         raise ParamError("simulator evaluation is not available in this version; evaluate offline on held-out "
                          "pt datasets with params.dataset_ids")
-    run = _succeeded_run(session, project, params.get("run_id"))
+    run = _run_with_checkpoint(session, project, params.get("run_id"))
     ids = _dataset_ids(session, project, "pt", params.get("dataset_ids"))
     return {"run_id": run.id, "dataset_ids": ids, "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
             "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)}

@@ -12,7 +12,7 @@ from worker.registry import ParamError, get_kind
 
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..idempotency import remember, replay
-from ..models import JOB_STATUSES, Job, Project, utcnow
+from ..models import JOB_STATUSES, Job, Project, iso, utcnow
 from ..schemas import JobCreate, JobOut
 
 router = APIRouter(tags=["jobs"])
@@ -21,16 +21,12 @@ router = APIRouter(tags=["jobs"])
 _FIELDS = [c for c in JobOut.model_fields if c != "project"]
 
 
-def _iso(v):
-    return v.isoformat() + "Z" if v is not None else None
-
-
 def job_out(job: Job, project: str | None) -> dict:
     """The job as the contract shows it (JobOut's fields), built directly: this is the
     hottest response in the service, polled by every station."""
     out = {c: getattr(job, c) for c in _FIELDS}
     for c in ("created_at", "started_at", "finished_at"):
-        out[c] = _iso(out[c])
+        out[c] = iso(out[c])
     out["project"] = project
     return out
 

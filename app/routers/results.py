@@ -13,7 +13,7 @@ from e4p.stats import t_tm_from_curves
 
 from ..boundaries import boundary_out, current, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
-from ..models import Boundary, Curve
+from ..models import Boundary, Curve, iso
 
 router = APIRouter(prefix="/projects/{project}", tags=["boundaries"])
 
@@ -38,7 +38,7 @@ def boundary_history(project: str, key: CurrentKey, session: ReadSession,
 
 
 def _curve_out(c: Curve) -> dict:
-    return {"id": c.id, "kind": c.kind, "job_id": c.job_id, "created_at": c.created_at.isoformat() + "Z", **c.data}
+    return {"id": c.id, "kind": c.kind, "job_id": c.job_id, "created_at": iso(c.created_at), **c.data}
 
 
 @router.get("/curves")

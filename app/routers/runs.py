@@ -9,7 +9,7 @@ from fastapi.responses import FileResponse
 from sqlalchemy import select
 
 from ..deps import CurrentKey, ReadSession, RowId, SettingsDep, get_project, require, visible
-from ..models import Project, Run, RunMetric
+from ..models import Project, Run, RunMetric, iso
 from ..storage import BlobStore
 
 router = APIRouter(tags=["runs"])
@@ -21,8 +21,7 @@ def run_out(r: Run, project: str) -> dict:
             "boundary_ids": r.boundary_ids, "dataset_ids": r.dataset_ids, "config": r.config, "step": r.step,
             "t_histograms": r.t_histograms, "t_ranges": r.t_ranges, "checkpoint_sha256": r.checkpoint_sha256,
             "checkpoint_size": r.checkpoint_size, "evaluation": r.evaluation or {},
-            "created_at": r.created_at.isoformat() + "Z",
-            "finished_at": r.finished_at.isoformat() + "Z" if r.finished_at else None}
+            "created_at": iso(r.created_at), "finished_at": iso(r.finished_at)}
 
 
 def _run(session, run_id: int, key) -> tuple[Run, str]:

@@ -60,6 +60,12 @@ def _part(settings, upload_id: str) -> Path:
     return settings.uploads_dir / f"{upload_id}.part"
 
 
+def _offset(settings, up: Upload) -> int:
+    """The upload's offset: the size of its part file (what was fsynced), or all of it once finished."""
+    part = _part(settings, up.id)
+    return up.length if up.status == "finished" else (part.stat().st_size if part.exists() else 0)
+
+
 def _load(db, upload_id: str) -> tuple[Upload, Project]:
     with db.read() as s:
         up = s.get(Upload, upload_id)
@@ -112,10 +118,8 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
 def head_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> Response:
     up, proj = _load(db, upload_id)
     require(key, "upload", proj.name)
-    part = _part(settings, upload_id)
-    offset = up.length if up.status == "finished" else (part.stat().st_size if part.exists() else 0)
-    return Response(status_code=200, headers=_tus_headers(Upload_Offset=offset, Upload_Length=up.length,
-                                                          Cache_Control="no-store"))
+    return Response(status_code=200, headers=_tus_headers(Upload_Offset=_offset(settings, up),
+                                                          Upload_Length=up.length, Cache_Control="no-store"))
 
 
 @router.get("/{upload_id}")
@@ -123,10 +127,8 @@ def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDe
     """The upload's state as JSON (not part of tus): offset, status, the dataset it became."""
     up, proj = _load(db, upload_id)
     require(key, "upload", proj.name)
-    part = _part(settings, upload_id)
-    offset = up.length if up.status == "finished" else (part.stat().st_size if part.exists() else 0)
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
-            "length": up.length, "offset": offset, "status": up.status, "dataset_id": up.dataset_id,
+            "length": up.length, "offset": _offset(settings, up), "status": up.status, "dataset_id": up.dataset_id,
             "error": up.error}
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete
 
 from app.models import Boundary, Curve, Dataset, Project
 from app.storage import BlobStore
 from e4p.data import Chunks, Keys, read_chunks
 
+from ..kinds import source_dataset_ids
 from ..runner import JobFailed
 
 
@@ -39,8 +40,7 @@ def resolve_ids(ctx, project: Project, source: str, ids: list[int] | None) -> li
     """The given ids, or every dataset of `source` in the project now."""
     with ctx.db.read() as s:
         if ids is None:
-            ids = list(s.scalars(select(Dataset.id).where(Dataset.project_id == project.id, Dataset.source == source)
-                                 .order_by(Dataset.id)))
+            ids = source_dataset_ids(s, project, source)
         missing = [i for i in ids if s.get(Dataset, i) is None]
     if missing:
         raise JobFailed(f"dataset(s) {missing} were deleted after the job was queued")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.models import Run, utcnow
+from app.models import Run, iso, utcnow
 from app.storage import BlobStore
 from e4p.policy import FlowPolicy
 from e4p.train import action_error
@@ -24,7 +24,7 @@ def run(ctx) -> dict:
     ctx.check()
     ctx.progress(0.4, f"sampling {min(p['n_chunks'], len(chunks))} chunks with {p['steps']} Euler steps")
     figures = {**action_error(policy, chunks, steps=p["steps"], seed=p["seed"], n=p["n_chunks"]),
-               "dataset_ids": p["dataset_ids"], "kind": "offline", "evaluated_at": utcnow().isoformat() + "Z"}
+               "dataset_ids": p["dataset_ids"], "kind": "offline", "evaluated_at": iso(utcnow())}
     with ctx.db.write() as s:
         r = s.get(Run, p["run_id"])
         r.evaluation = {**(r.evaluation or {}), str(ctx.job_id): figures}  # keyed by job: a re-run replaces it
