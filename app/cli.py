@@ -27,8 +27,10 @@ cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, ad
                   pretty_exceptions_enable=False)
 keys_cli = typer.Typer(help="manage API keys in the database (run on the server machine)", no_args_is_help=True)
 runs_cli = typer.Typer(help="training runs", no_args_is_help=True)
+sim_cli = typer.Typer(help="the simulated precision benchmark (e4p.sim)", no_args_is_help=True)
 cli.add_typer(keys_cli, name="keys")
 cli.add_typer(runs_cli, name="runs")
+cli.add_typer(sim_cli, name="sim")
 
 
 # ---------------------------------------------------------------- running the service
@@ -307,7 +309,7 @@ def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyO
     with _client(url, key) as c:
         table = _run(lambda: c.compare(project, run_ids))
     _print(table, as_json, lambda t: _table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
-                                                        "action_mse"], f"{project}: runs compared"))
+                                                        "action_mse", "success_rate"], f"{project}: runs compared"))
 
 
 @cli.command("admission")
@@ -317,6 +319,35 @@ def admission_cmd(project: str, format: Annotated[str, typer.Option("--format", 
     with _client(url, key) as c:
         out = _run(lambda: c.admission(project, format))
     print(json.dumps(out, indent=2) if format == "json" else out)
+
+
+# ---------------------------------------------------------------- the simulator
+
+@sim_cli.command("generate")
+def sim_generate(out: Annotated[Path, typer.Argument(help="where to write: a folder, a .zip or a .parquet")],
+                 source: Annotated[str, typer.Option(help="pt, pm or tm: which device records the demos")],
+                 episodes: Annotated[int, typer.Option(min=1, help="successful demonstrations to write")],
+                 task: Annotated[Optional[str], typer.Option(help="insert, coarse or plug (default: insert for "
+                                                             "pt and pm, plug for tm)")] = None,
+                 conditions: Annotated[Optional[str], typer.Option(help="full or narrow (default: narrow for pt, "
+                                                                   "full for pm and tm)")] = None,
+                 offset: Annotated[float, typer.Option(help="pm calibration offset, × the clearance")] = 2.0,
+                 jitter: Annotated[float, typer.Option(help="pm per-frame jitter, × the clearance")] = 1.0,
+                 latency: Annotated[float, typer.Option(help="pm latency, in clearances of travel")] = 1.0,
+                 seed: int = 0,
+                 format: Annotated[Optional[str], typer.Option(help="lerobot (v3.0 folder), lerobot-zip or parquet; "
+                                                               "default from OUT's suffix")] = None) -> None:
+    """Write simulated demonstrations as a LeRobot v3.0 dataset (or Parquet), ready for `e4p upload`."""
+    from e4p.sim import PmKnobs, write_demonstrations
+
+    fmt = format or {".parquet": "parquet", ".zip": "lerobot-zip"}.get(out.suffix, "lerobot")
+    try:
+        path = write_demonstrations(out, source=source, episodes=episodes, task=task, conditions=conditions,
+                                    seed=seed, pm=PmKnobs(offset, jitter, latency), format=fmt)
+    except ValueError as e:
+        print(f"e4p: {e}", file=sys.stderr)
+        raise typer.Exit(2)
+    print(f"e4p: wrote {episodes} {source} episodes to {path}")
 
 
 def main(argv: list[str] | None = None) -> None:

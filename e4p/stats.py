@@ -107,3 +107,16 @@ def t_tm_from_curves(t, d_act, d_ctx) -> tuple[float, str | None]:
     if (np.diff(t) <= 0).any() or t[0] < 0 or t[-1] > 1:
         raise ValueError("t must increase strictly within [0, 1]")
     return last_nonnegative(t, d_act - d_ctx)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95 % by default)."""
+    if n <= 0:
+        raise ValueError("n must be positive")
+    if not 0 <= successes <= n:
+        raise ValueError("successes must lie in [0, n]")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))

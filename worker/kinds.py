@@ -195,11 +195,31 @@ def validate_train(session, project, params: dict) -> dict:
             "log_every": _int(params, "log_every", 50, 1, 100_000)}
 
 
+def _simulator(params: dict) -> dict:
+    """The `simulator` option of `evaluate`: closed-loop success on an e4p.sim task."""
+    from e4p.sim import TASKS
+
+    sim = params["simulator"]
+    if isinstance(sim, str):
+        sim = {"task": sim}
+    if not isinstance(sim, dict) or sim.get("task") not in TASKS:
+        raise ParamError(f"params.simulator must be a task name or {{'task': ...}} with task one of {sorted(TASKS)}, "
+                         f"got {params['simulator']!r}")
+    unknown = set(sim) - {"task", "episodes", "execute", "seed", "conditions", "steps"}
+    if unknown:
+        raise ParamError(f"params.simulator has unknown field(s) {sorted(unknown)}")
+    conditions = sim.get("conditions", "full")
+    if conditions not in ("full", "narrow"):
+        raise ParamError("params.simulator.conditions must be 'full' (the whole task) or 'narrow' (the teleop range)")
+    return {"task": sim["task"], "conditions": conditions, "episodes": _int(sim, "episodes", 200, 1, 100_000),
+            "execute": _int(sim, "execute", 8, 1, 1000), "steps": _int(sim, "steps", 10, 1, 1000),
+            "seed": _int(sim, "seed", 0, 0, 2**31 - 1)}
+
+
 def validate_evaluate(session, project, params: dict) -> dict:
-    if params.get("simulator") is not None:
-        raise ParamError("simulator evaluation is not available in this version; evaluate offline on held-out "
-                         "pt datasets with params.dataset_ids")
     run = _run_with_checkpoint(session, project, params.get("run_id"))
+    if params.get("simulator") is not None:
+        return {"run_id": run.id, "simulator": _simulator(params)}
     ids = _dataset_ids(session, project, "pt", params.get("dataset_ids"))
     return {"run_id": run.id, "dataset_ids": ids, "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
             "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)}

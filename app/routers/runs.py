@@ -101,6 +101,7 @@ def compare_runs(project: str, key: CurrentKey, session: ReadSession,
                      "loss_weights": r.loss_weights, "boundary_ids": r.boundary_ids, "step": r.step,
                      "final_loss": last.loss if last else None, "final_val_loss": val.val_loss if val else None,
                      "action_mse": latest.get("action_mse"), "first_action_l2": latest.get("first_action_l2"),
-                     "evaluation": latest})
-    return {"project": project, "columns": ["run_id", "admission", "windows", "pi", "final_val_loss", "action_mse"],
+                     "success_rate": latest.get("success_rate"), "evaluation": latest})
+    return {"project": project,
+            "columns": ["run_id", "admission", "windows", "pi", "final_val_loss", "action_mse", "success_rate"],
             "runs": rows}

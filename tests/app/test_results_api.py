@@ -89,5 +89,3 @@ def test_curves_and_runs_404_with_a_reason(api, project):
     assert r.status_code == 422
     r = api.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": 5}})
     assert r.status_code == 422 and "run 5 does not exist" in r.json()["detail"]
-    r = api.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": 5, "simulator": "peg"}})
-    assert r.status_code == 422 and "simulator" in r.json()["detail"]

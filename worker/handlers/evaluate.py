@@ -1,4 +1,5 @@
-"""`evaluate`: offline action error of a run's sampled chunks on held-out pt datasets."""
+"""`evaluate`: a run's policy scored offline (action error of sampled chunks on
+held-out pt datasets) or in closed loop on a simulated task (success rate)."""
 
 from __future__ import annotations
 
@@ -11,22 +12,42 @@ from ..runner import JobFailed
 from .common import load_chunks, load_project
 
 
+def _offline(ctx, policy: FlowPolicy, p: dict) -> dict:
+    project = load_project(ctx)
+    ctx.progress(0.1, f"reading held-out pt datasets {p['dataset_ids']}")
+    chunks = load_chunks(ctx, project, p["dataset_ids"])
+    ctx.check()
+    ctx.progress(0.4, f"sampling {min(p['n_chunks'], len(chunks))} chunks with {p['steps']} Euler steps")
+    figures = action_error(policy, chunks, steps=p["steps"], seed=p["seed"], n=p["n_chunks"])
+    ctx.progress(1.0, f"action MSE {figures['action_mse']:.4f}")
+    return {**figures, "dataset_ids": p["dataset_ids"], "kind": "offline"}
+
+
+def _simulated(ctx, policy: FlowPolicy, sim: dict) -> dict:
+    from e4p.sim import FULL, NARROW, evaluate, get_task, policy_sampler
+
+    c = policy.config
+    if c.action_dim != 2 or c.context_dim not in (3, 4):
+        raise JobFailed(f"this run's policy maps {c.context_dim} context values to {c.action_dim}-D actions; the "
+                        "simulator needs a policy trained on simulator data (3 or 4 context values, 2-D actions)")
+    ctx.progress(0.1, f"{sim['episodes']} closed-loop episodes of {sim['task']!r}")
+    res = evaluate(policy_sampler(policy, steps=sim["steps"], seed=sim["seed"]), get_task(sim["task"]),
+                   episodes=sim["episodes"], execute=min(sim["execute"], c.horizon), seed=sim["seed"],
+                   conditions=FULL if sim["conditions"] == "full" else NARROW, context_dim=c.context_dim)
+    ctx.progress(1.0, f"success {res.successes}/{res.episodes} [{res.ci_low:.2f}, {res.ci_high:.2f}]")
+    return {**res.to_dict(), "conditions": sim["conditions"], "kind": "simulator"}
+
+
 def run(ctx) -> dict:
     p = ctx.params
-    project = load_project(ctx)
     with ctx.db.read() as s:
         row = s.get(Run, p["run_id"])
     if row is None or row.checkpoint_sha256 is None:
         raise JobFailed(f"run {p['run_id']} has no checkpoint to evaluate")
     policy = FlowPolicy.load(BlobStore(ctx.settings).path_for(row.checkpoint_sha256))
-    ctx.progress(0.1, f"reading held-out pt datasets {p['dataset_ids']}")
-    chunks = load_chunks(ctx, project, p["dataset_ids"])
-    ctx.check()
-    ctx.progress(0.4, f"sampling {min(p['n_chunks'], len(chunks))} chunks with {p['steps']} Euler steps")
-    figures = {**action_error(policy, chunks, steps=p["steps"], seed=p["seed"], n=p["n_chunks"]),
-               "dataset_ids": p["dataset_ids"], "kind": "offline", "evaluated_at": iso(utcnow())}
+    figures = _simulated(ctx, policy, p["simulator"]) if "simulator" in p else _offline(ctx, policy, p)
+    figures["evaluated_at"] = iso(utcnow())
     with ctx.db.write() as s:
         r = s.get(Run, p["run_id"])
         r.evaluation = {**(r.evaluation or {}), str(ctx.job_id): figures}  # keyed by job: a re-run replaces it
-    ctx.progress(1.0, f"action MSE {figures['action_mse']:.4f}")
     return {"run_id": p["run_id"], **figures}
