@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from common import ADMIN, ROOT, Service
-from e4p.client import Client
+from e4p.client import Client, E4PError
 from e4p.sim import FULL, NARROW, TASKS, PmKnobs, write_demonstrations
 from e4p.stats import wilson_interval
 
@@ -63,8 +63,7 @@ class Regime:
 
     @classmethod
     def quick(cls) -> "Regime":
-        return cls(seeds=(0,), steps=1500, eval_episodes=200, sweep=(0.2, 0.5, 0.8), reweight=(0.0, 0.5),
-                   beyond=False)
+        return cls(seeds=(0,), eval_episodes=200, sweep=(0.2, 0.5, 0.8), reweight=(0.0, 0.5), beyond=False)
 
     @classmethod
     def tiny(cls) -> "Regime":
@@ -91,6 +90,7 @@ class Study:
         self.pending: dict[int, tuple] = {}  # train job id -> cell key
         self.cells: dict[tuple, list[dict]] = {}  # cell key -> evaluation per seed
         self.boundaries: dict[str, dict] = {}
+        self.skipped: dict[str, str] = {}  # cell -> why the service refused it
         self.t0 = time.time()
 
     # ---------------------------------------------------------------- data
@@ -129,7 +129,14 @@ class Study:
         params = {"datasets": {s: self.ids(project, *names) for s, names in data.items()}, "steps": self.r.steps,
                   "lr": self.r.lr, "batch_size": 256, "seed": seed, "val_fraction": 0.0,
                   "checkpoint_every": self.r.steps, "log_every": max(10, self.r.steps // 20), **extra}
-        j = self.c.train(project, admission, **params)
+        try:
+            j = self.c.train(project, admission, **params)
+        except E4PError as e:  # e.g. the opposite of a window that covers [0, 1] is empty: say so, run the rest
+            if e.status != 422:
+                raise
+            self.skipped[" / ".join(map(str, key))] = str(e.detail)
+            self.log(f"[{self.elapsed()}] {' / '.join(map(str, key))}: not trainable: {e.detail}")
+            return None
         self.pending[j["id"]] = (key, project, seed)
         return j
 
@@ -175,7 +182,7 @@ class Study:
 
 def fmt(c: dict) -> str:
     if not c.get("seeds"):
-        return "—"
+        return "— (not trainable)" if c.get("skipped") else "—"
     return f"{100 * c['mean']:.1f} ± {100 * c['std']:.1f} [{100 * c['pooled_ci'][0]:.0f}, {100 * c['pooled_ci'][1]:.0f}]"
 
 
@@ -250,7 +257,7 @@ def run_study(client: Client, r: Regime, work: Path, log=print) -> dict:
     return {"regime": r.__dict__, "boundaries": st.boundaries, "probe_runs": probe_runs,
             "cells": {" / ".join(map(str, k)): st.cell(k) for k in st.cells}, "raw": {" / ".join(map(str, k)): v
                                                                                        for k, v in st.cells.items()},
-            "curves": curves, "t_pm": t_pm, "t_tm": t_tm, "elapsed_s": time.time() - st.t0}
+            "curves": curves, "t_pm": t_pm, "t_tm": t_tm, "skipped": st.skipped, "elapsed_s": time.time() - st.t0}
 
 
 # -------------------------------------------------------------------- reporting
@@ -259,7 +266,8 @@ def tables(res: dict) -> str:
     cells, r = res["cells"], res["regime"]
 
     def c(*k) -> dict:
-        return cells.get(" / ".join(map(str, k)), {})
+        name = " / ".join(map(str, k))
+        return cells.get(name, {"skipped": res["skipped"].get(name)})
 
     out = []
     b = res["boundaries"]
@@ -341,10 +349,15 @@ def verdict(res: dict) -> str:
         pt = m(p, "native", "pt")
         for mix in ("pt+pm", "pt+tm", "pt+pm+tm"):
             n, e = m(p, "native", mix), m(p, "e4p", mix)
-            lines.append(f"- {p} {mix}: native {100 * n:.1f}, ε4P {100 * e:.1f} (pt only {100 * pt:.1f}): ε4P "
-                         f"{'beats' if e > n else 'does not beat'} native and "
-                         f"{'beats' if e > pt else 'does not beat'} pt only.")
+            lines.append(f"- {p} {mix}: native {100 * n:.1f}, ε4P {100 * e:.1f} (pt only {100 * pt:.1f}): ε4P is "
+                         f"{_than(e, n)} native and {_than(e, pt)} pt only.")
     return "\n".join(lines)
+
+
+def _than(a: float, b: float) -> str:
+    if np.isnan(a) or np.isnan(b):
+        return "not comparable with (a cell did not run)"
+    return "above" if a > b else "level with" if a == b else "below"
 
 
 def plots(res: dict, out: Path) -> list[Path]:

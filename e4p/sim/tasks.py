@@ -85,8 +85,8 @@ class Task:
     depth: float = 0.05
     mirror: bool = False  # socket at -marker (the plug)
     approach_y: float = 0.04  # height of the pre-insertion point above the wall
-    max_step: float = 0.05  # how far the peg moves per step, at most
-    descend_step: float = 0.02
+    max_step: float = 0.03  # how far the peg moves per step, at most
+    descend_step: float = 0.015
     actuation_noise: float = 0.0005  # per-step std of the executed motion
     max_steps: int = 80
 
