@@ -350,6 +350,27 @@ def sim_generate(out: Annotated[Path, typer.Argument(help="where to write: a fol
     print(f"e4p: wrote {episodes} {source} episodes to {path}")
 
 
+@cli.command()
+def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="training steps per run")] = 3000,
+         eval_episodes: Annotated[int, typer.Option(help="closed-loop episodes per evaluation")] = 200,
+         seed: int = 0, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """The tour: simulated pt/pm/tm data → both boundaries → native and ε4P runs → closed-loop success."""
+    from .demo import run_demo
+
+    with _client(url, key) as c:
+        say = (lambda s: print(s, file=sys.stderr)) if as_json else print
+        res = _run(lambda: run_demo(c, project=project, steps=steps, eval_episodes=eval_episodes, seed=seed, say=say))
+        base = c.base_url
+    rows = [{"run": r["run_id"], "admission": r["admission"], "windows": r["windows"],
+             "success": r["success_rate"], "95% interval": [round(r["evaluation"]["ci_low"], 3),
+                                                            round(r["evaluation"]["ci_high"], 3)]}
+            for r in res["compare"]["runs"]]
+    res["dashboard"] = f"{base}/#project={project}"
+    _print(res, as_json, lambda _: (_table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
+                                                                f"({eval_episodes} episodes each)"),
+                                    print(f"done in {res['elapsed_s']:.0f} s; dashboard: {res['dashboard']}")))
+
+
 def main(argv: list[str] | None = None) -> None:
     cli(args=argv, prog_name="e4p")
 

@@ -1,7 +1,9 @@
 // The e4p dashboard: only the public API, with the user's key kept in sessionStorage.
 "use strict";
 const API = "/api/v1";
-const state = { key: sessionStorage.getItem("e4p-key") || "", me: null, project: null, runId: null };
+// a link may name the project to open: /#project=NAME (e4p demo prints one)
+const linked = new URLSearchParams(location.hash.slice(1)).get("project");
+const state = { key: sessionStorage.getItem("e4p-key") || "", me: null, project: linked, runId: null };
 const charts = {};
 window.e4pCharts = charts; // the browser tests read the charts' points from here
 
@@ -124,6 +126,7 @@ async function refresh() {
 
 async function selectProject(name) {
   state.project = name;
+  history.replaceState(null, "", `#project=${encodeURIComponent(name)}`);
   $("project").hidden = false;
   $("project-name").textContent = name;
   document.querySelectorAll("#projects button").forEach((b) => b.classList.toggle("active", b.dataset.name === name));
@@ -137,7 +140,8 @@ async function start() {
     $("whoami").textContent = `${state.me.name} (${state.me.scopes.join(", ")})`;
     const projects = await api("/projects");
     $("projects").innerHTML = projects.map((p) => `<button data-name="${esc(p.name)}">${esc(p.name)}</button>`).join("") || "no projects yet";
-    if (projects.length) await selectProject(state.project || projects[0].name);
+    const known = projects.some((p) => p.name === state.project);
+    if (projects.length) await selectProject(known ? state.project : projects[0].name);
   } catch (e) { showError(e); }
 }
 

@@ -1,0 +1,34 @@
+"""`e4p demo` in a terminal against a real server and worker, as the README's tour runs it."""
+
+import json
+import subprocess
+import sys
+
+from ..helpers import ADMIN, ROOT
+
+
+def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
+    service.start_server(workers=2)
+    env = {**service.env, "E4P_URL": service.url, "E4P_API_KEY": ADMIN}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20", "--json"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout)
+    b = out["boundaries"]
+    assert 0 <= b["t_pm"]["value"] <= 1 and 0 <= b["t_tm"]["value"] <= 1 and not b["t_tm"]["stale"]
+    runs = {row["admission"]: row for row in out["compare"]["runs"]}
+    assert set(runs) == {"native", "e4p"}
+    assert runs["native"]["windows"] == {"pt": [0.0, 1.0], "pm": [0.0, 1.0], "tm": [0.0, 1.0]}
+    assert runs["e4p"]["windows"] == {"pt": [0.0, 1.0], "pm": [b["t_pm"]["value"], 1.0], "tm": [0.0, b["t_tm"]["value"]]}
+    for row in runs.values():
+        ev = row["evaluation"]
+        assert ev["kind"] == "simulator" and ev["episodes"] == 20 and row["success_rate"] == ev["successes"] / 20
+    assert out["dashboard"] == f"{service.url}/#project=demo"
+    assert "uploaded pm" in r.stderr and "t_pm =" in r.stderr
+    # run again: the same data deduplicates, the boundaries stand, two more runs are trained
+    again = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20"],
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "dashboard:" in again.stdout and "#project=demo" in again.stdout
+    with service.client() as c:
+        assert len(c.get("/projects/demo/datasets").json()) == 3
