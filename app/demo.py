@@ -1,7 +1,7 @@
 """`e4p demo`: the five-minute tour against a running service, as a station would do it.
 
-Generates simulated demonstrations of the three sources, uploads them (the
-project diagnoses both boundaries on its own), trains a native and an ε4P
+Generates simulated demonstrations of the three sources, uploads them,
+diagnoses both boundaries, trains a native and an ε4P
 run on all three, evaluates both in closed loop, and prints the comparison
 and the dashboard link. Every step goes through the public API with the
 given key, so what it shows is what any client sees.
@@ -18,41 +18,38 @@ from e4p.client import Client, E4PError
 SIM_TRAIN = {"lr": 3e-3, "batch_size": 256, "val_fraction": 0.0}  # the benchmark's converged setting
 
 
-def _boundaries(c: Client, project: str, timeout: float, say) -> dict:
-    deadline = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < deadline:
-        b = c.boundaries(project)
-        jobs = c.jobs(project, kind=None)
-        failed = [j for j in jobs if j["kind"].startswith("diagnose") and j["status"] == "failed"]
-        if failed:
-            raise E4PError(None, f"job {failed[0]['id']} ({failed[0]['kind']}) failed: {failed[0]['error']}")
-        running = [f"{j['kind']} {round(100 * j['progress'])}%" for j in jobs
-                   if j["kind"].startswith("diagnose") and j["status"] in ("queued", "running")]
-        if b["t_pm"] and b["t_tm"] and not b["t_tm"]["stale"] and not running:
-            return b
-        if running != last:
-            say("  diagnosing: " + (", ".join(running) or "waiting for the worker"))
-            last = running
-        time.sleep(1.0)
-    raise TimeoutError(f"no t_pm and t_tm for {project!r} after {timeout:.0f} s: is a worker running (make run starts one)?")
+def _diagnose(c: Client, project: str, probe_steps: int, say) -> dict:
+    """Both boundaries, diagnosing what is missing or stale (a re-run reuses them)."""
+    b = c.boundaries(project)
+    jobs = []
+    if b["t_pm"] is None:
+        jobs.append(c.diagnose(project, "pm"))
+    if b["t_tm"] is None or b["t_tm"]["stale"]:
+        # the reliance probe reads a pt-only policy trained with the same budget as the demo's runs
+        jobs.append(c.diagnose(project, "tm", train_steps=probe_steps))
+    for j in jobs:
+        say(f"diagnosing: {j['kind']} (job {j['id']})")
+        j = c.wait(j)
+        if j["status"] != "succeeded":
+            raise E4PError(None, f"job {j['id']} ({j['kind']}) {j['status']}: {j['error']}")
+    return c.boundaries(project)
 
 
 def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: tuple[int, int, int] = (30, 10, 10),
-             eval_episodes: int = 200, seed: int = 0, timeout: float = 1800, say=print) -> dict:
+             eval_episodes: int = 200, seed: int = 0, say=print) -> dict:
     from e4p.sim import write_demonstrations
 
     t0 = time.monotonic()
     if not any(p["name"] == project for p in c.projects()):
-        c.create_project(project, action_horizon=16, auto_diagnose=True)
-        say(f"created project {project!r} (action chunks of 16, auto_diagnose on)")
+        c.create_project(project, action_horizon=16, auto_diagnose=False)
+        say(f"created project {project!r} (action chunks of 16)")
     with tempfile.TemporaryDirectory(prefix="e4p-demo-") as tmp:
         for source, n, conditions in zip(("pt", "pm", "tm"), episodes, ("narrow", "full", "full")):
             path = write_demonstrations(Path(tmp) / f"{source}.zip", source=source, episodes=n, seed=seed + 1,
                                         conditions=conditions, format="lerobot-zip")
             ds = c.upload(path, project, source, f"sim-{source}", progress=False)
             say(f"uploaded {source}: {ds['n_episodes']} episodes, {ds['n_frames']} frames (dataset {ds['id']})")
-    b = _boundaries(c, project, timeout, say)
+    b = _diagnose(c, project, steps, say)
     say(f"t_pm = {b['t_pm']['value']:.3f} [{b['t_pm']['ci_low']:.3f}, {b['t_pm']['ci_high']:.3f}]   "
         f"t_tm = {b['t_tm']['value']:.3f} [{b['t_tm']['ci_low']:.3f}, {b['t_tm']['ci_high']:.3f}]")
     runs = {}

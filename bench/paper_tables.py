@@ -153,7 +153,9 @@ class Study:
                     key, project, seed = self.pending[jid]
                     sim = {"task": task_of[project], "episodes": self.r.eval_episodes, "seed": 12345,
                            "conditions": "full"}
-                    e = self.c.evaluate(project, j["result"]["run_id"], simulator=sim, priority=1)
+                    # ahead of queued training, so results arrive while the study runs
+                    e = self.c.submit(project, "evaluate", {"run_id": j["result"]["run_id"], "simulator": sim},
+                                      priority=1)
                     evals[e["id"]] = (key, seed, j["result"]["run_id"])
                     train_jobs.remove(jid)
             for eid in list(evals):
