@@ -58,6 +58,7 @@ class Regime:
     reweight: tuple = (0.0, 0.25, 0.5)  # 1.0 is native pt+pm
     imprecision: tuple = (0.5, 1.0, 4.0)  # × clearance; 2.0 is the main project
     pt_amounts: tuple = (15, 8)  # 30 is the main project
+    pm_amounts: tuple = (30, 60)  # 10 is the main project: does the pm diagnostic see more with more pm?
     beyond: bool = True
     diag: dict = field(default_factory=lambda: {"pm": {}, "tm": {}})
 
@@ -188,45 +189,50 @@ def fmt(c: dict) -> str:
     return f"{100 * c['mean']:.1f} ± {100 * c['std']:.1f} [{100 * c['pooled_ci'][0]:.0f}, {100 * c['pooled_ci'][1]:.0f}]"
 
 
-def run_study(client: Client, r: Regime, work: Path, log=print) -> dict:
+def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | None = None) -> dict:
+    """Run every cell of the regime; with `saved` (an earlier run's JSON), only the
+    beyond-the-paper projects it lacks, merged into it."""
     st = Study(client, r, work, log)
     main, coarse = "insert", "coarse"
     full, narrow = FULL, NARROW
 
-    def base(task: str, pm_scale: float = 2.0, n_pt: int | None = None, pm_conditions=full) -> dict:
+    def base(task: str, pm_scale: float = 2.0, n_pt: int | None = None, n_pm: int | None = None,
+             pm_conditions=full) -> dict:
         return {"pt": ("pt", task, n_pt or r.n_pt, narrow, 1, None),
-                "pm": ("pm", task, r.n_pm, pm_conditions, 2, knobs(task, pm_scale)),
+                "pm": ("pm", task, n_pm or r.n_pm, pm_conditions, 2, knobs(task, pm_scale)),
                 "tm": ("tm", "plug", r.n_tm, full, 3, None),
                 "pt+": ("pt", task, r.n_ptplus, narrow, 4, None)}
 
-    task_of = {main: "insert", coarse: "coarse"}
-    st.project(main, "insert", base("insert"))
-    st.project(coarse, "coarse", base("coarse"))
-    extra_projects = {}
+    def pt_pm(**kw) -> dict:
+        return {k: v for k, v in base("insert", **kw).items() if k in ("pt", "pm")}
+
+    extra = {}
     if r.beyond:
-        extra_projects["insert-control"] = {k: v for k, v in base("insert", pm_conditions=narrow).items()
-                                            if k in ("pt", "pm")}
-        for s in r.imprecision:
-            extra_projects[f"insert-pm{s:g}"] = {k: v for k, v in base("insert", pm_scale=s).items() if k in ("pt", "pm")}
-        for n in r.pt_amounts:
-            extra_projects[f"insert-pt{n}"] = {k: v for k, v in base("insert", n_pt=n).items() if k in ("pt", "pm")}
-        for name, data in extra_projects.items():
-            st.project(name, "insert", data)
-            task_of[name] = "insert"
+        extra["insert-control"] = pt_pm(pm_conditions=narrow)
+        extra.update({f"insert-pm{s:g}": pt_pm(pm_scale=s) for s in r.imprecision})
+        extra.update({f"insert-pt{n}": pt_pm(n_pt=n) for n in r.pt_amounts})
+        extra.update({f"insert-pmn{n}": pt_pm(n_pm=n) for n in r.pm_amounts})
+    mains = (main, coarse)
+    if saved is not None:
+        mains = ()
+        extra = {p: d for p, d in extra.items() if p not in saved["boundaries"]}
+    task_of = {main: "insert", coarse: "coarse", **{p: "insert" for p in extra}}
+    for p in mains:
+        st.project(p, task_of[p], base(task_of[p]))
+    for p, data in extra.items():
+        st.project(p, "insert", data)
 
     # stage 1: t_pm everywhere, and the pt-only runs whose seed 0 the reliance probe reads
-    diag = [st.diagnose_pm(p, ["pt"], ["pm"]) for p in (main, coarse, *extra_projects)]
-    pt_only = {p: [st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s) for s in r.seeds]
-               for p in (main, coarse)}
+    diag = [st.diagnose_pm(p, ["pt"], ["pm"]) for p in (*mains, *extra)]
+    pt_only = {p: [st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s) for s in r.seeds] for p in mains}
     probe_runs = {}
-    for p in (main, coarse):
+    for p in mains:
         j = st.c.wait(pt_only[p][0], progress=False, max_poll=2.0)
         probe_runs[p] = j["result"]["run_id"]
         diag.append(st.c.diagnose(p, "tm", run_id=probe_runs[p], pt_dataset_ids=st.ids(p, "pt"), **r.diag["tm"]))
     st.wait_all(diag)
-    for p in (main, coarse, *extra_projects):
+    for p in (*mains, *extra):
         st.boundaries[p] = client.boundaries(p)
-    b = st.boundaries[main]
     log(f"[{st.elapsed()}] boundaries: " + "; ".join(
         f"{p}: t_pm {v['t_pm']['value']:.3f}" + (f", t_tm {v['t_tm']['value']:.3f}" if v.get("t_tm") else "")
         for p, v in st.boundaries.items()))
@@ -234,32 +240,41 @@ def run_study(client: Client, r: Regime, work: Path, log=print) -> dict:
     # stage 2: every other cell, all seeds
     mixes = {"pt+pm": {"pt": ["pt"], "pm": ["pm"]}, "pt+tm": {"pt": ["pt"], "tm": ["tm"]},
              "pt+pm+tm": {"pt": ["pt"], "pm": ["pm"], "tm": ["tm"]}}
-    t_pm, t_tm = b["t_pm"]["value"], b["t_tm"]["value"]
     for s in r.seeds:
-        for p in (main, coarse):
+        for p in mains:
             for mix, data in mixes.items():
                 st.train((p, "native", mix), p, data, "native", s)
                 st.train((p, "e4p", mix), p, data, "e4p", s)
             st.train((p, "native", "pt+pt+"), p, {"pt": ["pt", "pt+"]}, "native", s)
-        for mix in ("pt+pm", "pt+tm"):
-            st.train((main, "opposite", mix), main, mixes[mix], "opposite", s)
-        for w in r.reweight:
-            st.train((main, "reweight", w), main, mixes["pt+pm"], "native", s, loss_weights={"pm": w})
-        for t in r.sweep:
-            st.train((main, "sweep_pm", t), main, mixes["pt+pm"], {"pt": [0, 1], "pm": [t, 1]}, s)
-            st.train((main, "sweep_tm", t), main, mixes["pt+tm"], {"pt": [0, 1], "tm": [0, t]}, s)
-        for p in extra_projects:
+        if main in mains:
+            for mix in ("pt+pm", "pt+tm"):
+                st.train((main, "opposite", mix), main, mixes[mix], "opposite", s)
+            for w in r.reweight:
+                st.train((main, "reweight", w), main, mixes["pt+pm"], "native", s, loss_weights={"pm": w})
+            for t in r.sweep:
+                st.train((main, "sweep_pm", t), main, mixes["pt+pm"], {"pt": [0, 1], "pm": [t, 1]}, s)
+                st.train((main, "sweep_tm", t), main, mixes["pt+tm"], {"pt": [0, 1], "tm": [0, t]}, s)
+        for p in extra:
             if p.startswith("insert-pt"):
                 st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s)
             st.train((p, "native", "pt+pm"), p, mixes["pt+pm"], "native", s)
             st.train((p, "e4p", "pt+pm"), p, mixes["pt+pm"], "e4p", s)
     log(f"[{st.elapsed()}] queued {len(st.pending)} training runs")
     st.evaluate_all(task_of)
-    curves = {"auc": client.curves(main, "auc"), "reliance": client.curves(main, "reliance")}
-    return {"regime": r.__dict__, "boundaries": st.boundaries, "probe_runs": probe_runs,
-            "cells": {" / ".join(map(str, k)): st.cell(k) for k in st.cells}, "raw": {" / ".join(map(str, k)): v
-                                                                                       for k, v in st.cells.items()},
-            "curves": curves, "t_pm": t_pm, "t_tm": t_tm, "skipped": st.skipped, "elapsed_s": time.time() - st.t0}
+    res = saved or {"regime": r.__dict__, "boundaries": {}, "probe_runs": {}, "cells": {}, "raw": {}, "skipped": {},
+                    "elapsed_s": 0.0}
+    res["regime"] = {**r.__dict__, "seeds": list(r.seeds)}
+    res["boundaries"].update(st.boundaries)
+    res["probe_runs"].update(probe_runs)
+    res["cells"].update({" / ".join(map(str, k)): st.cell(k) for k in st.cells})
+    res["raw"].update({" / ".join(map(str, k)): v for k, v in st.cells.items()})
+    res["skipped"].update(st.skipped)
+    res["elapsed_s"] += time.time() - st.t0
+    if saved is None:
+        b = st.boundaries[main]
+        res.update(curves={"auc": client.curves(main, "auc"), "reliance": client.curves(main, "reliance")},
+                   t_pm=b["t_pm"]["value"], t_tm=b["t_tm"]["value"])
+    return res
 
 
 # -------------------------------------------------------------------- reporting
@@ -281,6 +296,11 @@ def tables(res: dict) -> str:
         f"{p} t_pm = {v['t_pm']['value']:.3f} [{v['t_pm']['ci_low']:.3f}, {v['t_pm']['ci_high']:.3f}]"
         + (f", t_tm = {v['t_tm']['value']:.3f} [{v['t_tm']['ci_low']:.3f}, {v['t_tm']['ci_high']:.3f}]"
            if v.get("t_tm") else "") for p, v in b.items()) + "\n")
+    warned = [(p, k, w) for p, v in b.items() for k in ("t_pm", "t_tm") if v.get(k) for w in v[k].get("warnings", [])]
+    if warned:
+        out.append("Warnings the diagnostics returned with their boundaries:\n")
+        out += [f"- {p} {k}: {w}" for p, k, w in warned]
+        out.append("")
     for p, title in (("insert", "precise insertion (clearance 0.4 % of the workspace)"),
                      ("coarse", "coarse task (clearance 5 %)")):
         out.append(f"### Tables 1-2 — native co-training vs ε4P, {title}\n")
@@ -331,7 +351,10 @@ def tables(res: dict) -> str:
         rows += [(f"insert-pm{s:g}", f"pm imprecision {s:g}×") for s in sorted(r["imprecision"])]
         rows.insert(1 + sum(s < 2 for s in r["imprecision"]), ("insert", "pm imprecision 2× (main)"))
         rows += [(f"insert-pt{n}", f"{n} pt episodes") for n in r["pt_amounts"]]
+        rows += [(f"insert-pmn{n}", f"{n} pm episodes") for n in r.get("pm_amounts", ())]
         for p, label in rows:
+            if p not in b:
+                continue
             pt = c(p, "native", "pt") if p.startswith("insert-pt") else c("insert", "native", "pt")
             out.append(f"| {label} | {b[p]['t_pm']['value']:.3f} | {fmt(pt)} | {fmt(c(p, 'native', 'pt+pm'))} | "
                        f"{fmt(c(p, 'e4p', 'pt+pm'))} |")
@@ -461,7 +484,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--key", default=os.environ.get("E4P_API_KEY"), help="its admin key")
     ap.add_argument("--workers", type=int, default=2, help="job processes of the service this script starts")
     ap.add_argument("--out", type=Path, default=RESULTS, help="where the tables, JSON and plots go")
+    ap.add_argument("--from-json", type=Path, help="re-render the tables and plots of a saved run; train nothing")
+    ap.add_argument("--extend", type=Path, help="a saved full run: add the beyond-the-paper projects it lacks")
     args = ap.parse_args(argv)
+    if args.from_json:
+        res = json.loads(args.from_json.read_text())
+        text = tables(res) + "\n### What the numbers say\n\n" + verdict(res) + "\n"
+        print(text)
+        args.from_json.with_suffix(".md").write_text(text)
+        plots(res, args.from_json.parent / args.from_json.stem.replace("paper_tables", "plots"))
+        return res
     regime = Regime.tiny() if args.tiny else Regime.quick() if args.quick else Regime()
     work = Path(tempfile.mkdtemp(prefix="e4p-paper-"))
     svc = None
@@ -473,7 +505,8 @@ def main(argv: list[str] | None = None) -> dict:
             svc = Service(work / "var", OMP_NUM_THREADS=1, E4P_POLL_SECONDS=0.2).start_server(workers=args.workers)
             url, key = svc.url, ADMIN
         with Client(url, key) as client:
-            res = run_study(client, regime, work, log=lambda s: print(s, flush=True))
+            saved = json.loads(args.extend.read_text()) if args.extend else None
+            res = run_study(client, regime, work, log=lambda s: print(s, flush=True), saved=saved)
         text = tables(res) + "\n### What the numbers say\n\n" + verdict(res) + "\n"
         print("\n" + text)
         args.out.mkdir(parents=True, exist_ok=True)
