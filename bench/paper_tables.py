@@ -17,9 +17,9 @@ pt is 30 teleop episodes from the station's narrow conditions (marker ±0.3);
 pm is 10 handheld episodes from the full conditions (marker ±0.5) with a
 calibration offset of 2 clearances, jitter of 1 and latency of 1; tm is 10
 episodes of the plug task; pt+ is 10 more teleop episodes (3 : 1 : 1 : 1, the
-paper's ATX composition). Evaluation is on the full conditions. With these,
-pt-only succeeded 34-53 % for 24-36 episodes in the calibration runs (so
-30 % ≤ pt ≤ 70 % and more pt helps), and training converges in 3000 steps.
+paper's ATX composition). Evaluation is on the full conditions. Calibrated
+with pt-only and pt + pt+ runs only: 30 pt episodes succeed ~44 %, 40 ~50 %,
+and training converges in 3000 steps at lr 3e-3 (docs/benchmark.md has the record).
 """
 
 from __future__ import annotations

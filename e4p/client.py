@@ -24,12 +24,12 @@ import sys
 import tempfile
 import time
 import uuid
-import zipfile
 from pathlib import Path
 from typing import Any, Callable
 
 import httpx
 
+from .data.writers import zip_folder
 from .hashing import sha256_file
 
 API = "/api/v1"
@@ -59,12 +59,8 @@ def _progress_bar(total: int, desc: str, enabled: bool | None):
 
 def pack_folder(folder: Path, dest_dir: Path) -> Path:
     """Zip a dataset folder (a LeRobot dataset, a zarr store) with its name as the top entry."""
-    dest = dest_dir / f"{folder.name}.zip"
-    with zipfile.ZipFile(dest, "w", zipfile.ZIP_STORED) as zf:  # Parquet and zarr chunks are compressed already
-        for p in sorted(folder.rglob("*")):
-            if p.is_file():
-                zf.write(p, Path(folder.name) / p.relative_to(folder))
-    return dest
+    # stored, not deflated: Parquet and zarr chunks are compressed already
+    return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False)
 
 
 class Client:

@@ -4,6 +4,7 @@ simulator, benchmarks) reaches e4p through exactly the path a station's does."""
 from __future__ import annotations
 
 import json
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -104,13 +105,23 @@ def write_lerobot(frames: Frames, root: str | Path, *, version: str = "v3.0", fp
     return root
 
 
-def zip_folder(folder: str | Path, dest: str | Path) -> Path:
-    """Zip a folder with its name as the top-level entry (as `zip -r` does)."""
+def zip_folder(folder: str | Path, dest: str | Path, *, top: bool = True, compress: bool = True) -> Path:
+    """Zip a folder, with its name as the top-level entry (as `zip -r` does) unless `top` is False.
+
+    The archive depends only on the files' names and bytes (fixed timestamps,
+    sorted entries), so zipping the same folder twice gives the same bytes and
+    the service recognises a re-upload as the dataset it already has.
+    """
     folder, dest = Path(folder), Path(dest)
-    with zipfile.ZipFile(dest, "w", zipfile.ZIP_DEFLATED) as zf:
+    with zipfile.ZipFile(dest, "w") as zf:
         for p in sorted(folder.rglob("*")):
             if p.is_file():
-                zf.write(p, Path(folder.name) / p.relative_to(folder))
+                name = (Path(folder.name) / p.relative_to(folder)) if top else p.relative_to(folder)
+                info = zipfile.ZipInfo(name.as_posix(), date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+                info.external_attr = 0o644 << 16
+                with open(p, "rb") as src, zf.open(info, "w", force_zip64=True) as out:
+                    shutil.copyfileobj(src, out, 1 << 20)
     return dest
 
 
@@ -128,11 +139,6 @@ def write_zarr(frames: Frames, path: str | Path, *, state_key: str = "state") ->
     ends = np.asarray([e for _, _, e in frames.episode_bounds()], np.int64)
     meta.create_array("episode_ends", data=ends)
     if path.suffix == ".zip":
-        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
-            for p in sorted(target.rglob("*")):
-                if p.is_file():
-                    zf.write(p, p.relative_to(target))
-        import shutil
-
+        zip_folder(target, path, top=False, compress=False)  # UMI's dataset.zarr.zip stores, no top folder
         shutil.rmtree(target)
     return path

@@ -160,3 +160,20 @@ def test_normalizer_modes():
     zq = q.normalize(x)
     np.testing.assert_allclose(np.quantile(zq, [0.01, 0.99], axis=0), [[-1, -1], [1, 1]], atol=1e-5)
     assert Normalizer.from_dict(q.to_dict()).to_dict() == q.to_dict()
+
+
+def test_zip_folder_is_deterministic_so_a_rezipped_folder_deduplicates(tmp_path, frames):
+    import os
+    import time
+
+    root = write_lerobot(frames, tmp_path / "ds")
+    a = zip_folder(root, tmp_path / "a.zip").read_bytes()
+    for p in root.rglob("*.parquet"):  # touched files, same bytes
+        os.utime(p, (time.time() + 100, time.time() + 100))
+    assert zip_folder(root, tmp_path / "b.zip").read_bytes() == a
+    with zipfile.ZipFile(tmp_path / "b.zip") as zf:
+        assert all(n.startswith("ds/") for n in zf.namelist())
+    flat = zip_folder(root, tmp_path / "c.zip", top=False, compress=False)
+    with zipfile.ZipFile(flat) as zf:
+        assert "meta/info.json" in zf.namelist()
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_STORED}
