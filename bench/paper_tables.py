@@ -41,6 +41,7 @@ from e4p.sim import FULL, NARROW, TASKS, PmKnobs, write_demonstrations
 from e4p.stats import wilson_interval
 
 RESULTS = ROOT / "bench" / "results"
+SAME = "insert-samept"  # the ablation project: the main project's data, pt's samples per step held fixed
 H = 16  # action chunk; the policy executes 8 of them before asking again
 
 
@@ -59,6 +60,7 @@ class Regime:
     imprecision: tuple = (0.5, 1.0, 4.0)  # × clearance; 2.0 is the main project
     pt_amounts: tuple = (15, 8)  # 30 is the main project
     pm_amounts: tuple = (30, 60)  # 10 is the main project: does the pm diagnostic see more with more pm?
+    same_pt_batch: bool = True  # the mixes again with a batch that keeps pt's samples per step at pt-only's
     beyond: bool = True
     diag: dict = field(default_factory=lambda: {"pm": {}, "tm": {}})
 
@@ -88,6 +90,7 @@ class Study:
     def __init__(self, client: Client, regime: Regime, work: Path, log=print):
         self.c, self.r, self.work, self.log = client, regime, work, log
         self.datasets: dict[tuple[str, str], int] = {}  # (project, name) -> dataset id
+        self.frames: dict[tuple[str, str], int] = {}  # (project, name) -> frames (= chunks: stride 1)
         self.pending: dict[int, tuple] = {}  # train job id -> cell key
         self.cells: dict[tuple, list[dict]] = {}  # cell key -> evaluation per seed
         self.boundaries: dict[str, dict] = {}
@@ -104,6 +107,7 @@ class Study:
                                         conditions=cond, seed=seed, pm=k, format="lerobot-zip")
             ds = self.c.upload(path, name, source, ds_name, resumable=False, progress=False)
             self.datasets[(name, ds_name)] = ds["id"]
+            self.frames[(name, ds_name)] = ds["n_frames"]
         self.log(f"[{self.elapsed()}] {name}: uploaded {', '.join(data)}")
 
     def ids(self, project: str, *names: str) -> list[int]:
@@ -128,7 +132,7 @@ class Study:
 
     def train(self, key: tuple, project: str, data: dict, admission, seed: int, **extra) -> dict:
         params = {"datasets": {s: self.ids(project, *names) for s, names in data.items()}, "steps": self.r.steps,
-                  "lr": self.r.lr, "batch_size": 256, "seed": seed, "val_fraction": 0.0,
+                  "lr": self.r.lr, "batch_size": extra.pop("batch_size", 256), "seed": seed, "val_fraction": 0.0,
                   "checkpoint_every": self.r.steps, "log_every": max(10, self.r.steps // 20), **extra}
         try:
             j = self.c.train(project, admission, **params)
@@ -212,10 +216,12 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
         extra.update({f"insert-pm{s:g}": pt_pm(pm_scale=s) for s in r.imprecision})
         extra.update({f"insert-pt{n}": pt_pm(n_pt=n) for n in r.pt_amounts})
         extra.update({f"insert-pmn{n}": pt_pm(n_pm=n) for n in r.pm_amounts})
+    if r.beyond and r.same_pt_batch:
+        extra[SAME] = base("insert")  # the main project's data; windows taken from the main project's boundaries
     mains = (main, coarse)
     if saved is not None:
         mains = ()
-        extra = {p: d for p, d in extra.items() if p not in saved["boundaries"]}
+        extra = {p: d for p, d in extra.items() if p not in saved["boundaries"] and p not in saved.get("same_pt", {})}
     task_of = {main: "insert", coarse: "coarse", **{p: "insert" for p in extra}}
     for p in mains:
         st.project(p, task_of[p], base(task_of[p]))
@@ -223,7 +229,7 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
         st.project(p, "insert", data)
 
     # stage 1: t_pm everywhere, and the pt-only runs whose seed 0 the reliance probe reads
-    diag = [st.diagnose_pm(p, ["pt"], ["pm"]) for p in (*mains, *extra)]
+    diag = [st.diagnose_pm(p, ["pt"], ["pm"]) for p in (*mains, *extra) if p != SAME]
     pt_only = {p: [st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s) for s in r.seeds] for p in mains}
     probe_runs = {}
     for p in mains:
@@ -232,7 +238,8 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
         diag.append(st.c.diagnose(p, "tm", run_id=probe_runs[p], pt_dataset_ids=st.ids(p, "pt"), **r.diag["tm"]))
     st.wait_all(diag)
     for p in (*mains, *extra):
-        st.boundaries[p] = client.boundaries(p)
+        if p != SAME:
+            st.boundaries[p] = client.boundaries(p)
     log(f"[{st.elapsed()}] boundaries: " + "; ".join(
         f"{p}: t_pm {v['t_pm']['value']:.3f}" + (f", t_tm {v['t_tm']['value']:.3f}" if v.get("t_tm") else "")
         for p, v in st.boundaries.items()))
@@ -255,10 +262,27 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
                 st.train((main, "sweep_pm", t), main, mixes["pt+pm"], {"pt": [0, 1], "pm": [t, 1]}, s)
                 st.train((main, "sweep_tm", t), main, mixes["pt+tm"], {"pt": [0, 1], "tm": [0, t]}, s)
         for p in extra:
+            if p == SAME:
+                continue
             if p.startswith("insert-pt"):
                 st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s)
             st.train((p, "native", "pt+pm"), p, mixes["pt+pm"], "native", s)
             st.train((p, "e4p", "pt+pm"), p, mixes["pt+pm"], "e4p", s)
+    same = {}
+    if SAME in extra:
+        # does an imperfect source cost pt success only through its share of the batch? Give pt the
+        # 256 samples per step it has alone, and the other source its π-share on top
+        bmain = st.boundaries.get(main) or saved["boundaries"][main]
+        t_pm, t_tm = bmain["t_pm"]["value"], bmain["t_tm"]["value"]
+        windows = {"pt+pm": {"pt": [0, 1], "pm": [t_pm, 1]}, "pt+tm": {"pt": [0, 1], "tm": [0, t_tm]}}
+        for mix in ("pt+pm", "pt+tm"):
+            other = mix.split("+")[1]
+            n_pt, n_o = st.frames[(SAME, "pt")], st.frames[(SAME, other)]
+            batch = round(256 * (n_pt + n_o) / n_pt)
+            same[mix] = {"batch_size": batch, "pt_share": n_pt / (n_pt + n_o), "windows": windows[mix]}
+            for s in r.seeds:
+                st.train((SAME, "native", mix), SAME, mixes[mix], "native", s, batch_size=batch)
+                st.train((SAME, "e4p", mix), SAME, mixes[mix], windows[mix], s, batch_size=batch)
     log(f"[{st.elapsed()}] queued {len(st.pending)} training runs")
     st.evaluate_all(task_of)
     res = saved or {"regime": r.__dict__, "boundaries": {}, "probe_runs": {}, "cells": {}, "raw": {}, "skipped": {},
@@ -269,6 +293,7 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
     res["cells"].update({" / ".join(map(str, k)): st.cell(k) for k in st.cells})
     res["raw"].update({" / ".join(map(str, k)): v for k, v in st.cells.items()})
     res["skipped"].update(st.skipped)
+    res.setdefault("same_pt", {}).update({SAME: same} if same else {})
     res["elapsed_s"] += time.time() - st.t0
     if saved is None:
         b = st.boundaries[main]
@@ -359,6 +384,14 @@ def tables(res: dict) -> str:
             out.append(f"| {label} | {b[p]['t_pm']['value']:.3f} | {fmt(pt)} | {fmt(c(p, 'native', 'pt+pm'))} | "
                        f"{fmt(c(p, 'e4p', 'pt+pm'))} |")
         out.append("")
+    for mix, info in res.get("same_pt", {}).get(SAME, {}).items():
+        if mix == "pt+pm":
+            out.append("### Beyond the paper — pt's samples per step held at pt-only's\n")
+            out.append("The mixes again with the batch grown so that pt keeps 256 samples per step (its π-share "
+                       "stays what it was, the other source rides on top); ε4P uses the main project's boundaries.\n")
+            out.append("| mix | batch | pt share | pt only (256) | native | ε4P |\n|---|---|---|---|---|---|")
+        out.append(f"| {mix} | {info['batch_size']} | {info['pt_share']:.2f} | {fmt(c('insert', 'native', 'pt'))} | "
+                   f"{fmt(c(SAME, 'native', mix))} | {fmt(c(SAME, 'e4p', mix))} |")
     return "\n".join(out)
 
 
