@@ -392,6 +392,7 @@ def tables(res: dict) -> str:
             out.append("| mix | batch | pt share | pt only (256) | native | ε4P |\n|---|---|---|---|---|---|")
         out.append(f"| {mix} | {info['batch_size']} | {info['pt_share']:.2f} | {fmt(c('insert', 'native', 'pt'))} | "
                    f"{fmt(c(SAME, 'native', mix))} | {fmt(c(SAME, 'e4p', mix))} |")
+    out.append("")
     return "\n".join(out)
 
 
