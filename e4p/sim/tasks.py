@@ -30,7 +30,7 @@ episodes and more data changes nothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -55,7 +55,6 @@ class Conditions:
     marker: tuple[float, float] = (-0.5, 0.5)
     start_x: tuple[float, float] = (-0.8, 0.8)
     start_y: tuple[float, float] = (0.4, 0.8)
-
     distractors: float = 1.0  # half-width of the distractors' range around 0
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -153,7 +152,3 @@ class Envs:
         self.contact |= live & hit
         self.success |= live & ~hit & (new[:, 1] <= -t.depth)
         self.done |= live & (hit | (new[:, 1] <= -t.depth) | (self.steps >= t.max_steps))
-
-
-def with_clearance(task: Task, clearance: float) -> Task:
-    return replace(task, clearance=clearance)

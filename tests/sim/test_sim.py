@@ -4,6 +4,7 @@ errors have the documented sizes, and generated data reads back as written."""
 
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -74,10 +75,8 @@ def test_closed_loop_success_is_exact_for_the_expert_and_for_a_biased_one():
 
 
 def test_a_diagonal_move_through_the_wall_edge_is_a_contact():
-    task = get_task("insert")
+    task = replace(get_task("insert"), actuation_noise=0.0)
     envs = Envs(task, np.zeros(2), np.array([[0.02, 0.01], [0.0, 0.01]]), np.zeros((2, 4)), np.random.default_rng(0))
-    task_quiet = task.__class__(**{**task.__dict__, "actuation_noise": 0.0})
-    envs.task = task_quiet
     envs.step(np.array([[0.0, -0.01], [0.0, -0.01]]))  # the first crosses y = 0 at x = 0.0133 > clearance
     assert envs.contact.tolist() == [True, False]
 
