@@ -42,6 +42,7 @@ from e4p.stats import wilson_interval
 
 RESULTS = ROOT / "bench" / "results"
 SAME = "insert-samept"  # the ablation project: the main project's data, pt's samples per step held fixed
+COARSE2 = "coarse-strategies"  # the coarse data again, when --extend adds its tables 3, 5a, 5b to a saved run
 H = 16  # action chunk; the policy executes 8 of them before asking again
 
 
@@ -219,17 +220,22 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
     if r.beyond and r.same_pt_batch:
         extra[SAME] = base("insert")  # the main project's data; windows taken from the main project's boundaries
     mains = (main, coarse)
+    strategy_projects = [main, coarse]  # tables 3, 5a and 5b
     if saved is not None:
         mains = ()
         extra = {p: d for p, d in extra.items() if p not in saved["boundaries"] and p not in saved.get("same_pt", {})}
-    task_of = {main: "insert", coarse: "coarse", **{p: "insert" for p in extra}}
+        strategy_projects = [p for p in strategy_projects if f"{p} / opposite / pt+pm" not in saved["cells"]
+                             and f"{p} / opposite / pt+pm" not in saved.get("skipped", {})]
+        if strategy_projects:  # an earlier run without them: their data again, in a project of its own
+            extra[COARSE2] = base("coarse")
+    task_of = {main: "insert", coarse: "coarse", **{p: "insert" for p in extra}, COARSE2: "coarse"}
     for p in mains:
         st.project(p, task_of[p], base(task_of[p]))
     for p, data in extra.items():
-        st.project(p, "insert", data)
+        st.project(p, task_of[p], data)
 
     # stage 1: t_pm everywhere, and the pt-only runs whose seed 0 the reliance probe reads
-    diag = [st.diagnose_pm(p, ["pt"], ["pm"]) for p in (*mains, *extra) if p != SAME]
+    diag = [st.diagnose_pm(p, ["pt"], ["pm"]) for p in (*mains, *extra) if p not in (SAME, COARSE2)]
     pt_only = {p: [st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s) for s in r.seeds] for p in mains}
     probe_runs = {}
     for p in mains:
@@ -238,7 +244,7 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
         diag.append(st.c.diagnose(p, "tm", run_id=probe_runs[p], pt_dataset_ids=st.ids(p, "pt"), **r.diag["tm"]))
     st.wait_all(diag)
     for p in (*mains, *extra):
-        if p != SAME:
+        if p not in (SAME, COARSE2):
             st.boundaries[p] = client.boundaries(p)
     log(f"[{st.elapsed()}] boundaries: " + "; ".join(
         f"{p}: t_pm {v['t_pm']['value']:.3f}" + (f", t_tm {v['t_tm']['value']:.3f}" if v.get("t_tm") else "")
@@ -253,16 +259,20 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
                 st.train((p, "native", mix), p, data, "native", s)
                 st.train((p, "e4p", mix), p, data, "e4p", s)
             st.train((p, "native", "pt+pt+"), p, {"pt": ["pt", "pt+"]}, "native", s)
-        if main in mains:
+        for label in strategy_projects:
+            where = label if label in mains else COARSE2
+            bl = st.boundaries.get(label) or saved["boundaries"][label]
+            lt_pm, lt_tm = bl["t_pm"]["value"], bl["t_tm"]["value"]
+            opposite = {"pt+pm": {"pt": [0, 1], "pm": [0, lt_pm]}, "pt+tm": {"pt": [0, 1], "tm": [lt_tm, 1]}}
             for mix in ("pt+pm", "pt+tm"):
-                st.train((main, "opposite", mix), main, mixes[mix], "opposite", s)
+                st.train((label, "opposite", mix), where, mixes[mix], "opposite" if where == label else opposite[mix], s)
             for w in r.reweight:
-                st.train((main, "reweight", w), main, mixes["pt+pm"], "native", s, loss_weights={"pm": w})
+                st.train((label, "reweight", w), where, mixes["pt+pm"], "native", s, loss_weights={"pm": w})
             for t in r.sweep:
-                st.train((main, "sweep_pm", t), main, mixes["pt+pm"], {"pt": [0, 1], "pm": [t, 1]}, s)
-                st.train((main, "sweep_tm", t), main, mixes["pt+tm"], {"pt": [0, 1], "tm": [0, t]}, s)
+                st.train((label, "sweep_pm", t), where, mixes["pt+pm"], {"pt": [0, 1], "pm": [t, 1]}, s)
+                st.train((label, "sweep_tm", t), where, mixes["pt+tm"], {"pt": [0, 1], "tm": [0, t]}, s)
         for p in extra:
-            if p == SAME:
+            if p in (SAME, COARSE2):
                 continue
             if p.startswith("insert-pt"):
                 st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s)
@@ -334,12 +344,13 @@ def tables(res: dict) -> str:
         for mix in ("pt+pm", "pt+tm", "pt+pm+tm"):
             out.append(f"| {mix} | {fmt(c(p, 'native', mix))} | {fmt(c(p, 'e4p', mix))} |")
         out.append("")
-    out.append("### Table 3 — admission strategies (precise task)\n")
-    out.append("| source | ε4P window | opposite window | native [0, 1] |\n|---|---|---|---|")
-    for mix in ("pt+pm", "pt+tm"):
-        out.append(f"| {mix} | {fmt(c('insert', 'e4p', mix))} | {fmt(c('insert', 'opposite', mix))} | "
-                   f"{fmt(c('insert', 'native', mix))} |")
-    out.append("")
+    for p, task in (("insert", "precise task"), ("coarse", "coarse task")):
+        out.append(f"### Table 3 — admission strategies ({task})\n")
+        out.append("| source | ε4P window | opposite window | native [0, 1] |\n|---|---|---|---|")
+        for mix in ("pt+pm", "pt+tm"):
+            out.append(f"| {mix} | {fmt(c(p, 'e4p', mix))} | {fmt(c(p, 'opposite', mix))} | "
+                       f"{fmt(c(p, 'native', mix))} |")
+        out.append("")
     for p in ("insert", "coarse"):
         pt, ptp = c(p, "native", "pt"), c(p, "native", "pt+pt+")
         if not ptp.get("seeds"):
@@ -356,19 +367,21 @@ def tables(res: dict) -> str:
         if drops:
             out.append(f"\nAverage drop from pt+ to ε4P with an imperfect source instead: "
                        f"{100 * np.mean(drops):.1f} points.\n")
-    if r["reweight"]:
-        out.append("### Figure 5a — global loss reweighting of pm over [0, 1] (precise task)\n")
-        out.append("| w_pm | success |\n|---|---|")
-        for w in r["reweight"]:
-            out.append(f"| {w:g} | {fmt(c('insert', 'reweight', w))} |")
-        out.append(f"| 1 (native) | {fmt(c('insert', 'native', 'pt+pm'))} |")
-        out.append(f"| ε4P [t_pm, 1] | {fmt(c('insert', 'e4p', 'pt+pm'))} |\n")
-    out.append(f"### Figure 5b — dense sweep of the boundaries (precise task; diagnosed t_pm = {res['t_pm']:.3f}, "
-               f"t_tm = {res['t_tm']:.3f})\n")
-    out.append("| t | pm on [t, 1] | tm on [0, t] |\n|---|---|---|")
-    for t in r["sweep"]:
-        out.append(f"| {t:g} | {fmt(c('insert', 'sweep_pm', t))} | {fmt(c('insert', 'sweep_tm', t))} |")
-    out.append("")
+    for p, task in (("insert", "precise task"), ("coarse", "coarse task")):
+        if r["reweight"]:
+            out.append(f"### Figure 5a — global loss reweighting of pm over [0, 1] ({task})\n")
+            out.append("| w_pm | success |\n|---|---|")
+            for w in r["reweight"]:
+                out.append(f"| {w:g} | {fmt(c(p, 'reweight', w))} |")
+            out.append(f"| 1 (native) | {fmt(c(p, 'native', 'pt+pm'))} |")
+            out.append(f"| ε4P [t_pm, 1] | {fmt(c(p, 'e4p', 'pt+pm'))} |\n")
+        bp = b[p]
+        out.append(f"### Figure 5b — dense sweep of the boundaries ({task}; diagnosed t_pm = "
+                   f"{bp['t_pm']['value']:.3f}, t_tm = {bp['t_tm']['value']:.3f})\n")
+        out.append("| t | pm on [t, 1] | tm on [0, t] |\n|---|---|---|")
+        for t in r["sweep"]:
+            out.append(f"| {t:g} | {fmt(c(p, 'sweep_pm', t))} | {fmt(c(p, 'sweep_tm', t))} |")
+        out.append("")
     if r["beyond"]:
         out.append("### Beyond the paper — pm imprecision (offset, jitter × clearance) and the amount of pt\n")
         out.append("| project | t_pm | pt only | native pt+pm | ε4P pt+pm |\n|---|---|---|---|---|")
@@ -452,31 +465,33 @@ def plots(res: dict, out: Path) -> list[Path]:
         ms = [cells.get(f"{prefix} / {x}", {}) for x in xs]
         return (np.array([q.get("mean", np.nan) for q in ms]), np.array([q.get("std", np.nan) for q in ms]))
 
-    if r["reweight"]:
-        ws = list(r["reweight"])
-        mean, std = series("insert / reweight", ws)
-        nat = cells.get("insert / native / pt+pm", {})
-        ws, mean, std = ws + [1.0], np.append(mean, nat.get("mean", np.nan)), np.append(std, nat.get("std", np.nan))
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-        ax.errorbar(ws, mean, std, marker="o", capsize=3, label="w_pm on [0, 1]")
-        e = cells.get("insert / e4p / pt+pm", {})
-        if e:
-            ax.axhline(e["mean"], color="C1", ls="--", label="ε4P")
-        ax.set(xlabel="w_pm", ylabel="success", title="Sweep (a): global reweighting")
+    for p, name in (("insert", ""), ("coarse", "_coarse")):
+        pt_p = cells.get(f"{p} / native / pt", {})
+        if r["reweight"]:
+            ws = list(r["reweight"])
+            mean, std = series(f"{p} / reweight", ws)
+            nat = cells.get(f"{p} / native / pt+pm", {})
+            ws, mean = ws + [1.0], np.append(mean, nat.get("mean", np.nan))
+            std = np.append(std, nat.get("std", np.nan))
+            fig, ax = plt.subplots(figsize=(5, 3.5))
+            ax.errorbar(ws, mean, std, marker="o", capsize=3, label="w_pm on [0, 1]")
+            _hline(ax, cells.get(f"{p} / e4p / pt+pm"), "ε4P", color="C1", ls="--")
+            _hline(ax, pt_p, "pt only", color="grey", ls=":")
+            ax.set(xlabel="w_pm", ylabel="success", title=f"Sweep (a): global reweighting ({p})")
+            ax.legend(fontsize=7)
+            paths.append(_save(fig, out / f"sweep_reweight{name}.png"))
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        bp = res["boundaries"][p]
+        for kind, lab, t in (("sweep_pm", "pm on [t, 1]", bp["t_pm"]["value"]),
+                             ("sweep_tm", "tm on [0, t]", bp["t_tm"]["value"])):
+            mean, std = series(f"{p} / {kind}", r["sweep"])
+            line = ax.errorbar(r["sweep"], mean, std, marker="o", capsize=3, label=lab)
+            ax.axvline(t, color=line[0].get_color(), ls="--", lw=1)
+        _hline(ax, pt_p, "pt only", color="grey", ls=":")
+        ax.set(xlabel="boundary t (dashed: diagnosed)", ylabel="success", title=f"Sweep (b): boundaries ({p})")
         ax.legend(fontsize=7)
-        paths.append(_save(fig, out / "sweep_reweight.png"))
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for prefix, lab, t in (("insert / sweep_pm", "pm on [t, 1]", res["t_pm"]), ("insert / sweep_tm", "tm on [0, t]",
-                                                                                 res["t_tm"])):
-        mean, std = series(prefix, r["sweep"])
-        line = ax.errorbar(r["sweep"], mean, std, marker="o", capsize=3, label=lab)
-        ax.axvline(t, color=line[0].get_color(), ls="--", lw=1)
+        paths.append(_save(fig, out / f"sweep_boundaries{name}.png"))
     pt = cells.get("insert / native / pt", {})
-    if pt:
-        ax.axhline(pt["mean"], color="grey", ls=":", label="pt only")
-    ax.set(xlabel="boundary t (dashed: diagnosed)", ylabel="success", title="Sweep (b): boundaries")
-    ax.legend(fontsize=7)
-    paths.append(_save(fig, out / "sweep_boundaries.png"))
     if r["beyond"]:
         scales = sorted([*r["imprecision"], 2.0])
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
@@ -498,6 +513,11 @@ def plots(res: dict, out: Path) -> list[Path]:
             a.legend(fontsize=7)
         paths.append(_save(fig, out / "beyond.png"))
     return paths
+
+
+def _hline(ax, cell: dict | None, label: str, **style) -> None:
+    if cell and cell.get("seeds"):
+        ax.axhline(cell["mean"], label=label, **style)
 
 
 def _save(fig, path: Path) -> Path:
