@@ -383,11 +383,11 @@ def tables(res: dict) -> str:
             out.append(f"| {t:g} | {fmt(c(p, 'sweep_pm', t))} | {fmt(c(p, 'sweep_tm', t))} |")
         out.append("")
     if r["beyond"]:
-        out.append("### Beyond the paper — pm imprecision (offset, jitter × clearance) and the amount of pt\n")
+        out.append("### Beyond the paper — pm imprecision s (offset s, jitter s/2, in clearances) and the amounts of data\n")
         out.append("| project | t_pm | pt only | native pt+pm | ε4P pt+pm |\n|---|---|---|---|---|")
         rows = [("insert-control", "pm on pt's own conditions (control)")]
-        rows += [(f"insert-pm{s:g}", f"pm imprecision {s:g}×") for s in sorted(r["imprecision"])]
-        rows.insert(1 + sum(s < 2 for s in r["imprecision"]), ("insert", "pm imprecision 2× (main)"))
+        rows += [(f"insert-pm{s:g}", f"pm imprecision s = {s:g}") for s in sorted(r["imprecision"])]
+        rows.insert(1 + sum(s < 2 for s in r["imprecision"]), ("insert", "pm imprecision s = 2 (main)"))
         rows += [(f"insert-pt{n}", f"{n} pt episodes") for n in r["pt_amounts"]]
         rows += [(f"insert-pmn{n}", f"{n} pm episodes") for n in r.get("pm_amounts", ())]
         for p, label in rows:
