@@ -141,3 +141,6 @@ def run_workers(concurrency: int = 1) -> None:
         p.join(timeout=30)
         if p.is_alive():
             p.kill()
+            p.join()
+        if p.exitcode:  # a job process that crashed or was killed may have left its claim running
+            log.warning(json.dumps({"event": "worker_exit", "pid": p.pid, "exitcode": p.exitcode}))

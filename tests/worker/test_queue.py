@@ -102,8 +102,11 @@ def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
         _wait_status(c, jid, "running")
         w.signal(signal.SIGTERM)
         assert w.p.wait(60) == 0  # generous: a loaded CI machine once took over 20 s to exit
-        job = c.get(f"/jobs/{jid}").json()
-        assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"]
+        # polled, not read once: a loaded CI machine once answered 'running' right after the exit
+        job = wait_until(lambda: (j := c.get(f"/jobs/{jid}").json())["status"] != "running" and j, 15,
+                         "the released job to be visible as queued")
+        assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"], job
+        assert "worker_exit" not in w.output()  # every job process exited cleanly
 
 
 def _run_many(service, n_jobs=50, concurrency=4):
