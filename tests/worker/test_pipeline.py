@@ -21,6 +21,12 @@ def _upload(c, tmp_path, source, scale, seed, n_episodes=100, length=40):
     return r.json()["id"]
 
 
+def _pt_only_project(c, tmp_path) -> None:
+    """Project p with one small pt dataset and no auto-diagnosis: a training run's minimum."""
+    assert c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False}).status_code == 201
+    _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+
+
 def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(service, tmp_path):
     service.start_server(workers=1)
     with service.client() as c:
@@ -77,8 +83,7 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
 def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp_path):
     service.start_server(workers=0)
     with service.client() as c:
-        c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
-        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+        _pt_only_project(c, tmp_path)
         first = service.start_worker()
         r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
             "admission": "native", "steps": 4000, "batch_size": 64, "log_every": 50, "checkpoint_every": 250}})
@@ -98,8 +103,7 @@ def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp
 def test_train_job_with_torchrun_two_processes(service, tmp_path):
     service.start_server(workers=1)
     with service.client() as c:
-        c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
-        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+        _pt_only_project(c, tmp_path)
         r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
             "admission": "native", "steps": 120, "batch_size": 64, "log_every": 20, "nproc": 2}})
         job = wait_job(c, r.json()["id"], timeout=300)
@@ -112,8 +116,7 @@ def test_train_job_with_torchrun_two_processes(service, tmp_path):
 def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):
     service.start_server(workers=1)
     with service.client() as c:
-        c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
-        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
+        _pt_only_project(c, tmp_path)
         jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
             "admission": "native", "steps": 100000, "batch_size": 64}}).json()["id"]
         run = wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 100], 60,
