@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from e4p.client import Client, E4PError
+from e4p.client import Client
 
 SIM_TRAIN = {"lr": 3e-3, "batch_size": 256, "val_fraction": 0.0}  # the benchmark's converged setting
 
@@ -29,9 +29,7 @@ def _diagnose(c: Client, project: str, probe_steps: int, say) -> dict:
         jobs.append(c.diagnose(project, "tm", train_steps=probe_steps))
     for j in jobs:
         say(f"diagnosing: {j['kind']} (job {j['id']})")
-        j = c.wait(j)
-        if j["status"] != "succeeded":
-            raise E4PError(None, f"job {j['id']} ({j['kind']}) {j['status']}: {j['error']}")
+        c.wait(j, check=True)
     return c.boundaries(project)
 
 
@@ -57,16 +55,11 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     for a, j in jobs.items():
         say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {j['params']['windows']})")
     for a, j in jobs.items():
-        j = c.wait(j)
-        if j["status"] != "succeeded":
-            raise E4PError(None, f"training job {j['id']} {j['status']}: {j['error']}")
-        runs[a] = j["result"]["run_id"]
+        runs[a] = c.wait(j, check=True)["result"]["run_id"]
     evals = {a: c.evaluate(project, r, simulator={"task": "insert", "episodes": eval_episodes, "seed": seed})
              for a, r in runs.items()}
-    for a, e in evals.items():
-        e = c.wait(e)
-        if e["status"] != "succeeded":
-            raise E4PError(None, f"evaluation job {e['id']} {e['status']}: {e['error']}")
+    for e in evals.values():
+        c.wait(e, check=True)
     table = c.compare(project, list(runs.values()))
     return {"project": project, "boundaries": b, "runs": runs, "compare": table,
             "elapsed_s": round(time.monotonic() - t0, 1)}

@@ -119,13 +119,7 @@ class Study:
 
     # ---------------------------------------------------------------- jobs
     def wait_all(self, jobs: list[dict]) -> list[dict]:
-        done = []
-        for j in jobs:
-            j = self.c.wait(j, progress=False, max_poll=2.0)
-            if j["status"] != "succeeded":
-                raise RuntimeError(f"job {j['id']} ({j['kind']}) {j['status']}: {j.get('error')}")
-            done.append(j)
-        return done
+        return [self.c.wait(j, progress=False, max_poll=2.0, check=True) for j in jobs]
 
     def diagnose_pm(self, project: str, pt: list[str], pm: list[str]) -> dict:
         return self.c.diagnose(project, "pm", pt_dataset_ids=self.ids(project, *pt),
@@ -239,7 +233,7 @@ def run_study(client: Client, r: Regime, work: Path, log=print, saved: dict | No
     pt_only = {p: [st.train((p, "native", "pt"), p, {"pt": ["pt"]}, "native", s) for s in r.seeds] for p in mains}
     probe_runs = {}
     for p in mains:
-        j = st.c.wait(pt_only[p][0], progress=False, max_poll=2.0)
+        j = st.c.wait(pt_only[p][0], progress=False, max_poll=2.0, check=True)
         probe_runs[p] = j["result"]["run_id"]
         diag.append(st.c.diagnose(p, "tm", run_id=probe_runs[p], pt_dataset_ids=st.ids(p, "pt"), **r.diag["tm"]))
     st.wait_all(diag)

@@ -296,8 +296,10 @@ class Client:
         return self._json("POST", f"/jobs/{job_id}/cancel", idempotent=False)
 
     def wait(self, job: dict | int, *, timeout: float | None = None, poll: float = 0.5, max_poll: float = 5.0,
-             progress: bool | None = None, on_update: Callable[[dict], None] | None = None) -> dict:
-        """Poll a job until it ends (backing off to `max_poll` seconds); returns the final job."""
+             progress: bool | None = None, on_update: Callable[[dict], None] | None = None,
+             check: bool = False) -> dict:
+        """Poll a job until it ends (backing off to `max_poll` seconds); returns the final job.
+        With `check`, a job that ended other than succeeded raises E4PError with its error."""
         from tqdm import tqdm
 
         job_id = job["id"] if isinstance(job, dict) else int(job)
@@ -313,6 +315,9 @@ class Client:
                 if on_update:
                     on_update(j)
                 if j["status"] in TERMINAL:
+                    if check and j["status"] != "succeeded":
+                        raise E4PError(None, f"job {job_id} ({j['kind']}) {j['status']}: {j.get('error')}",
+                                       "GET", f"/jobs/{job_id}")
                     return j
                 if deadline is not None and time.monotonic() > deadline:
                     raise TimeoutError(f"job {job_id} still {j['status']} after {timeout} s: {j['message']}")

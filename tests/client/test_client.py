@@ -68,6 +68,8 @@ def test_every_call_of_the_contract(live, tmp_path):
     long = c.train("p", "native", steps=100000)
     assert c.cancel(long["id"])["cancel_requested"] is True
     assert c.wait(long, timeout=30)["status"] == "cancelled"
+    with pytest.raises(E4PError, match=r"\(train\) cancelled"):
+        c.wait(long, check=True)  # for scripts: a job that did not succeed raises
 
     k = c.create_key("reader", ["read"], ["p"])
     assert any(x["id"] == k["id"] for x in c.keys())
