@@ -14,11 +14,13 @@ from .models import Project
 from .settings import Settings
 
 
-def get_db(request: Request) -> Database:
+# async, as every dependency that does no blocking work should be: FastAPI runs a
+# plain `def` dependency in the threadpool, two thread hand-offs per use per request
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_settings_dep(request: Request) -> Settings:
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -39,15 +41,22 @@ async def read_session(db: DbDep) -> AsyncIterator[Session]:
 ReadSession = Annotated[Session, Depends(read_session)]
 
 
+def bearer_token(authorization: str | None) -> str | None:
+    """The key in an `Authorization: Bearer <key>` header, or None."""
+    if not authorization or not authorization.lower().startswith("bearer "):
+        return None
+    return authorization[7:].strip()
+
+
 async def current_principal(request: Request, db: DbDep,
                             authorization: Annotated[str | None, Header()] = None) -> Principal:
     # async: a cache hit (every poll after the first) costs no threadpool hop; a miss is one
     # indexed lookup by hash, short enough to run on the loop
-    if not authorization or not authorization.lower().startswith("bearer "):
+    key = bearer_token(authorization)
+    if key is None:
         raise HTTPException(401, "missing API key: send 'Authorization: Bearer <key>'",
                             headers={"WWW-Authenticate": "Bearer"})
     cache = request.app.state.key_cache
-    key = authorization[7:].strip()
     principal = cache.get(key)
     if principal is None:
         with db.read() as s:

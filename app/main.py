@@ -14,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from worker.registry import load_plugins
 
 from .db import Database
+from .fastpoll import JobPollFastPath
 from .keycache import KeyCache
 from .metrics import REGISTRY, MetricsMiddleware, QueueCollector
 from .routers import datasets, jobs, keys, ops, projects, results, runs, uploads
@@ -44,7 +45,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         REGISTRY.unregister(old)
     REGISTRY.register(collector)
     REGISTRY._e4p_collectors = [collector]
-    app.add_middleware(MetricsMiddleware)
+    app.add_middleware(JobPollFastPath)  # inside the metrics: fast-path polls are counted too
+    app.add_middleware(MetricsMiddleware, access_log=settings.access_log)
 
     @app.exception_handler(Exception)
     async def _unhandled(request: Request, exc: Exception):

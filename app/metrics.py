@@ -39,11 +39,19 @@ class QueueCollector:
 access_log = logging.getLogger("e4p.http")
 
 
-class MetricsMiddleware:
-    """Pure ASGI (no BaseHTTPMiddleware): it must not buffer streamed upload bodies."""
+SLOW_READ_SECONDS = 1.0
 
-    def __init__(self, app):
+
+class MetricsMiddleware:
+    """Pure ASGI (no BaseHTTPMiddleware): it must not buffer streamed upload bodies.
+
+    Counts and times every request; writes the access log as `access_log` says
+    ("changes": all but successful GET/HEAD requests faster than a second).
+    """
+
+    def __init__(self, app, access_log: str = "changes"):
         self.app = app
+        self.log_all, self.log_none = access_log == "all", access_log == "off"
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -66,7 +74,9 @@ class MetricsMiddleware:
             elapsed = time.perf_counter() - start
             REQUESTS.labels(scope["method"], route, str(status["code"])).inc()
             LATENCY.labels(scope["method"], route).observe(elapsed)
-            if access_log.isEnabledFor(logging.INFO):
+            quiet_read = (scope["method"] in ("GET", "HEAD") and status["code"] < 400
+                          and elapsed < SLOW_READ_SECONDS)
+            if not self.log_none and (self.log_all or not quiet_read) and access_log.isEnabledFor(logging.INFO):
                 access_log.info(json.dumps({"event": "request", "method": scope["method"], "path": scope["path"],
                                             "route": route, "status": status["code"],
                                             "ms": round(elapsed * 1000, 2)}))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -23,6 +24,10 @@ class Settings(BaseSettings):
     worker_nice: int = 10  # worker processes run at this niceness, below the API
     plugins: str = ""  # comma-separated modules that register extra job kinds
     log_level: str = "INFO"
+    # which requests get a JSON access-log line: "all"; "changes" (the default: everything
+    # but fast successful reads, since a station polling every second would otherwise
+    # write a line a second each; /metrics counts every request either way); "off"
+    access_log: Literal["all", "changes", "off"] = "changes"
 
     @field_validator("data_dir")
     @classmethod

@@ -18,6 +18,7 @@ import threading
 import time
 import traceback
 import uuid
+from pathlib import Path
 
 from app.db import get_database
 from app.settings import Settings, get_settings
@@ -104,6 +105,27 @@ def work(settings: Settings | None = None, *, worker_id: str | None = None, stop
     return done
 
 
+def lower_session_priority(nice: int) -> bool:
+    """Give this process's session the CPU weight of `nice` when the session is its own.
+
+    With the kernel's autogroups (sched(7), on by default in most distributions)
+    a process's nice value ranks it only against processes of its own session;
+    between sessions the CPU is shared equally. A worker started in a session of
+    its own (systemd, a container, `setsid`, a test harness) would so take a full
+    share from the API however nice its job processes are. Writing the session's
+    autogroup nice fixes that. A worker sharing a session (`e4p serve`) leaves it
+    alone, since there the API is in the same autogroup and plain nice works.
+    Returns whether it was set.
+    """
+    if os.getsid(0) != os.getpid():
+        return False
+    try:
+        Path("/proc/self/autogroup").write_text(str(nice))
+    except OSError:  # no autogroups (kernel option off, not Linux): plain nice is all there is
+        return False
+    return True
+
+
 def _child(index: int) -> None:
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")
@@ -119,7 +141,9 @@ def run_workers(concurrency: int = 1) -> None:
     """Run `concurrency` worker processes until SIGINT/SIGTERM, then stop them all."""
     if concurrency < 1:
         raise ValueError("concurrency must be at least 1")
-    logging.basicConfig(level=get_settings().log_level, format="%(message)s")
+    settings = get_settings()
+    logging.basicConfig(level=settings.log_level, format="%(message)s")
+    autogroup = lower_session_priority(settings.worker_nice)
     ctx = mp.get_context("spawn")  # fresh interpreters: no torch or DB state shared through fork
     procs = [ctx.Process(target=_child, args=(i,), name=f"e4p-worker-{i}") for i in range(concurrency)]
     for p in procs:
@@ -131,7 +155,8 @@ def run_workers(concurrency: int = 1) -> None:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency, "pids": [p.pid for p in procs]}))
+    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency, "pids": [p.pid for p in procs],
+                         "nice": settings.worker_nice, "session_autogroup_nice": autogroup}))
     while not stopping.is_set() and any(p.is_alive() for p in procs):
         stopping.wait(0.5)
     for p in procs:

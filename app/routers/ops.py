@@ -14,10 +14,11 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz")
-def healthz(db: DbDep) -> dict:
+async def healthz(db: DbDep) -> dict:
+    # async, the probe inline: a liveness check should not queue behind the threadpool
     try:
-        with db.read() as s:
-            s.execute(text("SELECT 1"))
+        with db.read_engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
     except Exception as e:
         raise HTTPException(503, f"database unreachable: {e}") from None
     return {"status": "ok"}

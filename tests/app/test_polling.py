@@ -1,0 +1,145 @@
+"""The job poll's fast path (app/fastpoll.py) answers exactly as the route does,
+and hands every case other than a plain success to the route; the access log
+leaves successful reads out by default."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+import app.fastpoll
+from app.auth import bootstrap_admin
+from app.db import get_database, upgrade
+from app.main import create_app
+from app.models import Job, Project
+from app.routers.jobs import enqueue, job_out
+from app.settings import Settings
+
+from ..helpers import ADMIN, ROOT
+from .test_projects_auth import make_key
+
+
+@pytest.fixture
+def fast_calls(monkeypatch):
+    """Counts the polls the fast path looked up (the route's own lookups are not counted)."""
+    calls = []
+    real = app.fastpoll.poll_job
+
+    def counted(db, job_id):
+        calls.append(job_id)
+        return real(db, job_id)
+
+    monkeypatch.setattr(app.fastpoll, "poll_job", counted)
+    return calls
+
+
+def _queue_jobs(api) -> dict[str, int]:
+    for name in ("a", "b"):
+        assert api.post("/projects", json={"name": name, "action_horizon": 5}).status_code == 201
+    ids = {}
+    with get_database(api.app_settings.db_url).write() as s:
+        for name in ("a", "b"):
+            project = s.query(Project).filter_by(name=name).one()
+            ids[name] = enqueue(s, project, "describe", {"dataset_id": 1}).id
+    return ids
+
+
+def _expected(api, job_id: int) -> dict:
+    with get_database(api.app_settings.db_url).read() as s:
+        job = s.get(Job, job_id)
+        return job_out(job, s.get(Project, job.project_id).name)
+
+
+def test_fast_path_answers_a_cached_key_with_the_routes_exact_bytes(api, fast_calls):
+    ids = _queue_jobs(api)
+    station = {"Authorization": f"Bearer {make_key(api, ['read'], ['a'])}"}
+    first = api.get(f"/jobs/{ids['a']}", headers=station)  # the key is not cached yet: the route answers
+    assert first.status_code == 200 and fast_calls == []
+    second = api.get(f"/jobs/{ids['a']}", headers=station)  # now cached: the fast path answers
+    assert second.status_code == 200 and fast_calls == [ids["a"]]
+    assert second.content == first.content
+    assert second.headers["content-type"] == first.headers["content-type"] == "application/json"
+    assert second.json() == json.loads(json.dumps(_expected(api, ids["a"])))
+    assert second.json()["project"] == "a" and second.json()["status"] == "queued"
+    # counted under the route's label, like every other request
+    text = api.get("/metrics").text
+    assert 'e4p_http_requests_total{method="GET",route="/api/v1/jobs/{job_id}",status="200"} 2.0' in text
+
+
+@pytest.mark.parametrize("case", ["other project", "no such job", "id too large", "query string",
+                                  "no key", "unknown key", "no read scope"])
+def test_everything_but_a_plain_success_gets_the_routes_answer(api, fast_calls, case):
+    ids = _queue_jobs(api)
+    station_key = make_key(api, ["read"], ["a"])
+    uploader_key = make_key(api, ["upload"], ["a"])
+    for k in (station_key, uploader_key):  # warm the key cache, so the fast path sees both keys
+        api.get("/projects", headers={"Authorization": f"Bearer {k}"})
+    station = {"Authorization": f"Bearer {station_key}"}
+    path, headers, status, detail = {
+        "other project": (f"/jobs/{ids['b']}", station, 403, "not allowed on project 'b'"),
+        "no such job": ("/jobs/999", station, 404, "no job with id 999"),
+        "id too large": (f"/jobs/{2**63}", station, 422, None),
+        "query string": (f"/jobs/{ids['a']}?x=1", station, 200, None),
+        "no key": (f"/jobs/{ids['a']}", {"Authorization": ""}, 401, "missing API key"),
+        "unknown key": (f"/jobs/{ids['a']}", {"Authorization": "Bearer e4p_nope"}, 401, "invalid"),
+        "no read scope": (f"/jobs/{ids['a']}", {"Authorization": f"Bearer {uploader_key}"}, 403,
+                          "lacks the 'read' scope"),
+    }[case]
+    r = api.get(path, headers=headers)
+    assert r.status_code == status, r.text
+    if detail is not None:
+        assert detail in r.json()["detail"]
+    if status == 200:  # answered by the route, the same body the fast path would give
+        assert r.json() == json.loads(json.dumps(_expected(api, ids["a"])))
+    # the fast path looked up only the jobs a cached reading key asked for, and answered none
+    assert fast_calls == {"other project": [ids["b"]], "no such job": [999]}.get(case, [])
+
+
+def _logged_app(tmp_path, access_log: str):
+    settings = Settings(data_dir=tmp_path / "var", admin_key=ADMIN, access_log=access_log)
+    upgrade(settings)
+    with get_database(settings.db_url).write() as s:
+        bootstrap_admin(s, settings)
+    return TestClient(create_app(settings), base_url="http://testserver/api/v1",
+                      headers={"Authorization": f"Bearer {ADMIN}"})
+
+
+@pytest.mark.parametrize("mode, logged", [
+    ("changes", {("POST", 201), ("GET", 404)}),
+    ("all", {("POST", 201), ("GET", 200), ("GET", 404)}),
+    ("off", set()),
+])
+def test_access_log_modes(tmp_path, caplog, mode, logged):
+    with _logged_app(tmp_path, mode) as c, caplog.at_level(logging.INFO, logger="e4p.http"):
+        assert c.post("/projects", json={"name": "a"}).status_code == 201
+        assert c.get("/projects").status_code == 200
+        assert c.get("/projects/nope").status_code == 404
+    get_database.cache_clear()
+    lines = [json.loads(r.message) for r in caplog.records if r.name == "e4p.http"]
+    assert {(line["method"], line["status"]) for line in lines} == logged
+    assert all(line["event"] == "request" and line["ms"] >= 0 for line in lines)
+
+
+def test_bad_access_log_setting_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="access_log"):
+        Settings(data_dir=tmp_path, access_log="some")
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="kernel without autogroups")
+@pytest.mark.parametrize("own_session", [True, False])
+def test_worker_lowers_its_sessions_autogroup_only_when_the_session_is_its_own(own_session):
+    code = ("from worker.runner import lower_session_priority as f; import sys; "
+            "ok = f(7); sys.stdout.write(f'{ok} {open(\"/proc/self/autogroup\").read().split()[-1]}')")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         start_new_session=own_session, env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
+    ok, nice = out.split()
+    assert ok == str(own_session)
+    if own_session:
+        assert nice == "7"
