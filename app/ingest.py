@@ -1,7 +1,8 @@
 """A received file becomes a dataset: validate with e4p's readers, then store.
 
 Shared by the one-shot upload and the tus upload, so both go through exactly
-the same validation. Runs in a worker thread (it reads the whole file once).
+the same validation. Runs in a worker thread (it reads the whole file once,
+while the file is flushed to disk beside it).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         existing = find_existing(db, project.id, source, sha256)
         if existing is not None:
             return Ingested(existing, False)
+        store.flush_soon(temp)
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
                        workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
                        label=label or name)

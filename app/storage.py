@@ -1,7 +1,7 @@
 """The content-addressed blob store and the streaming of request bodies into it.
 
 A body streams into a temporary file under `tmp/` while its SHA-256 is
-computed, is fsynced, validated by the caller, and only then renamed to
+computed, is validated by the caller, and only then fsynced and renamed to
 `blobs/sha256/ab/<digest>`. A rename within one file system is atomic, so a
 blob is either absent or complete; whatever is left in `tmp/` after a crash is
 removed at the next start.
@@ -9,9 +9,11 @@ removed at the next start.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import os
 import uuid
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import AsyncIterator
@@ -30,12 +32,24 @@ class Received:
     size: int
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_file(path: Path) -> None:
+    """Flush a file (or folder) to disk."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+# Threads for the blocking file work of uploads (writing, hashing, fsync): a few
+# uploads at a time get two each, apart from the request threadpool.
+_IO = ThreadPoolExecutor(8, thread_name_prefix="upload-io")
+_BATCH_BYTES = 4 << 20
+
+
+def _update_all(h, parts: list[bytes]) -> None:
+    for p in parts:
+        h.update(p)
 
 
 class BlobStore:
@@ -53,33 +67,60 @@ class BlobStore:
 
     async def receive(self, chunks: AsyncIterator[bytes], limit: int) -> Received:
         """Stream `chunks` to a new temp file, hashing as it goes; raises
-        BodyTooLarge past `limit` bytes. The temp file is removed on any error."""
+        BodyTooLarge past `limit` bytes. The temp file is removed on any error.
+
+        The event loop only gathers the body: each 4 MiB of it is written and
+        hashed in two threads while the loop gathers the next (both release the
+        GIL), so receiving, hashing and the copy into the page cache overlap. A
+        write on the loop blocked it for ~1 ms per MiB and halved the ingest rate.
+        The file is not fsynced here: `commit` does that before the rename.
+        """
         path = self.new_temp()
         h, size = hashlib.sha256(), 0
+        batch: list[bytes] = []
+        batch_bytes, in_flight = 0, []
         try:
             with open(path, "wb") as f:
-                async for chunk in chunks:
-                    size += len(chunk)
-                    if size > limit:
-                        raise BodyTooLarge(size)
-                    h.update(chunk)
-                    f.write(chunk)
-                f.flush()
-                os.fsync(f.fileno())
+                def hand_off(parts: list[bytes]) -> list[Future]:
+                    return [_IO.submit(f.writelines, parts), _IO.submit(_update_all, h, parts)]
+
+                try:
+                    async for chunk in chunks:
+                        size += len(chunk)
+                        if size > limit:
+                            raise BodyTooLarge(size)
+                        batch.append(chunk)
+                        batch_bytes += len(chunk)
+                        if batch_bytes >= _BATCH_BYTES:
+                            # one batch in flight: writes stay in order, memory stays ~2 batches
+                            await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+                            in_flight, batch, batch_bytes = hand_off(batch), [], 0
+                    await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+                    in_flight = hand_off(batch)
+                    await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+                finally:
+                    wait(in_flight)  # never close the file under a thread still writing it (cancellation included)
         except BaseException:
             path.unlink(missing_ok=True)
             raise
         return Received(path, h.hexdigest(), size)
 
+    def flush_soon(self, temp: Path) -> Future:
+        """Start flushing a temp file to disk in the background, so `commit`'s fsync finds
+        little left to write; run it beside validation, which reads from the page cache."""
+        return _IO.submit(fsync_file, temp)
+
     def commit(self, temp: Path, sha256: str) -> Path:
-        """Move a validated temp file into the store (a no-op if the blob exists)."""
+        """Move a validated temp file into the store (a no-op if the blob exists):
+        fsync the file, rename it, fsync the folder, so a blob is complete or absent."""
         dest = self.path_for(sha256)
         if dest.exists():
             temp.unlink(missing_ok=True)
             return dest
+        fsync_file(temp)
         dest.parent.mkdir(parents=True, exist_ok=True)
         os.replace(temp, dest)
-        _fsync_dir(dest.parent)
+        fsync_file(dest.parent)
         return dest
 
     def delete(self, sha256: str) -> None:

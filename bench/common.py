@@ -11,7 +11,7 @@ sys.path.insert(0, str(ROOT))
 
 from tests.helpers import ADMIN, Service  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Service", "ROOT", "peak_rss_mb", "rss_tree_mb"]
+__all__ = ["ADMIN", "Service", "ROOT", "cpu_seconds_tree", "peak_rss_mb", "rss_tree_mb"]
 
 
 def peak_rss_mb(pid: int) -> float:
@@ -33,6 +33,17 @@ def rss_tree_mb(pid: int) -> float:
         except (FileNotFoundError, ProcessLookupError):
             pass
     return total
+
+
+def cpu_seconds_tree(pid: int) -> float:
+    """User + system CPU seconds of a process and its live descendants so far."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except (FileNotFoundError, ProcessLookupError):
+        return 0.0
+    total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+    return total + sum(cpu_seconds_tree(int(c)) for c in children)
 
 
 def server_pid(service: Service) -> int:

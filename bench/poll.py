@@ -19,7 +19,7 @@ import time
 import aiohttp
 import numpy as np
 
-from common import ADMIN, Service
+from common import ADMIN, Service, cpu_seconds_tree
 
 
 async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np.ndarray, int]:
@@ -46,10 +46,11 @@ async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np
     return np.asarray(lat), errors
 
 
-def report(name: str, lat: np.ndarray, seconds: float, errors: int) -> dict:
+def report(name: str, lat: np.ndarray, seconds: float, errors: int, worker_cores: float) -> dict:
     p50, p99 = np.percentile(lat, [50, 99]) * 1000
     rps = len(lat) / seconds
-    print(f"  {name:<22} {rps:8.0f} req/s   p50 {p50:6.1f} ms   p99 {p99:6.1f} ms   errors {errors}")
+    print(f"  {name:<28} {rps:6.0f} req/s   p50 {p50:6.1f} ms   p99 {p99:6.1f} ms   errors {errors}   "
+          f"worker {worker_cores:4.2f} cores")
     return {"rps": rps, "p50": p50, "p99": p99}
 
 
@@ -69,7 +70,7 @@ def main() -> None:
         with svc.client() as c:
             c.post("/projects", json={"name": "bench", "action_horizon": 5})
             job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 4 * seconds + 30}}).json()
-            svc.start_worker()
+            worker = svc.start_worker()
             while c.get(f"/jobs/{job['id']}").json()["status"] != "running":
                 time.sleep(0.1)
         print(f"{args.pollers} pollers, {seconds:.0f} s each, worker busy with a CPU-heavy job (2-core machine):")
@@ -77,13 +78,16 @@ def main() -> None:
         modes = ((None, "closed-loop"), (0.1, "paced 100 ms"), (1.0, "paced 1 s"))
         for pace, label in modes:
             for path, name in ((f"/api/v1/jobs/{job['id']}", "GET /jobs/{id}"), ("/healthz", "GET /healthz")):
+                cpu0, t0 = cpu_seconds_tree(worker.p.pid), time.perf_counter()
                 lat, err = asyncio.run(poll(svc.url + path, args.pollers, seconds, pace))
-                res[(label, name)] = report(f"{label}: {name}", lat, seconds, err)
+                worker_cores = (cpu_seconds_tree(worker.p.pid) - cpu0) / (time.perf_counter() - t0)
+                res[(label, name)] = report(f"{label}: {name}", lat, seconds, err, worker_cores)
         for _, label in modes:
             j, h = res[(label, "GET /jobs/{id}")], res[(label, "GET /healthz")]
             print(f"  {label}: jobs/healthz throughput ratio {j['rps'] / h['rps']:.2f}, "
                   f"p99 ratio {j['p99'] / h['p99']:.2f}")
-        print("goal: p99 < 50 ms for GET /jobs/{id}")
+        print("goal: p99 < 50 ms for GET /jobs/{id}. 'worker' is the CPU the busy job got meanwhile: it runs\n"
+              "at E4P_WORKER_NICE (10) in its own session's autogroup, so polling comes first")
     finally:
         svc.close()
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import logging
+import time
 from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Query, Request
@@ -20,6 +23,7 @@ from ..storage import BlobStore, BodyTooLarge
 from .common import check_name, check_source, dataset_error, expected_sha256
 
 router = APIRouter(tags=["datasets"])
+log = logging.getLogger("e4p.upload")
 
 UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset file itself: Parquet, a zip/tar of a "
                "LeRobot dataset folder, or a zipped zarr replay buffer",
@@ -48,6 +52,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
         raise HTTPException(413, f"body of {content_length} bytes is over the upload limit of {limit} bytes "
                                  "(E4P_MAX_UPLOAD_BYTES)")
     store = BlobStore(settings)
+    t0 = time.perf_counter()
     try:
         got = await store.receive(request.stream(), limit)
     except BodyTooLarge:
@@ -62,11 +67,15 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
         got.path.unlink(missing_ok=True)
         raise HTTPException(400, f"Content-Digest says sha-256 {want} but the body hashes to {got.sha256}; "
                                  "the upload was corrupted in transit and nothing was kept")
+    t1 = time.perf_counter()
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, source, name or f"{source}-{got.sha256[:12]}",
                                       got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created)
     except DatasetError as e:
         raise dataset_error(e) from None
+    log.info(json.dumps({"event": "dataset_upload", "project": project, "dataset": res.dataset.id,
+                         "created": res.created, "bytes": got.size, "receive_s": round(t1 - t0, 3),
+                         "ingest_s": round(time.perf_counter() - t1, 3)}))
     body = dataset_out(res.dataset, project)
     status = 201 if res.created else 200
     remember(db, key.key_id, idempotency_key, route, status, body)

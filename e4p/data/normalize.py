@@ -76,6 +76,58 @@ class Normalizer:
                    mode=d.get("mode", "meanstd"), count=d.get("count", 0))
 
 
+# Rows folded side by side before a column reduction: numpy reduces a C-ordered
+# [n, d] array along axis 0 slowly when d is small (a 14-wide min runs ~15× slower
+# than the same data viewed as [n/64, 64·14]); folding is a free view, and the 64
+# partial results are then reduced once more. Min, max and the float64 sums are
+# the same numbers (up to the sums' summation order).
+_FOLD = 64
+
+
+def _folded(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x [n, d] as a [n // _FOLD, _FOLD·d] view and the [n % _FOLD, d] rows left over."""
+    n, d = x.shape
+    m = n - n % _FOLD
+    return x[:m].reshape(-1, _FOLD * d), x[m:]
+
+
+def column_min_max(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column min and max of a non-empty [n, d] array."""
+    x = np.ascontiguousarray(x)
+    n, d = x.shape
+    if d == 0:
+        return np.zeros(0, x.dtype), np.zeros(0, x.dtype)
+    wide, rest = _folded(x)
+    if len(wide) == 0:
+        return rest.min(0), rest.max(0)
+    return (np.concatenate([wide.min(0).reshape(_FOLD, d), rest]).min(0),
+            np.concatenate([wide.max(0).reshape(_FOLD, d), rest]).max(0))
+
+
+def column_mean_m2(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column float64 mean and sum of squared deviations from it of a non-empty [n, d] array.
+
+    Two passes (the mean, then the centred squares) rather than Σx² − n·mean²,
+    which loses the variance to cancellation when |mean| ≫ std (joint angles
+    far from zero).
+    """
+    x = np.ascontiguousarray(x)
+    n, d = x.shape
+    if d == 0:
+        return np.zeros(0), np.zeros(0)
+    wide, rest = _folded(x)
+    total = rest.sum(0, dtype=np.float64)
+    if len(wide):
+        total += wide.sum(0, dtype=np.float64).reshape(_FOLD, d).sum(0)
+    mean = total / n
+    m2 = np.zeros(d)
+    for part, k in ((wide, _FOLD), (rest, 1)):
+        if len(part):
+            c = part - np.tile(mean, k)  # float32 − float64: a float64 copy
+            m2 += np.einsum("ij,ij->j", c, c).reshape(k, d).sum(0)
+    return mean, m2
+
+
 class RunningStats:
     """Streaming count/mean/variance/min/max per dimension (Chan et al. merge),
     so a dataset larger than memory can be described row group by row group."""
@@ -91,16 +143,15 @@ class RunningStats:
         x = np.asarray(x)
         if len(x) == 0:
             return
-        # float64 sums without a float64 copy of the batch
         n_b = len(x)
-        mean_b = x.sum(0, dtype=np.float64) / n_b
-        m2_b = np.maximum(np.einsum("ij,ij->j", x, x, dtype=np.float64) - n_b * mean_b**2, 0.0)
+        mean_b, m2_b = column_mean_m2(x)
         delta, n = mean_b - self.mean, self.n + n_b
         self.mean = self.mean + delta * n_b / n
         self.m2 = self.m2 + m2_b + delta**2 * self.n * n_b / n
         self.n = n
-        self.min = np.minimum(self.min, x.min(0))
-        self.max = np.maximum(self.max, x.max(0))
+        lo, hi = column_min_max(x)
+        self.min = np.minimum(self.min, lo)
+        self.max = np.maximum(self.max, hi)
 
     def summary(self) -> dict:
         std = np.sqrt(self.m2 / max(self.n, 1))

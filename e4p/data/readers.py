@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,27 +139,34 @@ def _parquet_batches(path: Path, keys: Keys, label: str) -> tuple[dict, bool, It
     cols = [keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
     features = _parquet_features(pf.schema_arrow, None)
 
+    def read(g: int) -> pa.Table | None:
+        return pf.read_row_group(g, columns=cols) if g < pf.num_row_groups else None
+
     def gen() -> Iterator[Batch]:
         row0 = 0
-        try:
-            # one row group at a time: pyarrow's iter_batches kept every decoded batch alive
-            # until the file was done (peak memory ≈ file size); this keeps one row group
-            for g in range(pf.num_row_groups):
-                table = pf.read_row_group(g, columns=cols)
-                for rb in table.to_batches(max_chunksize=BATCH_ROWS):
-                    n = rb.num_rows
-                    acts = _to_matrix(rb.column(keys.action), keys.action, label, row0)
-                    ctx = [_to_matrix(rb.column(k), k, label, row0) for k in keys.context]
-                    if has_task:
-                        ctx.append(_to_matrix(rb.column(TASK_KEY), TASK_KEY, label, row0))
-                    context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
-                    ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
-                    fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
-                    yield Batch(acts, context, ep, fr, label, row0)
-                    row0 += n
-                del table
-        except (pa.ArrowException, OSError) as e:
-            raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=row0) from None
+        # One row group at a time (pyarrow's iter_batches kept every decoded batch alive until
+        # the file was done: peak memory ≈ file size), the next one read in a thread while this
+        # one is checked: decoding, which releases the GIL, is half a scan's time.
+        with ThreadPoolExecutor(1, thread_name_prefix="parquet-prefetch") as pool:
+            try:
+                coming = pool.submit(read, 0)
+                for g in range(pf.num_row_groups):
+                    table = coming.result()
+                    coming = pool.submit(read, g + 1)
+                    for rb in table.to_batches(max_chunksize=BATCH_ROWS):
+                        n = rb.num_rows
+                        acts = _to_matrix(rb.column(keys.action), keys.action, label, row0)
+                        ctx = [_to_matrix(rb.column(k), k, label, row0) for k in keys.context]
+                        if has_task:
+                            ctx.append(_to_matrix(rb.column(TASK_KEY), TASK_KEY, label, row0))
+                        context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
+                        ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
+                        fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
+                        yield Batch(acts, context, ep, fr, label, row0)
+                        row0 += n
+                    del table
+            except (pa.ArrowException, OSError) as e:
+                raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=row0) from None
 
     return features, has_task, gen()
 
@@ -310,9 +318,9 @@ class _Validator:
             raise DatasetError(f"action/context width {dims} differs from earlier rows {self.dims}",
                                file=b.file, row=b.row0)
         for arr, col in ((b.actions, self.keys.action), (b.context, ",".join(self.keys.context) or "context")):
-            finite = np.isfinite(arr).all(axis=1)
-            if not finite.all():
-                bad = int(np.flatnonzero(~finite)[0])
+            # whole-array test first: a per-row reduction (needed only to name the row) is ~15× slower
+            if not np.isfinite(arr).all():
+                bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
                 raise DatasetError("value is NaN or infinite", file=b.file, column=col, row=b.row0 + bad)
         self._check_order(b)
         self.n_frames += len(b.actions)
@@ -329,16 +337,18 @@ class _Validator:
             i = int(np.flatnonzero(gap)[0])
             raise DatasetError(f"frame gap in episode {ep[i]}: frame {fr[i]} follows frame {prev_fr[i]}",
                                file=b.file, column=FRAME_KEY, row=b.row0 + i)
-        for i in np.flatnonzero(~same):
+        # the batch as runs of one episode; a run that starts a new episode must not revisit one
+        starts = np.flatnonzero(~same)
+        for i in starts.tolist():
             e = int(ep[i])
             if e in self.seen:
                 raise DatasetError(f"episode {e} continues after other episodes; frames of one episode must be "
-                                   "contiguous", file=b.file, column=EPISODE_KEY, row=b.row0 + int(i))
+                                   "contiguous", file=b.file, column=EPISODE_KEY, row=b.row0 + i)
             self.seen.add(e)
-            self.first_row[e] = (b.file, b.row0 + int(i))
-        uniq, counts = np.unique(ep, return_counts=True)
-        for e, c in zip(uniq.tolist(), counts.tolist()):
-            self.lengths[e] = self.lengths.get(e, 0) + c
+            self.first_row[e] = (b.file, b.row0 + i)
+        bounds = np.concatenate([[0], np.flatnonzero(ep[1:] != ep[:-1]) + 1, [len(ep)]])
+        for e, n in zip(ep[bounds[:-1]].tolist(), np.diff(bounds).tolist()):
+            self.lengths[e] = self.lengths.get(e, 0) + n
         self.cur = (int(ep[-1]), int(fr[-1]))
 
     def finish(self, horizon: int) -> None:

@@ -6,8 +6,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from e4p.data import (Chunks, DatasetError, Keys, Normalizer, make_chunks, scan, write_lerobot,
+from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, make_chunks, scan, write_lerobot,
                       write_parquet, write_zarr, zip_folder)
+from e4p.data.normalize import column_mean_m2, column_min_max
 
 from ..helpers import make_frames
 
@@ -147,6 +148,56 @@ def test_chunks_concat_keeps_episodes_distinct():
     b = Chunks.from_arrays(np.ones((2, 2, 1)), episode=[0, 1])
     c = Chunks.concat([a, b])
     assert len(np.unique(c.episode)) == 4
+
+
+@pytest.mark.parametrize("n", [1, 63, 64, 65, 1000])
+@pytest.mark.parametrize("d", [0, 1, 14])
+def test_column_statistics_match_float64_two_pass(n, d):
+    # joint-angle-like data: |mean| ≫ std, where Σx² − n·mean² loses the variance
+    x = (np.random.default_rng(n * 31 + d).normal(size=(n, d)) * 1e-2 + 1e3).astype(np.float32)
+    lo, hi = column_min_max(x)
+    mean, m2 = column_mean_m2(x)
+    x64 = x.astype(np.float64)
+    np.testing.assert_array_equal(lo, x.min(0) if d else np.zeros(0))
+    np.testing.assert_array_equal(hi, x.max(0) if d else np.zeros(0))
+    np.testing.assert_allclose(mean, x64.mean(0) if d else np.zeros(0), rtol=1e-14)
+    np.testing.assert_allclose(m2, ((x64 - x64.mean(0)) ** 2).sum(0) if d else np.zeros(0), rtol=1e-9, atol=1e-12)
+    # strided input (a column slice) gives the same numbers
+    wide = np.concatenate([x, x], axis=1)[:, :d]
+    np.testing.assert_array_equal(column_mean_m2(wide)[1], m2)
+
+
+def test_running_stats_merge_batches_exactly():
+    x = np.random.default_rng(0).normal(5, 0.1, (5000, 3)).astype(np.float32)
+    rs = RunningStats(3)
+    for lo in range(0, 5000, 777):  # uneven batches
+        rs.update(x[lo:lo + 777])
+    x64 = x.astype(np.float64)
+    out = rs.summary()
+    assert out["count"] == 5000
+    np.testing.assert_allclose(out["mean"], x64.mean(0), rtol=1e-13)
+    np.testing.assert_allclose(out["std"], x64.std(0), rtol=1e-9)
+    np.testing.assert_array_equal(out["min"], x.min(0))
+    np.testing.assert_array_equal(out["max"], x.max(0))
+
+
+def test_many_row_groups_read_ahead_keep_rows_and_episodes(tmp_path):
+    # row groups of 25 frames, episodes of 30: episodes straddle groups, read one group ahead
+    n, length = 300, 30
+    act = np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32)
+    table = pa.table({"action": pa.FixedSizeListArray.from_arrays(pa.array(act.ravel()), 3),
+                      "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(act[:, :2].ravel()), 2),
+                      "episode_index": np.arange(n) // length, "frame_index": np.arange(n) % length})
+    pq.write_table(table, tmp_path / "ok.parquet", row_group_size=25)
+    desc, frames = scan(tmp_path / "ok.parquet", horizon=30, collect=True)
+    assert desc.n_episodes == 10 and desc.episode_length == {"min": 30, "max": 30, "mean": 30.0}
+    np.testing.assert_array_equal(frames.actions, act)
+    act[261, 2] = np.nan  # in the 11th of 12 row groups
+    table = table.set_column(0, "action", pa.FixedSizeListArray.from_arrays(pa.array(act.ravel()), 3))
+    pq.write_table(table, tmp_path / "bad.parquet", row_group_size=25)
+    with pytest.raises(DatasetError) as e:
+        scan(tmp_path / "bad.parquet", horizon=30)
+    assert e.value.row == 261 and e.value.column == "action"
 
 
 def test_normalizer_modes():
