@@ -170,3 +170,30 @@ def test_delete_dataset_removes_unshared_blob(api, project, tmp_path):
     assert api.delete(f"/datasets/{b['id']}").status_code == 204
     assert not blob.exists()
     assert api.get(f"/datasets/{a['id']}").status_code == 404
+
+
+def _in_pieces(body: bytes, size: int = 100_000):
+    for i in range(0, len(body), size):
+        yield body[i:i + size]
+
+
+def test_a_body_of_many_write_batches_is_stored_byte_for_byte(api, project, tmp_path):
+    # the body is written and hashed in 4 MiB batches off the event loop; streamed without a
+    # Content-Length in 100 kB pieces, as a station's chunked upload arrives
+    body = parquet_bytes(tmp_path, make_frames(n_episodes=100, length=300, d=64, k=32))
+    assert len(body) > 3 * (4 << 20)
+    digest = base64.b64encode(hashlib.sha256(body).digest()).decode()
+    r = upload(api, _in_pieces(body), headers={"Content-Digest": f"sha-256=:{digest}:"})
+    assert r.status_code == 201, r.text
+    ds = r.json()
+    assert ds["n_frames"] == 30000 and ds["sha256"] == hashlib.sha256(body).hexdigest()
+    assert (api.app_settings.blobs_dir / "sha256" / ds["sha256"][:2] / ds["sha256"]).read_bytes() == body
+    assert list(api.app_settings.tmp_dir.iterdir()) == []
+
+
+def test_a_chunked_body_that_passes_the_limit_midway_leaves_nothing(api, project, tmp_path):
+    body = parquet_bytes(tmp_path, make_frames(n_episodes=100, length=300, d=64, k=32))
+    api.app_settings.max_upload_bytes = 9 << 20  # past two write batches, no Content-Length to refuse it early
+    r = upload(api, _in_pieces(body))
+    assert r.status_code == 413 and "upload limit" in r.json()["detail"]
+    assert stored(api) == (0, [], [])
