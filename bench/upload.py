@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import base64
 import hashlib
-import os
+import json
 import shutil
 import subprocess
 import tempfile
@@ -29,15 +29,14 @@ import pyarrow.parquet as pq
 
 from common import ADMIN, Service, fmt_bytes, peak_rss_mb, server_pid
 
-ROW_BYTES = 14 * 4 + 14 * 4 + 3 * 8 + 4  # action, state, three int64 indices, timestamp
-
+from e4p.hashing import sha256_file
 
 def write_frames(path: Path, target_bytes: int, d: int = 14, episode_len: int = 300) -> None:
     """A Parquet file of about `target_bytes`, written in row groups (never all in memory)."""
     rng = np.random.default_rng(0)
     rows_per_group = 64 * episode_len
-    writer, written, ep0, idx = None, 0, 0, 0
-    while written < target_bytes:
+    writer, ep0, idx = None, 0, 0
+    while writer is None or path.stat().st_size < target_bytes:
         n = rows_per_group
         act = rng.standard_normal((n, d), dtype=np.float32)
         ctx = rng.standard_normal((n, d), dtype=np.float32)
@@ -53,29 +52,46 @@ def write_frames(path: Path, target_bytes: int, d: int = 14, episode_len: int = 
         })
         if writer is None:
             writer = pq.ParquetWriter(path, t.schema, compression="none")
-        writer.write_table(t)
-        written += n * ROW_BYTES
+        writer.write_table(t)  # each call writes out one row group, so the file's size tracks it
         ep0 += n // episode_len
         idx += n
     writer.close()
 
 
-def time_cp(src: Path, dest_dir: Path) -> tuple[float, float]:
+def _timed(*commands: list[str]) -> float:
+    t0 = time.perf_counter()
+    for c in commands:
+        subprocess.run(c, check=True)
+    return time.perf_counter() - t0
+
+
+def time_cp(src: Path, dest_dir: Path, repeats: int = 3) -> tuple[float, float]:
+    """Median seconds of `cp`, and of `cp` then `sync` of the copy, into `dest_dir`.
+
+    Each after a `sync`, so no earlier write-back is charged to it; the median,
+    since a copy's time on this VM's disk varies several-fold run to run.
+    """
     dest = dest_dir / "cp-copy.bin"
-    subprocess.run(["sync"], check=True)
+    plain, synced = [], []
+    for _ in range(repeats):
+        for times, commands in ((plain, [["cp", str(src), str(dest)]]),
+                                (synced, [["cp", str(src), str(dest)], ["sync", str(dest)]])):
+            subprocess.run(["sync"], check=True)
+            times.append(_timed(*commands))
+            dest.unlink()
+    return float(np.median(plain)), float(np.median(synced))
+
+
+def time_sha256(path: Path) -> float:
     t0 = time.perf_counter()
-    subprocess.run(["cp", str(src), str(dest)], check=True)
-    plain = time.perf_counter() - t0
-    dest.unlink()
-    subprocess.run(["sync"], check=True)
-    t0 = time.perf_counter()
-    subprocess.run(["cp", str(src), str(dest)], check=True)
-    fd = os.open(dest, os.O_RDONLY)
-    os.fsync(fd)
-    os.close(fd)
-    synced = time.perf_counter() - t0
-    dest.unlink()
-    return plain, synced
+    sha256_file(path)
+    return time.perf_counter() - t0
+
+
+def server_phases(log: Path) -> tuple[float, float]:
+    """receive_s and ingest_s of the last upload, from the server's `dataset_upload` log line."""
+    lines = [json.loads(line) for line in log.read_text().splitlines() if '"dataset_upload"' in line]
+    return lines[-1]["receive_s"], lines[-1]["ingest_s"]
 
 
 def file_chunks(path: Path, size: int = 1 << 20):
@@ -91,6 +107,7 @@ def run(size_mib: int, work: Path) -> dict:
     digest = hashlib.sha256()
     for b in file_chunks(data):
         digest.update(b)
+    sha_s = time_sha256(data)
     svc = Service(work / f"var-{size_mib}", E4P_MAX_UPLOAD_BYTES=4 * size)
     try:
         svc.start_server(workers=0)
@@ -107,12 +124,13 @@ def run(size_mib: int, work: Path) -> dict:
         upload = time.perf_counter() - t0
         assert r.status_code == 201, r.text
         peak = peak_rss_mb(server_pid(svc))
+        receive, ingest = server_phases(svc.server.log)
     finally:
         svc.close()
         shutil.rmtree(work / f"var-{size_mib}", ignore_errors=True)
         data.unlink(missing_ok=True)
     return {"size": size, "frames": r.json()["n_frames"], "cp": cp_plain, "cp_fsync": cp_sync, "upload": upload,
-            "rss_idle": rss_before, "rss_peak": peak}
+            "receive": receive, "ingest": ingest, "sha256": sha_s, "rss_idle": rss_before, "rss_peak": peak}
 
 
 def main() -> None:
@@ -123,15 +141,19 @@ def main() -> None:
     sizes = [100] if args.quick else args.sizes_mib
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-upload-", dir=Path.cwd()))
     try:
-        print(f"{'file':>9} {'frames':>10} {'cp s':>7} {'cp+fsync s':>10} {'upload s':>9} {'MB/s':>7} "
-              f"{'cp/upload':>9} {'(cp+fsync)/upload':>17} {'server RSS idle→peak MB':>24}")
+        print(f"{'file':>9} {'frames':>9} {'cp s':>6} {'cp+sync s':>9} {'upload s':>8} {'(receive':>8} "
+              f"{'ingest)':>7} {'MB/s':>5} {'cp/upload':>9} {'(cp+sync)/upload':>16} {'sha256 s':>8} "
+              f"{'RSS idle→peak MB':>17}")
         for s in sizes:
             r = run(s, work)
-            print(f"{fmt_bytes(r['size']):>9} {r['frames']:>10} {r['cp']:>7.2f} {r['cp_fsync']:>10.2f} "
-                  f"{r['upload']:>9.2f} {r['size'] / r['upload'] / 1e6:>7.0f} {r['cp'] / r['upload']:>9.2f} "
-                  f"{r['cp_fsync'] / r['upload']:>17.2f} {r['rss_idle']:>11.0f} → {r['rss_peak']:<8.0f}")
-        print("upload = stream to disk + SHA-256 + fsync + full validating read + rename; goal cp/upload ≥ 0.5, "
-              "peak RSS < 300 MB independent of size")
+            print(f"{fmt_bytes(r['size']):>9} {r['frames']:>9} {r['cp']:>6.2f} {r['cp_fsync']:>9.2f} "
+                  f"{r['upload']:>8.2f} {r['receive']:>8.2f} {r['ingest']:>7.2f} {r['size'] / r['upload'] / 1e6:>5.0f} "
+                  f"{r['cp'] / r['upload']:>9.2f} {r['cp_fsync'] / r['upload']:>16.2f} {r['sha256']:>8.2f} "
+                  f"{r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
+        print("upload = the client's POST: receive (stream to disk + SHA-256, in threads) then ingest (full validating\n"
+              "read, fsync beside it, rename), as the server logs them; cp and cp+sync are medians of 3; sha256 s is\n"
+              "hashlib alone on the file, a floor the contract's digest puts under any upload.\n"
+              "goal cp/upload ≥ 0.5, peak RSS < 300 MB independent of size")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
