@@ -69,7 +69,7 @@ def main() -> None:
         svc.start_server(workers=0)
         with svc.client() as c:
             c.post("/projects", json={"name": "bench", "action_horizon": 5})
-            job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 4 * seconds + 30}}).json()
+            job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 7 * seconds + 60}}).json()
             worker = svc.start_worker()
             while c.get(f"/jobs/{job['id']}").json()["status"] != "running":
                 time.sleep(0.1)
