@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import base64
 import hashlib
+import os
 import json
 import shutil
 import subprocess
@@ -27,7 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from common import ADMIN, Service, fmt_bytes, peak_rss_mb, server_pid
+from common import ADMIN, Service, cpu_seconds_tree, fmt_bytes, peak_rss_mb, server_pid
 
 from e4p.hashing import sha256_file
 
@@ -100,7 +101,25 @@ def file_chunks(path: Path, size: int = 1 << 20):
             yield block
 
 
-def run(size_mib: int, work: Path) -> dict:
+def _post(client: str, url: str, headers: dict, data: Path) -> tuple[int, dict]:
+    """POST the file as the body with httpx (in this process) or curl (a child); status and answer."""
+    if client == "httpx":
+        r = httpx.post(url, headers=headers, content=file_chunks(data), timeout=600)
+        return r.status_code, r.json()
+    out = subprocess.run(["curl", "-sS", "-X", "POST", "-T", str(data), "-w", "\n%{http_code}",
+                          *(f"-H{k}: {v}" for k, v in headers.items()), url],
+                         check=True, capture_output=True, text=True).stdout
+    body, _, status = out.rpartition("\n")
+    return int(status), json.loads(body)
+
+
+def _own_cpu() -> float:
+    """CPU seconds of this process (the httpx client) and of its finished children (curl)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def run(size_mib: int, work: Path, clients: list[str]) -> list[dict]:
     data = work / f"frames-{size_mib}.parquet"
     write_frames(data, size_mib * 2**20)
     size = data.stat().st_size
@@ -109,51 +128,62 @@ def run(size_mib: int, work: Path) -> dict:
         digest.update(b)
     sha_s = time_sha256(data)
     svc = Service(work / f"var-{size_mib}", E4P_MAX_UPLOAD_BYTES=4 * size)
+    rows = []
     try:
         svc.start_server(workers=0)
         with svc.client() as c:
             c.post("/projects", json={"name": "bench", "action_horizon": 50})
         rss_before = peak_rss_mb(server_pid(svc))
         cp_plain, cp_sync = time_cp(data, svc.data_dir)
-        headers = {"Authorization": f"Bearer {ADMIN}",
+        headers = {"Authorization": f"Bearer {ADMIN}", "Content-Type": "application/octet-stream",
                    "Content-Digest": f"sha-256=:{base64.b64encode(digest.digest()).decode()}:",
                    "Content-Length": str(size)}
-        t0 = time.perf_counter()
-        r = httpx.post(f"{svc.url}/api/v1/projects/bench/datasets?source=pt&name=bench", headers=headers,
-                       content=file_chunks(data), timeout=600)
-        upload = time.perf_counter() - t0
-        assert r.status_code == 201, r.text
-        peak = peak_rss_mb(server_pid(svc))
-        receive, ingest = server_phases(svc.server.log)
+        for client in clients:
+            cpu0 = cpu_seconds_tree(server_pid(svc)) + _own_cpu()
+            t0 = time.perf_counter()
+            status, ds = _post(client, f"{svc.url}/api/v1/projects/bench/datasets?source=pt&name={client}",
+                               headers, data)
+            upload = time.perf_counter() - t0
+            cpu = cpu_seconds_tree(server_pid(svc)) + _own_cpu() - cpu0
+            assert status == 201, ds
+            receive, ingest = server_phases(svc.server.log)
+            rows.append({"client": client, "size": size, "frames": ds["n_frames"], "cp": cp_plain,
+                         "cp_fsync": cp_sync, "upload": upload, "receive": receive, "ingest": ingest,
+                         "sha256": sha_s, "cpu": cpu, "rss_idle": rss_before, "rss_peak": peak_rss_mb(server_pid(svc))})
+            with svc.client() as c:  # so the next client's upload is new bytes to the server, not a dedup
+                assert c.delete(f"/datasets/{ds['id']}").status_code == 204
     finally:
         svc.close()
         shutil.rmtree(work / f"var-{size_mib}", ignore_errors=True)
         data.unlink(missing_ok=True)
-    return {"size": size, "frames": r.json()["n_frames"], "cp": cp_plain, "cp_fsync": cp_sync, "upload": upload,
-            "receive": receive, "ingest": ingest, "sha256": sha_s, "rss_idle": rss_before, "rss_peak": peak}
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes-mib", type=int, nargs="+", default=[100, 1024])
+    ap.add_argument("--clients", nargs="+", choices=["httpx", "curl"],
+                    default=["httpx", "curl"] if shutil.which("curl") else ["httpx"])
     ap.add_argument("--quick", action="store_true", help="one 100 MiB file")
     args = ap.parse_args()
     sizes = [100] if args.quick else args.sizes_mib
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-upload-", dir=Path.cwd()))
     try:
-        print(f"{'file':>9} {'frames':>9} {'cp s':>6} {'cp+sync s':>9} {'upload s':>8} {'(receive':>8} "
+        print(f"{'file':>9} {'client':>6} {'cp s':>6} {'cp+sync s':>9} {'upload s':>8} {'(receive':>8} "
               f"{'ingest)':>7} {'MB/s':>5} {'cp/upload':>9} {'(cp+sync)/upload':>16} {'sha256 s':>8} "
-              f"{'RSS idle→peak MB':>17}")
+              f"{'CPU s':>6} {'RSS idle→peak MB':>17}")
         for s in sizes:
-            r = run(s, work)
-            print(f"{fmt_bytes(r['size']):>9} {r['frames']:>9} {r['cp']:>6.2f} {r['cp_fsync']:>9.2f} "
-                  f"{r['upload']:>8.2f} {r['receive']:>8.2f} {r['ingest']:>7.2f} {r['size'] / r['upload'] / 1e6:>5.0f} "
-                  f"{r['cp'] / r['upload']:>9.2f} {r['cp_fsync'] / r['upload']:>16.2f} {r['sha256']:>8.2f} "
-                  f"{r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
+            for r in run(s, work, args.clients):
+                print(f"{fmt_bytes(r['size']):>9} {r['client']:>6} {r['cp']:>6.2f} {r['cp_fsync']:>9.2f} "
+                      f"{r['upload']:>8.2f} {r['receive']:>8.2f} {r['ingest']:>7.2f} "
+                      f"{r['size'] / r['upload'] / 1e6:>5.0f} {r['cp'] / r['upload']:>9.2f} "
+                      f"{r['cp_fsync'] / r['upload']:>16.2f} {r['sha256']:>8.2f} {r['cpu']:>6.2f} "
+                      f"{r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
         print("upload = the client's POST: receive (stream to disk + SHA-256, in threads) then ingest (full validating\n"
               "read, fsync beside it, rename), as the server logs them; cp and cp+sync are medians of 3; sha256 s is\n"
-              "hashlib alone on the file, a floor the contract's digest puts under any upload.\n"
-              "goal cp/upload ≥ 0.5, peak RSS < 300 MB independent of size")
+              "hashlib alone on the file, a floor the contract's digest puts under any upload; CPU s is the server's and\n"
+              "the client's CPU time during the upload: on 2 cores no schedule finishes in under half of it.\n"
+              "goal cp/upload ≥ 0.5, peak RSS < 300 MB independent of size (the peak is the server's since it started)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
