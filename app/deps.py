@@ -25,7 +25,8 @@ async def get_settings_dep(request: Request) -> Settings:
 
 
 # ids are 64-bit in both databases; larger path ids are a 422, not an overflow
-RowId = Annotated[int, Path(ge=1, le=2**63 - 1)]
+MAX_ROW_ID = 2**63 - 1  # ids are SQL BIGINTs
+RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID)]
 DbDep = Annotated[Database, Depends(get_db)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 

@@ -15,13 +15,13 @@ from __future__ import annotations
 import re
 from types import SimpleNamespace
 
+from fastapi import HTTPException
 from fastapi.responses import JSONResponse
 
-from .deps import bearer_token
+from .deps import MAX_ROW_ID, bearer_token, require
 from .routers.jobs import poll_job
 
 PATH = re.compile(r"/api/v1/jobs/([1-9][0-9]{0,18})")
-MAX_ID = 2**63 - 1
 
 
 # what the metrics middleware reads from scope["route"] to label a request
@@ -42,14 +42,19 @@ class JobPollFastPath:
         await self.app(scope, receive, send)
 
     def _answer(self, scope, job_id: int) -> JSONResponse | None:
-        if job_id > MAX_ID:
+        if job_id > MAX_ROW_ID:
             return None
         state = scope["app"].state
         token = bearer_token(dict(scope["headers"]).get(b"authorization", b"").decode("latin-1"))
         principal = state.key_cache.get(token) if token else None
-        if principal is None or not principal.has("read"):
+        if principal is None:
             return None
-        out = poll_job(state.db, job_id)
-        if out is None or (out["project"] is not None and not principal.sees(out["project"])):
+        try:  # the route's own checks, so the two cannot drift
+            require(principal, "read")  # before the read: a key without the scope costs no query
+            out = poll_job(state.db, job_id)
+            if out is None:
+                return None
+            require(principal, "read", out["project"])
+        except HTTPException:
             return None
         return JSONResponse(out)

@@ -84,6 +84,10 @@ class BlobStore:
                 def hand_off(parts: list[bytes]) -> list[Future]:
                     return [_IO.submit(f.writelines, parts), _IO.submit(_update_all, h, parts)]
 
+                async def settle() -> None:
+                    # one batch in flight at a time: writes stay in order, memory stays ~2 batches
+                    await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+
                 try:
                     async for chunk in chunks:
                         size += len(chunk)
@@ -92,12 +96,11 @@ class BlobStore:
                         batch.append(chunk)
                         batch_bytes += len(chunk)
                         if batch_bytes >= _BATCH_BYTES:
-                            # one batch in flight: writes stay in order, memory stays ~2 batches
-                            await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+                            await settle()
                             in_flight, batch, batch_bytes = hand_off(batch), [], 0
-                    await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+                    await settle()
                     in_flight = hand_off(batch)
-                    await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+                    await settle()
                 finally:
                     wait(in_flight)  # never close the file under a thread still writing it (cancellation included)
         except BaseException:

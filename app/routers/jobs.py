@@ -20,15 +20,14 @@ router = APIRouter(tags=["jobs"])
 
 
 _FIELDS = [c for c in JobOut.model_fields if c != "project"]
+_TIMES = ("created_at", "started_at", "finished_at")
 
 
 def job_out(job: Job, project: str | None) -> dict:
-    """The job as the contract shows it (JobOut's fields), built directly: this is the
-    hottest response in the service, polled by every station."""
+    """The job as the contract shows it (JobOut's fields), built directly from the ORM row
+    (the poll builds the same from its Core row, in `poll_job`)."""
     out = {c: getattr(job, c) for c in _FIELDS}
-    for c in ("created_at", "started_at", "finished_at"):
-        out[c] = iso(out[c])
-    out["project"] = project
+    out.update({c: iso(out[c]) for c in _TIMES}, project=project)
     return out
 
 
@@ -83,10 +82,7 @@ def poll_job(db: Database, job_id: int) -> dict | None:
         row = conn.execute(_POLL, {"id": job_id}).mappings().first()
     if row is None:
         return None
-    out = dict(row)
-    for c in ("created_at", "started_at", "finished_at"):
-        out[c] = iso(out[c])
-    return out
+    return {**row, **{c: iso(row[c]) for c in _TIMES}}
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut)
