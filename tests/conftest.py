@@ -12,8 +12,10 @@ from .helpers import ADMIN, Service
 
 
 @pytest.fixture
-def settings(tmp_path) -> Settings:
-    return Settings(data_dir=tmp_path / "var", admin_key=ADMIN, max_upload_bytes=50 * 2**20)
+def settings(tmp_path, request) -> Settings:
+    """Test settings; a test changes some with `@pytest.mark.parametrize("settings", [{...}], indirect=True)`."""
+    return Settings(**{"data_dir": tmp_path / "var", "admin_key": ADMIN, "max_upload_bytes": 50 * 2**20,
+                       **getattr(request, "param", {})})
 
 
 @pytest.fixture

@@ -12,17 +12,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
 
 import app.fastpoll
-from app.auth import bootstrap_admin
-from app.db import get_database, upgrade
-from app.main import create_app
+from app.db import get_database
 from app.models import Job, Project
 from app.routers.jobs import enqueue, job_out
 from app.settings import Settings
 
-from ..helpers import ADMIN, ROOT
+from ..helpers import ROOT
 from .test_projects_auth import make_key
 
 
@@ -102,26 +99,16 @@ def test_everything_but_a_plain_success_gets_the_routes_answer(api, fast_calls, 
     assert fast_calls == {"other project": [ids["b"]], "no such job": [999]}.get(case, [])
 
 
-def _logged_app(tmp_path, access_log: str):
-    settings = Settings(data_dir=tmp_path / "var", admin_key=ADMIN, access_log=access_log)
-    upgrade(settings)
-    with get_database(settings.db_url).write() as s:
-        bootstrap_admin(s, settings)
-    return TestClient(create_app(settings), base_url="http://testserver/api/v1",
-                      headers={"Authorization": f"Bearer {ADMIN}"})
-
-
-@pytest.mark.parametrize("mode, logged", [
-    ("changes", {("POST", 201), ("GET", 404)}),
-    ("all", {("POST", 201), ("GET", 200), ("GET", 404)}),
-    ("off", set()),
-])
-def test_access_log_modes(tmp_path, caplog, mode, logged):
-    with _logged_app(tmp_path, mode) as c, caplog.at_level(logging.INFO, logger="e4p.http"):
-        assert c.post("/projects", json={"name": "a"}).status_code == 201
-        assert c.get("/projects").status_code == 200
-        assert c.get("/projects/nope").status_code == 404
-    get_database.cache_clear()
+@pytest.mark.parametrize("settings, logged", [
+    ({"access_log": "changes"}, {("POST", 201), ("GET", 404)}),
+    ({"access_log": "all"}, {("POST", 201), ("GET", 200), ("GET", 404)}),
+    ({"access_log": "off"}, set()),
+], indirect=["settings"])
+def test_access_log_modes(api, caplog, logged):
+    with caplog.at_level(logging.INFO, logger="e4p.http"):
+        assert api.post("/projects", json={"name": "a"}).status_code == 201
+        assert api.get("/projects").status_code == 200
+        assert api.get("/projects/nope").status_code == 404
     lines = [json.loads(r.message) for r in caplog.records if r.name == "e4p.http"]
     assert {(line["method"], line["status"]) for line in lines} == logged
     assert all(line["event"] == "request" and line["ms"] >= 0 for line in lines)
