@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import argparse
 import base64
-import hashlib
-import os
 import json
+import os
 import shutil
 import subprocess
 import tempfile
@@ -83,10 +82,11 @@ def time_cp(src: Path, dest_dir: Path, repeats: int = 3) -> tuple[float, float]:
     return float(np.median(plain)), float(np.median(synced))
 
 
-def time_sha256(path: Path) -> float:
+def time_sha256(path: Path) -> tuple[str, float]:
+    """The file's SHA-256 (hex) and the seconds hashing it took."""
     t0 = time.perf_counter()
-    sha256_file(path)
-    return time.perf_counter() - t0
+    digest = sha256_file(path)
+    return digest, time.perf_counter() - t0
 
 
 def server_phases(log: Path) -> tuple[float, float]:
@@ -123,10 +123,7 @@ def run(size_mib: int, work: Path, clients: list[str]) -> list[dict]:
     data = work / f"frames-{size_mib}.parquet"
     write_frames(data, size_mib * 2**20)
     size = data.stat().st_size
-    digest = hashlib.sha256()
-    for b in file_chunks(data):
-        digest.update(b)
-    sha_s = time_sha256(data)
+    digest, sha_s = time_sha256(data)
     svc = Service(work / f"var-{size_mib}", E4P_MAX_UPLOAD_BYTES=4 * size)
     rows = []
     try:
@@ -136,7 +133,7 @@ def run(size_mib: int, work: Path, clients: list[str]) -> list[dict]:
         rss_before = peak_rss_mb(server_pid(svc))
         cp_plain, cp_sync = time_cp(data, svc.data_dir)
         headers = {"Authorization": f"Bearer {ADMIN}", "Content-Type": "application/octet-stream",
-                   "Content-Digest": f"sha-256=:{base64.b64encode(digest.digest()).decode()}:",
+                   "Content-Digest": f"sha-256=:{base64.b64encode(bytes.fromhex(digest)).decode()}:",
                    "Content-Length": str(size)}
         for client in clients:
             cpu0 = cpu_seconds_tree(server_pid(svc)) + _own_cpu()
