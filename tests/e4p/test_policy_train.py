@@ -12,7 +12,7 @@ from e4p.policy import FlowPolicy, PolicyConfig, callable_velocity, export_veloc
 from e4p.reliance import diagnose_tm
 from e4p.train import TrainConfig, action_error, train_policy
 
-from ..helpers import ROOT
+from ..helpers import ROOT, free_port
 from .ddp_train import task
 
 
@@ -95,9 +95,11 @@ def test_torchrun_two_cpu_processes_match_one(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     script = str(ROOT / "tests/e4p/ddp_train.py")
     subprocess.run([sys.executable, script, str(tmp_path / "one.json"), "single"], check=True, env=env, timeout=300)
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-                    str(29500 + os.getpid() % 1000), script, str(tmp_path / "two.json"), "ddp"],
-                   check=True, env=env, timeout=300, capture_output=True)
+    # a port the OS says is free (one derived from the pid was sometimes taken, and the run failed)
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          str(free_port()), script, str(tmp_path / "two.json"), "ddp"],
+                         env=env, timeout=300, capture_output=True, text=True)
+    assert ddp.returncode == 0, ddp.stdout[-2000:] + ddp.stderr[-4000:]
     one = np.array([l for _, l in json.load(open(tmp_path / "one.json"))["losses"]])
     two_run = json.load(open(tmp_path / "two.json"))
     two = np.array([l for _, l in two_run["losses"]])
