@@ -122,11 +122,17 @@ def test_bad_access_log_setting_is_refused(tmp_path):
 @pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="kernel without autogroups")
 @pytest.mark.parametrize("own_session", [True, False])
 def test_worker_lowers_its_sessions_autogroup_only_when_the_session_is_its_own(own_session):
+    # The child prints whether it set the nice and its autogroup line. That line is empty for a
+    # session in the kernel's root group (a container's init session, where CI may run), so the
+    # shared-session case compares it with this process's line instead of parsing it.
     code = ("from worker.runner import lower_session_priority as f; import sys; "
-            "ok = f(7); sys.stdout.write(f'{ok} {open(\"/proc/self/autogroup\").read().split()[-1]}')")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
-                         start_new_session=own_session, env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
-    ok, nice = out.split()
+            "ok = f(7); sys.stdout.write(f'{ok}\\n' + open('/proc/self/autogroup').read())")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         start_new_session=own_session, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert run.returncode == 0, run.stderr
+    ok, _, autogroup = run.stdout.partition("\n")
     assert ok == str(own_session)
     if own_session:
-        assert nice == "7"
+        assert autogroup.split()[-1] == "7"
+    else:
+        assert autogroup == Path("/proc/self/autogroup").read_text()
