@@ -9,9 +9,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.helpers import ADMIN, Service  # noqa: E402  (the same real-process harness the tests use)
+from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Service", "ROOT", "cpu_seconds_tree", "peak_rss_mb", "rss_tree_mb"]
+__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "peak_rss_mb", "rss_tree_mb"]
 
 
 def peak_rss_mb(pid: int) -> float:
@@ -53,6 +53,3 @@ def server_pid(service: Service) -> int:
 def fmt_bytes(n: float) -> str:
     return f"{n / 2**20:.0f} MiB" if n < 2**30 else f"{n / 2**30:.1f} GiB"
 
-
-if os.environ.get("OPENBLAS_CORETYPE"):
-    pass  # left as set: the benchmarks measure the service, not BLAS kernels

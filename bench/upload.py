@@ -5,9 +5,11 @@ data folder's disk (and cp + fsync, since the server fsyncs), then time an
 upload through the real server (streamed to disk, hashed, fsynced, validated by
 a full streaming read, renamed into the blob store) and read the server's peak
 RSS. Prints the ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
-(goal < 300 MB whatever the size).
+(goal < 300 MB whatever the size), and, as the ceiling of that ratio, cp_time
+over the time the same client takes to POST the file to a bare uvicorn app that
+drops it (`discard_app.py`).
 
-    .venv/bin/python bench/upload.py [--sizes-mib 100 1024] [--quick]
+    .venv/bin/python bench/upload.py [--sizes-mib 100 1024] [--clients httpx curl] [--repeats 1] [--quick]
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -27,7 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from common import ADMIN, Service, cpu_seconds_tree, fmt_bytes, peak_rss_mb, server_pid
+from common import ADMIN, ROOT, Proc, Service, cpu_seconds_tree, fmt_bytes, free_port, peak_rss_mb, server_pid
 
 from e4p.hashing import sha256_file
 
@@ -113,13 +116,36 @@ def _post(client: str, url: str, headers: dict, data: Path) -> tuple[int, dict]:
     return int(status), json.loads(body)
 
 
+@contextmanager
+def discard_server(work: Path):
+    """uvicorn serving bench/discard_app.py (read the body, drop it); yields its URL."""
+    port = free_port()
+    proc = Proc(["uvicorn", "--app-dir", str(ROOT / "bench"), "discard_app:app", "--port", str(port),
+                 "--log-level", "warning"], dict(os.environ), work / "discard.log").start()
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        deadline = time.time() + 30
+        while True:
+            try:
+                httpx.get(url, timeout=1)
+                break
+            except httpx.HTTPError:
+                if proc.p.poll() is not None or time.time() > deadline:
+                    raise RuntimeError("discard server did not come up:\n" + proc.output())
+                time.sleep(0.1)
+        yield url
+    finally:
+        proc.stop(10)
+
+
 def _own_cpu() -> float:
     """CPU seconds of this process (the httpx client) and of its finished children (curl)."""
     t = os.times()
     return t.user + t.system + t.children_user + t.children_system
 
 
-def run(size_mib: int, work: Path, clients: list[str]) -> list[dict]:
+def run(size_mib: int, work: Path, clients: list[str], discard_url: str) -> list[dict]:
+    """Upload one file of `size_mib` once per entry of `clients` into one fresh server."""
     data = work / f"frames-{size_mib}.parquet"
     write_frames(data, size_mib * 2**20)
     size = data.stat().st_size
@@ -135,17 +161,21 @@ def run(size_mib: int, work: Path, clients: list[str]) -> list[dict]:
         headers = {"Authorization": f"Bearer {ADMIN}", "Content-Type": "application/octet-stream",
                    "Content-Digest": f"sha-256=:{base64.b64encode(bytes.fromhex(digest)).decode()}:",
                    "Content-Length": str(size)}
-        for client in clients:
+        for n, client in enumerate(clients):
             cpu0 = cpu_seconds_tree(server_pid(svc)) + _own_cpu()
             t0 = time.perf_counter()
-            status, ds = _post(client, f"{svc.url}/api/v1/projects/bench/datasets?source=pt&name={client}",
+            status, ds = _post(client, f"{svc.url}/api/v1/projects/bench/datasets?source=pt&name={client}-{n}",
                                headers, data)
             upload = time.perf_counter() - t0
             cpu = cpu_seconds_tree(server_pid(svc)) + _own_cpu() - cpu0
             assert status == 201, ds
             receive, ingest = server_phases(svc.server.log)
+            t0 = time.perf_counter()
+            status, dropped = _post(client, discard_url, headers, data)
+            discard = time.perf_counter() - t0
+            assert status == 200 and dropped["n_bytes"] == size, dropped
             rows.append({"client": client, "size": size, "frames": ds["n_frames"], "cp": cp_plain,
-                         "cp_fsync": cp_sync, "upload": upload, "receive": receive, "ingest": ingest,
+                         "cp_fsync": cp_sync, "upload": upload, "discard": discard, "receive": receive, "ingest": ingest,
                          "sha256": sha_s, "cpu": cpu, "rss_idle": rss_before, "rss_peak": peak_rss_mb(server_pid(svc))})
             with svc.client() as c:  # so the next client's upload is new bytes to the server, not a dedup
                 assert c.delete(f"/datasets/{ds['id']}").status_code == 204
@@ -161,25 +191,30 @@ def main() -> None:
     ap.add_argument("--sizes-mib", type=int, nargs="+", default=[100, 1024])
     ap.add_argument("--clients", nargs="+", choices=["httpx", "curl"],
                     default=["httpx", "curl"] if shutil.which("curl") else ["httpx"])
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="upload with each client this many times in turn (into the same server)")
     ap.add_argument("--quick", action="store_true", help="one 100 MiB file")
     args = ap.parse_args()
     sizes = [100] if args.quick else args.sizes_mib
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-upload-", dir=Path.cwd()))
     try:
         print(f"{'file':>9} {'client':>6} {'cp s':>6} {'cp+sync s':>9} {'upload s':>8} {'(receive':>8} "
-              f"{'ingest)':>7} {'MB/s':>5} {'cp/upload':>9} {'(cp+sync)/upload':>16} {'sha256 s':>8} "
-              f"{'CPU s':>6} {'RSS idle→peak MB':>17}")
-        for s in sizes:
-            for r in run(s, work, args.clients):
-                print(f"{fmt_bytes(r['size']):>9} {r['client']:>6} {r['cp']:>6.2f} {r['cp_fsync']:>9.2f} "
-                      f"{r['upload']:>8.2f} {r['receive']:>8.2f} {r['ingest']:>7.2f} "
-                      f"{r['size'] / r['upload'] / 1e6:>5.0f} {r['cp'] / r['upload']:>9.2f} "
-                      f"{r['cp_fsync'] / r['upload']:>16.2f} {r['sha256']:>8.2f} {r['cpu']:>6.2f} "
-                      f"{r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
+              f"{'ingest)':>7} {'MB/s':>5} {'cp/upload':>9} {'(cp+sync)/upload':>16} {'discard s':>9} "
+              f"{'cp/discard':>10} {'sha256 s':>8} {'CPU s':>6} {'RSS idle→peak MB':>17}")
+        with discard_server(work) as discard_url:
+            for s in sizes:
+                for r in run(s, work, args.clients * args.repeats, discard_url):
+                    print(f"{fmt_bytes(r['size']):>9} {r['client']:>6} {r['cp']:>6.2f} {r['cp_fsync']:>9.2f} "
+                          f"{r['upload']:>8.2f} {r['receive']:>8.2f} {r['ingest']:>7.2f} "
+                          f"{r['size'] / r['upload'] / 1e6:>5.0f} {r['cp'] / r['upload']:>9.2f} "
+                          f"{r['cp_fsync'] / r['upload']:>16.2f} {r['discard']:>9.2f} {r['cp'] / r['discard']:>10.2f} "
+                          f"{r['sha256']:>8.2f} {r['cpu']:>6.2f} {r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
         print("upload = the client's POST: receive (stream to disk + SHA-256, in threads) then ingest (full validating\n"
-              "read, fsync beside it, rename), as the server logs them; cp and cp+sync are medians of 3; sha256 s is\n"
-              "hashlib alone on the file, a floor the contract's digest puts under any upload; CPU s is the server's and\n"
-              "the client's CPU time during the upload: on 2 cores no schedule finishes in under half of it.\n"
+              "read, fsync beside it, rename), as the server logs them; cp and cp+sync are medians of 3; discard s is\n"
+              "the same client's POST of the same file to a bare uvicorn app that drops the body (bench/discard_app.py):\n"
+              "cp/discard bounds cp/upload for any server on uvicorn here; sha256 s is hashlib alone on the file, a\n"
+              "floor the contract's digest puts under any upload; CPU s is the server's and the client's CPU time during\n"
+              "the upload: on 2 cores no schedule finishes in under half of it.\n"
               "goal cp/upload ≥ 0.5, peak RSS < 300 MB independent of size (the peak is the server's since it started)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
