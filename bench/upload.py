@@ -124,15 +124,7 @@ def discard_server(work: Path):
                  "--log-level", "warning"], dict(os.environ), work / "discard.log").start()
     url = f"http://127.0.0.1:{port}/"
     try:
-        deadline = time.time() + 30
-        while True:
-            try:
-                httpx.get(url, timeout=1)
-                break
-            except httpx.HTTPError:
-                if proc.p.poll() is not None or time.time() > deadline:
-                    raise RuntimeError("discard server did not come up:\n" + proc.output())
-                time.sleep(0.1)
+        proc.wait_serving(url, timeout=30)
         yield url
     finally:
         proc.stop(10)

@@ -91,6 +91,20 @@ class Proc:
     def output(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
 
+    def wait_serving(self, url: str, timeout: float = 60) -> None:
+        """Wait until GET `url` answers 200; raise with the process's output if it exits or never does."""
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            try:
+                if httpx.get(url, timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            if self.p.poll() is not None:
+                raise RuntimeError(f"{self.args[0]} exited:\n" + self.output())
+            time.sleep(0.2)
+        raise RuntimeError(f"{self.args[0]} did not come up:\n" + self.output())
+
 
 class Service:
     """The real server (uvicorn) and worker processes on one temporary data folder."""
@@ -107,17 +121,8 @@ class Service:
     def start_server(self, workers: int = 0) -> "Service":
         self.server = Proc(["app.cli", "serve", "--port", str(self.port), "--workers", str(workers)], self.env,
                            self.data_dir.parent / f"server-{self.port}.log").start()
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            if self.server.p.poll() is not None:
-                raise RuntimeError("server exited:\n" + self.server.output())
-            time.sleep(0.2)
-        raise RuntimeError("server did not come up:\n" + self.server.output())
+        self.server.wait_serving(self.url + "/healthz")
+        return self
 
     def start_worker(self, concurrency: int = 1) -> Proc:
         w = Proc(["worker", "--concurrency", str(concurrency)], self.env,
