@@ -346,7 +346,7 @@ class _Validator:
                                    "contiguous", file=b.file, column=EPISODE_KEY, row=b.row0 + i)
             self.seen.add(e)
             self.first_row[e] = (b.file, b.row0 + i)
-        bounds = np.concatenate([[0], np.flatnonzero(ep[1:] != ep[:-1]) + 1, [len(ep)]])
+        bounds = np.concatenate([[0], np.flatnonzero(~same[1:]) + 1, [len(ep)]])  # same[1:] is ep[1:] == ep[:-1]
         for e, n in zip(ep[bounds[:-1]].tolist(), np.diff(bounds).tolist()):
             self.lengths[e] = self.lengths.get(e, 0) + n
         self.cur = (int(ep[-1]), int(fr[-1]))
