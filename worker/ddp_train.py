@@ -35,6 +35,9 @@ def main(spec_path: str) -> None:
         res.policy.save(spec["policy_out"])
         write_json(spec["result_out"], summary(res))
         events.close()
+    # every rank leaves together: a rank tearing gloo down while rank 0 is still saving
+    # sometimes aborted (SIGABRT, "terminate called without an active exception"), failing the run
+    dist.barrier()
     dist.destroy_process_group()
 
 

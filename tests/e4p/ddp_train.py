@@ -27,6 +27,7 @@ def main(out: str, distributed: bool) -> None:
     if not distributed or dist.get_rank() == 0:
         json.dump({"losses": res.losses, "hist": res.t_histograms}, open(out, "w"))
     if distributed:
+        dist.barrier()  # leave together, as worker/ddp_train.py does: see there
         dist.destroy_process_group()
 
 
