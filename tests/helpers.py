@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -91,6 +92,20 @@ class Proc:
     def output(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
 
+    def job_pids(self) -> list[int]:
+        """A worker's job processes, from its JSON log lines: those it started, then restarts."""
+        pids = []
+        for line in self.output().splitlines():
+            if line.startswith("{"):
+                ev = json.loads(line)
+                pids += ev.get("pids", []) + ([ev["pid"]] if ev.get("event") == "worker_restarted" else [])
+        return pids
+
+    def events(self, name: str) -> list[dict]:
+        """This process's JSON log lines with "event": `name`."""
+        return [ev for line in self.output().splitlines() if line.startswith("{")
+                and (ev := json.loads(line)).get("event") == name]
+
     def wait_serving(self, url: str, timeout: float = 60) -> None:
         """Wait until GET `url` answers 200; raise with the process's output if it exits or never does."""
         deadline = time.time() + timeout
@@ -138,6 +153,29 @@ class Service:
             w.stop(10)
         if self.server:
             self.server.stop(20)
+
+
+def running(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def processes_with(*words: str) -> list[int]:
+    """Pids of the processes whose command line contains every one of `words`."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if all(w in cmd for w in words):
+                pids.append(int(d.name))
+    return pids
 
 
 def wait_until(predicate, timeout: float, what: str, interval: float = 0.2):

@@ -4,7 +4,8 @@
 
 Rank 0 appends metric events to the spec's events file (the worker tails it
 into the database) and writes the policy and a result summary; every rank
-stops when the spec's stop file appears (cancel or shutdown).
+stops when the spec's stop file appears (cancel or shutdown) or when the job
+process that started it has died (its retry will train the run again).
 """
 
 from __future__ import annotations
@@ -19,6 +20,19 @@ import torch.distributed as dist
 from .training import execute, summary, write_json
 
 
+def gone(pid: int | None) -> bool:
+    """Whether process `pid` no longer exists."""
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, under another user
+        return False
+    return False
+
+
 def main(spec_path: str) -> None:
     spec = json.load(open(spec_path))
     dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -30,7 +44,7 @@ def main(spec_path: str) -> None:
         events.flush()
 
     res = execute(spec, callback=callback if rank == 0 else None,
-                  should_stop=lambda: os.path.exists(spec["stop_file"]))
+                  should_stop=lambda: os.path.exists(spec["stop_file"]) or gone(spec.get("owner_pid")))
     if rank == 0:
         res.policy.save(spec["policy_out"])
         write_json(spec["result_out"], summary(res))

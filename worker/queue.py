@@ -115,6 +115,14 @@ class Queue:
                 job.message = f"attempt {job.attempts} failed; queued again"
             return True
 
+    def abandon(self, worker_id: str, why: str) -> int:
+        """Expire the leases a dead worker process held, so its jobs are claimed
+        again (or settled by `reap`) now rather than when the lease runs out.
+        The attempt stays spent: the process died with the job."""
+        with self.db.write() as s:
+            return s.execute(update(Job).where(Job.worker_id == worker_id, Job.status == "running").values(
+                lease_expires_at=utcnow(), message=why[:2000])).rowcount
+
     def release(self, job_id: int, worker_id: str) -> bool:
         """Give a claim back on shutdown without spending an attempt."""
         with self.db.write() as s:

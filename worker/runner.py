@@ -126,7 +126,7 @@ def lower_session_priority(nice: int) -> bool:
     return True
 
 
-def _child(index: int) -> None:
+def _child(index: int, worker_id: str) -> None:
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")
     # below the API's priority: a training job must not make station polls wait for a core
@@ -134,20 +134,69 @@ def _child(index: int) -> None:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    work(stop=stop)
+    work(worker_id=worker_id, stop=stop)
+
+
+def describe_exit(code: int | None) -> str:
+    """How a process ended, for a log line or a job's message."""
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        hint = " (often the kernel's out-of-memory killer)" if -code == signal.SIGKILL else ""
+        return f"was killed by {name}{hint}"
+    return f"exited with code {code}"
+
+
+class _Slot:
+    """One of the N job processes, restarted when it dies (crash, out-of-memory kill)."""
+
+    # a process that dies this soon after starting is crash-looping: back off
+    QUICK_S, MAX_BACKOFF_S = 10.0, 60.0
+
+    def __init__(self, ctx, index: int):
+        self.ctx, self.index = ctx, index
+        self.quick_deaths = 0
+        self.restart_at: float | None = None
+        self.start()
+
+    def start(self) -> None:
+        self.worker_id = f"{socket.gethostname()}:{os.getpid()}.{self.index}:{uuid.uuid4().hex[:6]}"
+        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id), name=f"e4p-worker-{self.index}")
+        self.proc.start()
+        self.started, self.restart_at = time.monotonic(), None
+
+    def hand_back(self, queue: Queue) -> None:
+        """Log how the process ended and put the job it held back in the queue now."""
+        how = describe_exit(self.proc.exitcode)
+        try:
+            abandoned = queue.abandon(self.worker_id, f"its worker process {self.proc.pid} {how}")
+        except Exception as e:  # database away: the lease still runs out on its own
+            abandoned = None
+            log.warning(json.dumps({"event": "abandon_error", "error": str(e)}))
+        log.warning(json.dumps({"event": "worker_exit", "pid": self.proc.pid, "exitcode": self.proc.exitcode,
+                                "how": how, "jobs_abandoned": abandoned}))
+
+    def died(self, queue: Queue) -> None:
+        self.hand_back(queue)
+        self.quick_deaths = self.quick_deaths + 1 if time.monotonic() - self.started < self.QUICK_S else 0
+        self.restart_at = time.monotonic() + min(self.MAX_BACKOFF_S, 2.0 ** self.quick_deaths - 1)
 
 
 def run_workers(concurrency: int = 1) -> None:
-    """Run `concurrency` worker processes until SIGINT/SIGTERM, then stop them all."""
+    """Run `concurrency` worker processes until SIGINT/SIGTERM, then stop them all.
+
+    A process that dies meanwhile (a handler's crash, the out-of-memory killer)
+    is replaced, and the job it held goes back to the queue at once instead of
+    when its lease runs out."""
     if concurrency < 1:
         raise ValueError("concurrency must be at least 1")
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")
     autogroup = lower_session_priority(settings.worker_nice)
+    queue = Queue(get_database(settings.db_url), settings.lease_seconds)
     ctx = mp.get_context("spawn")  # fresh interpreters: no torch or DB state shared through fork
-    procs = [ctx.Process(target=_child, args=(i,), name=f"e4p-worker-{i}") for i in range(concurrency)]
-    for p in procs:
-        p.start()
     stopping = threading.Event()
 
     def _stop(*_):
@@ -155,17 +204,27 @@ def run_workers(concurrency: int = 1) -> None:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency, "pids": [p.pid for p in procs],
-                         "nice": settings.worker_nice, "session_autogroup_nice": autogroup}))
-    while not stopping.is_set() and any(p.is_alive() for p in procs):
-        stopping.wait(0.5)
-    for p in procs:
-        if p.is_alive():
-            os.kill(p.pid, signal.SIGTERM)
-    for p in procs:
+    slots = [_Slot(ctx, i) for i in range(concurrency)]
+    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency,
+                         "pids": [s.proc.pid for s in slots], "nice": settings.worker_nice,
+                         "session_autogroup_nice": autogroup}))
+    while not stopping.wait(0.5):
+        for slot in slots:
+            if slot.proc.is_alive():
+                continue
+            if slot.restart_at is None:
+                slot.died(queue)
+            elif time.monotonic() >= slot.restart_at:
+                slot.start()
+                log.info(json.dumps({"event": "worker_restarted", "index": slot.index, "pid": slot.proc.pid}))
+    for slot in slots:
+        if slot.proc.is_alive():
+            os.kill(slot.proc.pid, signal.SIGTERM)
+    for slot in slots:
+        p = slot.proc
         p.join(timeout=30)
         if p.is_alive():
             p.kill()
             p.join()
-        if p.exitcode:  # a job process that crashed or was killed may have left its claim running
-            log.warning(json.dumps({"event": "worker_exit", "pid": p.pid, "exitcode": p.exitcode}))
+        if p.exitcode and slot.restart_at is None:  # killed, or crashed on the way out, holding its claim
+            slot.hand_back(queue)

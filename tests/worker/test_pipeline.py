@@ -1,6 +1,8 @@
 """The ε4P pipeline through the real server and worker: upload → auto diagnose → train → evaluate."""
 
 import hashlib
+import os
+import signal
 import time
 
 import httpx
@@ -10,7 +12,7 @@ import pytest
 from e4p.data import write_parquet
 
 from ..e4p.test_separability import GRID_FINE, exact_auc_variance, exact_t_pm
-from ..helpers import ADMIN, gaussian_frames, wait_job, wait_until
+from ..helpers import ADMIN, gaussian_frames, processes_with, running, wait_job, wait_until
 
 
 def _upload(c, tmp_path, source, scale, seed, n_episodes=100, length=40):
@@ -111,6 +113,29 @@ def test_train_job_with_torchrun_two_processes(service, tmp_path):
         run = c.get(f"/runs/{job['result']['run_id']}").json()
         assert sum(run["t_histograms"]["pt"]) == 120 * 64  # both ranks' halves of every global batch
         assert c.get(f"/runs/{run['id']}/metrics").json()["step"] == list(range(20, 121, 20))
+
+
+def test_a_killed_job_process_stops_its_torchrun_and_the_retry_resumes_alone(service, tmp_path):
+    service.start_server(workers=0)
+    with service.client() as c:
+        _pt_only_project(c, tmp_path)
+        w = service.start_worker()
+        jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "steps": 2000, "batch_size": 64, "log_every": 50, "checkpoint_every": 250,
+            "nproc": 2}}).json()["id"]
+        wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 300], 180,
+                   "training to pass step 300")
+        [child] = w.job_pids()
+        torchrun = processes_with("worker.ddp_train", str(service.data_dir))
+        assert len(torchrun) == 3, torchrun  # the launcher and its two ranks
+        os.kill(child, signal.SIGKILL)  # the job process alone: its torchrun and ranks live on
+        # the ranks see their owner gone and stop, long before 2000 steps, and the launcher with them
+        wait_until(lambda: not any(map(running, torchrun)), 15, "the orphaned torchrun to stop")
+        job = wait_job(c, jid, timeout=300)
+        assert job["status"] == "succeeded" and job["attempts"] == 2, job
+        metrics = c.get(f"/runs/{job['result']['run_id']}/metrics", params={"limit": 10000}).json()
+        assert metrics["step"] == list(range(50, 2001, 50))  # one attempt at a time: no gap, no duplicate
+        assert sum(c.get(f"/runs/{job['result']['run_id']}").json()["t_histograms"]["pt"]) == 2000 * 64
 
 
 def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):

@@ -1,5 +1,6 @@
 """The job queue across real processes: end to end, crashes, cancel, shutdown, concurrency."""
 
+import os
 import signal
 import time
 
@@ -57,6 +58,36 @@ def test_sigkilled_worker_job_is_reclaimed_with_one_result(service):
         job = wait_job(c, jid, timeout=60)
         assert job["status"] == "succeeded" and job["attempts"] == 2
         assert job["result"] == {"slept": 4.0, "attempt": 2}
+
+
+def test_a_dead_job_process_is_replaced_and_its_job_runs_again_at_once(tmp_path):
+    # a lease far longer than the test: only the supervisor handing the job back can explain a quick retry
+    svc = Service(tmp_path / "var", E4P_LEASE_SECONDS=300, E4P_HEARTBEAT_SECONDS=0.5, E4P_POLL_SECONDS=0.1,
+                  E4P_PLUGINS="tests.plugins.sleepy")
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            _project(c)
+            w = svc.start_worker(concurrency=1)
+            jid = _sleep_job(c, 2)
+            _wait_status(c, jid, "running")
+            [child] = w.job_pids()
+            os.kill(child, signal.SIGKILL)  # the job process alone, as the out-of-memory killer would
+            killed = time.monotonic()
+            job = wait_job(c, jid, timeout=60)
+            assert job["status"] == "succeeded" and job["attempts"] == 2, job
+            assert job["result"] == {"slept": 2.0, "attempt": 2}
+            assert time.monotonic() - killed < 60  # far inside the 300 s lease
+            assert w.p.poll() is None  # the supervisor carries on
+            pids = w.job_pids()
+            assert len(pids) == 2 and pids[1] != child
+            exits = w.events("worker_exit")
+            assert [(e["pid"], e["jobs_abandoned"]) for e in exits] == [(child, 1)]
+            assert "killed by SIGKILL" in exits[0]["how"]
+            # the replacement keeps working
+            assert wait_job(c, _sleep_job(c, 0.1), timeout=30)["status"] == "succeeded"
+    finally:
+        svc.close()
 
 
 def test_lease_expiry_past_max_attempts_fails_with_the_reason(service):

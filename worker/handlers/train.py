@@ -7,12 +7,14 @@ that checkpoint: one continuous loss curve.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from sqlalchemy import delete, select
@@ -55,45 +57,85 @@ def _spec(ctx, project, params: dict, run_dir: Path) -> dict:
             "policy_out": str(run_dir / "policy.safetensors"), "result_out": str(run_dir / "result.json")}
 
 
+@contextmanager
+def _attempt_lock(ctx, run_dir: Path, progress: float, timeout: float = 300.0):
+    """Hold the run folder's lock for a whole attempt; yields the open lock file.
+
+    A torchrun started by an earlier attempt whose job process died (killed, out
+    of memory) inherited this lock and keeps it until its ranks notice their
+    owner is gone and stop, after saving a checkpoint. The retry waits for that
+    before it reads the checkpoint, or two attempts would train one run."""
+    with open(run_dir / "attempt.lock", "a") as f:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"an earlier attempt's torchrun still holds {run_dir / 'attempt.lock'} after "
+                                       f"{timeout:.0f} s; stop its processes (torchrun.log names them)") from None
+                ctx.check()
+                ctx.progress(progress, "waiting for an earlier attempt's torchrun to stop")
+                time.sleep(0.5)
+        yield f
+
+
 def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: float = 1.0) -> tuple[FlowPolicy, dict]:
     """Train (or resume) run `run_id`; returns the EMA policy and a summary. Raises Stop when stopped."""
     run_dir = ctx.settings.runs_dir / str(run_id)
     run_dir.mkdir(parents=True, exist_ok=True)
-    spec = _spec(ctx, project, params, run_dir)
-    resumed = checkpoint_step(spec["checkpoint"])
-    with ctx.db.write() as s:  # metrics after the checkpoint will be logged again
-        s.execute(delete(RunMetric).where(RunMetric.run_id == run_id, RunMetric.step > resumed))
-    if resumed:
-        ctx.progress(lo + (hi - lo) * resumed / params["steps"], f"resuming from step {resumed}")
+    with _attempt_lock(ctx, run_dir, lo) as lock:
+        spec = _spec(ctx, project, params, run_dir)
+        resumed = checkpoint_step(spec["checkpoint"])
+        with ctx.db.write() as s:  # metrics after the checkpoint will be logged again
+            s.execute(delete(RunMetric).where(RunMetric.run_id == run_id, RunMetric.step > resumed))
 
-    def on_event(e: dict) -> None:
+        def on_event(e: dict) -> None:
+            with ctx.db.write() as s:
+                logged = select(RunMetric.id).where(RunMetric.run_id == run_id, RunMetric.step == e["step"])
+                if s.scalars(logged).first() is None:
+                    s.add(RunMetric(run_id=run_id, step=e["step"], loss=e["loss"], val_loss=e.get("val_loss"),
+                                    lr=e.get("lr")))
+                s.get(Run, run_id).step = e["step"]
+            ctx.progress(lo + (hi - lo) * e["step"] / e["steps"],
+                         f"step {e['step']}/{e['steps']}, loss {e['loss']:.4f}"
+                         + (f", val {e['val_loss']:.4f}" if e.get("val_loss") is not None else ""))
+
+        # an earlier attempt's torchrun trained on after its job process died, up to the checkpoint
+        # it saved on stopping: its rank 0 logged those steps, which nobody read into the database
+        for e in _read_events(Path(spec["events"])):
+            if e["step"] <= resumed:
+                on_event(e)
+        if resumed:
+            ctx.progress(lo + (hi - lo) * resumed / params["steps"], f"resuming from step {resumed}")
+        if params.get("nproc", 1) > 1:
+            policy, result = _torchrun(ctx, spec, params["nproc"], on_event, lock)
+        else:
+            res = execute(spec, callback=on_event, should_stop=lambda: ctx.stopping)
+            policy, result = res.policy, summary(res)
+            policy.save(spec["policy_out"])
+        sha = file_sha256(Path(spec["policy_out"]))
+        size = Path(spec["policy_out"]).stat().st_size
+        BlobStore(ctx.settings).commit(Path(spec["policy_out"]), sha)
         with ctx.db.write() as s:
-            if s.scalars(select(RunMetric.id).where(RunMetric.run_id == run_id, RunMetric.step == e["step"])).first() is None:
-                s.add(RunMetric(run_id=run_id, step=e["step"], loss=e["loss"], val_loss=e.get("val_loss"),
-                                lr=e.get("lr")))
-            s.get(Run, run_id).step = e["step"]
-        ctx.progress(lo + (hi - lo) * e["step"] / e["steps"], f"step {e['step']}/{e['steps']}, loss {e['loss']:.4f}"
-                     + (f", val {e['val_loss']:.4f}" if e.get("val_loss") is not None else ""))
+            run = s.get(Run, run_id)
+            run.pi, run.loss_weights, run.windows = result["pi"], result["loss_weights"], result["windows"]
+            run.t_histograms, run.t_ranges, run.step = result["t_histograms"], result["t_ranges"], result["step"]
+            run.checkpoint_sha256, run.checkpoint_size = sha, size  # a stopped run keeps its last weights
+            run.status = "stopped" if result["stopped"] else "succeeded"
+            run.finished_at = utcnow()
+        if result["stopped"]:
+            raise Stop()
+        return policy, {**result, "run_id": run_id, "checkpoint_sha256": sha}
 
-    if params.get("nproc", 1) > 1:
-        policy, result = _torchrun(ctx, spec, params["nproc"], on_event)
-    else:
-        res = execute(spec, callback=on_event, should_stop=lambda: ctx.stopping)
-        policy, result = res.policy, summary(res)
-        policy.save(spec["policy_out"])
-    sha = file_sha256(Path(spec["policy_out"]))
-    size = Path(spec["policy_out"]).stat().st_size
-    BlobStore(ctx.settings).commit(Path(spec["policy_out"]), sha)
-    with ctx.db.write() as s:
-        run = s.get(Run, run_id)
-        run.pi, run.loss_weights, run.windows = result["pi"], result["loss_weights"], result["windows"]
-        run.t_histograms, run.t_ranges, run.step = result["t_histograms"], result["t_ranges"], result["step"]
-        run.checkpoint_sha256, run.checkpoint_size = sha, size  # a stopped run keeps its last weights
-        run.status = "stopped" if result["stopped"] else "succeeded"
-        run.finished_at = utcnow()
-    if result["stopped"]:
-        raise Stop()
-    return policy, {**result, "run_id": run_id, "checkpoint_sha256": sha}
+
+def _read_events(path: Path) -> list[dict]:
+    """The metric events rank 0 has appended so far; a last line still being written is left for later."""
+    if not path.exists():
+        return []
+    text = path.read_text()
+    return [json.loads(line) for line in text[:text.rfind("\n") + 1].splitlines()]
 
 
 def _free_port() -> int:
@@ -102,27 +144,27 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _torchrun(ctx, spec: dict, nproc: int, on_event) -> tuple[FlowPolicy, dict]:
+def _torchrun(ctx, spec: dict, nproc: int, on_event, lock) -> tuple[FlowPolicy, dict]:
     run_dir = Path(spec["checkpoint"]).parent
     for name in ("events", "stop_file", "result_out"):
         Path(spec[name]).unlink(missing_ok=True)
     spec_path = run_dir / "spec.json"
-    spec_path.write_text(json.dumps(spec))
+    # the ranks stop if this process dies; torchrun holds the attempt lock until they have
+    spec_path.write_text(json.dumps({**spec, "owner_pid": os.getpid()}))
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     log = open(run_dir / "torchrun.log", "ab")
     proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc),
                              "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
-                             "-m", "worker.ddp_train", str(spec_path)], env=env, stdout=log, stderr=subprocess.STDOUT)
+                             "-m", "worker.ddp_train", str(spec_path)], env=env, stdout=log, stderr=subprocess.STDOUT,
+                            pass_fds=(lock.fileno(),))
     seen = 0
 
     def drain() -> None:
         nonlocal seen
-        path = Path(spec["events"])
-        if path.exists():
-            lines = path.read_text().splitlines()
-            for line in lines[seen:]:
-                on_event(json.loads(line))
-            seen = len(lines)
+        events = _read_events(Path(spec["events"]))
+        for e in events[seen:]:
+            on_event(e)
+        seen = len(events)
 
     while proc.poll() is None:
         if ctx.stopping:
