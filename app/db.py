@@ -13,7 +13,9 @@ from contextlib import contextmanager
 from functools import lru_cache
 from typing import Iterator
 
-from sqlalchemy import Engine, create_engine, event
+import hashlib
+
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.orm import Session, sessionmaker
 
 from .settings import Settings, get_settings
@@ -68,6 +70,18 @@ class Database:
         """A short write transaction, committed on success, rolled back on error."""
         with self._write() as s, s.begin():
             yield s
+
+    def lock(self, session: Session, name: str) -> None:
+        """Serialise the write transactions that take lock `name`, until `session` commits.
+
+        Postgres takes a transaction advisory lock. On SQLite this only starts the
+        transaction: its BEGIN IMMEDIATE already serialises every writer, but the
+        session begins lazily, at its first statement."""
+        if self.sqlite:
+            session.connection()
+        else:
+            key = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big", signed=True)
+            session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": key})
 
     def dispose(self) -> None:
         self.read_engine.dispose()

@@ -50,6 +50,10 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
                            "the project's context_keys)", file=label)
 
 
+def blob_lock(sha256: str) -> str:
+    return f"blob:{sha256}"
+
+
 def ingest(db: Database, settings: Settings, project: Project, source: str, name: str, temp: Path, sha256: str,
            size: int, key_id: int | None, *, on_created=None, label: str | None = None) -> Ingested:
     """Validate `temp` and record it as a dataset of `project`; the same bytes for
@@ -60,17 +64,21 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         existing = find_existing(db, project.id, source, sha256)
         if existing is not None:
             return Ingested(existing, False)
-        store.flush_soon(temp)
+        flushed = store.flush_soon(temp)
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
                        workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
                        label=label or name)
         check_layout(db, project, desc, label or name)
-        store.commit(temp, sha256)
+        flushed.result()  # the file is on disk before its row can say so
         row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
                       format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
                       features=desc.features, stats=desc.to_dict(), created_by=key_id)
         try:
             with db.write() as s:
+                # the blob's lock, also taken by a delete of the last dataset holding these bytes:
+                # either that delete counts this row, or the blob is already gone and placed again here
+                db.lock(s, blob_lock(sha256))
+                store.place(temp, sha256)
                 s.add(row)
                 s.flush()
                 if on_created is not None:
@@ -93,4 +101,4 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "project": project_name}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "dataset_out", "find_existing", "ingest"]
+__all__ = ["DatasetError", "Ingested", "blob_lock", "dataset_out", "find_existing", "ingest"]

@@ -116,11 +116,16 @@ class BlobStore:
     def commit(self, temp: Path, sha256: str) -> Path:
         """Move a validated temp file into the store (a no-op if the blob exists):
         fsync the file, rename it, fsync the folder, so a blob is complete or absent."""
+        fsync_file(temp)
+        return self.place(temp, sha256)
+
+    def place(self, temp: Path, sha256: str) -> Path:
+        """`commit` of a temp file already fsynced: quick, so it can run inside the
+        write transaction that records the blob (see `ingest`)."""
         dest = self.path_for(sha256)
         if dest.exists():
             temp.unlink(missing_ok=True)
             return dest
-        fsync_file(temp)
         dest.parent.mkdir(parents=True, exist_ok=True)
         os.replace(temp, dest)
         fsync_file(dest.parent)

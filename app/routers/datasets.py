@@ -16,7 +16,7 @@ from starlette.requests import ClientDisconnect
 from ..autodiag import on_dataset_created
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import remember, replay
-from ..ingest import DatasetError, dataset_out, ingest
+from ..ingest import DatasetError, blob_lock, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..storage import BlobStore, BodyTooLarge
@@ -119,7 +119,9 @@ def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: Sett
             raise HTTPException(404, f"no dataset with id {dataset_id}")
         sha = ds.sha256
         s.delete(ds)
-        s.flush()
-        still_used = s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha))
-    if not still_used:
-        BlobStore(settings).delete(sha)
+    # the blob goes in a transaction of its own, under the lock an upload of the same bytes
+    # takes (see ingest): it never deletes a blob that a row being written will point at
+    with db.write() as s:
+        db.lock(s, blob_lock(sha))
+        if not s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha)):
+            BlobStore(settings).delete(sha)

@@ -4,6 +4,7 @@ import base64
 import hashlib
 import io
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -11,7 +12,7 @@ import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import make_frames
+from ..helpers import Service, make_frames, pg_database
 
 
 @pytest.fixture
@@ -197,3 +198,39 @@ def test_a_chunked_body_that_passes_the_limit_midway_leaves_nothing(api, project
     r = upload(api, _in_pieces(body))
     assert r.status_code == 413 and "upload limit" in r.json()["detail"]
     assert stored(api) == (0, [], [])
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgres"])
+def test_deleting_a_dataset_while_its_bytes_upload_elsewhere_never_loses_the_blob(tmp_path, database):
+    # Real server, real concurrency. Without the blob lock the delete's "no dataset holds these
+    # bytes" count could fall between the upload finding the blob present and recording its row:
+    # 2 of 60 rounds here then left a dataset whose blob was gone.
+    env = {}
+    if database == "postgres":
+        pg = pg_database()
+        if pg is None:
+            pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
+        env["E4P_DATABASE_URL"], drop = pg
+    svc = Service(tmp_path / "var", **env)
+    try:
+        svc.start_server(workers=0)
+        body = parquet_bytes(tmp_path)
+        sha = hashlib.sha256(body).hexdigest()
+        blob = svc.data_dir / "blobs" / "sha256" / sha[:2] / sha
+        with svc.client() as c:
+            for p in ("p1", "p2"):
+                r = c.post("/projects", json={"name": p, "action_horizon": 5, "auto_diagnose": False})
+                assert r.status_code == 201
+            for _ in range(60):
+                first = c.post("/projects/p1/datasets", params={"source": "pt"}, content=body).json()["id"]
+                with svc.client() as c1, svc.client() as c2, ThreadPoolExecutor(2) as pool:
+                    deleted = pool.submit(c1.delete, f"/datasets/{first}")
+                    second = pool.submit(c2.post, "/projects/p2/datasets", params={"source": "pt"}, content=body)
+                    assert deleted.result().status_code == 204 and second.result().status_code == 201
+                assert blob.exists() and hashlib.sha256(blob.read_bytes()).hexdigest() == sha
+                assert c.delete(f"/datasets/{second.result().json()['id']}").status_code == 204
+                assert not blob.exists()  # the last holder's delete does remove it
+    finally:
+        svc.close()
+        if database == "postgres":
+            drop()
