@@ -52,6 +52,44 @@ def _update_all(h, parts: list[bytes]) -> None:
         h.update(p)
 
 
+async def write_stream(f, chunks: AsyncIterator[bytes], limit: int, h=None) -> int:
+    """Write `chunks` to the open file `f` at its position, updating the hash `h`;
+    returns the bytes written. Raises BodyTooLarge past `limit` bytes, before
+    writing the chunk that crosses it; on any error what was handed to the
+    threads is written before it propagates, so the file ends on a chunk boundary.
+
+    The event loop only gathers the body: each 4 MiB of it is written and hashed
+    in two threads while the loop gathers the next (both release the GIL), so
+    receiving, hashing and the copy into the page cache overlap. A write on the
+    loop blocked it for ~1 ms per MiB and halved the ingest rate.
+    """
+    size, batch, batch_bytes, in_flight = 0, [], 0, []
+
+    def hand_off(parts: list[bytes]) -> list[Future]:
+        return [_IO.submit(f.writelines, parts)] + ([_IO.submit(_update_all, h, parts)] if h is not None else [])
+
+    async def settle() -> None:
+        # one batch in flight at a time: writes stay in order, memory stays ~2 batches
+        await asyncio.gather(*map(asyncio.wrap_future, in_flight))
+
+    try:
+        async for chunk in chunks:
+            if size + len(chunk) > limit:
+                raise BodyTooLarge(size + len(chunk))
+            size += len(chunk)
+            batch.append(chunk)
+            batch_bytes += len(chunk)
+            if batch_bytes >= _BATCH_BYTES:
+                await settle()
+                in_flight, batch, batch_bytes = hand_off(batch), [], 0
+        await settle()
+        in_flight = hand_off(batch)
+        await settle()
+    finally:
+        wait(in_flight)  # never close the file under a thread still writing it (cancellation included)
+    return size
+
+
 class BlobStore:
     def __init__(self, settings: Settings):
         self.root = settings.blobs_dir / "sha256"
@@ -68,41 +106,12 @@ class BlobStore:
     async def receive(self, chunks: AsyncIterator[bytes], limit: int) -> Received:
         """Stream `chunks` to a new temp file, hashing as it goes; raises
         BodyTooLarge past `limit` bytes. The temp file is removed on any error.
-
-        The event loop only gathers the body: each 4 MiB of it is written and
-        hashed in two threads while the loop gathers the next (both release the
-        GIL), so receiving, hashing and the copy into the page cache overlap. A
-        write on the loop blocked it for ~1 ms per MiB and halved the ingest rate.
-        The file is not fsynced here: `commit` does that before the rename.
-        """
+        The file is not fsynced here: `commit` does that before the rename."""
         path = self.new_temp()
-        h, size = hashlib.sha256(), 0
-        batch: list[bytes] = []
-        batch_bytes, in_flight = 0, []
+        h = hashlib.sha256()
         try:
             with open(path, "wb") as f:
-                def hand_off(parts: list[bytes]) -> list[Future]:
-                    return [_IO.submit(f.writelines, parts), _IO.submit(_update_all, h, parts)]
-
-                async def settle() -> None:
-                    # one batch in flight at a time: writes stay in order, memory stays ~2 batches
-                    await asyncio.gather(*map(asyncio.wrap_future, in_flight))
-
-                try:
-                    async for chunk in chunks:
-                        size += len(chunk)
-                        if size > limit:
-                            raise BodyTooLarge(size)
-                        batch.append(chunk)
-                        batch_bytes += len(chunk)
-                        if batch_bytes >= _BATCH_BYTES:
-                            await settle()
-                            in_flight, batch, batch_bytes = hand_off(batch), [], 0
-                    await settle()
-                    in_flight = hand_off(batch)
-                    await settle()
-                finally:
-                    wait(in_flight)  # never close the file under a thread still writing it (cancellation included)
+                size = await write_stream(f, chunks, limit, h)
         except BaseException:
             path.unlink(missing_ok=True)
             raise

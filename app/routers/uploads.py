@@ -21,13 +21,15 @@ from fastapi import APIRouter, Header, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
+from e4p.hashing import sha256_file as file_sha256
+
+from ..autodiag import on_dataset_created
 from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Project, Upload
-from e4p.hashing import sha256_file as file_sha256
+from ..storage import BodyTooLarge, write_stream
 from .common import check_name, check_source, dataset_error
-from ..autodiag import on_dataset_created
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
 
@@ -60,10 +62,18 @@ def _part(settings, upload_id: str) -> Path:
     return settings.uploads_dir / f"{upload_id}.part"
 
 
+def _finishing(settings, upload_id: str) -> Path:
+    """Where a complete upload's bytes are while they are validated (tmp/, emptied at start)."""
+    return settings.tmp_dir / f"tus-{upload_id}.part"
+
+
 def _offset(settings, up: Upload) -> int:
-    """The upload's offset: the size of its part file (what was fsynced), or all of it once finished."""
+    """The upload's offset: the size of its part file (what was fsynced), or all of it once
+    complete. With neither file (a crash while it was validated) it starts again from 0."""
     part = _part(settings, up.id)
-    return up.length if up.status == "finished" else (part.stat().st_size if part.exists() else 0)
+    if up.status == "finished" or _finishing(settings, up.id).exists():
+        return up.length
+    return part.stat().st_size if part.exists() else 0
 
 
 def _load(db, upload_id: str) -> tuple[Upload, Project]:
@@ -128,7 +138,9 @@ def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDe
     up, proj = _load(db, upload_id)
     require(key, "upload", proj.name)
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
-            "length": up.length, "offset": _offset(settings, up), "status": up.status, "dataset_id": up.dataset_id,
+            "length": up.length, "offset": _offset(settings, up),
+            "status": "validating" if up.status == "open" and _finishing(settings, up.id).exists() else up.status,
+            "dataset_id": up.dataset_id,
             "error": up.error}
 
 
@@ -160,9 +172,14 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         raise HTTPException(409, f"upload {upload_id} is already {up.status}", headers=_tus_headers())
     if upload_offset is None or not upload_offset.isdigit():
         raise HTTPException(400, "Upload-Offset header must be the byte offset this chunk starts at")
+    if _finishing(settings, upload_id).exists():
+        raise HTTPException(409, f"upload {upload_id} is complete and being validated; GET /api/v1/uploads/"
+                                 f"{upload_id} for its status", headers=_tus_headers(Upload_Offset=up.length))
     checksum = _parse_checksum(upload_checksum)
     part = _part(settings, upload_id)
-    with open(part, "r+b") as f:
+    # created if missing: a crash while the last chunk was validated leaves the upload open and its
+    # bytes gone (they had moved to tmp/, which the next start empties); HEAD says 0, resume from there
+    with os.fdopen(os.open(part, os.O_RDWR | os.O_CREAT, 0o600), "r+b") as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -172,27 +189,23 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
             raise HTTPException(409, f"Upload-Offset {upload_offset} does not match the server's offset {start}; "
                                      "HEAD the upload and resume from there", headers=_tus_headers(Upload_Offset=start))
         f.seek(start)
-        offset, complete_chunk = start, True
+        complete_chunk = True
         try:
-            async for chunk in request.stream():
-                if offset + len(chunk) > up.length:
-                    f.truncate(start)
-                    raise HTTPException(413, f"chunk runs past the declared Upload-Length {up.length}")
-                f.write(chunk)
-                if checksum:
-                    checksum[0].update(chunk)
-                offset += len(chunk)
+            await write_stream(f, request.stream(), up.length - start, checksum[0] if checksum else None)
+        except BodyTooLarge:
+            f.truncate(start)
+            raise HTTPException(413, f"chunk runs past the declared Upload-Length {up.length}") from None
         except ClientDisconnect:
-            complete_chunk = False
+            complete_chunk = False  # what was written stays: the offset is the file's size
+        f.flush()
         if checksum and (not complete_chunk or checksum[0].digest() != checksum[1]):
             f.truncate(start)  # an unverifiable or corrupt chunk is dropped whole
-            f.flush()
             if complete_chunk:
                 raise HTTPException(460, "Upload-Checksum does not match the chunk; it was discarded, resend it",
                                     headers=_tus_headers(Upload_Offset=start))
             return Response(status_code=204, headers=_tus_headers(Upload_Offset=start))
-        f.flush()
-        os.fsync(f.fileno())
+        await run_in_threadpool(os.fsync, f.fileno())
+        offset = os.fstat(f.fileno()).st_size
         UPLOAD_BYTES.inc(offset - start)
     if offset < up.length:
         return Response(status_code=204, headers=_tus_headers(Upload_Offset=offset))
@@ -202,7 +215,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
 async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -> Response:
     sha = await run_in_threadpool(file_sha256, part)
     # move out of uploads/ first: ingest consumes its temp file whatever the outcome
-    temp = settings.tmp_dir / f"tus-{up.id}.part"
+    temp = _finishing(settings, up.id)
     os.replace(part, temp)
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, sha, up.length, key_id,

@@ -61,6 +61,34 @@ def test_tus_resumes_after_a_server_restart(running, tmp_path):
         assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def test_a_crash_while_the_last_chunk_is_validated_restarts_the_upload_from_zero(running, tmp_path):
+    path = write_parquet(make_frames(n_episodes=40), tmp_path / "demo.parquet")
+    chunk = path.stat().st_size // 5
+    up = _tus(running).uploader(str(path), chunk_size=chunk, metadata=_meta())
+    up.upload_chunk()
+    up.upload_chunk()
+    upload_id = up.url.rsplit("/", 1)[1]
+    # the last chunk's arrival moves the bytes to tmp/ for validation, as here
+    validating = running.data_dir / "tmp" / f"tus-{upload_id}.part"
+    (running.data_dir / "uploads" / f"{upload_id}.part").rename(validating)
+    with running.client() as c:
+        state = c.get(f"/uploads/{upload_id}").json()
+        assert state["status"] == "validating" and state["offset"] == state["length"]
+        r = httpx.patch(up.url, content=b"x", headers=_h(**{"Content-Type": "application/offset+octet-stream",
+                                                             "Upload-Offset": str(2 * chunk)}))
+        assert r.status_code == 409 and "being validated" in r.json()["detail"]
+    running.server.kill()  # ... and the server dies before validation ends
+    running.start_server(workers=0)  # the next start empties tmp/: the upload's bytes are gone
+    assert not validating.exists()
+    resumed = _tus(running).uploader(str(path), url=up.url, chunk_size=chunk)
+    assert resumed.offset == 0
+    resumed.upload()
+    with running.client() as c:
+        state = c.get(f"/uploads/{upload_id}").json()
+        assert state["status"] == "finished"
+        assert c.get(f"/datasets/{state['dataset_id']}").json()["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def _h(**kw):
     return {"Authorization": f"Bearer {ADMIN}", "Tus-Resumable": "1.0.0", **kw}
 
