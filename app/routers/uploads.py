@@ -196,7 +196,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
             f.truncate(start)
             raise HTTPException(413, f"chunk runs past the declared Upload-Length {up.length}") from None
         except ClientDisconnect:
-            complete_chunk = False  # what was written stays: the offset is the file's size
+            complete_chunk = False  # what reached the file stays (all but the last batch): offset = its size
         f.flush()
         if checksum and (not complete_chunk or checksum[0].digest() != checksum[1]):
             f.truncate(start)  # an unverifiable or corrupt chunk is dropped whole
