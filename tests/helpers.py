@@ -92,19 +92,22 @@ class Proc:
     def output(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
 
-    def job_pids(self) -> list[int]:
-        """A worker's job processes, from its JSON log lines: those it started, then restarts."""
-        pids = []
-        for line in self.output().splitlines():
-            if line.startswith("{"):
-                ev = json.loads(line)
-                pids += ev.get("pids", []) + ([ev["pid"]] if ev.get("event") == "worker_restarted" else [])
-        return pids
-
     def events(self, name: str) -> list[dict]:
-        """This process's JSON log lines with "event": `name`."""
-        return [ev for line in self.output().splitlines() if line.startswith("{")
-                and (ev := json.loads(line)).get("event") == name]
+        """This process's JSON log lines with "event": `name` (a line still being written is skipped)."""
+        out = []
+        for line in self.output().splitlines():
+            try:
+                ev = json.loads(line) if line.startswith("{") else None
+            except json.JSONDecodeError:
+                continue
+            if ev and ev.get("event") == name:
+                out.append(ev)
+        return out
+
+    def job_pids(self) -> list[int]:
+        """A worker's job processes, from its log: those it started, then its restarts."""
+        return ([pid for ev in self.events("workers_started") for pid in ev["pids"]]
+                + [ev["pid"] for ev in self.events("worker_restarted")])
 
     def wait_serving(self, url: str, timeout: float = 60) -> None:
         """Wait until GET `url` answers 200; raise with the process's output if it exits or never does."""

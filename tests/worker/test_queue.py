@@ -73,11 +73,9 @@ def test_a_dead_job_process_is_replaced_and_its_job_runs_again_at_once(tmp_path)
             _wait_status(c, jid, "running")
             [child] = w.job_pids()
             os.kill(child, signal.SIGKILL)  # the job process alone, as the out-of-memory killer would
-            killed = time.monotonic()
-            job = wait_job(c, jid, timeout=60)
+            job = wait_job(c, jid, timeout=60)  # far inside the 300 s lease
             assert job["status"] == "succeeded" and job["attempts"] == 2, job
             assert job["result"] == {"slept": 2.0, "attempt": 2}
-            assert time.monotonic() - killed < 60  # far inside the 300 s lease
             assert w.p.poll() is None  # the supervisor carries on
             pids = w.job_pids()
             assert len(pids) == 2 and pids[1] != child
