@@ -9,11 +9,10 @@ jobs. Reads use a second engine with ordinary deferred transactions.
 
 from __future__ import annotations
 
+import hashlib
 from contextlib import contextmanager
 from functools import lru_cache
 from typing import Iterator
-
-import hashlib
 
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.orm import Session, sessionmaker

@@ -130,12 +130,13 @@ def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: floa
         return policy, {**result, "run_id": run_id, "checkpoint_sha256": sha}
 
 
-def _read_events(path: Path) -> list[dict]:
-    """The metric events rank 0 has appended so far; a last line still being written is left for later."""
+def _read_events(path: Path, start: int = 0) -> list[dict]:
+    """The metric events rank 0 has appended so far, from line `start` on; a last line
+    still being written is left for later."""
     if not path.exists():
         return []
     text = path.read_text()
-    return [json.loads(line) for line in text[:text.rfind("\n") + 1].splitlines()]
+    return [json.loads(line) for line in text[:text.rfind("\n") + 1].splitlines()[start:]]
 
 
 def _free_port() -> int:
@@ -161,10 +162,10 @@ def _torchrun(ctx, spec: dict, nproc: int, on_event, lock) -> tuple[FlowPolicy, 
 
     def drain() -> None:
         nonlocal seen
-        events = _read_events(Path(spec["events"]))
-        for e in events[seen:]:
+        events = _read_events(Path(spec["events"]), seen)
+        for e in events:
             on_event(e)
-        seen = len(events)
+        seen += len(events)
 
     while proc.poll() is None:
         if ctx.stopping:
