@@ -29,6 +29,15 @@ def _pt_only_project(c, tmp_path) -> None:
     _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
 
 
+def _train_past(c, step: int, timeout: float, **params) -> tuple[int, dict]:
+    """Queue a native train job in project p; return its id and its run once the run has passed `step`."""
+    jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+        "admission": "native", "batch_size": 64, **params}}).json()["id"]
+    runs = wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= step],
+                      timeout, f"training to pass step {step}")
+    return jid, runs[0]
+
+
 def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(service, tmp_path):
     service.start_server(workers=1)
     with service.client() as c:
@@ -87,11 +96,7 @@ def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp
     with service.client() as c:
         _pt_only_project(c, tmp_path)
         first = service.start_worker()
-        r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
-            "admission": "native", "steps": 4000, "batch_size": 64, "log_every": 50, "checkpoint_every": 250}})
-        jid = r.json()["id"]
-        wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 1200], 120,
-              "training to pass step 1200")
+        jid, _ = _train_past(c, 1200, 120, steps=4000, log_every=50, checkpoint_every=250)
         first.kill()
         service.start_worker()
         job = wait_job(c, jid, timeout=300)
@@ -120,11 +125,7 @@ def test_a_killed_job_process_stops_its_torchrun_and_the_retry_resumes_alone(ser
     with service.client() as c:
         _pt_only_project(c, tmp_path)
         w = service.start_worker()
-        jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
-            "admission": "native", "steps": 2000, "batch_size": 64, "log_every": 50, "checkpoint_every": 250,
-            "nproc": 2}}).json()["id"]
-        wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 300], 180,
-                   "training to pass step 300")
+        jid, _ = _train_past(c, 300, 180, steps=2000, log_every=50, checkpoint_every=250, nproc=2)
         [child] = w.job_pids()
         torchrun = processes_with("worker.ddp_train", str(service.data_dir))
         assert len(torchrun) == 3, torchrun  # the launcher and its two ranks
@@ -142,10 +143,7 @@ def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):
     service.start_server(workers=1)
     with service.client() as c:
         _pt_only_project(c, tmp_path)
-        jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {
-            "admission": "native", "steps": 100000, "batch_size": 64}}).json()["id"]
-        run = wait_until(lambda: [x for x in c.get("/runs", params={"project": "p"}).json() if x["step"] >= 100], 60,
-                    "training to start")[0]
+        jid, run = _train_past(c, 100, 60, steps=100000)
         t0 = time.time()
         c.post(f"/jobs/{jid}/cancel")
         job = wait_job(c, jid, timeout=30)
