@@ -56,6 +56,10 @@ def _bootstrap(settings) -> None:
         print(f"e4p: removed {cleaned} leftover temporary file(s) of interrupted uploads", flush=True)
 
 
+def _exit_on_signal(signum, _frame):
+    raise SystemExit(128 + signum)
+
+
 @cli.command()
 def serve(host: str = "127.0.0.1", port: int = 8000,
           workers: Annotated[int, typer.Option(help="worker processes (0: API only)")] = 1) -> None:
@@ -75,6 +79,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000,
     base = f"http://{host}:{port}"
     print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "
           f"database {settings.db_url.split('@')[-1]}   workers {workers}", flush=True)
+    # uvicorn shuts down on SIGTERM, then raises the signal again for the exit status: with the
+    # default handler that would end this process before the `finally` below stops the workers
+    signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         uvicorn.run(create_app(settings), host=host, port=port, access_log=False,
                     log_level=settings.log_level.lower(), timeout_graceful_shutdown=10)

@@ -95,9 +95,13 @@ def get_database(url: str | None = None) -> Database:
 
 def upgrade(settings: Settings | None = None) -> None:
     """Upgrade the database to the Alembic head (SQLite and Postgres share the migrations)."""
+    import logging
+    from pathlib import Path
+
+    # alembic logs each of its plugins at INFO as it is imported; its "Running upgrade" lines stay
+    logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
     from alembic import command
     from alembic.config import Config
-    from pathlib import Path
 
     settings = settings or get_settings()
     settings.ensure_dirs()

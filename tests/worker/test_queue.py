@@ -3,12 +3,13 @@
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
-from e4p.data import write_parquet
+from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import Service, make_frames, pg_database, wait_job, wait_until
+from ..helpers import Service, make_frames, pg_database, running, wait_job, wait_until
 
 
 def _project(c, name="p"):
@@ -136,6 +137,26 @@ def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
                          "the released job to be visible as queued")
         assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"], job
         assert "worker_exit" not in w.output()  # every job process exited cleanly
+
+
+def test_sigterm_to_serve_alone_stops_its_workers_and_releases_their_job(service):
+    """`kill <serve pid>` (not the process group, as a terminal's Ctrl-C is): serve stops the
+    worker processes it started before it exits, and their running job goes back to the queue."""
+    service.start_server(workers=1)
+    with service.client() as c:
+        _project(c)
+        jid = _sleep_job(c, 120)
+        _wait_status(c, jid, "running")
+        serve = service.server.p
+        supervisor = [int(x) for x in Path(f"/proc/{serve.pid}/task/{serve.pid}/children").read_text().split()]
+        jobs = service.server.job_pids()
+        assert len(supervisor) == 1 and len(jobs) == 1
+        os.kill(serve.pid, signal.SIGTERM)
+        assert serve.wait(60) in (0, 128 + signal.SIGTERM)
+        assert not [p for p in supervisor + jobs if running(p)], "serve exited and left its workers running"
+        service.start_server(workers=0)
+        job = c.get(f"/jobs/{jid}").json()
+        assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"], job
 
 
 def _run_many(service, n_jobs=50, concurrency=4):
