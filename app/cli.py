@@ -220,11 +220,14 @@ def _print(obj, as_json: bool, show) -> None:
 
 @cli.command()
 def upload(path: Path, project: Annotated[str, typer.Option()], source: Annotated[str, typer.Option()],
-           name: Optional[str] = None, resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None,
-           as_json: JsonOpt = False) -> None:
+           name: Optional[str] = None,
+           task_index: Annotated[Optional[int], typer.Option(
+               min=0, help="the task a file without a task_index column shows (e.g. a UMI zarr beside LeRobot "
+                           "data); pt and pm default to the project's pt task")] = None,
+           resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Upload a dataset file or folder (a folder is packed on the fly), resumably."""
     with _client(url, key) as c:
-        ds = _run(lambda: c.upload(path, project, source, name, resumable=resumable))
+        ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
     _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames",
                                                "size_bytes", "sha256"], "dataset"))
 

@@ -45,34 +45,67 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
     if have != got:
         def say(a, c, t):
             return f"{a} action values and {c} context values per frame ({'with' if t else 'without'} task_index)"
+        fix = ("upload it with task_index=N, the task its demos show (the query parameter, tus metadata "
+               "'task_index', or e4p upload --task-index)" if have[2] and not got[2] else
+               "add or drop task_index, or check the project's context_keys")
         raise DatasetError(f"this dataset has {say(*got)} but project {project.name!r}'s datasets have {say(*have)}; "
-                           "every source of a project must share one layout (add or drop task_index, or check "
-                           "the project's context_keys)", file=label)
+                           f"every source of a project must share one layout: {fix}", file=label)
+
+
+def default_task(db: Database, project: Project, source: str) -> int | None:
+    """The task of a pt or pm file without a task_index column: the one task the
+    project's pt datasets show, if they show exactly one. pm is the target task by
+    definition, shown by another device (a UMI zarr has no task column): giving it any
+    other index would let the source classifier tell pm from pt by the index alone."""
+    if source == "tm":
+        return None
+    with db.read() as s:
+        stats = s.scalars(select(Dataset.stats).where(Dataset.project_id == project.id, Dataset.source == "pt")).all()
+    if not stats or not all(st.get("has_task_index") for st in stats):
+        return None
+    tasks = {v for st in stats for v in (st["context_stats"]["min"][-1], st["context_stats"]["max"][-1])}
+    return int(tasks.pop()) if len(tasks) == 1 else None
 
 
 def blob_lock(sha256: str) -> str:
     return f"blob:{sha256}"
 
 
+def _same_task(ds: Dataset, task_index: int | None) -> Dataset:
+    if task_index is not None and ds.task_index != task_index:
+        given = "its file's own task_index column" if ds.task_index is None else f"task_index {ds.task_index}"
+        raise DatasetError(f"these bytes are already {ds.source} dataset {ds.id} of this project, with {given}; "
+                           f"to give them task_index {task_index} instead, delete dataset {ds.id} first",
+                           file=ds.name, column="task_index")
+    return ds
+
+
 def ingest(db: Database, settings: Settings, project: Project, source: str, name: str, temp: Path, sha256: str,
-           size: int, key_id: int | None, *, on_created=None, label: str | None = None) -> Ingested:
+           size: int, key_id: int | None, *, on_created=None, label: str | None = None,
+           task_index: int | None = None) -> Ingested:
     """Validate `temp` and record it as a dataset of `project`; the same bytes for
-    the same project and source return the existing dataset. Raises DatasetError
-    (nothing kept) when the file is not a valid dataset. `temp` is consumed."""
+    the same project and source return the existing dataset. `task_index` is the
+    task of a file without a task_index column (by default pt's, for pt and pm:
+    `default_task`). Raises DatasetError (nothing kept) when the file is not a
+    valid dataset. `temp` is consumed."""
     store = BlobStore(settings)
+    label = label or name
     try:
         existing = find_existing(db, project.id, source, sha256)
         if existing is not None:
-            return Ingested(existing, False)
+            return Ingested(_same_task(existing, task_index), False)
         flushed = store.flush_soon(temp)
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
                        workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
-                       label=label or name)
-        check_layout(db, project, desc, label or name)
+                       label=label, task_index=default_task(db, project, source) if task_index is None else task_index)
+        if task_index is not None and desc.task_index is None:
+            raise DatasetError("the file has its own task_index column; upload it without a task_index",
+                               file=label, column="task_index")
+        check_layout(db, project, desc, label)
         flushed.result()  # the file is on disk before its row can say so
         row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
                       format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
-                      features=desc.features, stats=desc.to_dict(), created_by=key_id)
+                      features=desc.features, stats=desc.to_dict(), task_index=desc.task_index, created_by=key_id)
         try:
             with db.write() as s:
                 # the blob's lock, also taken by a delete of the last dataset holding these bytes:
@@ -88,7 +121,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
             existing = find_existing(db, project.id, source, sha256)
             if existing is None:
                 raise
-            return Ingested(existing, False)
+            return Ingested(_same_task(existing, task_index), False)
         return Ingested(row, True)
     finally:
         temp.unlink(missing_ok=True)
@@ -101,4 +134,4 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "project": project_name}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "blob_lock", "dataset_out", "find_existing", "ingest"]
+__all__ = ["DatasetError", "Ingested", "blob_lock", "dataset_out", "default_task", "find_existing", "ingest"]

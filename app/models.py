@@ -65,6 +65,8 @@ class Dataset(Base):
     n_frames: Mapped[int] = mapped_column(BigInteger)
     features: Mapped[dict] = mapped_column(JSON)
     stats: Mapped[dict] = mapped_column(JSON)
+    # the task given at upload to a file without a task_index column (None: the file's own, or none)
+    task_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     created_by: Mapped[int | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), nullable=True)
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
@@ -78,6 +80,7 @@ class Upload(Base):
     source: Mapped[str] = mapped_column(String(2))
     name: Mapped[str] = mapped_column(String(300))
     filename: Mapped[str] = mapped_column(String(300))
+    task_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     length: Mapped[int] = mapped_column(BigInteger)
     status: Mapped[str] = mapped_column(String(10), default="open")  # open | finished | failed
     dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id", ondelete="SET NULL"), nullable=True)

@@ -57,6 +57,7 @@ class DatasetOut(Out):
     n_frames: int
     features: dict
     stats: dict
+    task_index: int | None = None  # given at upload to a file without a task_index column
     created_by: int | None = None  # the id of the key that uploaded it
     created_at: datetime
 

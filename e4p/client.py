@@ -133,13 +133,16 @@ class Client:
 
     # ------------------------------------------------------------ datasets
     def upload(self, path: str | Path, project: str, source: str, name: str | None = None, *,
-               resumable: bool = True, chunk_size: int = 8 << 20, progress: bool | None = None) -> dict:
+               task_index: int | None = None, resumable: bool = True, chunk_size: int = 8 << 20,
+               progress: bool | None = None) -> dict:
         """Upload a dataset file or folder (a folder is zipped on the fly); returns the dataset.
 
         Resumable uploads (tus) survive a dropped connection or a restarted
         server, and pick up where they stopped if called again with the same
         file; every chunk carries a SHA-256 checksum, and the dataset's digest is
-        checked against the file's.
+        checked against the file's. `task_index` is the task a file without a
+        task_index column shows (a UMI zarr beside LeRobot data; pt and pm ones
+        default to the project's pt task).
         """
         path = Path(path)
         tmp = None
@@ -150,9 +153,9 @@ class Client:
             digest = sha256_file(path)
             name = name or path.name
             if resumable:
-                ds = self._tus_upload(path, digest, project, source, name, chunk_size, progress)
+                ds = self._tus_upload(path, digest, project, source, name, task_index, chunk_size, progress)
             else:
-                ds = self._post_upload(path, digest, project, source, name, progress)
+                ds = self._post_upload(path, digest, project, source, name, task_index, progress)
             if ds["sha256"] != digest:
                 raise E4PError(None, f"server stored sha256 {ds['sha256']} but the file hashes to {digest}",
                                "POST", "upload")
@@ -161,7 +164,7 @@ class Client:
             if tmp is not None:
                 shutil.rmtree(tmp, ignore_errors=True)
 
-    def _post_upload(self, path: Path, digest: str, project, source, name, progress) -> dict:
+    def _post_upload(self, path: Path, digest: str, project, source, name, task_index, progress) -> dict:
         size = path.stat().st_size
         bar = _progress_bar(size, f"upload {path.name}", progress)
 
@@ -175,10 +178,13 @@ class Client:
                         bar.update(len(block))
                         yield block
 
+        task = {"task_index": task_index} if task_index is not None else {}
         headers = {"Content-Digest": f"sha-256=:{base64.b64encode(bytes.fromhex(digest)).decode()}:",
-                   "Idempotency-Key": f"upload-{digest}-{project}-{source}", "Content-Length": str(size)}
+                   "Idempotency-Key": "-".join(map(str, ["upload", digest, project, source, *task.values()])),
+                   "Content-Length": str(size)}
+        params = {"source": source, "name": name, **task}
         try:
-            return self._json("POST", f"/projects/{project}/datasets", params={"source": source, "name": name},
+            return self._json("POST", f"/projects/{project}/datasets", params=params,
                               content=Body(), headers=headers, idempotent=True)
         finally:
             bar.close()
@@ -203,9 +209,9 @@ class Client:
         tmp.write_text(json.dumps(state))
         os.replace(tmp, self._state_file())
 
-    def _tus_upload(self, path: Path, digest: str, project, source, name, chunk_size, progress) -> dict:
+    def _tus_upload(self, path: Path, digest: str, project, source, name, task_index, chunk_size, progress) -> dict:
         size = path.stat().st_size
-        key = f"{self.base_url}|{project}|{source}|{digest}"
+        key = f"{self.base_url}|{project}|{source}|{digest}" + (f"|{task_index}" if task_index is not None else "")
         tus = {"Tus-Resumable": "1.0.0"}
         url = self._resume_urls().get(key)
         offset = None
@@ -218,7 +224,8 @@ class Client:
                     raise
                 url = None  # the server forgot it (terminated, or finished and cleaned): start again
         if url is None:
-            meta = {"project": project, "source": source, "name": name, "filename": path.name}
+            meta = {"project": project, "source": source, "name": name, "filename": path.name,
+                    **({"task_index": str(task_index)} if task_index is not None else {})}
             enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in meta.items())
             r = self.request("POST", "/uploads", idempotent=False,
                              headers={**tus, "Upload-Length": str(size), "Upload-Metadata": enc})

@@ -21,6 +21,26 @@ def check_source(source: str | None) -> str:
     return source
 
 
+TASK_INDEX = ("the task these demos show, for a file without a task_index column (a UMI zarr, a bare Parquet) "
+              "in a project whose datasets have one; pt and pm files default to the one task of the project's pt "
+              "datasets")
+
+
+def whole_number(value: str | None) -> bool:
+    """Whether a header or metadata value is a plain decimal number (str.isdigit alone
+    also takes '²' and other digits int() refuses)."""
+    return value is not None and value.isascii() and value.isdigit()
+
+
+def check_task_index(value: str | None) -> int | None:
+    """A task index given as text (tus metadata)."""
+    if value is None or value == "":
+        return None
+    if not whole_number(value) or int(value) > 2**31 - 1:
+        raise HTTPException(422, f"task_index must be a whole number from 0 (got {value!r})")
+    return int(value)
+
+
 def check_name(name: str | None, what: str = "name") -> str | None:
     if name is None:
         return None

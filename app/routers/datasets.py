@@ -20,7 +20,7 @@ from ..ingest import DatasetError, blob_lock, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..storage import BlobStore, BodyTooLarge
-from .common import check_name, check_source, dataset_error, expected_sha256
+from .common import TASK_INDEX, check_name, check_source, dataset_error, expected_sha256, whole_number
 
 router = APIRouter(tags=["datasets"])
 log = logging.getLogger("e4p.upload")
@@ -34,6 +34,7 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset fil
              responses={200: {"description": "the same bytes were already uploaded: the existing dataset"}})
 async def upload_dataset(project: str, request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
                          source: Annotated[str | None, Query()] = None, name: Annotated[str | None, Query()] = None,
+                         task_index: Annotated[int | None, Query(ge=0, le=2**31 - 1, description=TASK_INDEX)] = None,
                          content_digest: Annotated[str | None, Header()] = None,
                          idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
                          content_length: Annotated[str | None, Header()] = None):
@@ -44,11 +45,11 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
     source = check_source(source)
     name = check_name(name)
     want = expected_sha256(content_digest)
-    route = f"POST /projects/{project}/datasets?source={source}&name={name}"
+    route = f"POST /projects/{project}/datasets?source={source}&name={name}&task_index={task_index}"
     if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
         return replayed
     limit = settings.max_upload_bytes
-    if content_length is not None and content_length.isdigit() and int(content_length) > limit:
+    if whole_number(content_length) and int(content_length) > limit:
         raise HTTPException(413, f"body of {content_length} bytes is over the upload limit of {limit} bytes "
                                  "(E4P_MAX_UPLOAD_BYTES)")
     store = BlobStore(settings)
@@ -70,7 +71,8 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
     t1 = time.perf_counter()
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, source, name or f"{source}-{got.sha256[:12]}",
-                                      got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created)
+                                      got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created,
+                                      task_index=task_index)
     except DatasetError as e:
         raise dataset_error(e) from None
     log.info(json.dumps({"event": "dataset_upload", "project": project, "dataset": res.dataset.id,

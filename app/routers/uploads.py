@@ -29,7 +29,7 @@ from ..ingest import DatasetError, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Project, Upload
 from ..storage import BodyTooLarge, write_stream
-from .common import check_name, check_source, dataset_error
+from .common import check_name, check_source, check_task_index, dataset_error, whole_number
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
 
@@ -97,7 +97,7 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
                   tus_resumable: Annotated[str | None, Header()] = None,
                   upload_length: Annotated[str | None, Header()] = None,
                   upload_metadata: Annotated[str | None, Header()] = None) -> Response:
-    """Create an upload; metadata `project`, `source`, `name`, `filename`."""
+    """Create an upload; metadata `project`, `source`, `name`, `filename`, optional `task_index`."""
     _check_resumable(tus_resumable)
     meta = _metadata(upload_metadata)
     project = meta.get("project")
@@ -107,7 +107,8 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
     source = check_source(meta.get("source"))
     name = check_name(meta.get("name"))
     filename = check_name(meta.get("filename"), "filename") or "upload"
-    if upload_length is None or not upload_length.isdigit():
+    task_index = check_task_index(meta.get("task_index"))
+    if not whole_number(upload_length):
         raise HTTPException(400, "Upload-Length must be the total size in bytes (deferred length is not supported)")
     length = int(upload_length)
     if length == 0:
@@ -117,7 +118,7 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
     with db.write() as s:
         proj = get_project(s, project)
         up = Upload(id=uuid.uuid4().hex, project_id=proj.id, source=source, name=name or filename,
-                    filename=filename, length=length, created_by=key.key_id)
+                    filename=filename, task_index=task_index, length=length, created_by=key.key_id)
         s.add(up)
     _part(settings, up.id).touch()
     location = str(request.url_for("head_upload", upload_id=up.id))
@@ -138,7 +139,7 @@ def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDe
     up, proj = _load(db, upload_id)
     require(key, "upload", proj.name)
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
-            "length": up.length, "offset": _offset(settings, up),
+            "task_index": up.task_index, "length": up.length, "offset": _offset(settings, up),
             "status": "validating" if up.status == "open" and _finishing(settings, up.id).exists() else up.status,
             "dataset_id": up.dataset_id,
             "error": up.error}
@@ -168,9 +169,12 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
     require(key, "upload", proj.name)
     if content_type != "application/offset+octet-stream":
         raise HTTPException(415, "PATCH body must have Content-Type application/offset+octet-stream")
+    if up.status == "failed":
+        # what its validation said, again: a client that lost that answer (HEAD says offset 0) learns it here
+        raise HTTPException(422, up.error or f"upload {upload_id} failed validation", headers=_tus_headers())
     if up.status != "open":
         raise HTTPException(409, f"upload {upload_id} is already {up.status}", headers=_tus_headers())
-    if upload_offset is None or not upload_offset.isdigit():
+    if not whole_number(upload_offset):
         raise HTTPException(400, "Upload-Offset header must be the byte offset this chunk starts at")
     if _finishing(settings, upload_id).exists():
         raise HTTPException(409, f"upload {upload_id} is complete and being validated; GET /api/v1/uploads/"
@@ -219,7 +223,7 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
     os.replace(part, temp)
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, sha, up.length, key_id,
-                                      on_created=on_dataset_created, label=up.filename)
+                                      on_created=on_dataset_created, label=up.filename, task_index=up.task_index)
     except DatasetError as e:
         with db.write() as s:
             row = s.get(Upload, up.id)

@@ -69,6 +69,7 @@ class Description:
     context_stats: dict
     episode_length: dict
     has_task_index: bool = False
+    task_index: int | None = None  # the task given to a file without a task_index column (see open_batches)
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -253,16 +254,33 @@ def _zarr_batches(root: Path, keys: Keys) -> tuple[dict, Iterator[Batch]]:
 
 # ---------------------------------------------------------------- dispatch
 
+def _with_task(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
+    for b in batches:
+        b.context = np.concatenate([b.context, np.full((len(b.context), 1), task_index, np.float32)], axis=1)
+        yield b
+
+
 @contextmanager
 def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
-                 max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None):
+                 max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None,
+                 task_index: int | None = None):
     """Yield (format, features, has_task_index, batch iterator) for any supported upload.
 
-    Archives are unpacked (after safety checks) into a scratch folder under
+    A `task_index` column, when the file has one (`has_task_index`), is the
+    context's last value. A file without one (a UMI zarr, a bare Parquet) gets
+    `task_index` there, when given, so that it lines up with a project's LeRobot
+    data. Archives are unpacked (after safety checks) into a scratch folder under
     `workdir`, removed when the block exits. `label` names the file in errors
     (the uploader's file name rather than a temporary one).
     """
-    path = Path(path)
+    with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as (fmt, features, has_task, batches):
+        if not has_task and task_index is not None:
+            batches = _with_task(batches, task_index)
+        yield fmt, features, has_task, batches
+
+
+@contextmanager
+def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, label: str | None):
     label = label or path.name
     scratch = None
     try:
@@ -363,16 +381,18 @@ class _Validator:
 
 def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bool = False,
          workdir: str | Path | None = None, max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED,
-         label: str | None = None) -> tuple[Description, Frames | None]:
+         label: str | None = None, task_index: int | None = None) -> tuple[Description, Frames | None]:
     """Validate a dataset and describe it, streaming; with `collect`, also return its frames.
 
-    Raises `DatasetError` naming the file, column and row of the first problem.
+    `task_index` is the task of a file without a task_index column (`open_batches`);
+    the description's `task_index` says whether it was used. Raises `DatasetError`
+    naming the file, column and row of the first problem.
     """
     v = _Validator(keys)
     act_stats = ctx_stats = None
     kept: list[Batch] = []
-    with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes,
-                      label=label) as (fmt, feats, task, batches):
+    with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes, label=label,
+                      task_index=task_index) as (fmt, feats, task, batches):
         for b in batches:
             v.check(b)
             if act_stats is None:
@@ -387,7 +407,7 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
-        has_task_index=task)
+        has_task_index=task or task_index is not None, task_index=None if task else task_index)
     frames = None
     if collect:
         frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),
@@ -400,8 +420,14 @@ def read_frames(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, **kw
     return scan(path, keys, horizon=horizon, collect=True, **kw)[1]
 
 
-def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, **kw):
-    """Chunks of several datasets of one source, episode ids kept distinct across them."""
+def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, *,
+                task_index: Sequence[int | None] | None = None, **kw):
+    """Chunks of several datasets of one source, episode ids kept distinct across them;
+    `task_index[i]` is the task of `paths[i]` when that file has no task_index column."""
     from .chunks import Chunks, make_chunks
 
-    return Chunks.concat([make_chunks(read_frames(p, keys, horizon=horizon, **kw), horizon) for p in paths])
+    tasks = list(task_index) if task_index is not None else [None] * len(paths)
+    if len(tasks) != len(paths):
+        raise ValueError(f"{len(paths)} paths but {len(tasks)} task indices")
+    return Chunks.concat([make_chunks(read_frames(p, keys, horizon=horizon, task_index=t, **kw), horizon)
+                          for p, t in zip(paths, tasks)])

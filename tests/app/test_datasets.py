@@ -234,3 +234,56 @@ def test_deleting_a_dataset_while_its_bytes_upload_elsewhere_never_loses_the_blo
         svc.close()
         if database == "postgres":
             drop()
+
+
+def _tus_upload(api, body: bytes, **meta) -> tuple[int, dict]:
+    """A whole tus upload in one PATCH; the final PATCH's status and the upload's state."""
+    enc = ",".join(f"{k} {base64.b64encode(str(v).encode()).decode()}" for k, v in meta.items())
+    tus = {"Tus-Resumable": "1.0.0"}
+    r = api.post("/uploads", headers={**tus, "Upload-Length": str(len(body)), "Upload-Metadata": enc})
+    assert r.status_code == 201, r.text
+    loc = r.headers["location"]
+    r = api.patch(loc, content=body, headers={**tus, "Upload-Offset": "0",
+                                              "Content-Type": "application/offset+octet-stream"})
+    return r.status_code, api.get(loc).json()
+
+
+def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tmp_path):
+    """LeRobot data carries task_index (the context's last value); a UMI zarr has none. pm takes
+    pt's task by default (it is the target task); tm must say which task it shows."""
+    assert api.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+    pt = write_lerobot(make_frames(seed=1), tmp_path / "pt", task_id=2)
+    r = upload(api, zip_folder(pt, tmp_path / "pt.zip").read_bytes(), source="pt", name="teleop")
+    assert r.status_code == 201 and r.json()["task_index"] is None and r.json()["stats"]["has_task_index"]
+    umi = write_zarr(make_frames(seed=2), tmp_path / "umi.zarr.zip").read_bytes()
+    r = upload(api, umi, source="pm", name="umi")
+    assert r.status_code == 201, r.text
+    pm = r.json()
+    assert pm["task_index"] == 2 and pm["stats"]["context_dim"] == 3 and pm["stats"]["has_task_index"]
+    assert pm["stats"]["context_stats"]["min"][-1] == pm["stats"]["context_stats"]["max"][-1] == 2
+    # the same bytes again: the same dataset, with its task or without naming one; another task is refused
+    assert upload(api, umi, source="pm", name="umi").json()["id"] == pm["id"]
+    again = api.post("/projects/p/datasets", params={"source": "pm", "task_index": 2}, content=umi)
+    assert again.status_code == 200 and again.json()["id"] == pm["id"]
+    other = api.post("/projects/p/datasets", params={"source": "pm", "task_index": 5}, content=umi)
+    assert other.status_code == 422 and f"delete dataset {pm['id']}" in other.json()["detail"]["msg"]
+    # another task's zarr must name its task, and then takes it
+    plug = write_zarr(make_frames(seed=3), tmp_path / "plug.zarr.zip").read_bytes()
+    r = upload(api, plug, source="tm", name="plug")
+    assert r.status_code == 422 and "task_index=N" in r.json()["detail"]["msg"]
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "plug", "task_index": 7}, content=plug)
+    assert r.status_code == 201 and r.json()["task_index"] == 7
+    # a file with its own column keeps it: naming another task for it is a mistake, said as such
+    pt2 = zip_folder(write_lerobot(make_frames(seed=4), tmp_path / "pt2", task_id=2), tmp_path / "pt2.zip")
+    r = api.post("/projects/p/datasets", params={"source": "pt", "task_index": 2}, content=pt2.read_bytes())
+    assert r.status_code == 422 and "its own task_index column" in r.json()["detail"]["msg"]
+    # tus metadata carries it too; a bad one is refused before any byte is sent
+    status, state = _tus_upload(api, write_zarr(make_frames(seed=5), tmp_path / "t.zarr.zip").read_bytes(),
+                                project="p", source="tm", filename="t.zarr.zip", task_index=7)
+    assert status == 204 and state["status"] == "finished" and state["task_index"] == 7
+    assert api.get(f"/datasets/{state['dataset_id']}").json()["task_index"] == 7
+    r = api.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": "10", "Upload-Metadata":
+                                      "project cA==,source dG0=,task_index " + base64.b64encode(b"-1").decode()})
+    assert r.status_code == 422 and "task_index must be a whole number" in r.json()["detail"]
+    assert [d["name"] for d in api.get("/projects/p/datasets").json()] == ["teleop", "umi", "plug", "t.zarr.zip"]
+    assert list(api.app_settings.tmp_dir.iterdir()) == []

@@ -113,6 +113,13 @@ def test_tus_protocol_errors(running, tmp_path):
     assert r.status_code == 409 and "resume from there" in r.json()["detail"]
     r = httpx.patch(loc, content=body[:100], headers={**patch, "Tus-Resumable": "0.2"})
     assert r.status_code == 412
+    # "²" passes str.isdigit but not int(): a clear 400, not a 500
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "\xb2".encode("latin-1")})
+    assert r.status_code == 400 and "Upload-Offset" in r.json()["detail"]
+    meta = "project " + base64.b64encode(b"p").decode() + ",source " + base64.b64encode(b"pt").decode()
+    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": "\xb2".encode("latin-1"),
+                                                                   "Upload-Metadata": meta}))
+    assert r.status_code == 400 and "Upload-Length" in r.json()["detail"]
     r = httpx.patch(loc, content=body + b"extra", headers=patch)
     assert r.status_code == 413
     opts = httpx.options(running.url + "/api/v1/uploads", headers=_h())
@@ -120,8 +127,7 @@ def test_tus_protocol_errors(running, tmp_path):
     r = httpx.delete(loc, headers=_h())
     assert r.status_code == 204
     assert httpx.head(loc, headers=_h()).status_code == 404
-    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(2**50), "Upload-Metadata":
-                   "project " + base64.b64encode(b"p").decode() + ",source " + base64.b64encode(b"pt").decode()}))
+    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(2**50), "Upload-Metadata": meta}))
     assert r.status_code == 413
 
 
@@ -135,6 +141,12 @@ def test_tus_invalid_file_is_refused_at_the_end(running, tmp_path):
         assert c.get("/projects/p/datasets").json() == []
         assert c.get("/uploads/" + loc.rsplit("/", 1)[1]).json()["status"] == "failed"
     assert list((running.data_dir / "tmp").iterdir()) == []
+    # a client that lost that answer asks again (HEAD says offset 0) and is told the same, not a bare
+    # 409 it would take for a wrong offset and retry forever
+    assert httpx.head(loc, headers=_h()).headers["upload-offset"] == "0"
+    again = httpx.patch(loc, content=body, headers=_h(**{"Content-Type": "application/offset+octet-stream",
+                                                          "Upload-Offset": "0"}))
+    assert again.status_code == 422 and again.json()["detail"] == r.json()["detail"]
 
 
 def test_server_killed_mid_upload_leaves_nothing(running):

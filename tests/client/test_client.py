@@ -11,7 +11,7 @@ import httpx
 import pytest
 
 from e4p.client import Client, E4PError
-from e4p.data import write_lerobot, write_parquet
+from e4p.data import write_lerobot, write_parquet, write_zarr
 
 from ..helpers import ADMIN, ROOT, gaussian_frames, make_frames
 
@@ -36,6 +36,10 @@ def test_every_call_of_the_contract(live, tmp_path):
     assert e.value.status == 422 and "must share one layout" in str(e.value)
     c.create_project("q", action_horizon=2)
     assert c.upload(folder, "q", "pm", name="umi-day1", resumable=False)["format"] == "lerobot-v3.0"
+    plug = write_zarr(gaussian_frames(6, 30, 2, 2.0, 3), tmp_path / "plug.zarr.zip")  # no task_index column
+    tm = c.upload(plug, "q", "tm", task_index=1)  # resumable: the task goes in the tus metadata
+    assert tm["task_index"] == 1 and tm["stats"]["context_stats"]["max"][-1] == 1
+    assert c.upload(plug, "q", "tm", task_index=1, resumable=False)["id"] == tm["id"]  # the same bytes and task
     pm = c.upload(write_parquet(gaussian_frames(6, 30, 2, 2.0, 2), tmp_path / "pm.parquet"), "p", "pm",
                   name="umi-day1", resumable=False)
     assert pm["name"] == "umi-day1"
@@ -175,6 +179,9 @@ def test_station_cli(live, tmp_path):
     (tmp_path / "bad.bin").write_bytes(b"garbage")
     r = _cli(svc, "upload", str(tmp_path / "bad.bin"), "--project", "p", "--source", "pt")
     assert r.returncode == 1 and "422" in r.stderr and "not a Parquet file, zip or tar" in r.stderr
+    plug = write_zarr(gaussian_frames(4, 30, 2, 1.0, 2), tmp_path / "plug.zarr.zip")
+    r = _cli(svc, "upload", str(plug), "--project", "p", "--source", "tm", "--task-index", "3")
+    assert r.returncode == 1 and "with task_index" in r.stderr and "without task_index" in r.stderr  # p has none
     r = _cli(svc, "boundaries", "p", "--json")
     assert r.returncode == 0 and json.loads(r.stdout) == {"t_pm": None, "t_tm": None}
     r = _cli(svc, "train", "p", "--admission", "native", "--steps", "20", "--wait", "--json")

@@ -6,8 +6,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, make_chunks, scan, write_lerobot,
-                      write_parquet, write_zarr, zip_folder)
+from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, make_chunks, read_chunks, scan,
+                      write_lerobot, write_parquet, write_zarr, zip_folder)
 from e4p.data.normalize import column_mean_m2, column_min_max
 
 from ..helpers import make_frames
@@ -55,6 +55,25 @@ def test_zarr_replay_buffer_zip(tmp_path, frames):
     assert desc.format == "zarr" and desc.n_episodes == 3
     np.testing.assert_allclose(got.actions, frames.actions)
     np.testing.assert_array_equal(got.frame_index[:21], np.r_[np.arange(20), 0])
+
+
+def test_a_file_without_task_index_takes_the_given_task_and_a_file_with_one_keeps_its_own(tmp_path, frames):
+    keys = Keys("action", ("observation.state",))
+    umi = write_zarr(frames, tmp_path / "umi.zarr.zip")
+    lerobot = write_lerobot(frames, tmp_path / "ds", task_id=1)
+    desc, got = scan(umi, keys, horizon=5, collect=True, workdir=tmp_path, task_index=4)
+    assert desc.has_task_index and desc.task_index == 4 and desc.context_dim == 3
+    np.testing.assert_array_equal(got.context, np.c_[frames.context, np.full(75, 4.0)])
+    assert desc.context_stats["min"][-1] == desc.context_stats["max"][-1] == 4.0
+    desc, got = scan(lerobot, keys, horizon=5, collect=True, task_index=4)
+    assert desc.has_task_index and desc.task_index is None and (got.context[:, 2] == 1).all()
+    bare, _ = scan(umi, keys, horizon=5, workdir=tmp_path)
+    assert not bare.has_task_index and bare.task_index is None and bare.context_dim == 2
+    # chunks of a LeRobot pt and a UMI pm line up: one context width, the one task
+    both = read_chunks([lerobot, umi], keys, 5, task_index=[None, 1], workdir=tmp_path)
+    assert both.context.shape[1] == 3 and set(both.context[:, 2].tolist()) == {1.0}
+    with pytest.raises(ValueError, match="2 paths but 1 task"):
+        read_chunks([lerobot, umi], keys, 5, task_index=[1])
 
 
 def _write_table(path, **cols):

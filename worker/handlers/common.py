@@ -49,10 +49,18 @@ def resolve_ids(ctx, project: Project, source: str, ids: list[int] | None) -> li
     return ids
 
 
-def load_chunks(ctx, project: Project, ids: list[int]) -> Chunks:
+def dataset_files(ctx, ids: list[int]) -> tuple[list[str], list[int | None]]:
+    """The datasets' blob paths, and the task each was given at upload (see e4p.data.open_batches)."""
+    store = BlobStore(ctx.settings)
     with ctx.db.read() as s:
-        paths = [BlobStore(ctx.settings).path_for(s.get(Dataset, i).sha256) for i in ids]
-    return read_chunks(paths, project_keys(project), project.action_horizon, workdir=ctx.settings.tmp_dir)
+        rows = [s.get(Dataset, i) for i in ids]
+    return [str(store.path_for(d.sha256)) for d in rows], [d.task_index for d in rows]
+
+
+def load_chunks(ctx, project: Project, ids: list[int]) -> Chunks:
+    paths, tasks = dataset_files(ctx, ids)
+    return read_chunks(paths, project_keys(project), project.action_horizon, task_index=tasks,
+                       workdir=ctx.settings.tmp_dir)
 
 
 def progress_hook(ctx, lo: float, hi: float):

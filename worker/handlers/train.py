@@ -19,14 +19,14 @@ from pathlib import Path
 
 from sqlalchemy import delete, select
 
-from app.models import Dataset, Run, RunMetric, utcnow
+from app.models import Run, RunMetric, utcnow
 from app.storage import BlobStore
 from e4p.hashing import sha256_file as file_sha256
 from e4p.policy import FlowPolicy
 
 from ..context import Stop
 from ..training import checkpoint_step, execute, summary
-from .common import load_project
+from .common import dataset_files, load_project
 
 
 def ensure_run(ctx, project, params: dict, purpose: str) -> int:
@@ -43,11 +43,9 @@ def ensure_run(ctx, project, params: dict, purpose: str) -> int:
 
 
 def _spec(ctx, project, params: dict, run_dir: Path) -> dict:
-    store = BlobStore(ctx.settings)
-    with ctx.db.read() as s:
-        paths = {src: [str(store.path_for(s.get(Dataset, i).sha256)) for i in ids]
-                 for src, ids in params["datasets"].items()}
-    return {"paths": paths, "action_key": project.action_key, "context_keys": list(project.context_keys),
+    files = {src: dataset_files(ctx, ids) for src, ids in params["datasets"].items()}
+    return {"paths": {src: f[0] for src, f in files.items()}, "task_index": {src: f[1] for src, f in files.items()},
+            "action_key": project.action_key, "context_keys": list(project.context_keys),
             "horizon": project.action_horizon, "windows": params["windows"],
             "source_weights": params.get("source_weights"), "loss_weights": params.get("loss_weights"),
             **{k: params[k] for k in ("steps", "batch_size", "lr", "seed", "time_law", "val_fraction",
