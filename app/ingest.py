@@ -73,7 +73,8 @@ def blob_lock(sha256: str) -> str:
 
 def _same_task(ds: Dataset, task_index: int | None) -> Dataset:
     if task_index is not None and ds.task_index != task_index:
-        given = "its file's own task_index column" if ds.task_index is None else f"task_index {ds.task_index}"
+        given = (f"task_index {ds.task_index}" if ds.task_index is not None else
+                 "its file's own task_index column" if ds.stats.get("has_task_index") else "no task_index")
         raise DatasetError(f"these bytes are already {ds.source} dataset {ds.id} of this project, with {given}; "
                            f"to give them task_index {task_index} instead, delete dataset {ds.id} first",
                            file=ds.name, column="task_index")

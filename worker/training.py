@@ -32,8 +32,8 @@ def split_validation(chunks, fraction: float, seed: int):
 
 def execute(spec: dict, *, callback=None, should_stop=None) -> TrainResult:
     keys = Keys(spec["action_key"], tuple(spec["context_keys"]))
-    tasks = spec.get("task_index", {})  # absent from the specs of runs started before it existed
-    sources = {s: read_chunks(paths, keys, spec["horizon"], task_index=tasks.get(s), workdir=spec.get("workdir"))
+    sources = {s: read_chunks(paths, keys, spec["horizon"], task_index=spec["task_index"][s],
+                              workdir=spec.get("workdir"))
                for s, paths in spec["paths"].items()}
     sources["pt"], val = split_validation(sources["pt"], spec["val_fraction"], spec["seed"])
     cfg = TrainConfig(steps=spec["steps"], batch_size=spec["batch_size"], lr=spec["lr"], seed=spec["seed"],
