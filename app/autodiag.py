@@ -1,7 +1,9 @@
 """auto_diagnose: boundaries follow the data a station uploads.
 
 A new pm dataset (or a new pt one, when pm exists) queues `diagnose_pm`; a new
-pt or tm dataset marks t_tm stale and queues `diagnose_tm`. At most one queued
+pt or tm dataset marks t_tm stale and queues `diagnose_tm`. Deleting a dataset
+marks the current boundaries computed from it stale and queues their diagnosis
+again (with the data that is left, if there is enough). At most one queued
 diagnosis per kind per project: a job already waiting will read every dataset
 present when it starts, so a second one would only repeat it.
 """
@@ -12,7 +14,7 @@ from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
 
-from .boundaries import mark_t_tm_stale
+from .boundaries import current, mark_t_tm_stale
 from .models import Dataset, Job, Project
 
 
@@ -39,3 +41,12 @@ def on_dataset_created(session, project: Project, ds: Dataset) -> None:
     if ds.source in ("pt", "tm"):
         mark_t_tm_stale(session, project)
         _enqueue(session, project, "diagnose_tm")
+
+
+def on_dataset_deleted(session, project: Project, dataset_id: int) -> None:
+    """Call after the dataset's row is deleted, in the same transaction."""
+    for kind, b in current(session, project).items():
+        if b is not None and any(dataset_id in ids for ids in (b.dataset_ids or {}).values()):
+            b.stale = True
+            if project.auto_diagnose:
+                _enqueue(session, project, "diagnose_pm" if kind == "t_pm" else "diagnose_tm")

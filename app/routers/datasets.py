@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from starlette.requests import ClientDisconnect
 
-from ..autodiag import on_dataset_created
+from ..autodiag import on_dataset_created, on_dataset_deleted
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import remember, replay
 from ..ingest import DatasetError, blob_lock, dataset_out, ingest
@@ -111,7 +111,8 @@ def read_dataset(dataset_id: RowId, key: CurrentKey, session: ReadSession) -> di
 
 @router.delete("/datasets/{dataset_id}", status_code=204)
 def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
-    """Delete a dataset (admin); its blob goes when no other dataset holds the same bytes."""
+    """Delete a dataset (admin); its blob goes when no other dataset holds the same bytes. The current
+    boundaries computed from it turn stale (and are diagnosed again with auto_diagnose)."""
     with db.read() as s:
         _, proj = _dataset_and_project(s, dataset_id)
     require(key, "admin", proj.name)
@@ -121,6 +122,8 @@ def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: Sett
             raise HTTPException(404, f"no dataset with id {dataset_id}")
         sha = ds.sha256
         s.delete(ds)
+        s.flush()
+        on_dataset_deleted(s, s.get(Project, ds.project_id), dataset_id)
     # the blob goes in a transaction of its own, under the lock an upload of the same bytes
     # takes (see ingest): it never deletes a blob that a row being written will point at
     with db.write() as s:

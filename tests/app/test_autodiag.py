@@ -38,3 +38,28 @@ def test_auto_diagnose_off_queues_nothing(api, tmp_path):
     _upload(api, tmp_path, "pt", 1)
     _upload(api, tmp_path, "pm", 2)
     assert _queued(api) == []
+
+
+def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_again(api, tmp_path):
+    from app.db import get_database
+    from app.models import Boundary, Job
+
+    api.post("/projects", json={"name": "p", "action_horizon": 2})
+    for source, seed in (("pt", 1), ("pt", 2), ("pm", 3)):
+        _upload(api, tmp_path, source, seed)
+    pt1, pt2, pm = (d["id"] for d in api.get("/projects/p/datasets").json())
+    db = get_database(api.app_settings.db_url)
+    with db.write() as s:  # the diagnoses as the worker records them, and no job waiting
+        for j in s.query(Job):
+            s.delete(j)
+        s.add_all([Boundary(project_id=1, kind="t_pm", value=0.7, dataset_ids={"pt": [pt1, pt2], "pm": [pm]},
+                            settings={}), Boundary(project_id=1, kind="t_tm", value=0.4, dataset_ids={"pt": [pt1]},
+                                                   settings={})])
+    assert api.delete(f"/datasets/{pt2}").status_code == 204  # t_pm read it, t_tm did not
+    b = api.get("/projects/p/boundaries").json()
+    assert (b["t_pm"]["stale"], b["t_tm"]["stale"]) == (True, False)
+    assert _queued(api) == ["diagnose_pm"]
+    assert api.delete(f"/datasets/{pt1}").status_code == 204  # both read it; no pt is left to diagnose with
+    b = api.get("/projects/p/boundaries").json()
+    assert (b["t_pm"]["stale"], b["t_tm"]["stale"]) == (True, True)
+    assert _queued(api) == ["diagnose_pm"]  # the one already waiting; none for t_tm without pt data
