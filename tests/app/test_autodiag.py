@@ -41,6 +41,8 @@ def test_auto_diagnose_off_queues_nothing(api, tmp_path):
 
 
 def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_again(api, tmp_path):
+    from sqlalchemy import delete
+
     from app.db import get_database
     from app.models import Boundary, Job
 
@@ -50,8 +52,7 @@ def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_agai
     pt1, pt2, pm = (d["id"] for d in api.get("/projects/p/datasets").json())
     db = get_database(api.app_settings.db_url)
     with db.write() as s:  # the diagnoses as the worker records them, and no job waiting
-        for j in s.query(Job):
-            s.delete(j)
+        s.execute(delete(Job))
         s.add_all([Boundary(project_id=1, kind="t_pm", value=0.7, dataset_ids={"pt": [pt1, pt2], "pm": [pm]},
                             settings={}), Boundary(project_id=1, kind="t_tm", value=0.4, dataset_ids={"pt": [pt1]},
                                                    settings={})])
