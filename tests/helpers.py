@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import signal
@@ -49,6 +50,11 @@ def gaussian_frames(n_episodes: int, length: int, dim: int, scale: float, seed: 
     n = n_episodes * length
     return Frames(rng.normal(0, scale, (n, dim)).astype(np.float32), rng.normal(size=(n, k)).astype(np.float32),
                   np.repeat(np.arange(n_episodes), length), np.tile(np.arange(length), n_episodes))
+
+
+def tus_metadata(**fields) -> str:
+    """An Upload-Metadata header: each key with its value as base64 of UTF-8 text."""
+    return ",".join(f"{k} {base64.b64encode(str(v).encode()).decode()}" for k, v in fields.items())
 
 
 def free_port() -> int:

@@ -12,7 +12,7 @@ import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import Service, make_frames, pg_database
+from ..helpers import Service, make_frames, pg_database, tus_metadata
 
 
 @pytest.fixture
@@ -238,9 +238,8 @@ def test_deleting_a_dataset_while_its_bytes_upload_elsewhere_never_loses_the_blo
 
 def _tus_upload(api, body: bytes, **meta) -> tuple[int, dict]:
     """A whole tus upload in one PATCH; the final PATCH's status and the upload's state."""
-    enc = ",".join(f"{k} {base64.b64encode(str(v).encode()).decode()}" for k, v in meta.items())
     tus = {"Tus-Resumable": "1.0.0"}
-    r = api.post("/uploads", headers={**tus, "Upload-Length": str(len(body)), "Upload-Metadata": enc})
+    r = api.post("/uploads", headers={**tus, "Upload-Length": str(len(body)), "Upload-Metadata": tus_metadata(**meta)})
     assert r.status_code == 201, r.text
     loc = r.headers["location"]
     r = api.patch(loc, content=body, headers={**tus, "Upload-Offset": "0",
@@ -282,8 +281,8 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
                                 project="p", source="tm", filename="t.zarr.zip", task_index=7)
     assert status == 204 and state["status"] == "finished" and state["task_index"] == 7
     assert api.get(f"/datasets/{state['dataset_id']}").json()["task_index"] == 7
-    r = api.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": "10", "Upload-Metadata":
-                                      "project cA==,source dG0=,task_index " + base64.b64encode(b"-1").decode()})
+    r = api.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": "10",
+                                      "Upload-Metadata": tus_metadata(project="p", source="tm", task_index=-1)})
     assert r.status_code == 422 and "task_index must be a whole number" in r.json()["detail"]
     assert [d["name"] for d in api.get("/projects/p/datasets").json()] == ["teleop", "umi", "plug", "t.zarr.zip"]
     assert list(api.app_settings.tmp_dir.iterdir()) == []

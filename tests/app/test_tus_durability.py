@@ -10,7 +10,7 @@ from tusclient import client as tus
 
 from e4p.data import write_parquet
 
-from ..helpers import ADMIN, make_frames
+from ..helpers import ADMIN, make_frames, tus_metadata
 
 
 @pytest.fixture
@@ -94,9 +94,8 @@ def _h(**kw):
 
 
 def _create(service, length, **meta):
-    enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in _meta(**meta).items())
-    r = httpx.post(service.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(length),
-                                                                     "Upload-Metadata": enc}))
+    headers = _h(**{"Upload-Length": str(length), "Upload-Metadata": tus_metadata(**_meta(**meta))})
+    r = httpx.post(service.url + "/api/v1/uploads", headers=headers)
     assert r.status_code == 201, r.text
     return r.headers["location"]
 
@@ -116,7 +115,7 @@ def test_tus_protocol_errors(running, tmp_path):
     # "²" passes str.isdigit but not int(): a clear 400, not a 500
     r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "\xb2".encode("latin-1")})
     assert r.status_code == 400 and "Upload-Offset" in r.json()["detail"]
-    meta = "project " + base64.b64encode(b"p").decode() + ",source " + base64.b64encode(b"pt").decode()
+    meta = tus_metadata(project="p", source="pt")
     r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": "\xb2".encode("latin-1"),
                                                                    "Upload-Metadata": meta}))
     assert r.status_code == 400 and "Upload-Length" in r.json()["detail"]
@@ -127,7 +126,8 @@ def test_tus_protocol_errors(running, tmp_path):
     r = httpx.delete(loc, headers=_h())
     assert r.status_code == 204
     assert httpx.head(loc, headers=_h()).status_code == 404
-    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(2**50), "Upload-Metadata": meta}))
+    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(2**50),
+                                                                   "Upload-Metadata": meta}))
     assert r.status_code == 413
 
 
