@@ -5,7 +5,9 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, model_validator
+
+from e4p.data import Keys
 
 from .models import iso
 
@@ -31,6 +33,11 @@ class ProjectCreate(BaseModel):
     sigma: float = Field(0.05, gt=0, lt=0.5)
     n_flow_times: int = Field(24, ge=2, le=256)
     auto_diagnose: bool = True
+
+    @model_validator(mode="after")
+    def _keys(self) -> ProjectCreate:
+        Keys(self.action_key, tuple(self.context_keys))  # its ValueError is a 422 naming the problem
+        return self
 
 
 class ProjectOut(Out):

@@ -15,6 +15,14 @@ from .registry import JobKind, ParamError, register
 SOURCES = ("pt", "pm", "tm")
 
 
+def _only(params: dict, allowed: set[str], kind: str) -> None:
+    """Refuse params the kind does not read: a misspelt one (`pi` for `source_weights`)
+    would otherwise queue a job that silently runs with the default instead."""
+    unknown = set(params) - allowed
+    if unknown:
+        raise ParamError(f"{kind} has no param(s) {sorted(unknown)}; it takes {sorted(allowed)}")
+
+
 def _int(params: dict, name: str, default: int, lo: int, hi: int) -> int:
     v = params.get(name, default)
     if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
@@ -61,6 +69,7 @@ def _dataset_ids(session, project, source: str, ids, *, required: bool = True) -
 def validate_describe(session, project, params: dict) -> dict:
     from app.models import Dataset
 
+    _only(params, {"dataset_id"}, "describe")
     ds_id = params.get("dataset_id")
     if not isinstance(ds_id, int) or isinstance(ds_id, bool) or not 0 < ds_id < 2**63:
         raise ParamError("describe needs params.dataset_id, the integer id of one of the project's datasets")
@@ -73,6 +82,8 @@ def validate_describe(session, project, params: dict) -> dict:
 def validate_diagnose_pm(session, project, params: dict) -> dict:
     # dataset ids left as None mean "all of the project's when the job starts", so a queued
     # auto-diagnosis covers data that arrives while it waits; the boundary records the ids used
+    _only(params, {"pt_dataset_ids", "pm_dataset_ids", "n_flow_times", "sigma", "n_bootstrap", "steps", "seed",
+                   "auto"}, "diagnose_pm")
     pt = params.get("pt_dataset_ids")
     pm = params.get("pm_dataset_ids")
     _dataset_ids(session, project, "pt", pt)
@@ -99,6 +110,8 @@ def _run_with_checkpoint(session, project, run_id):
 
 
 def validate_diagnose_tm(session, project, params: dict) -> dict:
+    _only(params, {"run_id", "pt_dataset_ids", "n_chunks", "n_partner_maps", "n_flow_times", "n_bootstrap",
+                   "train_steps", "batch_size", "seed", "auto"}, "diagnose_tm")
     run_id = params.get("run_id")
     if run_id is not None:
         _run_with_checkpoint(session, project, run_id)
@@ -130,6 +143,8 @@ def validate_train(session, project, params: dict) -> dict:
     from app.boundaries import current
     from e4p.admission import AdmissionWindows
 
+    _only(params, {"datasets", "sources", "admission", "source_weights", "loss_weights", "steps", "batch_size", "lr",
+                   "seed", "nproc", "time_law", "val_fraction", "checkpoint_every", "log_every"}, "train")
     datasets = params.get("datasets")
     if datasets is None:
         explicit = "sources" in params
@@ -217,8 +232,12 @@ def _simulator(params: dict) -> dict:
 
 
 def validate_evaluate(session, project, params: dict) -> dict:
+    sim = params.get("simulator") is not None
+    # with a simulator, its episodes, steps and seed go inside params.simulator
+    _only(params, {"run_id", "simulator"} if sim else {"run_id", "simulator", "dataset_ids", "n_chunks", "steps", "seed"},
+          "evaluate with a simulator" if sim else "evaluate")
     run = _run_with_checkpoint(session, project, params.get("run_id"))
-    if params.get("simulator") is not None:
+    if sim:
         return {"run_id": run.id, "simulator": _simulator(params)}
     ids = _dataset_ids(session, project, "pt", params.get("dataset_ids"))
     return {"run_id": run.id, "dataset_ids": ids, "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),

@@ -45,6 +45,21 @@ class Keys:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "context", tuple(self.context))
+        ctx = self.context
+        if not self.action or not all(ctx):
+            raise ValueError("the action and context column names must not be empty")
+        if len(set(ctx)) != len(ctx):
+            raise ValueError(f"the context keys {list(ctx)} name a column more than once")
+        if self.action in ctx:
+            raise ValueError(f"the action column {self.action!r} cannot also be context: the policy and the "
+                             "diagnostics would be shown the action they are to predict")
+        # task_index joins the context by itself when the data has it; the episode and global
+        # frame numbers only name the recording, and would let the source classifier tell pm
+        # from pt (and a context swap always differ) by bookkeeping alone
+        taken = sorted(set(ctx) & {TASK_KEY, EPISODE_KEY, "index"})
+        if taken:
+            raise ValueError(f"the context keys cannot include {taken}: task_index is added to the context "
+                             "by itself where the data has it, episode_index and index only number the recording")
 
 
 @dataclass

@@ -26,6 +26,21 @@ def test_bad_project_bodies_are_422(api, body):
     assert api.get("/projects").json() == []
 
 
+@pytest.mark.parametrize("keys,message", [
+    ({"context_keys": ["action"]}, "the action column 'action' cannot also be context"),
+    ({"action_key": "q", "context_keys": ["observation.state", "q"]}, "the action column 'q' cannot also be context"),
+    ({"context_keys": ["observation.state", "observation.state"]}, "name a column more than once"),
+    ({"context_keys": ["observation.state", "task_index"]}, "task_index is added to the context by itself"),
+    ({"context_keys": ["episode_index"]}, "cannot include ['episode_index']"),
+    ({"context_keys": [""]}, "must not be empty"),
+])
+def test_a_project_whose_context_would_leak_or_repeat_a_column_is_refused(api, keys, message):
+    r = api.post("/projects", json={"name": "atx", **keys})
+    assert r.status_code == 422, r.text
+    assert message in r.json()["detail"][0]["msg"]
+    assert api.get("/projects").json() == []
+
+
 def test_keys_scopes_and_project_limits(api):
     for name in ("a", "b"):
         api.post("/projects", json={"name": name, "action_horizon": 5})

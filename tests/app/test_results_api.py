@@ -40,6 +40,21 @@ def test_bad_train_requests_queue_nothing(api, project, params, status, message)
     assert _jobs(api) == []
 
 
+@pytest.mark.parametrize("kind,params,unknown", [
+    ("train", {"admission": "native", "pi": {"pt": 0.5, "pm": 0.5}}, "['pi']"),  # source_weights, misspelt
+    ("train", {"admission": "native", "windows": {"pt": [0, 1], "pm": [0.5, 1]}}, "['windows']"),  # admission's
+    ("diagnose_pm", {"dataset_ids": [2]}, "['dataset_ids']"),  # pm_dataset_ids
+    ("diagnose_tm", {"steps": 50}, "['steps']"),  # train_steps
+    ("describe", {"dataset_id": 1, "force": True}, "['force']"),
+    ("evaluate", {"run_id": 1, "simulator": "insertion", "episodes": 20}, "['episodes']"),  # simulator's
+])
+def test_a_param_the_kind_does_not_take_is_refused_not_ignored(api, project, kind, params, unknown):
+    r = api.post("/projects/p/jobs", json={"kind": kind, "params": params})
+    assert r.status_code == 422, r.text
+    assert f"has no param(s) {unknown}" in r.json()["detail"]
+    assert _jobs(api) == []
+
+
 def test_a_pm_dataset_given_as_pt_is_refused(api, project):
     r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native",
                                                                         "datasets": {"pt": [project["pm"]]}}})

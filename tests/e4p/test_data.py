@@ -80,6 +80,18 @@ def _write_table(path, **cols):
     pq.write_table(pa.table(cols), path)
 
 
+@pytest.mark.parametrize("action,context,message", [
+    ("action", ("observation.state", "action"), "cannot also be context"),
+    ("action", ("observation.state",) * 2, "more than once"),
+    ("action", ("task_index",), "added to the context by itself"),
+    ("action", ("index",), "only number the recording"),
+])
+def test_keys_that_would_leak_the_action_or_bookkeeping_into_the_context_are_refused(action, context, message):
+    with pytest.raises(ValueError, match=message):
+        Keys(action, context)
+    assert Keys("action", ("observation.state", "frame_index")).context == ("observation.state", "frame_index")
+
+
 @pytest.mark.parametrize("case,expect", [
     ("nan", ("value is NaN or infinite", "action", 7)),
     ("inf_ctx", ("value is NaN or infinite", "observation.state", 3)),
