@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import typer
 
@@ -181,13 +181,16 @@ def _client(url: str | None, key: str | None):
 
 
 def _run(fn):
-    """Call the server; print its message and exit 1 when it refuses."""
+    """Call the server; print its message (or why a local file failed) and exit 1 when it refuses."""
     from e4p.client import E4PError
 
     try:
         return fn()
     except E4PError as e:
         print(f"e4p: {e}", file=sys.stderr)
+        raise typer.Exit(1)
+    except OSError as e:  # a file to upload that cannot be read (or vanished while it went up)
+        print(f"e4p: {e.strerror or e}: {e.filename}" if e.filename else f"e4p: {e}", file=sys.stderr)
         raise typer.Exit(1)
 
 
@@ -219,7 +222,10 @@ def _print(obj, as_json: bool, show) -> None:
 
 
 @cli.command()
-def upload(path: Path, project: Annotated[str, typer.Option()], source: Annotated[str, typer.Option()],
+def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet file, an archive or a dataset folder")],
+           project: Annotated[str, typer.Option()],
+           source: Annotated[Literal["pt", "pm", "tm"], typer.Option(
+               help="pt precise target-task teleop, pm precision-mismatched same task, tm precise other task")],
            name: Optional[str] = None,
            task_index: Annotated[Optional[int], typer.Option(
                min=0, help="the task a file without a task_index column shows (e.g. a UMI zarr beside LeRobot "
@@ -277,7 +283,7 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
 
 
 @cli.command()
-def diagnose(project: str, which: Annotated[str, typer.Argument(help="pm or tm")] = "pm",
+def diagnose(project: str, which: Annotated[Literal["pm", "tm"], typer.Argument(help="pm or tm")] = "pm",
              wait: bool = False, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Queue diagnose_pm or diagnose_tm (and with --wait, follow it to the end)."""
     with _client(url, key) as c:

@@ -2,6 +2,7 @@
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -179,6 +180,17 @@ def test_station_cli(live, tmp_path):
     (tmp_path / "bad.bin").write_bytes(b"garbage")
     r = _cli(svc, "upload", str(tmp_path / "bad.bin"), "--project", "p", "--source", "pt")
     assert r.returncode == 1 and "422" in r.stderr and "not a Parquet file, zip or tar" in r.stderr
+    # mistakes caught before anything is sent: a usage error (2) naming the argument, no traceback
+    for args, says in ((["upload", str(tmp_path / "nope.parquet"), "--project", "p", "--source", "pt"],
+                        "does not exist"),
+                       (["upload", str(path), "--project", "p", "--source", "teleop"], "'teleop' is not one of"),
+                       (["diagnose", "p", "pt"], "'pt' is not one of")):
+        r = _cli(svc, *args)
+        assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    with socket.socket(socket.AF_UNIX) as sock:  # there, but open() fails (ENXIO): exit 1 with the reason
+        sock.bind(str(tmp_path / "station.sock"))
+        r = _cli(svc, "upload", str(tmp_path / "station.sock"), "--project", "p", "--source", "pt")
+    assert r.returncode == 1 and "No such device or address" in r.stderr and "Traceback" not in r.stderr, r.stderr
     plug = write_zarr(gaussian_frames(4, 30, 2, 1.0, 2), tmp_path / "plug.zarr.zip")
     r = _cli(svc, "upload", str(plug), "--project", "p", "--source", "tm", "--task-index", "3")
     assert r.returncode == 1 and "with task_index" in r.stderr and "without task_index" in r.stderr  # p has none
