@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
+from fastapi import Header
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
 from .db import Database
 from .models import IdempotencyRecord
+
+IdempotencyKey = Annotated[str | None, Header(max_length=200, description=(
+    "any unique string; a retry of this POST with the same key gets the first answer back"))]
 
 
 def replay(db: Database, key_id: int, key: str | None, route: str) -> JSONResponse | None:

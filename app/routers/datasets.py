@@ -15,7 +15,7 @@ from starlette.requests import ClientDisconnect
 
 from ..autodiag import on_dataset_created, on_dataset_deleted
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
-from ..idempotency import remember, replay
+from ..idempotency import IdempotencyKey, remember, replay
 from ..ingest import DatasetError, blob_lock, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
@@ -36,7 +36,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                          source: Annotated[str | None, Query()] = None, name: Annotated[str | None, Query()] = None,
                          task_index: Annotated[int | None, Query(ge=0, le=2**31 - 1, description=TASK_INDEX)] = None,
                          content_digest: Annotated[str | None, Header()] = None,
-                         idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+                         idempotency_key: IdempotencyKey = None,
                          content_length: Annotated[str | None, Header()] = None):
     """Upload one dataset file as the request body; 201 once stored and validated."""
     require(key, "upload", project)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Header, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
 from sqlalchemy import bindparam, select
 
@@ -12,7 +12,7 @@ from worker.registry import ParamError, get_kind
 
 from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
-from ..idempotency import remember, replay
+from ..idempotency import IdempotencyKey, remember, replay
 from ..models import JOB_STATUSES, Job, Project, iso, utcnow
 from ..schemas import JobCreate, JobOut
 
@@ -42,7 +42,7 @@ def enqueue(session, project: Project, kind: str, params: dict, *, priority: int
 
 @router.post("/projects/{project}/jobs", status_code=202)
 def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settings: SettingsDep,
-               idempotency_key: Annotated[str | None, Header(max_length=200)] = None):
+               idempotency_key: IdempotencyKey = None):
     """Queue a job (admin). Params are checked now; a bad one is a 422 and nothing is queued."""
     require(key, "admin", project)
     route = f"POST /projects/{project}/jobs"

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
+from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
+from ..idempotency import IdempotencyKey, remember, replay
 from ..models import Project
 from ..schemas import ProjectCreate, ProjectOut
 
@@ -14,17 +16,22 @@ router = APIRouter(prefix="/projects", tags=["projects"])
 
 
 @router.post("", status_code=201, response_model=ProjectOut)
-def create_project(body: ProjectCreate, key: CurrentKey, db: DbDep) -> Project:
+def create_project(body: ProjectCreate, key: CurrentKey, db: DbDep, idempotency_key: IdempotencyKey = None):
     """Create a project (admin)."""
     require(key, "admin")
+    # a retry whose first answer was lost gets that 201 back, not a 409 for its own project
+    if (replayed := replay(db, key.key_id, idempotency_key, "POST /projects")) is not None:
+        return replayed
     try:
         with db.write() as s:
             p = Project(**body.model_dump())
             s.add(p)
             s.flush()
+            out = ProjectOut.model_validate(p).model_dump(mode="json")
     except IntegrityError:
         raise HTTPException(409, f"a project named {body.name!r} already exists") from None
-    return p
+    remember(db, key.key_id, idempotency_key, "POST /projects", 201, out)
+    return JSONResponse(out, status_code=201)
 
 
 @router.get("", response_model=list[ProjectOut])

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 
@@ -13,6 +13,7 @@ from e4p.stats import t_tm_from_curves
 
 from ..boundaries import boundary_out, current, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
+from ..idempotency import IdempotencyKey, remember, replay
 from ..models import Boundary, Curve, iso
 
 router = APIRouter(prefix="/projects/{project}", tags=["boundaries"])
@@ -70,9 +71,13 @@ class RelianceCurves(BaseModel):
 
 
 @router.post("/curves", status_code=201)
-def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep) -> dict:
+def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep,
+                idempotency_key: IdempotencyKey = None):
     """Store reliance curves measured elsewhere and derive t_tm from them by the same rule."""
     require(key, "admin", project)
+    route = f"POST /projects/{project}/curves"
+    if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
+        return replayed  # a retry adds no second t_tm version
     try:
         t_tm, warning = t_tm_from_curves(body.t, body.d_act, body.d_ctx)
     except ValueError as e:
@@ -87,7 +92,9 @@ def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep) 
                      warnings=[warning] if warning else [])
         s.add(b)
         s.flush()
-        return {"curve": _curve_out(c), "t_tm": boundary_out(b)}
+        out = {"curve": _curve_out(c), "t_tm": boundary_out(b)}
+    remember(db, key.key_id, idempotency_key, route, 201, out)
+    return JSONResponse(out, status_code=201)
 
 
 SNIPPET = {

@@ -121,7 +121,10 @@ class LoseFirstAnswer(httpx.HTTPTransport):
 
 def test_retries_after_a_lost_answer_do_not_duplicate(live, tmp_path):
     svc, c = live
-    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    flaky = Client(svc.url, ADMIN, transport=LoseFirstAnswer("/projects"), backoff=0.1, state_dir=tmp_path / "s")
+    # the retry of a created project gets its 201 back (before, a 409 "already exists" raised)
+    assert flaky.create_project("p", action_horizon=2, auto_diagnose=False)["name"] == "p"
+    assert flaky.http._transport.lost == 1
     body = write_parquet(make_frames(), tmp_path / "a.parquet")
     for match in ("/datasets", "/jobs"):
         flaky = Client(svc.url, ADMIN, transport=LoseFirstAnswer(match), backoff=0.1, state_dir=tmp_path / "s")
@@ -130,7 +133,11 @@ def test_retries_after_a_lost_answer_do_not_duplicate(live, tmp_path):
         else:
             flaky.submit("p", "describe", {"dataset_id": ds["id"]})
         assert flaky.http._transport.lost == 1
+    flaky = Client(svc.url, ADMIN, transport=LoseFirstAnswer("/curves"), backoff=0.1, state_dir=tmp_path / "s")
+    flaky.post_reliance_curves("p", [0.0, 0.5, 1.0], [1.0, 0.5, 0.0], [0.0, 0.5, 1.0])
+    assert flaky.http._transport.lost == 1
     assert len(c.datasets("p")) == 1 and len(c.jobs(project="p")) == 1
+    assert len(c.projects()) == 1 and len(c.boundary_history("p", "t_tm")) == 1
 
 
 def test_resumable_upload_survives_a_server_restart(live, tmp_path):
