@@ -87,11 +87,13 @@ function boundaryCard(kind, b) {
 
 async function refresh() {
   if (!state.project) return;
-  const p = encodeURIComponent(state.project);
+  const name = state.project;
+  const p = encodeURIComponent(name);
   const [b, win, datasets, jobs, history, runs, auc, rel] = await Promise.all([
     api(`/projects/${p}/boundaries`), api(`/projects/${p}/admission`), api(`/projects/${p}/datasets`),
     api(`/jobs?project=${p}&limit=50`), api(`/projects/${p}/boundaries/history`), api(`/runs?project=${p}`),
     optional(`/projects/${p}/curves?kind=auc`), optional(`/projects/${p}/curves?kind=reliance`)]);
+  if (state.project !== name) return; // another project was chosen while these were on their way
   boundaryCard("t_pm", b.t_pm); boundaryCard("t_tm", b.t_tm);
   $("windows").innerHTML = Object.entries(win).map(([s, w]) => `${s}: ${w ? `[${fmt(w[0])}, ${fmt(w[1])}]` : "–"}`).join("<br>");
   drawAuc(auc, b.t_pm); drawReliance(rel, b.t_tm);
@@ -109,22 +111,28 @@ async function refresh() {
     ["computed", (h) => esc(h.computed_at)]], history);
   let compare = { runs: [] };
   if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
+  if (state.project !== name) return;
   table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
     ["admission", (r) => esc(r.admission)], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
     ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluation.ci_low, 2)}, ${fmt(r.evaluation.ci_high, 2)}]`)]], compare.runs);
   const runId = state.runId || (runs[0] && runs[0].id);
+  let data = [];
   if (runId) {
     const m = await api(`/runs/${runId}/metrics?limit=10000`);
-    $("loss-caption").textContent = `Loss curve of run ${runId}`;
-    const lc = { animation: false, parsing: false, aspectRatio: 4, scales: { x: { type: "linear", title: { display: true, text: "step" } }, y: { type: "logarithmic" } }, elements: { point: { radius: 0 } } };
-    const data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4" },
-      { label: "validation loss", data: pts(m.step, m.val_loss).filter((q) => q.y !== null), borderColor: "#d12" }];
-    if (charts.loss) { charts.loss.data.datasets = data; charts.loss.update(); } else charts.loss = new Chart($("chart-loss"), { type: "line", data: { datasets: data }, options: lc });
+    if (state.project !== name) return;
+    // validation is measured every checkpoint_every steps, often only at the end: draw its
+    // points, or a lone one would be a line of zero length, invisible
+    data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4", pointRadius: 0 },
+      { label: "validation loss", data: pts(m.step, m.val_loss).filter((q) => q.y !== null), borderColor: "#d12", backgroundColor: "#d12", pointRadius: 3 }];
   }
+  $("loss-caption").textContent = runId ? `Loss curve of run ${runId}` : "Loss curve (no run yet)";
+  const lc = { animation: false, parsing: false, aspectRatio: 4, scales: { x: { type: "linear", title: { display: true, text: "step" } }, y: { type: "logarithmic" } } };
+  if (charts.loss) { charts.loss.data.datasets = data; charts.loss.update(); } else charts.loss = new Chart($("chart-loss"), { type: "line", data: { datasets: data }, options: lc });
 }
 
 async function selectProject(name) {
+  if (name !== state.project) state.runId = null; // a run chosen in the last project is not one of this one's
   state.project = name;
   history.replaceState(null, "", `#project=${encodeURIComponent(name)}`);
   $("project").hidden = false;
@@ -158,6 +166,12 @@ $("jobs").addEventListener("click", async (ev) => {
   try { await api(`/jobs/${id}/cancel`, { method: "POST" }); await refresh(); } catch (e) { showError(e); }
 });
 $("runs").addEventListener("click", (ev) => { if (ev.target.dataset.run) { ev.preventDefault(); state.runId = +ev.target.dataset.run; refresh().catch(showError); } });
+
+// a link pasted into the open dashboard (e4p demo prints one) changes only the hash
+window.addEventListener("hashchange", () => {
+  const name = new URLSearchParams(location.hash.slice(1)).get("project");
+  if (name && name !== state.project && state.me) selectProject(name).catch(showError);
+});
 
 $("key").value = state.key;
 if (state.key) start();

@@ -88,3 +88,27 @@ def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
     admin_page.click(f"button.cancel[data-job='{job['id']}']")
     assert c.wait(job, timeout=30)["status"] == "cancelled"
     admin_page.close()
+
+
+def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_project(diagnosed, page):
+    svc, c = diagnosed
+    c.create_project("bare", action_horizon=2)  # no data, no run
+    run_id = c.wait(c.train("atx", "native", steps=60, log_every=20), timeout=120, check=True)["result"]["run_id"]
+    val = [v for v in c.metrics(run_id)["val_loss"] if v is not None]
+    assert len(val) == 1  # runs shorter than val_every are validated once, at the end
+    page.goto(svc.url + "/#project=atx")
+    page.fill("#key", ADMIN)
+    page.click("#login button")
+    page.wait_for_selector(f"#runs a[data-run='{run_id}']", timeout=15000)
+    page.click(f"#runs a[data-run='{run_id}']")
+    page.wait_for_function(f"document.getElementById('loss-caption').textContent === 'Loss curve of run {run_id}'",
+                           timeout=15000)
+    shown = page.evaluate("window.e4pCharts.loss.data.datasets[1].data")
+    assert [p["y"] for p in shown] == pytest.approx(val)
+    assert page.evaluate("window.e4pCharts.loss.getDatasetMeta(1).data[0].options.radius") > 0  # drawn, not a 0-px line
+    # a link to another project pasted into the open page: only its hash changes
+    page.evaluate("location.hash = '#project=bare'")
+    page.wait_for_function("document.getElementById('project-name').textContent === 'bare'", timeout=15000)
+    page.wait_for_function("document.getElementById('loss-caption').textContent === 'Loss curve (no run yet)'",
+                           timeout=15000)
+    assert page.evaluate("window.e4pCharts.loss.data.datasets.length") == 0  # not atx's run any more
