@@ -54,9 +54,13 @@ class Normalizer:
 
     def _shift_scale(self) -> tuple[np.ndarray, np.ndarray]:
         if self.mode == "meanstd":
-            return self.mean, np.maximum(self.std, _EPS)
-        # openpi maps [q01, q99] to [-1, 1]
-        return (self.q99 + self.q01) / 2, np.maximum((self.q99 - self.q01) / 2, _EPS)
+            shift, spread = self.mean, self.std
+        else:  # openpi maps [q01, q99] to [-1, 1]
+            shift, spread = (self.q99 + self.q01) / 2, (self.q99 - self.q01) / 2
+        # A dimension constant in pt (its task_index, a gripper it never moves) has no scale
+        # to give. Dividing by ~0 turned another source's different value (tm's task 1) into
+        # ~1e6, and training on it diverged; such a dimension is only shifted.
+        return shift, np.where(spread > _EPS, spread, 1.0)
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         shift, scale = self._shift_scale()

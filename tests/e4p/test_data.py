@@ -244,6 +244,17 @@ def test_normalizer_modes():
     assert Normalizer.from_dict(q.to_dict()).to_dict() == q.to_dict()
 
 
+@pytest.mark.parametrize("mode", ["meanstd", "quantile"])
+def test_a_dimension_constant_in_pt_is_shifted_not_blown_up(mode):
+    # pt's task_index is 0 throughout; tm's 1 must stay 1 away from it, not become 1/ε = 1e6
+    pt = np.column_stack([np.random.default_rng(0).normal(3, 2, 1000), np.zeros(1000), np.full(1000, 7.0)])
+    n = Normalizer.fit(pt, mode=mode)
+    z = n.normalize(np.array([[3.0, 1.0, 9.0]]))
+    np.testing.assert_allclose(z[0, 1:], [1.0, 2.0], atol=1e-6)
+    np.testing.assert_allclose(n.normalize(pt)[:, 1:], 0.0, atol=1e-6)
+    np.testing.assert_allclose(n.denormalize(z), [[3.0, 1.0, 9.0]], atol=1e-5)
+
+
 def test_zip_folder_is_deterministic_so_a_rezipped_folder_deduplicates(tmp_path, frames):
     import os
     import time

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from e4p.admission import AdmissionWindows
+from e4p.data import Chunks
 from e4p.policy import FlowPolicy, PolicyConfig, callable_velocity, export_velocity, load_exported_velocity
 from e4p.reliance import diagnose_tm
 from e4p.train import TrainConfig, action_error, train_policy
@@ -70,6 +71,21 @@ def test_windows_and_loss_weights_are_honoured():
     total = sum(v.sum() for v in h.values())
     assert abs(h["pt"].sum() / total - 0.5) < 0.03  # π as given
     assert res.pi == {"pt": 0.5, "pm": 0.25, "tm": 0.25} and res.loss_weights["pm"] == 0.5
+
+
+def test_another_tasks_index_does_not_blow_up_training():
+    # LeRobot data: pt's context ends in task_index 0 throughout, tm's in 1. Normalised with pt's
+    # statistics, that 1 was divided by a zero std (1e6 as an input) and the loss went to thousands.
+    def with_task(chunks, index):
+        return Chunks.from_arrays(chunks.actions, np.column_stack([chunks.context, np.full(len(chunks), index)]),
+                                  chunks.episode)
+
+    pt, tm = with_task(task(0), 0), with_task(task(2), 1)
+    res = train_policy({"pt": pt, "tm": tm}, AdmissionWindows.native(["pt", "tm"]), config=small_config())
+    assert np.abs(res.policy.context_normalizer.normalize(tm.context)).max() < 10
+    alone = train_policy({"pt": pt}, AdmissionWindows.native(["pt"]), config=small_config())
+    peak = lambda r: max(loss for _, loss in r.losses)  # noqa: E731
+    assert peak(res) < 2 * peak(alone)  # the first steps' loss is no larger than pt's alone
 
 
 def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):
