@@ -115,6 +115,11 @@ def source_weights(sizes: Mapping[str, int], weights: Mapping[str, float] | None
     unknown = set(raw) - set(sizes)
     if unknown:
         raise ValueError(f"source weights name sources without data: {sorted(unknown)}")
+    # a source left out would get π = 0, where a loss weight left out means 1: say which
+    missing = [s for s in sizes if s not in raw]
+    if missing:
+        raise ValueError(f"source weights must give every source trained on its weight; {missing} missing "
+                         "(give 0 to leave a source out)")
     raw = {s: float(raw.get(s, 0.0)) for s in sizes}
     if any(v < 0 or not np.isfinite(v) for v in raw.values()) or sum(raw.values()) <= 0:
         raise ValueError(f"source weights must be non-negative and not all zero, got {raw}")

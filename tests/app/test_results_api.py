@@ -31,6 +31,7 @@ def _jobs(api):
     ({"admission": "e4p"}, 409, "has no t_pm yet"),
     ({"admission": "sideways"}, 422, "must be 'e4p', 'native', 'opposite'"),
     ({"admission": "native", "source_weights": {"tm": 1}}, 422, "source_weights must map trained sources"),
+    ({"admission": "native", "source_weights": {"pm": 0.5}}, 422, "['pt'] missing (give 0 to leave a source out)"),
     ({"admission": "native", "steps": 0}, 422, "params.steps"),
 ])
 def test_bad_train_requests_queue_nothing(api, project, params, status, message):

@@ -67,3 +67,6 @@ def test_window_constructors_and_source_weights():
     assert source_weights({"pt": 300, "pm": 100}, {"pt": 1, "pm": 1}) == {"pt": 0.5, "pm": 0.5}
     with pytest.raises(ValueError, match="without data"):
         source_weights({"pt": 1}, {"tm": 1})
+    with pytest.raises(ValueError, match=r"\['pt'\] missing"):  # π = 0 for pt, unsaid
+        source_weights({"pt": 300, "pm": 100}, {"pm": 1})
+    assert source_weights({"pt": 300, "pm": 100}, {"pt": 0, "pm": 1}) == {"pt": 0.0, "pm": 1.0}
