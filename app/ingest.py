@@ -52,19 +52,56 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
                            f"every source of a project must share one layout: {fix}", file=label)
 
 
+def one_task(stats: dict) -> int | None:
+    """The task a dataset shows, when it shows exactly one (its context's last value)."""
+    if not stats.get("has_task_index"):
+        return None
+    lo, hi = stats["context_stats"]["min"][-1], stats["context_stats"]["max"][-1]
+    return int(lo) if lo == hi else None
+
+
 def default_task(db: Database, project: Project, source: str) -> int | None:
     """The task of a pt or pm file without a task_index column: the one task the
     project's pt datasets show, if they show exactly one. pm is the target task by
     definition, shown by another device (a UMI zarr has no task column): giving it any
-    other index would let the source classifier tell pm from pt by the index alone."""
+    other index would have the policy take pm for the demos of another task."""
     if source == "tm":
         return None
     with db.read() as s:
         stats = s.scalars(select(Dataset.stats).where(Dataset.project_id == project.id, Dataset.source == "pt")).all()
-    if not stats or not all(st.get("has_task_index") for st in stats):
-        return None
-    tasks = {v for st in stats for v in (st["context_stats"]["min"][-1], st["context_stats"]["max"][-1])}
-    return int(tasks.pop()) if len(tasks) == 1 else None
+    tasks = {one_task(st) for st in stats}
+    return tasks.pop() if len(tasks) == 1 else None  # None: no pt yet, or pt without one task
+
+
+def check_tasks(db: Database, project: Project, source: str, desc, label: str) -> None:
+    """pm must show pt's task, tm another one. LeRobot numbers each dataset's tasks from 0,
+    so a tm dataset arrives as task 0 beside pt's task 0, and the policy could not tell the
+    other task's demos from the target's. Checked where each side shows a single task."""
+    mine = one_task(desc.to_dict())
+    if mine is None or source not in ("pt", "pm", "tm"):
+        return
+    with db.read() as s:
+        rows = s.execute(select(Dataset.id, Dataset.source, Dataset.stats)
+                         .where(Dataset.project_id == project.id)).all()
+    tasks = {(src, one_task(st)): i for i, src, st in rows}
+    free = 1 + max([mine] + [t for _, t in tasks if t is not None])
+    how = "(the query parameter, tus metadata 'task_index', or e4p upload --task-index)"
+    pt_tasks = {t for src, t in tasks if src == "pt" and t is not None}
+    if source == "tm" and ("pt", mine) in tasks:
+        raise DatasetError(f"this tm dataset shows task_index {mine}, the task of the project's pt dataset "
+                           f"{tasks[('pt', mine)]}: the policy could not tell the other task's demos from the "
+                           f"target's. Upload it with task_index={free} {how} to renumber it", file=label,
+                           column="task_index")
+    if source == "pt" and ("tm", mine) in tasks:
+        raise DatasetError(f"this pt dataset shows task_index {mine}, the task of the project's tm dataset "
+                           f"{tasks[('tm', mine)]}: the policy could not tell the target task's demos from the "
+                           f"other task's. Delete that tm dataset and upload it again with task_index={free} {how}",
+                           file=label, column="task_index")
+    if source == "pm" and pt_tasks and mine not in pt_tasks:
+        want = min(pt_tasks)
+        raise DatasetError(f"this pm dataset shows task_index {mine} but the project's pt data shows "
+                           f"{sorted(pt_tasks)}: pm is the target task recorded by another device, so it must show "
+                           f"pt's task. Upload it with task_index={want} {how}", file=label, column="task_index")
 
 
 def blob_lock(sha256: str) -> str:
@@ -86,8 +123,9 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
            task_index: int | None = None) -> Ingested:
     """Validate `temp` and record it as a dataset of `project`; the same bytes for
     the same project and source return the existing dataset. `task_index` is the
-    task of a file without a task_index column (by default pt's, for pt and pm:
-    `default_task`). Raises DatasetError (nothing kept) when the file is not a
+    task the file shows: given to a file without a task_index column (by default
+    pt's, for pt and pm: `default_task`), or renumbering a file of one task.
+    Raises DatasetError (nothing kept) when the file is not a
     valid dataset. `temp` is consumed."""
     store = BlobStore(settings)
     label = label or name
@@ -98,11 +136,10 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         flushed = store.flush_soon(temp)
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
                        workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
-                       label=label, task_index=default_task(db, project, source) if task_index is None else task_index)
-        if task_index is not None and desc.task_index is None:
-            raise DatasetError("the file has its own task_index column; upload it without a task_index",
-                               file=label, column="task_index")
+                       label=label, task_index=task_index,
+                       default_task_index=default_task(db, project, source) if task_index is None else None)
         check_layout(db, project, desc, label)
+        check_tasks(db, project, source, desc, label)
         flushed.result()  # the file is on disk before its row can say so
         row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
                       format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
@@ -135,4 +172,5 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "project": project_name}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "blob_lock", "dataset_out", "default_task", "find_existing", "ingest"]
+__all__ = ["DatasetError", "Ingested", "blob_lock", "check_tasks", "dataset_out", "default_task", "find_existing",
+           "ingest", "one_task"]

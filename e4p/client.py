@@ -140,9 +140,10 @@ class Client:
         Resumable uploads (tus) survive a dropped connection or a restarted
         server, and pick up where they stopped if called again with the same
         file; every chunk carries a SHA-256 checksum, and the dataset's digest is
-        checked against the file's. `task_index` is the task a file without a
-        task_index column shows (a UMI zarr beside LeRobot data; pt and pm ones
-        default to the project's pt task).
+        checked against the file's. `task_index` is the task the file's demos
+        show: given to a file without a task_index column (a UMI zarr beside
+        LeRobot data; pt and pm ones default to the project's pt task), or
+        renumbering a file of one task.
         """
         path = Path(path)
         tmp = None

@@ -21,9 +21,10 @@ def check_source(source: str | None) -> str:
     return source
 
 
-TASK_INDEX = ("the task these demos show, for a file without a task_index column (a UMI zarr, a bare Parquet) "
-              "in a project whose datasets have one; pt and pm files default to the one task of the project's pt "
-              "datasets")
+TASK_INDEX = ("the task these demos show: given to a file without a task_index column (a UMI zarr, a bare "
+              "Parquet) in a project whose datasets have one, or renumbering a file of one task (LeRobot numbers "
+              "every dataset's tasks from 0); pt and pm files without the column default to the one task of the "
+              "project's pt datasets")
 
 
 def whole_number(value: str | None) -> bool:

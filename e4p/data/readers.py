@@ -84,7 +84,7 @@ class Description:
     context_stats: dict
     episode_length: dict
     has_task_index: bool = False
-    task_index: int | None = None  # the task given to a file without a task_index column (see open_batches)
+    task_index: int | None = None  # the task given to the file: appended, or its one task renumbered (open_batches)
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -275,22 +275,43 @@ def _with_task(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
         yield b
 
 
+def _renumbered(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
+    """The file's own task_index column, of one task, set to `task_index` (LeRobot numbers
+    each dataset's tasks from 0, so two tasks' datasets arrive both as task 0)."""
+    own = None
+    for b in batches:
+        col = b.context[:, -1]
+        if len(col):
+            own = col[0] if own is None else own
+            other = np.flatnonzero(col != own)
+            if len(other):
+                raise DatasetError(f"the file shows several tasks ({int(own)} and {int(col[other[0]])}); a task_index "
+                                   "given at upload renumbers a file of one task only", file=b.file, column=TASK_KEY,
+                                   row=b.row0 + int(other[0]))
+        b.context[:, -1] = task_index
+        yield b
+
+
 @contextmanager
 def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
                  max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None,
-                 task_index: int | None = None):
+                 task_index: int | None = None, default_task_index: int | None = None):
     """Yield (format, features, has_task_index, batch iterator) for any supported upload.
 
     A `task_index` column, when the file has one (`has_task_index`), is the
-    context's last value. A file without one (a UMI zarr, a bare Parquet) gets
-    `task_index` there, when given, so that it lines up with a project's LeRobot
-    data. Archives are unpacked (after safety checks) into a scratch folder under
-    `workdir`, removed when the block exits. `label` names the file in errors
-    (the uploader's file name rather than a temporary one).
+    context's last value. `task_index`, when given, is the task the file shows:
+    a file without the column (a UMI zarr, a bare Parquet) gets it there, so that
+    it lines up with a project's LeRobot data, and a file whose column holds one
+    task is renumbered to it. `default_task_index` is given only to a file
+    without the column. Archives are unpacked (after safety checks) into a
+    scratch folder under `workdir`, removed when the block exits. `label` names
+    the file in errors (the uploader's file name rather than a temporary one).
     """
     with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as (fmt, features, has_task, batches):
-        if not has_task and task_index is not None:
-            batches = _with_task(batches, task_index)
+        if has_task and task_index is not None:
+            batches = _renumbered(batches, task_index)
+        elif not has_task and (fill := default_task_index if task_index is None else task_index) is not None:
+            batches = _with_task(batches, fill)
         yield fmt, features, has_task, batches
 
 
@@ -396,18 +417,20 @@ class _Validator:
 
 def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bool = False,
          workdir: str | Path | None = None, max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED,
-         label: str | None = None, task_index: int | None = None) -> tuple[Description, Frames | None]:
+         label: str | None = None, task_index: int | None = None,
+         default_task_index: int | None = None) -> tuple[Description, Frames | None]:
     """Validate a dataset and describe it, streaming; with `collect`, also return its frames.
 
-    `task_index` is the task of a file without a task_index column (`open_batches`);
-    the description's `task_index` says whether it was used. Raises `DatasetError`
+    `task_index` is the task the file shows, `default_task_index` that of a file
+    without a task_index column (`open_batches`); the description's `task_index`
+    is the one applied, if any. Raises `DatasetError`
     naming the file, column and row of the first problem.
     """
     v = _Validator(keys)
     act_stats = ctx_stats = None
     kept: list[Batch] = []
     with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes, label=label,
-                      task_index=task_index) as (fmt, feats, task, batches):
+                      task_index=task_index, default_task_index=default_task_index) as (fmt, feats, task, batches):
         for b in batches:
             v.check(b)
             if act_stats is None:
@@ -417,12 +440,13 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
             if collect:
                 kept.append(b)
     v.finish(horizon)
+    applied = task_index if task_index is not None or task else default_task_index
     lengths = np.asarray(list(v.lengths.values()))
     desc = Description(
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
-        has_task_index=task or task_index is not None, task_index=None if task else task_index)
+        has_task_index=task or applied is not None, task_index=applied)
     frames = None
     if collect:
         frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),
@@ -438,7 +462,7 @@ def read_frames(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, **kw
 def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, *,
                 task_index: Sequence[int | None] | None = None, **kw):
     """Chunks of several datasets of one source, episode ids kept distinct across them;
-    `task_index[i]` is the task of `paths[i]` when that file has no task_index column."""
+    `task_index[i]`, when not None, is the task `paths[i]` shows (`open_batches`)."""
     from .chunks import Chunks, make_chunks
 
     tasks = list(task_index) if task_index is not None else [None] * len(paths)

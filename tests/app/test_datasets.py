@@ -6,6 +6,7 @@ import io
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -249,7 +250,8 @@ def _tus_upload(api, body: bytes, **meta) -> tuple[int, dict]:
 
 def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tmp_path):
     """LeRobot data carries task_index (the context's last value); a UMI zarr has none. pm takes
-    pt's task by default (it is the target task); tm must say which task it shows."""
+    pt's task by default (it is the target task); tm must say which task it shows. A LeRobot file
+    of one task is renumbered by the task given, and must be when its number collides."""
     assert api.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
     pt = write_lerobot(make_frames(seed=1), tmp_path / "pt", task_id=2)
     r = upload(api, zip_folder(pt, tmp_path / "pt.zip").read_bytes(), source="pt", name="teleop")
@@ -272,10 +274,29 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
     assert r.status_code == 422 and "task_index=N" in r.json()["detail"]["msg"]
     r = api.post("/projects/p/datasets", params={"source": "tm", "name": "plug", "task_index": 7}, content=plug)
     assert r.status_code == 201 and r.json()["task_index"] == 7
-    # a file with its own column keeps it: naming another task for it is a mistake, said as such
-    pt2 = zip_folder(write_lerobot(make_frames(seed=4), tmp_path / "pt2", task_id=2), tmp_path / "pt2.zip")
-    r = api.post("/projects/p/datasets", params={"source": "pt", "task_index": 2}, content=pt2.read_bytes())
-    assert r.status_code == 422 and "its own task_index column" in r.json()["detail"]["msg"]
+    # LeRobot numbers every dataset's tasks from 0: another task's dataset arrives with pt's task
+    # (here 2), and pm's with another; each is refused with the number to give it, then renumbered
+    def lerobot(seed, task, source, **params):
+        folder = write_lerobot(make_frames(seed=seed), tmp_path / f"{source}{seed}", task_id=task)
+        body = zip_folder(folder, tmp_path / f"{source}{seed}.zip").read_bytes()
+        return api.post("/projects/p/datasets", params={"source": source, "name": f"{source}{seed}", **params},
+                        content=body)
+
+    r = lerobot(4, 2, "tm")
+    assert r.status_code == 422 and "shows task_index 2, the task of the project's pt dataset" in r.json()["detail"]["msg"]
+    assert "task_index=8" in r.json()["detail"]["msg"]  # one past every task the project has (7)
+    r = lerobot(4, 2, "tm", task_index=8)
+    assert r.status_code == 201 and r.json()["task_index"] == 8
+    assert r.json()["stats"]["context_stats"]["min"][-1] == r.json()["stats"]["context_stats"]["max"][-1] == 8
+    r = lerobot(5, 0, "pm")
+    assert r.status_code == 422 and "must show pt's task. Upload it with task_index=2" in r.json()["detail"]["msg"]
+    assert lerobot(5, 0, "pm", task_index=2).json()["task_index"] == 2
+    r = lerobot(6, 8, "pt")  # and the other way round: pt data showing the tm dataset's task
+    assert r.status_code == 422 and "the task of the project's tm dataset" in r.json()["detail"]["msg"]
+    two = make_frames(seed=7)
+    mixed = write_parquet(two, tmp_path / "mixed.parquet", task_index=np.where(two.episode < 2, 3, 4)).read_bytes()
+    r = api.post("/projects/p/datasets", params={"source": "tm", "task_index": 9}, content=mixed)
+    assert r.status_code == 422 and "several tasks (3 and 4)" in r.json()["detail"]["msg"]
     # tus metadata carries it too; a bad one is refused before any byte is sent
     status, state = _tus_upload(api, write_zarr(make_frames(seed=5), tmp_path / "t.zarr.zip").read_bytes(),
                                 project="p", source="tm", filename="t.zarr.zip", task_index=7)
@@ -284,5 +305,6 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
     r = api.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": "10",
                                       "Upload-Metadata": tus_metadata(project="p", source="tm", task_index=-1)})
     assert r.status_code == 422 and "task_index must be a whole number" in r.json()["detail"]
-    assert [d["name"] for d in api.get("/projects/p/datasets").json()] == ["teleop", "umi", "plug", "t.zarr.zip"]
+    assert [d["name"] for d in api.get("/projects/p/datasets").json()] == ["teleop", "umi", "plug", "tm4", "pm5",
+                                                                           "t.zarr.zip"]
     assert list(api.app_settings.tmp_dir.iterdir()) == []

@@ -57,7 +57,7 @@ def test_zarr_replay_buffer_zip(tmp_path, frames):
     np.testing.assert_array_equal(got.frame_index[:21], np.r_[np.arange(20), 0])
 
 
-def test_a_file_without_task_index_takes_the_given_task_and_a_file_with_one_keeps_its_own(tmp_path, frames):
+def test_a_given_task_fills_a_file_without_task_index_and_renumbers_a_file_of_one_task(tmp_path, frames):
     keys = Keys("action", ("observation.state",))
     umi = write_zarr(frames, tmp_path / "umi.zarr.zip")
     lerobot = write_lerobot(frames, tmp_path / "ds", task_id=1)
@@ -65,10 +65,21 @@ def test_a_file_without_task_index_takes_the_given_task_and_a_file_with_one_keep
     assert desc.has_task_index and desc.task_index == 4 and desc.context_dim == 3
     np.testing.assert_array_equal(got.context, np.c_[frames.context, np.full(75, 4.0)])
     assert desc.context_stats["min"][-1] == desc.context_stats["max"][-1] == 4.0
-    desc, got = scan(lerobot, keys, horizon=5, collect=True, task_index=4)
+    desc, got = scan(lerobot, keys, horizon=5, collect=True, task_index=4)  # LeRobot's task 1 is our task 4
+    assert desc.has_task_index and desc.task_index == 4 and (got.context[:, 2] == 4).all()
+    assert desc.context_stats["min"][-1] == desc.context_stats["max"][-1] == 4.0
+    # a default only fills a file without the column: the LeRobot file keeps its own task
+    desc, got = scan(lerobot, keys, horizon=5, collect=True, default_task_index=4)
     assert desc.has_task_index and desc.task_index is None and (got.context[:, 2] == 1).all()
+    desc, got = scan(umi, keys, horizon=5, collect=True, workdir=tmp_path, default_task_index=4)
+    assert desc.task_index == 4 and (got.context[:, 2] == 4).all()
     bare, _ = scan(umi, keys, horizon=5, workdir=tmp_path)
     assert not bare.has_task_index and bare.task_index is None and bare.context_dim == 2
+    mixed = write_parquet(frames, tmp_path / "mixed.parquet", task_index=np.where(frames.episode == 2, 5, 1))
+    assert scan(mixed, keys, horizon=5)[0].task_index is None  # its own two tasks, as they are
+    with pytest.raises(DatasetError, match=r"several tasks \(1 and 5\)") as e:
+        scan(mixed, keys, horizon=5, task_index=4)
+    assert e.value.column == "task_index" and e.value.row == 50  # the first frame of episode 2
     # chunks of a LeRobot pt and a UMI pm line up: one context width, the one task
     both = read_chunks([lerobot, umi], keys, 5, task_index=[None, 1], workdir=tmp_path)
     assert both.context.shape[1] == 3 and set(both.context[:, 2].tolist()) == {1.0}

@@ -46,9 +46,9 @@ def test_upload_then_describe_end_to_end(service, tmp_path):
         assert r.status_code == 422 and "unknown job kind 'fly'" in r.json()["detail"]
 
 
-def test_the_worker_reads_a_zarr_with_the_task_it_was_given_beside_lerobot_data(service, tmp_path):
-    """A LeRobot pt (task_index 2) and a UMI zarr pm (no task column, given pt's task at upload):
-    every job kind that reads datasets sees one context layout."""
+def test_the_worker_reads_each_dataset_with_the_task_it_was_given_at_upload(service, tmp_path):
+    """A LeRobot pt (task_index 2), a UMI zarr pm (no task column, given pt's task at upload) and a
+    LeRobot tm renumbered at upload: every job kind that reads datasets sees the tasks given."""
     service.start_server(workers=1)
     with service.client() as c:
         _project(c)
@@ -57,17 +57,25 @@ def test_the_worker_reads_a_zarr_with_the_task_it_was_given_beside_lerobot_data(
         umi = write_zarr(make_frames(n_episodes=8, seed=2), tmp_path / "umi.zarr.zip")
         pm = c.post("/projects/p/datasets", params={"source": "pm"}, content=umi.read_bytes()).json()
         assert pm["task_index"] == 2
+        # another task's LeRobot data, numbered from 0 like pt's: renumbered to task 5 at upload
+        plug = zip_folder(write_lerobot(make_frames(n_episodes=8, seed=3), tmp_path / "tm", task_id=2),
+                          tmp_path / "tm.zip")
+        tm = c.post("/projects/p/datasets", params={"source": "tm", "task_index": 5}, content=plug.read_bytes()).json()
+        assert tm["task_index"] == 5
         jobs = [c.post("/projects/p/jobs", json={"kind": kind, "params": params}).json()["id"] for kind, params in [
-            ("describe", {"dataset_id": pm["id"]}),
+            ("describe", {"dataset_id": pm["id"]}), ("describe", {"dataset_id": tm["id"]}),
             ("diagnose_pm", {"steps": 50, "n_bootstrap": 10, "n_flow_times": 4}),
             ("train", {"admission": "native", "steps": 20, "batch_size": 16, "log_every": 10})]]
-        describe, diagnose, train = (wait_job(c, j, timeout=180) for j in jobs)
-        assert [j["status"] for j in (describe, diagnose, train)] == ["succeeded"] * 3, [describe, diagnose, train]
-        d = describe["result"]["description"]
-        assert d["task_index"] == 2 and d["context_dim"] == 3 and d["context_stats"]["max"][-1] == 2
-        assert c.get(f"/datasets/{pm['id']}").json()["stats"] == d  # the recomputed stats are those of the upload
+        describe, describe_tm, diagnose, train = (wait_job(c, j, timeout=180) for j in jobs)
+        assert [j["status"] for j in (describe, describe_tm, diagnose, train)] == ["succeeded"] * 4, \
+            [describe, describe_tm, diagnose, train]
+        for job, ds, task in ((describe, pm, 2), (describe_tm, tm, 5)):
+            d = job["result"]["description"]
+            assert d["task_index"] == task and d["context_dim"] == 3
+            assert d["context_stats"]["min"][-1] == d["context_stats"]["max"][-1] == task
+            assert c.get(f"/datasets/{ds['id']}").json()["stats"] == d  # the recomputed stats are those of the upload
         assert c.get("/projects/p/boundaries").json()["t_pm"]["dataset_ids"] == {"pt": [1], "pm": [pm["id"]]}
-        assert set(train["result"]["windows"]) == {"pt", "pm"}
+        assert set(train["result"]["windows"]) == {"pt", "pm", "tm"}
 
 
 def test_sigkilled_worker_job_is_reclaimed_with_one_result(service):
