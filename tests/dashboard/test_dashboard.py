@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from e4p.client import Client
-from e4p.data import write_parquet
+from e4p.data import write_lerobot, write_parquet
 
 from ..helpers import ADMIN, ROOT, gaussian_frames, wait_until
 
@@ -90,9 +90,10 @@ def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
     admin_page.close()
 
 
-def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_project(diagnosed, page):
+def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_project(diagnosed, page, tmp_path):
     svc, c = diagnosed
-    c.create_project("bare", action_horizon=2)  # no data, no run
+    c.create_project("bare", action_horizon=2, auto_diagnose=False)  # LeRobot data of task 3, no run
+    c.upload(write_lerobot(gaussian_frames(4, 30, 2, 1.0, 3), tmp_path / "lerobot", task_id=3), "bare", "pt")
     run_id = c.wait(c.train("atx", "native", steps=60, log_every=20), timeout=120, check=True)["result"]["run_id"]
     val = [v for v in c.metrics(run_id)["val_loss"] if v is not None]
     assert len(val) == 1  # runs shorter than val_every are validated once, at the end
@@ -112,3 +113,6 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     page.wait_for_function("document.getElementById('loss-caption').textContent === 'Loss curve (no run yet)'",
                            timeout=15000)
     assert page.evaluate("window.e4pCharts.loss.data.datasets.length") == 0  # not atx's run any more
+    row = page.locator("#datasets tr").nth(1).locator("td").all_text_contents()
+    header = page.locator("#datasets tr").first.locator("th").all_text_contents()
+    assert dict(zip(header, row))["task"] == "3"
