@@ -78,7 +78,7 @@ def check_tasks(db: Database, project: Project, source: str, desc, label: str) -
     so a tm dataset arrives as task 0 beside pt's task 0, and the policy could not tell the
     other task's demos from the target's. Checked where each side shows a single task."""
     mine = one_task(desc.to_dict())
-    if mine is None or source not in ("pt", "pm", "tm"):
+    if mine is None:
         return
     with db.read() as s:
         rows = s.execute(select(Dataset.id, Dataset.source, Dataset.stats)
