@@ -285,7 +285,7 @@ def _renumbered(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
             own = col[0] if own is None else own
             other = np.flatnonzero(col != own)
             if len(other):
-                raise DatasetError(f"the file shows several tasks ({int(own)} and {int(col[other[0]])}); a task_index "
+                raise DatasetError(f"the file shows several tasks ({own:g} and {col[other[0]]:g}); a task_index "
                                    "given at upload renumbers a file of one task only", file=b.file, column=TASK_KEY,
                                    row=b.row0 + int(other[0]))
         b.context[:, -1] = task_index
