@@ -165,8 +165,12 @@ def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
         w.signal(signal.SIGTERM)
         assert w.p.wait(60) == 0  # generous: a loaded CI machine once took over 20 s to exit
         # polled, not read once: a loaded CI machine once answered 'running' right after the exit
-        job = wait_until(lambda: (j := c.get(f"/jobs/{jid}").json())["status"] != "running" and j, 15,
-                         "the released job to be visible as queued")
+        try:
+            job = wait_until(lambda: (j := c.get(f"/jobs/{jid}").json())["status"] != "running" and j, 15,
+                             "the released job to be visible as queued")
+        except AssertionError as e:  # say how the job process ended (a full suite once saw this, once)
+            raise AssertionError(f"{e}; the job: {c.get(f'/jobs/{jid}').json()}; the worker's log:\n"
+                                 f"{w.output()[-4000:]}") from None
         assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"], job
         assert "worker_exit" not in w.output()  # every job process exited cleanly
 
