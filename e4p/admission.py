@@ -120,7 +120,7 @@ def source_weights(sizes: Mapping[str, int], weights: Mapping[str, float] | None
     if missing:
         raise ValueError(f"source weights must give every source trained on its weight; {missing} missing "
                          "(give 0 to leave a source out)")
-    raw = {s: float(raw.get(s, 0.0)) for s in sizes}
+    raw = {s: float(raw[s]) for s in sizes}
     if any(v < 0 or not np.isfinite(v) for v in raw.values()) or sum(raw.values()) <= 0:
         raise ValueError(f"source weights must be non-negative and not all zero, got {raw}")
     total = sum(raw.values())
