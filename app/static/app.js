@@ -128,8 +128,8 @@ async function refresh() {
   if (runId) {
     const m = await api(`/runs/${runId}/metrics?limit=10000`);
     if (state.project !== name) return;
-    // validation is measured every checkpoint_every steps, often only at the end: draw its
-    // points, or a lone one would be a line of zero length, invisible
+    // validation is measured every 200 steps and at the end, so a short run has one point: draw
+    // the points, or a lone one would be a line of zero length, invisible
     data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4", pointRadius: 0 },
       { label: "validation loss", data: pts(m.step, m.val_loss).filter((q) => q.y !== null), borderColor: "#d12", backgroundColor: "#d12", pointRadius: 3 }];
   }
