@@ -7,6 +7,7 @@ from sqlalchemy import select
 
 from ..auth import create_key, revoke_key
 from ..deps import RowId, CurrentKey, DbDep, ReadSession, require
+from ..idempotency import IdempotencyKey, remember, replay
 from ..models import ApiKey
 from ..schemas import KeyCreate, KeyOut
 
@@ -14,12 +15,19 @@ router = APIRouter(prefix="/keys", tags=["keys"])
 
 
 @router.post("", status_code=201)
-def new_key(body: KeyCreate, key: CurrentKey, db: DbDep) -> dict:
+def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: IdempotencyKey = None) -> dict:
     """Create a key; the response is the only time its secret is shown."""
     require(key, "admin")
+    if (replayed := replay(db, key.key_id, idempotency_key, "POST /keys")) is not None:
+        return replayed
     with db.write() as s:
         secret, row = create_key(s, body.name, list(body.scopes), body.projects)
         out = KeyOut.model_validate(row).model_dump(mode="json")
+    # a retry must not make a second key, and its answer cannot be kept: it holds the secret,
+    # stored nowhere in plain text. The retry learns which key the first try made instead.
+    remember(db, key.key_id, idempotency_key, "POST /keys", 409, {"detail": (
+        f"this request already created key {row.id} ({body.name!r}), whose secret was shown only in the "
+        f"answer to it; if that answer was lost, revoke key {row.id} and create another")})
     return {**out, "key": secret}
 
 

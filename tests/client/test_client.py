@@ -138,6 +138,13 @@ def test_retries_after_a_lost_answer_do_not_duplicate(live, tmp_path):
     assert flaky.http._transport.lost == 1
     assert len(c.datasets("p")) == 1 and len(c.jobs(project="p")) == 1
     assert len(c.projects()) == 1 and len(c.boundary_history("p", "t_tm")) == 1
+    # a new key's answer holds its secret, kept nowhere: the retry is told which key was made
+    flaky = Client(svc.url, ADMIN, transport=LoseFirstAnswer("/keys"), backoff=0.1, state_dir=tmp_path / "s")
+    with pytest.raises(E4PError) as e:
+        flaky.create_key("station-9", ["upload"], ["p"])
+    made = [k for k in c.keys() if k["name"] == "station-9"]
+    assert len(made) == 1 and e.value.status == 409
+    assert f"already created key {made[0]['id']}" in str(e.value) and f"revoke key {made[0]['id']}" in str(e.value)
 
 
 def test_resumable_upload_survives_a_server_restart(live, tmp_path):
