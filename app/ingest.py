@@ -60,30 +60,32 @@ def one_task(stats: dict) -> int | None:
     return int(lo) if lo == hi else None
 
 
-def default_task(db: Database, project: Project, source: str) -> int | None:
+def project_datasets(db: Database, project: Project) -> list:
+    """(id, source, stats) of every dataset of the project: what the task checks read."""
+    with db.read() as s:
+        return s.execute(select(Dataset.id, Dataset.source, Dataset.stats)
+                         .where(Dataset.project_id == project.id)).all()
+
+
+def default_task(datasets: list, source: str) -> int | None:
     """The task of a pt or pm file without a task_index column: the one task the
     project's pt datasets show, if they show exactly one. pm is the target task by
     definition, shown by another device (a UMI zarr has no task column): giving it any
     other index would have the policy take pm for the demos of another task."""
     if source == "tm":
         return None
-    with db.read() as s:
-        stats = s.scalars(select(Dataset.stats).where(Dataset.project_id == project.id, Dataset.source == "pt")).all()
-    tasks = {one_task(st) for st in stats}
+    tasks = {one_task(st) for _, src, st in datasets if src == "pt"}
     return tasks.pop() if len(tasks) == 1 else None  # None: no pt yet, or pt without one task
 
 
-def check_tasks(db: Database, project: Project, source: str, desc, label: str) -> None:
+def check_tasks(datasets: list, source: str, desc, label: str) -> None:
     """pm must show pt's task, tm another one. LeRobot numbers each dataset's tasks from 0,
     so a tm dataset arrives as task 0 beside pt's task 0, and the policy could not tell the
     other task's demos from the target's. Checked where each side shows a single task."""
     mine = one_task(desc.to_dict())
     if mine is None:
         return
-    with db.read() as s:
-        rows = s.execute(select(Dataset.id, Dataset.source, Dataset.stats)
-                         .where(Dataset.project_id == project.id)).all()
-    tasks = {(src, one_task(st)): i for i, src, st in rows}
+    tasks = {(src, one_task(st)): i for i, src, st in datasets}
     free = 1 + max([mine] + [t for _, t in tasks if t is not None])
     how = "(the query parameter, tus metadata 'task_index', or e4p upload --task-index)"
     pt_tasks = {t for src, t in tasks if src == "pt" and t is not None}
@@ -134,12 +136,13 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         if existing is not None:
             return Ingested(_same_task(existing, task_index), False)
         flushed = store.flush_soon(temp)
+        others = project_datasets(db, project)  # read once: the default task and the task checks
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
                        workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
                        label=label, task_index=task_index,
-                       default_task_index=default_task(db, project, source) if task_index is None else None)
+                       default_task_index=default_task(others, source) if task_index is None else None)
         check_layout(db, project, desc, label)
-        check_tasks(db, project, source, desc, label)
+        check_tasks(others, source, desc, label)
         flushed.result()  # the file is on disk before its row can say so
         row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
                       format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
@@ -173,4 +176,4 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
 
 
 __all__ = ["DatasetError", "Ingested", "blob_lock", "check_tasks", "dataset_out", "default_task", "find_existing",
-           "ingest", "one_task"]
+           "ingest", "one_task", "project_datasets"]
