@@ -134,13 +134,13 @@ def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
     if not isinstance(w, dict) or not all(k in sources and isinstance(v, (int, float)) and not isinstance(v, bool)
                                           and v >= 0 for k, v in w.items()):
         raise ParamError(f"params.{name} must map trained sources {sources} to non-negative numbers, got {w!r}")
-    if name == "source_weights":
-        missing = [s for s in sources if s not in w]
-        if missing:  # it would get π = 0, where a loss weight left out means 1
-            raise ParamError(f"params.source_weights must give every trained source its weight; {missing} "
-                             "missing (give 0 to leave a source out)")
-        if sum(w.values()) <= 0:
-            raise ParamError("params.source_weights must not all be zero")
+    if name == "source_weights":  # every trained source named, not all zero: the trainer's own rule for π
+        from e4p.admission import source_weights
+
+        try:
+            source_weights(dict.fromkeys(sources, 1), w)
+        except ValueError as e:
+            raise ParamError(f"params.source_weights: {e}") from None
     return {k: float(v) for k, v in w.items()}
 
 
