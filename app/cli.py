@@ -210,8 +210,19 @@ def _cell(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, (dict, list)):
-        return json.dumps(v)
+        return json.dumps(_short(v))
     return "" if v is None else str(v)
+
+
+def _short(v):
+    """Floats inside a table cell to 4 significant digits (a window's t_pm, a π), as lone floats are."""
+    if isinstance(v, float):
+        return float(f"{v:.4g}")
+    if isinstance(v, dict):
+        return {k: _short(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_short(x) for x in v]
+    return v
 
 
 def _print(obj, as_json: bool, show) -> None:
@@ -312,11 +323,56 @@ def train(project: str, admission: str = "e4p", steps: int = 2000, seed: int = 0
         _submit_and_maybe_wait(c, lambda: c.train(project, admission, **params), wait, as_json, "train")
 
 
+@cli.command()
+def evaluate(project: str, run_id: int,
+             simulator: Annotated[Optional[str], typer.Option(
+                 help="closed-loop success on an e4p.sim task (insert, coarse) instead of the offline action error")] = None,
+             episodes: Annotated[Optional[int], typer.Option(help="closed-loop episodes (with --simulator)")] = None,
+             datasets: Annotated[Optional[str], typer.Option(
+                 help="offline: comma-separated pt dataset ids to score on (default all pt, training data "
+                      "included: name held-out ones for a fair figure)")] = None,
+             wait: bool = False, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """Queue an evaluation of a run: offline action error on pt datasets, or closed-loop success in the simulator."""
+    if simulator is None and episodes is not None:
+        print("e4p: --episodes needs --simulator", file=sys.stderr)
+        raise typer.Exit(2)
+    if simulator is not None and datasets is not None:
+        print("e4p: give --simulator or --datasets, not both", file=sys.stderr)
+        raise typer.Exit(2)
+    params: dict = {}
+    if simulator is not None:
+        params["simulator"] = {"task": simulator, **({"episodes": episodes} if episodes is not None else {})}
+    if datasets is not None:
+        params["dataset_ids"] = _ids(datasets, "--datasets")
+    with _client(url, key) as c:
+        _submit_and_maybe_wait(c, lambda: c.evaluate(project, run_id, **params), wait, as_json, "evaluate")
+
+
+def _ids(text: str, option: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        print(f"e4p: {option} takes comma-separated ids, e.g. 3,4; got {text!r}", file=sys.stderr)
+        raise typer.Exit(2) from None
+
+
 @runs_cli.command("list")
 def runs_list(project: Optional[str] = None, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
     _print(rows, as_json, lambda r: _table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))
+
+
+@runs_cli.command("checkpoint")
+def runs_checkpoint(run_id: int, out: Annotated[Optional[Path], typer.Option(
+                        "--out", help="where to write it (default run-<id>.safetensors here)")] = None,
+                    url: UrlOpt = None, key: KeyOpt = None) -> None:
+    """Download a run's policy (safetensors), checked against the server's SHA-256."""
+    dest = out or Path(f"run-{run_id}.safetensors")
+    with _client(url, key) as c:
+        path = _run(lambda: c.checkpoint(run_id, dest))
+    print(f"e4p: run {run_id}'s policy written to {path} ({path.stat().st_size:,} bytes); "
+          "load it with e4p.policy.FlowPolicy.load")
 
 
 @runs_cli.command("compare")

@@ -9,10 +9,12 @@ import threading
 import time
 
 import httpx
+import numpy as np
 import pytest
 
 from e4p.client import Client, E4PError
 from e4p.data import write_lerobot, write_parquet, write_zarr
+from e4p.policy import FlowPolicy
 
 from ..helpers import ADMIN, ROOT, gaussian_frames, make_frames
 
@@ -214,10 +216,34 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 0, r.stderr
     job = json.loads(r.stdout)
     assert job["status"] == "succeeded"
-    r = _cli(svc, "runs", "compare", "p", str(job["result"]["run_id"]), "--json")
+    run_id = job["result"]["run_id"]
+    r = _cli(svc, "runs", "compare", "p", str(run_id), "--json")
     assert json.loads(r.stdout)["runs"][0]["admission"] == "native"
+    r = _cli(svc, "runs", "list", "--project", "p")
+    assert r.returncode == 0 and '{"pt": [0.0, 1.0]}' in r.stdout
+    # the trained policy, downloaded and used as a lab would: raw context in, raw action chunks out
+    r = _cli(svc, "runs", "checkpoint", str(run_id), "--out", str(tmp_path / "policy.safetensors"))
+    assert r.returncode == 0 and "policy.safetensors" in r.stdout, r.stderr
+    policy = FlowPolicy.load(tmp_path / "policy.safetensors")
+    assert (policy.config.horizon, policy.config.action_dim, policy.config.context_dim) == (2, 2, 2)
+    assert policy.sample(np.zeros((3, 2)), seed=0).shape == (3, 2, 2)
+    r = _cli(svc, "runs", "checkpoint", "999")
+    assert r.returncode == 1 and "no run with id 999" in r.stderr and not (ROOT / "run-999.safetensors").exists()
+    pt_id = c.datasets("p", source="pt")[0]["id"]
+    r = _cli(svc, "evaluate", "p", str(run_id), "--datasets", str(pt_id), "--wait", "--json")
+    assert r.returncode == 0, r.stderr
+    ev = json.loads(r.stdout)
+    assert ev["status"] == "succeeded" and ev["result"]["dataset_ids"] == [pt_id] and ev["result"]["action_mse"] > 0
+    assert c.run(run_id)["evaluation"][str(ev["id"])]["action_mse"] == ev["result"]["action_mse"]
+    for args, says in ((["--episodes", "5"], "--episodes needs --simulator"),
+                       (["--datasets", "a,b"], "comma-separated ids"),
+                       (["--simulator", "insert", "--datasets", "1"], "not both")):
+        r = _cli(svc, "evaluate", "p", str(run_id), *args)
+        assert r.returncode == 2 and says in r.stderr, r.stderr
+    r = _cli(svc, "evaluate", "p", str(run_id), "--simulator", "peg")
+    assert r.returncode == 1 and "422" in r.stderr and "'insert'" in r.stderr
     r = _cli(svc, "jobs", "--project", "p", "--json")
-    assert [j["kind"] for j in json.loads(r.stdout)] == ["train"]
+    assert [j["kind"] for j in json.loads(r.stdout)] == ["evaluate", "train"]  # newest first
     r = _cli(svc, "admission", "p", "--format", "openpi")
     assert r.returncode == 0 and "PI0Pytorch" in r.stdout
     r = _cli(svc, "job", "999", "--json")
