@@ -32,6 +32,9 @@ def browser():
 def page(browser, request):
     ctx = browser.new_context(viewport={"width": 1400, "height": 1800})
     pg = ctx.new_page()
+    pg.errors = []  # what the browser's console would show a user as errors: failed loads, exceptions
+    pg.on("console", lambda m: m.type == "error" and pg.errors.append(f"{m.text} ({m.location.get('url')})"))
+    pg.on("pageerror", lambda e: pg.errors.append(str(e)))
     yield pg
     if getattr(request.node, "rep_call", None) is not None and request.node.rep_call.failed:
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -73,6 +76,7 @@ def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, pa
     assert "pt" in page.text_content("#datasets") and "pm" in page.text_content("#datasets")
     assert "diagnose_pm" in page.text_content("#jobs")
     assert page.text_content("#windows").startswith("pt: [0.000, 1.000]")
+    assert page.errors == []
 
 
 def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
