@@ -2,17 +2,19 @@
 
 Running the service: `serve`, `worker`, `upgrade`, `keys` (these act on the
 database directly). A station's commands, over HTTP through `e4p.client`:
-`upload`, `jobs`, `job`, `cancel`, `diagnose`, `boundaries`, `train`, `runs`,
-`admission`. The server address and key come from --url/--key, else E4P_URL /
+`upload`, `jobs`, `job`, `cancel`, `diagnose`, `boundaries`, `train`, `evaluate`,
+`runs`, `admission`. The server address and key come from --url/--key, else E4P_URL /
 E4P_API_KEY, else the config file (E4P_CONFIG, default ~/.config/e4p/config.json,
 `{"url": ..., "api_key": ...}`). Tables in a terminal; `--json` for scripts.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -56,6 +58,27 @@ def _bootstrap(settings) -> None:
         print(f"e4p: removed {cleaned} leftover temporary file(s) of interrupted uploads", flush=True)
 
 
+def _listen(host: str, port: int) -> socket.socket:
+    """The API's listening socket, bound before anything starts (uvicorn would bind it only
+    after the workers started and the dashboard's address was printed)."""
+    try:
+        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+        sock = socket.socket(family, socket.SOCK_STREAM)
+    except OSError as e:
+        print(f"e4p: cannot listen on {host}:{port}: {e.strerror or e}", file=sys.stderr)
+        raise typer.Exit(1) from None
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: restart past TIME_WAIT
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        hint = (" (another e4p serve? stop it, or pick another port: e4p serve --port N, make run PORT=N)"
+                if e.errno == errno.EADDRINUSE else "")
+        print(f"e4p: cannot listen on {host}:{port}: {e.strerror}{hint}", file=sys.stderr)
+        raise typer.Exit(1) from None
+    return sock
+
+
 def _exit_on_signal(signum, _frame):
     raise SystemExit(128 + signum)
 
@@ -72,6 +95,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000,
 
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")  # JSON lines from e4p's loggers
+    sock = _listen(host, port)  # first: a port in use stops here, before the database or any worker is touched
     _bootstrap(settings)
     procs = None
     if workers > 0:
@@ -83,8 +107,9 @@ def serve(host: str = "127.0.0.1", port: int = 8000,
     # default handler that would end this process before the `finally` below stops the workers
     signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
-        uvicorn.run(create_app(settings), host=host, port=port, access_log=False,
-                    log_level=settings.log_level.lower(), timeout_graceful_shutdown=10)
+        config = uvicorn.Config(create_app(settings), host=host, port=port, access_log=False,
+                                log_level=settings.log_level.lower(), timeout_graceful_shutdown=10)
+        uvicorn.Server(config).run(sockets=[sock])
     finally:
         if procs is not None and procs.poll() is None:
             procs.send_signal(signal.SIGTERM)
