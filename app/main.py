@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 from contextlib import asynccontextmanager
@@ -24,6 +25,20 @@ log = logging.getLogger("e4p.api")
 STATIC = Path(__file__).parent / "static"
 
 
+async def _expire_uploads_every(db: Database, settings: Settings) -> None:
+    """Remove expired tus uploads now and then (at start, then a quarter of the expiry
+    period apart, at most an hour): a station that gives up never asks for its upload again."""
+    period = min(3600.0, max(1.0, settings.upload_expiry_hours * 3600 / 4))
+    while True:
+        try:
+            if n := await asyncio.to_thread(uploads.expire_uploads, db, settings):
+                log.info(json.dumps({"event": "uploads_expired", "count": n,
+                                     "after_hours": settings.upload_expiry_hours}))
+        except Exception:  # the database away for a moment: try again next time
+            log.exception(json.dumps({"event": "upload_expiry_error"}))
+        await asyncio.sleep(period)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
@@ -32,7 +47,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        sweep = asyncio.create_task(_expire_uploads_every(db, settings))
         yield
+        sweep.cancel()
         db.dispose()
 
     app = FastAPI(title="e4p", version="0.1.0", lifespan=lifespan,

@@ -6,7 +6,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import field_validator
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -28,6 +28,9 @@ class Settings(BaseSettings):
     # but fast successful reads, since a station polling every second would otherwise
     # write a line a second each; /metrics counts every request either way); "off"
     access_log: Literal["all", "changes", "off"] = "changes"
+    # an open tus upload that receives no bytes for this long is removed with its part file (the
+    # tus expiration extension): an abandoned multi-GB upload would otherwise hold its disk forever
+    upload_expiry_hours: float = Field(168.0, gt=0)
 
     @field_validator("data_dir")
     @classmethod

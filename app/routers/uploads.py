@@ -1,9 +1,11 @@
-"""Resumable uploads by the tus 1.0 protocol: core, creation, checksum, termination.
+"""Resumable uploads by the tus 1.0 protocol: core, creation, checksum, termination, expiration.
 
 The bytes of an open upload live in `uploads/<id>.part`; the file's size *is*
 the upload's offset, so an upload survives a server restart and resumes where
 the last fsynced PATCH left it. When the last byte arrives the file goes
-through the same validation as a one-shot upload and becomes a dataset.
+through the same validation as a one-shot upload and becomes a dataset. An open
+upload that receives nothing for `E4P_UPLOAD_EXPIRY_HOURS` expires: its row and
+part file are removed (by the API's periodic sweep, or when it is next asked for).
 """
 
 from __future__ import annotations
@@ -14,11 +16,14 @@ import fcntl
 import hashlib
 import os
 import uuid
+from datetime import datetime, timedelta, timezone
+from email.utils import format_datetime
 from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import delete, select
 from starlette.requests import ClientDisconnect
 
 from e4p.hashing import sha256_file as file_sha256
@@ -27,14 +32,14 @@ from ..autodiag import on_dataset_created
 from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, ingest
 from ..metrics import UPLOAD_BYTES
-from ..models import Project, Upload
+from ..models import Project, Upload, utcnow
 from ..storage import BodyTooLarge, write_stream
 from .common import check_name, check_source, check_task_index, dataset_error, whole_number
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
 
 TUS_VERSION = "1.0.0"
-EXTENSIONS = "creation,checksum,termination"
+EXTENSIONS = "creation,checksum,termination,expiration"
 CHECKSUMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
 
 
@@ -80,9 +85,75 @@ def _load(db, upload_id: str) -> tuple[Upload, Project]:
     with db.read() as s:
         up = s.get(Upload, upload_id)
         if up is None:
-            raise HTTPException(404, f"no upload {upload_id!r} (never created, or terminated)",
+            raise HTTPException(404, f"no upload {upload_id!r} (never created, terminated, or expired)",
                                 headers=_tus_headers())
         return up, s.get(Project, up.project_id)
+
+
+def _expires_at(settings, up: Upload) -> datetime | None:
+    """When an open upload expires: its expiry period after bytes last arrived (the part
+    file's mtime: every PATCH writes it), or after its creation when it has none yet."""
+    if up.status != "open":
+        return None
+    try:
+        last = datetime.fromtimestamp(_part(settings, up.id).stat().st_mtime, timezone.utc).replace(tzinfo=None)
+    except FileNotFoundError:
+        last = up.created_at
+    return last + timedelta(hours=settings.upload_expiry_hours)
+
+
+def _expired(settings, up: Upload) -> bool:
+    at = _expires_at(settings, up)
+    return at is not None and at <= utcnow() and not _finishing(settings, up.id).exists()
+
+
+def _http_date(at: datetime) -> str:
+    return format_datetime(at.replace(tzinfo=timezone.utc), usegmt=True)
+
+
+def expire(db, settings, up: Upload) -> bool:
+    """Remove an expired open upload, its row and its part file; False if it is not expired
+    after all, or a PATCH to it is running (it holds the part's lock)."""
+    part = _part(settings, up.id)
+    try:
+        fd = os.open(part, os.O_RDONLY)
+    except FileNotFoundError:
+        fd = None
+    try:
+        if fd is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return False
+        if not _expired(settings, up):  # again, under the lock: bytes may have arrived since it was read
+            return False
+        with db.write() as s:
+            gone = s.execute(delete(Upload).where(Upload.id == up.id, Upload.status == "open")).rowcount == 1
+        if gone:
+            part.unlink(missing_ok=True)
+        return gone
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+def expire_uploads(db, settings) -> int:
+    """The periodic sweep: remove every expired open upload. Returns how many."""
+    with db.read() as s:
+        open_uploads = s.scalars(select(Upload).where(Upload.status == "open")).all()
+    return sum(expire(db, settings, up) for up in open_uploads if _expired(settings, up))
+
+
+def _load_open(db, settings, upload_id: str, key) -> tuple[Upload, Project]:
+    """`_load` for a key that may upload to its project; an upload found expired is removed
+    and answered 410."""
+    up, proj = _load(db, upload_id)
+    require(key, "upload", proj.name)
+    if _expired(settings, up) and expire(db, settings, up):
+        raise HTTPException(410, f"upload {upload_id} expired: no bytes arrived for {settings.upload_expiry_hours:g} "
+                                 "hours (E4P_UPLOAD_EXPIRY_HOURS), so it was removed; start a new upload",
+                            headers=_tus_headers())
+    return up, proj
 
 
 @router.options("", status_code=204)
@@ -122,26 +193,28 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
         s.add(up)
     _part(settings, up.id).touch()
     location = str(request.url_for("head_upload", upload_id=up.id))
-    return Response(status_code=201, headers=_tus_headers(Location=location, Upload_Offset=0))
+    return Response(status_code=201, headers=_tus_headers(Location=location, Upload_Offset=0,
+                                                          Upload_Expires=_http_date(_expires_at(settings, up))))
 
 
 @router.head("/{upload_id}", name="head_upload")
 def head_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> Response:
-    up, proj = _load(db, upload_id)
-    require(key, "upload", proj.name)
-    return Response(status_code=200, headers=_tus_headers(Upload_Offset=_offset(settings, up),
-                                                          Upload_Length=up.length, Cache_Control="no-store"))
+    up, proj = _load_open(db, settings, upload_id, key)
+    expires = _expires_at(settings, up)
+    return Response(status_code=200, headers=_tus_headers(
+        Upload_Offset=_offset(settings, up), Upload_Length=up.length, Cache_Control="no-store",
+        **({"Upload_Expires": _http_date(expires)} if expires else {})))
 
 
 @router.get("/{upload_id}")
 def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> dict:
     """The upload's state as JSON (not part of tus): offset, status, the dataset it became."""
-    up, proj = _load(db, upload_id)
-    require(key, "upload", proj.name)
+    up, proj = _load_open(db, settings, upload_id, key)
+    expires = _expires_at(settings, up)
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
             "task_index": up.task_index, "length": up.length, "offset": _offset(settings, up),
             "status": "validating" if up.status == "open" and _finishing(settings, up.id).exists() else up.status,
-            "dataset_id": up.dataset_id,
+            "dataset_id": up.dataset_id, "expires_at": expires.isoformat() + "Z" if expires else None,
             "error": up.error}
 
 
@@ -165,8 +238,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
                        upload_checksum: Annotated[str | None, Header()] = None,
                        content_type: Annotated[str | None, Header()] = None) -> Response:
     _check_resumable(tus_resumable)
-    up, proj = _load(db, upload_id)
-    require(key, "upload", proj.name)
+    up, proj = _load_open(db, settings, upload_id, key)
     if content_type != "application/offset+octet-stream":
         raise HTTPException(415, "PATCH body must have Content-Type application/offset+octet-stream")
     if up.status == "failed":
@@ -188,6 +260,10 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise HTTPException(423, "another PATCH to this upload is in progress") from None
+        with db.read() as s:
+            if s.get(Upload, upload_id) is None:  # expired (or terminated) since it was loaded
+                os.unlink(part)  # the part this PATCH's open created again
+                raise HTTPException(404, f"no upload {upload_id!r} (expired or terminated)", headers=_tus_headers())
         start = os.fstat(f.fileno()).st_size
         if int(upload_offset) != start:
             raise HTTPException(409, f"Upload-Offset {upload_offset} does not match the server's offset {start}; "
@@ -212,7 +288,8 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         offset = os.fstat(f.fileno()).st_size
         UPLOAD_BYTES.inc(offset - start)
     if offset < up.length:
-        return Response(status_code=204, headers=_tus_headers(Upload_Offset=offset))
+        return Response(status_code=204, headers=_tus_headers(Upload_Offset=offset,
+                                                              Upload_Expires=_http_date(_expires_at(settings, up))))
     return await _finish(up, proj, part, db, settings, key.key_id)
 
 

@@ -2,7 +2,10 @@
 
 import base64
 import hashlib
+import json
+import os
 import time
+from email.utils import parsedate_to_datetime
 
 import httpx
 import pytest
@@ -10,7 +13,7 @@ from tusclient import client as tus
 
 from e4p.data import write_parquet
 
-from ..helpers import ADMIN, make_frames, tus_metadata
+from ..helpers import ADMIN, Service, make_frames, tus_metadata
 
 
 @pytest.fixture
@@ -178,3 +181,78 @@ def test_server_killed_mid_upload_leaves_nothing(running):
     assert not any(p.is_file() for p in (running.data_dir / "blobs").rglob("*"))
     with running.client() as c:
         assert c.get("/projects/p/datasets").json() == []
+
+
+def test_uploads_say_when_they_expire(running, tmp_path):
+    body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
+    opts = httpx.options(running.url + "/api/v1/uploads", headers=_h())
+    assert "expiration" in opts.headers["tus-extension"].split(",")
+    r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": str(len(body)),
+                                                                   "Upload-Metadata": tus_metadata(**_meta())}))
+    week = 7 * 24 * 3600  # the default E4P_UPLOAD_EXPIRY_HOURS
+    assert abs(parsedate_to_datetime(r.headers["upload-expires"]).timestamp() - (time.time() + week)) < 60
+    loc = r.headers["location"]
+    r = httpx.patch(loc, content=body[:100], headers=_h(**{"Content-Type": "application/offset+octet-stream",
+                                                           "Upload-Offset": "0"}))
+    assert r.status_code == 204 and abs(parsedate_to_datetime(r.headers["upload-expires"]).timestamp()
+                                        - (time.time() + week)) < 60
+    assert httpx.head(loc, headers=_h()).headers["upload-expires"] == r.headers["upload-expires"]
+    with running.client() as c:
+        assert c.get("/uploads/" + loc.rsplit("/", 1)[1]).json()["expires_at"].endswith("Z")
+
+
+def test_an_abandoned_upload_expires_and_frees_its_disk(tmp_path):
+    """A station that stops mid-upload and never comes back: after E4P_UPLOAD_EXPIRY_HOURS without
+    a byte its part file and row go, by the API's own sweep; an upload still being sent stays."""
+    svc = Service(tmp_path / "var", E4P_UPLOAD_EXPIRY_HOURS=3 / 3600)  # 3 s; the sweep runs every second
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            assert c.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+        body = write_parquet(make_frames(n_episodes=20), tmp_path / "a.parquet").read_bytes()
+        patch = {"Content-Type": "application/offset+octet-stream"}
+        abandoned, asked, alive = (_create(svc, len(body)) for _ in range(3))
+        for loc in (abandoned, asked, alive):
+            assert httpx.patch(loc, content=body[:1000], headers=_h(**patch, **{"Upload-Offset": "0"})).status_code == 204
+        parts = {loc: svc.data_dir / "uploads" / f"{loc.rsplit('/', 1)[1]}.part" for loc in (abandoned, asked, alive)}
+        assert all(p.stat().st_size == 1000 for p in parts.values())
+        sent = 1000
+        t0 = time.time()
+        while time.time() - t0 < 6:  # `alive` gets a chunk every second, the others nothing
+            time.sleep(1)
+            r = httpx.patch(alive, content=body[sent:sent + 1000], headers=_h(**patch, **{"Upload-Offset": str(sent)}))
+            assert r.status_code == 204, r.text
+            sent += 1000
+        assert not parts[abandoned].exists() and not parts[asked].exists()  # swept without being asked
+        assert httpx.head(abandoned, headers=_h()).status_code == 404
+        r = httpx.patch(asked, content=body[1000:2000], headers=_h(**patch, **{"Upload-Offset": "1000"}))
+        assert r.status_code == 404 and "expired" in r.json()["detail"]
+        assert not parts[asked].exists()  # the PATCH left no file behind
+        r = httpx.patch(alive, content=body[sent:], headers=_h(**patch, **{"Upload-Offset": str(sent)}))
+        assert r.status_code == 204 and "e4p-dataset-id" in r.headers  # finished: a dataset
+        assert json.loads(next(line for line in svc.server.output().splitlines()
+                               if "uploads_expired" in line))["count"] == 2
+    finally:
+        svc.close()
+
+
+def test_an_upload_asked_for_after_it_expired_is_410(tmp_path):
+    """Between two sweeps, the upload's own next request finds it expired: 410 with the reason."""
+    svc = Service(tmp_path / "var", E4P_UPLOAD_EXPIRY_HOURS=1)  # sweeps an hour apart: only the request sees it
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            assert c.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+        loc = _create(svc, 5000)
+        part = svc.data_dir / "uploads" / f"{loc.rsplit('/', 1)[1]}.part"
+        hours_ago = time.time() - 2 * 3600
+        os.utime(part, (hours_ago, hours_ago))  # its last byte arrived two hours ago
+        r = httpx.head(loc, headers=_h())
+        assert r.status_code == 410 and not part.exists()
+        with svc.client() as c:
+            assert c.get("/uploads/" + loc.rsplit("/", 1)[1]).status_code == 404
+        r = httpx.patch(loc, content=b"x", headers=_h(**{"Content-Type": "application/offset+octet-stream",
+                                                         "Upload-Offset": "0"}))
+        assert r.status_code == 404 and not part.exists()
+    finally:
+        svc.close()
