@@ -61,12 +61,7 @@ def _bootstrap(settings) -> None:
 def _listen(host: str, port: int) -> socket.socket:
     """The API's listening socket, bound before anything starts (uvicorn would bind it only
     after the workers started and the dashboard's address was printed)."""
-    try:
-        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
-        sock = socket.socket(family, socket.SOCK_STREAM)
-    except OSError as e:
-        print(f"e4p: cannot listen on {host}:{port}: {e.strerror or e}", file=sys.stderr)
-        raise typer.Exit(1) from None
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)  # uvicorn's rule
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: restart past TIME_WAIT
     try:
         sock.bind((host, port))
@@ -74,7 +69,7 @@ def _listen(host: str, port: int) -> socket.socket:
         sock.close()
         hint = (" (another e4p serve? stop it, or pick another port: e4p serve --port N, make run PORT=N)"
                 if e.errno == errno.EADDRINUSE else "")
-        print(f"e4p: cannot listen on {host}:{port}: {e.strerror}{hint}", file=sys.stderr)
+        print(f"e4p: cannot listen on {host}:{port}: {e.strerror or e}{hint}", file=sys.stderr)
         raise typer.Exit(1) from None
     return sock
 
@@ -84,8 +79,8 @@ def _exit_on_signal(signum, _frame):
 
 
 @cli.command()
-def serve(host: str = "127.0.0.1", port: int = 8000,
-          workers: Annotated[int, typer.Option(help="worker processes (0: API only)")] = 1) -> None:
+def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
+          workers: Annotated[int, typer.Option(min=0, help="worker processes (0: API only)")] = 1) -> None:
     """Upgrade the database, start the API and worker processes; stop all on SIGINT/SIGTERM."""
     import logging
 
@@ -120,7 +115,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000,
 
 
 @cli.command()
-def worker(concurrency: int = 1) -> None:
+def worker(concurrency: Annotated[int, typer.Option(min=1, help="job processes")] = 1) -> None:
     """Run job workers alone (any number, on any host sharing the database and data folder)."""
     from worker.runner import run_workers
 
