@@ -349,10 +349,11 @@ def evaluate(project: str, run_id: int,
                  help="closed-loop success on an e4p.sim task (insert, coarse) instead of the offline action error")] = None,
              episodes: Annotated[Optional[int], typer.Option(help="closed-loop episodes (with --simulator)")] = None,
              datasets: Annotated[Optional[str], typer.Option(
-                 help="offline: comma-separated pt dataset ids to score on (default all pt, training data "
-                      "included: name held-out ones for a fair figure)")] = None,
+                 help="offline: comma-separated pt dataset ids to score on, every episode of them (default: "
+                      "the pt episodes the run's training held out)")] = None,
              wait: bool = False, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """Queue an evaluation of a run: offline action error on pt datasets, or closed-loop success in the simulator."""
+    """Queue an evaluation of a run: offline action error on the pt episodes it held out (or on pt datasets
+    named), or closed-loop success in the simulator."""
     if simulator is None and episodes is not None:
         print("e4p: --episodes needs --simulator", file=sys.stderr)
         raise typer.Exit(2)

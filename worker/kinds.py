@@ -244,9 +244,27 @@ def validate_evaluate(session, project, params: dict) -> dict:
     run = _run_with_checkpoint(session, project, params.get("run_id"))
     if sim:
         return {"run_id": run.id, "simulator": _simulator(params)}
-    ids = _dataset_ids(session, project, "pt", params.get("dataset_ids"))
-    return {"run_id": run.id, "dataset_ids": ids, "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
+    held_out = params.get("dataset_ids") is None
+    ids = _held_out_of(session, run) if held_out else _dataset_ids(session, project, "pt", params["dataset_ids"])
+    return {"run_id": run.id, "dataset_ids": ids, "held_out": held_out,
+            "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
             "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)}
+
+
+def _held_out_of(session, run) -> list[int]:
+    """The pt datasets whose held-out episodes `evaluate` scores by default: the run's own,
+    split again as its training split them (worker.training.split_validation)."""
+    from app.models import Dataset
+
+    ids = list(run.dataset_ids.get("pt") or [])
+    if not run.config.get("val_fraction"):
+        raise ParamError(f"run {run.id} held out no pt episodes (val_fraction 0): name held-out pt datasets "
+                         "in params.dataset_ids")
+    gone = [i for i in ids if session.get(Dataset, i) is None]
+    if gone:
+        raise ParamError(f"run {run.id}'s pt dataset(s) {gone} were deleted, so its held-out episodes cannot be "
+                         "rebuilt: name pt datasets in params.dataset_ids")
+    return ids
 
 
 register(JobKind("describe", "worker.handlers.describe:run", validate_describe))

@@ -9,7 +9,10 @@ import httpx
 import numpy as np
 import pytest
 
-from e4p.data import write_parquet
+from e4p.data import Keys, read_chunks, write_parquet
+from e4p.policy import FlowPolicy
+from e4p.train import action_error
+from worker.training import split_validation
 
 from ..e4p.test_separability import GRID_FINE, exact_auc_variance, exact_t_pm
 from ..helpers import ADMIN, gaussian_frames, processes_with, running, wait_job, wait_until
@@ -78,9 +81,21 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         ev = wait_job(c, c.post("/projects/p/jobs", json={"kind": "evaluate",
                                                            "params": {"run_id": run["id"]}}).json()["id"])
         assert ev["status"] == "succeeded" and ev["result"]["action_mse"] > 0
+        # by default, the pt episodes the run held out (10 of 100, its val_fraction): the figure recomputed
+        # here from the uploaded file, the downloaded policy and the training's own split
+        assert ev["result"]["held_out"] is True and ev["result"]["n_episodes"] == 10
+        (tmp_path / "run.safetensors").write_bytes(ck.content)
+        pt = read_chunks([tmp_path / "pt.parquet"], Keys(), 2)
+        trained, held = split_validation(pt, run["config"]["val_fraction"], run["config"]["seed"])
+        assert len(set(held.episode.tolist())) == 10 and not set(held.episode.tolist()) & set(trained.episode.tolist())
+        mine = action_error(FlowPolicy.load(tmp_path / "run.safetensors"), held, steps=10, seed=0, n=1024)
+        assert ev["result"]["action_mse"] == pytest.approx(mine["action_mse"], rel=1e-5)
         table = c.get("/projects/p/runs/compare", params={"ids": str(run["id"])}).json()
         assert table["runs"][0]["action_mse"] == ev["result"]["action_mse"]
         assert table["runs"][0]["windows"]["pm"] == [b["value"], 1.0]
+        everything = wait_job(c, c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {
+            "run_id": run["id"], "dataset_ids": [1]}}).json()["id"])
+        assert everything["result"]["held_out"] is False and everything["result"]["n_episodes"] == 100
 
         # the queued diagnose_tm trained a pt-only probe policy and found t_tm
         t_tm = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")

@@ -1,5 +1,6 @@
-"""`evaluate`: a run's policy scored offline (action error of sampled chunks on
-held-out pt datasets) or in closed loop on a simulated task (success rate)."""
+"""`evaluate`: a run's policy scored offline (action error of sampled chunks on the
+pt episodes its training held out, or on pt datasets named) or in closed loop on a
+simulated task (success rate)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,26 @@ from e4p.policy import FlowPolicy
 from e4p.train import action_error
 
 from ..runner import JobFailed
+from ..training import split_validation
 from .common import load_chunks, load_project
 
 
-def _offline(ctx, policy: FlowPolicy, p: dict) -> dict:
+def _offline(ctx, policy: FlowPolicy, p: dict, run: Run) -> dict:
     project = load_project(ctx)
-    ctx.progress(0.1, f"reading held-out pt datasets {p['dataset_ids']}")
+    held_out = p.get("held_out", False)
+    ctx.progress(0.1, f"reading {'the held-out episodes of ' if held_out else ''}pt datasets {p['dataset_ids']}")
     chunks = load_chunks(ctx, project, p["dataset_ids"])
+    if held_out:  # the episodes the run's validation loss was measured on: never trained on
+        _, chunks = split_validation(chunks, run.config["val_fraction"], run.config["seed"])
+        if chunks is None:
+            raise JobFailed(f"run {run.id}'s pt data has too few episodes for any to have been held out: "
+                            "name held-out pt datasets in params.dataset_ids")
     ctx.check()
     ctx.progress(0.4, f"sampling {min(p['n_chunks'], len(chunks))} chunks with {p['steps']} Euler steps")
     figures = action_error(policy, chunks, steps=p["steps"], seed=p["seed"], n=p["n_chunks"])
     ctx.progress(1.0, f"action MSE {figures['action_mse']:.4f}")
-    return {**figures, "dataset_ids": p["dataset_ids"], "kind": "offline"}
+    return {**figures, "dataset_ids": p["dataset_ids"], "held_out": held_out,
+            "n_episodes": int(len(set(chunks.episode.tolist()))), "kind": "offline"}
 
 
 def _simulated(ctx, policy: FlowPolicy, sim: dict) -> dict:
@@ -46,7 +55,7 @@ def run(ctx) -> dict:
     if row is None or row.checkpoint_sha256 is None:
         raise JobFailed(f"run {p['run_id']} has no checkpoint to evaluate")
     policy = FlowPolicy.load(BlobStore(ctx.settings).path_for(row.checkpoint_sha256))
-    figures = _simulated(ctx, policy, p["simulator"]) if "simulator" in p else _offline(ctx, policy, p)
+    figures = _simulated(ctx, policy, p["simulator"]) if "simulator" in p else _offline(ctx, policy, p, row)
     figures["evaluated_at"] = iso(utcnow())
     with ctx.db.write() as s:
         r = s.get(Run, p["run_id"])
