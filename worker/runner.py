@@ -126,7 +126,30 @@ def lower_session_priority(nice: int) -> bool:
     return True
 
 
-def _child(index: int, worker_id: str) -> None:
+def job_threads(setting: int, concurrency: int) -> int:
+    """CPU threads for each of `concurrency` job processes.
+
+    torch's OpenMP pool defaults to every core in every process, and its threads
+    wait on one another at each parallel region: with more runnable threads than
+    cores (two jobs, or one job beside an upload being hashed) a thread that loses
+    its core stalls the rest. On this project's 2-core machine two 2-thread
+    trainings side by side took 3.3× as long as two 1-thread ones, and one beside a
+    busy process 2.8× as long; alone, 2 threads were only 12% faster than 1. So each
+    job gets its share of the cores, leaving one to the API: E4P_JOB_THREADS, else
+    an explicit OMP_NUM_THREADS, else (CPUs − 1) // concurrency, at least 1.
+    """
+    if setting:
+        return setting
+    if os.environ.get("OMP_NUM_THREADS", "").isdigit() and int(os.environ["OMP_NUM_THREADS"]) > 0:
+        return int(os.environ["OMP_NUM_THREADS"])
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, (cpus - 1) // concurrency)
+
+
+def _child(index: int, worker_id: str, threads: int) -> None:
+    # before anything imports torch (handlers load on first use): OpenMP sizes its pool once
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")
     # below the API's priority: a training job must not make station polls wait for a core
@@ -155,15 +178,16 @@ class _Slot:
     # a process that dies this soon after starting is crash-looping: back off
     QUICK_S, MAX_BACKOFF_S = 10.0, 60.0
 
-    def __init__(self, ctx, index: int):
-        self.ctx, self.index = ctx, index
+    def __init__(self, ctx, index: int, threads: int):
+        self.ctx, self.index, self.threads = ctx, index, threads
         self.quick_deaths = 0
         self.restart_at: float | None = None
         self.start()
 
     def start(self) -> None:
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}.{self.index}:{uuid.uuid4().hex[:6]}"
-        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id), name=f"e4p-worker-{self.index}")
+        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id, self.threads),
+                                     name=f"e4p-worker-{self.index}")
         self.proc.start()
         self.started, self.restart_at = time.monotonic(), None
 
@@ -204,9 +228,10 @@ def run_workers(concurrency: int = 1) -> None:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    slots = [_Slot(ctx, i) for i in range(concurrency)]
+    threads = job_threads(settings.job_threads, concurrency)
+    slots = [_Slot(ctx, i, threads) for i in range(concurrency)]
     log.info(json.dumps({"event": "workers_started", "concurrency": concurrency,
-                         "pids": [s.proc.pid for s in slots], "nice": settings.worker_nice,
+                         "pids": [s.proc.pid for s in slots], "threads_per_job": threads, "nice": settings.worker_nice,
                          "session_autogroup_nice": autogroup}))
     while not stopping.wait(0.5):
         for slot in slots:

@@ -1,5 +1,6 @@
-"""A test plugin job kind, `sleep`: runs for params.seconds, honouring cancel, and
-records each attempt so the tests can count executions."""
+"""Test plugin job kinds: `sleep` runs for params.seconds, honouring cancel, and
+records each attempt so the tests can count executions; `threads` reports the
+thread budget of the job process it runs in."""
 
 from __future__ import annotations
 
@@ -25,3 +26,15 @@ def run(ctx) -> dict:
 
 
 register(JobKind("sleep", "tests.plugins.sleepy:run", _validate))
+
+
+def threads(ctx) -> dict:
+    """What a job process's numerical libraries see of their thread budget."""
+    import os
+
+    import torch
+
+    return {"torch": torch.get_num_threads(), "omp": os.environ.get("OMP_NUM_THREADS")}
+
+
+register(JobKind("threads", "tests.plugins.sleepy:threads", lambda session, project, params: {}))

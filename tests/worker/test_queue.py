@@ -9,7 +9,7 @@ import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import Service, make_frames, pg_database, running, wait_job, wait_until
+from ..helpers import Proc, Service, make_frames, pg_database, running, wait_job, wait_until
 
 
 def _project(c, name="p"):
@@ -231,3 +231,25 @@ def test_four_workers_fifty_jobs_each_exactly_once_postgres(tmp_path):
     finally:
         svc.close()
         drop()
+
+
+def test_each_job_process_gets_its_share_of_the_cores(service):
+    """torch in every job process would otherwise size its thread pool to every core: N jobs (or
+    one beside the API's upload hashing) oversubscribe the CPU and stall each other (job_threads)."""
+    service.start_server(workers=0)
+    cpus = len(os.sched_getaffinity(0))
+    with service.client() as c:
+        _project(c)
+        env = {k: v for k, v in service.env.items() if k not in ("OMP_NUM_THREADS", "E4P_JOB_THREADS")}
+        for concurrency, extra, want in ((2, {}, max(1, (cpus - 1) // 2)),
+                                         (1, {"OMP_NUM_THREADS": "2"}, 2),  # an explicit OpenMP setting is kept
+                                         (1, {"OMP_NUM_THREADS": "2", "E4P_JOB_THREADS": "1"}, 1)):
+            w = Proc(["worker", "--concurrency", str(concurrency)], {**env, **extra},
+                     service.data_dir.parent / f"threads-{concurrency}-{len(extra)}.log").start()
+            try:
+                r = c.post("/projects/p/jobs", json={"kind": "threads", "params": {}})
+                job = wait_job(c, r.json()["id"], timeout=60)
+                assert job["result"] == {"torch": min(want, cpus), "omp": str(want)}, (extra, job)  # torch caps at the CPUs
+                assert w.events("workers_started")[0]["threads_per_job"] == want
+            finally:
+                w.stop(20)

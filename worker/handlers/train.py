@@ -150,7 +150,10 @@ def _torchrun(ctx, spec: dict, nproc: int, on_event, lock) -> tuple[FlowPolicy, 
     spec_path = run_dir / "spec.json"
     # the ranks stop if this process dies; torchrun holds the attempt lock until they have
     spec_path.write_text(json.dumps({**spec, "owner_pid": os.getpid()}))
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    # the job's CPU threads (worker.runner.job_threads) shared among its ranks
+    omp = os.environ.get("OMP_NUM_THREADS", "")
+    per_rank = str(max(1, (int(omp) if omp.isdigit() else 1) // nproc))
+    env = {**os.environ, **{v: per_rank for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}
     log = open(run_dir / "torchrun.log", "ab")
     proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc),
                              "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
