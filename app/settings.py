@@ -22,8 +22,8 @@ class Settings(BaseSettings):
     poll_seconds: float = 0.5
     max_attempts: int = 3
     worker_nice: int = 10  # worker processes run at this niceness, below the API
-    # CPU threads of each job process (torch, OpenMP, BLAS); 0: the CPUs this process may use,
-    # less one for the API, shared among the job processes, at least 1 (worker.runner.job_threads)
+    # CPU threads of each job process (torch, OpenMP, BLAS); 0: the CPUs this process may use
+    # shared among the job processes, at least 1 (worker.runner.job_threads)
     job_threads: int = Field(0, ge=0)
     plugins: str = ""  # comma-separated modules that register extra job kinds
     log_level: str = "INFO"

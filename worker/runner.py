@@ -131,19 +131,19 @@ def job_threads(setting: int, concurrency: int) -> int:
 
     torch's OpenMP pool defaults to every core in every process, and its threads
     wait on one another at each parallel region: with more runnable threads than
-    cores (two jobs, or one job beside an upload being hashed) a thread that loses
-    its core stalls the rest. On this project's 2-core machine two 2-thread
-    trainings side by side took 3.3× as long as two 1-thread ones, and one beside a
-    busy process 2.8× as long; alone, 2 threads were only 12% faster than 1. So each
-    job gets its share of the cores, leaving one to the API: E4P_JOB_THREADS, else
-    an explicit OMP_NUM_THREADS, else (CPUs − 1) // concurrency, at least 1.
+    cores a thread that loses its core stalls the rest. On this project's 2-core
+    machine two 2-thread trainings side by side took 3.8× as long as two 1-thread
+    ones. So the job processes share the cores: E4P_JOB_THREADS, else an explicit
+    OMP_NUM_THREADS, else CPUs // concurrency, at least 1. None is kept back for
+    the API: one job alone on two cores ran the ATX pipeline in 71 s on one thread
+    against 59 s on two (docs/benchmarks.md).
     """
     if setting:
         return setting
     if os.environ.get("OMP_NUM_THREADS", "").isdigit() and int(os.environ["OMP_NUM_THREADS"]) > 0:
         return int(os.environ["OMP_NUM_THREADS"])
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, (cpus - 1) // concurrency)
+    return max(1, cpus // concurrency)
 
 
 def _child(index: int, worker_id: str, threads: int) -> None:

@@ -234,14 +234,14 @@ def test_four_workers_fifty_jobs_each_exactly_once_postgres(tmp_path):
 
 
 def test_each_job_process_gets_its_share_of_the_cores(service):
-    """torch in every job process would otherwise size its thread pool to every core: N jobs (or
-    one beside the API's upload hashing) oversubscribe the CPU and stall each other (job_threads)."""
+    """torch in every job process would otherwise size its thread pool to every core: N jobs
+    oversubscribe the CPU and stall each other (worker.runner.job_threads)."""
     service.start_server(workers=0)
     cpus = len(os.sched_getaffinity(0))
     with service.client() as c:
         _project(c)
         env = {k: v for k, v in service.env.items() if k not in ("OMP_NUM_THREADS", "E4P_JOB_THREADS")}
-        for concurrency, extra, want in ((2, {}, max(1, (cpus - 1) // 2)),
+        for concurrency, extra, want in ((2, {}, max(1, cpus // 2)),
                                          (1, {"OMP_NUM_THREADS": "2"}, 2),  # an explicit OpenMP setting is kept
                                          (1, {"OMP_NUM_THREADS": "2", "E4P_JOB_THREADS": "1"}, 1)):
             w = Proc(["worker", "--concurrency", str(concurrency)], {**env, **extra},
