@@ -346,7 +346,8 @@ def train(project: str, admission: str = "e4p", steps: int = 2000, seed: int = 0
 @cli.command()
 def evaluate(project: str, run_id: int,
              simulator: Annotated[Optional[str], typer.Option(
-                 help="closed-loop success on an e4p.sim task (insert, coarse) instead of the offline action error")] = None,
+                 help="closed-loop success on an e4p.sim task (insert, coarse or plug) instead of the offline "
+                      "action error")] = None,
              episodes: Annotated[Optional[int], typer.Option(help="closed-loop episodes (with --simulator)")] = None,
              datasets: Annotated[Optional[str], typer.Option(
                  help="offline: comma-separated pt dataset ids to score on, every episode of them (default: "

@@ -29,6 +29,7 @@ from typing import Any, Callable
 
 import httpx
 
+from .data.archive import is_media
 from .data.writers import zip_folder
 from .hashing import sha256_file
 
@@ -58,9 +59,10 @@ def _progress_bar(total: int, desc: str, enabled: bool | None):
 
 
 def pack_folder(folder: Path, dest_dir: Path) -> Path:
-    """Zip a dataset folder (a LeRobot dataset, a zarr store) with its name as the top entry."""
+    """Zip a dataset folder (a LeRobot dataset, a zarr store) with its name as the top entry,
+    leaving out LeRobot's camera streams (videos/, images/), which e4p never reads."""
     # stored, not deflated: Parquet and zarr chunks are compressed already
-    return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False)
+    return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False, skip=is_media)
 
 
 class Client:

@@ -3,7 +3,8 @@
 Uploads come from stations we do not control: an archive entry may try to
 escape the folder (`../x`, `/etc/x`), be a link, or declare far more bytes
 than it holds compressed (a zip bomb). Each is refused before anything is
-written, and nothing is written past the byte limit.
+written, and nothing is written past the byte limit. A LeRobot dataset's
+camera streams (`videos/`, `images/`) are skipped: the readers never open them.
 """
 
 from __future__ import annotations
@@ -20,6 +21,19 @@ from .errors import DatasetError
 # already compressed; they are the signature of a zip bomb.
 MAX_COMPRESSION_RATIO = 200
 DEFAULT_MAX_UNPACKED = 64 * 2**30
+# LeRobot keeps its camera streams here (videos/ as MP4, images/ before encoding): often
+# most of a dataset's bytes, and nothing e4p reads, so they are neither unpacked nor packed
+MEDIA_DIRS = frozenset({"videos", "images"})
+
+
+def is_media(relpath: str | PurePosixPath) -> bool:
+    """Whether a path inside a dataset, or inside the one folder an archive wraps it in,
+    lies in a LeRobot media folder beside data/ and meta/."""
+    parts = PurePosixPath(str(relpath).replace("\\", "/")).parts
+    root = ("data", "meta")
+    if parts and parts[0] in MEDIA_DIRS:  # videos/… at the top, unless "videos" wraps the dataset
+        return len(parts) < 2 or parts[1] not in root
+    return len(parts) > 2 and parts[0] not in root and parts[1] in MEDIA_DIRS  # name/videos/…
 
 
 def _check_member_name(archive: str, name: str) -> PurePosixPath:
@@ -82,7 +96,8 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
         infos = zf.infolist()
         total = 0
         for info in infos:
-            _check_member_name(label, info.filename)
+            if is_media(_check_member_name(label, info.filename)):
+                continue
             total += info.file_size
             if info.compress_size and info.file_size / info.compress_size > MAX_COMPRESSION_RATIO and info.file_size > 2**20:
                 raise DatasetError(
@@ -93,6 +108,8 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
                                file=label)
         written = 0
         for info in infos:
+            if is_media(info.filename):
+                continue
             target = dest / _check_member_name(label, info.filename)
             if info.is_dir():
                 target.mkdir(parents=True, exist_ok=True)
@@ -126,11 +143,14 @@ def _unpack_tar(path: Path, dest: Path, label: str, max_bytes: int) -> None:
             if not (m.isfile() or m.isdir()):
                 raise DatasetError(f"archive entry {m.name!r} is a link or device; only files and folders are accepted",
                                    file=label)
-            total += m.size
+            if not is_media(m.name):
+                total += m.size
         if total > max_bytes:
             raise DatasetError(f"archive declares {total} bytes unpacked, above the limit of {max_bytes} bytes",
                                file=label)
         for m in members:
+            if is_media(m.name):
+                continue
             target = dest / _check_member_name(label, m.name)
             if m.isdir():
                 target.mkdir(parents=True, exist_ok=True)

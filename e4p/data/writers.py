@@ -105,8 +105,10 @@ def write_lerobot(frames: Frames, root: str | Path, *, version: str = "v3.0", fp
     return root
 
 
-def zip_folder(folder: str | Path, dest: str | Path, *, top: bool = True, compress: bool = True) -> Path:
-    """Zip a folder, with its name as the top-level entry (as `zip -r` does) unless `top` is False.
+def zip_folder(folder: str | Path, dest: str | Path, *, top: bool = True, compress: bool = True,
+               skip=None) -> Path:
+    """Zip a folder, with its name as the top-level entry (as `zip -r` does) unless `top` is False;
+    `skip(relative path)` leaves files out.
 
     The archive depends only on the files' names and bytes (fixed timestamps,
     sorted entries), so zipping the same folder twice gives the same bytes and
@@ -115,7 +117,7 @@ def zip_folder(folder: str | Path, dest: str | Path, *, top: bool = True, compre
     folder, dest = Path(folder), Path(dest)
     with zipfile.ZipFile(dest, "w") as zf:
         for p in sorted(folder.rglob("*")):
-            if p.is_file():
+            if p.is_file() and not (skip and skip(p.relative_to(folder).as_posix())):
                 name = (Path(folder.name) / p.relative_to(folder)) if top else p.relative_to(folder)
                 info = zipfile.ZipInfo(name.as_posix(), date_time=(1980, 1, 1, 0, 0, 0))
                 info.compress_type = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED

@@ -7,12 +7,13 @@ import subprocess
 import sys
 import threading
 import time
+import zipfile
 
 import httpx
 import numpy as np
 import pytest
 
-from e4p.client import Client, E4PError
+from e4p.client import Client, E4PError, pack_folder
 from e4p.data import write_lerobot, write_parquet, write_zarr
 from e4p.policy import FlowPolicy
 
@@ -25,6 +26,16 @@ def live(service, tmp_path):
     c = Client(service.url, ADMIN, state_dir=tmp_path / "state", backoff=0.2, retries=8)
     yield service, c
     c.close()
+
+
+def test_a_folder_goes_up_without_its_camera_streams(tmp_path):
+    root = write_lerobot(gaussian_frames(4, 30, 2, 1.0, 1), tmp_path / "ds")
+    for rel in ("videos/observation.images.top/chunk-000/file-000.mp4", "images/observation.images.top/0.png"):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_bytes(b"\0" * 1000)
+    names = zipfile.ZipFile(pack_folder(root, tmp_path)).namelist()
+    assert names and all(n.startswith(("ds/data/", "ds/meta/")) for n in names), names
+    assert "ds/meta/info.json" in names
 
 
 def test_every_call_of_the_contract(live, tmp_path):

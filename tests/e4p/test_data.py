@@ -49,6 +49,28 @@ def test_lerobot_folders_and_archives(tmp_path, frames, version, pack):
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("unpack-")] == []  # scratch removed
 
 
+@pytest.mark.parametrize("pack", ["zip", "tar"])
+def test_lerobot_camera_streams_are_neither_unpacked_nor_counted(tmp_path, frames, pack):
+    """A real LeRobot dataset is mostly its MP4s, which e4p never reads: an archive of one within
+    the unpack limit by its data alone is read, whatever its videos weigh (before: refused as too big)."""
+    root = write_lerobot(frames, tmp_path / "ds", version="v3.0")
+    video = root / "videos" / "observation.images.top" / "chunk-000" / "file-000.mp4"
+    video.parent.mkdir(parents=True)
+    video.write_bytes(np.random.default_rng(0).bytes(2 << 20))  # incompressible, like H.264
+    data_bytes = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and "videos" not in p.parts)
+    if pack == "zip":
+        path = zip_folder(root, tmp_path / "ds.zip")
+    else:
+        path = tmp_path / "ds.tar"
+        with tarfile.open(path, "w") as t:
+            t.add(root, arcname="ds")
+    desc, got = scan(path, horizon=5, collect=True, workdir=tmp_path, max_unpacked_bytes=data_bytes + 1000)
+    assert desc.n_episodes == 3
+    np.testing.assert_allclose(got.actions, frames.actions)
+    with pytest.raises(DatasetError, match="above the limit"):  # the data itself still counts
+        scan(path, horizon=5, workdir=tmp_path, max_unpacked_bytes=data_bytes // 2)
+
+
 def test_zarr_replay_buffer_zip(tmp_path, frames):
     path = write_zarr(frames, tmp_path / "dataset.zarr.zip")
     desc, got = scan(path, Keys("action", ("observation.state",)), horizon=5, collect=True, workdir=tmp_path)
