@@ -141,8 +141,9 @@ def _unpack_tar(path: Path, dest: Path, label: str, max_bytes: int) -> None:
         for m in members:
             _check_member_name(label, m.name)
             if not (m.isfile() or m.isdir()):
-                raise DatasetError(f"archive entry {m.name!r} is a link or device; only files and folders are accepted",
-                                   file=label)
+                raise DatasetError(f"archive entry {m.name!r} is a link or device; only files and folders are accepted "
+                                   "(a Hugging Face snapshot folder is links into its cache: pack it with tar -h, "
+                                   "which follows them, or give the folder itself to e4p upload)", file=label)
             if not is_media(m.name):
                 total += m.size
         if total > max_bytes:

@@ -303,3 +303,23 @@ def test_zip_folder_is_deterministic_so_a_rezipped_folder_deduplicates(tmp_path,
     with zipfile.ZipFile(flat) as zf:
         assert "meta/info.json" in zf.namelist()
         assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_STORED}
+
+
+def test_a_snapshot_of_links_is_refused_in_a_tar_with_the_fix_and_packs_as_a_folder(tmp_path, frames):
+    """huggingface_hub's snapshot folders are symlinks into its blob cache."""
+    blobs = write_lerobot(frames, tmp_path / "blobs")
+    snap = tmp_path / "snapshot"
+    for f in blobs.rglob("*"):
+        if f.is_file():
+            link = snap / f.relative_to(blobs)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            link.symlink_to(f)
+    with tarfile.open(tmp_path / "snap.tar", "w") as t:
+        t.add(snap, arcname="snapshot")
+    with pytest.raises(DatasetError, match="tar -h"):
+        scan(tmp_path / "snap.tar", horizon=5, workdir=tmp_path)
+    with tarfile.open(tmp_path / "deref.tar", "w", dereference=True) as t:  # what tar -h writes
+        t.add(snap, arcname="snapshot")
+    assert scan(tmp_path / "deref.tar", horizon=5, workdir=tmp_path)[0].n_frames == 75
+    zipped = zip_folder(snap, tmp_path / "snap.zip")  # e4p upload's packing reads through the links
+    assert scan(zipped, horizon=5, workdir=tmp_path)[0].n_frames == 75
