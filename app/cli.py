@@ -457,8 +457,8 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
         res = _run(lambda: run_demo(c, project=project, steps=steps, eval_episodes=eval_episodes, seed=seed, say=say))
         base = c.base_url
     rows = [{"run": r["run_id"], "admission": r["admission"], "windows": r["windows"],
-             "success": r["success_rate"], "95% interval": [round(r["evaluation"]["ci_low"], 3),
-                                                            round(r["evaluation"]["ci_high"], 3)]}
+             "success": r["success_rate"], "95% interval": [round(r["evaluations"]["simulator"]["ci_low"], 3),
+                                                            round(r["evaluations"]["simulator"]["ci_high"], 3)]}
             for r in res["compare"]["runs"]]
     res["dashboard"] = f"{base}/#project={project}"
     _print(res, as_json, lambda _: (_table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "

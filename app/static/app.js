@@ -122,7 +122,7 @@ async function refresh() {
   table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
     ["admission", (r) => esc(r.admission)], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
-    ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluation.ci_low, 2)}, ${fmt(r.evaluation.ci_high, 2)}]`)]], compare.runs);
+    ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluations.simulator.ci_low, 2)}, ${fmt(r.evaluations.simulator.ci_high, 2)}]`)]], compare.runs);
   const runId = state.runId || (runs[0] && runs[0].id);
   let data = [];
   if (runId) {

@@ -105,3 +105,22 @@ def test_curves_and_runs_404_with_a_reason(api, project):
     assert r.status_code == 422
     r = api.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": 5}})
     assert r.status_code == 422 and "run 5 does not exist" in r.json()["detail"]
+
+
+def test_compare_keeps_each_kind_of_evaluation(api, project):
+    """A run scored offline and in the simulator shows both figures, each its newest (by job id)."""
+    from app.db import get_database
+    from app.models import Project, Run
+
+    sim = {"kind": "simulator", "success_rate": 0.5, "ci_low": 0.3, "ci_high": 0.7}
+    with get_database(api.app_settings.db_url).write() as s:
+        pid = s.query(Project).filter_by(name="p").one().id
+        run = Run(project_id=pid, admission="native", windows={"pt": [0, 1]}, dataset_ids={"pt": [project["pt"]]},
+                  config={}, evaluation={"7": {"kind": "offline", "action_mse": 3.0}, "10": sim,
+                                         "9": {"kind": "offline", "action_mse": 2.0}})
+        s.add(run)
+        s.flush()
+        run_id = run.id
+    (row,) = api.get("/projects/p/runs/compare", params={"ids": str(run_id)}).json()["runs"]
+    assert row["action_mse"] == 2.0 and row["success_rate"] == 0.5  # before: only the last one stored, job 9's
+    assert row["evaluation"] == sim and row["evaluations"]["offline"]["action_mse"] == 2.0
