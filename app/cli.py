@@ -305,6 +305,25 @@ def cancel(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt
     _print(j, as_json, lambda x: _table([x], JOB_COLUMNS, f"job {job_id}"))
 
 
+ParamOpt = Annotated[Optional[list[str]], typer.Option(
+    "--param", "-p", help="any other param of the job kind (docs/jobs.md), key=value, the value as JSON when it "
+                          "parses: -p batch_size=128 -p 'source_weights={\"pt\": 0.7, \"pm\": 0.3}'")]
+
+
+def _params(pairs: list[str] | None) -> dict:
+    out = {}
+    for pair in pairs or []:
+        k, sep, v = pair.partition("=")
+        if not sep or not k:
+            print(f"e4p: --param takes key=value, got {pair!r}", file=sys.stderr)
+            raise typer.Exit(2)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v  # a bare word: time_law=beta
+    return out
+
+
 def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> None:
     j = _run(submit)
     if wait:
@@ -316,10 +335,12 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
 
 @cli.command()
 def diagnose(project: str, which: Annotated[Literal["pm", "tm"], typer.Argument(help="pm or tm")] = "pm",
-             wait: bool = False, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+             param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+             as_json: JsonOpt = False) -> None:
     """Queue diagnose_pm or diagnose_tm (and with --wait, follow it to the end)."""
+    params = _params(param)
     with _client(url, key) as c:
-        _submit_and_maybe_wait(c, lambda: c.diagnose(project, which), wait, as_json, f"diagnose_{which}")
+        _submit_and_maybe_wait(c, lambda: c.diagnose(project, which, **params), wait, as_json, f"diagnose_{which}")
 
 
 @cli.command()
@@ -335,10 +356,11 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
 @cli.command()
 def train(project: str, admission: str = "e4p", steps: int = 2000, seed: int = 0,
           sources: Annotated[Optional[str], typer.Option(help="comma-separated, e.g. pt,pm")] = None,
-          nproc: int = 1, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+          nproc: int = 1, param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
           as_json: JsonOpt = False) -> None:
     """Queue a training run with ε4P ('e4p'), 'native' or 'opposite' admission."""
-    params = {"steps": steps, "seed": seed, "nproc": nproc, **({"sources": sources.split(",")} if sources else {})}
+    params = {"steps": steps, "seed": seed, "nproc": nproc, **({"sources": sources.split(",")} if sources else {}),
+              **_params(param)}
     with _client(url, key) as c:
         _submit_and_maybe_wait(c, lambda: c.train(project, admission, **params), wait, as_json, "train")
 

@@ -228,6 +228,17 @@ def test_station_cli(live, tmp_path):
     job = json.loads(r.stdout)
     assert job["status"] == "succeeded"
     run_id = job["result"]["run_id"]
+    # any other param, its value as JSON (or a bare word): the reweighting baseline from the command line
+    r = _cli(svc, "train", "p", "--admission", "native", "--steps", "10", "-p", "batch_size=32",
+             "-p", 'loss_weights={"pt": 0.5}', "-p", "time_law=beta", "--json")
+    assert r.returncode == 0, r.stderr
+    queued = json.loads(r.stdout)["params"]
+    assert (queued["batch_size"], queued["loss_weights"], queued["time_law"]) == (32, {"pt": 0.5}, "beta")
+    c.cancel(json.loads(r.stdout)["id"])
+    r = _cli(svc, "train", "p", "-p", "batch_size")
+    assert r.returncode == 2 and "key=value" in r.stderr
+    r = _cli(svc, "diagnose", "p", "tm", "-p", "n_chunk=64")  # misspelt: the server names the ones it takes
+    assert r.returncode == 1 and "422" in r.stderr and "n_chunks" in r.stderr, r.stderr
     r = _cli(svc, "runs", "compare", "p", str(run_id), "--json")
     assert json.loads(r.stdout)["runs"][0]["admission"] == "native"
     r = _cli(svc, "runs", "list", "--project", "p")
@@ -254,7 +265,7 @@ def test_station_cli(live, tmp_path):
     r = _cli(svc, "evaluate", "p", str(run_id), "--simulator", "peg")
     assert r.returncode == 1 and "422" in r.stderr and "'insert'" in r.stderr
     r = _cli(svc, "jobs", "--project", "p", "--json")
-    assert [j["kind"] for j in json.loads(r.stdout)] == ["evaluate", "train"]  # newest first
+    assert [j["kind"] for j in json.loads(r.stdout)] == ["evaluate", "train", "train"]  # newest first
     r = _cli(svc, "admission", "p", "--format", "openpi")
     assert r.returncode == 0 and "PI0Pytorch" in r.stdout
     r = _cli(svc, "job", "999", "--json")
