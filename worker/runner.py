@@ -136,7 +136,7 @@ def job_threads(setting: int, concurrency: int) -> int:
     ones. So the job processes share the cores: E4P_JOB_THREADS, else an explicit
     OMP_NUM_THREADS, else CPUs // concurrency, at least 1. None is kept back for
     the API: one job alone on two cores ran the ATX pipeline in 71 s on one thread
-    against 59 s on two (docs/benchmarks.md).
+    against 52 s on two (docs/benchmarks.md).
     """
     if setting:
         return setting
