@@ -130,8 +130,10 @@ async function refresh() {
     if (state.project !== name) return;
     // validation is measured every 200 steps and at the end, so a short run has one point: draw
     // the points, or a lone one would be a line of zero length, invisible
-    data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4", pointRadius: 0 },
-      { label: "validation loss", data: pts(m.step, m.val_loss).filter((q) => q.y !== null), borderColor: "#d12", backgroundColor: "#d12", pointRadius: 3 }];
+    const val = pts(m.step, m.val_loss).filter((q) => q.y !== null);
+    data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4", pointRadius: 0 }];
+    // a run with val_fraction 0 has no validation loss: no legend entry for a curve that is not there
+    if (val.length) data.push({ label: "validation loss", data: val, borderColor: "#d12", backgroundColor: "#d12", pointRadius: 3 });
   }
   $("loss-caption").textContent = runId ? `Loss curve of run ${runId}` : "Loss curve (no run yet)";
   const lc = { animation: false, parsing: false, aspectRatio: 4, scales: { x: { type: "linear", title: { display: true, text: "step" } }, y: { type: "logarithmic" } } };

@@ -111,6 +111,15 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     shown = page.evaluate("window.e4pCharts.loss.data.datasets[1].data")
     assert [p["y"] for p in shown] == pytest.approx(val)
     assert page.evaluate("window.e4pCharts.loss.getDatasetMeta(1).data[0].options.radius") > 0  # drawn, not a 0-px line
+    # a run that held nothing out has no validation curve, so no legend entry for one
+    bare_run = c.wait(c.train("atx", "native", steps=20, log_every=10, val_fraction=0), timeout=120,
+                      check=True)["result"]["run_id"]
+    page.reload()
+    page.wait_for_selector(f"#runs a[data-run='{bare_run}']", timeout=15000)
+    page.click(f"#runs a[data-run='{bare_run}']")
+    page.wait_for_function(f"document.getElementById('loss-caption').textContent === 'Loss curve of run {bare_run}'",
+                           timeout=15000)
+    assert page.evaluate("window.e4pCharts.loss.data.datasets.map(d => d.label)") == ["train loss"]
     # a link to another project pasted into the open page: only its hash changes
     page.evaluate("location.hash = '#project=bare'")
     page.wait_for_function("document.getElementById('project-name').textContent === 'bare'", timeout=15000)
