@@ -94,10 +94,11 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
         raise DatasetError(f"unreadable zip archive: {e}", file=label) from None
     with zf:
         infos = zf.infolist()
+        for info in infos:
+            _check_member_name(label, info.filename)
+        infos = [info for info in infos if not is_media(info.filename)]  # checked, but never unpacked
         total = 0
         for info in infos:
-            if is_media(_check_member_name(label, info.filename)):
-                continue
             total += info.file_size
             if info.compress_size and info.file_size / info.compress_size > MAX_COMPRESSION_RATIO and info.file_size > 2**20:
                 raise DatasetError(
@@ -108,8 +109,6 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
                                file=label)
         written = 0
         for info in infos:
-            if is_media(info.filename):
-                continue
             target = dest / _check_member_name(label, info.filename)
             if info.is_dir():
                 target.mkdir(parents=True, exist_ok=True)
@@ -137,21 +136,18 @@ def _unpack_tar(path: Path, dest: Path, label: str, max_bytes: int) -> None:
             members = tf.getmembers()
         except (tarfile.TarError, EOFError, OSError) as e:
             raise DatasetError(f"tar archive is truncated or corrupt: {e}", file=label) from None
-        total = 0
         for m in members:
             _check_member_name(label, m.name)
             if not (m.isfile() or m.isdir()):
                 raise DatasetError(f"archive entry {m.name!r} is a link or device; only files and folders are accepted "
                                    "(a Hugging Face snapshot folder is links into its cache: pack it with tar -h, "
                                    "which follows them, or give the folder itself to e4p upload)", file=label)
-            if not is_media(m.name):
-                total += m.size
+        members = [m for m in members if not is_media(m.name)]  # checked, but never unpacked
+        total = sum(m.size for m in members)
         if total > max_bytes:
             raise DatasetError(f"archive declares {total} bytes unpacked, above the limit of {max_bytes} bytes",
                                file=label)
         for m in members:
-            if is_media(m.name):
-                continue
             target = dest / _check_member_name(label, m.name)
             if m.isdir():
                 target.mkdir(parents=True, exist_ok=True)
