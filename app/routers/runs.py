@@ -74,13 +74,14 @@ def run_checkpoint(run_id: RowId, key: CurrentKey, session: ReadSession, setting
                         headers={"Content-Digest": f"sha-256=:{digest}:", "X-Checkpoint-SHA256": r.checkpoint_sha256})
 
 
-def _latest_evaluations(evaluation: dict) -> dict:
-    """The newest evaluation of each kind ("offline", "simulator") and of all ("latest"), by job
-    id: a run scored in the simulator after offline keeps its action error beside its success."""
-    out: dict = {}
+def _latest_evaluations(evaluation: dict) -> tuple[dict, dict]:
+    """The newest evaluation of all, and of each kind ("offline", "simulator"), by job id: a
+    run scored in the simulator after offline keeps its action error beside its success."""
+    latest: dict = {}
+    by_kind: dict = {}
     for _, figures in sorted(evaluation.items(), key=lambda kv: int(kv[0])):
-        out[figures.get("kind", "offline")] = out["latest"] = figures
-    return out
+        by_kind[figures.get("kind", "offline")] = latest = figures
+    return latest, by_kind
 
 
 @router.get("/projects/{project}/runs/compare")
@@ -104,14 +105,14 @@ def compare_runs(project: str, key: CurrentKey, session: ReadSession,
                                .limit(1)).first()
         val = session.scalars(select(RunMetric).where(RunMetric.run_id == i, RunMetric.val_loss.is_not(None))
                               .order_by(RunMetric.step.desc()).limit(1)).first()
-        latest = _latest_evaluations(r.evaluation or {})
-        offline, sim = latest.get("offline", {}), latest.get("simulator", {})
+        latest, by_kind = _latest_evaluations(r.evaluation or {})
+        offline, sim = by_kind.get("offline", {}), by_kind.get("simulator", {})
         rows.append({"run_id": i, "status": r.status, "admission": r.admission, "windows": r.windows, "pi": r.pi,
                      "loss_weights": r.loss_weights, "boundary_ids": r.boundary_ids, "step": r.step,
                      "final_loss": last.loss if last else None, "final_val_loss": val.val_loss if val else None,
                      "action_mse": offline.get("action_mse"), "first_action_l2": offline.get("first_action_l2"),
-                     "success_rate": sim.get("success_rate"), "evaluation": latest.get("latest", {}),
-                     "evaluations": {k: v for k, v in latest.items() if k != "latest"}})
+                     "success_rate": sim.get("success_rate"), "evaluation": latest,
+                     "evaluations": by_kind})
     return {"project": project,
             "columns": ["run_id", "admission", "windows", "pi", "final_val_loss", "action_mse", "success_rate"],
             "runs": rows}
