@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -11,7 +12,12 @@ sys.path.insert(0, str(ROOT))
 
 from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "peak_rss_mb", "rss_tree_mb"]
+__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "peak_rss_mb", "rss_tree_mb", "ts"]
+
+
+def ts(s: str) -> float:
+    """A job's timestamp as the API gives it (ISO 8601 UTC with a Z) in seconds."""
+    return datetime.fromisoformat(s.rstrip("Z")).timestamp()
 
 
 def peak_rss_mb(pid: int) -> float:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import ADMIN, Service
+from common import ADMIN, Service, ts
 
 from e4p.client import Client
 from e4p.data import write_parquet
@@ -48,17 +48,11 @@ def run_jobs(work: Path, job_threads: int, n: int, steps: int, data: Path) -> tu
             assert all(j["status"] == "succeeded" for j in done), done
             threads = w.events("workers_started")[-1]["threads_per_job"]
             assert threads == (job_threads or max(1, len(os.sched_getaffinity(0)) // n)), threads
-            runs = [_seconds(j) for j in done]
+            runs = [ts(j["finished_at"]) - ts(j["started_at"]) for j in done]
         return wall, runs
     finally:
         svc.close()
         shutil.rmtree(var, ignore_errors=True)
-
-
-def _seconds(job: dict) -> float:
-    from datetime import datetime
-    start, end = (datetime.fromisoformat(job[k].rstrip("Z")) for k in ("started_at", "finished_at"))
-    return (end - start).total_seconds()
 
 
 def main() -> None:

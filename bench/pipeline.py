@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
 
-from common import Service
+from common import Service, ts
 from e4p.data import Frames, write_parquet
 
 D, K, H = 14, 14, 50
@@ -39,10 +38,6 @@ def frames(n_episodes: int, length: int, seed: int, *, offset=0.0, jitter=0.0, t
     n = n_episodes * length
     return Frames(act.reshape(n, D).astype(np.float32), ctx.reshape(n, K).astype(np.float32),
                   np.repeat(np.arange(n_episodes), length), np.tile(np.arange(length), n_episodes))
-
-
-def ts(s: str) -> float:
-    return datetime.fromisoformat(s.rstrip("Z")).timestamp()
 
 
 def main() -> None:
