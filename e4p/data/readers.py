@@ -225,23 +225,30 @@ def _is_zarr(root: Path) -> bool:
     return any((root / m).exists() for m in (".zgroup", "zarr.json")) and (root / "meta").is_dir()
 
 
-def _zarr_batches(root: Path, keys: Keys) -> tuple[dict, Iterator[Batch]]:
+def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Batch]]:
     import zarr  # imported here: only zarr uploads pay for it
 
-    label = root.name
     try:
-        g = zarr.open_group(str(root), mode="r")
+        # not the consolidated metadata (.zmetadata): it decodes every array's codec, and a
+        # UMI store's camera frames need one (imagecodecs' JPEG XL) that only UMI registers
+        g = zarr.open_group(str(root), mode="r", use_consolidated=False)
         data, meta = g["data"], g["meta"]
         ends = np.asarray(meta["episode_ends"][:], np.int64)
     except Exception as e:  # zarr raises many types for a malformed store
         raise DatasetError(f"not a zarr replay buffer with data/ and meta/episode_ends ({e})", file=label) from None
 
+    # the folder's names, not data.keys() or `in data`, which open arrays (and their codecs)
+    have = sorted(p.name for p in (root / "data").iterdir() if p.is_dir())
+
     def find(key: str):
         # diffusion_policy names keys without LeRobot's "observation." prefix
         for k in (key, key.removeprefix("observation."), key.replace(".", "_")):
-            if k in data:
-                return k, data[k]
-        raise DatasetError(f"replay buffer has no data/{key}; it has {sorted(data.keys())}", file=label, column=key)
+            if k in have:
+                try:
+                    return k, data[k]
+                except Exception as e:  # e.g. a codec this machine lacks (numcodecs' UnknownCodecError)
+                    raise DatasetError(f"cannot open data/{k} ({e})", file=label, column=key) from None
+        raise DatasetError(f"replay buffer has no data/{key}; it has {have}", file=label, column=key)
 
     arrays = [find(keys.action)] + [find(k) for k in keys.context]
     n = int(ends[-1]) if len(ends) else 0
@@ -260,7 +267,10 @@ def _zarr_batches(root: Path, keys: Keys) -> tuple[dict, Iterator[Batch]]:
     def gen() -> Iterator[Batch]:
         for lo in range(0, n, BATCH_ROWS):
             hi = min(lo + BATCH_ROWS, n)
-            mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
+            try:
+                mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
+            except Exception as e:  # a chunk file missing, truncated or not decodable
+                raise DatasetError(f"cannot read rows {lo}–{hi} of the replay buffer ({e})", file=label, row=lo) from None
             yield Batch(mats[0], np.concatenate(mats[1:], 1) if len(mats) > 1 else np.zeros((hi - lo, 0), np.float32),
                         episode[lo:hi], frame[lo:hi], label, lo)
 
@@ -340,7 +350,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
         else:
             raise DatasetError("no such file or folder", file=str(path))
         if _is_zarr(root) or _is_zarr(root.parent):
-            features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys)
+            features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys, label)
             yield "zarr", features, False, batches
         else:
             fmt, features, has_task, batches = _lerobot_batches(root, keys)

@@ -1,3 +1,4 @@
+import json
 import tarfile
 import zipfile
 
@@ -77,6 +78,38 @@ def test_zarr_replay_buffer_zip(tmp_path, frames):
     assert desc.format == "zarr" and desc.n_episodes == 3
     np.testing.assert_allclose(got.actions, frames.actions)
     np.testing.assert_array_equal(got.frame_index[:21], np.r_[np.arange(20), 0])
+
+
+def test_zarr_with_camera_frames_in_a_codec_not_installed_reads_its_numeric_arrays(tmp_path, frames):
+    # UMI stores camera0_rgb JPEG-XL-compressed (imagecodecs, registered by UMI's own code);
+    # a store with consolidated metadata (.zmetadata) lists that codec for the whole group.
+    import zarr
+
+    store = tmp_path / "umi.zarr"
+    write_zarr(frames, store)
+    cam = zarr.open_group(str(store), mode="r+")["data"].create_array(
+        "camera0_rgb", shape=(75, 4, 4, 3), dtype="u1", chunks=(1, 4, 4, 3))
+    cam[:] = 7
+    zarray = store / "data" / "camera0_rgb" / ".zarray"
+    zarray.write_text(json.dumps({**json.loads(zarray.read_text()),
+                                  "compressor": {"id": "imagecodecs_jpegxl", "level": 99}}))
+    # consolidated by hand: zarr's own consolidate_metadata would need the codec too
+    docs = {str(p.relative_to(store)): json.loads(p.read_text())
+            for p in store.rglob(".z*") if p.name in (".zgroup", ".zarray", ".zattrs")}
+    (store / ".zmetadata").write_text(json.dumps({"metadata": docs, "zarr_consolidated_format": 1}))
+    packed = zip_folder(store, tmp_path / "umi.zarr.zip", top=False, compress=False)
+    desc, got = scan(packed, Keys("action", ("observation.state",)), horizon=5, collect=True, workdir=tmp_path)
+    assert desc.format == "zarr" and desc.n_episodes == 3 and set(desc.features) == {"action", "state"}
+    np.testing.assert_allclose(got.actions, frames.actions)
+    with pytest.raises(DatasetError, match="no data/robot0_eef_pos") as e:  # named as uploaded, not as unpacked
+        scan(packed, Keys("action", ("robot0_eef_pos",)), horizon=5, workdir=tmp_path, label="station3.zarr.zip")
+    assert e.value.file == "station3.zarr.zip"
+    with pytest.raises(DatasetError, match=r"cannot open data/camera0_rgb \(codec not available"):
+        scan(store, Keys("action", ("camera0_rgb",)), horizon=5)
+    (store / "data" / "action" / "0.0").write_bytes(b"not blosc")  # a damaged chunk
+    with pytest.raises(DatasetError, match="cannot read rows 0–75") as e:
+        scan(store, Keys("action", ("observation.state",)), horizon=5)
+    assert e.value.row == 0
 
 
 def test_a_given_task_fills_a_file_without_task_index_and_renumbers_a_file_of_one_task(tmp_path, frames):
