@@ -2,8 +2,8 @@
 
 Running the service: `serve`, `worker`, `upgrade`, `keys` (these act on the
 database directly). A station's commands, over HTTP through `e4p.client`:
-`upload`, `jobs`, `job`, `cancel`, `diagnose`, `boundaries`, `train`, `evaluate`,
-`runs`, `admission`. The server address and key come from --url/--key, else E4P_URL /
+`projects`, `datasets`, `upload`, `jobs`, `job`, `cancel`, `diagnose`, `boundaries`,
+`train`, `evaluate`, `runs`, `admission`. The server address and key come from --url/--key, else E4P_URL /
 E4P_API_KEY, else the config file (E4P_CONFIG, default ~/.config/e4p/config.json,
 `{"url": ..., "api_key": ...}`). Tables in a terminal; `--json` for scripts.
 """
@@ -28,9 +28,14 @@ from .settings import get_settings
 cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False)
 keys_cli = typer.Typer(help="manage API keys in the database (run on the server machine)", no_args_is_help=True)
+projects_cli = typer.Typer(help="projects: the action and context columns and the chunk horizon their data shares",
+                           no_args_is_help=True)
+datasets_cli = typer.Typer(help="a project's uploaded datasets", no_args_is_help=True)
 runs_cli = typer.Typer(help="training runs", no_args_is_help=True)
 sim_cli = typer.Typer(help="the simulated precision benchmark (e4p.sim)", no_args_is_help=True)
 cli.add_typer(keys_cli, name="keys")
+cli.add_typer(projects_cli, name="projects")
+cli.add_typer(datasets_cli, name="datasets")
 cli.add_typer(runs_cli, name="runs")
 cli.add_typer(sim_cli, name="sim")
 
@@ -250,6 +255,79 @@ def _print(obj, as_json: bool, show) -> None:
         print(json.dumps(obj, indent=2))
     else:
         show(obj)
+
+
+PROJECT_COLUMNS = ["name", "action_key", "context_keys", "action_horizon", "sigma", "n_flow_times", "auto_diagnose"]
+DATASET_COLUMNS = ["id", "project", "source", "name", "format", "n_episodes", "n_frames", "size_bytes", "task_index",
+                   "created_at"]
+
+
+@projects_cli.command("create")
+def projects_create(
+        name: str,
+        action_key: Annotated[Optional[str], typer.Option(help="the action column [default: action]")] = None,
+        context_keys: Annotated[Optional[str], typer.Option(
+            help="comma-separated context columns, '' for none [default: observation.state]; task_index "
+                 "joins by itself where the data has it")] = None,
+        action_horizon: Annotated[Optional[int], typer.Option(help="frames per action chunk [default: 50]")] = None,
+        sigma: Annotated[Optional[float], typer.Option(help="the AUC tolerance that sets t_pm [default: 0.05]")] = None,
+        n_flow_times: Annotated[Optional[int], typer.Option(help="flow times in the curves [default: 24]")] = None,
+        auto_diagnose: Annotated[Optional[bool], typer.Option(
+            help="uploads queue the diagnoses they call for [default: yes]")] = None,
+        url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """Create a project (admin key); what is not given takes the server's default."""
+    given = {"action_key": action_key, "action_horizon": action_horizon, "sigma": sigma,
+             "n_flow_times": n_flow_times, "auto_diagnose": auto_diagnose,
+             "context_keys": None if context_keys is None else [k.strip() for k in context_keys.split(",") if k.strip()]}
+    with _client(url, key) as c:
+        p = _run(lambda: c.create_project(name, **{k: v for k, v in given.items() if v is not None}))
+    _print(p, as_json, lambda x: _table([x], PROJECT_COLUMNS, "project"))
+
+
+@projects_cli.command("list")
+def projects_list(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """The projects this key may see."""
+    with _client(url, key) as c:
+        rows = _run(c.projects)
+    _print(rows, as_json, lambda r: _table(r, PROJECT_COLUMNS, "projects"))
+
+
+@datasets_cli.command("list")
+def datasets_list(project: str, source: Annotated[Optional[Literal["pt", "pm", "tm"]], typer.Option()] = None,
+                  url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """A project's datasets, oldest first."""
+    with _client(url, key) as c:
+        rows = _run(lambda: c.datasets(project, source))
+    _print(rows, as_json, lambda r: _table(r, DATASET_COLUMNS, f"{project}: datasets"))
+
+
+@datasets_cli.command("show")
+def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """One dataset: its episodes, features and per-dimension action statistics."""
+    with _client(url, key) as c:
+        d = _run(lambda: c.dataset(dataset_id))
+
+    def show(d):
+        _table([d], DATASET_COLUMNS + ["sha256"], f"dataset {dataset_id}")
+        _table([{"feature": k, **v} for k, v in d["features"].items()], ["feature", "dtype", "shape"])
+        st = d["stats"]["action_stats"]
+        _table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
+               ["dim", "mean", "std", "min", "max"], "action")
+    _print(d, as_json, show)
+
+
+@datasets_cli.command("delete")
+def datasets_delete(dataset_id: int, yes: Annotated[bool, typer.Option("--yes", help="do not ask")] = False,
+                    url: UrlOpt = None, key: KeyOpt = None) -> None:
+    """Delete a dataset (admin key); the boundaries computed from it turn stale (and are diagnosed again
+    where the project auto-diagnoses)."""
+    with _client(url, key) as c:
+        d = _run(lambda: c.dataset(dataset_id))
+        if not yes:
+            typer.confirm(f"delete {d['source']} dataset {dataset_id} ({d['name']!r}, {d['n_episodes']} episodes) "
+                          f"of project {d['project']!r}?", abort=True)
+        _run(lambda: c.delete_dataset(dataset_id))
+    print(f"e4p: deleted dataset {dataset_id} of project {d['project']!r}")
 
 
 @cli.command()

@@ -42,8 +42,23 @@ class E4PError(Exception):
 
     def __init__(self, status: int | None, detail: Any, method: str = "", path: str = ""):
         self.status, self.detail, self.method, self.path = status, detail, method, path
-        msg = detail.get("msg", json.dumps(detail)) if isinstance(detail, dict) else str(detail)
-        super().__init__(f"{status or 'no answer'} from {method} {path}: {msg}")
+        super().__init__(f"{status or 'no answer'} from {method} {path}: {_say(detail)}")
+
+
+def _say(detail: Any) -> str:
+    """A refusal's detail as a line: e4p's {"msg", "file", ...} by its message, FastAPI's list of
+    validation errors as `field: message` each (not the list's repr, with the body echoed back)."""
+    if isinstance(detail, dict):
+        return detail.get("msg", json.dumps(detail))
+    if isinstance(detail, list) and all(isinstance(e, dict) and "msg" in e for e in detail):
+        def one(e: dict) -> str:
+            loc = [str(x) for x in e.get("loc", ())]
+            where = ".".join(loc[1:] if loc[:1] in (["body"], ["query"], ["path"], ["header"]) and len(loc) > 1
+                             else loc)
+            msg = str(e["msg"]).removeprefix("Value error, ")
+            return f"{where}: {msg}" if where and where != "body" else msg
+        return "; ".join(one(e) for e in detail)
+    return str(detail)
 
 
 def _show_progress(wanted: bool | None) -> bool:

@@ -114,6 +114,14 @@ def test_refusals_carry_the_servers_message(live, tmp_path):
     with pytest.raises(E4PError) as e:
         c.train("p", "e4p")
     assert e.value.status == 409 and "has no t_pm yet" in str(e.value)
+    with pytest.raises(E4PError) as e:  # FastAPI's validation list, each field with its message
+        c.create_project("q", action_horizon=0, sigma=2)
+    assert e.value.status == 422 and str(e.value).endswith(
+        "action_horizon: Input should be greater than or equal to 1; sigma: Input should be less than 0.5")
+    with pytest.raises(E4PError) as e:  # a model check's message as it is, without pydantic's prefix
+        c.create_project("q", context_keys=["action"])
+    assert str(e.value).endswith(": the action column 'action' cannot also be context: the policy and the "
+                                 "diagnostics would be shown the action they are to predict")
 
 
 class LoseFirstAnswer(httpx.HTTPTransport):
@@ -197,7 +205,16 @@ def _cli(svc, *args, env_extra=None):
 
 def test_station_cli(live, tmp_path):
     svc, c = live
-    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    r = _cli(svc, "projects", "create", "p", "--action-horizon", "2", "--no-auto-diagnose", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {**c.project("p"), "action_horizon": 2, "auto_diagnose": False,
+                                    "context_keys": ["observation.state"], "sigma": 0.05}  # the rest defaults
+    r = _cli(svc, "projects", "create", "bare", "--context-keys", "", "--action-key", "a", "--json")
+    assert json.loads(r.stdout)["context_keys"] == [] and json.loads(r.stdout)["action_key"] == "a"
+    r = _cli(svc, "projects", "create", "p")
+    assert r.returncode == 1 and "409" in r.stderr and "already exists" in r.stderr
+    r = _cli(svc, "projects", "list")
+    assert r.returncode == 0 and "bare" in r.stdout and "observation.state" in r.stdout
     path = write_parquet(gaussian_frames(20, 30, 2, 1.0, 1), tmp_path / "pt.parquet")
     r = _cli(svc, "upload", str(path), "--project", "p", "--source", "pt", env_extra={"E4P_PROGRESS": "1",
                                                                                        "E4P_STATE_DIR": str(tmp_path)})
@@ -223,6 +240,18 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 1 and "with task_index" in r.stderr and "without task_index" in r.stderr  # p has none
     r = _cli(svc, "boundaries", "p", "--json")
     assert r.returncode == 0 and json.loads(r.stdout) == {"t_pm": None, "t_tm": None}
+    extra = c.upload(write_parquet(gaussian_frames(4, 30, 2, 1.0, 9), tmp_path / "extra.parquet"), "p", "pt")
+    r = _cli(svc, "datasets", "list", "p", "--source", "pt", "--json")
+    assert [d["name"] for d in json.loads(r.stdout)] == ["pt.parquet", "extra.parquet"]
+    r = _cli(svc, "datasets", "show", str(extra["id"]))
+    assert r.returncode == 0 and "observation.state" in r.stdout and "std" in r.stdout  # features, action stats
+    r = _cli(svc, "datasets", "delete", str(extra["id"]))  # no terminal to say yes: nothing deleted
+    assert r.returncode == 1 and "Aborted" in r.stderr and c.dataset(extra["id"])["id"] == extra["id"]
+    r = _cli(svc, "datasets", "delete", str(extra["id"]), "--yes")
+    assert r.returncode == 0 and f"deleted dataset {extra['id']}" in r.stdout
+    assert [d["name"] for d in c.datasets("p")] == ["pt.parquet"]
+    r = _cli(svc, "datasets", "delete", str(extra["id"]), "--yes")
+    assert r.returncode == 1 and f"no dataset with id {extra['id']}" in r.stderr
     r = _cli(svc, "train", "p", "--admission", "native", "--steps", "20", "--wait", "--json")
     assert r.returncode == 0, r.stderr
     job = json.loads(r.stdout)
