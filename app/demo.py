@@ -18,13 +18,24 @@ from e4p.client import Client
 SIM_TRAIN = {"lr": 3e-3, "batch_size": 256, "val_fraction": 0.0}  # the benchmark's converged setting
 
 
+def _probe_steps(c: Client, t_tm: dict) -> int | None:
+    """The training steps of the probe policy behind a t_tm (None: a given run, or curves posted)."""
+    if t_tm.get("job_id") is None:
+        return None
+    params = c.job(t_tm["job_id"])["params"]
+    return None if params.get("run_id") is not None else params.get("train_steps")
+
+
 def _diagnose(c: Client, project: str, probe_steps: int, say) -> dict:
-    """Both boundaries, diagnosing what is missing or stale (a re-run reuses them)."""
+    """Both boundaries, diagnosing what is missing or stale (a re-run reuses them, but not a t_tm
+    whose probe was trained for another number of steps: `--steps 500` then the default would
+    compare 3000-step runs with a boundary read off a 500-step policy)."""
     b = c.boundaries(project)
     jobs = []
     if b["t_pm"] is None:
         jobs.append(c.diagnose(project, "pm"))
-    if b["t_tm"] is None or b["t_tm"]["stale"]:
+    tm = b["t_tm"]
+    if tm is None or tm["stale"] or _probe_steps(c, tm) not in (None, probe_steps):
         # the reliance probe reads a pt-only policy trained with the same budget as the demo's runs
         jobs.append(c.diagnose(project, "tm", train_steps=probe_steps))
     for j in jobs:

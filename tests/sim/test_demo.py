@@ -32,3 +32,15 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
     assert "dashboard:" in again.stdout and "#project=demo" in again.stdout
     with service.client() as c:
         assert len(c.get("/projects/demo/datasets").json()) == 3
+        probes = [j["params"]["train_steps"] for j in c.get("/jobs", params={"kind": "diagnose_tm"}).json()]
+        assert probes == [60]  # the boundary stood
+    # another budget: t_tm is read again off a probe trained as long as the runs it is compared with
+    other = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "40", "--eval-episodes", "5",
+                            "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert other.returncode == 0, other.stderr[-3000:]
+    with service.client() as c:
+        probes = [j["params"]["train_steps"] for j in c.get("/jobs", params={"kind": "diagnose_tm"}).json()]
+        assert probes == [40, 60]  # newest first
+        assert json.loads(other.stdout)["boundaries"]["t_tm"]["job_id"] == c.get(
+            "/jobs", params={"kind": "diagnose_tm"}).json()[0]["id"]
+        assert len(c.get("/jobs", params={"kind": "diagnose_pm"}).json()) == 1
