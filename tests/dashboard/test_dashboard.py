@@ -120,6 +120,13 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     page.wait_for_function(f"document.getElementById('loss-caption').textContent === 'Loss curve of run {bare_run}'",
                            timeout=15000)
     assert page.evaluate("window.e4pCharts.loss.data.datasets.map(d => d.label)") == ["train loss"]
+    # the pt-only policy that diagnose_tm trains is listed as its probe, not as one more native run
+    probe = c.wait(c.diagnose("atx", "tm", train_steps=20, n_chunks=32, n_bootstrap=10), timeout=120,
+                   check=True)["result"]["run_id"]
+    page.reload()
+    page.wait_for_selector(f"#runs a[data-run='{probe}']", timeout=15000)
+    cells = {r: page.text_content(f"#runs tr:has(a[data-run='{r}']) td:nth-child(3)") for r in (probe, bare_run)}
+    assert cells == {probe: "native (t_tm probe)", bare_run: "native"}
     # a link to another project pasted into the open page: only its hash changes
     page.evaluate("location.hash = '#project=bare'")
     page.wait_for_function("document.getElementById('project-name').textContent === 'bare'", timeout=15000)
