@@ -124,17 +124,25 @@ def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int)
     return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
 
 
+def _dtype(t: pa.DataType) -> str:
+    """numpy's name for a number type (float32, as LeRobot's info.json and a zarr store say it;
+    Arrow says float), Arrow's for anything else (an image struct, a string)."""
+    if pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t):
+        return np.dtype(t.to_pandas_dtype()).name
+    return str(t)
+
+
 def _parquet_features(schema: pa.Schema, first: pa.RecordBatch | None) -> dict:
     feats = {}
     for f in schema:
         t = f.type
         if pa.types.is_fixed_size_list(t):
-            feats[f.name] = {"dtype": str(t.value_type), "shape": [t.list_size]}
+            feats[f.name] = {"dtype": _dtype(t.value_type), "shape": [t.list_size]}
         elif pa.types.is_list(t) or pa.types.is_large_list(t):
             width = len(first.column(f.name)[0]) if first is not None and first.num_rows else None
-            feats[f.name] = {"dtype": str(t.value_type), "shape": [width]}
+            feats[f.name] = {"dtype": _dtype(t.value_type), "shape": [width]}
         else:
-            feats[f.name] = {"dtype": str(t), "shape": [1]}
+            feats[f.name] = {"dtype": _dtype(t), "shape": [1]}
     return feats
 
 
@@ -153,7 +161,13 @@ def _parquet_batches(path: Path, keys: Keys, label: str) -> tuple[dict, bool, It
             raise DatasetError(f"required column is missing; the file has {sorted(names)}", file=label, column=col)
     has_task = TASK_KEY in names
     cols = [keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
-    features = _parquet_features(pf.schema_arrow, None)
+    # a variable-length list column (pandas writes vectors so) states no width: read it off the first row
+    lists = [f.name for f in pf.schema_arrow if pa.types.is_list(f.type) or pa.types.is_large_list(f.type)]
+    try:
+        first = next(pf.iter_batches(batch_size=1, columns=lists), None) if lists else None
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=0) from None
+    features = _parquet_features(pf.schema_arrow, first)
 
     def read(g: int) -> pa.Table | None:
         return pf.read_row_group(g, columns=cols) if g < pf.num_row_groups else None

@@ -26,7 +26,22 @@ def test_parquet_roundtrip_and_description(tmp_path, frames):
     np.testing.assert_allclose(got.actions, frames.actions)
     np.testing.assert_allclose(desc.action_stats["mean"], frames.actions.mean(0), atol=1e-5)
     np.testing.assert_allclose(desc.action_stats["std"], frames.actions.std(0), atol=1e-5)
-    assert desc.features["action"] == {"dtype": "float", "shape": [3]}
+    assert desc.features["action"] == {"dtype": "float32", "shape": [3]}  # numpy's names, as LeRobot's info.json
+    assert desc.features["episode_index"] == {"dtype": "int64", "shape": [1]}
+
+
+def test_vectors_written_as_variable_length_lists_are_described_with_their_width(tmp_path, frames):
+    # pandas (and most hand-written converters) store a vector column as list<double>, which states no width
+    table = pa.table({"action": pa.array(frames.actions.astype(np.float64).tolist()),
+                      "observation.state": pa.array(frames.context.tolist()),
+                      "episode_index": frames.episode, "frame_index": frames.frame_index,
+                      "observation.images.top": pa.array([{"bytes": b"png", "path": None}] * len(frames.episode))})
+    pq.write_table(table, tmp_path / "pandas.parquet")
+    desc, got = scan(tmp_path / "pandas.parquet", horizon=5, collect=True)
+    assert desc.features["action"] == {"dtype": "float64", "shape": [3]}
+    assert desc.features["observation.state"] == {"dtype": "float64", "shape": [2]}
+    assert desc.features["observation.images.top"]["dtype"].startswith("struct<bytes: binary")
+    np.testing.assert_allclose(got.actions, frames.actions, rtol=1e-6)
     assert desc.episode_length == {"min": 20, "max": 30, "mean": 25.0}
 
 
