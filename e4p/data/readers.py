@@ -146,6 +146,16 @@ def _parquet_features(schema: pa.Schema, first: pa.RecordBatch | None) -> dict:
     return feats
 
 
+def _first_row(pf: pq.ParquetFile, label: str) -> pa.RecordBatch | None:
+    """The first row of the variable-length list columns (pandas writes vectors so), whose
+    width the schema does not state."""
+    lists = [f.name for f in pf.schema_arrow if pa.types.is_list(f.type) or pa.types.is_large_list(f.type)]
+    try:
+        return next(pf.iter_batches(batch_size=1, columns=lists), None) if lists else None
+    except (pa.ArrowException, OSError) as e:
+        raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=0) from None
+
+
 def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(path)
@@ -153,31 +163,31 @@ def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
         raise DatasetError(f"not a readable Parquet file ({e})", file=label) from None
 
 
-def _parquet_batches(path: Path, keys: Keys, label: str) -> tuple[dict, bool, Iterator[Batch]]:
-    pf = _open_parquet(path, label)
-    names = set(pf.schema_arrow.names)
-    for col in (keys.action, *keys.context, EPISODE_KEY, FRAME_KEY):
-        if col not in names:
-            raise DatasetError(f"required column is missing; the file has {sorted(names)}", file=label, column=col)
+def _parquet_batches(path: Path, keys: Keys, label: str, *,
+                     describe: bool = True) -> tuple[dict, bool, Iterator[Batch]]:
+    """The file's features (with `describe`), whether it has task_index, and its batches. The file
+    is open only while its batches are read: a LeRobot v2.1 folder holds a file per episode,
+    more than a process may hold open at once (1024 by default)."""
+    with _open_parquet(path, label) as pf:
+        schema = pf.schema_arrow
+        names = set(schema.names)
+        for col in (keys.action, *keys.context, EPISODE_KEY, FRAME_KEY):
+            if col not in names:
+                raise DatasetError(f"required column is missing; the file has {sorted(names)}", file=label,
+                                   column=col)
+        features = _parquet_features(schema, _first_row(pf, label)) if describe else {}
     has_task = TASK_KEY in names
     cols = [keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
-    # a variable-length list column (pandas writes vectors so) states no width: read it off the first row
-    lists = [f.name for f in pf.schema_arrow if pa.types.is_list(f.type) or pa.types.is_large_list(f.type)]
-    try:
-        first = next(pf.iter_batches(batch_size=1, columns=lists), None) if lists else None
-    except (pa.ArrowException, OSError) as e:
-        raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=0) from None
-    features = _parquet_features(pf.schema_arrow, first)
-
-    def read(g: int) -> pa.Table | None:
-        return pf.read_row_group(g, columns=cols) if g < pf.num_row_groups else None
 
     def gen() -> Iterator[Batch]:
         row0 = 0
         # One row group at a time (pyarrow's iter_batches kept every decoded batch alive until
         # the file was done: peak memory ≈ file size), the next one read in a thread while this
         # one is checked: decoding, which releases the GIL, is half a scan's time.
-        with ThreadPoolExecutor(1, thread_name_prefix="parquet-prefetch") as pool:
+        with _open_parquet(path, label) as pf, ThreadPoolExecutor(1, thread_name_prefix="parquet-prefetch") as pool:
+            def read(g: int) -> pa.Table | None:
+                return pf.read_row_group(g, columns=cols) if g < pf.num_row_groups else None
+
             try:
                 coming = pool.submit(read, 0)
                 for g in range(pf.num_row_groups):
@@ -219,7 +229,7 @@ def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[
             raise DatasetError(f"meta/info.json is not valid JSON ({e})", file="meta/info.json") from None
     if not files:
         raise DatasetError("no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder", file=root.name)
-    opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)))) for f in files]
+    opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)), describe=i == 0)) for i, f in enumerate(files)]
     features = opened[0][1]
     has_task = opened[0][2]
     for f, feats, task, _ in opened[1:]:

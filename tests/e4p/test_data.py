@@ -1,4 +1,5 @@
 import json
+import resource
 import tarfile
 import zipfile
 
@@ -11,7 +12,7 @@ from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, make
                       write_lerobot, write_parquet, write_zarr, zip_folder)
 from e4p.data.normalize import column_mean_m2, column_min_max
 
-from ..helpers import make_frames
+from ..helpers import gaussian_frames, make_frames
 
 
 @pytest.fixture
@@ -43,6 +44,21 @@ def test_vectors_written_as_variable_length_lists_are_described_with_their_width
     assert desc.features["observation.images.top"]["dtype"].startswith("struct<bytes: binary")
     np.testing.assert_allclose(got.actions, frames.actions, rtol=1e-6)
     assert desc.episode_length == {"min": 20, "max": 30, "mean": 25.0}
+
+
+def test_a_lerobot_v21_folder_with_more_episode_files_than_a_process_may_open(tmp_path):
+    # v2.1 keeps one file per episode; a process may hold 1024 files open by default
+    frames = gaussian_frames(300, 6, 2, 1.0, 1)
+    root = write_lerobot(frames, tmp_path / "ds", version="v2.1")
+    assert len(list((root / "data").rglob("*.parquet"))) == 300
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (128, hard))
+    try:
+        desc, got = scan(root, horizon=3, collect=True)
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    assert desc.n_episodes == 300 and desc.features["action"] == {"dtype": "float32", "shape": [2]}
+    np.testing.assert_allclose(got.actions, frames.actions)
 
 
 @pytest.mark.parametrize("version", ["v3.0", "v2.1"])
