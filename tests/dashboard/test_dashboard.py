@@ -76,6 +76,12 @@ def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, pa
     assert "pt" in page.text_content("#datasets") and "pm" in page.text_content("#datasets")
     assert "diagnose_pm" in page.text_content("#jobs")
     assert page.text_content("#windows").startswith("pt: [0.000, 1.000]")
+    # on a phone-sized screen the charts stack and wide tables scroll in their box, not the page
+    page.set_viewport_size({"width": 400, "height": 900})
+    page.wait_for_timeout(300)
+    assert page.evaluate("document.documentElement.scrollWidth") <= 400
+    auc, rel = (page.locator("figure").nth(i).bounding_box() for i in (0, 1))
+    assert rel["y"] >= auc["y"] + auc["height"] and auc["width"] > 300
     assert page.errors == []
 
 
