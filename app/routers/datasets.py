@@ -30,6 +30,18 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset fil
                "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
 
 
+def _check_not_a_form(content_type: str | None) -> None:
+    """The two ways curl sends a file as a form: neither body is the file (a multipart body wraps
+    it in boundaries; -d strips its newlines, corrupting a binary file), so say how to send it."""
+    kind = (content_type or "").split(";")[0].strip().lower()
+    if kind == "multipart/form-data":
+        raise HTTPException(415, "the body is a multipart form (curl -F); send the file itself as the body: "
+                                 "curl --data-binary @FILE (or e4p upload FILE)")
+    if kind == "application/x-www-form-urlencoded":
+        raise HTTPException(415, "the body was sent as form data (curl -d, which drops a file's newline bytes); "
+                                 "send the file unchanged: curl --data-binary @FILE (or e4p upload FILE)")
+
+
 @router.post("/projects/{project}/datasets", status_code=201, openapi_extra=UPLOAD_BODY,
              responses={200: {"description": "the same bytes were already uploaded: the existing dataset"}})
 async def upload_dataset(project: str, request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
@@ -37,9 +49,11 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                          task_index: Annotated[int | None, Query(ge=0, le=2**31 - 1, description=TASK_INDEX)] = None,
                          content_digest: Annotated[str | None, Header()] = None,
                          idempotency_key: IdempotencyKey = None,
-                         content_length: Annotated[str | None, Header()] = None):
+                         content_length: Annotated[str | None, Header()] = None,
+                         content_type: Annotated[str | None, Header(include_in_schema=False)] = None):
     """Upload one dataset file as the request body; 201 once stored and validated."""
     require(key, "upload", project)
+    _check_not_a_form(content_type)
     with db.read() as s:
         proj = get_project(s, project)
     source = check_source(source)

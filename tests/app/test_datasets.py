@@ -128,6 +128,14 @@ BAD = {
     "non-utf8 name": (lambda tp: parquet_bytes(tp), {"name": b"caf\xe9".decode("latin-1").encode("latin-1")}, 422,
                       "UTF-8"),
     "not a dataset": (lambda tp: b"hello, this is text", {}, 422, "not a Parquet file, zip or tar"),
+    # curl's two form modes, as a new user first tries them: -F file=@pt.parquet, -d @pt.parquet
+    "multipart form (curl -F)": (lambda tp: b"--x\r\nContent-Disposition: form-data; name=file\r\n\r\n"
+                                 + parquet_bytes(tp) + b"\r\n--x--\r\n",
+                                 {"headers": {"Content-Type": "multipart/form-data; boundary=x"}}, 415,
+                                 "curl --data-binary @FILE"),
+    "form data (curl -d)": (lambda tp: parquet_bytes(tp).replace(b"\n", b"").replace(b"\r", b""),
+                            {"headers": {"Content-Type": "application/x-www-form-urlencoded"}}, 415,
+                            "drops a file's newline bytes"),
 }
 
 
