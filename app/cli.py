@@ -79,6 +79,14 @@ def _listen(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _address(host: str, port: int) -> str:
+    """The URL to open for a listening address: this machine's name for a wildcard address
+    (a browser elsewhere cannot open 0.0.0.0), an IPv6 address in brackets."""
+    if host in ("0.0.0.0", "::"):
+        host = socket.gethostname()
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
 def _exit_on_signal(signum, _frame):
     raise SystemExit(128 + signum)
 
@@ -100,9 +108,10 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     procs = None
     if workers > 0:
         procs = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(workers)])
-    base = f"http://{host}:{port}"
+    base = _address(host, port)
     print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "
-          f"database {settings.db_url.split('@')[-1]}   workers {workers}", flush=True)
+          f"database {settings.db_url.split('@')[-1]}   workers {workers}"
+          + (f"   (listening on every interface, {host})" if host in ("0.0.0.0", "::") else ""), flush=True)
     # uvicorn shuts down on SIGTERM, then raises the signal again for the exit status: with the
     # default handler that would end this process before the `finally` below stops the workers
     signal.signal(signal.SIGTERM, _exit_on_signal)

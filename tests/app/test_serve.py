@@ -34,3 +34,39 @@ def test_serve_and_worker_refuse_impossible_numbers_before_starting(tmp_path):
                            text=True, timeout=60)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "var" / "e4p.sqlite3").exists()
+
+
+def _free_port(family=socket.AF_INET, host="127.0.0.1") -> int:
+    with socket.socket(family) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _serve_and_read_address(tmp_path, host: str, port: int) -> str:
+    """Start `e4p serve --workers 0` on host:port; the dashboard address it prints, then stop it."""
+    env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--host", host, "--port", str(port),
+                             "--workers", "0"], env=env, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("e4p: dashboard "):
+                return line
+        raise AssertionError("e4p serve exited without printing its address")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_serve_prints_an_address_a_browser_can_open(tmp_path):
+    port = _free_port()
+    line = _serve_and_read_address(tmp_path, "0.0.0.0", port)  # a station's machine cannot open 0.0.0.0
+    assert line.startswith(f"e4p: dashboard http://{socket.gethostname()}:{port}/ ")
+    assert "listening on every interface, 0.0.0.0" in line
+    if not socket.has_ipv6:
+        return
+    try:
+        port = _free_port(socket.AF_INET6, "::1")
+    except OSError:
+        return  # no IPv6 loopback here
+    line = _serve_and_read_address(tmp_path, "::1", port)
+    assert line.startswith(f"e4p: dashboard http://[::1]:{port}/ ")  # was http://::1:port, not a URL
