@@ -11,6 +11,7 @@ from pathlib import Path
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from worker.registry import load_plugins
 
@@ -52,9 +53,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sweep.cancel()
         db.dispose()
 
-    app = FastAPI(title="e4p", version="0.1.0", lifespan=lifespan,
-                  description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
-                              "boundaries, train admission-controlled policies.")
+    # FastAPI's /docs would load Swagger UI from a CDN, blank on a lab network without internet
+    app = FastAPIOffline(title="e4p", version="0.1.0", lifespan=lifespan,
+                         description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
+                                     "boundaries, train admission-controlled policies.")
     app.state.settings, app.state.db, app.state.key_cache = settings, db, KeyCache()
     collector = QueueCollector(db)
     app.state.collector = collector

@@ -142,3 +142,24 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     row = page.locator("#datasets tr").nth(1).locator("td").all_text_contents()
     header = page.locator("#datasets tr").first.locator("th").all_text_contents()
     assert dict(zip(header, row))["task"] == "3"
+
+
+def test_the_api_docs_render_without_the_internet(service, page):
+    # a lab's network often reaches nothing outside: every request off this machine fails here
+    service.start_server(workers=0)
+    offsite = []
+
+    def only_local(route):
+        if route.request.url.startswith(service.url):
+            return route.continue_()
+        if route.request.resource_type != "image":  # ReDoc's footer logo may be missing; nothing else
+            offsite.append(route.request.url)
+        return route.abort()
+
+    page.route("**/*", only_local)
+    page.goto(service.url + "/docs")
+    page.wait_for_selector(".opblock-summary-path[data-path='/api/v1/projects/{project}/datasets']", timeout=20000)
+    assert page.locator(".opblock").count() > 20 and offsite == []
+    page.goto(service.url + "/redoc")
+    page.wait_for_function("document.body.innerText.includes('Upload Dataset')", timeout=20000)
+    assert offsite == []
