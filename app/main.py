@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import errno
 import json
 import logging
 from contextlib import asynccontextmanager
@@ -71,6 +72,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _unhandled(request: Request, exc: Exception):
         log.exception(json.dumps({"event": "unhandled", "path": request.url.path}))
         return JSONResponse({"detail": "internal error; the server logged it and is still serving"}, status_code=500)
+
+    # its own handler, not the catch-all above: that one answers and then re-raises to uvicorn,
+    # which drops the connection under a client still sending, so the client saw "connection
+    # reset" rather than the answer
+    @app.exception_handler(OSError)
+    async def _os_error(request: Request, exc: OSError):
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            return await _unhandled(request, exc)
+        # an upload (or its unpacking) that filled the disk: its files are removed already
+        log.error(json.dumps({"event": "disk_full", "path": request.url.path, "data_dir": str(settings.data_dir),
+                              "error": str(exc)}))
+        return JSONResponse({"detail": f"the server's disk is full ({exc.strerror}): nothing of this request was "
+                                       "kept; free space in the server's data folder, then send it again"},
+                            status_code=507)
 
     for r in (projects.router, datasets.router, uploads.router, jobs.router, results.router, runs.router,
               keys.router, keys.whoami_router, ops.router):

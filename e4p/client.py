@@ -252,6 +252,7 @@ class Client:
         bar = _progress_bar(size, f"upload {path.name}", progress)
         bar.update(offset)
         last: httpx.Response | None = None
+        stuck = 0  # PATCHes in a row that moved the offset nowhere
         try:
             with open(path, "rb") as f:
                 while offset < size:
@@ -268,12 +269,23 @@ class Client:
                         offset = int(last.headers["Upload-Offset"])
                         bar.n = offset
                         bar.refresh()
+                        stuck = 0
                         continue
                     if last is not None and 400 <= last.status_code < 500 and last.status_code not in (409, 423, 460):
                         self._remember(key, None)
                         raise E4PError(last.status_code, _detail(last), "PATCH", url)
-                    # lost connection, a 5xx, a wrong offset or a corrupted chunk: ask where we are, go on
-                    offset = self._tus_offset(url, tus)
+                    # lost connection, a 5xx, a wrong offset or a corrupted chunk: ask where we are and go
+                    # on, backing off as `request` does, and give up (resumable later) when nothing moves:
+                    # a server answering every PATCH with 507 (its disk full) was sent them in a busy loop
+                    moved = self._tus_offset(url, tus)
+                    stuck = 0 if moved > offset else stuck + 1
+                    offset = moved
+                    if stuck > self.retries:
+                        raise E4PError(last.status_code if last is not None else None,
+                                       _detail(last) if last is not None else "no answer", "PATCH",
+                                       f"{url} (at byte {offset} of {size}; e4p upload again resumes from there)")
+                    if stuck:
+                        time.sleep(min(self.backoff * 2 ** (stuck - 1), 10.0))
         finally:
             bar.close()
         self._remember(key, None)

@@ -277,6 +277,9 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
             raise HTTPException(413, f"chunk runs past the declared Upload-Length {up.length}") from None
         except ClientDisconnect:
             complete_chunk = False  # what reached the file stays (all but the last batch): offset = its size
+        except OSError:
+            f.truncate(start)  # the disk full (507): the chunk goes whole, and the space it had taken with it
+            raise
         f.flush()
         if checksum and (not complete_chunk or checksum[0].digest() != checksum[1]):
             f.truncate(start)  # an unverifiable or corrupt chunk is dropped whole

@@ -3,6 +3,9 @@
 import base64
 import hashlib
 import io
+import subprocess
+import tarfile
+import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 
@@ -11,9 +14,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from e4p.client import Client, E4PError
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import Service, make_frames, pg_database, tus_metadata
+from ..helpers import ADMIN, Service, make_frames, pg_database, tus_metadata
 
 
 @pytest.fixture
@@ -316,3 +320,57 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
     assert [d["name"] for d in api.get("/projects/p/datasets").json()] == ["teleop", "umi", "plug", "tm4", "pm5",
                                                                            "t.zarr.zip"]
     assert list(api.app_settings.tmp_dir.iterdir()) == []
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 16 MiB file system for the data folder (tmpfs; needs root, as CI and this machine's sessions are)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (not root)")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], check=True)
+
+
+def test_an_upload_that_fills_the_disk_is_a_507_and_leaves_nothing(small_disk, tmp_path):
+    svc = Service(small_disk / "var")
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            assert c.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+            big = write_parquet(make_frames(n_episodes=30, length=10_000, d=14, k=1), tmp_path / "big.parquet")
+            assert big.stat().st_size > 20 << 20  # random floats do not compress: more than the disk holds
+            r = c.post("/projects/p/datasets", params={"source": "pt"}, content=big.read_bytes())
+            assert r.status_code == 507, r.text
+            assert "disk is full" in r.json()["detail"] and "nothing of this request was kept" in r.json()["detail"]
+            assert list((small_disk / "var" / "tmp").iterdir()) == []  # the partial file went with it
+            assert c.get("/projects/p/datasets").json() == []
+            # an archive that fits, but not twice: the disk fills as it is unpacked, which is not the
+            # archive's fault (it read as "archive entry … is truncated", a 422)
+            folder = write_lerobot(make_frames(n_episodes=14, length=10_000, d=14, k=1), tmp_path / "ds")
+            with tarfile.open(tmp_path / "ds.tar", "w") as t:
+                t.add(folder, arcname="ds")
+            assert 9 << 20 < (tmp_path / "ds.tar").stat().st_size < 12 << 20
+            r = c.post("/projects/p/datasets", params={"source": "pt"}, content=(tmp_path / "ds.tar").read_bytes())
+            assert r.status_code == 507 and "disk is full" in r.json()["detail"], r.text
+            assert list((small_disk / "var" / "tmp").iterdir()) == []  # nor its unpacked half
+            # the server goes on, and the space is free again for an upload that fits
+            r = c.post("/projects/p/datasets", params={"source": "pt"},
+                       content=write_parquet(make_frames(), tmp_path / "small.parquet").read_bytes())
+            assert r.status_code == 201, r.text
+        # resumably, as e4p upload sends it: every chunk that no longer fits is a 507; the client gives
+        # up after its retries (it used to PATCH again at once, forever) saying why, resumable later
+        with Client(svc.url, ADMIN, state_dir=tmp_path / "state", retries=2, backoff=0.1) as station:
+            t0 = time.monotonic()
+            with pytest.raises(E4PError) as e:
+                station.upload(big, "p", "pt", chunk_size=2 << 20)
+            assert time.monotonic() - t0 < 30
+        assert e.value.status == 507 and "disk is full" in str(e.value) and "upload again resumes" in str(e.value)
+        (part,) = (small_disk / "var" / "uploads").glob("*.part")
+        assert part.stat().st_size % (2 << 20) == 0  # whole chunks only: the one that failed was dropped
+        n_507 = (small_disk / f"server-{svc.port}.log").read_text().count('"disk_full"')
+        assert 3 <= n_507 <= 6  # a try and two retries (of the PATCH, and maybe of one HEAD)
+    finally:
+        svc.close()
