@@ -6,8 +6,8 @@ more than the poll itself (an indexed read): answering it here, before the
 router, serves ~2× the polls per core. Only the plain success is answered
 here, by the same query (`poll_job`) and the same key cache as the route; any
 other case (no key or one not yet cached, a key that may not read the job, no
-such job, a malformed id) is passed on to the route, which gives the
-documented answer.
+such job, a malformed id, the database away) is passed on to the route, which
+gives the documented answer.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from types import SimpleNamespace
 
 from fastapi import HTTPException
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
 
 from .deps import MAX_ROW_ID, bearer_token, require
 from .routers.jobs import poll_job
@@ -55,6 +56,6 @@ class JobPollFastPath:
             if out is None:
                 return None
             require(principal, "read", out["project"])
-        except HTTPException:
+        except (HTTPException, OperationalError):  # the database away: the route answers that too (503)
             return None
         return JSONResponse(out)

@@ -13,6 +13,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
+from sqlalchemy.exc import OperationalError
 
 from worker.registry import load_plugins
 
@@ -36,7 +37,9 @@ async def _expire_uploads_every(db: Database, settings: Settings) -> None:
             if n := await asyncio.to_thread(uploads.expire_uploads, db, settings):
                 log.info(json.dumps({"event": "uploads_expired", "count": n,
                                      "after_hours": settings.upload_expiry_hours}))
-        except Exception:  # the database away for a moment: try again next time
+        except OperationalError as e:  # the database away for a moment: try again next time
+            log.warning(json.dumps({"event": "upload_expiry_error", "error": str(e.orig or e).splitlines()[0]}))
+        except Exception:
             log.exception(json.dumps({"event": "upload_expiry_error"}))
         await asyncio.sleep(period)
 
@@ -72,6 +75,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _unhandled(request: Request, exc: Exception):
         log.exception(json.dumps({"event": "unhandled", "path": request.url.path}))
         return JSONResponse({"detail": "internal error; the server logged it and is still serving"}, status_code=500)
+
+    @app.exception_handler(OperationalError)
+    async def _database_away(request: Request, exc: OperationalError):
+        # PostgreSQL restarting or failing over, SQLite locked past its busy timeout: the request may
+        # simply be sent again, which a 500 did not say (and each one logged a traceback)
+        log.error(json.dumps({"event": "database_unavailable", "path": request.url.path,
+                              "error": str(exc.orig or exc).splitlines()[0]}))
+        return JSONResponse({"detail": "the server's database is unavailable for the moment; nothing was changed, "
+                                       "try again shortly"}, status_code=503, headers={"Retry-After": "5"})
 
     # its own handler, not the catch-all above: that one answers and then re-raises to uvicorn,
     # which drops the connection under a client still sending, so the client saw "connection

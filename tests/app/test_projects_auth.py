@@ -107,3 +107,62 @@ def test_keys_on_the_command_line(tmp_path):
     assert json.loads(e4p("list").stdout)["revoked"] is True
     again = e4p("revoke", str(made["id"]))
     assert again.returncode != 0 and "no active key" in again.stderr
+
+
+def test_a_postgres_cut_off_under_a_running_server_is_a_503_then_recovers(tmp_path):
+    # the real server on PostgreSQL, a station's key cached and its job polled on the fast path;
+    # then the database refuses every connection (a restart or failover), then comes back
+    import psycopg
+
+    from ..helpers import ADMIN, PG_ADMIN_URL, Service, pg_database
+
+    made = pg_database()
+    if made is None:
+        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
+    url, drop = made
+    name = url.rsplit("/", 1)[1]
+    svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_PLUGINS="tests.plugins.sleepy")
+    admin = psycopg.connect(PG_ADMIN_URL, autocommit=True)
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            assert c.post("/projects", json={"name": "p"}).status_code == 201
+            job = c.post("/projects/p/jobs", json={"kind": "sleep", "params": {"seconds": 1}})
+            assert job.status_code == 202, job.text
+            job_id = job.json()["id"]
+            assert c.get(f"/jobs/{job_id}").status_code == 200  # the key cached: later polls take the fast path
+            admin.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS false')
+            admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (name,))
+            paths = ["/projects", "/projects/p", f"/jobs/{job_id}"]
+            for path in paths:
+                r = c.get(path)
+                assert r.status_code == 503, (path, r.text)  # was a 500 "internal error"
+                assert "database is unavailable" in r.json()["detail"] and r.headers["Retry-After"] == "5"
+            admin.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+            for path in paths:  # the pool reconnects: no restart needed
+                assert c.get(path).status_code == 200, path
+        assert "Traceback" not in svc.server.output() and svc.server.events("database_unavailable")
+    finally:
+        svc.close()
+        admin.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+        admin.close()
+        drop()
+
+
+def test_a_database_that_is_away_is_a_503_saying_to_try_again(tmp_path, caplog):
+    # PostgreSQL restarting or failing over: nothing listens where the database should be
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    from ..helpers import ADMIN, free_port
+
+    settings = Settings(data_dir=tmp_path / "var", admin_key=ADMIN,
+                        database_url=f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/e4p")
+    with TestClient(create_app(settings), base_url="http://testserver/api/v1",
+                    headers={"Authorization": f"Bearer {ADMIN}"}) as c:
+        for r in (c.get("/projects"), c.get("/jobs/1"), c.post("/projects", json={"name": "p"})):
+            assert r.status_code == 503, r.text  # was a 500 "internal error"
+            assert "database is unavailable" in r.json()["detail"] and r.headers["Retry-After"] == "5"
+    assert "database_unavailable" in caplog.text and "Traceback" not in caplog.text
