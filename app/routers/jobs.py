@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
 from sqlalchemy import bindparam, select
 
-from worker.registry import ParamError, get_kind
+from worker.registry import KINDS, ParamError, get_kind
 
 from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
@@ -110,6 +110,8 @@ def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
             raise HTTPException(422, f"status must be one of {list(JOB_STATUSES)}")
         q = q.where(Job.status == status)
     if kind is not None:
+        if kind not in KINDS:  # a misspelt filter found nothing, which read as "no such jobs"
+            raise HTTPException(422, f"kind must be one of {sorted(KINDS)}")
         q = q.where(Job.kind == kind)
     if before_id is not None:
         q = q.where(Job.id < before_id)

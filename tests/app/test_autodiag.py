@@ -31,6 +31,8 @@ def test_uploads_queue_coalesced_diagnoses_and_mark_t_tm_stale(api, tmp_path):
     assert api.get("/projects/p/boundaries").json()["t_tm"]["stale"] is True
     job = api.get("/jobs", params={"project": "p", "kind": "diagnose_pm"}).json()[0]
     assert job["params"]["pm_dataset_ids"] is None  # resolved when it runs: it covers later uploads
+    r = api.get("/jobs", params={"project": "p", "kind": "diagnose-pm"})  # misspelt: not an empty list
+    assert r.status_code == 422 and "'diagnose_pm'" in r.json()["detail"] and "'train'" in r.json()["detail"]
 
 
 def test_auto_diagnose_off_queues_nothing(api, tmp_path):
