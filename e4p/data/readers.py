@@ -214,7 +214,12 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
 # ---------------------------------------------------------------- LeRobot folder
 
 def _lerobot_files(root: Path) -> list[Path]:
-    return sorted(p for p in (root / "data").rglob("*.parquet")) if (root / "data").is_dir() else []
+    # not hidden files: macOS's tar and zip add an AppleDouble "._file-000.parquet" (extended
+    # attributes, not Parquet) beside each file, and Finder a __MACOSX/ folder
+    if not (root / "data").is_dir():
+        return []
+    return sorted(p for p in (root / "data").rglob("*.parquet")
+                  if not any(part.startswith(".") or part == "__MACOSX" for part in p.relative_to(root).parts))
 
 
 def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[Batch]]:

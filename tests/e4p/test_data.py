@@ -46,6 +46,19 @@ def test_vectors_written_as_variable_length_lists_are_described_with_their_width
     assert desc.episode_length == {"min": 20, "max": 30, "mean": 25.0}
 
 
+def test_a_lerobot_folder_tarred_on_a_mac_reads_without_its_appledouble_files(tmp_path, frames):
+    # macOS's tar stores each file's extended attributes as "._<name>" beside it
+    root = write_lerobot(frames, tmp_path / "ds")
+    for f in [*(root / "data").rglob("*.parquet"), root / "meta" / "info.json"]:
+        (f.parent / f"._{f.name}").write_bytes(b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X        ")
+    (root / "data" / ".DS_Store").write_bytes(b"\x00\x00\x00\x01Bud1")
+    with tarfile.open(tmp_path / "ds.tar.gz", "w:gz") as t:
+        t.add(root, arcname="ds")
+    desc, got = scan(tmp_path / "ds.tar.gz", horizon=5, collect=True, workdir=tmp_path)
+    assert desc.n_episodes == 3
+    np.testing.assert_allclose(got.actions, frames.actions)
+
+
 def test_a_lerobot_v21_folder_with_more_episode_files_than_a_process_may_open(tmp_path):
     # v2.1 keeps one file per episode; a process may hold 1024 files open by default
     frames = gaussian_frames(300, 6, 2, 1.0, 1)
