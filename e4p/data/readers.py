@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +33,11 @@ from .errors import DatasetError
 from .normalize import RunningStats
 
 BATCH_ROWS = 65536
+# The threads that read a Parquet file's next row group ahead, shared by every scan. Not a pool
+# per file: a scan left half-read (its batches refused) is finalised by the garbage collector in
+# whatever thread runs it, and a pool's shutdown there, joining its thread, deadlocked a thread
+# that was starting (the collector ran inside threading's own lock).
+_PREFETCH = ThreadPoolExecutor(4, thread_name_prefix="parquet-prefetch")
 EPISODE_KEY, FRAME_KEY, TASK_KEY = "episode_index", "frame_index", "task_index"
 
 
@@ -184,15 +189,16 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
         # One row group at a time (pyarrow's iter_batches kept every decoded batch alive until
         # the file was done: peak memory ≈ file size), the next one read in a thread while this
         # one is checked: decoding, which releases the GIL, is half a scan's time.
-        with _open_parquet(path, label) as pf, ThreadPoolExecutor(1, thread_name_prefix="parquet-prefetch") as pool:
+        with _open_parquet(path, label) as pf:
             def read(g: int) -> pa.Table | None:
                 return pf.read_row_group(g, columns=cols) if g < pf.num_row_groups else None
 
+            coming = None
             try:
-                coming = pool.submit(read, 0)
+                coming = _PREFETCH.submit(read, 0)
                 for g in range(pf.num_row_groups):
                     table = coming.result()
-                    coming = pool.submit(read, g + 1)
+                    coming = _PREFETCH.submit(read, g + 1)
                     for rb in table.to_batches(max_chunksize=BATCH_ROWS):
                         n = rb.num_rows
                         acts = _to_matrix(rb.column(keys.action), keys.action, label, row0)
@@ -207,6 +213,9 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
                     del table
             except (pa.ArrowException, OSError) as e:
                 raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=row0) from None
+            finally:
+                if coming is not None:
+                    wait([coming])  # never close the file under a read still running
 
     return features, has_task, gen()
 

@@ -1,5 +1,8 @@
 import json
+import os
 import resource
+import subprocess
+import sys
 import tarfile
 import zipfile
 
@@ -12,7 +15,7 @@ from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, make
                       write_lerobot, write_parquet, write_zarr, zip_folder)
 from e4p.data.normalize import column_mean_m2, column_min_max
 
-from ..helpers import gaussian_frames, make_frames
+from ..helpers import ROOT, gaussian_frames, make_frames
 
 
 @pytest.fixture
@@ -44,6 +47,29 @@ def test_vectors_written_as_variable_length_lists_are_described_with_their_width
     assert desc.features["observation.images.top"]["dtype"].startswith("struct<bytes: binary")
     np.testing.assert_allclose(got.actions, frames.actions, rtol=1e-6)
     assert desc.episode_length == {"min": 20, "max": 30, "mean": 25.0}
+
+
+def test_a_half_read_scan_collected_as_garbage_inside_threadings_lock_does_not_deadlock(tmp_path):
+    # A scan whose batches were refused part-way is left suspended; the garbage collector may
+    # finalise it anywhere, once inside threading's lock as a thread started. A read-ahead pool
+    # per file, shut down there, joined its thread under that lock: the full suite hung.
+    write_parquet(gaussian_frames(8, 20, 2, 1.0, 1), tmp_path / "a.parquet", row_group_size=40)
+    script = f"""
+import gc, threading
+from pathlib import Path
+from e4p.data.readers import Keys, _parquet_batches
+_, _, batches = _parquet_batches(Path({str(tmp_path / "a.parquet")!r}), Keys(), "a.parquet")
+next(batches)  # suspended with the next row group being read ahead
+cycle = [batches]
+cycle.append(cycle)  # only the collector frees it, as a traceback's frames do
+del batches, cycle
+with threading._shutdown_locks_lock:  # held where the collector ran in the hang
+    gc.collect()
+print("collected")
+"""
+    r = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=30,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0 and "collected" in r.stdout, r.stderr
 
 
 def test_a_lerobot_folder_tarred_on_a_mac_reads_without_its_appledouble_files(tmp_path, frames):
