@@ -146,6 +146,31 @@ def job_threads(setting: int, concurrency: int) -> int:
     return max(1, cpus // concurrency)
 
 
+def stop_on_signals(stop: threading.Event) -> None:
+    """Set `stop` on SIGTERM or SIGINT, from a thread of its own rather than the signal handler.
+
+    `stop.set()` inside a handler deadlocks when the signal lands while the main thread holds
+    the event's lock: inside `stop.wait()`, or inside the handler's own `set()` when a second
+    signal follows the first (killpg, systemd and `docker stop` signal the worker and its job
+    processes at once, and the worker then signals each job process itself). A job process hung
+    so until it was killed, spending the attempt its release was to save. Here the interpreter's
+    C-level handler writes the signal's number to a pipe, and a thread that reads it sets `stop`.
+    Call from the main thread."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: None)  # instead of the default (exit at once); takes no lock
+
+    def watch() -> None:
+        wanted = {int(signal.SIGTERM), int(signal.SIGINT)}
+        while not wanted & set(os.read(r, 64)):
+            pass
+        stop.set()
+
+    threading.Thread(target=watch, daemon=True, name="signals").start()
+
+
 def _child(index: int, worker_id: str, threads: int) -> None:
     # before anything imports torch (handlers load on first use): OpenMP sizes its pool once
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -155,8 +180,7 @@ def _child(index: int, worker_id: str, threads: int) -> None:
     # below the API's priority: a training job must not make station polls wait for a core
     os.nice(settings.worker_nice)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop)
     work(worker_id=worker_id, stop=stop)
 
 
@@ -222,12 +246,7 @@ def run_workers(concurrency: int = 1) -> None:
     queue = Queue(get_database(settings.db_url), settings.lease_seconds)
     ctx = mp.get_context("spawn")  # fresh interpreters: no torch or DB state shared through fork
     stopping = threading.Event()
-
-    def _stop(*_):
-        stopping.set()
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    stop_on_signals(stopping)
     threads = job_threads(settings.job_threads, concurrency)
     slots = [_Slot(ctx, i, threads) for i in range(concurrency)]
     log.info(json.dumps({"event": "workers_started", "concurrency": concurrency,

@@ -155,6 +155,38 @@ def test_cancel_queued_and_running_jobs(service):
         assert job["attempts"] == 1
 
 
+_SIGNAL_UNDER_THE_LOCK = """
+import os, signal, threading, time
+from worker.runner import stop_on_signals
+stop = threading.Event()
+{install}
+with stop._cond:  # this thread inside the event's lock, as inside stop.wait() or stop.set()
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(0.2)  # the Python-level handler runs here, still under the lock
+print("stopped" if stop.wait(10) else "not stopped")
+"""
+
+
+def test_a_sigterm_that_lands_while_the_stop_event_is_locked_still_stops_the_worker():
+    # A job process once hung on SIGTERM until killed: its handler called stop.set() while the
+    # interrupted thread held the event's lock (a second SIGTERM, from killpg then the worker,
+    # nested in the first handler's set()). The handler now takes no lock; a thread sets `stop`.
+    import subprocess
+    import sys
+
+    from ..helpers import ROOT
+
+    def run(install: str, timeout: float) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", _SIGNAL_UNDER_THE_LOCK.format(install=install)], cwd=ROOT,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
+                              timeout=timeout)
+
+    r = run("stop_on_signals(stop)", 30)
+    assert r.returncode == 0 and r.stdout.strip() == "stopped", r.stderr
+    with pytest.raises(subprocess.TimeoutExpired):  # the way it was: the process never gets past the lock
+        run("signal.signal(signal.SIGTERM, lambda *_: stop.set())", 5)
+
+
 def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
     service.start_server(workers=0)
     with service.client() as c:
