@@ -27,6 +27,25 @@ class Ingested:
     created: bool
 
 
+class OtherSource(DatasetError):
+    """These bytes are already a dataset of another source of the project: a 409."""
+
+    status = 409
+
+
+def check_one_source(db: Database, project: Project, source: str, sha256: str, label: str) -> None:
+    """One recording is one source: the same file as pt and pm would be indistinguishable (t_pm
+    reads 0, pm admitted everywhere), and as pt and tm both the target task and another. It is a
+    station's wrong --source, so say which dataset holds it."""
+    with db.read() as s:
+        other = s.scalars(select(Dataset).where(Dataset.project_id == project.id, Dataset.sha256 == sha256,
+                                                Dataset.source != source)).first()
+    if other is not None:
+        raise OtherSource(f"these bytes are already {other.source} dataset {other.id} ({other.name!r}) of project "
+                          f"{project.name!r}; one recording cannot also be {source}. If it was labelled wrongly, "
+                          f"delete dataset {other.id} and upload it again as {source}", file=label)
+
+
 def find_existing(db: Database, project_id: int, source: str, sha256: str) -> Dataset | None:
     with db.read() as s:
         return s.scalars(select(Dataset).where(Dataset.project_id == project_id, Dataset.source == source,
@@ -135,6 +154,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         existing = find_existing(db, project.id, source, sha256)
         if existing is not None:
             return Ingested(_same_task(existing, task_index), False)
+        check_one_source(db, project, source, sha256, label)
         flushed = store.flush_soon(temp)
         others = project_datasets(db, project)  # read once: the default task and the task checks
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
@@ -175,5 +195,5 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "project": project_name}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "blob_lock", "check_tasks", "dataset_out", "default_task", "find_existing",
+__all__ = ["DatasetError", "Ingested", "OtherSource", "blob_lock", "check_tasks", "dataset_out", "default_task", "find_existing",
            "ingest", "one_task", "project_datasets"]

@@ -71,4 +71,4 @@ def expected_sha256(content_digest: str | None) -> str | None:
 
 
 def dataset_error(e) -> HTTPException:
-    return HTTPException(422, e.to_dict())
+    return HTTPException(getattr(e, "status", 422), e.to_dict())  # 422, or the 409 of an OtherSource

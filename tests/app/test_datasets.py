@@ -53,11 +53,18 @@ def test_parquet_upload_describes_and_dedups(api, project, tmp_path):
     assert len(ds["stats"]["action_stats"]["mean"]) == 3
     again = upload(api, body)
     assert again.status_code == 200 and again.json()["id"] == ds["id"]
-    assert upload(api, body, source="pm").status_code == 201  # same bytes, other source: a new dataset
-    assert len(api.get("/projects/p/datasets").json()) == 2
+    # the same bytes as another source: a station's wrong --source (as pt and pm they would be
+    # indistinguishable: t_pm 0, pm admitted everywhere), refused naming the dataset that holds them
+    r = upload(api, body, source="pm")
+    assert r.status_code == 409, r.text
+    assert r.json()["detail"]["msg"].startswith(f"these bytes are already pt dataset {ds['id']} ('demo') of project "
+                                                "'p'; one recording cannot also be pm")
+    assert len(api.get("/projects/p/datasets").json()) == 1 and list(api.app_settings.tmp_dir.iterdir()) == []
     assert api.get(f"/datasets/{ds['id']}").json()["name"] == "demo"
     blob = api.app_settings.blobs_dir / "sha256" / ds["sha256"][:2] / ds["sha256"]
     assert blob.read_bytes() == body
+    assert api.delete(f"/datasets/{ds['id']}").status_code == 204  # relabelled: delete, upload again
+    assert upload(api, body, source="pm").status_code == 201
 
 
 @pytest.mark.parametrize("fmt", ["lerobot-v3.0", "lerobot-v2.1", "zarr"])
@@ -176,8 +183,9 @@ def test_body_over_the_limit_is_413(api, project, tmp_path):
 
 def test_delete_dataset_removes_unshared_blob(api, project, tmp_path):
     body = parquet_bytes(tmp_path)
+    assert api.post("/projects", json={"name": "q", "action_horizon": 5}).status_code == 201
     a = upload(api, body).json()
-    b = upload(api, body, source="pm").json()
+    b = upload(api, body, project="q").json()  # the same bytes in another project: one blob
     blob = api.app_settings.blobs_dir / "sha256" / a["sha256"][:2] / a["sha256"]
     assert api.delete(f"/datasets/{a['id']}").status_code == 204
     assert blob.exists()  # still held by b
