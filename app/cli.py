@@ -351,6 +351,11 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
                            "file of one task")] = None,
            resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Upload a dataset file or folder (a folder is packed on the fly), resumably."""
+    from e4p.data.readers import not_a_dataset
+
+    if path.is_dir() and (why := not_a_dataset(path)) is not None:
+        print(f"e4p: {path}: {why}", file=sys.stderr)
+        raise typer.Exit(2)
     with _client(url, key) as c:
         ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
     _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames",

@@ -30,6 +30,7 @@ from typing import Any, Callable
 import httpx
 
 from .data.archive import is_media
+from .data.readers import not_a_dataset
 from .data.writers import zip_folder
 from .hashing import sha256_file
 
@@ -163,6 +164,8 @@ class Client:
         renumbering a file of one task.
         """
         path = Path(path)
+        if path.is_dir() and (why := not_a_dataset(path)) is not None:
+            raise ValueError(f"{path}: {why}")  # before packing and sending what the server would refuse
         tmp = None
         try:
             if path.is_dir():

@@ -231,6 +231,23 @@ def _lerobot_files(root: Path) -> list[Path]:
                   if not any(part.startswith(".") or part == "__MACOSX" for part in p.relative_to(root).parts))
 
 
+def not_a_dataset(root: Path) -> str | None:
+    """Why a folder is neither a LeRobot dataset nor a zarr replay buffer, with what it holds
+    instead (several datasets, a dataset's own data/ folder, its entries); None when it is one.
+    The client asks before packing a folder, so a wrong one is not uploaded first."""
+    if _is_zarr(root) or _lerobot_files(root):
+        return None
+    entries = sorted(p.name for p in root.iterdir() if not p.name.startswith((".", "__MACOSX")))
+    datasets = [n for n in entries if (root / n / "data").is_dir() or _is_zarr(root / n)]
+    if datasets:
+        hint = f"it holds the datasets {datasets[:8]}: upload each one on its own"
+    elif root.name == "data" or any(n.startswith("chunk-") for n in entries):
+        hint = "it looks like a dataset's data/ folder: upload the folder that holds data/ and meta/"
+    else:
+        hint = f"it holds {entries[:8]}" if entries else "it is empty"
+    return f"no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder (nor a zarr replay buffer); {hint}"
+
+
 def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[Batch]]:
     files = _lerobot_files(root)
     info_path = root / "meta" / "info.json"
@@ -242,7 +259,7 @@ def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DatasetError(f"meta/info.json is not valid JSON ({e})", file="meta/info.json") from None
     if not files:
-        raise DatasetError("no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder", file=root.name)
+        raise DatasetError(not_a_dataset(root), file=root.name)
     opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)), describe=i == 0)) for i, f in enumerate(files)]
     features = opened[0][1]
     has_task = opened[0][2]

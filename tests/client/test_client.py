@@ -231,6 +231,12 @@ def test_station_cli(live, tmp_path):
                        (["diagnose", "p", "pt"], "'pt' is not one of")):
         r = _cli(svc, *args)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    for day in ("day1", "day2"):  # the folder above two datasets: refused before anything is packed or sent
+        write_lerobot(gaussian_frames(4, 30, 2, 1.0, 5), tmp_path / "station" / day)
+    r = _cli(svc, "upload", str(tmp_path / "station"), "--project", "p", "--source", "pt")
+    assert r.returncode == 2 and "it holds the datasets ['day1', 'day2']: upload each one" in r.stderr, r.stderr
+    with pytest.raises(ValueError, match="upload the folder that holds data/ and meta/"):
+        c.upload(tmp_path / "station" / "day1" / "data", "p", "pt")
     with socket.socket(socket.AF_UNIX) as sock:  # there, but open() fails (ENXIO): exit 1 with the reason
         sock.bind(str(tmp_path / "station.sock"))
         r = _cli(svc, "upload", str(tmp_path / "station.sock"), "--project", "p", "--source", "pt")

@@ -72,6 +72,17 @@ print("collected")
     assert r.returncode == 0 and "collected" in r.stdout, r.stderr
 
 
+def test_a_folder_that_is_not_a_dataset_says_what_to_upload_instead(tmp_path, frames):
+    write_lerobot(frames, tmp_path / "all" / "day1")
+    write_lerobot(frames, tmp_path / "all" / "day2")
+    with pytest.raises(DatasetError, match=r"it holds the datasets \['day1', 'day2'\]: upload each one"):
+        scan(tmp_path / "all", horizon=5)  # the folder above the datasets
+    with pytest.raises(DatasetError, match="a dataset's data/ folder: upload the folder that holds data/ and meta/"):
+        scan(tmp_path / "all" / "day1" / "data", horizon=5)
+    with pytest.raises(DatasetError, match=r"it holds \['episodes', 'info.json', 'tasks.parquet'\]"):
+        scan(tmp_path / "all" / "day1" / "meta", horizon=5)
+
+
 def test_a_lerobot_folder_tarred_on_a_mac_reads_without_its_appledouble_files(tmp_path, frames):
     # macOS's tar stores each file's extended attributes as "._<name>" beside it
     root = write_lerobot(frames, tmp_path / "ds")
