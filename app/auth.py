@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from .models import ApiKey, utcnow
+from .models import ApiKey, Project, utcnow
 
 SCOPES = ("read", "upload", "admin")
 
@@ -28,6 +28,12 @@ def create_key(session: Session, name: str, scopes: list[str], projects: list[st
     bad = [s for s in scopes if s not in SCOPES]
     if bad or not scopes:
         raise ValueError(f"scopes must be a non-empty subset of {list(SCOPES)}, got {scopes}")
+    if projects:
+        # a misspelt project made a key that could do nothing, and said nothing
+        have = set(session.scalars(select(Project.name)))
+        if missing := [p for p in projects if p not in have]:
+            raise ValueError(f"no project named {', '.join(map(repr, missing))} (the projects are "
+                             f"{sorted(have)}); create it first, or name an existing one")
     key = key or "e4p_" + secrets.token_urlsafe(32)
     row = ApiKey(name=name, prefix=key[:10], key_hash=hash_key(key), scopes=list(scopes), projects=projects)
     session.add(row)

@@ -163,7 +163,12 @@ def keys_create(name: Annotated[str, typer.Option()],
     from .auth import create_key
 
     with _db().write() as s:
-        key, row = create_key(s, name, scopes.split(","), [p for p in projects.split(",") if p] if projects else None)
+        try:
+            key, row = create_key(s, name, [x.strip() for x in scopes.split(",")],
+                                  [p.strip() for p in projects.split(",") if p.strip()] if projects else None)
+        except ValueError as e:  # a misspelt scope or project: nothing created
+            print(f"e4p: {e}", file=sys.stderr)
+            raise typer.Exit(2) from None
         print(json.dumps({"id": row.id, "name": row.name, "scopes": row.scopes, "projects": row.projects,
                           "key": key}))
 

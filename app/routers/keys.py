@@ -21,7 +21,10 @@ def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: Idempo
     if (replayed := replay(db, key.key_id, idempotency_key, "POST /keys")) is not None:
         return replayed
     with db.write() as s:
-        secret, row = create_key(s, body.name, list(body.scopes), body.projects)
+        try:
+            secret, row = create_key(s, body.name, list(body.scopes), body.projects)
+        except ValueError as e:  # a project that does not exist
+            raise HTTPException(422, str(e)) from None
         out = KeyOut.model_validate(row).model_dump(mode="json")
     # a retry must not make a second key, and its answer cannot be kept: it holds the secret,
     # stored nowhere in plain text. The retry learns which key the first try made instead.

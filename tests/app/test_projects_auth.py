@@ -85,7 +85,7 @@ def test_the_api_process_does_not_load_torch():
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
-def test_keys_on_the_command_line(tmp_path):
+def test_keys_on_the_command_line(api, tmp_path):
     import json
     import os
     import subprocess
@@ -99,12 +99,20 @@ def test_keys_on_the_command_line(tmp_path):
         return subprocess.run([sys.executable, "-m", "app.cli", "keys", *args], env=env, capture_output=True,
                               text=True, cwd=ROOT)
 
+    # mistakes are usage errors naming them, and create nothing: a key for a misspelt project could do nothing
+    for args, says in ((["--projects", "atx"], "no project named 'atx' (the projects are [])"),
+                       (["--scopes", "uplod"], "scopes must be a non-empty subset")):
+        r = e4p("create", "--name", "station-1", *args)
+        assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = api.post("/keys", json={"name": "s", "scopes": ["read"], "projects": ["atx"]})  # and over HTTP
+    assert r.status_code == 422 and "no project named 'atx'" in r.json()["detail"]
+    assert api.post("/projects", json={"name": "atx"}).status_code == 201
     made = json.loads(e4p("create", "--name", "station-1", "--scopes", "upload,read", "--projects", "atx").stdout)
     assert made["key"].startswith("e4p_") and made["scopes"] == ["upload", "read"] and made["projects"] == ["atx"]
     listed = [json.loads(line) for line in e4p("list").stdout.splitlines()]
-    assert [k["name"] for k in listed] == ["station-1"] and "key" not in listed[0]
+    assert [k["name"] for k in listed] == ["admin (E4P_ADMIN_KEY)", "station-1"] and "key" not in listed[1]
     assert e4p("revoke", str(made["id"])).returncode == 0
-    assert json.loads(e4p("list").stdout)["revoked"] is True
+    assert json.loads(e4p("list").stdout.splitlines()[1])["revoked"] is True
     again = e4p("revoke", str(made["id"]))
     assert again.returncode != 0 and "no active key" in again.stderr
 
