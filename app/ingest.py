@@ -33,13 +33,12 @@ class OtherSource(DatasetError):
     status = 409
 
 
-def check_one_source(db: Database, project: Project, source: str, sha256: str, label: str) -> None:
+def check_one_source(s, project: Project, source: str, sha256: str, label: str) -> None:
     """One recording is one source: the same file as pt and pm would be indistinguishable (t_pm
     reads 0, pm admitted everywhere), and as pt and tm both the target task and another. It is a
-    station's wrong --source, so say which dataset holds it."""
-    with db.read() as s:
-        other = s.scalars(select(Dataset).where(Dataset.project_id == project.id, Dataset.sha256 == sha256,
-                                                Dataset.source != source)).first()
+    station's wrong --source, so say which dataset holds it. `s` is a session."""
+    other = s.scalars(select(Dataset).where(Dataset.project_id == project.id, Dataset.sha256 == sha256,
+                                            Dataset.source != source)).first()
     if other is not None:
         raise OtherSource(f"these bytes are already {other.source} dataset {other.id} ({other.name!r}) of project "
                           f"{project.name!r}; one recording cannot also be {source}. If it was labelled wrongly, "
@@ -154,7 +153,8 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
         existing = find_existing(db, project.id, source, sha256)
         if existing is not None:
             return Ingested(_same_task(existing, task_index), False)
-        check_one_source(db, project, source, sha256, label)
+        with db.read() as s:  # before the validating read; again below, under the blob's lock
+            check_one_source(s, project, source, sha256, label)
         flushed = store.flush_soon(temp)
         others = project_datasets(db, project)  # read once: the default task and the task checks
         desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
@@ -172,6 +172,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
                 # the blob's lock, also taken by a delete of the last dataset holding these bytes:
                 # either that delete counts this row, or the blob is already gone and placed again here
                 db.lock(s, blob_lock(sha256))
+                check_one_source(s, project, source, sha256, label)  # a concurrent upload as another source
                 store.place(temp, sha256)
                 s.add(row)
                 s.flush()
