@@ -290,9 +290,9 @@ def projects_create(
             help="uploads queue the diagnoses they call for [default: yes]")] = None,
         url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Create a project (admin key); what is not given takes the server's default."""
-    given = {"action_key": action_key, "action_horizon": action_horizon, "sigma": sigma,
-             "n_flow_times": n_flow_times, "auto_diagnose": auto_diagnose,
-             "context_keys": None if context_keys is None else [k.strip() for k in context_keys.split(",") if k.strip()]}
+    keys = None if context_keys is None else [k.strip() for k in context_keys.split(",") if k.strip()]
+    given = {"action_key": action_key, "context_keys": keys, "action_horizon": action_horizon, "sigma": sigma,
+             "n_flow_times": n_flow_times, "auto_diagnose": auto_diagnose}
     with _client(url, key) as c:
         p = _run(lambda: c.create_project(name, **{k: v for k, v in given.items() if v is not None}))
     _print(p, as_json, lambda x: _table([x], PROJECT_COLUMNS, "project"))

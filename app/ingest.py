@@ -196,5 +196,5 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "project": project_name}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "OtherSource", "blob_lock", "check_tasks", "dataset_out", "default_task", "find_existing",
-           "ingest", "one_task", "project_datasets"]
+__all__ = ["DatasetError", "Ingested", "OtherSource", "blob_lock", "check_tasks", "dataset_out", "default_task",
+           "find_existing", "ingest", "one_task", "project_datasets"]

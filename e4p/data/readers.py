@@ -325,7 +325,8 @@ def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Ba
             try:
                 mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
             except Exception as e:  # a chunk file missing, truncated or not decodable
-                raise DatasetError(f"cannot read rows {lo}–{hi} of the replay buffer ({e})", file=label, row=lo) from None
+                raise DatasetError(f"cannot read rows {lo}–{hi} of the replay buffer ({e})", file=label,
+                                   row=lo) from None
             yield Batch(mats[0], np.concatenate(mats[1:], 1) if len(mats) > 1 else np.zeros((hi - lo, 0), np.float32),
                         episode[lo:hi], frame[lo:hi], label, lo)
 
