@@ -81,10 +81,19 @@ def pack_folder(folder: Path, dest_dir: Path) -> Path:
     return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False, skip=is_media)
 
 
+def _server_root(url: str) -> str:
+    """The server's root URL from what a person types: http:// added when no scheme is given
+    (as curl does), and the API's own /api/v1 taken off (a 404 on every call otherwise)."""
+    url = url.strip().rstrip("/")
+    if "://" not in url:
+        url = "http://" + url
+    return url.removesuffix(API).rstrip("/")
+
+
 class Client:
     def __init__(self, base_url: str, api_key: str, *, timeout: float = 60.0, retries: int = 5,
                  backoff: float = 0.5, state_dir: str | Path | None = None, transport=None):
-        self.base_url = base_url.rstrip("/")
+        self.base_url = _server_root(base_url)
         self.retries, self.backoff = retries, backoff
         self.state_dir = Path(state_dir or os.environ.get("E4P_STATE_DIR") or Path.home() / ".cache" / "e4p")
         self.http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {api_key}"},
@@ -122,7 +131,8 @@ class Client:
             return r
         if isinstance(last, E4PError):
             raise last
-        raise E4PError(None, f"no answer after {self.retries + 1} tries: {last}", method, path)
+        raise E4PError(None, f"{last}, {self.retries + 1} tries at {self.base_url} (is e4p serve running there? "
+                             "the address is --url, E4P_URL or the config file's url)", method, path)
 
     def _json(self, method: str, path: str, **kw):
         return self.request(method, path, **kw).json()

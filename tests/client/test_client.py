@@ -98,6 +98,20 @@ def test_every_call_of_the_contract(live, tmp_path):
     assert e.value.status == 404
 
 
+def test_the_server_address_as_people_type_it(live, tmp_path):
+    svc, _ = live
+    host_port = svc.url.removeprefix("http://")
+    for typed in (svc.url + "/api/v1/", host_port, f" {svc.url}/ "):  # the API's path (was a 404), no scheme
+        with Client(typed, ADMIN, state_dir=tmp_path) as c:
+            assert c.base_url == svc.url and c.projects() == []
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        nobody = f"http://127.0.0.1:{s.getsockname()[1]}"
+    with Client(nobody, ADMIN, retries=1, backoff=0.01, state_dir=tmp_path) as c, pytest.raises(E4PError) as e:
+        c.projects()
+    assert e.value.status is None and f"2 tries at {nobody} (is e4p serve running there?" in str(e.value)
+
+
 def test_refusals_carry_the_servers_message(live, tmp_path):
     svc, c = live
     c.create_project("p", action_horizon=2, auto_diagnose=False)
