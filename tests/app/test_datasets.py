@@ -378,7 +378,8 @@ def test_an_upload_that_fills_the_disk_is_a_507_and_leaves_nothing(small_disk, t
         assert e.value.status == 507 and "disk is full" in str(e.value) and "upload again resumes" in str(e.value)
         (part,) = (small_disk / "var" / "uploads").glob("*.part")
         assert part.stat().st_size % (2 << 20) == 0  # whole chunks only: the one that failed was dropped
-        n_507 = (small_disk / f"server-{svc.port}.log").read_text().count('"disk_full"')
-        assert 3 <= n_507 <= 6  # a try and two retries (of the PATCH, and maybe of one HEAD)
+        log = (small_disk / f"server-{svc.port}.log").read_text().splitlines()
+        patches = [line for line in log if '"disk_full"' in line and '"/api/v1/uploads/' in line]
+        assert len(patches) == 3  # the PATCH and its two retries, backing off between them
     finally:
         svc.close()
