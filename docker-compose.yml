@@ -4,6 +4,8 @@
 x-e4p: &e4p
   build: .
   image: e4p:latest
+  # started again when they exit: an api that came up before PostgreSQL was ready, a host reboot
+  restart: unless-stopped
   volumes: ["e4p-data:/data"]
   environment:
     E4P_DATA_DIR: /data
