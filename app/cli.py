@@ -79,10 +79,13 @@ def _listen(host: str, port: int) -> socket.socket:
     return sock
 
 
+WILDCARD_HOSTS = ("0.0.0.0", "::")  # every interface, IPv4 or IPv6
+
+
 def _address(host: str, port: int) -> str:
     """The URL to open for a listening address: this machine's name for a wildcard address
     (a browser elsewhere cannot open 0.0.0.0), an IPv6 address in brackets."""
-    if host in ("0.0.0.0", "::"):
+    if host in WILDCARD_HOSTS:
         host = socket.gethostname()
     return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
@@ -111,7 +114,7 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     base = _address(host, port)
     print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "
           f"database {settings.db_url.split('@')[-1]}   workers {workers}"
-          + (f"   (listening on every interface, {host})" if host in ("0.0.0.0", "::") else ""), flush=True)
+          + (f"   (listening on every interface, {host})" if host in WILDCARD_HOSTS else ""), flush=True)
     # uvicorn shuts down on SIGTERM, then raises the signal again for the exit status: with the
     # default handler that would end this process before the `finally` below stops the workers
     signal.signal(signal.SIGTERM, _exit_on_signal)
@@ -356,13 +359,12 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
                            "file of one task")] = None,
            resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Upload a dataset file or folder (a folder is packed on the fly), resumably."""
-    from e4p.data.readers import not_a_dataset
-
-    if path.is_dir() and (why := not_a_dataset(path)) is not None:
-        print(f"e4p: {path}: {why}", file=sys.stderr)
-        raise typer.Exit(2)
     with _client(url, key) as c:
-        ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
+        try:
+            ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
+        except ValueError as e:  # a folder that is not a dataset, refused before anything is sent
+            print(f"e4p: {e}", file=sys.stderr)
+            raise typer.Exit(2) from None
     _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames",
                                                "size_bytes", "sha256"], "dataset"))
 

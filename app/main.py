@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import errno
 import json
 import logging
 from contextlib import asynccontextmanager
@@ -15,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from sqlalchemy.exc import OperationalError
 
+from e4p.data.errors import disk_full
 from worker.registry import load_plugins
 
 from .db import Database
@@ -28,6 +28,11 @@ log = logging.getLogger("e4p.api")
 STATIC = Path(__file__).parent / "static"
 
 
+def _first_line(e: OperationalError) -> str:
+    """The driver's own message, without SQLAlchemy's SQL echo and background link."""
+    return str(e.orig or e).splitlines()[0]
+
+
 async def _expire_uploads_every(db: Database, settings: Settings) -> None:
     """Remove expired tus uploads now and then (at start, then a quarter of the expiry
     period apart, at most an hour): a station that gives up never asks for its upload again."""
@@ -38,7 +43,7 @@ async def _expire_uploads_every(db: Database, settings: Settings) -> None:
                 log.info(json.dumps({"event": "uploads_expired", "count": n,
                                      "after_hours": settings.upload_expiry_hours}))
         except OperationalError as e:  # the database away for a moment: try again next time
-            log.warning(json.dumps({"event": "upload_expiry_error", "error": str(e.orig or e).splitlines()[0]}))
+            log.warning(json.dumps({"event": "upload_expiry_error", "error": _first_line(e)}))
         except Exception:
             log.exception(json.dumps({"event": "upload_expiry_error"}))
         await asyncio.sleep(period)
@@ -81,7 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # PostgreSQL restarting or failing over, SQLite locked past its busy timeout: the request may
         # simply be sent again, which a 500 did not say (and each one logged a traceback)
         log.error(json.dumps({"event": "database_unavailable", "path": request.url.path,
-                              "error": str(exc.orig or exc).splitlines()[0]}))
+                              "error": _first_line(exc)}))
         return JSONResponse({"detail": "the server's database is unavailable for the moment; nothing was changed, "
                                        "try again shortly"}, status_code=503, headers={"Retry-After": "5"})
 
@@ -90,7 +95,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # reset" rather than the answer
     @app.exception_handler(OSError)
     async def _os_error(request: Request, exc: OSError):
-        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+        if not disk_full(exc):
             return await _unhandled(request, exc)
         # an upload (or its unpacking) that filled the disk: its files are removed already
         log.error(json.dumps({"event": "disk_full", "path": request.url.path, "data_dir": str(settings.data_dir),

@@ -171,9 +171,13 @@ def stop_on_signals(stop: threading.Event) -> None:
     threading.Thread(target=watch, daemon=True, name="signals").start()
 
 
+# what torch's OpenMP and the BLAS libraries read for their thread pools
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
 def _child(index: int, worker_id: str, threads: int) -> None:
     # before anything imports torch (handlers load on first use): OpenMP sizes its pool once
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    for var in THREAD_VARS:
         os.environ[var] = str(threads)
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")

@@ -9,14 +9,13 @@ camera streams (`videos/`, `images/`) are skipped: the readers never open them.
 
 from __future__ import annotations
 
-import errno
 import os
 import shutil
 import tarfile
 import zipfile
 from pathlib import Path, PurePosixPath
 
-from .errors import DatasetError
+from .errors import DatasetError, disk_full
 
 # Ratios above this are not seen in real Parquet or zarr data, which is
 # already compressed; they are the signature of a zip bomb.
@@ -88,11 +87,6 @@ def unpack(path: Path, dest: Path, *, max_bytes: int = DEFAULT_MAX_UNPACKED, lab
     return dest
 
 
-def _disk_full(e: BaseException) -> bool:
-    """This machine's disk filling as it unpacks: its trouble, not a corrupt archive's."""
-    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)
-
-
 def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
     try:
         zf = zipfile.ZipFile(path)
@@ -129,7 +123,7 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
                             raise DatasetError(f"archive unpacks to more than {max_bytes} bytes", file=label)
                         out.write(block)
             except (zipfile.BadZipFile, EOFError, OSError) as e:
-                if _disk_full(e):
+                if disk_full(e):
                     raise
                 raise DatasetError(f"archive entry {info.filename!r} is corrupt: {e}", file=label) from None
 
@@ -166,7 +160,7 @@ def _unpack_tar(path: Path, dest: Path, label: str, max_bytes: int) -> None:
                 with src, open(target, "wb") as out:
                     shutil.copyfileobj(src, out, 1 << 20)
             except (tarfile.TarError, EOFError, OSError) as e:
-                if _disk_full(e):
+                if disk_full(e):
                     raise
                 raise DatasetError(f"archive entry {m.name!r} is truncated: {e}", file=label) from None
             os.chmod(target, 0o644)

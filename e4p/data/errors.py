@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+
 
 class DatasetError(ValueError):
     def __init__(self, message: str, *, file: str | None = None, column: str | None = None,
@@ -13,3 +15,8 @@ class DatasetError(ValueError):
 
     def to_dict(self) -> dict:
         return {"msg": str(self), "file": self.file, "column": self.column, "row": self.row}
+
+
+def disk_full(e: BaseException) -> bool:
+    """This machine's disk (or quota) filling: its trouble, not a corrupt upload's."""
+    return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)

@@ -25,6 +25,7 @@ from e4p.hashing import sha256_file as file_sha256
 from e4p.policy import FlowPolicy
 
 from ..context import Stop
+from ..runner import THREAD_VARS
 from ..training import checkpoint_step, execute, summary
 from .common import dataset_files, load_project
 
@@ -153,7 +154,7 @@ def _torchrun(ctx, spec: dict, nproc: int, on_event, lock) -> tuple[FlowPolicy, 
     # the job's CPU threads (worker.runner.job_threads) shared among its ranks
     omp = os.environ.get("OMP_NUM_THREADS", "")
     per_rank = str(max(1, (int(omp) if omp.isdigit() else 1) // nproc))
-    env = {**os.environ, **{v: per_rank for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}}
+    env = {**os.environ, **{v: per_rank for v in THREAD_VARS}}
     log = open(run_dir / "torchrun.log", "ab")
     proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc),
                              "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
