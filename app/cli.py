@@ -275,8 +275,8 @@ def _print(obj, as_json: bool, show) -> None:
 
 
 PROJECT_COLUMNS = ["name", "action_key", "context_keys", "action_horizon", "sigma", "n_flow_times", "auto_diagnose"]
-DATASET_COLUMNS = ["id", "project", "source", "name", "format", "n_episodes", "n_frames", "size_bytes", "task_index",
-                   "created_at"]
+DATASET_COLUMNS = ["id", "project", "source", "name", "format", "n_episodes", "n_frames", "fps", "size_bytes",
+                   "task_index", "created_at"]
 
 
 @projects_cli.command("create")
@@ -330,6 +330,8 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
         st = d["stats"]["action_stats"]
         _table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
                ["dim", "mean", "std", "min", "max"], "action")
+        for note in d["stats"].get("notes", []):
+            print(f"note: {note}")
     _print(d, as_json, show)
 
 
@@ -365,7 +367,7 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
         except ValueError as e:  # a folder that is not a dataset, refused before anything is sent
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
-    _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames",
+    _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames", "fps",
                                                "size_bytes", "sha256"], "dataset"))
 
 

@@ -14,6 +14,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from e4p.data import DatasetError, Keys, scan
+from e4p.data.rate import same_rate
 
 from .db import Database
 from .models import Dataset, Project
@@ -124,6 +125,20 @@ def check_tasks(datasets: list, source: str, desc, label: str) -> None:
                            f"pt's task. Upload it with task_index={want} {how}", file=label, column="task_index")
 
 
+def check_rate(datasets: list, desc, horizon: int, label: str) -> None:
+    """Every dataset of a project at one frame rate, where both rates are known: an action chunk is
+    `horizon` frames, so at another rate it is another span of the motion (e4p.data.rate)."""
+    if desc.fps is None:
+        return
+    for i, src, st in datasets:
+        fps = st.get("fps")
+        if fps is not None and not same_rate(fps, desc.fps):
+            raise DatasetError(f"this dataset is recorded at {desc.fps:g} fps but the project's {src} dataset {i} "
+                               f"at {fps:g} fps: a chunk of {horizon} frames would span {horizon / desc.fps:.2f} s "
+                               f"of motion here and {horizon / fps:.2f} s there, so the sources would differ by "
+                               f"speed alone. Resample it to {fps:g} fps before uploading", file=label)
+
+
 def blob_lock(sha256: str) -> str:
     return f"blob:{sha256}"
 
@@ -163,6 +178,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
                        default_task_index=default_task(others, source) if task_index is None else None)
         check_layout(db, project, desc, label)
         check_tasks(others, source, desc, label)
+        check_rate(others, desc, project.action_horizon, label)
         flushed.result()  # the file is on disk before its row can say so
         row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
                       format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
@@ -192,9 +208,10 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
 def dataset_out(ds: Dataset, project_name: str) -> dict:
     from .schemas import DatasetOut
 
-    return DatasetOut.model_validate({**{c: getattr(ds, c) for c in DatasetOut.model_fields if c != "project"},
-                                      "project": project_name}).model_dump(mode="json")
+    columns = (c for c in DatasetOut.model_fields if c not in ("project", "fps"))
+    return DatasetOut.model_validate({**{c: getattr(ds, c) for c in columns}, "project": project_name,
+                                      "fps": ds.stats.get("fps")}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "OtherSource", "blob_lock", "check_tasks", "dataset_out", "default_task",
-           "find_existing", "ingest", "one_task", "project_datasets"]
+__all__ = ["DatasetError", "Ingested", "OtherSource", "blob_lock", "check_rate", "check_tasks", "dataset_out",
+           "default_task", "find_existing", "ingest", "one_task", "project_datasets"]

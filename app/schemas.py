@@ -65,6 +65,7 @@ class DatasetOut(Out):
     features: dict
     stats: dict
     task_index: int | None = None  # given at upload to a file without a task_index column
+    fps: float | None = None  # frames per second (meta/info.json or the timestamps); None where not known
     created_by: int | None = None  # the id of the key that uploaded it
     created_at: datetime
 

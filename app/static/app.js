@@ -105,7 +105,7 @@ async function refresh() {
   $("windows").innerHTML = Object.entries(win).map(([s, w]) => `${s}: ${w ? `[${fmt(w[0])}, ${fmt(w[1])}]` : "–"}`).join("<br>");
   drawAuc(auc, b.t_pm); drawReliance(rel, b.t_tm);
   table($("datasets"), [["id", (d) => d.id], ["source", (d) => d.source], ["name", (d) => esc(d.name)],
-    ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
+    ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["fps", (d) => d.fps ?? "–"], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
     ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")]],
     [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
   const admin = state.me && state.me.scopes.includes("admin");

@@ -31,6 +31,7 @@ from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
 from .chunks import Frames
 from .errors import DatasetError
 from .normalize import RunningStats
+from .rate import FrameRate, info_fps
 
 BATCH_ROWS = 65536
 # The threads that read a Parquet file's next row group ahead, shared by every scan. Not a pool
@@ -38,7 +39,7 @@ BATCH_ROWS = 65536
 # whatever thread runs it, and a pool's shutdown there, joining its thread, deadlocked a thread
 # that was starting (the collector ran inside threading's own lock).
 _PREFETCH = ThreadPoolExecutor(4, thread_name_prefix="parquet-prefetch")
-EPISODE_KEY, FRAME_KEY, TASK_KEY = "episode_index", "frame_index", "task_index"
+EPISODE_KEY, FRAME_KEY, TASK_KEY, TIME_KEY = "episode_index", "frame_index", "task_index", "timestamp"
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,7 @@ class Batch:
     frame_index: np.ndarray  # [n]
     file: str
     row0: int  # row of the first frame within `file`
+    timestamp: np.ndarray | None = None  # [n] seconds, where the data has them (the frame rate)
 
 
 @dataclass
@@ -90,6 +92,7 @@ class Description:
     episode_length: dict
     has_task_index: bool = False
     task_index: int | None = None  # the task given to the file: appended, or its one task renumbered (open_batches)
+    fps: float | None = None  # frames per second (meta/info.json, or the timestamps); None where not known
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -151,6 +154,14 @@ def _parquet_features(schema: pa.Schema, first: pa.RecordBatch | None) -> dict:
     return feats
 
 
+def _timestamps(col: pa.Array) -> np.ndarray | None:
+    """A timestamp column as float64 seconds (float32 would round a wall-clock time to minutes);
+    None where it is not a plain number column without gaps."""
+    if col.null_count or not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
+        return None
+    return np.asarray(col.to_numpy(zero_copy_only=False), np.float64)
+
+
 def _first_row(pf: pq.ParquetFile, label: str) -> pa.RecordBatch | None:
     """The first row of the variable-length list columns (pandas writes vectors so), whose
     width the schema does not state."""
@@ -181,8 +192,9 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
                 raise DatasetError(f"required column is missing; the file has {sorted(names)}", file=label,
                                    column=col)
         features = _parquet_features(schema, _first_row(pf, label)) if describe else {}
-    has_task = TASK_KEY in names
-    cols = [keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
+    has_task, has_time = TASK_KEY in names, TIME_KEY in names
+    cols = ([keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
+            + ([TIME_KEY] if has_time else []))
 
     def gen() -> Iterator[Batch]:
         row0 = 0
@@ -208,7 +220,8 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
                         context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
                         ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
                         fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
-                        yield Batch(acts, context, ep, fr, label, row0)
+                        ts = _timestamps(rb.column(TIME_KEY)) if has_time else None
+                        yield Batch(acts, context, ep, fr, label, row0, ts)
                         row0 += n
                     del table
             except (pa.ArrowException, OSError) as e:
@@ -248,16 +261,19 @@ def not_a_dataset(root: Path) -> str | None:
     return f"no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder (nor a zarr replay buffer); {hint}"
 
 
-def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[Batch]]:
+def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, float | None, Iterator[Batch]]:
+    """The folder's format, features, whether it has task_index, its fps (meta/info.json's) and batches."""
     files = _lerobot_files(root)
     info_path = root / "meta" / "info.json"
-    version = "lerobot"
+    version, fps = "lerobot", None
     if info_path.exists():
         try:
             info = json.loads(info_path.read_text())
-            version = f"lerobot-{info.get('codebase_version', 'unknown')}"
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DatasetError(f"meta/info.json is not valid JSON ({e})", file="meta/info.json") from None
+        if not isinstance(info, dict):
+            raise DatasetError("meta/info.json is not a JSON object", file="meta/info.json")
+        version, fps = f"lerobot-{info.get('codebase_version', 'unknown')}", info_fps(info)
     if not files:
         raise DatasetError(not_a_dataset(root), file=root.name)
     opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)), describe=i == 0)) for i, f in enumerate(files)]
@@ -271,7 +287,7 @@ def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, Iterator[
         for _, _, _, batches in opened:
             yield from batches
 
-    return version, features, has_task, gen()
+    return version, features, has_task, fps, gen()
 
 
 # ---------------------------------------------------------------- zarr replay buffer
@@ -307,6 +323,16 @@ def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Ba
 
     arrays = [find(keys.action)] + [find(k) for k in keys.context]
     n = int(ends[-1]) if len(ends) else 0
+    # diffusion_policy's and UMI's buffers may hold a time per frame, which gives the frame rate;
+    # one that is not that (or cannot be opened) gives none, and is not a reason to refuse the data
+    times = None
+    if TIME_KEY in have:
+        try:
+            times = data[TIME_KEY]
+        except Exception:
+            pass
+        if times is not None and (times.ndim != 1 or times.shape[0] != n):
+            times = None
     features = {}
     for name, arr in arrays:
         if arr.shape[0] != n:
@@ -324,11 +350,12 @@ def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Ba
             hi = min(lo + BATCH_ROWS, n)
             try:
                 mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
+                ts = np.asarray(times[lo:hi], np.float64) if times is not None else None
             except Exception as e:  # a chunk file missing, truncated or not decodable
                 raise DatasetError(f"cannot read rows {lo}–{hi} of the replay buffer ({e})", file=label,
                                    row=lo) from None
             yield Batch(mats[0], np.concatenate(mats[1:], 1) if len(mats) > 1 else np.zeros((hi - lo, 0), np.float32),
-                        episode[lo:hi], frame[lo:hi], label, lo)
+                        episode[lo:hi], frame[lo:hi], label, lo, ts)
 
     return features, gen()
 
@@ -362,7 +389,8 @@ def _renumbered(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
 def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
                  max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None,
                  task_index: int | None = None, default_task_index: int | None = None):
-    """Yield (format, features, has_task_index, batch iterator) for any supported upload.
+    """Yield (format, features, has_task_index, fps, batch iterator) for any supported upload;
+    `fps` is the rate the dataset declares (LeRobot's meta/info.json), or None.
 
     A `task_index` column, when the file has one (`has_task_index`), is the
     context's last value. `task_index`, when given, is the task the file shows:
@@ -373,12 +401,13 @@ def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path |
     scratch folder under `workdir`, removed when the block exits. `label` names
     the file in errors (the uploader's file name rather than a temporary one).
     """
-    with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as (fmt, features, has_task, batches):
+    with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as (fmt, features, has_task, fps,
+                                                                                 batches):
         if has_task and task_index is not None:
             batches = _renumbered(batches, task_index)
         elif not has_task and (fill := default_task_index if task_index is None else task_index) is not None:
             batches = _with_task(batches, fill)
-        yield fmt, features, has_task, batches
+        yield fmt, features, has_task, fps, batches
 
 
 @contextmanager
@@ -393,7 +422,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
                 raise DatasetError("the file is empty", file=label)
             if head == b"PAR1":
                 features, has_task, batches = _parquet_batches(path, keys, label)
-                yield "parquet", features, has_task, batches
+                yield "parquet", features, has_task, None, batches
                 return
             if archive_kind(path) is None:
                 raise DatasetError("not a Parquet file, zip or tar archive", file=label)
@@ -407,10 +436,9 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
             raise DatasetError("no such file or folder", file=str(path))
         if _is_zarr(root) or _is_zarr(root.parent):
             features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys, label)
-            yield "zarr", features, False, batches
+            yield "zarr", features, False, None, batches
         else:
-            fmt, features, has_task, batches = _lerobot_batches(root, keys)
-            yield fmt, features, has_task, batches
+            yield _lerobot_batches(root, keys)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -495,10 +523,15 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     v = _Validator(keys)
     act_stats = ctx_stats = None
     kept: list[Batch] = []
+    rate, timed = FrameRate(), True  # timed: every batch so far came with timestamps
     with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes, label=label,
-                      task_index=task_index, default_task_index=default_task_index) as (fmt, feats, task, batches):
+                      task_index=task_index, default_task_index=default_task_index) as (fmt, feats, task, fps, batches):
         for b in batches:
             v.check(b)
+            if b.timestamp is None:
+                timed = False
+            elif timed and fps is None:  # a declared rate is not second-guessed
+                rate.update(b.episode, b.timestamp)
             if act_stats is None:
                 act_stats, ctx_stats = RunningStats(b.actions.shape[1]), RunningStats(b.context.shape[1])
             act_stats.update(b.actions)
@@ -506,13 +539,17 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
             if collect:
                 kept.append(b)
     v.finish(horizon)
+    notes = []
+    if fps is None and timed:
+        fps, why = rate.fps()
+        notes += [why] if why else []
     applied = task_index if task_index is not None or task else default_task_index
     lengths = np.asarray(list(v.lengths.values()))
     desc = Description(
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
-        has_task_index=task or applied is not None, task_index=applied)
+        has_task_index=task or applied is not None, task_index=applied, fps=fps, notes=notes)
     frames = None
     if collect:
         frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),

@@ -127,9 +127,10 @@ def zip_folder(folder: str | Path, dest: str | Path, *, top: bool = True, compre
     return dest
 
 
-def write_zarr(frames: Frames, path: str | Path, *, state_key: str = "state") -> Path:
+def write_zarr(frames: Frames, path: str | Path, *, state_key: str = "state", fps: float | None = None) -> Path:
     """A diffusion_policy replay buffer (zarr v2 layout: data/<key>, meta/episode_ends),
-    zipped when `path` ends in `.zip` like UMI's `dataset.zarr.zip`."""
+    zipped when `path` ends in `.zip` like UMI's `dataset.zarr.zip`; with `fps`, a
+    `data/timestamp` array as diffusion_policy's real-robot buffers hold."""
     import zarr
 
     path = Path(path)
@@ -138,6 +139,8 @@ def write_zarr(frames: Frames, path: str | Path, *, state_key: str = "state") ->
     data, meta = g.create_group("data"), g.create_group("meta")
     data.create_array("action", data=np.ascontiguousarray(frames.actions, np.float32))
     data.create_array(state_key, data=np.ascontiguousarray(frames.context, np.float32))
+    if fps is not None:
+        data.create_array("timestamp", data=frames.frame_index / fps)
     ends = np.asarray([e for _, _, e in frames.episode_bounds()], np.int64)
     meta.create_array("episode_ends", data=ends)
     if path.suffix == ".zip":

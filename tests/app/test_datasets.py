@@ -82,6 +82,31 @@ def test_archive_formats(api, project, tmp_path, fmt):
     assert list(api.app_settings.tmp_dir.iterdir()) == []
 
 
+def test_a_source_at_another_frame_rate_is_refused_naming_both_rates(api, project, tmp_path):
+    def lerobot(seed, fps):
+        root = write_lerobot(make_frames(seed=seed), tmp_path / f"ds{seed}", fps=fps)
+        return zip_folder(root, tmp_path / f"ds{seed}.zip").read_bytes()
+
+    pt = upload(api, lerobot(1, 30))
+    assert pt.status_code == 201 and pt.json()["fps"] == 30.0
+    # a UMI gripper's 60 fps beside 30 fps teleop: a chunk of 5 frames is half the motion
+    r = upload(api, lerobot(2, 60), source="pm", name="umi.zip")
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"] == {
+        "msg": f"this dataset is recorded at 60 fps but the project's pt dataset {pt.json()['id']} at 30 fps: a chunk "
+               "of 5 frames would span 0.08 s of motion here and 0.17 s there, so the sources would differ by speed "
+               "alone. Resample it to 30 fps before uploading (file 'umi.zip')", "file": "umi.zip", "column": None,
+        "row": None}
+    assert stored(api)[0] == 1 and list(api.app_settings.tmp_dir.iterdir()) == []
+    # NTSC's 29.97 is 30; a buffer without times is not checked (and says it has no rate)
+    ntsc = upload(api, lerobot(3, 29.97), source="pm")
+    assert ntsc.status_code == 201 and ntsc.json()["fps"] == pytest.approx(29.97)
+    untimed = write_zarr(make_frames(seed=4), tmp_path / "c.zarr.zip").read_bytes()
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "c", "task_index": 1}, content=untimed)
+    assert r.status_code == 201, r.text
+    assert r.json()["fps"] is None
+
+
 def test_content_digest_and_idempotency_key(api, project, tmp_path):
     body = parquet_bytes(tmp_path)
     good = "sha-256=:" + base64.b64encode(hashlib.sha256(body).digest()).decode() + ":"

@@ -193,6 +193,50 @@ def test_zarr_with_camera_frames_in_a_codec_not_installed_reads_its_numeric_arra
     assert e.value.row == 0
 
 
+def _without_timestamps(path):
+    pq.write_table(pq.read_table(path).drop(["timestamp"]), path)
+    return path
+
+
+@pytest.mark.parametrize("write, fps", [
+    (lambda f, p: write_parquet(f, p / "a.parquet", fps=60), 60.0),  # the timestamp column
+    (lambda f, p: write_lerobot(f, p / "ds", version="v2.1", fps=15), 15.0),  # meta/info.json
+    (lambda f, p: write_lerobot(f, p / "ds", version="v3.0", fps=50), 50.0),
+    (lambda f, p: write_zarr(f, p / "b.zarr.zip", fps=10), 10.0),  # data/timestamp
+    (lambda f, p: write_zarr(f, p / "b.zarr.zip"), None),  # a buffer without times: not known
+    (lambda f, p: _without_timestamps(write_parquet(f, p / "a.parquet")), None),
+])
+def test_the_frame_rate_comes_from_info_json_or_the_timestamps(tmp_path, frames, write, fps):
+    desc, _ = scan(write(frames, tmp_path), Keys("action", ("observation.state",)), horizon=5, workdir=tmp_path)
+    assert desc.fps == fps and desc.notes == []
+
+
+def test_the_declared_rate_wins_and_timestamps_that_cannot_give_one_give_none(tmp_path, frames):
+    ds = write_lerobot(frames, tmp_path / "ds", fps=30)
+    info = json.loads((ds / "meta" / "info.json").read_text())
+    (ds / "meta" / "info.json").write_text(json.dumps({**info, "fps": 25}))
+    assert scan(ds, horizon=5)[0].fps == 25.0
+
+    table = pq.read_table(write_parquet(frames, tmp_path / "a.parquet", fps=30))
+    rng = np.random.default_rng(0)
+    jitter = table["timestamp"].to_numpy() + rng.uniform(-0.004, 0.004, table.num_rows)  # a teleop rig's clock
+    pq.write_table(table.set_column(2, "timestamp", pa.array(jitter)), tmp_path / "b.parquet")
+    assert abs(scan(tmp_path / "b.parquet", horizon=5)[0].fps - 30) < 0.5
+
+    # wall-clock seconds stored as float32 round to 128 s: an episode of one second has no duration
+    wall = (1.76e9 + frames.frame_index / 30 + frames.episode * 10).astype(np.float32)
+    pq.write_table(table.set_column(2, "timestamp", pa.array(wall)), tmp_path / "c.parquet")
+    desc, _ = scan(tmp_path / "c.parquet", horizon=5)
+    assert desc.fps is None and desc.notes == ["timestamps do not increase within every episode: the frame rate "
+                                               "is not known"]
+    # one episode at another rate than the rest: which is the dataset's is not known
+    mixed = np.where(frames.episode == 1, frames.frame_index / 60, frames.frame_index / 30)
+    pq.write_table(table.set_column(2, "timestamp", pa.array(mixed)), tmp_path / "d.parquet")
+    desc, _ = scan(tmp_path / "d.parquet", horizon=5)
+    assert desc.fps is None and desc.notes == ["episodes' timestamps give rates from 30 to 60 fps: the frame rate "
+                                               "is not known"]
+
+
 def test_a_given_task_fills_a_file_without_task_index_and_renumbers_a_file_of_one_task(tmp_path, frames):
     keys = Keys("action", ("observation.state",))
     umi = write_zarr(frames, tmp_path / "umi.zarr.zip")
