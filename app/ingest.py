@@ -133,10 +133,13 @@ def check_rate(datasets: list, desc, horizon: int, label: str) -> None:
     for i, src, st in datasets:
         fps = st.get("fps")
         if fps is not None and not same_rate(fps, desc.fps):
+            step = round(desc.fps / fps)
+            how = (f" (every {step}{'nd' if step == 2 else 'rd' if step == 3 else 'th'} frame of each episode)"
+                   if step >= 2 and same_rate(desc.fps / step, fps) else "")
             raise DatasetError(f"this dataset is recorded at {desc.fps:g} fps but the project's {src} dataset {i} "
                                f"at {fps:g} fps: a chunk of {horizon} frames would span {horizon / desc.fps:.2f} s "
                                f"of motion here and {horizon / fps:.2f} s there, so the sources would differ by "
-                               f"speed alone. Resample it to {fps:g} fps before uploading", file=label)
+                               f"speed alone. Resample it to {fps:g} fps{how} before uploading", file=label)
 
 
 def blob_lock(sha256: str) -> str:
