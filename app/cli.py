@@ -399,6 +399,17 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
 
 
 @cli.command()
+def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """The worker processes the server has seen (admin key): alive, or when last seen; `e4p worker` starts one."""
+    with _client(url, key) as c:
+        rows = _run(c.workers)
+    _print(rows, as_json, lambda r: _table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
+                                           "workers"))
+    if not as_json and not any(w["alive"] for w in rows):
+        print("e4p: no worker is running: queued jobs wait until one starts (e4p worker)", file=sys.stderr)
+
+
+@cli.command()
 def cancel(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Cancel a job: a queued one never starts, a running one stops within seconds."""
     with _client(url, key) as c:

@@ -67,7 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                          description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
                                      "boundaries, train admission-controlled policies.")
     app.state.settings, app.state.db, app.state.key_cache = settings, db, KeyCache()
-    collector = QueueCollector(db)
+    collector = QueueCollector(db, settings.lease_seconds)
     app.state.collector = collector
     for old in list(getattr(REGISTRY, "_e4p_collectors", [])):
         REGISTRY.unregister(old)

@@ -18,22 +18,26 @@ UPLOAD_BYTES = Counter("e4p_upload_bytes_total", "Bytes received in dataset uplo
 
 
 class QueueCollector:
-    """Jobs by status, counted when Prometheus scrapes (one cheap GROUP BY)."""
+    """Jobs by status and the workers alive, counted when Prometheus scrapes (two cheap queries)."""
 
-    def __init__(self, db):
-        self.db = db
+    def __init__(self, db, lease_seconds: float):
+        self.db, self.lease_seconds = db, lease_seconds
 
     def collect(self):
         from sqlalchemy import func, select
 
         from .models import JOB_STATUSES, Job
+        from .workers import count_alive
 
         g = GaugeMetricFamily("e4p_jobs", "Jobs by status", labels=["status"])
         with self.db.read() as s:
             counts = dict(s.execute(select(Job.status, func.count()).group_by(Job.status)).all())
+            alive = count_alive(s, self.lease_seconds)
         for st in JOB_STATUSES:
             g.add_metric([st], counts.get(st, 0))
         yield g
+        # 0 while jobs are queued is the alert: nothing will run them
+        yield GaugeMetricFamily("e4p_workers_alive", "Worker processes seen within a lease", value=alive)
 
 
 access_log = logging.getLogger("e4p.http")

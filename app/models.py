@@ -114,6 +114,20 @@ class Job(Base):
     finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
 
 
+class Worker(Base):
+    """A worker process's presence: written when it starts and every heartbeat while it lives (idle or
+    running a job), removed when it stops cleanly. One not seen for a lease is gone (killed, machine lost)."""
+
+    __tablename__ = "workers"
+    id: Mapped[str] = mapped_column(String(100), primary_key=True)  # the worker id jobs record
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    kinds: Mapped[list] = mapped_column(JSON)  # the job kinds it claims
+    job_id: Mapped[int | None] = mapped_column(Integer, nullable=True)  # the job it runs now
+    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    seen_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, index=True)
+
+
 class IdempotencyRecord(Base):
     """The first answer to a POST carrying an Idempotency-Key, replayed on retries."""
 

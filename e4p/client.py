@@ -18,6 +18,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import logging
 import os
 import shutil
 import sys
@@ -36,6 +37,9 @@ from .hashing import sha256_file
 
 API = "/api/v1"
 TERMINAL = ("succeeded", "failed", "cancelled")
+# a job queued this long makes `wait` ask the server whether any worker is alive to run it
+ASK_FOR_WORKERS_AFTER_S = 10.0
+log = logging.getLogger("e4p.client")
 
 
 class E4PError(Exception):
@@ -88,6 +92,33 @@ def _server_root(url: str) -> str:
     if "://" not in url:
         url = "http://" + url
     return url.removesuffix(API).rstrip("/")
+
+
+class _NoWorkerWatch:
+    """Whether a job waits in the queue of a server with no worker alive: asked of /healthz every
+    10 s once the job has been queued 10 s (a worker takes a job within a second of its poll)."""
+
+    def __init__(self, client: "Client"):
+        self.client = client
+        self.queued_since = self.asked = None
+        self.none = self.told = False
+
+    def stranded(self, job: dict) -> bool:
+        now = time.monotonic()
+        if job["status"] != "queued":
+            self.queued_since, self.none = None, False
+        elif self.queued_since is None:
+            self.queued_since = now
+        elif now - self.queued_since >= ASK_FOR_WORKERS_AFTER_S and (
+                self.asked is None or now - self.asked >= ASK_FOR_WORKERS_AFTER_S):
+            self.asked = now
+            self.none = self.client.healthz().get("workers") == 0  # an older server does not say: no news
+        return self.none
+
+    def tell(self) -> bool:
+        """True the first time only."""
+        first, self.told = not self.told, True
+        return first
 
 
 class Client:
@@ -337,6 +368,10 @@ class Client:
     def job(self, job_id: int) -> dict:
         return self._json("GET", f"/jobs/{job_id}")
 
+    def workers(self) -> list[dict]:
+        """The worker processes the server has seen in the last day, and whether each is alive (admin)."""
+        return self._json("GET", "/workers")
+
     def jobs(self, project: str | None = None, status: str | None = None, kind: str | None = None,
              limit: int = 100) -> list[dict]:
         q = {k: v for k, v in {"project": project, "status": status, "kind": kind, "limit": limit}.items() if v}
@@ -349,7 +384,9 @@ class Client:
              progress: bool | None = None, on_update: Callable[[dict], None] | None = None,
              check: bool = False) -> dict:
         """Poll a job until it ends (backing off to `max_poll` seconds); returns the final job.
-        With `check`, a job that ended other than succeeded raises E4PError with its error."""
+        With `check`, a job that ended other than succeeded raises E4PError with its error.
+        A job still queued after 10 s while the server has no worker alive is said so, once
+        (on the progress bar, or as a warning of the `e4p.client` logger), and waited for."""
         from tqdm import tqdm
 
         job_id = job["id"] if isinstance(job, dict) else int(job)
@@ -357,10 +394,20 @@ class Client:
                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
         deadline = None if timeout is None else time.monotonic() + timeout
         delay = poll
+        watch = _NoWorkerWatch(self)
         try:
             while True:
                 j = self.job(job_id)
                 bar.n = round(100 * j["progress"])
+                if watch.stranded(j):
+                    j = {**j, "message": "queued, and no worker is running to take it"}
+                    if watch.tell():
+                        say = (f"job {job_id} is queued and the server has no worker running: start one "
+                               "(`e4p worker`, or `e4p serve --workers 1`) and the job will run")
+                        if bar.disable:
+                            log.warning(say)
+                        else:
+                            bar.write(f"e4p: {say}", file=sys.stderr)
                 bar.set_postfix_str(f"{j['status']}: {j['message']}"[:80])
                 if on_update:
                     on_update(j)

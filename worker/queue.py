@@ -10,13 +10,19 @@ expired and another worker holds the job, the first one can no longer finish it.
 
 from __future__ import annotations
 
+import os
+import socket
 from dataclasses import dataclass
 from datetime import timedelta
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import and_, delete, func, or_, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 
 from app.db import Database
-from app.models import Job, utcnow
+from app.models import Job, Worker, utcnow
+
+# a worker not seen for this long is forgotten (one seen within a lease is alive; app.workers)
+FORGET_WORKERS_AFTER = timedelta(days=1)
 
 
 @dataclass
@@ -50,7 +56,22 @@ class Queue:
                     job.status = "failed"
                     job.error = (f"lease expired on attempt {job.attempts} of {job.max_attempts}: the worker "
                                  "stopped heartbeating (killed, or its machine lost); giving up")
+            s.execute(delete(Worker).where(Worker.seen_at < now - FORGET_WORKERS_AFTER))
         return len(jobs)
+
+    def seen(self, worker_id: str, kinds: list[str]) -> None:
+        """Say that this worker process is alive and idle (its presence row, written or renewed)."""
+        now = utcnow()
+        insert = sqlite.insert if self.db.sqlite else postgresql.insert
+        stmt = insert(Worker).values(id=worker_id, host=socket.gethostname()[:255], pid=os.getpid(), kinds=kinds,
+                                     job_id=None, started_at=now, seen_at=now)
+        with self.db.write() as s:
+            s.execute(stmt.on_conflict_do_update(index_elements=[Worker.id], set_={"seen_at": now, "job_id": None}))
+
+    def gone(self, worker_id: str) -> None:
+        """Forget a worker process that stopped (or that its supervisor saw die)."""
+        with self.db.write() as s:
+            s.execute(delete(Worker).where(Worker.id == worker_id))
 
     def claim(self, worker_id: str, kinds: list[str] | None = None) -> Claimed | None:
         now = utcnow()
@@ -85,6 +106,7 @@ class Queue:
         with self.db.write() as s:
             row = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)
                             .returning(Job.cancel_requested)).first()
+            s.execute(update(Worker).where(Worker.id == worker_id).values(seen_at=now, job_id=job_id))
         return (row is not None, bool(row[0]) if row else False)
 
     def finish(self, job_id: int, worker_id: str, status: str, *, result: dict | None = None,

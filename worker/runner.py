@@ -85,23 +85,31 @@ def work(settings: Settings | None = None, *, worker_id: str | None = None, stop
     queue = Queue(db, settings.lease_seconds)
     worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
     stop = stop or threading.Event()
+    kinds = sorted(KINDS)
     done = 0
     last_reap = 0.0
-    while not stop.is_set() and (max_jobs is None or done < max_jobs):
+    try:
+        while not stop.is_set() and (max_jobs is None or done < max_jobs):
+            try:
+                if time.monotonic() - last_reap > settings.heartbeat_seconds:
+                    queue.seen(worker_id, kinds)  # while a job runs, its heartbeat says so
+                    queue.reap()
+                    last_reap = time.monotonic()
+                claimed = queue.claim(worker_id, kinds)
+            except Exception as e:  # database unavailable for a moment: wait and retry
+                log.warning(json.dumps({"event": "claim_error", "error": str(e)}))
+                stop.wait(settings.poll_seconds * 4)
+                continue
+            if claimed is None:
+                stop.wait(settings.poll_seconds)
+                continue
+            execute(queue, claimed, worker_id, settings, stop)
+            done += 1
+    finally:
         try:
-            if time.monotonic() - last_reap > settings.heartbeat_seconds:
-                queue.reap()
-                last_reap = time.monotonic()
-            claimed = queue.claim(worker_id, sorted(KINDS))
-        except Exception as e:  # database unavailable for a moment: wait and retry
-            log.warning(json.dumps({"event": "claim_error", "error": str(e)}))
-            stop.wait(settings.poll_seconds * 4)
-            continue
-        if claimed is None:
-            stop.wait(settings.poll_seconds)
-            continue
-        execute(queue, claimed, worker_id, settings, stop)
-        done += 1
+            queue.gone(worker_id)
+        except Exception:  # database away: the row ages out of `alive` within a lease
+            pass
     return done
 
 
@@ -224,6 +232,7 @@ class _Slot:
         how = describe_exit(self.proc.exitcode)
         try:
             abandoned = queue.abandon(self.worker_id, f"its worker process {self.proc.pid} {how}")
+            queue.gone(self.worker_id)
         except Exception as e:  # database away: the lease still runs out on its own
             abandoned = None
             log.warning(json.dumps({"event": "abandon_error", "error": str(e)}))

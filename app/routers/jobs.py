@@ -13,7 +13,8 @@ from worker.registry import KINDS, ParamError, get_kind
 from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..idempotency import IdempotencyKey, remember, replay
-from ..models import JOB_STATUSES, Job, Project, iso, utcnow
+from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
+from ..workers import alive_since
 from ..schemas import JobCreate, JobOut
 
 router = APIRouter(tags=["jobs"])
@@ -116,6 +117,17 @@ def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
     if before_id is not None:
         q = q.where(Job.id < before_id)
     return [job_out(j, p) for j, p in session.execute(q)]
+
+
+@router.get("/workers")
+def list_workers(key: CurrentKey, session: ReadSession, settings: SettingsDep) -> list[dict]:
+    """The worker processes seen in the last day, most recently seen first (admin): host, pid, the
+    kinds each claims, the job it runs, and whether it is alive (seen within a lease)."""
+    require(key, "admin")
+    alive = alive_since(settings.lease_seconds)
+    rows = session.execute(select(Worker, alive.label("alive")).order_by(Worker.seen_at.desc())).all()
+    return [{"id": w.id, "host": w.host, "pid": w.pid, "kinds": w.kinds, "job_id": w.job_id,
+             "started_at": iso(w.started_at), "seen_at": iso(w.seen_at), "alive": bool(a)} for w, a in rows]
 
 
 @router.post("/jobs/{job_id}/cancel")

@@ -7,21 +7,24 @@ from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import text
 
-from ..deps import DbDep
+from ..deps import DbDep, SettingsDep
 from ..metrics import REGISTRY
+from ..workers import count_alive
 
 router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz")
-async def healthz(db: DbDep) -> dict:
+async def healthz(db: DbDep, settings: SettingsDep) -> dict:
+    """The API and its database are up; `workers`: the worker processes alive (0: queued jobs wait)."""
     # async, the probe inline: a liveness check should not queue behind the threadpool
     try:
         with db.read_engine.connect() as conn:
             conn.execute(text("SELECT 1"))
+            workers = count_alive(conn, settings.lease_seconds)
     except Exception as e:
         raise HTTPException(503, f"database unreachable: {e}") from None
-    return {"status": "ok"}
+    return {"status": "ok", "workers": workers}
 
 
 @router.get("/metrics")

@@ -96,10 +96,10 @@ async function refresh() {
   if (!state.project) return;
   const name = state.project;
   const p = encodeURIComponent(name);
-  const [b, win, datasets, jobs, history, runs, auc, rel] = await Promise.all([
+  const [b, win, datasets, jobs, history, runs, auc, rel, health] = await Promise.all([
     api(`/projects/${p}/boundaries`), api(`/projects/${p}/admission`), api(`/projects/${p}/datasets`),
     api(`/jobs?project=${p}&limit=50`), api(`/projects/${p}/boundaries/history`), api(`/runs?project=${p}`),
-    optional(`/projects/${p}/curves?kind=auc`), optional(`/projects/${p}/curves?kind=reliance`)]);
+    optional(`/projects/${p}/curves?kind=auc`), optional(`/projects/${p}/curves?kind=reliance`), api("/healthz")]);
   if (state.project !== name) return; // another project was chosen while these were on their way
   boundaryCard("t_pm", b.t_pm); boundaryCard("t_tm", b.t_tm);
   $("windows").innerHTML = Object.entries(win).map(([s, w]) => `${s}: ${w ? `[${fmt(w[0])}, ${fmt(w[1])}]` : "–"}`).join("<br>");
@@ -109,6 +109,10 @@ async function refresh() {
     ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")]],
     [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
   const admin = state.me && state.me.scopes.includes("admin");
+  const waiting = jobs.some((j) => j.status === "queued");
+  $("workers").innerHTML = health.workers === 0
+    ? `<span class="stale">no worker is running</span>${waiting ? ": the queued jobs wait until one starts (<code>e4p worker</code>)" : ""}`
+    : `workers running: ${health.workers}`;
   table($("jobs"), [["id", (j) => j.id], ["kind", (j) => j.kind], ["status", (j) => j.status],
     ["progress", (j) => `<progress max="1" value="${j.progress}"></progress> ${Math.round(100 * j.progress)}%`],
     ["message", (j) => esc(j.message)], ["attempts", (j) => j.attempts],

@@ -68,11 +68,12 @@ def test_keys_scopes_and_project_limits(api):
 
 
 def test_health_and_metrics(api):
-    assert api.get("/healthz").json() == {"status": "ok"}
+    assert api.get("/healthz").json() == {"status": "ok", "workers": 0}
     api.get("/projects")
     text = api.get("/metrics").text
     assert 'e4p_http_requests_total{method="GET",route="/api/v1/projects",status="200"}' in text
     assert 'e4p_jobs{status="queued"} 0.0' in text
+    assert "\ne4p_workers_alive 0.0\n" in text
     assert "e4p_upload_bytes_total" in text
 
 

@@ -17,13 +17,16 @@ from e4p.client import Client, E4PError, pack_folder
 from e4p.data import write_lerobot, write_parquet, write_zarr
 from e4p.policy import FlowPolicy
 
-from ..helpers import ADMIN, ROOT, gaussian_frames, make_frames
+import e4p.client
+
+from ..helpers import ADMIN, ROOT, gaussian_frames, make_frames, wait_until
 
 
 @pytest.fixture
 def live(service, tmp_path):
     service.start_server(workers=1)
     c = Client(service.url, ADMIN, state_dir=tmp_path / "state", backoff=0.2, retries=8)
+    wait_until(lambda: c.healthz()["workers"] == 1, 30, "the worker to be seen")
     yield service, c
     c.close()
 
@@ -40,7 +43,9 @@ def test_a_folder_goes_up_without_its_camera_streams(tmp_path):
 
 def test_every_call_of_the_contract(live, tmp_path):
     svc, c = live
-    assert c.healthz() == {"status": "ok"}
+    assert c.healthz() == {"status": "ok", "workers": 1}
+    [w] = c.workers()
+    assert w["alive"] and w["job_id"] is None and "describe" in w["kinds"]
     c.create_project("p", action_horizon=2, auto_diagnose=False)
     assert [p["name"] for p in c.projects()] == ["p"] and c.project("p")["action_horizon"] == 2
     pt = c.upload(write_parquet(gaussian_frames(10, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "p", "pt")
@@ -96,6 +101,21 @@ def test_every_call_of_the_contract(live, tmp_path):
     with pytest.raises(E4PError) as e:
         c.dataset(pm["id"])
     assert e.value.status == 404
+
+
+def test_waiting_on_a_job_that_no_worker_will_take_says_so_once(service, tmp_path, monkeypatch, caplog):
+    service.start_server(workers=0)
+    monkeypatch.setattr(e4p.client, "ASK_FOR_WORKERS_AFTER_S", 0.5)  # 10 s for a station
+    with Client(service.url, ADMIN, state_dir=tmp_path / "state") as c:
+        c.create_project("p", action_horizon=2, auto_diagnose=False)
+        job = c.submit("p", "sleep", {"seconds": 0.2})
+        with pytest.raises(TimeoutError, match="still queued after 3 s: queued, and no worker is running to take it"):
+            c.wait(job, timeout=3, progress=False, max_poll=0.2)
+        said = [r.getMessage() for r in caplog.records if r.name == "e4p.client"]
+        assert said == [f"job {job['id']} is queued and the server has no worker running: start one (`e4p worker`, "
+                        "or `e4p serve --workers 1`) and the job will run"]
+        service.start_worker()
+        assert c.wait(job, timeout=60, progress=False)["status"] == "succeeded"
 
 
 def test_the_server_address_as_people_type_it(live, tmp_path):
@@ -229,6 +249,8 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 1 and "409" in r.stderr and "already exists" in r.stderr
     r = _cli(svc, "projects", "list")
     assert r.returncode == 0 and "bare" in r.stdout and "observation.state" in r.stdout
+    r = _cli(svc, "workers", "--json")
+    assert r.returncode == 0 and [w["alive"] for w in json.loads(r.stdout)] == [True], r.stdout
     path = write_parquet(gaussian_frames(20, 30, 2, 1.0, 1), tmp_path / "pt.parquet")
     r = _cli(svc, "upload", str(path), "--project", "p", "--source", "pt", env_extra={"E4P_PROGRESS": "1",
                                                                                        "E4P_STATE_DIR": str(tmp_path)})

@@ -75,6 +75,7 @@ def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, pa
     assert marked == pytest.approx(b["t_pm"]["value"])
     assert "pt" in page.text_content("#datasets") and "pm" in page.text_content("#datasets")
     assert "diagnose_pm" in page.text_content("#jobs")
+    assert page.text_content("#workers") == "workers running: 1"
     assert page.text_content("#windows").startswith("pt: [0.000, 1.000]")
     # on a phone-sized screen the charts stack and wide tables scroll in their box, not the page
     page.set_viewport_size({"width": 400, "height": 900})
@@ -142,6 +143,19 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     row = page.locator("#datasets tr").nth(1).locator("td").all_text_contents()
     header = page.locator("#datasets tr").first.locator("th").all_text_contents()
     assert dict(zip(header, row))["task"] == "3"
+
+
+def test_queued_jobs_with_no_worker_running_say_so(service, page, tmp_path):
+    service.start_server(workers=0)
+    with Client(service.url, ADMIN, state_dir=tmp_path / "state") as c:
+        c.create_project("atx", action_horizon=2, auto_diagnose=False)
+        c.submit("atx", "sleep", {"seconds": 1})
+        _login(page, service.url, ADMIN)
+        page.wait_for_selector("#jobs >> text=sleep", timeout=15000)
+        assert page.text_content("#workers") == ("no worker is running: the queued jobs wait until one starts "
+                                                 "(e4p worker)")
+        # the browser reports the curves' 404 (not diagnosed yet) as failed loads; nothing else went wrong
+        assert all("404" in e and "/curves?kind=" in e for e in page.errors), page.errors
 
 
 def test_the_api_docs_render_without_the_internet(service, page):

@@ -5,6 +5,7 @@ import signal
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
@@ -119,6 +120,42 @@ def test_a_dead_job_process_is_replaced_and_its_job_runs_again_at_once(tmp_path)
             assert wait_job(c, _sleep_job(c, 0.1), timeout=30)["status"] == "succeeded"
     finally:
         svc.close()
+
+
+def test_the_server_knows_which_worker_processes_are_alive(service):
+    """What a station waiting on a queued job needs: is anything there to run it."""
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+
+        def alive():
+            return httpx.get(service.url + "/healthz").json()["workers"]
+
+        def metric():
+            text = httpx.get(service.url + "/metrics").text
+            return float(next(ln for ln in text.splitlines() if ln.startswith("e4p_workers_alive ")).split()[1])
+
+        assert (alive(), metric(), c.get("/workers").json()) == (0, 0.0, [])
+        w = service.start_worker(concurrency=2)
+        rows = wait_until(lambda: (lambda r: r if len(r) == 2 else None)(c.get("/workers").json()), 30, "2 workers")
+        assert {r["pid"] for r in rows} == set(w.job_pids()) and all(r["alive"] for r in rows)
+        assert (alive(), metric()) == (2, 2.0)
+        jid = _sleep_job(c, 30)
+        _wait_status(c, jid, "running")
+        busy = wait_until(lambda: [r for r in c.get("/workers").json() if r["job_id"] == jid], 10, "the job shown")
+        assert busy[0]["id"] == c.get(f"/jobs/{jid}").json()["worker_id"]
+        w.stop()  # SIGTERM: each process releases its claim and says it is gone
+        assert (alive(), c.get("/workers").json()) == (0, [])
+        assert c.get(f"/jobs/{jid}").json()["status"] == "queued"
+
+        w = service.start_worker()
+        wait_until(lambda: alive() == 1, 30, "a worker")
+        w.kill()  # SIGKILL, supervisor and all: nothing says goodbye, the rows age out within a lease (3 s)
+        assert alive() == 1
+        [row] = wait_until(lambda: (lambda r: r if not r[0]["alive"] else None)(c.get("/workers").json()), 10,
+                           "the killed worker to be not alive")
+        assert row["pid"] == w.job_pids()[0] and alive() == 0 and metric() == 0.0
+        assert c.get("/workers", headers={"Authorization": "Bearer nope"}).status_code == 401
 
 
 def test_lease_expiry_past_max_attempts_fails_with_the_reason(service):

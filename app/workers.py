@@ -1,0 +1,23 @@
+"""Which worker processes are alive: what a job that stays queued needs to say why.
+
+A worker writes its presence row (`models.Worker`) when idle and with each job
+heartbeat; one seen within a lease is alive, the same test the queue applies to
+the jobs it holds.
+"""
+
+from __future__ import annotations
+
+from datetime import timedelta
+
+from sqlalchemy import func, select
+
+from .models import Worker, utcnow
+
+
+def alive_since(lease_seconds: float):
+    return Worker.seen_at >= utcnow() - timedelta(seconds=lease_seconds)
+
+
+def count_alive(conn, lease_seconds: float) -> int:
+    """Alive workers; `conn` is a Connection or a Session."""
+    return conn.execute(select(func.count()).select_from(Worker).where(alive_since(lease_seconds))).scalar_one()
