@@ -3,6 +3,7 @@
 import os
 import signal
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -124,6 +125,15 @@ def test_a_dead_job_process_is_replaced_and_its_job_runs_again_at_once(tmp_path)
 
 def test_the_server_knows_which_worker_processes_are_alive(service):
     """What a station waiting on a queued job needs: is anything there to run it."""
+    _alive_workers(service)
+
+
+def test_the_server_knows_which_worker_processes_are_alive_postgres(tmp_path):
+    with _postgres_service(tmp_path) as svc:
+        _alive_workers(svc)
+
+
+def _alive_workers(service):
     service.start_server(workers=0)
     with service.client() as c:
         _project(c)
@@ -288,6 +298,14 @@ def test_four_workers_fifty_jobs_each_exactly_once_sqlite(service):
 
 
 def test_four_workers_fifty_jobs_each_exactly_once_postgres(tmp_path):
+    with _postgres_service(tmp_path) as svc:
+        svc.start_server(workers=0)
+        _run_many(svc)
+
+
+@contextmanager
+def _postgres_service(tmp_path):
+    """The `service` fixture's settings on a fresh database of the machine's PostgreSQL (or a skip)."""
     pg = pg_database()
     if pg is None:
         pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
@@ -295,8 +313,7 @@ def test_four_workers_fifty_jobs_each_exactly_once_postgres(tmp_path):
     svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_LEASE_SECONDS=3, E4P_HEARTBEAT_SECONDS=0.5,
                   E4P_POLL_SECONDS=0.1, E4P_PLUGINS="tests.plugins.sleepy")
     try:
-        svc.start_server(workers=0)
-        _run_many(svc)
+        yield svc
     finally:
         svc.close()
         drop()
