@@ -14,8 +14,8 @@ from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..idempotency import IdempotencyKey, remember, replay
 from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
-from ..workers import alive_since
 from ..schemas import JobCreate, JobOut
+from ..workers import alive_since
 
 router = APIRouter(tags=["jobs"])
 

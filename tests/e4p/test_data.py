@@ -216,6 +216,9 @@ def test_the_declared_rate_wins_and_timestamps_that_cannot_give_one_give_none(tm
     info = json.loads((ds / "meta" / "info.json").read_text())
     (ds / "meta" / "info.json").write_text(json.dumps({**info, "fps": 25}))
     assert scan(ds, horizon=5)[0].fps == 25.0
+    (ds / "meta" / "info.json").write_text("[]")  # valid JSON, but not LeRobot's (was an AttributeError, a 500)
+    with pytest.raises(DatasetError, match="meta/info.json is not a JSON object"):
+        scan(ds, horizon=5)
 
     table = pq.read_table(write_parquet(frames, tmp_path / "a.parquet", fps=30))
     rng = np.random.default_rng(0)
