@@ -27,6 +27,7 @@ import time
 import uuid
 from pathlib import Path
 from typing import Any, Callable
+from urllib.parse import urljoin
 
 import httpx
 
@@ -291,7 +292,7 @@ class Client:
             enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in meta.items())
             r = self.request("POST", "/uploads", idempotent=False,
                              headers={**tus, "Upload-Length": str(size), "Upload-Metadata": enc})
-            url, offset = r.headers["Location"], 0
+            url, offset = urljoin(f"{self.base_url}{API}/uploads", r.headers["Location"]), 0
             self._remember(key, url)
         bar = _progress_bar(size, f"upload {path.name}", progress)
         bar.update(offset)

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from urllib.parse import urljoin
 
 import httpx
 import numpy as np
@@ -50,6 +51,11 @@ def gaussian_frames(n_episodes: int, length: int, dim: int, scale: float, seed: 
     n = n_episodes * length
     return Frames(rng.normal(0, scale, (n, dim)).astype(np.float32), rng.normal(size=(n, k)).astype(np.float32),
                   np.repeat(np.arange(n_episodes), length), np.tile(np.arange(length), n_episodes))
+
+
+def tus_url(server: str, location: str) -> str:
+    """A tus Location (a path) as a client resolves it: against the creation URL it POSTed to."""
+    return urljoin(server.rstrip("/") + "/api/v1/uploads", location)
 
 
 def tus_metadata(**fields) -> str:

@@ -192,7 +192,10 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
                     filename=filename, task_index=task_index, length=length, created_by=key.key_id)
         s.add(up)
     _part(settings, up.id).touch()
-    location = str(request.url_for("head_upload", upload_id=up.id))
+    # a path, which the client resolves against the address it used (RFC 3986; tuspy, tus-js-client
+    # and e4p.client do): an absolute URL from the request said http:// behind a TLS proxy whose
+    # forwarded headers uvicorn does not trust, and the client sent its key there in the clear
+    location = request.url_for("head_upload", upload_id=up.id).path
     return Response(status_code=201, headers=_tus_headers(Location=location, Upload_Offset=0,
                                                           Upload_Expires=_http_date(_expires_at(settings, up))))
 

@@ -17,7 +17,7 @@ import pytest
 from e4p.client import Client, E4PError
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import ADMIN, Service, make_frames, pg_database, tus_metadata
+from ..helpers import ADMIN, Service, make_frames, pg_database, tus_metadata, tus_url
 
 
 @pytest.fixture
@@ -289,10 +289,21 @@ def _tus_upload(api, body: bytes, **meta) -> tuple[int, dict]:
     tus = {"Tus-Resumable": "1.0.0"}
     r = api.post("/uploads", headers={**tus, "Upload-Length": str(len(body)), "Upload-Metadata": tus_metadata(**meta)})
     assert r.status_code == 201, r.text
-    loc = r.headers["location"]
+    loc = tus_url("http://testserver", r.headers["location"])
     r = api.patch(loc, content=body, headers={**tus, "Upload-Offset": "0",
                                               "Content-Type": "application/offset+octet-stream"})
     return r.status_code, api.get(loc).json()
+
+
+def test_the_tus_location_is_a_path_so_a_client_behind_a_tls_proxy_stays_on_https(api, project):
+    # https://e4p.lab terminating TLS in front of the server: built from the request, the Location
+    # said http://e4p.lab/..., and the client sent its key there in the clear
+    r = api.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": "10", "Host": "e4p.lab",
+                                      "X-Forwarded-Proto": "https",
+                                      "Upload-Metadata": tus_metadata(project="p", source="pt")})
+    assert r.status_code == 201, r.text
+    loc = r.headers["location"]
+    assert loc.startswith("/api/v1/uploads/") and len(loc.rsplit("/", 1)[1]) == 32, loc
 
 
 def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tmp_path):

@@ -13,7 +13,7 @@ from tusclient import client as tus
 
 from e4p.data import write_parquet
 
-from ..helpers import ADMIN, Service, make_frames, tus_metadata
+from ..helpers import ADMIN, Service, make_frames, tus_metadata, tus_url
 
 
 @pytest.fixture
@@ -100,7 +100,7 @@ def _create(service, length, **meta):
     headers = _h(**{"Upload-Length": str(length), "Upload-Metadata": tus_metadata(**_meta(**meta))})
     r = httpx.post(service.url + "/api/v1/uploads", headers=headers)
     assert r.status_code == 201, r.text
-    return r.headers["location"]
+    return tus_url(service.url, r.headers["location"])
 
 
 def test_tus_protocol_errors(running, tmp_path):
@@ -191,7 +191,7 @@ def test_uploads_say_when_they_expire(running, tmp_path):
                                                                    "Upload-Metadata": tus_metadata(**_meta())}))
     week = 7 * 24 * 3600  # the default E4P_UPLOAD_EXPIRY_HOURS
     assert abs(parsedate_to_datetime(r.headers["upload-expires"]).timestamp() - (time.time() + week)) < 60
-    loc = r.headers["location"]
+    loc = tus_url(running.url, r.headers["location"])
     r = httpx.patch(loc, content=body[:100], headers=_h(**{"Content-Type": "application/offset+octet-stream",
                                                            "Upload-Offset": "0"}))
     assert r.status_code == 204 and abs(parsedate_to_datetime(r.headers["upload-expires"]).timestamp()
