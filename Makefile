@@ -27,7 +27,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: $(STAMP)
-	for b in upload poll diagnose train job_threads pipeline paper_tables; do $(BIN)/python bench/$$b.py --quick || exit 1; done
+	for b in upload poll diagnose train job_threads job_memory pipeline paper_tables; do $(BIN)/python bench/$$b.py --quick || exit 1; done
 
 clean:
 	rm -rf $(VENV) var .pytest_cache

@@ -124,7 +124,12 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
     ema.requires_grad_(False)
 
     # all sources in one tensor; an example of source s is offset[s] + U{0..size[s]-1}
-    A = torch.from_numpy(np.concatenate([norm.normalize(sources[s].actions) for s in names])).to(dev)
+    A = np.empty((sum(len(sources[s]) for s in names), H, d), np.float32)  # normalised in place: no copies
+    at = 0
+    for s in names:
+        norm.normalize(sources[s].actions, out=A[at:at + len(sources[s])])
+        at += len(sources[s])
+    A = torch.from_numpy(A).to(dev)
     C = torch.from_numpy(np.concatenate([sources[s].context for s in names])).to(dev)
     M = torch.from_numpy(np.concatenate([sources[s].mask for s in names])).to(dev)
     sizes = torch.tensor([len(sources[s]) for s in names])

@@ -31,6 +31,17 @@ class Frames:
     def n_frames(self) -> int:
         return len(self.actions)
 
+    @staticmethod
+    def concat(parts: list["Frames"]) -> "Frames":
+        """Concatenate datasets' frames; episode ids are offset so that they stay distinct
+        (as `Chunks.concat` offsets them)."""
+        episodes, offset = [], 0
+        for p in parts:
+            episodes.append(p.episode - p.episode.min() + offset if p.n_frames else p.episode)
+            offset = int(episodes[-1].max()) + 1 if p.n_frames else offset
+        return Frames(np.concatenate([p.actions for p in parts]), np.concatenate([p.context for p in parts]),
+                      np.concatenate(episodes), np.concatenate([p.frame_index for p in parts]))
+
     def episode_ids(self) -> np.ndarray:
         return np.unique(self.episode)
 
@@ -126,23 +137,29 @@ def make_chunks(frames: Frames, horizon: int, stride: int = 1) -> Chunks:
 
     The chunk starting at frame i holds actions i..i+H-1 of the same episode;
     past the episode's end the final action repeats and the mask is False.
+    The chunks are H times the frames' size, so they are written in place, an
+    episode at a time: gathered per episode and concatenated, a dataset's
+    chunks took 3.2 times their own size at the peak.
     """
     if horizon < 1:
         raise ValueError("horizon must be at least 1")
-    acts, ctxs, eps, masks = [], [], [], []
+    bounds = frames.episode_bounds()
+    n = sum(len(range(0, stop - start, stride)) for _, start, stop in bounds)
+    d, k = frames.actions.shape[1], frames.context.shape[1]
+    actions = np.empty((n, horizon, d), np.float32)
+    context = np.empty((n, k), np.float32)
+    episode = np.empty(n, np.int64)
+    mask = np.empty((n, horizon), bool)
     steps = np.arange(horizon)
-    for ep, start, stop in frames.episode_bounds():
+    at = 0
+    for ep, start, stop in bounds:
         length = stop - start
         begin = np.arange(0, length, stride)
         idx = begin[:, None] + steps[None, :]
-        masks.append(idx < length)
-        idx = np.minimum(idx, length - 1) + start
-        acts.append(frames.actions[idx])
-        ctxs.append(frames.context[start + begin])
-        eps.append(np.full(len(begin), ep, np.int64))
-    if not acts:
-        d, k = frames.actions.shape[1], frames.context.shape[1]
-        return Chunks(np.zeros((0, horizon, d), np.float32), np.zeros((0, k), np.float32),
-                      np.zeros(0, np.int64), np.zeros((0, horizon), bool))
-    return Chunks(np.concatenate(acts).astype(np.float32), np.concatenate(ctxs).astype(np.float32),
-                  np.concatenate(eps), np.concatenate(masks))
+        rows = slice(at, at + len(begin))
+        mask[rows] = idx < length
+        actions[rows] = frames.actions[np.minimum(idx, length - 1) + start]
+        context[rows] = frames.context[start + begin]
+        episode[rows] = ep
+        at += len(begin)
+    return Chunks(actions, context, episode, mask)

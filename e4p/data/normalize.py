@@ -62,13 +62,14 @@ class Normalizer:
         # ~1e6, and training on it diverged; such a dimension is only shifted.
         return shift, np.where(spread > _EPS, spread, 1.0)
 
-    def normalize(self, x: np.ndarray) -> np.ndarray:
+    def normalize(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """(x − shift) / scale as float32, into `out` when given (float32, x's shape)."""
         shift, scale = self._shift_scale()
-        return ((np.asarray(x) - shift) / scale).astype(np.float32)
+        return _blockwise(x, out, lambda b: (b - shift) / scale)
 
     def denormalize(self, x: np.ndarray) -> np.ndarray:
         shift, scale = self._shift_scale()
-        return (np.asarray(x) * scale + shift).astype(np.float32)
+        return _blockwise(x, None, lambda b: b * scale + shift)
 
     def to_dict(self) -> dict:
         return {"mode": self.mode, "count": self.count,
@@ -78,6 +79,28 @@ class Normalizer:
     def from_dict(cls, d: dict) -> "Normalizer":
         return cls(*(np.asarray(d[k], np.float64) for k in ("mean", "std", "q01", "q99")),
                    mode=d.get("mode", "meanstd"), count=d.get("count", 0))
+
+
+# Rows of [..., d] transformed at a time. The statistics are float64, so a whole array at once
+# made two float64 temporaries of it: normalising a source's chunks (H times its frames) took
+# five times their float32 size at the peak.
+_BLOCK_ROWS = 1 << 16
+
+
+def _blockwise(x: np.ndarray, out: np.ndarray | None, fn) -> np.ndarray:
+    """fn (in float64, as the statistics are) over x's rows, written to float32 `out`."""
+    x = np.asarray(x)
+    if x.ndim == 0:
+        raise ValueError("expected an array of [..., d] values, got a scalar")
+    if out is None:
+        out = np.empty(x.shape, np.float32)
+    elif out.shape != x.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        # (contiguous, so that the row view below writes into it rather than into a copy)
+        raise ValueError(f"out must be C-contiguous float32 of shape {x.shape}, got {out.dtype} {out.shape}")
+    rows, dst = x.reshape(-1, x.shape[-1]), out.reshape(-1, x.shape[-1])
+    for lo in range(0, len(rows), _BLOCK_ROWS):
+        dst[lo:lo + _BLOCK_ROWS] = fn(rows[lo:lo + _BLOCK_ROWS])
+    return out
 
 
 # Rows folded side by side before a column reduction: numpy reduces a C-ordered

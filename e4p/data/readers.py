@@ -566,10 +566,11 @@ def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, *,
                 task_index: Sequence[int | None] | None = None, **kw):
     """Chunks of several datasets of one source, episode ids kept distinct across them;
     `task_index[i]`, when not None, is the task `paths[i]` shows (`open_batches`)."""
-    from .chunks import Chunks, make_chunks
+    from .chunks import make_chunks
 
     tasks = list(task_index) if task_index is not None else [None] * len(paths)
     if len(tasks) != len(paths):
         raise ValueError(f"{len(paths)} paths but {len(tasks)} task indices")
-    return Chunks.concat([make_chunks(read_frames(p, keys, horizon=horizon, task_index=t, **kw), horizon)
-                          for p, t in zip(paths, tasks)])
+    # the frames joined, then chunked once: joining chunks would copy H times as much
+    return make_chunks(Frames.concat([read_frames(p, keys, horizon=horizon, task_index=t, **kw)
+                                      for p, t in zip(paths, tasks)]), horizon)

@@ -438,6 +438,34 @@ def test_normalizer_modes():
     assert Normalizer.from_dict(q.to_dict()).to_dict() == q.to_dict()
 
 
+def test_normalising_in_blocks_gives_the_whole_arrays_float64_answer_and_fills_out(monkeypatch):
+    import e4p.data.normalize as normalize
+
+    x = np.random.default_rng(1).normal(1000, 0.01, (7, 5, 3)).astype(np.float32)  # mm-scale spread at 1 m
+    n = Normalizer.fit(x.reshape(-1, 3))
+    whole = ((x.astype(np.float64) - n.mean) / n.std).astype(np.float32)
+    monkeypatch.setattr(normalize, "_BLOCK_ROWS", 4)  # 35 rows in 9 blocks, the last one short
+    np.testing.assert_array_equal(n.normalize(x), whole)
+    out = np.zeros((9, 5, 3), np.float32)
+    middle = out[1:8]
+    assert n.normalize(x, out=middle) is middle
+    np.testing.assert_array_equal(out[1:8], whole)
+    assert (out[0] == 0).all() and (out[8] == 0).all()
+    with pytest.raises(ValueError, match="C-contiguous float32"):  # a strided view would be written into a copy
+        n.normalize(x, out=np.zeros((7, 10, 3), np.float32)[:, ::2])
+    np.testing.assert_allclose(n.denormalize(whole), x, rtol=1e-6)
+
+
+def test_chunks_of_several_datasets_are_each_ones_chunks_with_distinct_episodes(tmp_path):
+    parts = [make_frames(lengths=[9, 6], seed=1), make_frames(lengths=[7], seed=2), make_frames(lengths=[5, 8], seed=3)]
+    paths = [write_parquet(f, tmp_path / f"{i}.parquet") for i, f in enumerate(parts)]
+    got = read_chunks(paths, Keys(), 4)
+    want = Chunks.concat([make_chunks(f, 4) for f in parts])
+    for name in ("actions", "context", "episode", "mask"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    assert list(np.unique(got.episode)) == [0, 1, 2, 3, 4]
+
+
 @pytest.mark.parametrize("mode", ["meanstd", "quantile"])
 def test_a_dimension_constant_in_pt_is_shifted_not_blown_up(mode):
     # pt's task_index is 0 throughout; tm's 1 must stay 1 away from it, not become 1/ε = 1e6
