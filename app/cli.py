@@ -441,6 +441,9 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
     if wait:
         j = _run(lambda: c.wait(j))
     _print(j, as_json, lambda x: _table([x], JOB_COLUMNS + ["error"], title))
+    if not as_json:  # a diagnosis's warnings (a classifier that never beat chance, pm on another scale)
+        for w in ((j.get("result") or {}).get("curve") or {}).get("warnings", []):
+            print(f"warning: {w}")
     if wait and j["status"] != "succeeded":
         raise typer.Exit(1)
 
@@ -461,8 +464,13 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
     with _client(url, key) as c:
         b = _run(lambda: c.boundaries(project))
     rows = [{"boundary": k, **(v or {"value": None})} for k, v in b.items()]
-    _print(b, as_json, lambda _: _table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id",
-                                               "computed_at"], project))
+
+    def show(_):
+        _table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id", "computed_at"], project)
+        for r in rows:
+            for w in r.get("warnings") or []:
+                print(f"warning: {r['boundary']}: {w}")
+    _print(b, as_json, show)
 
 
 @cli.command()

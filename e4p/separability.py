@@ -225,6 +225,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     if by_fit[fit] is None:
         warnings.append(f"AUC never comes within {sigma} of chance on the grid: pm is separable at every "
                         "flow time, so t_pm = 1 admits it nowhere")
+    if (units := scale_mismatch(pt, pm)) is not None:
+        warnings.append(units)
     by_fit = {how: 1.0 if v is None else v for how, v in by_fit.items()}
     t_pm = by_fit[fit]
     boot_t = [read_t_pm(b, fit) for b in boot]
@@ -235,6 +237,35 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": len(np.unique(pt.episode[te_pt])),
                     "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": len(np.unique(pm.episode[te_pm]))},
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"])
+
+
+# a pm dimension whose spread is this many times pt's (either way), or whose mean lies this many
+# pt standard deviations from pt's, is not imprecision but another unit or frame
+SCALE_MISMATCH = 10.0
+
+
+def scale_mismatch(pt: Chunks, pm: Chunks) -> str | None:
+    """What to check when pm's raw actions sit on another scale than pt's, or None.
+
+    Imprecision adds spread of the order of a task's tolerances; a pm ten times as spread
+    as pt's whole workspace, or ten workspaces away, is in other units (millimetres beside
+    metres) or another frame (an end-effector pose beside joint angles). Such pm is
+    separable up to pure noise: t_pm near 1 then says nothing of its precision. Read off
+    the chunks' first actions, which are each frame once.
+    """
+    a, b = pt.actions[:, 0].astype(np.float64), pm.actions[:, 0].astype(np.float64)
+    sd_pt, sd_pm = a.std(0), b.std(0)
+    floor = 1e-6 * max(1.0, float(np.abs(a).max(initial=0)))  # a dimension constant in pt has no scale
+    ratio = np.maximum(sd_pm, floor) / np.maximum(sd_pt, floor)
+    shift = np.abs(b.mean(0) - a.mean(0)) / np.maximum(sd_pt, floor)
+    off = np.flatnonzero((ratio > SCALE_MISMATCH) | (ratio < 1 / SCALE_MISMATCH) | (shift > SCALE_MISMATCH))
+    if not len(off):
+        return None
+    said = ", ".join(f"{i} (spread ×{ratio[i]:.3g}, mean {shift[i]:.3g} pt standard deviations away)" for i in off[:4])
+    more = f" and {len(off) - 4} more" if len(off) > 4 else ""
+    return (f"pm's raw action dimension(s) {said}{more} are on another scale than pt's: check that both sources "
+            "record the action in the same units and frame (millimetres beside metres, an end-effector pose "
+            "beside joint angles) before reading t_pm as pm's imprecision")
 
 
 def _cap(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

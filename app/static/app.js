@@ -89,6 +89,7 @@ function boundaryCard(kind, b) {
   $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
   $(kind + "-meta").innerHTML = b
     ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ' · <span class="stale">stale</span>' : "")
+      + (b.warnings || []).map((w) => `<div class="warning">⚠ ${esc(w)}</div>`).join("")
     : "not diagnosed yet";
 }
 

@@ -237,6 +237,21 @@ def _cli(svc, *args, env_extra=None):
                           cwd=ROOT, timeout=120)
 
 
+def test_a_pm_recorded_in_millimetres_is_named_as_such_by_e4p_diagnose(live, tmp_path):
+    svc, c = live
+    c.create_project("mm", action_horizon=2, auto_diagnose=False)
+    pt = gaussian_frames(12, 30, 2, 1.0, 1)
+    c.upload(write_parquet(pt, tmp_path / "pt.parquet"), "mm", "pt")
+    pm = gaussian_frames(12, 30, 2, 1.0, 2)
+    pm = type(pm)(pm.actions * 1000, pm.context, pm.episode, pm.frame_index)  # the same task, in mm
+    c.upload(write_parquet(pm, tmp_path / "pm.parquet"), "mm", "pm")
+    r = _cli(svc, "diagnose", "mm", "pm", "--wait", "-p", "steps=100", "-p", "n_bootstrap=10")
+    assert r.returncode == 0, r.stderr
+    assert "warning: pm's raw action dimension(s) 0 (spread ×" in r.stdout and "same units and frame" in r.stdout
+    r = _cli(svc, "boundaries", "mm")
+    assert "warning: t_pm: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
+
+
 def test_station_cli(live, tmp_path):
     svc, c = live
     r = _cli(svc, "projects", "create", "p", "--action-horizon", "2", "--no-auto-diagnose", "--json")

@@ -1,5 +1,7 @@
 """t_pm against exact answers: Gaussian actions whose AUC(t) has a closed form."""
 
+import re
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -96,3 +98,18 @@ def test_a_classifier_that_never_beat_chance_says_so():
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=20, steps=1)
     assert any("never beat chance" in w for w in res.warnings)
     assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=20).warnings
+
+
+def test_pm_on_another_scale_is_named_as_a_units_or_frame_mistake():
+    pt = gaussian_chunks(30, 10, 2, 3, 1.0, seed=9)
+    imprecise = gaussian_chunks(30, 10, 2, 3, 1.5, seed=10)  # noisier: what pm is
+    res = diagnose_pm(pt, imprecise, seed=0, n_bootstrap=20, steps=200)
+    assert not any("another scale" in w for w in res.warnings)
+    mm = imprecise.with_actions(imprecise.actions * np.array([1000.0, 1.0, 1.0], np.float32))  # dim 0 in mm
+    mm = mm.with_actions(mm.actions + np.array([0.0, 0.0, 25.0], np.float32))  # dim 2 in another frame
+    res = diagnose_pm(pt, mm, seed=0, n_bootstrap=20, steps=200)
+    [said] = [w for w in res.warnings if "another scale" in w]
+    assert re.match(r"pm's raw action dimension\(s\) 0 \(spread ×1\.\d+e\+03, mean [\d.]+ pt standard deviations "
+                    r"away\), 2 \(spread ×1\.\d+, mean 2\d\.\d pt standard deviations away\) are on another scale "
+                    r"than pt's: check that both sources record the action in the same units and frame", said), said
+    assert res.t_pm > 0.9
