@@ -9,9 +9,12 @@ from __future__ import annotations
 
 from datetime import timedelta
 
-from sqlalchemy import func, select
+from sqlalchemy import bindparam, func, select
 
 from .models import Worker, utcnow
+
+# built once: /healthz runs it on every probe, and building the statement each time cost as much as running it
+_COUNT_ALIVE = select(func.count()).select_from(Worker).where(Worker.seen_at >= bindparam("since"))
 
 
 def alive_since(lease_seconds: float):
@@ -20,4 +23,4 @@ def alive_since(lease_seconds: float):
 
 def count_alive(conn, lease_seconds: float) -> int:
     """Alive workers; `conn` is a Connection or a Session."""
-    return conn.execute(select(func.count()).select_from(Worker).where(alive_since(lease_seconds))).scalar_one()
+    return conn.execute(_COUNT_ALIVE, {"since": utcnow() - timedelta(seconds=lease_seconds)}).scalar_one()

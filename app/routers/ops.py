@@ -5,7 +5,6 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import text
 
 from ..deps import DbDep, SettingsDep
 from ..metrics import REGISTRY
@@ -20,8 +19,7 @@ async def healthz(db: DbDep, settings: SettingsDep) -> dict:
     # async, the probe inline: a liveness check should not queue behind the threadpool
     try:
         with db.read_engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
-            workers = count_alive(conn, settings.lease_seconds)
+            workers = count_alive(conn, settings.lease_seconds)  # also the database's probe
     except Exception as e:
         raise HTTPException(503, f"database unreachable: {e}") from None
     return {"status": "ok", "workers": workers}
