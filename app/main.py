@@ -49,6 +49,12 @@ async def _expire_uploads_every(db: Database, settings: Settings) -> None:
         await asyncio.sleep(period)
 
 
+DASHBOARD_HEADERS = {
+    "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; object-src 'none'; base-uri 'none'; "
+                               "form-action 'self'; frame-ancestors 'none'",
+    "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer"}
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
@@ -113,6 +119,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.get("/", include_in_schema=False)
     def dashboard() -> FileResponse:
-        return FileResponse(STATIC / "index.html")
+        # the page holds an admin's key (sessionStorage): nothing but its own files may run in it,
+        # nothing may frame it, and no other site learns its address
+        return FileResponse(STATIC / "index.html", headers=DASHBOARD_HEADERS)
 
     return app

@@ -95,8 +95,8 @@ def test_a_source_at_another_frame_rate_is_refused_naming_both_rates(api, projec
     assert r.json()["detail"] == {
         "msg": f"this dataset is recorded at 60 fps but the project's pt dataset {pt.json()['id']} at 30 fps: a chunk "
                "of 5 frames would span 0.08 s of motion here and 0.17 s there, so the sources would differ by speed "
-               "alone. Resample it to 30 fps (every 2nd frame of each episode) before uploading (file 'umi.zip')", "file": "umi.zip", "column": None,
-        "row": None}
+               "alone. Resample it to 30 fps (every 2nd frame of each episode) before uploading (file 'umi.zip')",
+        "file": "umi.zip", "column": None, "row": None}
     assert stored(api)[0] == 1 and list(api.app_settings.tmp_dir.iterdir()) == []
     r = upload(api, lerobot(5, 20), source="pm", name="slow.zip")  # no whole step from 20 to 30
     assert r.status_code == 422 and "Resample it to 30 fps before uploading" in r.json()["detail"]["msg"]

@@ -67,7 +67,7 @@ def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, pa
     svc, c = diagnosed
     _login(page, svc.url, ADMIN)
     b = c.boundaries("atx")
-    page.wait_for_function("document.getElementById('t_pm-value').textContent !== '–'", timeout=15000)
+    page.wait_for_function("() => document.getElementById('t_pm-value').textContent !== '–'", timeout=15000)
     assert page.text_content("#t_pm-value") == f"{b['t_pm']['value']:.3f}"
     curve = c.curves("atx", "auc")
     points = page.evaluate("window.e4pCharts.auc.data.datasets[0].data")
@@ -85,7 +85,12 @@ def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, pa
     assert page.evaluate("document.documentElement.scrollWidth") <= 400
     auc, rel = (page.locator("figure").nth(i).bounding_box() for i in (0, 1))
     assert rel["y"] >= auc["y"] + auc["height"] and auc["width"] > 300
-    assert page.errors == []
+    assert page.errors == []  # the page's own scripts, styles and charts run under its CSP
+    # a script injected into the page (what an XSS would do to read the key) does not run
+    page.evaluate("() => { const s = document.createElement('script'); s.textContent = 'window.leaked = 1';"
+                  " document.body.appendChild(s); }")
+    assert page.evaluate("window.leaked") is None
+    assert any("Content Security Policy" in e for e in page.errors)
 
 
 def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
@@ -115,8 +120,8 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     page.click("#login button")
     page.wait_for_selector(f"#runs a[data-run='{run_id}']", timeout=15000)
     page.click(f"#runs a[data-run='{run_id}']")
-    page.wait_for_function(f"document.getElementById('loss-caption').textContent === 'Loss curve of run {run_id}'",
-                           timeout=15000)
+    page.wait_for_function(f"() => document.getElementById('loss-caption').textContent === "
+                           f"'Loss curve of run {run_id}'", timeout=15000)
     shown = page.evaluate("window.e4pCharts.loss.data.datasets[1].data")
     assert [p["y"] for p in shown] == pytest.approx(val)
     assert page.evaluate("window.e4pCharts.loss.getDatasetMeta(1).data[0].options.radius") > 0  # drawn, not a 0-px line
@@ -126,8 +131,8 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     page.reload()
     page.wait_for_selector(f"#runs a[data-run='{bare_run}']", timeout=15000)
     page.click(f"#runs a[data-run='{bare_run}']")
-    page.wait_for_function(f"document.getElementById('loss-caption').textContent === 'Loss curve of run {bare_run}'",
-                           timeout=15000)
+    page.wait_for_function(f"() => document.getElementById('loss-caption').textContent === "
+                           f"'Loss curve of run {bare_run}'", timeout=15000)
     assert page.evaluate("window.e4pCharts.loss.data.datasets.map(d => d.label)") == ["train loss"]
     # the pt-only policy that diagnose_tm trains is listed as its probe, not as one more native run
     probe = c.wait(c.diagnose("atx", "tm", train_steps=20, n_chunks=32, n_bootstrap=10), timeout=120,
@@ -138,8 +143,8 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     assert cells == {probe: "native (t_tm probe)", bare_run: "native"}
     # a link to another project pasted into the open page: only its hash changes
     page.evaluate("location.hash = '#project=bare'")
-    page.wait_for_function("document.getElementById('project-name').textContent === 'bare'", timeout=15000)
-    page.wait_for_function("document.getElementById('loss-caption').textContent === 'Loss curve (no run yet)'",
+    page.wait_for_function("() => document.getElementById('project-name').textContent === 'bare'", timeout=15000)
+    page.wait_for_function("() => document.getElementById('loss-caption').textContent === 'Loss curve (no run yet)'",
                            timeout=15000)
     assert page.evaluate("window.e4pCharts.loss.data.datasets.length") == 0  # not atx's run any more
     row = page.locator("#datasets tr").nth(1).locator("td").all_text_contents()
@@ -184,5 +189,5 @@ def test_the_api_docs_render_without_the_internet(service, page):
     page.wait_for_selector(".opblock-summary-path[data-path='/api/v1/projects/{project}/datasets']", timeout=20000)
     assert page.locator(".opblock").count() > 20 and offsite == []
     page.goto(service.url + "/redoc")
-    page.wait_for_function("document.body.innerText.includes('Upload Dataset')", timeout=20000)
+    page.wait_for_function("() => document.body.innerText.includes('Upload Dataset')", timeout=20000)
     assert offsite == []
