@@ -1,10 +1,13 @@
 """Diagnosis and training job requests, boundaries from external curves, admission snippets."""
 
+import ast
+import re
+
 import pytest
 
 from e4p.data import write_parquet
 
-from ..helpers import gaussian_frames
+from ..helpers import ROOT, gaussian_frames
 
 
 @pytest.fixture
@@ -54,6 +57,27 @@ def test_a_param_the_kind_does_not_take_is_refused_not_ignored(api, project, kin
     assert r.status_code == 422, r.text
     assert f"has no param(s) {unknown}" in r.json()["detail"]
     assert _jobs(api) == []
+
+
+def _documented_params() -> dict[str, set[str]]:
+    """The params docs/jobs.md lists for each job kind: the backticked names in the first
+    column of the table under each "## `kind`" heading."""
+    kinds, kind = {}, None
+    for line in (ROOT / "docs" / "jobs.md").read_text().splitlines():
+        if m := re.match(r"## `(\w+)`", line):
+            kind = kinds.setdefault(m[1], set())
+        elif kind is not None and line.startswith("| `"):
+            kind.update(re.findall(r"`(\w+)`", line.split("|")[1]))
+    return kinds
+
+
+def test_docs_jobs_md_lists_exactly_the_params_each_kind_takes(api, project):
+    documented = _documented_params()
+    assert set(documented) == {"describe", "diagnose_pm", "diagnose_tm", "train", "evaluate"}
+    for kind, names in documented.items():
+        r = api.post("/projects/p/jobs", json={"kind": kind, "params": {"no_such_param": 1}})
+        taken = set(ast.literal_eval(r.json()["detail"].split("it takes ", 1)[1]))
+        assert names == taken - {"auto"}, kind  # `auto` marks the diagnoses an upload queued: not a user's
 
 
 def test_a_pm_dataset_given_as_pt_is_refused(api, project):
