@@ -309,6 +309,19 @@ def projects_list(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = Fal
     _print(rows, as_json, lambda r: _table(r, PROJECT_COLUMNS, "projects"))
 
 
+@projects_cli.command("delete")
+def projects_delete(name: str, yes: Annotated[bool, typer.Option("--yes", help="do not ask")] = False,
+                    url: UrlOpt = None, key: KeyOpt = None) -> None:
+    """Delete a project with its datasets, jobs, boundaries and runs (admin key); cancel its jobs first."""
+    with _client(url, key) as c:
+        _run(lambda: c.project(name))  # a misspelt name fails here, before the question
+        if not yes:
+            n = len(_run(lambda: c.datasets(name)))
+            typer.confirm(f"delete project {name!r} with its {n} dataset(s), jobs, boundaries and runs?", abort=True)
+        _run(lambda: c.delete_project(name))
+    print(f"e4p: deleted project {name!r}")
+
+
 @datasets_cli.command("list")
 def datasets_list(project: str, source: Annotated[Optional[Literal["pt", "pm", "tm"]], typer.Option()] = None,
                   url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:

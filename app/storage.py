@@ -90,6 +90,11 @@ async def write_stream(f, chunks: AsyncIterator[bytes], limit: int, h=None) -> i
     return size
 
 
+def upload_part(settings: Settings, upload_id: str) -> Path:
+    """Where an open tus upload's bytes so far are kept."""
+    return settings.uploads_dir / f"{upload_id}.part"
+
+
 class BlobStore:
     def __init__(self, settings: Settings):
         self.root = settings.blobs_dir / "sha256"

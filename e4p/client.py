@@ -182,6 +182,10 @@ class Client:
     def project(self, name: str) -> dict:
         return self._json("GET", f"/projects/{name}")
 
+    def delete_project(self, name: str) -> None:
+        """Delete a project and everything in it (admin); refused while a job of it is queued or running."""
+        self.request("DELETE", f"/projects/{name}")
+
     def create_key(self, name: str, scopes: list[str], projects: list[str] | None = None) -> dict:
         return self._json("POST", "/keys", json={"name": name, "scopes": scopes, "projects": projects})
 

@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from urllib.parse import urljoin
 
@@ -236,3 +237,22 @@ def pg_database():
         conn.close()
 
     return f"{base.replace('postgresql://', 'postgresql+psycopg://')}/{name}", drop
+
+
+@contextmanager
+def postgres_service(tmp_path: Path):
+    """A `Service` with the `service` fixture's settings on a fresh database of the machine's
+    PostgreSQL, or the test skipped where there is none."""
+    import pytest
+
+    pg = pg_database()
+    if pg is None:
+        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
+    url, drop = pg
+    svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_LEASE_SECONDS=3, E4P_HEARTBEAT_SECONDS=0.5,
+                  E4P_POLL_SECONDS=0.1, E4P_PLUGINS="tests.plugins.sleepy")
+    try:
+        yield svc
+    finally:
+        svc.close()
+        drop()

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import shutil
+
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
-from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
+from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import IdempotencyKey, remember, replay
-from ..models import Project
+from ..ingest import blob_lock
+from ..models import Dataset, Job, Project, Run, Upload
 from ..schemas import ProjectCreate, ProjectOut
+from ..storage import BlobStore, upload_part
 
 router = APIRouter(prefix="/projects", tags=["projects"])
 
@@ -46,3 +50,37 @@ def list_projects(key: CurrentKey, session: ReadSession) -> list[Project]:
 def read_project(project: str, key: CurrentKey, session: ReadSession) -> Project:
     require(key, "read", project)
     return get_project(session, project)
+
+
+@router.delete("/{project}", status_code=204)
+def delete_project(project: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
+    """Delete a project with everything in it (admin): datasets, open uploads, jobs, curves,
+    boundaries, runs and their checkpoints. Refused (409) while a job of it is queued or running.
+    Bytes another project's dataset also holds stay. Keys limited to the project keep its name."""
+    require(key, "admin", project)
+    with db.write() as s:
+        proj = get_project(s, project)
+        active = s.scalars(select(Job.id).where(Job.project_id == proj.id, Job.status.in_(("queued", "running")))
+                           .order_by(Job.id)).all()
+        if active:
+            raise HTTPException(409, f"project {project!r} has jobs queued or running ({', '.join(map(str, active))}): "
+                                     "cancel them first (POST /jobs/{id}/cancel, or e4p cancel ID), then delete it")
+        blobs = set(s.scalars(select(Dataset.sha256).where(Dataset.project_id == proj.id)))
+        blobs |= set(s.scalars(select(Run.checkpoint_sha256).where(Run.project_id == proj.id,
+                                                                   Run.checkpoint_sha256.is_not(None))))
+        runs = list(s.scalars(select(Run.id).where(Run.project_id == proj.id)))
+        uploads = list(s.scalars(select(Upload.id).where(Upload.project_id == proj.id)))
+        s.delete(proj)  # the database cascades to every row of the project
+    store = BlobStore(settings)
+    for sha in sorted(blobs):
+        # under the lock an upload of the same bytes takes (see ingest and the dataset delete)
+        with db.write() as s:
+            db.lock(s, blob_lock(sha))
+            held = s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha))
+            held += s.scalar(select(func.count()).select_from(Run).where(Run.checkpoint_sha256 == sha))
+            if not held:
+                store.delete(sha)
+    for upload_id in uploads:
+        upload_part(settings, upload_id).unlink(missing_ok=True)
+    for run_id in runs:  # training state: resumable checkpoints, logs
+        shutil.rmtree(settings.runs_dir / str(run_id), ignore_errors=True)

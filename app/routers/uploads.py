@@ -33,7 +33,7 @@ from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Project, Upload, utcnow
-from ..storage import BodyTooLarge, write_stream
+from ..storage import BodyTooLarge, upload_part, write_stream
 from .common import check_name, check_source, check_task_index, dataset_error, whole_number
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
@@ -63,10 +63,6 @@ def _metadata(header: str | None) -> dict[str, str]:
     return out
 
 
-def _part(settings, upload_id: str) -> Path:
-    return settings.uploads_dir / f"{upload_id}.part"
-
-
 def _finishing(settings, upload_id: str) -> Path:
     """Where a complete upload's bytes are while they are validated (tmp/, emptied at start)."""
     return settings.tmp_dir / f"tus-{upload_id}.part"
@@ -75,7 +71,7 @@ def _finishing(settings, upload_id: str) -> Path:
 def _offset(settings, up: Upload) -> int:
     """The upload's offset: the size of its part file (what was fsynced), or all of it once
     complete. With neither file (a crash while it was validated) it starts again from 0."""
-    part = _part(settings, up.id)
+    part = upload_part(settings, up.id)
     if up.status == "finished" or _finishing(settings, up.id).exists():
         return up.length
     return part.stat().st_size if part.exists() else 0
@@ -96,7 +92,7 @@ def _expires_at(settings, up: Upload) -> datetime | None:
     if up.status != "open":
         return None
     try:
-        last = datetime.fromtimestamp(_part(settings, up.id).stat().st_mtime, timezone.utc).replace(tzinfo=None)
+        last = datetime.fromtimestamp(upload_part(settings, up.id).stat().st_mtime, timezone.utc).replace(tzinfo=None)
     except FileNotFoundError:
         last = up.created_at
     return last + timedelta(hours=settings.upload_expiry_hours)
@@ -114,7 +110,7 @@ def _http_date(at: datetime) -> str:
 def expire(db, settings, up: Upload) -> bool:
     """Remove an expired open upload, its row and its part file; False if it is not expired
     after all, or a PATCH to it is running (it holds the part's lock)."""
-    part = _part(settings, up.id)
+    part = upload_part(settings, up.id)
     try:
         fd = os.open(part, os.O_RDONLY)
     except FileNotFoundError:
@@ -191,7 +187,7 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
         up = Upload(id=uuid.uuid4().hex, project_id=proj.id, source=source, name=name or filename,
                     filename=filename, task_index=task_index, length=length, created_by=key.key_id)
         s.add(up)
-    _part(settings, up.id).touch()
+    upload_part(settings, up.id).touch()
     # a path, which the client resolves against the address it used (RFC 3986; tuspy, tus-js-client
     # and e4p.client do): an absolute URL from the request said http:// behind a TLS proxy whose
     # forwarded headers uvicorn does not trust, and the client sent its key there in the clear
@@ -255,7 +251,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         raise HTTPException(409, f"upload {upload_id} is complete and being validated; GET /api/v1/uploads/"
                                  f"{upload_id} for its status", headers=_tus_headers(Upload_Offset=up.length))
     checksum = _parse_checksum(upload_checksum)
-    part = _part(settings, upload_id)
+    part = upload_part(settings, upload_id)
     # created if missing: a crash while the last chunk was validated leaves the upload open and its
     # bytes gone (they had moved to tmp/, which the next start empties); HEAD says 0, resume from there
     with os.fdopen(os.open(part, os.O_RDWR | os.O_CREAT, 0o600), "r+b") as f:
@@ -328,5 +324,5 @@ def terminate_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: Setti
         row = s.get(Upload, upload_id)
         if row is not None:
             s.delete(row)
-    _part(settings, upload_id).unlink(missing_ok=True)
+    upload_part(settings, upload_id).unlink(missing_ok=True)
     return Response(status_code=204, headers=_tus_headers())

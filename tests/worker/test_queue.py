@@ -3,7 +3,6 @@
 import os
 import signal
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -11,7 +10,7 @@ import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import Proc, Service, make_frames, pg_database, running, wait_job, wait_until
+from ..helpers import Proc, Service, make_frames, postgres_service, running, wait_job, wait_until
 
 
 def _project(c, name="p"):
@@ -129,7 +128,7 @@ def test_the_server_knows_which_worker_processes_are_alive(service):
 
 
 def test_the_server_knows_which_worker_processes_are_alive_postgres(tmp_path):
-    with _postgres_service(tmp_path) as svc:
+    with postgres_service(tmp_path) as svc:
         _alive_workers(svc)
 
 
@@ -298,25 +297,9 @@ def test_four_workers_fifty_jobs_each_exactly_once_sqlite(service):
 
 
 def test_four_workers_fifty_jobs_each_exactly_once_postgres(tmp_path):
-    with _postgres_service(tmp_path) as svc:
+    with postgres_service(tmp_path) as svc:
         svc.start_server(workers=0)
         _run_many(svc)
-
-
-@contextmanager
-def _postgres_service(tmp_path):
-    """The `service` fixture's settings on a fresh database of the machine's PostgreSQL (or a skip)."""
-    pg = pg_database()
-    if pg is None:
-        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-    url, drop = pg
-    svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_LEASE_SECONDS=3, E4P_HEARTBEAT_SECONDS=0.5,
-                  E4P_POLL_SECONDS=0.1, E4P_PLUGINS="tests.plugins.sleepy")
-    try:
-        yield svc
-    finally:
-        svc.close()
-        drop()
 
 
 def test_each_job_process_gets_its_share_of_the_cores(service):

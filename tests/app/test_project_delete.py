@@ -1,0 +1,78 @@
+"""Deleting a project: everything of it goes, rows and files, and nothing of another project."""
+
+import os
+import subprocess
+import sys
+
+from e4p.data import write_parquet
+
+from ..helpers import ADMIN, ROOT, Service, gaussian_frames, postgres_service, tus_metadata, tus_url, wait_job
+
+
+def _upload(c, project, source, path):
+    r = c.post(f"/projects/{project}/datasets", params={"source": source}, content=path.read_bytes())
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _delete_a_project_with_everything_in_it(svc: Service, tmp_path):
+    svc.start_server(workers=0)
+    settings_dir = svc.data_dir
+    with svc.client() as c:
+        for name in ("a", "b"):
+            assert c.post("/projects", json={"name": name, "action_horizon": 2, "auto_diagnose": False}).status_code == 201
+        shared = write_parquet(gaussian_frames(6, 20, 2, 1.0, 1), tmp_path / "pt.parquet")
+        pt_a, pt_b = _upload(c, "a", "pt", shared), _upload(c, "b", "pt", shared)  # one blob, two projects
+        pm_a = _upload(c, "a", "pm", write_parquet(gaussian_frames(6, 20, 2, 2.0, 2), tmp_path / "pm.parquet"))
+        r = c.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": "1000",
+                                        "Upload-Metadata": tus_metadata(project="a", source="pm")})
+        part = settings_dir / "uploads" / f"{tus_url(svc.url, r.headers['location']).rsplit('/', 1)[1]}.part"
+        assert part.exists()
+        train = c.post("/projects/a/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 20}})
+        worker = svc.start_worker()
+        run_id = wait_job(c, train.json()["id"], timeout=120)["result"]["run_id"]
+        worker.stop()
+        checkpoint = c.get(f"/runs/{run_id}").json()["checkpoint_sha256"]
+        blob = settings_dir / "blobs" / "sha256"
+        assert (blob / checkpoint[:2] / checkpoint).exists() and (settings_dir / "runs" / str(run_id)).exists()
+
+        queued = c.post("/projects/a/jobs", json={"kind": "describe", "params": {"dataset_id": pm_a["id"]}}).json()
+        r = c.delete("/projects/a")
+        assert r.status_code == 409 and f"jobs queued or running ({queued['id']}): cancel them first" in r.text
+        assert c.get("/projects/a").status_code == 200  # nothing of it went
+        c.post(f"/jobs/{queued['id']}/cancel")
+        station = c.post("/keys", json={"name": "st", "scopes": ["upload", "read"], "projects": ["a"]}).json()["key"]
+        r = c.delete("/projects/a", headers={"Authorization": f"Bearer {station}"})
+        assert r.status_code == 403  # an admin's call
+
+        # the command line asks first, and a "no" deletes nothing
+        env = {**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT)}
+        cli = [sys.executable, "-m", "app.cli", "projects", "delete", "a"]
+        r = subprocess.run(cli, env=env, input="n\n", capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert r.returncode == 1 and "delete project 'a' with its 2 dataset(s)" in r.stdout, r.stdout + r.stderr
+        assert c.get("/projects/a").status_code == 200
+        r = subprocess.run(cli + ["--yes"], env=env, capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert r.returncode == 0 and "deleted project 'a'" in r.stdout, r.stderr
+
+        assert c.get("/projects/a").status_code == 404
+        assert [p["name"] for p in c.get("/projects").json()] == ["b"]
+        for gone in (f"/datasets/{pt_a['id']}", f"/datasets/{pm_a['id']}", f"/runs/{run_id}",
+                     f"/jobs/{train.json()['id']}", f"/jobs/{queued['id']}"):
+            assert c.get(gone).status_code == 404, gone
+        assert not (blob / pm_a["sha256"][:2] / pm_a["sha256"]).exists()
+        assert not (blob / checkpoint[:2] / checkpoint).exists()
+        assert not part.exists() and not (settings_dir / "runs" / str(run_id)).exists()
+        # project b keeps its dataset and the bytes it shared with a
+        assert c.get(f"/datasets/{pt_b['id']}").json()["sha256"] == pt_a["sha256"]
+        assert (blob / pt_b["sha256"][:2] / pt_b["sha256"]).exists()
+        r = subprocess.run(cli[:-1] + ["nope", "--yes"], env=env, capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert r.returncode == 1 and "no project named 'nope'" in r.stderr
+
+
+def test_deleting_a_project_removes_its_rows_and_files_and_keeps_what_others_share(service, tmp_path):
+    _delete_a_project_with_everything_in_it(service, tmp_path)
+
+
+def test_deleting_a_project_on_postgres(tmp_path):
+    with postgres_service(tmp_path) as svc:
+        _delete_a_project_with_everything_in_it(svc, tmp_path)
