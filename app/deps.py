@@ -78,8 +78,9 @@ def require(principal: Principal, scope: str, project: str | None = None) -> Non
         raise HTTPException(403, f"this key ({principal.name!r}) is not allowed on project {project!r}")
 
 
-def get_project(session: Session, name: str) -> Project:
-    project = session.scalars(select(Project).where(Project.name == name)).first()
+def get_project(session: Session, name: str, *, for_update: bool = False) -> Project:
+    q = select(Project).where(Project.name == name)
+    project = session.scalars(q.with_for_update() if for_update else q).first()
     if project is None:
         raise HTTPException(404, f"no project named {name!r}; create it with POST /api/v1/projects")
     return project

@@ -34,6 +34,12 @@ class OtherSource(DatasetError):
     status = 409
 
 
+class ProjectGone(DatasetError):
+    """The project was deleted while the upload was validated: a 404, and nothing kept."""
+
+    status = 404
+
+
 def check_one_source(s, project: Project, source: str, sha256: str, label: str) -> None:
     """One recording is one source: the same file as pt and pm would be indistinguishable (t_pm
     reads 0, pm admitted everywhere), and as pt and tm both the target task and another. It is a
@@ -191,6 +197,10 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
                 # the blob's lock, also taken by a delete of the last dataset holding these bytes:
                 # either that delete counts this row, or the blob is already gone and placed again here
                 db.lock(s, blob_lock(sha256))
+                # FOR SHARE on PostgreSQL: a project delete (FOR UPDATE) waits for this row, or this for it
+                if s.get(Project, project.id, with_for_update={"read": True}) is None:
+                    raise ProjectGone(f"project {project.name!r} was deleted while this upload was validated; "
+                                      "nothing of it was kept", file=label)
                 check_one_source(s, project, source, sha256, label)  # a concurrent upload as another source
                 store.place(temp, sha256)
                 s.add(row)
@@ -216,5 +226,5 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "fps": ds.stats.get("fps")}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "OtherSource", "blob_lock", "check_rate", "check_tasks", "dataset_out",
+__all__ = ["DatasetError", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks", "dataset_out",
            "default_task", "find_existing", "ingest", "one_task", "project_datasets"]

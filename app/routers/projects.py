@@ -59,7 +59,9 @@ def delete_project(project: str, key: CurrentKey, db: DbDep, settings: SettingsD
     Bytes another project's dataset also holds stay. Keys limited to the project keep its name."""
     require(key, "admin", project)
     with db.write() as s:
-        proj = get_project(s, project)
+        # FOR UPDATE on PostgreSQL: an upload being recorded (FOR SHARE, see ingest) lands before
+        # this reads the project's blobs, or sees the project gone
+        proj = get_project(s, project, for_update=True)
         active = s.scalars(select(Job.id).where(Job.project_id == proj.id, Job.status.in_(("queued", "running")))
                            .order_by(Job.id)).all()
         if active:

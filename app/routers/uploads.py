@@ -305,12 +305,12 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
                                       on_created=on_dataset_created, label=up.filename, task_index=up.task_index)
     except DatasetError as e:
         with db.write() as s:
-            row = s.get(Upload, up.id)
-            row.status, row.error = "failed", e.to_dict()
+            if (row := s.get(Upload, up.id)) is not None:  # gone with its project, if that was deleted
+                row.status, row.error = "failed", e.to_dict()
         raise dataset_error(e) from None
     with db.write() as s:
-        row = s.get(Upload, up.id)
-        row.status, row.dataset_id = "finished", res.dataset.id
+        if (row := s.get(Upload, up.id)) is not None:
+            row.status, row.dataset_id = "finished", res.dataset.id
     return Response(status_code=204, headers=_tus_headers(Upload_Offset=up.length, E4P_Dataset_Id=res.dataset.id))
 
 

@@ -3,6 +3,11 @@
 import os
 import subprocess
 import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+
+import pytest
 
 from e4p.data import write_parquet
 
@@ -76,3 +81,41 @@ def test_deleting_a_project_removes_its_rows_and_files_and_keeps_what_others_sha
 def test_deleting_a_project_on_postgres(tmp_path):
     with postgres_service(tmp_path) as svc:
         _delete_a_project_with_everything_in_it(svc, tmp_path)
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgres"])
+def test_an_upload_racing_its_projects_delete_is_kept_whole_or_not_at_all(tmp_path, database):
+    """The delete either sees the upload's dataset (and removes it with its blob) or the upload
+    finds its project gone (404). Before, the upload's row failed its foreign key: a 500 and
+    an orphaned blob."""
+    with (postgres_service(tmp_path) if database == "postgres" else _sqlite(tmp_path)) as svc:
+        svc.start_server(workers=0)
+        blobs = svc.data_dir / "blobs" / "sha256"
+        outcomes = set()
+        with svc.client() as c:
+            for i in range(20):
+                assert c.post("/projects", json={"name": "r", "action_horizon": 2}).status_code == 201
+                body = write_parquet(gaussian_frames(40, 50, 2, 1.0, i), tmp_path / f"{i}.parquet").read_bytes()
+                with svc.client() as c1, svc.client() as c2, ThreadPoolExecutor(2) as pool:
+                    up = pool.submit(c1.post, "/projects/r/datasets", params={"source": "pt"}, content=body)
+                    time.sleep(0.01 * (i % 5))  # the delete lands before, during and after the validation
+                    gone = pool.submit(c2.delete, "/projects/r")
+                    up, gone = up.result(), gone.result()
+                if gone.status_code == 409:  # the upload's auto-diagnosis was queued first
+                    [job] = [j["id"] for j in c.get("/jobs", params={"project": "r", "status": "queued"}).json()]
+                    c.post(f"/jobs/{job}/cancel")
+                    gone = c.delete("/projects/r")
+                assert up.status_code in (201, 404) and gone.status_code == 204, (up.text, gone.text)
+                outcomes.add(up.status_code)
+                assert c.get("/projects/r").status_code == 404
+                assert [p for p in blobs.glob("*/*")] == []  # nothing orphaned, whichever came first
+        assert 201 in outcomes  # the race went both ways at least once (404: the project was gone first)
+
+
+@contextmanager
+def _sqlite(tmp_path):
+    svc = Service(tmp_path / "var")
+    try:
+        yield svc
+    finally:
+        svc.close()
