@@ -398,6 +398,10 @@ def jobs(project: Optional[str] = None, status: Optional[str] = None, kind: Opti
             if watch and not as_json:
                 print("\x1b[2J\x1b[H", end="")
             _print(rows, as_json, lambda r: _table(r, JOB_COLUMNS, "jobs"))
+            queued = sum(j["status"] == "queued" for j in rows)
+            if queued and not as_json and _run(c.healthz).get("workers") == 0:
+                print(f"e4p: no worker is running: the {queued} queued job(s) wait until one starts (e4p worker)",
+                      file=sys.stderr)
             if not watch:
                 return
             time.sleep(2)

@@ -114,6 +114,8 @@ def test_waiting_on_a_job_that_no_worker_will_take_says_so_once(service, tmp_pat
         said = [r.getMessage() for r in caplog.records if r.name == "e4p.client"]
         assert said == [f"job {job['id']} is queued and the server has no worker running: start one (`e4p worker`, "
                         "or `e4p serve --workers 1`) and the job will run"]
+        r = _cli(service, "jobs")
+        assert r.returncode == 0 and "no worker is running: the 1 queued job(s) wait until one starts" in r.stderr
         service.start_worker()
         assert c.wait(job, timeout=60, progress=False)["status"] == "succeeded"
 
