@@ -43,6 +43,20 @@ def on_dataset_created(session, project: Project, ds: Dataset) -> None:
         _enqueue(session, project, "diagnose_tm")
 
 
+def on_sigma_changed(session, project: Project) -> None:
+    """The project's σ changed (already set on `project`): t_pm read with another σ is stale, and
+    is diagnosed again with auto_diagnose. A queued auto-diagnosis takes the new σ."""
+    b = current(session, project)["t_pm"]
+    if b is not None and b.sigma != project.sigma:
+        b.stale = True
+    for job in session.scalars(select(Job).where(Job.project_id == project.id, Job.kind == "diagnose_pm",
+                                                 Job.status == "queued")):
+        if job.params.get("auto"):
+            job.params = {**job.params, "sigma": project.sigma}
+    if project.auto_diagnose and b is not None and b.stale:
+        _enqueue(session, project, "diagnose_pm")
+
+
 def on_dataset_deleted(session, project: Project, dataset_id: int) -> None:
     """Call after the dataset's row is deleted, in the same transaction."""
     for kind, b in current(session, project).items():

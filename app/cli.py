@@ -279,25 +279,51 @@ DATASET_COLUMNS = ["id", "project", "source", "name", "format", "n_episodes", "n
                    "task_index", "created_at"]
 
 
-@projects_cli.command("create")
-def projects_create(
-        name: str,
-        action_key: Annotated[Optional[str], typer.Option(help="the action column [default: action]")] = None,
-        context_keys: Annotated[Optional[str], typer.Option(
-            help="comma-separated context columns, '' for none [default: observation.state]; task_index "
-                 "joins by itself where the data has it")] = None,
-        action_horizon: Annotated[Optional[int], typer.Option(help="frames per action chunk [default: 50]")] = None,
-        sigma: Annotated[Optional[float], typer.Option(help="the AUC tolerance that sets t_pm [default: 0.05]")] = None,
-        n_flow_times: Annotated[Optional[int], typer.Option(help="flow times in the curves [default: 24]")] = None,
-        auto_diagnose: Annotated[Optional[bool], typer.Option(
-            help="uploads queue the diagnoses they call for [default: yes]")] = None,
-        url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """Create a project (admin key); what is not given takes the server's default."""
+ActionKeyOpt = Annotated[Optional[str], typer.Option(help="the action column (a new project's: action)")]
+ContextKeysOpt = Annotated[Optional[str], typer.Option(
+    help="comma-separated context columns, '' for none (a new project's: observation.state); task_index joins "
+         "by itself where the data has it")]
+HorizonOpt = Annotated[Optional[int], typer.Option(help="frames per action chunk (a new project's: 50)")]
+SigmaOpt = Annotated[Optional[float], typer.Option(help="the AUC tolerance that sets t_pm (a new project's: 0.05)")]
+FlowTimesOpt = Annotated[Optional[int], typer.Option(help="flow times in the curves (a new project's: 24)")]
+AutoDiagnoseOpt = Annotated[Optional[bool], typer.Option(
+    help="uploads queue the diagnoses they call for (a new project's: yes)")]
+
+
+def _project_settings(action_key, context_keys, action_horizon, sigma, n_flow_times, auto_diagnose) -> dict:
+    """The settings given on the command line (None: not given)."""
     keys = None if context_keys is None else [k.strip() for k in context_keys.split(",") if k.strip()]
     given = {"action_key": action_key, "context_keys": keys, "action_horizon": action_horizon, "sigma": sigma,
              "n_flow_times": n_flow_times, "auto_diagnose": auto_diagnose}
+    return {k: v for k, v in given.items() if v is not None}
+
+
+@projects_cli.command("create")
+def projects_create(name: str, action_key: ActionKeyOpt = None, context_keys: ContextKeysOpt = None,
+                    action_horizon: HorizonOpt = None, sigma: SigmaOpt = None, n_flow_times: FlowTimesOpt = None,
+                    auto_diagnose: AutoDiagnoseOpt = None, url: UrlOpt = None, key: KeyOpt = None,
+                    as_json: JsonOpt = False) -> None:
+    """Create a project (admin key); what is not given takes the server's default."""
+    given = _project_settings(action_key, context_keys, action_horizon, sigma, n_flow_times, auto_diagnose)
     with _client(url, key) as c:
-        p = _run(lambda: c.create_project(name, **{k: v for k, v in given.items() if v is not None}))
+        p = _run(lambda: c.create_project(name, **given))
+    _print(p, as_json, lambda x: _table([x], PROJECT_COLUMNS, "project"))
+
+
+@projects_cli.command("update")
+def projects_update(name: str, action_key: ActionKeyOpt = None, context_keys: ContextKeysOpt = None,
+                    action_horizon: HorizonOpt = None, sigma: SigmaOpt = None, n_flow_times: FlowTimesOpt = None,
+                    auto_diagnose: AutoDiagnoseOpt = None, url: UrlOpt = None, key: KeyOpt = None,
+                    as_json: JsonOpt = False) -> None:
+    """Change a project's settings (admin key): σ, the flow-time grid and auto_diagnose at any time (a new σ
+    marks t_pm stale); the columns and the horizon while it has no dataset."""
+    given = _project_settings(action_key, context_keys, action_horizon, sigma, n_flow_times, auto_diagnose)
+    if not given:
+        print("e4p: nothing to change: give a setting, e.g. --sigma 0.03 (e4p projects update --help)",
+              file=sys.stderr)
+        raise typer.Exit(2)
+    with _client(url, key) as c:
+        p = _run(lambda: c.update_project(name, **given))
     _print(p, as_json, lambda x: _table([x], PROJECT_COLUMNS, "project"))
 
 

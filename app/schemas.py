@@ -40,6 +40,18 @@ class ProjectCreate(BaseModel):
         return self
 
 
+class ProjectUpdate(BaseModel):
+    """What a project's settings may become; the name stays (keys and stations use it)."""
+
+    model_config = ConfigDict(extra="forbid")
+    action_key: str | None = Field(None, min_length=1, max_length=200)
+    context_keys: list[str] | None = Field(None, max_length=32)
+    action_horizon: int | None = Field(None, ge=1, le=1000)
+    sigma: float | None = Field(None, gt=0, lt=0.5)
+    n_flow_times: int | None = Field(None, ge=2, le=256)
+    auto_diagnose: bool | None = None
+
+
 class ProjectOut(Out):
     id: int
     name: str

@@ -182,6 +182,11 @@ class Client:
     def project(self, name: str) -> dict:
         return self._json("GET", f"/projects/{name}")
 
+    def update_project(self, name: str, **settings) -> dict:
+        """Change a project's settings (admin): sigma, n_flow_times, auto_diagnose; the columns and
+        action_horizon only while it has no dataset."""
+        return self._json("PATCH", f"/projects/{name}", json=settings)
+
     def delete_project(self, name: str) -> None:
         """Delete a project and everything in it (admin); refused while a job of it is queued or running."""
         self.request("DELETE", f"/projects/{name}")

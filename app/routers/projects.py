@@ -9,11 +9,14 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
+from e4p.data import Keys
+
 from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..autodiag import on_sigma_changed
 from ..idempotency import IdempotencyKey, remember, replay
 from ..ingest import blob_lock
 from ..models import Dataset, Job, Project, Run, Upload
-from ..schemas import ProjectCreate, ProjectOut
+from ..schemas import ProjectCreate, ProjectOut, ProjectUpdate
 from ..storage import BlobStore, upload_part
 
 router = APIRouter(prefix="/projects", tags=["projects"])
@@ -50,6 +53,40 @@ def list_projects(key: CurrentKey, session: ReadSession) -> list[Project]:
 def read_project(project: str, key: CurrentKey, session: ReadSession) -> Project:
     require(key, "read", project)
     return get_project(session, project)
+
+
+# what the project's datasets were validated and described with: each episode holds a chunk of
+# action_horizon frames, the action and context columns are these
+LAYOUT = ("action_key", "context_keys", "action_horizon")
+
+
+@router.patch("/{project}", response_model=ProjectOut)
+def update_project(project: str, body: ProjectUpdate, key: CurrentKey, db: DbDep):
+    """Change a project's settings (admin). σ and the flow-time grid apply to the diagnoses to come
+    (a new σ marks t_pm stale, and re-diagnoses it with auto_diagnose); the action and context
+    columns and the horizon only while the project has no dataset, which was validated with them."""
+    require(key, "admin", project)
+    changes = {k: v for k, v in body.model_dump(exclude_unset=True).items() if v is not None}
+    with db.write() as s:
+        proj = get_project(s, project)
+        layout = [k for k in LAYOUT if k in changes and changes[k] != getattr(proj, k)]
+        n = s.scalar(select(func.count()).select_from(Dataset).where(Dataset.project_id == proj.id)) if layout else 0
+        if n:
+            raise HTTPException(409, f"project {project!r} has {n} dataset(s), validated with its {', '.join(layout)}: "
+                                     "a new value would not hold for them. Delete them first, or create another "
+                                     "project")
+        try:
+            Keys(changes.get("action_key", proj.action_key), tuple(changes.get("context_keys", proj.context_keys)))
+        except ValueError as e:
+            raise HTTPException(422, str(e)) from None
+        sigma_changed = changes.get("sigma", proj.sigma) != proj.sigma
+        for k, v in changes.items():
+            setattr(proj, k, v)
+        if sigma_changed:
+            on_sigma_changed(s, proj)
+        s.flush()
+        out = ProjectOut.model_validate(proj).model_dump(mode="json")
+    return JSONResponse(out)  # as dumped: through response_model again its times would gain "+00:00"
 
 
 @router.delete("/{project}", status_code=204)

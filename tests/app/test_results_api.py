@@ -80,6 +80,23 @@ def test_docs_jobs_md_lists_exactly_the_params_each_kind_takes(api, project):
         assert names == taken - {"auto"}, kind  # `auto` marks the diagnoses an upload queued: not a user's
 
 
+def test_a_projects_layout_changes_only_while_it_has_no_dataset(api, project):
+    r = api.patch("/projects/p", json={"action_horizon": 10})
+    assert r.status_code == 409 and "has 2 dataset(s), validated with its action_horizon" in r.json()["detail"]
+    assert api.patch("/projects/p", json={"action_horizon": 2, "n_flow_times": 12}).json()["n_flow_times"] == 12
+    r = api.patch("/projects/p", json={"context_keys": ["observation.state", "task_index"]})
+    assert r.status_code == 409  # datasets first; on an empty project the keys themselves are checked
+    assert api.post("/projects", json={"name": "empty"}).status_code == 201
+    r = api.patch("/projects/empty", json={"context_keys": ["task_index"]})
+    assert r.status_code == 422 and "cannot include ['task_index']" in r.json()["detail"]
+    r = api.patch("/projects/empty", json={"action_horizon": 16, "context_keys": ["state"], "name": "other"})
+    assert r.status_code == 422  # the name stays: keys and stations know the project by it
+    out = api.patch("/projects/empty", json={"action_horizon": 16, "context_keys": ["state"]}).json()
+    assert (out["action_horizon"], out["context_keys"]) == (16, ["state"])
+    assert api.get("/projects/empty").json() == out
+    assert api.patch("/projects/nope", json={"sigma": 0.1}).status_code == 404
+
+
 def test_a_pm_dataset_given_as_pt_is_refused(api, project):
     r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native",
                                                                         "datasets": {"pt": [project["pm"]]}}})

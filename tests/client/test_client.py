@@ -254,6 +254,27 @@ def test_a_pm_recorded_in_millimetres_is_named_as_such_by_e4p_diagnose(live, tmp
     assert "warning: t_pm: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
 
 
+def test_a_new_sigma_marks_t_pm_stale_and_diagnoses_it_again(live, tmp_path):
+    svc, c = live
+    c.create_project("s", action_horizon=2)
+    c.upload(write_parquet(gaussian_frames(10, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "s", "pt")
+    c.upload(write_parquet(gaussian_frames(10, 30, 2, 1.4, 2), tmp_path / "pm.parquet"), "s", "pm")
+    first = wait_until(lambda: c.boundaries("s")["t_pm"], 240, "t_pm")
+    assert first["sigma"] == 0.05 and not first["stale"]
+    r = _cli(svc, "projects", "update", "s", "--sigma", "0.1", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["sigma"] == 0.1, r.stderr
+    assert c.boundaries("s")["t_pm"]["stale"]  # read with the old σ
+    [job] = [j for j in c.jobs("s", kind="diagnose_pm") if j["status"] in ("queued", "running")]
+    assert job["params"]["sigma"] == 0.1
+    again = c.wait(job, timeout=240)
+    assert again["status"] == "succeeded"
+    now = c.boundaries("s")["t_pm"]
+    assert now["sigma"] == 0.1 and not now["stale"] and now["job_id"] == job["id"]
+    assert now["value"] <= first["value"]  # a wider tolerance is met no later on the same curve's kind
+    r = _cli(svc, "projects", "update", "s")
+    assert r.returncode == 2 and "nothing to change" in r.stderr
+
+
 def test_station_cli(live, tmp_path):
     svc, c = live
     r = _cli(svc, "projects", "create", "p", "--action-horizon", "2", "--no-auto-diagnose", "--json")
