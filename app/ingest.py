@@ -10,14 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
 from e4p.data import DatasetError, Keys, scan
 from e4p.data.rate import same_rate
 
 from .db import Database
-from .models import Dataset, Project
+from .models import Dataset, Project, Run
 from .settings import Settings
 from .storage import BlobStore
 
@@ -152,6 +152,18 @@ def blob_lock(sha256: str) -> str:
     return f"blob:{sha256}"
 
 
+def release_blob(db: Database, settings: Settings, sha256: str) -> None:
+    """Remove a blob that no dataset or run checkpoint holds any more. In a transaction of its own,
+    under the lock an upload of the same bytes takes (see `ingest`): it never deletes a blob that a
+    row being written will point at."""
+    with db.write() as s:
+        db.lock(s, blob_lock(sha256))
+        held = s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha256))
+        held += s.scalar(select(func.count()).select_from(Run).where(Run.checkpoint_sha256 == sha256))
+        if not held:
+            BlobStore(settings).delete(sha256)
+
+
 def _same_task(ds: Dataset, task_index: int | None) -> Dataset:
     if task_index is not None and ds.task_index != task_index:
         given = (f"task_index {ds.task_index}" if ds.task_index is not None else
@@ -226,5 +238,5 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                       "fps": ds.stats.get("fps")}).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks", "dataset_out",
-           "default_task", "find_existing", "ingest", "one_task", "project_datasets"]
+__all__ = ["DatasetError", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks",
+           "dataset_out", "default_task", "find_existing", "ingest", "one_task", "project_datasets", "release_blob"]

@@ -10,13 +10,13 @@ from typing import Annotated
 from fastapi import APIRouter, Header, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from sqlalchemy import func, select
+from sqlalchemy import select
 from starlette.requests import ClientDisconnect
 
 from ..autodiag import on_dataset_created, on_dataset_deleted
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import IdempotencyKey, remember, replay
-from ..ingest import DatasetError, blob_lock, dataset_out, ingest
+from ..ingest import DatasetError, dataset_out, ingest, release_blob
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..storage import BlobStore, BodyTooLarge
@@ -138,9 +138,4 @@ def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: Sett
         s.delete(ds)
         s.flush()
         on_dataset_deleted(s, s.get(Project, ds.project_id), dataset_id)
-    # the blob goes in a transaction of its own, under the lock an upload of the same bytes
-    # takes (see ingest): it never deletes a blob that a row being written will point at
-    with db.write() as s:
-        db.lock(s, blob_lock(sha))
-        if not s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha)):
-            BlobStore(settings).delete(sha)
+    release_blob(db, settings, sha)

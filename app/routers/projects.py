@@ -11,13 +11,13 @@ from sqlalchemy.exc import IntegrityError
 
 from e4p.data import Keys
 
-from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..autodiag import on_sigma_changed
+from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import IdempotencyKey, remember, replay
-from ..ingest import blob_lock
+from ..ingest import release_blob
 from ..models import Dataset, Job, Project, Run, Upload
 from ..schemas import ProjectCreate, ProjectOut, ProjectUpdate
-from ..storage import BlobStore, upload_part
+from ..storage import upload_part
 
 router = APIRouter(prefix="/projects", tags=["projects"])
 
@@ -110,15 +110,8 @@ def delete_project(project: str, key: CurrentKey, db: DbDep, settings: SettingsD
         runs = list(s.scalars(select(Run.id).where(Run.project_id == proj.id)))
         uploads = list(s.scalars(select(Upload.id).where(Upload.project_id == proj.id)))
         s.delete(proj)  # the database cascades to every row of the project
-    store = BlobStore(settings)
-    for sha in sorted(blobs):
-        # under the lock an upload of the same bytes takes (see ingest and the dataset delete)
-        with db.write() as s:
-            db.lock(s, blob_lock(sha))
-            held = s.scalar(select(func.count()).select_from(Dataset).where(Dataset.sha256 == sha))
-            held += s.scalar(select(func.count()).select_from(Run).where(Run.checkpoint_sha256 == sha))
-            if not held:
-                store.delete(sha)
+    for sha in sorted(blobs):  # those no other project's dataset holds
+        release_blob(db, settings, sha)
     for upload_id in uploads:
         upload_part(settings, upload_id).unlink(missing_ok=True)
     for run_id in runs:  # training state: resumable checkpoints, logs
