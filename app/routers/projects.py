@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import shutil
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -15,7 +15,7 @@ from ..autodiag import on_sigma_changed
 from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import IdempotencyKey, remember, replay
 from ..ingest import release_blob
-from ..models import Dataset, Job, Project, Run, Upload
+from ..models import ApiKey, Dataset, Job, Project, Run, Upload
 from ..schemas import ProjectCreate, ProjectOut, ProjectUpdate
 from ..storage import upload_part
 
@@ -90,10 +90,11 @@ def update_project(project: str, body: ProjectUpdate, key: CurrentKey, db: DbDep
 
 
 @router.delete("/{project}", status_code=204)
-def delete_project(project: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
+def delete_project(project: str, request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
     """Delete a project with everything in it (admin): datasets, open uploads, jobs, curves,
     boundaries, runs and their checkpoints. Refused (409) while a job of it is queued or running.
-    Bytes another project's dataset also holds stay. Keys limited to the project keep its name."""
+    Bytes another project's dataset also holds stay. Keys limited to the project lose it: a
+    project created later under the same name is not theirs."""
     require(key, "admin", project)
     with db.write() as s:
         # FOR UPDATE on PostgreSQL: an upload being recorded (FOR SHARE, see ingest) lands before
@@ -110,6 +111,10 @@ def delete_project(project: str, key: CurrentKey, db: DbDep, settings: SettingsD
         runs = list(s.scalars(select(Run.id).where(Run.project_id == proj.id)))
         uploads = list(s.scalars(select(Upload.id).where(Upload.project_id == proj.id)))
         s.delete(proj)  # the database cascades to every row of the project
+        for k in s.scalars(select(ApiKey)):  # (a JSON null is not SQL NULL: filtered here)
+            if k.projects is not None and project in k.projects:
+                k.projects = [p for p in k.projects if p != project]
+    request.app.state.key_cache.clear()  # a cached key would keep the name for a few seconds
     for sha in sorted(blobs):  # those no other project's dataset holds
         release_blob(db, settings, sha)
     for upload_id in uploads:

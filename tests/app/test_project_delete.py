@@ -72,6 +72,10 @@ def _delete_a_project_with_everything_in_it(svc: Service, tmp_path):
         assert (blob / pt_b["sha256"][:2] / pt_b["sha256"]).exists()
         r = subprocess.run(cli[:-1] + ["nope", "--yes"], env=env, capture_output=True, text=True, cwd=ROOT, timeout=60)
         assert r.returncode == 1 and "no project named 'nope'" in r.stderr
+        # the station's key lost the project: one created again under its name is not the station's
+        assert [k["projects"] for k in c.get("/keys").json() if k["name"] == "st"] == [[]]
+        assert c.post("/projects", json={"name": "a", "action_horizon": 2}).status_code == 201
+        assert c.get("/projects/a", headers={"Authorization": f"Bearer {station}"}).status_code == 403
 
 
 def test_deleting_a_project_removes_its_rows_and_files_and_keeps_what_others_share(service, tmp_path):
