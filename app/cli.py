@@ -348,6 +348,12 @@ def projects_delete(name: str, yes: Annotated[bool, typer.Option("--yes", help="
     print(f"e4p: deleted project {name!r}")
 
 
+def _notes(dataset: dict) -> None:
+    """What the server noted of a dataset: a frame rate it could not read, short episodes."""
+    for note in dataset["stats"].get("notes", []):
+        print(f"note: {note}")
+
+
 @datasets_cli.command("list")
 def datasets_list(project: str, source: Annotated[Optional[Literal["pt", "pm", "tm"]], typer.Option()] = None,
                   url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
@@ -369,8 +375,7 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
         st = d["stats"]["action_stats"]
         _table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
                ["dim", "mean", "std", "min", "max"], "action")
-        for note in d["stats"].get("notes", []):
-            print(f"note: {note}")
+        _notes(d)
     _print(d, as_json, show)
 
 
@@ -406,8 +411,11 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
         except ValueError as e:  # a folder that is not a dataset, refused before anything is sent
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
-    _print(ds, as_json, lambda d: _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames", "fps",
-                                               "size_bytes", "sha256"], "dataset"))
+    def show(d):
+        _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
+               "dataset")
+        _notes(d)
+    _print(ds, as_json, show)
 
 
 JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attempts"]

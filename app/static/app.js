@@ -107,7 +107,8 @@ async function refresh() {
   drawAuc(auc, b.t_pm); drawReliance(rel, b.t_tm);
   table($("datasets"), [["id", (d) => d.id], ["source", (d) => d.source], ["name", (d) => esc(d.name)],
     ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["fps", (d) => d.fps ?? "–"], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
-    ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")]],
+    ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")],
+    ["notes", (d) => (d.stats.notes || []).map((n) => `<div class="warning">⚠ ${esc(n)}</div>`).join("")]],
     [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
   const admin = state.me && state.me.scopes.includes("admin");
   const waiting = jobs.some((j) => j.status === "queued");

@@ -34,6 +34,8 @@ from .normalize import RunningStats
 from .rate import FrameRate, info_fps
 
 BATCH_ROWS = 65536
+# a dataset most of whose chunks are padded gets a note: its episodes are short for the horizon
+PADDED_NOTE = 0.5
 # The threads that read a Parquet file's next row group ahead, shared by every scan. Not a pool
 # per file: a scan left half-read (its batches refused) is finalised by the garbage collector in
 # whatever thread runs it, and a pool's shutdown there, joining its thread, deadlocked a thread
@@ -545,6 +547,11 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         notes += [why] if why else []
     applied = task_index if task_index is not None or task else default_task_index
     lengths = np.asarray(list(v.lengths.values()))
+    # every episode's last H − 1 chunks run past its end, padded with its final action
+    padded = len(lengths) * (horizon - 1) / v.n_frames
+    if padded > PADDED_NOTE:
+        notes.append(f"{padded:.0%} of this dataset's action chunks run past their episode's end (padded with its "
+                     f"last action): its episodes average {lengths.mean():.0f} frames against chunks of {horizon}")
     desc = Description(
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),

@@ -152,11 +152,14 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     assert dict(zip(header, row))["task"] == "3"
 
 
-def test_queued_jobs_with_no_worker_running_and_a_boundarys_warnings_say_so(service, page, tmp_path):
+def test_queued_jobs_with_no_worker_a_boundarys_warnings_and_a_datasets_notes_say_so(service, page, tmp_path):
     service.start_server(workers=0)
     with Client(service.url, ADMIN, state_dir=tmp_path / "state") as c:
-        c.create_project("atx", action_horizon=2, auto_diagnose=False)
+        c.create_project("atx", action_horizon=4, auto_diagnose=False)
         c.submit("atx", "sleep", {"seconds": 1})
+        short = c.upload(write_parquet(gaussian_frames(4, 5, 2, 1.0, 1), tmp_path / "short.parquet"), "atx", "pt")
+        [note] = short["stats"]["notes"]  # 5-frame episodes, chunks of 4: 3 of each 5 chunks padded
+        assert note.startswith("60% of this dataset's action chunks run past their episode's end")
         # reliance curves measured elsewhere that never cross: t_tm = 0, with the reason
         t_tm = c.post_reliance_curves("atx", [0, 0.5, 1], [0.1, 0.1, 0.1], [1, 1, 1])["t_tm"]
         [warning] = t_tm["warnings"]
@@ -165,6 +168,7 @@ def test_queued_jobs_with_no_worker_running_and_a_boundarys_warnings_say_so(serv
         assert page.text_content("#workers") == ("no worker is running: the queued jobs wait until one starts "
                                                  "(e4p worker)")
         assert page.text_content("#t_tm-meta .warning") == f"⚠ {warning}"
+        assert page.text_content("#datasets .warning") == f"⚠ {note}"
         r = subprocess.run([sys.executable, "-m", "app.cli", "boundaries", "atx"], capture_output=True, text=True,
                            cwd=ROOT, env={**os.environ, "E4P_URL": service.url, "E4P_API_KEY": ADMIN})
         assert r.returncode == 0 and f"warning: t_tm: {warning}" in r.stdout, r.stdout + r.stderr

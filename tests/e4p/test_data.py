@@ -240,6 +240,14 @@ def test_the_declared_rate_wins_and_timestamps_that_cannot_give_one_give_none(tm
                                                "is not known"]
 
 
+def test_a_dataset_whose_episodes_are_short_for_the_horizon_says_so(tmp_path):
+    path = write_parquet(make_frames(lengths=[12, 10, 11]), tmp_path / "a.parquet")
+    assert scan(path, horizon=10)[0].notes == [
+        "82% of this dataset's action chunks run past their episode's end (padded with its last action): its "
+        "episodes average 11 frames against chunks of 10"]  # 3 × 9 of 33 chunks
+    assert scan(path, horizon=6)[0].notes == []  # 15 of 33
+
+
 def test_a_given_task_fills_a_file_without_task_index_and_renumbers_a_file_of_one_task(tmp_path, frames):
     keys = Keys("action", ("observation.state",))
     umi = write_zarr(frames, tmp_path / "umi.zarr.zip")
