@@ -52,7 +52,16 @@ def main(spec_path: str) -> None:
     # every rank leaves together: a rank tearing gloo down while rank 0 is still saving
     # sometimes aborted (SIGABRT, "terminate called without an active exception"), failing the run
     dist.barrier()
-    dist.destroy_process_group()
+    leave()
+
+
+def leave() -> None:
+    """Exit without tearing the process group down. After the barrier, rank 0 of a test run still
+    aborted once in its teardown ("terminate called without an active exception": a gloo thread
+    destroyed while joinable); nothing is left to do that needs it, and the kernel closes its sockets."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":

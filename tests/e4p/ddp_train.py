@@ -9,6 +9,7 @@ import torch.distributed as dist
 from e4p.admission import AdmissionWindows
 from e4p.data import Chunks
 from e4p.train import TrainConfig, train_policy
+from worker.ddp_train import leave
 
 
 def task(seed=0, n_ep=40, per=20, H=4, d=2, k=3):
@@ -27,8 +28,8 @@ def main(out: str, distributed: bool) -> None:
     if not distributed or dist.get_rank() == 0:
         json.dump({"losses": res.losses, "hist": res.t_histograms}, open(out, "w"))
     if distributed:
-        dist.barrier()  # leave together, as worker/ddp_train.py does: see there
-        dist.destroy_process_group()
+        dist.barrier()  # leave together and without the process group's teardown, as worker/ddp_train.py does
+        leave()
 
 
 if __name__ == "__main__":
