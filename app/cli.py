@@ -421,6 +421,10 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
 JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attempts"]
 
 
+def _say_no_worker(what: str) -> None:
+    print(f"e4p: no worker is running: {what} wait until one starts (e4p worker)", file=sys.stderr)
+
+
 @cli.command()
 def jobs(project: Optional[str] = None, status: Optional[str] = None, kind: Optional[str] = None,
          watch: Annotated[bool, typer.Option(help="refresh every 2 s until interrupted")] = False,
@@ -434,8 +438,7 @@ def jobs(project: Optional[str] = None, status: Optional[str] = None, kind: Opti
             _print(rows, as_json, lambda r: _table(r, JOB_COLUMNS, "jobs"))
             queued = sum(j["status"] == "queued" for j in rows)
             if queued and not as_json and _run(c.healthz).get("workers") == 0:
-                print(f"e4p: no worker is running: the {queued} queued job(s) wait until one starts (e4p worker)",
-                      file=sys.stderr)
+                _say_no_worker(f"the {queued} queued job(s)")
             if not watch:
                 return
             time.sleep(2)
@@ -457,7 +460,7 @@ def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) ->
     _print(rows, as_json, lambda r: _table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
                                            "workers"))
     if not as_json and not any(w["alive"] for w in rows):
-        print("e4p: no worker is running: queued jobs wait until one starts (e4p worker)", file=sys.stderr)
+        _say_no_worker("queued jobs")
 
 
 @cli.command()

@@ -17,10 +17,15 @@ from .models import Worker, utcnow
 _COUNT_ALIVE = select(func.count()).select_from(Worker).where(Worker.seen_at >= bindparam("since"))
 
 
+def _cutoff(lease_seconds: float):
+    """A worker seen at or after this is alive."""
+    return utcnow() - timedelta(seconds=lease_seconds)
+
+
 def alive_since(lease_seconds: float):
-    return Worker.seen_at >= utcnow() - timedelta(seconds=lease_seconds)
+    return Worker.seen_at >= _cutoff(lease_seconds)
 
 
 def count_alive(conn, lease_seconds: float) -> int:
     """Alive workers; `conn` is a Connection or a Session."""
-    return conn.execute(_COUNT_ALIVE, {"since": utcnow() - timedelta(seconds=lease_seconds)}).scalar_one()
+    return conn.execute(_COUNT_ALIVE, {"since": _cutoff(lease_seconds)}).scalar_one()

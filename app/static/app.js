@@ -85,11 +85,14 @@ async function optional(path) {
   try { return await api(path); } catch (e) { if (e.status === 404) return null; throw e; }
 }
 
+// a boundary's warnings, a dataset's notes: one line each
+const warnings = (lines) => (lines || []).map((w) => `<div class="warning">⚠ ${esc(w)}</div>`).join("");
+
 function boundaryCard(kind, b) {
   $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
   $(kind + "-meta").innerHTML = b
     ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ' · <span class="stale">stale</span>' : "")
-      + (b.warnings || []).map((w) => `<div class="warning">⚠ ${esc(w)}</div>`).join("")
+      + warnings(b.warnings)
     : "not diagnosed yet";
 }
 
@@ -108,7 +111,7 @@ async function refresh() {
   table($("datasets"), [["id", (d) => d.id], ["source", (d) => d.source], ["name", (d) => esc(d.name)],
     ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["fps", (d) => d.fps ?? "–"], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
     ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")],
-    ["notes", (d) => (d.stats.notes || []).map((n) => `<div class="warning">⚠ ${esc(n)}</div>`).join("")]],
+    ["notes", (d) => warnings(d.stats.notes)]],
     [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
   const admin = state.me && state.me.scopes.includes("admin");
   const waiting = jobs.some((j) => j.status === "queued");

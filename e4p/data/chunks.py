@@ -7,6 +7,12 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def run_bounds(episode: np.ndarray) -> np.ndarray:
+    """Where each run of one episode id starts in `episode` (non-empty), then its length: run i is
+    rows bounds[i]:bounds[i + 1]."""
+    return np.concatenate([[0], np.flatnonzero(episode[1:] != episode[:-1]) + 1, [len(episode)]])
+
+
 @dataclass(frozen=True)
 class Frames:
     """One dataset as flat per-frame arrays, episodes contiguous and in frame order.
@@ -49,10 +55,8 @@ class Frames:
         """(episode id, start row, stop row) for each run of one episode."""
         if self.n_frames == 0:
             return []
-        change = np.flatnonzero(np.diff(self.episode)) + 1
-        starts = np.concatenate([[0], change])
-        stops = np.concatenate([change, [self.n_frames]])
-        return [(int(self.episode[s]), int(s), int(e)) for s, e in zip(starts, stops)]
+        bounds = run_bounds(self.episode)
+        return [(int(self.episode[s]), int(s), int(e)) for s, e in zip(bounds[:-1], bounds[1:])]
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .chunks import run_bounds
+
 # episodes whose own rates differ from the median by more than this make the timestamps untrustworthy
 EPISODE_SPREAD = 0.1
 # two rates closer than this are the same rate (29.97 and 30 fps)
@@ -33,7 +35,7 @@ class FrameRate:
     def update(self, episode: np.ndarray, timestamp: np.ndarray) -> None:
         if len(episode) == 0:
             return
-        bounds = np.concatenate([[0], np.flatnonzero(episode[1:] != episode[:-1]) + 1, [len(episode)]])
+        bounds = run_bounds(episode)
         for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
             e = int(episode[lo])
             self.first.setdefault(e, float(timestamp[lo]))

@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
-from .chunks import Frames
+from .chunks import Frames, run_bounds
 from .errors import DatasetError
 from .normalize import RunningStats
 from .rate import FrameRate, info_fps
@@ -496,7 +496,7 @@ class _Validator:
                                    "contiguous", file=b.file, column=EPISODE_KEY, row=b.row0 + i)
             self.seen.add(e)
             self.first_row[e] = (b.file, b.row0 + i)
-        bounds = np.concatenate([[0], np.flatnonzero(~same[1:]) + 1, [len(ep)]])  # same[1:] is ep[1:] == ep[:-1]
+        bounds = run_bounds(ep)
         for e, n in zip(ep[bounds[:-1]].tolist(), np.diff(bounds).tolist()):
             self.lengths[e] = self.lengths.get(e, 0) + n
         self.cur = (int(ep[-1]), int(fr[-1]))
