@@ -90,8 +90,23 @@ def _address(host: str, port: int) -> str:
     return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
 
-def _exit_on_signal(signum, _frame):
-    raise SystemExit(128 + signum)
+class _StopOnSignal:
+    """serve's SIGTERM/SIGINT handler: records the signal and asks uvicorn to stop, nothing more.
+
+    It used to raise SystemExit, which lands wherever the main thread happens to be: inside a
+    finaliser (a logging handler's weakref callback, in one CI run) Python prints "Exception
+    ignored" and carries on, so a SIGTERM during startup was lost and serve ran on. uvicorn
+    installs its own handlers while it serves and raises the signal again once it has shut
+    down; this one sees that too, and serve exits 128 + signal after stopping its workers."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.server = None  # the uvicorn.Server once it exists
+
+    def __call__(self, signum: int, _frame) -> None:
+        self.signum = signum
+        if self.server is not None:
+            self.server.should_exit = True  # an attribute store: safe at any point of the main thread
 
 
 @cli.command()
@@ -107,21 +122,23 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")  # JSON lines from e4p's loggers
     sock = _listen(host, port)  # first: a port in use stops here, before the database or any worker is touched
+    stop = _StopOnSignal()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, stop)
     _bootstrap(settings)
     procs = None
-    if workers > 0:
+    if workers > 0 and stop.signum is None:
         procs = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(workers)])
-    base = _address(host, port)
-    print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "
-          f"database {settings.db_url.split('@')[-1]}   workers {workers}"
-          + (f"   (listening on every interface, {host})" if host in WILDCARD_HOSTS else ""), flush=True)
-    # uvicorn shuts down on SIGTERM, then raises the signal again for the exit status: with the
-    # default handler that would end this process before the `finally` below stops the workers
-    signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
+        base = _address(host, port)
+        print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "
+              f"database {settings.db_url.split('@')[-1]}   workers {workers}"
+              + (f"   (listening on every interface, {host})" if host in WILDCARD_HOSTS else ""), flush=True)
         config = uvicorn.Config(create_app(settings), host=host, port=port, access_log=False,
                                 log_level=settings.log_level.lower(), timeout_graceful_shutdown=10)
-        uvicorn.Server(config).run(sockets=[sock])
+        stop.server = server = uvicorn.Server(config)
+        if stop.signum is None:  # a signal before this point has nothing left to stop but the workers
+            server.run(sockets=[sock])
     finally:
         if procs is not None and procs.poll() is None:
             procs.send_signal(signal.SIGTERM)
@@ -129,6 +146,8 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
                 procs.wait(timeout=40)
             except subprocess.TimeoutExpired:
                 procs.kill()
+    if stop.signum is not None:
+        raise SystemExit(128 + stop.signum)
 
 
 @cli.command()

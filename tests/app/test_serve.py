@@ -1,11 +1,20 @@
 """`e4p serve` as `make run` starts it: what a user sees when it cannot start."""
 
+import gc
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
+import weakref
+from pathlib import Path
 
-from ..helpers import ROOT
+import httpx
+
+from app.cli import _StopOnSignal
+
+from ..helpers import ROOT, running, wait_until
 
 
 def test_serve_on_a_port_in_use_says_so_and_starts_nothing(tmp_path):
@@ -70,3 +79,61 @@ def test_serve_prints_an_address_a_browser_can_open(tmp_path):
         return  # no IPv6 loopback here
     line = _serve_and_read_address(tmp_path, "::1", port)
     assert line.startswith(f"e4p: dashboard http://[::1]:{port}/ ")  # was http://::1:port, not a URL
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def test_serve_stops_with_its_workers_on_sigterm_at_any_point_of_startup(tmp_path):
+    # `make run` under systemd or docker gets SIGTERM whenever it is stopped, startup included. The
+    # handler used to raise SystemExit wherever the main thread was; a CI run saw it land in a
+    # logging finaliser, where Python prints "Exception ignored" and goes on: serve never stopped
+    env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "PYTHONPATH": str(ROOT)}
+    for delay in (0.0, 0.05, 0.2, 0.5, 1.0, None):  # None: once it answers /healthz
+        port = _free_port()
+        log = tmp_path / "serve.log"
+        with log.open("w") as err:  # a file: a pipe nobody reads could fill and stall serve
+            proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port),
+                                     "--workers", "1"], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=err,
+                                    text=True)
+        try:
+            assert any(line.startswith("e4p: dashboard ") for line in proc.stdout)
+            workers = _children(proc.pid)
+            assert workers, "serve started no worker process"
+            if delay is None:
+                wait_until(lambda: _answers(f"http://127.0.0.1:{port}/healthz"), 60, "serve answering")
+            else:
+                time.sleep(delay)
+            proc.terminate()
+            code = proc.wait(timeout=60)
+        finally:
+            proc.kill()
+            proc.wait()
+        err = log.read_text()
+        assert code == 128 + signal.SIGTERM, f"delay {delay}: exit {code}\n{err}"
+        assert "Exception ignored" not in err and "Traceback" not in err, err
+        assert not any(running(w) for w in workers), f"delay {delay}: worker left running"
+
+
+def _answers(url: str) -> bool:
+    try:
+        return httpx.get(url, timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def test_a_sigterm_landing_in_a_finaliser_still_stops_serve():
+    # what the CI run hit, made certain: the signal arrives while a finaliser runs (there, a logging
+    # handler's weakref callback during uvicorn's logging setup). An exception raised there is
+    # printed as "Exception ignored" and dropped, so the old handler's SystemExit lost the signal
+    stop = _StopOnSignal()
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        obj = type("Handler", (), {})()
+        weakref.finalize(obj, signal.raise_signal, signal.SIGTERM)
+        del obj
+        gc.collect()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert stop.signum == signal.SIGTERM
