@@ -1,12 +1,17 @@
 """The README and the deployment files name the settings the code reads, and only those."""
 
+import json
+import os
 import re
+import shutil
+import subprocess
 
+import pytest
 import yaml
 
 from app.settings import Settings
 
-from .helpers import ROOT
+from .helpers import ADMIN, ROOT, Service
 
 SETTINGS = {f"E4P_{name.upper()}" for name in Settings.model_fields}
 
@@ -23,3 +28,36 @@ def test_the_deployment_files_set_only_settings_the_code_reads():
             if v.startswith("E4P_")}
     used |= set(re.findall(r"\bENV (E4P_\w+)", (ROOT / "Dockerfile").read_text()))
     assert used and used <= SETTINGS, used - SETTINGS
+
+
+def _readme_block(heading: str) -> str:
+    """The first ```sh block after `heading` in the README."""
+    text = (ROOT / "README.md").read_text()
+    return text[text.index(heading):].split("```sh\n", 1)[1].split("```", 1)[0]
+
+
+@pytest.mark.skipif(shutil.which("curl") is None or shutil.which("openssl") is None, reason="needs curl and openssl")
+def test_the_readme_curl_tour_creates_a_project_and_uploads_its_datasets(tmp_path):
+    # the tour as a new user pastes it, up to its job polling: curl --data-binary labels the body
+    # form data, and the server once refused that with a 415, so the README's uploads all failed
+    tour = _readme_block("## A tour with curl")
+    tour = tour[:tour.index("# jobs:")]
+    assert "--data-binary @$SRC.parquet" in tour
+    svc = Service(tmp_path / "var").start_server()
+    try:
+        script = (tour.replace("http://127.0.0.1:8000", svc.url).replace("$(cat var/admin.key)", ADMIN)
+                  .replace("-d '{", "-w '\\n%{http_code}\\n' -d '{")
+                  .replace("--data-binary @$SRC.parquet", "--data-binary @$SRC.parquet -w '\\n%{http_code}\\n'"))
+        (tmp_path / ".venv").symlink_to(ROOT / ".venv")
+        r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert r.returncode == 0, r.stdout + r.stderr
+        lines = r.stdout.split()
+        bodies, codes = lines[0::2], lines[1::2]
+        assert codes == ["201", "201", "201"], r.stdout
+        project, pt, pm = (json.loads(b) for b in bodies)
+        assert project["name"] == "atx" and project["action_horizon"] == 50
+        assert (pt["source"], pt["n_episodes"], pt["n_frames"]) == ("pt", 40, 40 * 120)
+        assert (pm["source"], pm["n_episodes"], pm["n_frames"]) == ("pm", 20, 20 * 120)
+    finally:
+        svc.close()

@@ -30,16 +30,23 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset fil
                "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}}
 
 
-def _check_not_a_form(content_type: str | None) -> None:
-    """The two ways curl sends a file as a form: neither body is the file (a multipart body wraps
-    it in boundaries; -d strips its newlines, corrupting a binary file), so say how to send it."""
-    kind = (content_type or "").split(";")[0].strip().lower()
-    if kind == "multipart/form-data":
+FORM_DATA = "application/x-www-form-urlencoded"
+FORM_DATA_HINT = ("; the body came as form data (Content-Type: application/x-www-form-urlencoded): if it was sent "
+                  "with curl -d @FILE, which drops a file's newline bytes, send it unchanged with curl --data-binary "
+                  "@FILE (or e4p upload FILE)")
+
+
+def _media_type(content_type: str | None) -> str:
+    return (content_type or "").split(";")[0].strip().lower()
+
+
+def _check_not_multipart(content_type: str | None) -> None:
+    """A multipart body (curl -F) wraps the file in boundaries: not the file, so say how to send it.
+    A form-data Content-Type is no such sign: curl --data-binary @FILE, the way to send a file
+    unchanged, labels it form data too, just as curl -d @FILE (which strips its newlines) does."""
+    if _media_type(content_type) == "multipart/form-data":
         raise HTTPException(415, "the body is a multipart form (curl -F); send the file itself as the body: "
                                  "curl --data-binary @FILE (or e4p upload FILE)")
-    if kind == "application/x-www-form-urlencoded":
-        raise HTTPException(415, "the body was sent as form data (curl -d, which drops a file's newline bytes); "
-                                 "send the file unchanged: curl --data-binary @FILE (or e4p upload FILE)")
 
 
 @router.post("/projects/{project}/datasets", status_code=201, openapi_extra=UPLOAD_BODY,
@@ -53,7 +60,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                          content_type: Annotated[str | None, Header(include_in_schema=False)] = None):
     """Upload one dataset file as the request body; 201 once stored and validated."""
     require(key, "upload", project)
-    _check_not_a_form(content_type)
+    _check_not_multipart(content_type)
     with db.read() as s:
         proj = get_project(s, project)
     source = check_source(source)
@@ -88,7 +95,10 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                                       got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created,
                                       task_index=task_index)
     except DatasetError as e:
-        raise dataset_error(e) from None
+        err = dataset_error(e)
+        if _media_type(content_type) == FORM_DATA and e.column is None and err.status_code == 422:
+            err.detail["msg"] += FORM_DATA_HINT  # a file it could not read: perhaps curl -d's doing
+        raise err from None
     log.info(json.dumps({"event": "dataset_upload", "project": project, "dataset": res.dataset.id,
                          "created": res.created, "bytes": got.size, "receive_s": round(t1 - t0, 3),
                          "ingest_s": round(time.perf_counter() - t1, 3)}))

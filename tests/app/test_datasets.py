@@ -172,8 +172,8 @@ BAD = {
                                  {"headers": {"Content-Type": "multipart/form-data; boundary=x"}}, 415,
                                  "curl --data-binary @FILE"),
     "form data (curl -d)": (lambda tp: parquet_bytes(tp).replace(b"\n", b"").replace(b"\r", b""),
-                            {"headers": {"Content-Type": "application/x-www-form-urlencoded"}}, 415,
-                            "drops a file's newline bytes"),
+                            {"headers": {"Content-Type": "application/x-www-form-urlencoded"}}, 422,
+                            "if it was sent with curl -d @FILE, which drops a file's newline bytes"),
 }
 
 
