@@ -256,23 +256,60 @@ def _run(fn):
 
 
 def _table(rows: list[dict], columns: list[str], title: str | None = None) -> None:
+    from rich import box
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=title)
+    t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False)  # no side rules: room for the cells
+    if rows:  # a column no row fills (no task_index, no fps known) only takes room
+        columns = [c for c in columns if any(r.get(c) is not None for r in rows)]
     for c in columns:
-        t.add_column(c)
+        # a name too wide folds onto the next line, whole; a time breaks between its date and its hour
+        width = min(max(len(_cell(r.get(c), c)) for r in rows), 24) if c == "name" and rows else None
+        t.add_column(HEADERS.get(c, c), overflow="fold", min_width=10 if c.endswith("_at") else width)
     for r in rows:
-        t.add_row(*(_cell(r.get(c)) for c in columns))
+        t.add_row(*(_cell(r.get(c), c) for c in columns))
     Console().print(t)
 
 
-def _cell(v) -> str:
+def _record(row: dict, columns: list[str], title: str) -> None:
+    """One row as field/value lines: a job's error or a dataset's sha256 reads whole, where a
+    one-row table on an 80-column terminal cut every cell to a few characters."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title, box=box.SIMPLE, show_header=False, pad_edge=False)
+    t.add_column(style="bold", no_wrap=True)
+    t.add_column(overflow="fold")
+    for c in columns:
+        t.add_row(HEADERS.get(c, c), _cell(row.get(c), c))
+    Console().print(t)
+
+
+# a table's header for a field whose API name would take most of an 80-column terminal's row
+HEADERS = {"n_episodes": "episodes", "n_frames": "frames", "size_bytes": "size", "task_index": "task",
+           "action_horizon": "horizon", "n_flow_times": "flow times", "auto_diagnose": "auto",
+           "created_at": "created", "started_at": "started", "seen_at": "seen", "computed_at": "computed"}
+
+
+def _cell(v, column: str = "") -> str:
+    if column == "size_bytes" and isinstance(v, int):
+        return _size(v)
+    if column.endswith("_at") and isinstance(v, str):
+        return v[:16].replace("T", " ")  # to the minute, UTC as the API gives it
     if isinstance(v, float):
         return f"{v:.4g}"
     if isinstance(v, (dict, list)):
         return json.dumps(_short(v))
     return "" if v is None else str(v)
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n} B" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
 
 
 def _short(v):
@@ -294,8 +331,8 @@ def _print(obj, as_json: bool, show) -> None:
 
 
 PROJECT_COLUMNS = ["name", "action_key", "context_keys", "action_horizon", "sigma", "n_flow_times", "auto_diagnose"]
-DATASET_COLUMNS = ["id", "project", "source", "name", "format", "n_episodes", "n_frames", "fps", "size_bytes",
-                   "task_index", "created_at"]
+DATASET_COLUMNS = ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "task_index",
+                   "created_at"]  # the project is the table's title
 
 
 ActionKeyOpt = Annotated[Optional[str], typer.Option(help="the action column (a new project's: action)")]
@@ -326,7 +363,7 @@ def projects_create(name: str, action_key: ActionKeyOpt = None, context_keys: Co
     given = _project_settings(action_key, context_keys, action_horizon, sigma, n_flow_times, auto_diagnose)
     with _client(url, key) as c:
         p = _run(lambda: c.create_project(name, **given))
-    _print(p, as_json, lambda x: _table([x], PROJECT_COLUMNS, "project"))
+    _print(p, as_json, lambda x: _record(x, PROJECT_COLUMNS, "project"))
 
 
 @projects_cli.command("update")
@@ -343,7 +380,7 @@ def projects_update(name: str, action_key: ActionKeyOpt = None, context_keys: Co
         raise typer.Exit(2)
     with _client(url, key) as c:
         p = _run(lambda: c.update_project(name, **given))
-    _print(p, as_json, lambda x: _table([x], PROJECT_COLUMNS, "project"))
+    _print(p, as_json, lambda x: _record(x, PROJECT_COLUMNS, "project"))
 
 
 @projects_cli.command("list")
@@ -389,7 +426,8 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
         d = _run(lambda: c.dataset(dataset_id))
 
     def show(d):
-        _table([d], DATASET_COLUMNS + ["sha256"], f"dataset {dataset_id}")
+        _record(d, DATASET_COLUMNS[:3] + ["format"] + DATASET_COLUMNS[3:] + ["sha256"],
+                f"dataset {dataset_id} of {d['project']}")
         _table([{"feature": k, **v} for k, v in d["features"].items()], ["feature", "dtype", "shape"])
         st = d["stats"]["action_stats"]
         _table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
@@ -431,8 +469,8 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
     def show(d):
-        _table([d], ["id", "project", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
-               "dataset")
+        _record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
+                f"dataset {d['id']} of {d['project']}")
         _notes(d)
     _print(ds, as_json, show)
 
@@ -468,7 +506,7 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
     """One job, with its result."""
     with _client(url, key) as c:
         j = _run(lambda: c.job(job_id))
-    _print(j, as_json, lambda x: _table([x], JOB_COLUMNS + ["error"], f"job {job_id}"))
+    _print(j, as_json, lambda x: _record(x, JOB_COLUMNS + ["error"], f"job {job_id}"))
 
 
 @cli.command()
@@ -487,7 +525,7 @@ def cancel(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt
     """Cancel a job: a queued one never starts, a running one stops within seconds."""
     with _client(url, key) as c:
         j = _run(lambda: c.cancel(job_id))
-    _print(j, as_json, lambda x: _table([x], JOB_COLUMNS, f"job {job_id}"))
+    _print(j, as_json, lambda x: _record(x, JOB_COLUMNS, f"job {job_id}"))
 
 
 ParamOpt = Annotated[Optional[list[str]], typer.Option(
@@ -513,7 +551,7 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
     j = _run(submit)
     if wait:
         j = _run(lambda: c.wait(j))
-    _print(j, as_json, lambda x: _table([x], JOB_COLUMNS + ["error"], title))
+    _print(j, as_json, lambda x: _record(x, JOB_COLUMNS + ["error"], title))
     if not as_json:  # a diagnosis's warnings (a classifier that never beat chance, pm on another scale)
         for w in ((j.get("result") or {}).get("curve") or {}).get("warnings", []):
             print(f"warning: {w}")

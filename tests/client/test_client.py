@@ -325,6 +325,12 @@ def test_station_cli(live, tmp_path):
     assert [d["name"] for d in json.loads(r.stdout)] == ["pt.parquet", "extra.parquet"]
     r = _cli(svc, "datasets", "show", str(extra["id"]))
     assert r.returncode == 0 and "observation.state" in r.stdout and "std" in r.stdout  # features, action stats
+    # on an 80-column terminal (and where stdout is no terminal, rich's width): whole names and
+    # digest, where one-row tables of eleven columns cut every cell to "pt-da…"
+    r = _cli(svc, "datasets", "show", str(extra["id"]), env_extra={"COLUMNS": "80"})
+    assert extra["sha256"] in r.stdout and "extra.parquet" in r.stdout and " KiB" in r.stdout, r.stdout
+    r = _cli(svc, "datasets", "list", "p", env_extra={"COLUMNS": "80"})
+    assert "pt.parquet" in r.stdout and "extra.parquet" in r.stdout and "…" not in r.stdout, r.stdout
     r = _cli(svc, "datasets", "delete", str(extra["id"]))  # no terminal to say yes: nothing deleted
     assert r.returncode == 1 and "Aborted" in r.stderr and c.dataset(extra["id"])["id"] == extra["id"]
     r = _cli(svc, "datasets", "delete", str(extra["id"]), "--yes")
