@@ -10,6 +10,8 @@ window.e4pCharts = charts; // the browser tests read the charts' points from her
 const $ = (id) => document.getElementById(id);
 const fmt = (v, d = 3) => (v === null || v === undefined ? "–" : typeof v === "number" ? v.toFixed(d) : String(v));
 const short = (o) => JSON.stringify(o, (k, v) => (typeof v === "number" ? +v.toFixed(3) : v));
+// the API's times are UTC ISO 8601 with microseconds: to the second, labelled UTC
+const when = (iso) => (iso ? `${iso.slice(0, 19).replace("T", " ")} UTC` : "");
 const esc = (s) => String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
 
 async function api(path, opts = {}) {
@@ -110,7 +112,7 @@ async function refresh() {
   drawAuc(auc, b.t_pm); drawReliance(rel, b.t_tm);
   table($("datasets"), [["id", (d) => d.id], ["source", (d) => d.source], ["name", (d) => esc(d.name)],
     ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["fps", (d) => d.fps ?? "–"], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
-    ["uploaded", (d) => esc(d.created_at)], ["key", (d) => esc(d.created_by ?? "")],
+    ["uploaded", (d) => esc(when(d.created_at))], ["key", (d) => esc(d.created_by ?? "")],
     ["notes", (d) => warnings(d.stats.notes)]],
     [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
   const admin = state.me && state.me.scopes.includes("admin");
@@ -124,7 +126,7 @@ async function refresh() {
     ["", (j) => admin && (j.status === "queued" || j.status === "running") ? `<button class="cancel" data-job="${j.id}">cancel</button>` : ""]], jobs);
   table($("history"), [["kind", (h) => h.kind], ["value", (h) => fmt(h.value)], ["interval", (h) => `[${fmt(h.ci_low)}, ${fmt(h.ci_high)}]`],
     ["job", (h) => esc(h.job_id ?? "external")], ["datasets", (h) => esc(JSON.stringify(h.dataset_ids))], ["stale", (h) => (h.stale ? "yes" : "")],
-    ["computed", (h) => esc(h.computed_at)]], history);
+    ["computed", (h) => esc(when(h.computed_at))]], history);
   let compare = { runs: [] };
   if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
   if (state.project !== name) return;
@@ -147,8 +149,12 @@ async function refresh() {
     if (val.length) data.push({ label: "validation loss", data: val, borderColor: "#d12", backgroundColor: "#d12", pointRadius: 3 });
   }
   $("loss-caption").textContent = runId ? `Loss curve of run ${runId}` : "Loss curve (no run yet)";
-  const lc = { animation: false, parsing: false, aspectRatio: 4, scales: { x: { type: "linear", title: { display: true, text: "step" } }, y: { type: "logarithmic" } } };
-  if (charts.loss) { charts.loss.data.datasets = data; charts.loss.update(); } else charts.loss = new Chart($("chart-loss"), { type: "line", data: { datasets: data }, options: lc });
+  // a log axis shows a loss falling by decades; over less than one decade Chart.js crowds its
+  // labels into each other (1.91, 1.93, 1.95 on top of one another), so a flat loss gets a linear one
+  const ys = data.flatMap((d) => d.data.map((q) => q.y)).filter((y) => y > 0);
+  const yType = ys.length && Math.max(...ys) / Math.min(...ys) >= 10 ? "logarithmic" : "linear";
+  const lc = { animation: false, parsing: false, aspectRatio: 4, scales: { x: { type: "linear", title: { display: true, text: "step" } }, y: { type: yType, title: { display: true, text: "loss" } } } };
+  if (charts.loss) { charts.loss.data.datasets = data; charts.loss.options.scales.y.type = yType; charts.loss.update(); } else charts.loss = new Chart($("chart-loss"), { type: "line", data: { datasets: data }, options: lc });
 }
 
 async function selectProject(name) {
@@ -165,7 +171,7 @@ async function start() {
   showError(null);
   try {
     state.me = await api("/whoami");
-    $("whoami").textContent = `${state.me.name} (${state.me.scopes.join(", ")})`;
+    $("whoami").textContent = `key ${state.me.name}: ${state.me.scopes.join(", ")}`;
     const projects = await api("/projects");
     $("projects").innerHTML = projects.map((p) => `<button data-name="${esc(p.name)}">${esc(p.name)}</button>`).join("") || "no projects yet";
     const known = projects.some((p) => p.name === state.project);

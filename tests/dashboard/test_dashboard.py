@@ -125,6 +125,15 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     shown = page.evaluate("window.e4pCharts.loss.data.datasets[1].data")
     assert [p["y"] for p in shown] == pytest.approx(val)
     assert page.evaluate("window.e4pCharts.loss.getDatasetMeta(1).data[0].options.radius") > 0  # drawn, not a 0-px line
+    # a loss within one decade is drawn on a linear axis, its labels apart: on a log axis Chart.js
+    # stacked labels on each other (1.91, 1.93, 1.95 at the foot of a loss of 1.9-2.5)
+    losses = [v for v in c.metrics(run_id)["loss"] + val if v is not None]
+    assert max(losses) / min(losses) < 10
+    assert page.evaluate("window.e4pCharts.loss.options.scales.y.type") == "linear"
+    gaps = page.evaluate("""() => { const y = window.e4pCharts.loss.scales.y;
+        const px = y.ticks.filter((t) => t.label !== '').map((t) => y.getPixelForValue(t.value));
+        return px.slice(1).map((p, i) => Math.abs(p - px[i])); }""")
+    assert len(gaps) >= 2 and min(gaps) >= 12, gaps
     # a run that held nothing out has no validation curve, so no legend entry for one
     bare_run = c.wait(c.train("atx", "native", steps=20, log_every=10, val_fraction=0), timeout=120,
                       check=True)["result"]["run_id"]
