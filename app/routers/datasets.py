@@ -31,9 +31,18 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset fil
 
 
 FORM_DATA = "application/x-www-form-urlencoded"
-FORM_DATA_HINT = ("; the body came as form data (Content-Type: application/x-www-form-urlencoded): if it was sent "
-                  "with curl -d @FILE, which drops a file's newline bytes, send it unchanged with curl --data-binary "
-                  "@FILE (or e4p upload FILE)")
+FORM_DATA_HINT = ("; the body came as form data without one newline byte: curl -d @FILE drops a file's newline "
+                  "bytes, so send it unchanged with curl --data-binary @FILE (or e4p upload FILE)")
+
+
+def _no_newline(path) -> bool:
+    """Whether the file holds no CR or LF byte at all, as a binary file curl -d sent; any real
+    Parquet file or archive has them within its first kilobytes, so the read stops there."""
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            if b"\n" in block or b"\r" in block:
+                return False
+    return True
 
 
 def _media_type(content_type: str | None) -> str:
@@ -90,14 +99,16 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
         raise HTTPException(400, f"Content-Digest says sha-256 {want} but the body hashes to {got.sha256}; "
                                  "the upload was corrupted in transit and nothing was kept")
     t1 = time.perf_counter()
+    # curl -d's mark: not one newline byte in the whole file (looked for before ingest consumes it)
+    stripped = _media_type(content_type) == FORM_DATA and await run_in_threadpool(_no_newline, got.path)
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, source, name or f"{source}-{got.sha256[:12]}",
                                       got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created,
                                       task_index=task_index)
     except DatasetError as e:
         err = dataset_error(e)
-        if _media_type(content_type) == FORM_DATA and e.column is None and err.status_code == 422:
-            err.detail["msg"] += FORM_DATA_HINT  # a file it could not read: perhaps curl -d's doing
+        if stripped and err.status_code == 422:
+            err.detail["msg"] += FORM_DATA_HINT
         raise err from None
     log.info(json.dumps({"event": "dataset_upload", "project": project, "dataset": res.dataset.id,
                          "created": res.created, "bytes": got.size, "receive_s": round(t1 - t0, 3),

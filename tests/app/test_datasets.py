@@ -173,7 +173,7 @@ BAD = {
                                  "curl --data-binary @FILE"),
     "form data (curl -d)": (lambda tp: parquet_bytes(tp).replace(b"\n", b"").replace(b"\r", b""),
                             {"headers": {"Content-Type": "application/x-www-form-urlencoded"}}, 422,
-                            "if it was sent with curl -d @FILE, which drops a file's newline bytes"),
+                            "curl -d @FILE drops a file's newline bytes"),
 }
 
 
@@ -193,6 +193,17 @@ def test_bad_input_is_refused_and_leaves_nothing(api, project, tmp_path, case):
     n, blobs, tmp = stored(api)
     assert (n, blobs, tmp) == (0, [], [])
     assert api.get("/healthz").status_code == 200
+
+
+def test_a_file_sent_whole_as_form_data_is_taken_and_its_errors_carry_no_curl_hint(api, project, tmp_path):
+    # curl --data-binary @FILE labels the body form data, as curl -d does: only a body stripped of
+    # every newline byte is curl -d's; a file sent whole is read, and its errors are its own
+    form = {"Content-Type": "application/x-www-form-urlencoded"}
+    r = upload(api, _bad_parquet(tmp_path, lambda c: c.pop("action")), headers=form)
+    assert r.status_code == 422 and "required column" in r.json()["detail"]["msg"]
+    assert "curl" not in r.json()["detail"]["msg"]
+    r = upload(api, parquet_bytes(tmp_path), headers=form)
+    assert r.status_code == 201 and r.json()["n_episodes"] == 4, r.text
 
 
 def test_invalid_dataset_error_names_file_column_row(api, project, tmp_path):
