@@ -716,6 +716,7 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
     res["dashboard"] = f"{base}/#project={project}"
     _print(res, as_json, lambda _: (_table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
                                                                 f"({eval_episodes} episodes each)"),
+                                    print(res["verdict"]),
                                     print(f"done in {res['elapsed_s']:.0f} s; dashboard: {res['dashboard']}")))
 
 

@@ -61,6 +61,9 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     b = _diagnose(c, project, steps, say)
     say(f"t_pm = {b['t_pm']['value']:.3f} [{b['t_pm']['ci_low']:.3f}, {b['t_pm']['ci_high']:.3f}]   "
         f"t_tm = {b['t_tm']['value']:.3f} [{b['t_tm']['ci_low']:.3f}, {b['t_tm']['ci_high']:.3f}]")
+    for kind in ("t_pm", "t_tm"):  # what the diagnostics could not vouch for, before runs are built on it
+        for w in b[kind]["warnings"]:
+            say(f"warning: {kind}: {w}")
     runs = {}
     jobs = {a: c.train(project, a, steps=steps, seed=seed, **SIM_TRAIN) for a in ("native", "e4p")}
     for a, j in jobs.items():
@@ -72,5 +75,18 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     for e in evals.values():
         c.wait(e, check=True)
     table = c.compare(project, list(runs.values()))
-    return {"project": project, "boundaries": b, "runs": runs, "compare": table,
+    return {"project": project, "boundaries": b, "runs": runs, "compare": table, "verdict": verdict(table),
             "elapsed_s": round(time.monotonic() - t0, 1)}
+
+
+def verdict(table: dict) -> str:
+    """What the two closed-loop success rates say, and no more than their 95% intervals allow:
+    a difference only where the intervals do not overlap (conservative, as two intervals are)."""
+    by = {r["admission"]: (r["success_rate"], r["evaluations"]["simulator"]) for r in table["runs"]}
+    (e, ev), (n, nv) = by["e4p"], by["native"]
+    rates = f"ε4P {e:.3f} [{ev['ci_low']:.3f}, {ev['ci_high']:.3f}], native {n:.3f} [{nv['ci_low']:.3f}, {nv['ci_high']:.3f}]"
+    if ev["ci_low"] > nv["ci_high"]:
+        return f"ε4P beat native co-training here: {rates}"
+    if ev["ci_high"] < nv["ci_low"]:
+        return f"native co-training beat ε4P here: {rates}"
+    return f"no difference these episodes can resolve (the intervals overlap): {rates}"

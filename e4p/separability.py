@@ -231,13 +231,21 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     t_pm = by_fit[fit]
     boot_t = [read_t_pm(b, fit) for b in boot]
     lo, hi = percentile_band(np.asarray([1.0 if v is None else v for v in boot_t]))
+    n_test = {"pt": len(np.unique(pt.episode[te_pt])), "pm": len(np.unique(pm.episode[te_pm]))}
+    if hi - lo >= WIDE_INTERVAL:
+        warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
+                        f"{n_test['pm']} held-out pm episodes against {n_test['pt']} pt ones do not place it; "
+                        "more episodes of both narrow it")
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
-        n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": len(np.unique(pt.episode[te_pt])),
-                    "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": len(np.unique(pm.episode[te_pm]))},
+        n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": n_test["pt"],
+                    "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": n_test["pm"]},
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"])
 
+
+# a t_pm interval this wide (of the [0, 1] axis) says the held-out episodes cannot place t_pm
+WIDE_INTERVAL = 0.5
 
 # a pm dimension whose spread is this many times pt's (either way), or whose mean lies this many
 # pt standard deviations from pt's, is not imprecision but another unit or frame

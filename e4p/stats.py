@@ -74,12 +74,34 @@ def last_nonnegative(t: np.ndarray, diff: np.ndarray) -> tuple[float, str | None
     ok = np.flatnonzero(diff >= 0)
     if len(ok) == 0:
         return 0.0, "the curves never cross: context reliance dominates at every flow time (t_tm = 0)"
+    if len(ok) == len(t):
+        return 1.0, "the curves never cross: action reliance dominates at every flow time (t_tm = 1)"
     k = int(ok[-1])
-    if k == len(t) - 1:
-        return 1.0, ("the curves never cross: action reliance dominates at every flow time (t_tm = 1)"
-                     if len(ok) == len(t) else None)
+    value = 1.0 if k == len(t) - 1 else _crossing(t, diff, k)
+    return value, _crossed_back(t, diff, value)
+
+
+def _crossing(t: np.ndarray, diff: np.ndarray, k: int) -> float:
+    """Where diff reaches 0 between grid points k and k + 1, linearly interpolated."""
     d0, d1 = diff[k], diff[k + 1]
-    return float(t[k] + d0 / (d0 - d1) * (t[k + 1] - t[k])), None
+    return float(t[k] + d0 / (d0 - d1) * (t[k + 1] - t[k]))
+
+
+def _crossed_back(t: np.ndarray, diff: np.ndarray, t_tm: float) -> str | None:
+    """A warning where the curves cross more than once. A trained policy crosses once, from
+    action- to context-dominant (the paper's figure): at t = 1 its readout is E[a | c], blind to
+    the noise. d_act back above d_ctx at high noise is a probe that has not learned to cancel
+    the noise, and the paper's rule, the last t with d_act ≥ d_ctx, then reads t_tm there."""
+    below = np.flatnonzero(diff < 0)
+    if below[0] == 0:  # context-dominant from the start: no first crossing to compare with
+        return None
+    first = _crossing(t, diff, int(below[0]) - 1)
+    if t_tm - first <= 2 * float(np.median(np.diff(t))):  # noise flickering around one crossing
+        return None
+    return (f"the curves cross more than once: d_act falls below d_ctx at t = {first:.3f} and is above it again "
+            f"up to t = {t_tm:.3f}, where t_tm is read (the last t with d_act ≥ d_ctx). A trained probe crosses "
+            "once; reliance on the noised action that returns at high noise marks one not yet trained to "
+            "cancel the noise: train it longer (diagnose_tm's train_steps, or probe a run trained longer)")
 
 
 def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:

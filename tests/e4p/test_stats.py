@@ -30,3 +30,20 @@ def test_crossings_and_monotone_fit():
     assert first_within(t, np.array([0.3, 0.2, 0.1]), 0.05) is None
     assert last_nonnegative(t, np.array([1.0, -1.0, -2.0]))[0] == pytest.approx(0.25)
     np.testing.assert_allclose(isotonic_nonincreasing(np.array([3, 1, 2, 0.0])), [3, 1.5, 1.5, 0])
+
+
+def test_curves_that_cross_back_at_high_noise_keep_the_papers_t_tm_and_say_so():
+    t = np.linspace(0.0, 1.0, 11)  # grid step 0.1
+    # down through 0 between 0.3 and 0.4 (at 0.35), back up between 0.7 and 0.8 (at 0.75), down at 0.95
+    diff = np.array([1.0, 0.6, 0.3, 0.1, -0.1, -0.2, -0.2, -0.1, 0.1, 0.1, -0.1])
+    value, warning = last_nonnegative(t, diff)
+    assert value == pytest.approx(0.95)  # max{t : d_act ≥ d_ctx}, as the contract says
+    assert "cross more than once" in warning and "t = 0.350" in warning and "up to t = 0.950" in warning
+    # back above d_ctx up to t = 1 (an undertrained probe, whose readout at t = 1 still sees the noise)
+    value, warning = last_nonnegative(t, np.array([1.0, 0.6, 0.3, 0.1, -0.1, -0.2, -0.2, -0.1, 0.1, 0.2, 0.3]))
+    assert value == 1.0 and "up to t = 1.000" in warning
+    # noise flickering around one crossing is no second crossing
+    value, warning = last_nonnegative(t, np.array([1.0, 0.6, 0.3, -0.05, 0.05, -0.2, -0.3, -0.4, -0.5, -0.6, -0.7]))
+    assert value == pytest.approx(0.42) and warning is None
+    # one clean crossing
+    assert last_nonnegative(t, np.linspace(1.0, -1.0, 11)) == (pytest.approx(0.5), None)

@@ -24,12 +24,18 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
         ev = row["evaluation"]
         assert ev["kind"] == "simulator" and ev["episodes"] == 20 and row["success_rate"] == ev["successes"] / 20
     assert out["dashboard"] == f"{service.url}/#project=demo"
+    # the verdict claims a difference only where the two success intervals are apart
+    (e, n) = (runs[a]["evaluations"]["simulator"] for a in ("e4p", "native"))
+    apart = e["ci_low"] > n["ci_high"] or e["ci_high"] < n["ci_low"]
+    assert out["verdict"].startswith("no difference") != apart, out["verdict"]
+    assert f"ε4P {runs['e4p']['success_rate']:.3f}" in out["verdict"]
     assert "uploaded pm" in r.stderr and "t_pm =" in r.stderr
     # run again: the same data deduplicates, the boundaries stand, two more runs are trained
     again = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20"],
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "dashboard:" in again.stdout and "#project=demo" in again.stdout
+    assert "native" in again.stdout.splitlines()[-2]  # the verdict, above the dashboard's address
     with service.client() as c:
         assert len(c.get("/projects/demo/datasets").json()) == 3
         probes = [j["params"]["train_steps"] for j in c.get("/jobs", params={"kind": "diagnose_tm"}).json()]
@@ -44,3 +50,17 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
         assert json.loads(other.stdout)["boundaries"]["t_tm"]["job_id"] == c.get(
             "/jobs", params={"kind": "diagnose_tm"}).json()[0]["id"]
         assert len(c.get("/jobs", params={"kind": "diagnose_pm"}).json()) == 1
+
+
+def test_the_verdict_claims_a_difference_only_where_the_intervals_are_apart():
+    from app.demo import verdict
+
+    def table(e, n):
+        return {"runs": [{"admission": a, "success_rate": r, "evaluations": {"simulator": {"ci_low": lo, "ci_high": hi}}}
+                         for a, (r, lo, hi) in (("native", n), ("e4p", e))]}
+
+    assert verdict(table((0.6, 0.53, 0.67), (0.3, 0.24, 0.37))).startswith("ε4P beat native co-training here")
+    assert verdict(table((0.2, 0.15, 0.26), (0.5, 0.43, 0.57))).startswith("native co-training beat ε4P here")
+    said = verdict(table((0.155, 0.111, 0.212), (0.175, 0.129, 0.234)))  # the demo's own run, 200 episodes each
+    assert said == ("no difference these episodes can resolve (the intervals overlap): ε4P 0.155 [0.111, 0.212], "
+                    "native 0.175 [0.129, 0.234]")
