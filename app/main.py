@@ -9,6 +9,8 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
@@ -86,6 +88,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _unhandled(request: Request, exc: Exception):
         log.exception(json.dumps({"event": "unhandled", "path": request.url.path}))
         return JSONResponse({"detail": "internal error; the server logged it and is still serving"}, status_code=500)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        # curl -d '{"name": "atx"}' without -H 'Content-Type: application/json' sends the JSON as form
+        # data, which FastAPI leaves a string: "Input should be a valid dictionary" told no one why
+        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if media != "application/json" and any(e.get("type") == "model_attributes_type" and tuple(e["loc"]) == ("body",)
+                                               for e in exc.errors()):
+            return JSONResponse({"detail": f"this endpoint takes a JSON body, and this one came as "
+                                           f"{media or 'no Content-Type'}: send it with Content-Type: application/json "
+                                           "(curl -H 'Content-Type: application/json' -d '{...}')"}, status_code=415)
+        return await request_validation_exception_handler(request, exc)
 
     @app.exception_handler(OperationalError)
     async def _database_away(request: Request, exc: OperationalError):

@@ -26,6 +26,17 @@ def test_bad_project_bodies_are_422(api, body):
     assert api.get("/projects").json() == []
 
 
+@pytest.mark.parametrize("headers", [{"Content-Type": "application/x-www-form-urlencoded"}, {"Content-Type": "text/plain"},
+                                     {}])
+def test_a_json_body_sent_without_its_content_type_says_to_send_it(api, headers):
+    # curl -d '{...}' without -H 'Content-Type: application/json', as a new user first types it
+    r = api.post("/projects", content=b'{"name": "atx"}', headers=headers)
+    assert r.status_code == 415 and "Content-Type: application/json" in r.json()["detail"], r.text
+    assert api.get("/projects").json() == []
+    r = api.post("/projects", content=b'{"name": "atx"', headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"][0]["type"] == "json_invalid"  # broken JSON: FastAPI's word
+
+
 @pytest.mark.parametrize("keys,message", [
     ({"context_keys": ["action"]}, "the action column 'action' cannot also be context"),
     ({"action_key": "q", "context_keys": ["observation.state", "q"]}, "the action column 'q' cannot also be context"),
