@@ -24,6 +24,7 @@ from typing import Annotated, Literal, Optional
 import typer
 
 from .settings import get_settings
+from .terminal import record, table
 
 cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False)
@@ -255,74 +256,6 @@ def _run(fn):
         raise typer.Exit(1)
 
 
-def _table(rows: list[dict], columns: list[str], title: str | None = None) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False)  # no side rules: room for the cells
-    if rows:  # a column no row fills (no task_index, no fps known) only takes room
-        columns = [c for c in columns if any(r.get(c) is not None for r in rows)]
-    for c in columns:
-        # a name too wide folds onto the next line, whole; a time breaks between its date and its hour
-        width = min(max(len(_cell(r.get(c), c)) for r in rows), 24) if c == "name" and rows else None
-        t.add_column(HEADERS.get(c, c), overflow="fold", min_width=10 if c.endswith("_at") else width)
-    for r in rows:
-        t.add_row(*(_cell(r.get(c), c) for c in columns))
-    Console().print(t)
-
-
-def _record(row: dict, columns: list[str], title: str) -> None:
-    """One row as field/value lines: a job's error or a dataset's sha256 reads whole, where a
-    one-row table on an 80-column terminal cut every cell to a few characters."""
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=title, box=box.SIMPLE, show_header=False, pad_edge=False)
-    t.add_column(style="bold", no_wrap=True)
-    t.add_column(overflow="fold")
-    for c in columns:
-        t.add_row(HEADERS.get(c, c), _cell(row.get(c), c))
-    Console().print(t)
-
-
-# a table's header for a field whose API name would take most of an 80-column terminal's row
-HEADERS = {"n_episodes": "episodes", "n_frames": "frames", "size_bytes": "size", "task_index": "task",
-           "action_horizon": "horizon", "n_flow_times": "flow times", "auto_diagnose": "auto",
-           "created_at": "created", "started_at": "started", "seen_at": "seen", "computed_at": "computed"}
-
-
-def _cell(v, column: str = "") -> str:
-    if column == "size_bytes" and isinstance(v, int):
-        return _size(v)
-    if column.endswith("_at") and isinstance(v, str):
-        return v[:16].replace("T", " ")  # to the minute, UTC as the API gives it
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, (dict, list)):
-        return json.dumps(_short(v))
-    return "" if v is None else str(v)
-
-
-def _size(n: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n} B" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-
-
-def _short(v):
-    """Floats inside a table cell to 4 significant digits (a window's t_pm, a π), as lone floats are."""
-    if isinstance(v, float):
-        return float(f"{v:.4g}")
-    if isinstance(v, dict):
-        return {k: _short(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_short(x) for x in v]
-    return v
-
-
 def _print(obj, as_json: bool, show) -> None:
     if as_json:
         print(json.dumps(obj, indent=2))
@@ -363,7 +296,7 @@ def projects_create(name: str, action_key: ActionKeyOpt = None, context_keys: Co
     given = _project_settings(action_key, context_keys, action_horizon, sigma, n_flow_times, auto_diagnose)
     with _client(url, key) as c:
         p = _run(lambda: c.create_project(name, **given))
-    _print(p, as_json, lambda x: _record(x, PROJECT_COLUMNS, "project"))
+    _print(p, as_json, lambda x: record(x, PROJECT_COLUMNS, "project"))
 
 
 @projects_cli.command("update")
@@ -380,7 +313,7 @@ def projects_update(name: str, action_key: ActionKeyOpt = None, context_keys: Co
         raise typer.Exit(2)
     with _client(url, key) as c:
         p = _run(lambda: c.update_project(name, **given))
-    _print(p, as_json, lambda x: _record(x, PROJECT_COLUMNS, "project"))
+    _print(p, as_json, lambda x: record(x, PROJECT_COLUMNS, "project"))
 
 
 @projects_cli.command("list")
@@ -388,7 +321,7 @@ def projects_list(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = Fal
     """The projects this key may see."""
     with _client(url, key) as c:
         rows = _run(c.projects)
-    _print(rows, as_json, lambda r: _table(r, PROJECT_COLUMNS, "projects"))
+    _print(rows, as_json, lambda r: table(r, PROJECT_COLUMNS, "projects"))
 
 
 @projects_cli.command("delete")
@@ -416,7 +349,7 @@ def datasets_list(project: str, source: Annotated[Optional[Literal["pt", "pm", "
     """A project's datasets, oldest first."""
     with _client(url, key) as c:
         rows = _run(lambda: c.datasets(project, source))
-    _print(rows, as_json, lambda r: _table(r, DATASET_COLUMNS, f"{project}: datasets"))
+    _print(rows, as_json, lambda r: table(r, DATASET_COLUMNS, f"{project}: datasets"))
 
 
 @datasets_cli.command("show")
@@ -426,11 +359,11 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
         d = _run(lambda: c.dataset(dataset_id))
 
     def show(d):
-        _record(d, DATASET_COLUMNS[:3] + ["format"] + DATASET_COLUMNS[3:] + ["sha256"],
+        record(d, DATASET_COLUMNS[:3] + ["format"] + DATASET_COLUMNS[3:] + ["sha256"],
                 f"dataset {dataset_id} of {d['project']}")
-        _table([{"feature": k, **v} for k, v in d["features"].items()], ["feature", "dtype", "shape"])
+        table([{"feature": k, **v} for k, v in d["features"].items()], ["feature", "dtype", "shape"])
         st = d["stats"]["action_stats"]
-        _table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
+        table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
                ["dim", "mean", "std", "min", "max"], "action")
         _notes(d)
     _print(d, as_json, show)
@@ -469,7 +402,7 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
     def show(d):
-        _record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
+        record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
                 f"dataset {d['id']} of {d['project']}")
         _notes(d)
     _print(ds, as_json, show)
@@ -492,7 +425,7 @@ def jobs(project: Optional[str] = None, status: Optional[str] = None, kind: Opti
             rows = _run(lambda: c.jobs(project, status, kind))
             if watch and not as_json:
                 print("\x1b[2J\x1b[H", end="")
-            _print(rows, as_json, lambda r: _table(r, JOB_COLUMNS, "jobs"))
+            _print(rows, as_json, lambda r: table(r, JOB_COLUMNS, "jobs"))
             queued = sum(j["status"] == "queued" for j in rows)
             if queued and not as_json and _run(c.healthz).get("workers") == 0:
                 _say_no_worker(f"the {queued} queued job(s)")
@@ -506,7 +439,7 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
     """One job, with its result."""
     with _client(url, key) as c:
         j = _run(lambda: c.job(job_id))
-    _print(j, as_json, lambda x: _record(x, JOB_COLUMNS + ["error"], f"job {job_id}"))
+    _print(j, as_json, lambda x: record(x, JOB_COLUMNS + ["error"], f"job {job_id}"))
 
 
 @cli.command()
@@ -514,7 +447,7 @@ def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) ->
     """The worker processes the server has seen (admin key): alive, or when last seen; `e4p worker` starts one."""
     with _client(url, key) as c:
         rows = _run(c.workers)
-    _print(rows, as_json, lambda r: _table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
+    _print(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
                                            "workers"))
     if not as_json and not any(w["alive"] for w in rows):
         _say_no_worker("queued jobs")
@@ -525,7 +458,7 @@ def cancel(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt
     """Cancel a job: a queued one never starts, a running one stops within seconds."""
     with _client(url, key) as c:
         j = _run(lambda: c.cancel(job_id))
-    _print(j, as_json, lambda x: _record(x, JOB_COLUMNS, f"job {job_id}"))
+    _print(j, as_json, lambda x: record(x, JOB_COLUMNS, f"job {job_id}"))
 
 
 ParamOpt = Annotated[Optional[list[str]], typer.Option(
@@ -551,7 +484,7 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
     j = _run(submit)
     if wait:
         j = _run(lambda: c.wait(j))
-    _print(j, as_json, lambda x: _record(x, JOB_COLUMNS + ["error"], title))
+    _print(j, as_json, lambda x: record(x, JOB_COLUMNS + ["error"], title))
     if not as_json:  # a diagnosis's warnings (a classifier that never beat chance, pm on another scale)
         for w in ((j.get("result") or {}).get("curve") or {}).get("warnings", []):
             print(f"warning: {w}")
@@ -577,7 +510,7 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
     rows = [{"boundary": k, **(v or {"value": None})} for k, v in b.items()]
 
     def show(_):
-        _table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id", "computed_at"], project)
+        table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id", "computed_at"], project)
         for r in rows:
             for w in r.get("warnings") or []:
                 print(f"warning: {r['boundary']}: {w}")
@@ -635,7 +568,7 @@ def _ids(text: str, option: str) -> list[int]:
 def runs_list(project: Optional[str] = None, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
-    _print(rows, as_json, lambda r: _table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))
+    _print(rows, as_json, lambda r: table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))
 
 
 @runs_cli.command("checkpoint")
@@ -655,8 +588,8 @@ def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyO
                  as_json: JsonOpt = False) -> None:
     """Runs side by side: windows, π, final losses, evaluation."""
     with _client(url, key) as c:
-        table = _run(lambda: c.compare(project, run_ids))
-    _print(table, as_json, lambda t: _table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
+        compared = _run(lambda: c.compare(project, run_ids))
+    _print(compared, as_json, lambda t: table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
                                                         "action_mse", "success_rate"], f"{project}: runs compared"))
 
 
@@ -714,7 +647,7 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
                                                             round(r["evaluations"]["simulator"]["ci_high"], 3)]}
             for r in res["compare"]["runs"]]
     res["dashboard"] = f"{base}/#project={project}"
-    _print(res, as_json, lambda _: (_table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
+    _print(res, as_json, lambda _: (table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
                                                                 f"({eval_episodes} episodes each)"),
                                     print(res["verdict"]),
                                     print(f"done in {res['elapsed_s']:.0f} s; dashboard: {res['dashboard']}")))

@@ -134,7 +134,7 @@ def test_a_postgres_cut_off_under_a_running_server_is_a_503_then_recovers(tmp_pa
     # then the database refuses every connection (a restart or failover), then comes back
     import psycopg
 
-    from ..helpers import ADMIN, PG_ADMIN_URL, Service, pg_database
+    from ..helpers import PG_ADMIN_URL, Service, pg_database
 
     made = pg_database()
     if made is None:

@@ -1,7 +1,6 @@
 """The dashboard in a real browser: Playwright driving Debian's headless chromium."""
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -98,7 +97,7 @@ def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
     job = c.train("atx", "native", steps=100000)
     reader = c.create_key("viewer", ["read"], ["atx"])["key"]
     _login(page, svc.url, reader)
-    page.wait_for_selector(f"#jobs >> text=train", timeout=15000)
+    page.wait_for_selector("#jobs >> text=train", timeout=15000)
     assert page.locator("button.cancel").count() == 0  # a read-only key sees no cancel button
     admin_page = browser.new_page()
     _login(admin_page, svc.url, ADMIN)
