@@ -12,16 +12,23 @@ from rich.table import Table
 
 
 def table(rows: list[dict], columns: list[str], title: str | None = None) -> None:
+    console = Console()
     t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False)  # no side rules: room for the cells
     if rows:  # a column no row fills (no task_index, no fps known) only takes room
         columns = [c for c in columns if any(r.get(c) is not None for r in rows)]
-    for c in columns:
-        # a name too wide folds onto the next line, whole; a time breaks between its date and its hour
-        width = min(max(len(cell(r.get(c), c)) for r in rows), 24) if c == "name" and rows else None
-        t.add_column(HEADERS.get(c, c), overflow="fold", min_width=10 if c.endswith("_at") else width)
-    for r in rows:
-        t.add_row(*(cell(r.get(c), c) for c in columns))
-    Console().print(t)
+    cells = [[cell(r.get(c), c) for c in columns] for r in rows]
+    # a time may break between its date and its hour; every other column is wanted whole
+    want = [10 if c.endswith("_at") else max([len(HEADERS.get(c, c))] + [len(row[i]) for row in cells])
+            for i, c in enumerate(columns)]
+    spare = console.width - sum(want) - (3 * (len(columns) - 1) + 2)  # a space and padding between, an edge each side
+    for c, w in zip(columns, want):
+        # a name keeps one line where the row leaves it room, else gives up what the row lacks and
+        # folds onto the next lines, whole; the others are left as wide as they want
+        least = 10 if c.endswith("_at") else max(8, w + min(spare, 0)) if c == "name" else None
+        t.add_column(HEADERS.get(c, c), overflow="fold", min_width=least)
+    for row in cells:
+        t.add_row(*row)
+    console.print(t)
 
 
 def record(row: dict, columns: list[str], title: str) -> None:
@@ -44,6 +51,8 @@ HEADERS = {"n_episodes": "episodes", "n_frames": "frames", "size_bytes": "size",
 def cell(v, column: str = "") -> str:
     if column == "size_bytes" and isinstance(v, int):
         return size(v)
+    if column == "progress" and isinstance(v, (int, float)):
+        return f"{v:.0%}"
     if column.endswith("_at") and isinstance(v, str):
         return v[:16].replace("T", " ")  # to the minute, UTC as the API gives it
     if isinstance(v, float):
