@@ -583,6 +583,19 @@ def runs_checkpoint(run_id: int, out: Annotated[Optional[Path], typer.Option(
           "load it with e4p.policy.FlowPolicy.load")
 
 
+@runs_cli.command("delete")
+def runs_delete(run_id: int, yes: Annotated[bool, typer.Option("--yes", help="do not ask")] = False,
+                url: UrlOpt = None, key: KeyOpt = None) -> None:
+    """Delete a run, its loss curve, evaluations and checkpoint (admin key); refused while a job uses it."""
+    with _client(url, key) as c:
+        r = _run(lambda: c.run(run_id))
+        if not yes:
+            typer.confirm(f"delete {r['admission']} {r['purpose']} run {run_id} ({r['status']}, step {r['step']}) "
+                          f"of project {r['project']!r}, with its checkpoint?", abort=True)
+        _run(lambda: c.delete_run(run_id))
+    print(f"e4p: deleted run {run_id} of project {r['project']!r}")
+
+
 @runs_cli.command("compare")
 def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyOpt = None,
                  as_json: JsonOpt = False) -> None:

@@ -458,6 +458,10 @@ class Client:
     def run(self, run_id: int) -> dict:
         return self._json("GET", f"/runs/{run_id}")
 
+    def delete_run(self, run_id: int) -> None:
+        """Delete a run, its loss curve and checkpoint (admin); refused while a job uses it."""
+        self.request("DELETE", f"/runs/{run_id}")
+
     def metrics(self, run_id: int) -> dict:
         """The whole loss curve, following the server's pages."""
         out: dict[str, list] = {"step": [], "loss": [], "val_loss": [], "lr": []}

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import shutil
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse
 from sqlalchemy import select
 
-from ..deps import CurrentKey, ReadSession, RowId, SettingsDep, get_project, require, visible
-from ..models import Project, Run, RunMetric, iso
+from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
+from ..ingest import release_blob
+from ..models import Job, Project, Run, RunMetric, iso
 from ..storage import BlobStore
 
 router = APIRouter(tags=["runs"])
@@ -72,6 +74,33 @@ def run_checkpoint(run_id: RowId, key: CurrentKey, session: ReadSession, setting
     digest = base64.b64encode(bytes.fromhex(r.checkpoint_sha256)).decode()
     return FileResponse(path, media_type="application/octet-stream", filename=f"run-{run_id}.safetensors",
                         headers={"Content-Digest": f"sha-256=:{digest}:", "X-Checkpoint-SHA256": r.checkpoint_sha256})
+
+
+@router.delete("/runs/{run_id}", status_code=204)
+def delete_run(run_id: RowId, key: CurrentKey, db: DbDep, settings: SettingsDep) -> None:
+    """Delete a run (admin): its row, loss curve, evaluations, checkpoint and training folder.
+    Refused (409) while it trains or a queued or running job uses it (an evaluation, a t_tm probe).
+    A t_tm read off it keeps its value; its provenance then names a run that is gone."""
+    with db.read() as s:
+        _, project = _run(s, run_id, key)
+    require(key, "admin", project)
+    with db.write() as s:
+        run = s.get(Run, run_id)
+        if run is None:
+            raise HTTPException(404, f"no run with id {run_id}")
+        active = s.scalars(select(Job).where(Job.project_id == run.project_id,
+                                             Job.status.in_(("queued", "running"))).order_by(Job.id)).all()
+        # its own training job (a retry re-queues it), or a job that reads its checkpoint
+        using = [j.id for j in active if j.id == run.job_id or (j.params or {}).get("run_id") == run_id]
+        if using:  # (a run left "running" by a job that failed for good has none: it may go)
+            raise HTTPException(409, f"run {run_id} is in use by job(s) {', '.join(map(str, using))} queued or "
+                                     "running: cancel them first (POST /jobs/{id}/cancel, or e4p cancel ID), "
+                                     "then delete it")
+        sha = run.checkpoint_sha256
+        s.delete(run)  # its metrics go with it (ON DELETE CASCADE)
+    if sha is not None:
+        release_blob(db, settings, sha)
+    shutil.rmtree(settings.runs_dir / str(run_id), ignore_errors=True)
 
 
 def _latest_evaluations(evaluation: dict) -> tuple[dict, dict]:
