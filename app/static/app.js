@@ -136,7 +136,8 @@ async function refresh() {
     ["admission", (r) => esc(r.admission) + (probes.has(r.run_id) ? " (t_tm probe)" : "")], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
     ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluations.simulator.ci_low, 2)}, ${fmt(r.evaluations.simulator.ci_high, 2)}]`)]], compare.runs);
-  const runId = state.runId || (runs[0] && runs[0].id);
+  // the run chosen, while it is still listed (a deleted run's curve would be a 404 on every refresh)
+  const runId = runs.some((r) => r.id === state.runId) ? state.runId : runs[0] && runs[0].id;
   let data = [];
   if (runId) {
     const m = await api(`/runs/${runId}/metrics?limit=10000`);

@@ -149,6 +149,16 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     page.wait_for_selector(f"#runs a[data-run='{probe}']", timeout=15000)
     cells = {r: page.text_content(f"#runs tr:has(a[data-run='{r}']) td:nth-child(3)") for r in (probe, bare_run)}
     assert cells == {probe: "native (t_tm probe)", bare_run: "native"}
+    # the chosen run deleted while the page is open: the chart falls back to the newest run, and no
+    # error (its curve, asked for on every refresh, would be a 404)
+    page.click(f"#runs a[data-run='{bare_run}']")
+    page.wait_for_function(f"() => document.getElementById('loss-caption').textContent === "
+                           f"'Loss curve of run {bare_run}'", timeout=15000)
+    c.delete_run(bare_run)
+    page.wait_for_function(f"() => document.getElementById('loss-caption').textContent === "
+                           f"'Loss curve of run {probe}'", timeout=15000)
+    page.wait_for_timeout(2500)  # one more refresh
+    assert page.is_hidden("#error") and page.locator(f"#runs a[data-run='{bare_run}']").count() == 0
     # a link to another project pasted into the open page: only its hash changes
     page.evaluate("location.hash = '#project=bare'")
     page.wait_for_function("() => document.getElementById('project-name').textContent === 'bare'", timeout=15000)
