@@ -202,4 +202,11 @@ window.addEventListener("hashchange", () => {
 
 $("key").value = state.key;
 if (state.key) start();
-setInterval(() => { if (state.project && !document.hidden) refresh().catch(showError); }, 2000); // live updates by polling
+// live updates by polling. An error a poll showed (the server restarting, the network away) goes
+// once a poll succeeds again: it stayed up, saying the dashboard was broken long after it was not
+let pollFailed = false;
+setInterval(() => {
+  if (!state.project || document.hidden) return;
+  refresh().then(() => { if (pollFailed) { pollFailed = false; showError(null); } },
+    (e) => { pollFailed = true; showError(e); });
+}, 2000);

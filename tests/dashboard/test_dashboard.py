@@ -192,6 +192,12 @@ def test_queued_jobs_with_no_worker_a_boundarys_warnings_and_a_datasets_notes_sa
         assert r.returncode == 0 and f"warning: t_tm: {warning}" in r.stdout, r.stdout + r.stderr
         # the browser reports the curves' 404 (not diagnosed yet) as failed loads; nothing else went wrong
         assert all("404" in e and "/curves?kind=" in e for e in page.errors), page.errors
+    # the server restarted under the open page: the error it showed meanwhile goes once it answers
+    service.server.stop()
+    page.wait_for_selector("#error", state="visible", timeout=15000)
+    service.start_server(workers=0)
+    page.wait_for_selector("#error", state="hidden", timeout=15000)
+    assert page.text_content("#jobs").count("sleep") == 1
 
 
 def test_the_api_docs_render_without_the_internet(service, page):
