@@ -40,6 +40,9 @@ API = "/api/v1"
 TERMINAL = ("succeeded", "failed", "cancelled")
 # a job queued this long makes `wait` ask the server whether any worker is alive to run it
 ASK_FOR_WORKERS_AFTER_S = 10.0
+# how long `wait` rides out a server that stops answering (a restart, an upgrade, the network)
+# once it has seen the job: its job runs on in the workers meanwhile
+SERVER_AWAY_GIVE_UP_S = 600.0
 log = logging.getLogger("e4p.client")
 
 
@@ -396,28 +399,52 @@ class Client:
         """Poll a job until it ends (backing off to `max_poll` seconds); returns the final job.
         With `check`, a job that ended other than succeeded raises E4PError with its error.
         A job still queued after 10 s while the server has no worker alive is said so, once
-        (on the progress bar, or as a warning of the `e4p.client` logger), and waited for."""
+        (on the progress bar, or as a warning of the `e4p.client` logger), and waited for. A
+        server that stops answering once it has shown the job (a restart, an upgrade) is said so
+        and waited out for up to SERVER_AWAY_GIVE_UP_S: the job runs on in the workers meanwhile."""
         from tqdm import tqdm
 
         job_id = job["id"] if isinstance(job, dict) else int(job)
         bar = tqdm(total=100, desc=f"job {job_id}", disable=not _show_progress(progress), file=sys.stderr,
                    bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
         deadline = None if timeout is None else time.monotonic() + timeout
+
+        def tell(say: str) -> None:  # on the progress bar, or as a warning where there is none
+            if bar.disable:
+                log.warning(say)
+            else:
+                bar.write(f"e4p: {say}", file=sys.stderr)
+
         delay = poll
         watch = _NoWorkerWatch(self)
+        known = False  # once the server has shown the job, a server away is waited out
+        away_since = None
         try:
             while True:
-                j = self.job(job_id)
+                try:
+                    j = self.job(job_id)
+                    stranded = watch.stranded(j)
+                except E4PError as e:
+                    if not known or not (e.status is None or e.status >= 500):
+                        raise
+                    now = time.monotonic()
+                    if away_since is None:
+                        away_since = now
+                        tell(f"the server stopped answering ({e}); still waiting for job {job_id}")
+                    if now - away_since > SERVER_AWAY_GIVE_UP_S or (deadline is not None and now > deadline):
+                        raise
+                    time.sleep(max_poll)
+                    continue
+                if away_since is not None:
+                    away_since = None
+                    tell(f"the server answers again; job {job_id} is {j['status']}")
+                known = True
                 bar.n = round(100 * j["progress"])
-                if watch.stranded(j):
+                if stranded:
                     j = {**j, "message": "queued, and no worker is running to take it"}
                     if watch.tell():
-                        say = (f"job {job_id} is queued and the server has no worker running: start one "
-                               "(`e4p worker`, or `e4p serve --workers 1`) and the job will run")
-                        if bar.disable:
-                            log.warning(say)
-                        else:
-                            bar.write(f"e4p: {say}", file=sys.stderr)
+                        tell(f"job {job_id} is queued and the server has no worker running: start one "
+                             "(`e4p worker`, or `e4p serve --workers 1`) and the job will run")
                 bar.set_postfix_str(f"{j['status']}: {j['message']}"[:80])
                 if on_update:
                     on_update(j)

@@ -120,6 +120,34 @@ def test_waiting_on_a_job_that_no_worker_will_take_says_so_once(service, tmp_pat
         assert c.wait(job, timeout=60, progress=False)["status"] == "succeeded"
 
 
+def test_waiting_on_a_job_rides_out_a_server_restart(service, tmp_path, caplog):
+    # `e4p train --wait` for an hour: the server restarted for an upgrade under it must not end the
+    # wait while the job runs on in the worker (few retries here, so the outage outlasts them)
+    service.start_server(workers=0)
+    service.start_worker()
+    with Client(service.url, ADMIN, retries=1, backoff=0.05, state_dir=tmp_path / "state") as c:
+        c.create_project("p", action_horizon=2, auto_diagnose=False)
+        job = c.submit("p", "sleep", {"seconds": 6})
+        wait_until(lambda: c.job(job["id"])["status"] == "running", 30, "the job running")
+        out: dict = {}
+        waiting = threading.Thread(target=lambda: out.update(c.wait(job, timeout=120, progress=False,
+                                                                    max_poll=0.2)))
+        waiting.start()
+        time.sleep(0.5)
+        service.server.stop()
+        time.sleep(3)  # the server away: each poll fails after its retry
+        service.start_server(workers=0)
+        waiting.join(90)
+        assert out.get("status") == "succeeded", out
+    said = [r.getMessage() for r in caplog.records if r.name == "e4p.client"]
+    assert len(said) == 2 and said[0].startswith("the server stopped answering") and f"job {job['id']}" in said[0]
+    assert said[1].startswith(f"the server answers again; job {job['id']} is")
+    # a job the server never showed (a wrong id, a wrong address) still fails at once
+    with Client(service.url, ADMIN, retries=0, state_dir=tmp_path / "state") as c, pytest.raises(E4PError) as e:
+        c.wait(999, progress=False)
+    assert e.value.status == 404
+
+
 def test_the_server_address_as_people_type_it(live, tmp_path):
     svc, _ = live
     host_port = svc.url.removeprefix("http://")
