@@ -6,10 +6,19 @@ import sys
 
 from e4p.data import write_parquet
 
-from ..helpers import ADMIN, ROOT, gaussian_frames, wait_job
+from ..helpers import ADMIN, ROOT, Service, gaussian_frames, postgres_service, wait_job
 
 
 def test_a_run_goes_with_its_checkpoint_and_folder_unless_a_job_still_needs_it(service, tmp_path):
+    _delete_runs(service, tmp_path)
+
+
+def test_deleting_a_run_on_postgres(tmp_path):
+    with postgres_service(tmp_path) as svc:
+        _delete_runs(svc, tmp_path)
+
+
+def _delete_runs(service: Service, tmp_path):
     service.start_server(workers=0)
     with service.client() as c:
         assert c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False}).status_code == 201
