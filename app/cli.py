@@ -28,12 +28,12 @@ from .terminal import record, table
 
 cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False)
-keys_cli = typer.Typer(help="manage API keys in the database (run on the server machine)", no_args_is_help=True)
-projects_cli = typer.Typer(help="projects: the action and context columns and the chunk horizon their data shares",
+keys_cli = typer.Typer(help="Manage API keys in the database (run on the server machine).", no_args_is_help=True)
+projects_cli = typer.Typer(help="Projects: the action and context columns and the chunk horizon their data shares.",
                            no_args_is_help=True)
-datasets_cli = typer.Typer(help="a project's uploaded datasets", no_args_is_help=True)
-runs_cli = typer.Typer(help="training runs", no_args_is_help=True)
-sim_cli = typer.Typer(help="the simulated precision benchmark (e4p.sim)", no_args_is_help=True)
+datasets_cli = typer.Typer(help="A project's uploaded datasets.", no_args_is_help=True)
+runs_cli = typer.Typer(help="Training runs: list, compare, download, delete.", no_args_is_help=True)
+sim_cli = typer.Typer(help="The simulated precision benchmark (e4p.sim).", no_args_is_help=True)
 cli.add_typer(keys_cli, name="keys")
 cli.add_typer(projects_cli, name="projects")
 cli.add_typer(datasets_cli, name="datasets")
@@ -183,6 +183,7 @@ def _db():
 def keys_create(name: Annotated[str, typer.Option()],
                 scopes: Annotated[str, typer.Option(help="comma-separated: read, upload, admin")] = "read,upload",
                 projects: Annotated[Optional[str], typer.Option(help="comma-separated project names")] = None) -> None:
+    """Create a key (a station's: --scopes upload,read --projects atx); its secret is printed once."""
     from .auth import create_key
 
     with _db().write() as s:
@@ -198,6 +199,7 @@ def keys_create(name: Annotated[str, typer.Option()],
 
 @keys_cli.command("list")
 def keys_list() -> None:
+    """Every key, as JSON lines: id, name, prefix, scopes, projects, revoked (never the secret)."""
     from sqlalchemy import select
 
     from .models import ApiKey
@@ -210,6 +212,7 @@ def keys_list() -> None:
 
 @keys_cli.command("revoke")
 def keys_revoke(key_id: int) -> None:
+    """Revoke a key by id: a 401 from then on (within 5 s, the servers' key cache)."""
     from .auth import revoke_key
 
     with _db().write() as s:
@@ -566,6 +569,7 @@ def _ids(text: str, option: str) -> list[int]:
 
 @runs_cli.command("list")
 def runs_list(project: Optional[str] = None, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+    """Training runs (and t_tm probes), newest first: windows, status, step."""
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
     _print(rows, as_json, lambda r: table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))
