@@ -236,7 +236,16 @@ def _client(url: str | None, key: str | None):
     cfg: dict = {}
     path = Path(os.environ.get("E4P_CONFIG", Path.home() / ".config" / "e4p" / "config.json"))
     if path.exists():
-        cfg = json.loads(path.read_text())
+        try:
+            cfg = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            print(f"e4p: cannot read the config file {path}: {e}; it holds JSON such as "
+                  '{"url": "http://host:8000", "api_key": "..."}', file=sys.stderr)
+            raise typer.Exit(2) from None
+        if not isinstance(cfg, dict):
+            print(f"e4p: the config file {path} holds {type(cfg).__name__}, not an object such as "
+                  '{"url": "http://host:8000", "api_key": "..."}', file=sys.stderr)
+            raise typer.Exit(2)
     url = url or os.environ.get("E4P_URL") or cfg.get("url") or "http://127.0.0.1:8000"
     key = key or os.environ.get("E4P_API_KEY") or cfg.get("api_key")
     if not key:

@@ -413,3 +413,15 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 0 and "PI0Pytorch" in r.stdout
     r = _cli(svc, "job", "999", "--json")
     assert r.returncode == 1 and "no job with id 999" in r.stderr
+
+
+def test_a_broken_config_file_is_named_not_a_traceback(tmp_path):
+    for text, says in (('{"url": "http://127.0.0.1:8000", api_key: "x"}', "Expecting property name"),
+                       ('["http://127.0.0.1:8000"]', "holds list, not an object")):
+        cfg = tmp_path / "config.json"
+        cfg.write_text(text)
+        env = {k: v for k, v in os.environ.items() if k not in ("E4P_URL", "E4P_API_KEY")}
+        r = subprocess.run([sys.executable, "-m", "app.cli", "projects", "list"], capture_output=True, text=True,
+                           cwd=ROOT, timeout=60, env={**env, "E4P_CONFIG": str(cfg), "PYTHONPATH": str(ROOT)})
+        assert r.returncode == 2 and f"config file {cfg}" in r.stderr and says in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
