@@ -568,11 +568,12 @@ def evaluate(project: str, run_id: int,
         _submit_and_maybe_wait(c, lambda: c.evaluate(project, run_id, **params), wait, as_json, "evaluate")
 
 
-def _ids(text: str, option: str) -> list[int]:
+def _ids(text: str, option: str, example: str = "3,4") -> list[int]:
+    """Comma-separated whole numbers (ids, counts), or exit 2 saying what the option takes."""
     try:
         return [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        print(f"e4p: {option} takes comma-separated ids, e.g. 3,4; got {text!r}", file=sys.stderr)
+        print(f"e4p: {option} takes comma-separated whole numbers, e.g. {example}; got {text!r}", file=sys.stderr)
         raise typer.Exit(2) from None
 
 
@@ -660,13 +661,23 @@ def sim_generate(out: Annotated[Path, typer.Argument(help="where to write: a fol
 @cli.command()
 def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="training steps per run")] = 3000,
          eval_episodes: Annotated[int, typer.Option(help="closed-loop episodes per evaluation")] = 200,
+         episodes: Annotated[str, typer.Option(help="pt,pm,tm demonstrations to generate (more pm places "
+                                                    "t_pm better); other counts in the same --project add "
+                                                    "datasets beside the first ones")] = "30,10,10",
          seed: int = 0, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """The tour: simulated pt/pm/tm data → both boundaries → native and ε4P runs → closed-loop success."""
     from .demo import run_demo
 
+    counts = _ids(episodes, "--episodes", "30,60,10")
+    if len(counts) != 3 or min(counts) < 1:
+        print(f"e4p: --episodes takes three counts of at least 1, pt,pm,tm (e.g. 30,60,10); got {episodes!r}",
+              file=sys.stderr)
+        raise typer.Exit(2)
+
     with _client(url, key) as c:
         say = (lambda s: print(s, file=sys.stderr)) if as_json else print
-        res = _run(lambda: run_demo(c, project=project, steps=steps, eval_episodes=eval_episodes, seed=seed, say=say))
+        res = _run(lambda: run_demo(c, project=project, steps=steps, eval_episodes=eval_episodes, seed=seed, say=say,
+                                    episodes=tuple(counts)))
         base = c.base_url
     rows = [{"run": r["run_id"], "admission": r["admission"], "windows": r["windows"],
              "success": r["success_rate"], "95% interval": [round(r["evaluations"]["simulator"]["ci_low"], 3),

@@ -401,7 +401,7 @@ def test_station_cli(live, tmp_path):
     assert ev["status"] == "succeeded" and ev["result"]["dataset_ids"] == [pt_id] and ev["result"]["action_mse"] > 0
     assert c.run(run_id)["evaluation"][str(ev["id"])]["action_mse"] == ev["result"]["action_mse"]
     for args, says in ((["--episodes", "5"], "--episodes needs --simulator"),
-                       (["--datasets", "a,b"], "comma-separated ids"),
+                       (["--datasets", "a,b"], "comma-separated whole numbers"),
                        (["--simulator", "insert", "--datasets", "1"], "not both")):
         r = _cli(svc, "evaluate", "p", str(run_id), *args)
         assert r.returncode == 2 and says in r.stderr, r.stderr

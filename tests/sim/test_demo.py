@@ -1,6 +1,7 @@
 """`e4p demo` in a terminal against a real server and worker, as the README's tour runs it."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,8 +11,9 @@ from ..helpers import ADMIN, ROOT
 def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
     service.start_server(workers=2)
     env = {**service.env, "E4P_URL": service.url, "E4P_API_KEY": ADMIN}
-    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20", "--json"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20",
+                        "--episodes", "20,12,6", "--json"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)
     b = out["boundaries"]
@@ -29,10 +31,10 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
     apart = e["ci_low"] > n["ci_high"] or e["ci_high"] < n["ci_low"]
     assert out["verdict"].startswith("no difference") != apart, out["verdict"]
     assert f"ε4P {runs['e4p']['success_rate']:.3f}" in out["verdict"]
-    assert "uploaded pm" in r.stderr and "t_pm =" in r.stderr
+    assert "uploaded pm: 12 episodes" in r.stderr and "uploaded tm: 6 episodes" in r.stderr and "t_pm =" in r.stderr
     # run again: the same data deduplicates, the boundaries stand, two more runs are trained
-    again = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20"],
-                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    again = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "60", "--eval-episodes", "20",
+                            "--episodes", "20,12,6"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "dashboard:" in again.stdout and "#project=demo" in again.stdout
     assert "native" in again.stdout.splitlines()[-2]  # the verdict, above the dashboard's address
@@ -42,7 +44,8 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
         assert probes == [60]  # the boundary stood
     # another budget: t_tm is read again off a probe trained as long as the runs it is compared with
     other = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "40", "--eval-episodes", "5",
-                            "--json"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+                            "--episodes", "20,12,6", "--json"], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=600)
     assert other.returncode == 0, other.stderr[-3000:]
     with service.client() as c:
         probes = [j["params"]["train_steps"] for j in c.get("/jobs", params={"kind": "diagnose_tm"}).json()]
@@ -50,6 +53,13 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
         assert json.loads(other.stdout)["boundaries"]["t_tm"]["job_id"] == c.get(
             "/jobs", params={"kind": "diagnose_tm"}).json()[0]["id"]
         assert len(c.get("/jobs", params={"kind": "diagnose_pm"}).json()) == 1
+
+
+def test_demo_episode_counts_are_three_and_whole():
+    for bad in ("30,10", "30,x,10", "30,0,10"):
+        r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--episodes", bad], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60, env={**os.environ, "E4P_API_KEY": "k"})
+        assert r.returncode == 2 and "--episodes takes" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_the_verdict_claims_a_difference_only_where_the_intervals_are_apart():
