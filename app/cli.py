@@ -43,12 +43,37 @@ cli.add_typer(sim_cli, name="sim")
 
 # ---------------------------------------------------------------- running the service
 
+def _upgrade(settings) -> None:
+    """Upgrade the database to the latest migration, or exit 1 naming the database and why it
+    cannot be used: a wrong E4P_DATABASE_URL was a 40-line traceback from deep in the driver."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
+
+    from .db import upgrade
+
+    try:
+        url = make_url(settings.db_url)
+        if url.get_backend_name() not in ("sqlite", "postgresql"):
+            raise ArgumentError(f"e4p runs on SQLite or PostgreSQL (postgresql+psycopg://user@host/db), "
+                                f"not {url.get_backend_name()}")
+        upgrade(settings)
+    except (ArgumentError, DBAPIError, NoSuchModuleError) as e:
+        shown = settings.db_url
+        try:
+            shown = make_url(settings.db_url).render_as_string(hide_password=True)
+        except ArgumentError:
+            pass
+        reason = " ".join(str(getattr(e, "orig", None) or e).split("\n")[0].split())
+        print(f"e4p: cannot use the database {shown} (E4P_DATABASE_URL): {reason}", file=sys.stderr)
+        raise typer.Exit(1) from None
+
+
 def _bootstrap(settings) -> None:
     from .auth import bootstrap_admin
-    from .db import get_database, upgrade
+    from .db import get_database
     from .storage import BlobStore
 
-    upgrade(settings)
+    _upgrade(settings)
     db = get_database(settings.db_url)
     with db.write() as s:
         key = bootstrap_admin(s, settings)
@@ -156,26 +181,22 @@ def worker(concurrency: Annotated[int, typer.Option(min=1, help="job processes")
     """Run job workers alone (any number, on any host sharing the database and data folder)."""
     from worker.runner import run_workers
 
-    from .db import upgrade
-
-    upgrade(get_settings())
+    _upgrade(get_settings())
     run_workers(concurrency)
 
 
 @cli.command()
 def upgrade() -> None:
     """Upgrade the database to the latest migration."""
-    from .db import upgrade as do_upgrade
-
-    do_upgrade(get_settings())
+    _upgrade(get_settings())
     print("e4p: database at the latest migration")
 
 
 def _db():
-    from .db import get_database, upgrade as do_upgrade
+    from .db import get_database
 
     settings = get_settings()
-    do_upgrade(settings)
+    _upgrade(settings)
     return get_database(settings.db_url)
 
 

@@ -137,3 +137,17 @@ def test_a_sigterm_landing_in_a_finaliser_still_stops_serve():
     finally:
         signal.signal(signal.SIGTERM, previous)
     assert stop.signum == signal.SIGTERM
+
+
+def test_a_database_url_it_cannot_use_is_named_not_a_traceback(tmp_path):
+    # a deployment's first try: the database down, its name misspelt, another engine
+    cases = (("postgresql+psycopg://e4p:secret@127.0.0.1:1/e4p", "Connection refused"),
+             ("mysql://e4p@db/e4p", "e4p runs on SQLite or PostgreSQL"))
+    for url, says in cases:
+        env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "E4P_DATABASE_URL": url, "PYTHONPATH": str(ROOT)}
+        for args in (["serve", "--port", str(_free_port()), "--workers", "1"], ["worker"], ["upgrade"],
+                     ["keys", "list"]):
+            r = subprocess.run([sys.executable, "-m", "app.cli", *args], env=env, cwd=ROOT, capture_output=True,
+                               text=True, timeout=60)
+            assert r.returncode == 1 and "cannot use the database" in r.stderr and says in r.stderr, r.stderr
+            assert "Traceback" not in r.stderr and "secret" not in r.stderr and "dashboard" not in r.stdout
