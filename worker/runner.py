@@ -20,6 +20,8 @@ import traceback
 import uuid
 from pathlib import Path
 
+from sqlalchemy.exc import OperationalError
+
 from app.db import get_database
 from app.settings import Settings, get_settings
 
@@ -34,6 +36,28 @@ class JobFailed(Exception):
     """A handler's permanent failure (bad input): fail now, do not retry."""
 
 
+# how long a job process keeps trying to write a job's outcome through a database outage (a
+# PostgreSQL restart or failover) before it gives up and dies, leaving the job to its lease
+SETTLE_FOR_S = 120.0
+
+
+def _settle(write, *args, **kw):
+    """Write a job's outcome, retrying while the database is away for a moment. The work is done:
+    dying here (as a job process did) sent the job back to be run again from its start."""
+    deadline = time.monotonic() + SETTLE_FOR_S
+    delay = 0.5
+    while True:
+        try:
+            return write(*args, **kw)
+        except OperationalError as e:
+            if time.monotonic() + delay > deadline:
+                raise
+            log.warning(json.dumps({"event": "settle_retry", "write": write.__name__,
+                                    "error": str(e).strip().splitlines()[0]}))
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+
 def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown: threading.Event) -> str:
     ctx = JobContext(claimed.id, claimed.kind, claimed.params or {}, claimed.project_id, claimed.attempts,
                      settings, queue.db, shutdown=shutdown)
@@ -46,8 +70,8 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         hb.done.set()
         hb.join()
         p = ctx.take_progress()
-        queue.finish(claimed.id, worker_id, "succeeded", result=result or {},
-                     message=p[1] if p else "done")
+        _settle(queue.finish, claimed.id, worker_id, "succeeded", result=result or {},
+                message=p[1] if p else "done")
         outcome = "succeeded"
     except Stop:
         hb.done.set()
@@ -55,20 +79,20 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         if ctx.lost.is_set():
             outcome = "lost"
         elif ctx.cancel.is_set():
-            queue.finish(claimed.id, worker_id, "cancelled", message="cancelled")
+            _settle(queue.finish, claimed.id, worker_id, "cancelled", message="cancelled")
             outcome = "cancelled"
         else:
-            queue.release(claimed.id, worker_id)
+            _settle(queue.release, claimed.id, worker_id)
             outcome = "released"
     except (JobFailed, ValueError) as e:
         # e4p raises ValueError for inputs it cannot use: retrying would fail the same way
         hb.done.set()
         hb.join()
-        queue.finish(claimed.id, worker_id, "failed", error=f"{type(e).__name__}: {e}", message="failed")
+        _settle(queue.finish, claimed.id, worker_id, "failed", error=f"{type(e).__name__}: {e}", message="failed")
     except Exception as e:
         hb.done.set()
         hb.join()
-        queue.retry(claimed.id, worker_id, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}")
+        _settle(queue.retry, claimed.id, worker_id, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}")
     finally:
         hb.done.set()
     log.info(json.dumps({"event": "job", "job_id": claimed.id, "kind": claimed.kind, "attempt": claimed.attempts,
