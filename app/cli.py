@@ -44,13 +44,20 @@ cli.add_typer(sim_cli, name="sim")
 # ---------------------------------------------------------------- running the service
 
 def _upgrade(settings) -> None:
-    """Upgrade the database to the latest migration, or exit 1 naming the database and why it
-    cannot be used: a wrong E4P_DATABASE_URL was a 40-line traceback from deep in the driver."""
+    """Upgrade the database to the latest migration, or exit 1 naming the data folder or the
+    database and why it cannot be used: a wrong E4P_DATABASE_URL or E4P_DATA_DIR was a
+    traceback from deep in the driver or pathlib."""
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
 
     from .db import upgrade
 
+    try:
+        settings.ensure_dirs()
+    except OSError as e:
+        print(f"e4p: cannot use the data folder {settings.data_dir} (E4P_DATA_DIR): {e.strerror or e}"
+              + (f": {e.filename}" if e.filename else ""), file=sys.stderr)
+        raise typer.Exit(1) from None
     try:
         url = make_url(settings.db_url)
         if url.get_backend_name() not in ("sqlite", "postgresql"):

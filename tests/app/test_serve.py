@@ -139,7 +139,7 @@ def test_a_sigterm_landing_in_a_finaliser_still_stops_serve():
     assert stop.signum == signal.SIGTERM
 
 
-def test_a_database_url_it_cannot_use_is_named_not_a_traceback(tmp_path):
+def test_a_database_or_data_folder_it_cannot_use_is_named_not_a_traceback(tmp_path):
     # a deployment's first try: the database down, its name misspelt, another engine
     cases = (("postgresql+psycopg://e4p:secret@127.0.0.1:1/e4p", "Connection refused"),
              ("mysql://e4p@db/e4p", "e4p runs on SQLite or PostgreSQL"))
@@ -151,3 +151,10 @@ def test_a_database_url_it_cannot_use_is_named_not_a_traceback(tmp_path):
                                text=True, timeout=60)
             assert r.returncode == 1 and "cannot use the database" in r.stderr and says in r.stderr, r.stderr
             assert "Traceback" not in r.stderr and "secret" not in r.stderr and "dashboard" not in r.stdout
+    # a data folder that cannot be made: under a file
+    (tmp_path / "file").write_text("")
+    env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "file" / "var"), "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(_free_port())], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and f"cannot use the data folder {tmp_path / 'file' / 'var'} (E4P_DATA_DIR)" in r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
