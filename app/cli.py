@@ -258,6 +258,20 @@ KeyOpt = Annotated[Optional[str], typer.Option("--key", help="API key (else E4P_
 JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
 
 
+YesOpt = Annotated[bool, typer.Option("--yes", help="do not ask")]
+
+
+def _delete(url, key, yes: bool, fetch, question, delete, what: str) -> None:
+    """The CLI's deletions: read what is to go (a misspelt id fails here, before the question),
+    ask unless --yes (no terminal to answer: aborted, nothing deleted), delete, say so."""
+    with _client(url, key) as c:
+        thing = _run(lambda: fetch(c))
+        if not yes:
+            typer.confirm(question(thing), abort=True)
+        _run(lambda: delete(c))
+    print(f"e4p: deleted {what}" + (f" of project {thing['project']!r}" if "project" in thing else ""))
+
+
 def _client(url: str | None, key: str | None):
     from e4p.client import Client
 
@@ -365,16 +379,11 @@ def projects_list(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = Fal
 
 
 @projects_cli.command("delete")
-def projects_delete(name: str, yes: Annotated[bool, typer.Option("--yes", help="do not ask")] = False,
-                    url: UrlOpt = None, key: KeyOpt = None) -> None:
+def projects_delete(name: str, yes: YesOpt = False, url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Delete a project with its datasets, jobs, boundaries and runs (admin key); cancel its jobs first."""
-    with _client(url, key) as c:
-        _run(lambda: c.project(name))  # a misspelt name fails here, before the question
-        if not yes:
-            n = len(_run(lambda: c.datasets(name)))
-            typer.confirm(f"delete project {name!r} with its {n} dataset(s), jobs, boundaries and runs?", abort=True)
-        _run(lambda: c.delete_project(name))
-    print(f"e4p: deleted project {name!r}")
+    _delete(url, key, yes, lambda c: {**c.project(name), "datasets": len(c.datasets(name))},
+            lambda p: f"delete project {name!r} with its {p['datasets']} dataset(s), jobs, boundaries and runs?",
+            lambda c: c.delete_project(name), f"project {name!r}")
 
 
 def _notes(dataset: dict) -> None:
@@ -410,17 +419,13 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
 
 
 @datasets_cli.command("delete")
-def datasets_delete(dataset_id: int, yes: Annotated[bool, typer.Option("--yes", help="do not ask")] = False,
-                    url: UrlOpt = None, key: KeyOpt = None) -> None:
+def datasets_delete(dataset_id: int, yes: YesOpt = False, url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Delete a dataset (admin key); the boundaries computed from it turn stale (and are diagnosed again
     where the project auto-diagnoses)."""
-    with _client(url, key) as c:
-        d = _run(lambda: c.dataset(dataset_id))
-        if not yes:
-            typer.confirm(f"delete {d['source']} dataset {dataset_id} ({d['name']!r}, {d['n_episodes']} episodes) "
-                          f"of project {d['project']!r}?", abort=True)
-        _run(lambda: c.delete_dataset(dataset_id))
-    print(f"e4p: deleted dataset {dataset_id} of project {d['project']!r}")
+    _delete(url, key, yes, lambda c: c.dataset(dataset_id),
+            lambda d: f"delete {d['source']} dataset {dataset_id} ({d['name']!r}, {d['n_episodes']} episodes) "
+                      f"of project {d['project']!r}?",
+            lambda c: c.delete_dataset(dataset_id), f"dataset {dataset_id}")
 
 
 @cli.command()
@@ -626,16 +631,12 @@ def runs_checkpoint(run_id: int, out: Annotated[Optional[Path], typer.Option(
 
 
 @runs_cli.command("delete")
-def runs_delete(run_id: int, yes: Annotated[bool, typer.Option("--yes", help="do not ask")] = False,
-                url: UrlOpt = None, key: KeyOpt = None) -> None:
+def runs_delete(run_id: int, yes: YesOpt = False, url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Delete a run, its loss curve, evaluations and checkpoint (admin key); refused while a job uses it."""
-    with _client(url, key) as c:
-        r = _run(lambda: c.run(run_id))
-        if not yes:
-            typer.confirm(f"delete {r['admission']} {r['purpose']} run {run_id} ({r['status']}, step {r['step']}) "
-                          f"of project {r['project']!r}, with its checkpoint?", abort=True)
-        _run(lambda: c.delete_run(run_id))
-    print(f"e4p: deleted run {run_id} of project {r['project']!r}")
+    _delete(url, key, yes, lambda c: c.run(run_id),
+            lambda r: f"delete {r['admission']} {r['purpose']} run {run_id} ({r['status']}, step {r['step']}) "
+                      f"of project {r['project']!r}, with its checkpoint?",
+            lambda c: c.delete_run(run_id), f"run {run_id}")
 
 
 @runs_cli.command("compare")
