@@ -19,6 +19,7 @@ from sqlalchemy.exc import OperationalError
 from e4p.data.errors import disk_full
 from worker.registry import load_plugins
 
+from .bodylimit import JsonBodyLimit
 from .db import Database
 from .fastpoll import JobPollFastPath
 from .keycache import KeyCache
@@ -83,6 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     REGISTRY._e4p_collectors = [collector]
     app.add_middleware(JobPollFastPath)  # inside the metrics: fast-path polls are counted too
     app.add_middleware(MetricsMiddleware, access_log=settings.access_log)
+    app.add_middleware(JsonBodyLimit)  # outermost: a body too large is refused before anything reads it
 
     @app.exception_handler(Exception)
     async def _unhandled(request: Request, exc: Exception):

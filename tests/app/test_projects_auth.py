@@ -186,3 +186,32 @@ def test_a_database_that_is_away_is_a_503_saying_to_try_again(tmp_path, caplog):
             assert r.status_code == 503, r.text  # was a 500 "internal error"
             assert "database is unavailable" in r.json()["detail"] and r.headers["Retry-After"] == "5"
     assert "database_unavailable" in caplog.text and "Traceback" not in caplog.text
+
+
+def test_a_body_too_large_for_any_call_is_refused_before_it_is_read(api, tmp_path):
+    # FastAPI reads a JSON body before it checks the key: without a cap, anyone reaching the port
+    # could make the server hold gigabytes (300 MB took it from 0.37 to 1.25 GB, then a 401)
+    big = b'{"name": "' + b"a" * (2 << 20) + b'"}'
+    for headers in ({}, {"Authorization": "Bearer nobody"}):
+        r = api.post("/projects", content=big, headers={"Content-Type": "application/json", **headers})
+        assert r.status_code == 413 and "more than any call but a dataset upload takes" in r.json()["detail"]
+    chunked = api.post("/projects", content=iter([big[:1 << 20], big[1 << 20:]]),  # no Content-Length
+                       headers={"Content-Type": "application/json"})
+    assert chunked.status_code == 413 and "dataset upload" in chunked.json()["detail"], chunked.text
+    assert api.get("/projects").json() == []
+    # the dataset routes take bodies of any size up to E4P_MAX_UPLOAD_BYTES: one-shot and tus
+    from e4p.data import write_parquet
+
+    from ..helpers import gaussian_frames, tus_metadata
+
+    assert api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False}).status_code == 201
+    body = write_parquet(gaussian_frames(40, 400, 14, 1.0, 1), tmp_path / "pt.parquet").read_bytes()
+    assert len(body) > 1 << 20  # over the cap the other routes have
+    assert api.post("/projects/p/datasets", params={"source": "pt"}, content=body).status_code == 201
+    body = write_parquet(gaussian_frames(40, 400, 14, 1.5, 2), tmp_path / "pm.parquet").read_bytes()
+    made = api.post("/uploads", headers={"Tus-Resumable": "1.0.0", "Upload-Length": str(len(body)),
+                                         "Upload-Metadata": tus_metadata(project="p", source="pm")})
+    r = api.patch(made.headers["location"].removeprefix("/api/v1"), content=body,
+                  headers={"Tus-Resumable": "1.0.0", "Upload-Offset": "0",
+                           "Content-Type": "application/offset+octet-stream"})
+    assert r.status_code == 204, r.text
