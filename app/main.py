@@ -25,6 +25,7 @@ from .fastpoll import JobPollFastPath
 from .keycache import KeyCache
 from .metrics import REGISTRY, MetricsMiddleware, QueueCollector
 from .routers import datasets, jobs, keys, ops, projects, results, runs, uploads
+from .routers.common import media_type
 from .settings import Settings, get_settings
 
 log = logging.getLogger("e4p.api")
@@ -95,7 +96,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _invalid(request: Request, exc: RequestValidationError):
         # curl -d '{"name": "atx"}' without -H 'Content-Type: application/json' sends the JSON as form
         # data, which FastAPI leaves a string: "Input should be a valid dictionary" told no one why
-        media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        media = media_type(request.headers.get("content-type"))
         if media != "application/json" and any(e.get("type") == "model_attributes_type" and tuple(e["loc"]) == ("body",)
                                                for e in exc.errors()):
             return JSONResponse({"detail": f"this endpoint takes a JSON body, and this one came as "

@@ -95,6 +95,12 @@ def upload_part(settings: Settings, upload_id: str) -> Path:
     return settings.uploads_dir / f"{upload_id}.part"
 
 
+def run_folder(settings: Settings, run_id: int) -> Path:
+    """A training run's own folder: its resumable checkpoint and logs (the worker writes it, a
+    run's or its project's deletion removes it)."""
+    return settings.runs_dir / str(run_id)
+
+
 class BlobStore:
     def __init__(self, settings: Settings):
         self.root = settings.blobs_dir / "sha256"

@@ -14,6 +14,11 @@ from ..models import SOURCES
 _DIGEST = re.compile(r"^\s*sha-256\s*=\s*:([A-Za-z0-9+/=]+):\s*$", re.I)
 
 
+def media_type(content_type: str | None) -> str:
+    """A Content-Type header's media type, lower case, without its parameters ("; charset=…")."""
+    return (content_type or "").split(";")[0].strip().lower()
+
+
 def check_source(source: str | None) -> str:
     if source not in SOURCES:
         raise HTTPException(422, f"source must be one of pt, pm, tm (got {source!r}): pt = precise target-task "

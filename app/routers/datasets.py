@@ -20,7 +20,7 @@ from ..ingest import DatasetError, dataset_out, ingest, release_blob
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..storage import BlobStore, BodyTooLarge
-from .common import TASK_INDEX, check_name, check_source, dataset_error, expected_sha256, whole_number
+from .common import TASK_INDEX, check_name, check_source, dataset_error, expected_sha256, media_type, whole_number
 
 router = APIRouter(tags=["datasets"])
 log = logging.getLogger("e4p.upload")
@@ -45,15 +45,11 @@ def _no_newline(path) -> bool:
     return True
 
 
-def _media_type(content_type: str | None) -> str:
-    return (content_type or "").split(";")[0].strip().lower()
-
-
 def _check_not_multipart(content_type: str | None) -> None:
     """A multipart body (curl -F) wraps the file in boundaries: not the file, so say how to send it.
     A form-data Content-Type is no such sign: curl --data-binary @FILE, the way to send a file
     unchanged, labels it form data too, just as curl -d @FILE (which strips its newlines) does."""
-    if _media_type(content_type) == "multipart/form-data":
+    if media_type(content_type) == "multipart/form-data":
         raise HTTPException(415, "the body is a multipart form (curl -F); send the file itself as the body: "
                                  "curl --data-binary @FILE (or e4p upload FILE)")
 
@@ -100,7 +96,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                                  "the upload was corrupted in transit and nothing was kept")
     t1 = time.perf_counter()
     # curl -d's mark: not one newline byte in the whole file (looked for before ingest consumes it)
-    stripped = _media_type(content_type) == FORM_DATA and await run_in_threadpool(_no_newline, got.path)
+    stripped = media_type(content_type) == FORM_DATA and await run_in_threadpool(_no_newline, got.path)
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, source, name or f"{source}-{got.sha256[:12]}",
                                       got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created,

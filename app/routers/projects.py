@@ -17,7 +17,7 @@ from ..idempotency import IdempotencyKey, remember, replay
 from ..ingest import release_blob
 from ..models import ApiKey, Dataset, Job, Project, Run, Upload
 from ..schemas import ProjectCreate, ProjectOut, ProjectUpdate
-from ..storage import upload_part
+from ..storage import run_folder, upload_part
 
 router = APIRouter(prefix="/projects", tags=["projects"])
 
@@ -120,4 +120,4 @@ def delete_project(project: str, request: Request, key: CurrentKey, db: DbDep, s
     for upload_id in uploads:
         upload_part(settings, upload_id).unlink(missing_ok=True)
     for run_id in runs:  # training state: resumable checkpoints, logs
-        shutil.rmtree(settings.runs_dir / str(run_id), ignore_errors=True)
+        shutil.rmtree(run_folder(settings, run_id), ignore_errors=True)

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..ingest import release_blob
 from ..models import Job, Project, Run, RunMetric, iso
-from ..storage import BlobStore
+from ..storage import BlobStore, run_folder
 
 router = APIRouter(tags=["runs"])
 
@@ -100,7 +100,7 @@ def delete_run(run_id: RowId, key: CurrentKey, db: DbDep, settings: SettingsDep)
         s.delete(run)  # its metrics go with it (ON DELETE CASCADE)
     if sha is not None:
         release_blob(db, settings, sha)
-    shutil.rmtree(settings.runs_dir / str(run_id), ignore_errors=True)
+    shutil.rmtree(run_folder(settings, run_id), ignore_errors=True)
 
 
 def _latest_evaluations(evaluation: dict) -> tuple[dict, dict]:

@@ -20,7 +20,7 @@ from pathlib import Path
 from sqlalchemy import delete, select
 
 from app.models import Run, RunMetric, utcnow
-from app.storage import BlobStore
+from app.storage import BlobStore, run_folder
 from e4p.hashing import sha256_file as file_sha256
 from e4p.policy import FlowPolicy
 
@@ -82,7 +82,7 @@ def _attempt_lock(ctx, run_dir: Path, progress: float, timeout: float = 300.0):
 
 def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: float = 1.0) -> tuple[FlowPolicy, dict]:
     """Train (or resume) run `run_id`; returns the EMA policy and a summary. Raises Stop when stopped."""
-    run_dir = ctx.settings.runs_dir / str(run_id)
+    run_dir = run_folder(ctx.settings, run_id)
     run_dir.mkdir(parents=True, exist_ok=True)
     with _attempt_lock(ctx, run_dir, lo) as lock:
         spec = _spec(ctx, project, params, run_dir)
