@@ -409,11 +409,11 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
 
     def show(d):
         record(d, DATASET_COLUMNS[:3] + ["format"] + DATASET_COLUMNS[3:] + ["sha256"],
-                f"dataset {dataset_id} of {d['project']}")
+               f"dataset {dataset_id} of {d['project']}")
         table([{"feature": k, **v} for k, v in d["features"].items()], ["feature", "dtype", "shape"])
         st = d["stats"]["action_stats"]
         table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
-               ["dim", "mean", "std", "min", "max"], "action")
+              ["dim", "mean", "std", "min", "max"], "action")
         _notes(d)
     _print(d, as_json, show)
 
@@ -448,7 +448,7 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
             raise typer.Exit(2) from None
     def show(d):
         record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
-                f"dataset {d['id']} of {d['project']}")
+               f"dataset {d['id']} of {d['project']}")
         _notes(d)
     _print(ds, as_json, show)
 
@@ -493,7 +493,7 @@ def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) ->
     with _client(url, key) as c:
         rows = _run(c.workers)
     _print(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
-                                           "workers"))
+                                          "workers"))
     if not as_json and not any(w["alive"] for w in rows):
         _say_no_worker("queued jobs")
 
@@ -646,7 +646,7 @@ def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyO
     with _client(url, key) as c:
         compared = _run(lambda: c.compare(project, run_ids))
     _print(compared, as_json, lambda t: table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
-                                                        "action_mse", "success_rate"], f"{project}: runs compared"))
+                                                          "action_mse", "success_rate"], f"{project}: runs compared"))
 
 
 @cli.command("admission")
@@ -714,7 +714,7 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
             for r in res["compare"]["runs"]]
     res["dashboard"] = f"{base}/#project={project}"
     _print(res, as_json, lambda _: (table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
-                                                                f"({eval_episodes} episodes each)"),
+                                                               f"({eval_episodes} episodes each)"),
                                     print(res["verdict"]),
                                     print(f"done in {res['elapsed_s']:.0f} s; dashboard: {res['dashboard']}")))
 
