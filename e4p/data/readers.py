@@ -96,6 +96,9 @@ class Description:
     task_index: int | None = None  # the task given to the file: appended, or its one task renumbered (open_batches)
     fps: float | None = None  # frames per second (meta/info.json, or the timestamps); None where not known
     notes: list[str] = field(default_factory=list)
+    # the tasks the demos show, where the data numbers them: [{"task_index", "task" (LeRobot's
+    # name, or None), "episodes"}], after any renumbering; [] for a file without task_index
+    tasks: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -263,11 +266,54 @@ def not_a_dataset(root: Path) -> str | None:
     return f"no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder (nor a zarr replay buffer); {hint}"
 
 
-def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, float | None, Iterator[Batch]]:
-    """The folder's format, features, whether it has task_index, its fps (meta/info.json's) and batches."""
+def _task_names(meta: Path) -> dict[int, str]:
+    """LeRobot's task names by task_index: meta/tasks.jsonl (v2.1) or meta/tasks.parquet (v3.0,
+    where pandas keeps the name as the frame's index). Names only label the tasks, so a file
+    that does not give them gives none rather than refusing the dataset."""
+    names: dict[int, str] = {}
+    try:
+        if (meta / "tasks.parquet").is_file():
+            rows = pq.read_table(meta / "tasks.parquet").to_pylist()
+            for r in rows:
+                name = r.get("task", r.get("__index_level_0__"))
+                if isinstance(r.get("task_index"), int) and isinstance(name, str):
+                    names[r["task_index"]] = name
+        elif (meta / "tasks.jsonl").is_file():
+            for line in (meta / "tasks.jsonl").read_text().splitlines():
+                r = json.loads(line) if line.strip() else {}
+                if isinstance(r.get("task_index"), int) and isinstance(r.get("task"), str):
+                    names[r["task_index"]] = r["task"]
+    except (pa.ArrowException, OSError, ValueError, AttributeError):
+        return {}
+    return names
+
+
+def _media_features(info: dict) -> dict:
+    """meta/info.json's cameras: a "video" feature is stored under videos/, not in the data files,
+    and an "image" one as a PNG struct the data files' schema cannot size; LeRobot says both."""
+    feats = info.get("features")
+    if not isinstance(feats, dict):
+        return {}
+    return {name: {"dtype": f["dtype"], "shape": list(f.get("shape") or [])} for name, f in feats.items()
+            if isinstance(f, dict) and f.get("dtype") in ("video", "image")}
+
+
+@dataclass
+class _Opened:
+    """What `_open_batches` finds in an upload, before any batch is read."""
+
+    format: str
+    features: dict
+    has_task: bool
+    fps: float | None  # the rate the dataset declares (LeRobot's meta/info.json), or None
+    batches: Iterator[Batch]
+    task_names: dict[int, str] = field(default_factory=dict)
+
+
+def _lerobot_batches(root: Path, keys: Keys) -> _Opened:
     files = _lerobot_files(root)
     info_path = root / "meta" / "info.json"
-    version, fps = "lerobot", None
+    version, fps, media = "lerobot", None, {}
     if info_path.exists():
         try:
             info = json.loads(info_path.read_text())
@@ -275,11 +321,12 @@ def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, float | N
             raise DatasetError(f"meta/info.json is not valid JSON ({e})", file="meta/info.json") from None
         if not isinstance(info, dict):
             raise DatasetError("meta/info.json is not a JSON object", file="meta/info.json")
-        version, fps = f"lerobot-{info.get('codebase_version', 'unknown')}", info_fps(info)
+        version = f"lerobot-{info.get('codebase_version', 'unknown')}"
+        fps, media = info_fps(info), _media_features(info)
     if not files:
         raise DatasetError(not_a_dataset(root), file=root.name)
     opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)), describe=i == 0)) for i, f in enumerate(files)]
-    features = opened[0][1]
+    features = {**opened[0][1], **media}
     has_task = opened[0][2]
     for f, feats, task, _ in opened[1:]:
         if task != has_task:
@@ -289,7 +336,7 @@ def _lerobot_batches(root: Path, keys: Keys) -> tuple[str, dict, bool, float | N
         for _, _, _, batches in opened:
             yield from batches
 
-    return version, features, has_task, fps, gen()
+    return _Opened(version, features, has_task, fps, gen(), _task_names(root / "meta") if has_task else {})
 
 
 # ---------------------------------------------------------------- zarr replay buffer
@@ -370,14 +417,19 @@ def _with_task(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
         yield b
 
 
-def _renumbered(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
+def _renumbered(batches: Iterator[Batch], task_index: int, names: dict[int, str]) -> Iterator[Batch]:
     """The file's own task_index column, of one task, set to `task_index` (LeRobot numbers
-    each dataset's tasks from 0, so two tasks' datasets arrive both as task 0)."""
+    each dataset's tasks from 0, so two tasks' datasets arrive both as task 0). `names`, the
+    file's task names, is left holding its one task's name under the new number."""
     own = None
     for b in batches:
         col = b.context[:, -1]
         if len(col):
-            own = col[0] if own is None else own
+            if own is None:
+                own = col[0]
+                name = names.get(int(own))
+                names.clear()
+                names.update({task_index: name} if name is not None else {})
             other = np.flatnonzero(col != own)
             if len(other):
                 raise DatasetError(f"the file shows several tasks ({own:g} and {col[other[0]]:g}); a task_index "
@@ -391,8 +443,8 @@ def _renumbered(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
 def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
                  max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None,
                  task_index: int | None = None, default_task_index: int | None = None):
-    """Yield (format, features, has_task_index, fps, batch iterator) for any supported upload;
-    `fps` is the rate the dataset declares (LeRobot's meta/info.json), or None.
+    """Yield what an upload holds (`_Opened`: format, features, has_task, fps, batches, task_names)
+    for any supported upload; `fps` is the rate the dataset declares (LeRobot's meta/info.json), or None.
 
     A `task_index` column, when the file has one (`has_task_index`), is the
     context's last value. `task_index`, when given, is the task the file shows:
@@ -403,13 +455,12 @@ def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path |
     scratch folder under `workdir`, removed when the block exits. `label` names
     the file in errors (the uploader's file name rather than a temporary one).
     """
-    with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as (fmt, features, has_task, fps,
-                                                                                 batches):
-        if has_task and task_index is not None:
-            batches = _renumbered(batches, task_index)
-        elif not has_task and (fill := default_task_index if task_index is None else task_index) is not None:
-            batches = _with_task(batches, fill)
-        yield fmt, features, has_task, fps, batches
+    with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as opened:
+        if opened.has_task and task_index is not None:
+            opened.batches = _renumbered(opened.batches, task_index, opened.task_names)
+        elif not opened.has_task and (fill := default_task_index if task_index is None else task_index) is not None:
+            opened.batches = _with_task(opened.batches, fill)
+        yield opened
 
 
 @contextmanager
@@ -424,7 +475,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
                 raise DatasetError("the file is empty", file=label)
             if head == b"PAR1":
                 features, has_task, batches = _parquet_batches(path, keys, label)
-                yield "parquet", features, has_task, None, batches
+                yield _Opened("parquet", features, has_task, None, batches)
                 return
             if archive_kind(path) is None:
                 raise DatasetError("not a Parquet file, zip or tar archive", file=label)
@@ -438,7 +489,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
             raise DatasetError("no such file or folder", file=str(path))
         if _is_zarr(root) or _is_zarr(root.parent):
             features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys, label)
-            yield "zarr", features, False, None, batches
+            yield _Opened("zarr", features, False, None, batches)
         else:
             yield _lerobot_batches(root, keys)
     finally:
@@ -526,10 +577,17 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     act_stats = ctx_stats = None
     kept: list[Batch] = []
     rate, timed = FrameRate(), True  # timed: every batch so far came with timestamps
+    task_episodes: dict[int, set[int]] = {}  # task_index → the episodes that show it
     with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes, label=label,
-                      task_index=task_index, default_task_index=default_task_index) as (fmt, feats, task, fps, batches):
-        for b in batches:
+                      task_index=task_index, default_task_index=default_task_index) as opened:
+        fmt, feats, task, fps = opened.format, opened.features, opened.has_task, opened.fps
+        numbered = task or task_index is not None or default_task_index is not None
+        for b in opened.batches:
             v.check(b)
+            if numbered and len(b.episode):
+                starts = run_bounds(b.episode)[:-1]  # an episode's task is its first frame's
+                for t, e in zip(b.context[starts, -1].astype(np.int64).tolist(), b.episode[starts].tolist()):
+                    task_episodes.setdefault(t, set()).add(e)
             if b.timestamp is None:
                 timed = False
             elif timed and fps is None:  # a declared rate is not second-guessed
@@ -556,7 +614,9 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
-        has_task_index=task or applied is not None, task_index=applied, fps=fps, notes=notes)
+        has_task_index=task or applied is not None, task_index=applied, fps=fps, notes=notes,
+        tasks=[{"task_index": t, "task": opened.task_names.get(t), "episodes": len(task_episodes[t])}
+               for t in sorted(task_episodes)])
     frames = None
     if collect:
         frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),

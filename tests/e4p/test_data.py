@@ -520,3 +520,50 @@ def test_a_snapshot_of_links_is_refused_in_a_tar_with_the_fix_and_packs_as_a_fol
     assert scan(tmp_path / "deref.tar", horizon=5, workdir=tmp_path)[0].n_frames == 75
     zipped = zip_folder(snap, tmp_path / "snap.zip")  # e4p upload's packing reads through the links
     assert scan(zipped, horizon=5, workdir=tmp_path)[0].n_frames == 75
+
+
+LEROBOT_SAVED = ROOT / "tests" / "e4p" / "saved" / "lerobot"
+
+
+def _lerobot_writer_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("write_with_lerobot", LEROBOT_SAVED / "write_with_lerobot.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_datasets_written_by_lerobot_itself_read_back_exactly(version, tmp_path):
+    """Folders written by LeRobot's own LeRobotDataset (0.4.4 for v3.0, with a video camera and
+    its data in files across two chunks; 0.3.3 for v2.1, with PNG images in the data files):
+    every value as given to the writer, the tasks by LeRobot's names, the camera as info.json
+    declares it. As a folder and as the zip `e4p upload` makes of it."""
+    w = _lerobot_writer_module()
+    folder = LEROBOT_SAVED / f"so101-{version}"
+    zipped = zip_folder(folder, tmp_path / "so101.zip")
+    for path in (folder, zipped):
+        desc, got = scan(path, Keys("action", ("observation.state",)), horizon=20, collect=True, workdir=tmp_path)
+        assert (desc.format, desc.n_episodes, desc.n_frames, desc.fps) == (f"lerobot-{version}", 3, 75, 30.0)
+        want = [(e, f) for e, n in enumerate(w.LENGTHS) for f in range(n)]
+        np.testing.assert_array_equal(got.actions, np.stack([w.expected_action(e, f) for e, f in want]))
+        task = [w.TASKS.index(w.TASKS[e]) for e, _ in want]  # LeRobot numbers tasks as it first meets them
+        np.testing.assert_array_equal(got.context, np.column_stack([np.stack([w.expected_state(e, f) for e, f in want]),
+                                                                     task]))
+        assert desc.tasks == [{"task_index": 0, "task": "insert the peg", "episodes": 2},
+                              {"task_index": 1, "task": "insert the peg slowly", "episodes": 1}]
+        assert desc.features["observation.images.wrist"] == {"dtype": "video" if version == "v3.0" else "image",
+                                                              "shape": [8, 8, 3]}
+        assert desc.features["action"] == {"dtype": "float32", "shape": [4]}
+
+
+def test_a_renumbered_lerobot_file_keeps_its_task_name_under_the_new_number(tmp_path, frames):
+    folder = write_lerobot(frames, tmp_path / "plug", task="plug the cable", task_id=0)
+    assert scan(folder, horizon=5)[0].tasks == [{"task_index": 0, "task": "plug the cable", "episodes": 3}]
+    assert scan(folder, horizon=5, task_index=4)[0].tasks == [{"task_index": 4, "task": "plug the cable", "episodes": 3}]
+    # a file without task_index takes the task given, unnamed; without one given, it shows none
+    write_parquet(frames, tmp_path / "bare.parquet")
+    assert scan(tmp_path / "bare.parquet", horizon=5, task_index=2)[0].tasks == [
+        {"task_index": 2, "task": None, "episodes": 3}]
+    assert scan(tmp_path / "bare.parquet", horizon=5)[0].tasks == []
