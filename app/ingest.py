@@ -77,12 +77,22 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
                            f"every source of a project must share one layout: {fix}", file=label)
 
 
-def one_task(stats: dict) -> int | None:
-    """The task a dataset shows, when it shows exactly one (its context's last value)."""
+def task_set(stats: dict) -> set[int] | None:
+    """The tasks a dataset shows ({} without task_index); None where not known: a row described
+    before descriptions listed their tasks, and showing several (its context's last value spans
+    more than one)."""
     if not stats.get("has_task_index"):
-        return None
+        return set()
+    if "tasks" in stats:
+        return {t["task_index"] for t in stats["tasks"]}
     lo, hi = stats["context_stats"]["min"][-1], stats["context_stats"]["max"][-1]
-    return int(lo) if lo == hi else None
+    return {int(lo)} if lo == hi else None
+
+
+def one_task(stats: dict) -> int | None:
+    """The task a dataset shows, when it shows exactly one."""
+    tasks = task_set(stats)
+    return next(iter(tasks)) if tasks is not None and len(tasks) == 1 else None
 
 
 def project_datasets(db: Database, project: Project) -> list:
@@ -103,32 +113,42 @@ def default_task(datasets: list, source: str) -> int | None:
     return tasks.pop() if len(tasks) == 1 else None  # None: no pt yet, or pt without one task
 
 
+def _named(tasks: set[int]) -> str:
+    return f"task_index {min(tasks)}" if len(tasks) == 1 else f"task_index {sorted(tasks)}"
+
+
 def check_tasks(datasets: list, source: str, desc, label: str) -> None:
-    """pm must show pt's task, tm another one. LeRobot numbers each dataset's tasks from 0,
-    so a tm dataset arrives as task 0 beside pt's task 0, and the policy could not tell the
-    other task's demos from the target's. Checked where each side shows a single task."""
-    mine = one_task(desc.to_dict())
-    if mine is None:
+    """pm must show pt's tasks, tm others. LeRobot numbers each dataset's tasks from 0, so a
+    tm dataset arrives as task 0 beside pt's task 0, and the policy could not tell the other
+    task's demos from the target's. Checked on the tasks each dataset is known to show."""
+    mine = task_set(desc.to_dict())
+    if not mine:
         return
-    tasks = {(src, one_task(st)): i for i, src, st in datasets}
-    free = 1 + max([mine] + [t for _, t in tasks if t is not None])
+    known = [(i, src, t) for i, src, st in datasets if (t := task_set(st))]
+    free = 1 + max([*mine] + [max(t) for _, _, t in known])
     how = "(the query parameter, tus metadata 'task_index', or e4p upload --task-index)"
-    pt_tasks = {t for src, t in tasks if src == "pt" and t is not None}
-    if source == "tm" and ("pt", mine) in tasks:
-        raise DatasetError(f"this tm dataset shows task_index {mine}, the task of the project's pt dataset "
-                           f"{tasks[('pt', mine)]}: the policy could not tell the other task's demos from the "
-                           f"target's. Upload it with task_index={free} {how} to renumber it", file=label,
-                           column="task_index")
-    if source == "pt" and ("tm", mine) in tasks:
-        raise DatasetError(f"this pt dataset shows task_index {mine}, the task of the project's tm dataset "
-                           f"{tasks[('tm', mine)]}: the policy could not tell the target task's demos from the "
-                           f"other task's. Delete that tm dataset and upload it again with task_index={free} {how}",
+    for i, src, tasks in known:
+        if {src, source} != {"pt", "tm"} or not mine & tasks:
+            continue
+        shown = f"this {source} dataset shows {_named(mine & tasks)}, the task of the project's {src} dataset {i}"
+        if source == "pt":
+            raise DatasetError(f"{shown}: the policy could not tell the target task's demos from the other task's. "
+                               f"Delete that tm dataset and upload it again with task_index={free} {how}",
+                               file=label, column="task_index")
+        # task_index at upload renumbers a file of one task; one of several has to be split or renumbered
+        fix = (f"Upload it with task_index={free} {how} to renumber it" if len(mine) == 1 else
+               "task_index at upload renumbers a file of one task only: upload each task's episodes as a "
+               f"dataset of its own, or renumber its task_index column from {free}")
+        raise DatasetError(f"{shown}: the policy could not tell the other task's demos from the target's. {fix}",
                            file=label, column="task_index")
-    if source == "pm" and pt_tasks and mine not in pt_tasks:
+    pt_tasks = set().union(*[t for _, src, t in known if src == "pt"])
+    if source == "pm" and pt_tasks and not mine <= pt_tasks:
         want = min(pt_tasks)
-        raise DatasetError(f"this pm dataset shows task_index {mine} but the project's pt data shows "
+        fix = (f"Upload it with task_index={want} {how}" if len(mine) == 1 else
+               "task_index at upload renumbers a file of one task only: renumber its task_index column to pt's")
+        raise DatasetError(f"this pm dataset shows {_named(mine)} but the project's pt data shows "
                            f"{sorted(pt_tasks)}: pm is the target task recorded by another device, so it must show "
-                           f"pt's task. Upload it with task_index={want} {how}", file=label, column="task_index")
+                           f"pt's task. {fix}", file=label, column="task_index")
 
 
 def check_rate(datasets: list, desc, horizon: int, label: str) -> None:
@@ -233,10 +253,12 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
 def dataset_out(ds: Dataset, project_name: str) -> dict:
     from .schemas import DatasetOut
 
-    columns = (c for c in DatasetOut.model_fields if c not in ("project", "fps"))
+    columns = (c for c in DatasetOut.model_fields if c not in ("project", "fps", "tasks"))
     return DatasetOut.model_validate({**{c: getattr(ds, c) for c in columns}, "project": project_name,
-                                      "fps": ds.stats.get("fps")}).model_dump(mode="json")
+                                      "fps": ds.stats.get("fps"), "tasks": ds.stats.get("tasks", [])}
+                                     ).model_dump(mode="json")
 
 
 __all__ = ["DatasetError", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks",
-           "dataset_out", "default_task", "find_existing", "ingest", "one_task", "project_datasets", "release_blob"]
+           "dataset_out", "default_task", "find_existing", "ingest", "one_task", "project_datasets", "release_blob",
+           "task_set"]

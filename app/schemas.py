@@ -64,6 +64,12 @@ class ProjectOut(Out):
     created_at: datetime
 
 
+class DatasetTask(BaseModel):
+    task_index: int
+    task: str | None = None  # LeRobot's name for it (meta/tasks.jsonl or tasks.parquet), where the data names it
+    episodes: int
+
+
 class DatasetOut(Out):
     id: int
     project: str
@@ -78,6 +84,9 @@ class DatasetOut(Out):
     stats: dict
     task_index: int | None = None  # given at upload to a file without a task_index column
     fps: float | None = None  # frames per second (meta/info.json or the timestamps); None where not known
+    # the tasks its demos show, as the policy's context numbers them (after any renumbering at upload);
+    # [] without task_index (and for a dataset described before tasks were listed: `describe` it again)
+    tasks: list[DatasetTask] = []
     created_by: int | None = None  # the id of the key that uploaded it
     created_at: datetime
 

@@ -76,9 +76,13 @@ function drawReliance(c, ttm) {
   ], "reliance");
 }
 
-// the task_index the dataset's demos show (its context's last value), as uploaded or renumbered
+// the task_index values the dataset's demos show, as uploaded or renumbered, each with LeRobot's
+// name for it where the data names it (a dataset described before tasks were listed: its range)
 function taskOf(d) {
   if (!d.stats.has_task_index) return "–";
+  if (d.tasks.length) {
+    return d.tasks.map((t) => t.task ? `${t.task_index} <span class="task">${esc(t.task)}</span>` : String(t.task_index)).join("<br>");
+  }
   const lo = d.stats.context_stats.min.at(-1), hi = d.stats.context_stats.max.at(-1);
   return lo === hi ? String(lo) : `${lo}–${hi}`;
 }

@@ -379,6 +379,37 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
     assert list(api.app_settings.tmp_dir.iterdir()) == []
 
 
+def test_a_pt_dataset_of_several_lerobot_tasks_keeps_a_tm_dataset_off_each_of_them(api, tmp_path):
+    """LeRobot's own v3.0 output with two tasks (0 "insert the peg", 1 "…slowly") as pt: another
+    task's LeRobot dataset, numbered 0 as LeRobot numbers every dataset, must not pass as one of
+    them (the check once held only where pt showed one task), and renumbered it keeps its name."""
+    from ..e4p.test_data import LEROBOT_SAVED
+
+    assert api.post("/projects", json={"name": "p", "action_horizon": 20}).status_code == 201
+    pt = zip_folder(LEROBOT_SAVED / "so101-v3.0", tmp_path / "pt.zip").read_bytes()
+    r = api.post("/projects/p/datasets", params={"source": "pt", "name": "so101"}, content=pt)
+    assert r.status_code == 201, r.text
+    assert [(t["task_index"], t["task"]) for t in r.json()["tasks"]] == [(0, "insert the peg"),
+                                                                          (1, "insert the peg slowly")]
+    assert r.json()["features"]["observation.images.wrist"] == {"dtype": "video", "shape": [8, 8, 3]}
+    frames = make_frames(lengths=[30, 30], d=4, k=4, seed=3)
+    tm = zip_folder(write_lerobot(frames, tmp_path / "plug", task="plug the cable", task_id=1), tmp_path / "tm.zip")
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "plug"}, content=tm.read_bytes())
+    assert r.status_code == 422, r.text
+    msg = r.json()["detail"]["msg"]
+    assert "shows task_index 1, the task of the project's pt dataset 1" in msg and "task_index=2" in msg, msg
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "plug", "task_index": 2},
+                 content=tm.read_bytes())
+    assert r.status_code == 201 and r.json()["tasks"] == [{"task_index": 2, "task": "plug the cable", "episodes": 2}]
+    # a pm file of both pt tasks is pt's task; one of another task is not, and one of several cannot be renumbered
+    both = write_parquet(frames, tmp_path / "both.parquet", task_index=np.where(frames.episode < 1, 0, 1))
+    assert api.post("/projects/p/datasets", params={"source": "pm"}, content=both.read_bytes()).status_code == 201
+    other = write_parquet(frames, tmp_path / "other.parquet", task_index=np.where(frames.episode < 1, 0, 5))
+    r = api.post("/projects/p/datasets", params={"source": "pm"}, content=other.read_bytes())
+    assert r.status_code == 422 and "shows task_index [0, 5] but the project's pt data shows [0, 1]" in r.text, r.text
+    assert "renumber its task_index column" in r.text
+
+
 @pytest.fixture
 def small_disk(tmp_path):
     """A 16 MiB file system for the data folder (tmpfs; needs root, as CI and this machine's sessions are)."""

@@ -167,7 +167,7 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     assert page.evaluate("window.e4pCharts.loss.data.datasets.length") == 0  # not atx's run any more
     row = page.locator("#datasets tr").nth(1).locator("td").all_text_contents()
     header = page.locator("#datasets tr").first.locator("th").all_text_contents()
-    assert dict(zip(header, row))["task"] == "3"
+    assert dict(zip(header, row))["task"] == "3 insert the peg"  # the number, with LeRobot's name for it
 
 
 def test_queued_jobs_with_no_worker_a_boundarys_warnings_and_a_datasets_notes_say_so(service, page, tmp_path):
