@@ -259,6 +259,16 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a t
 
 
 YesOpt = Annotated[bool, typer.Option("--yes", help="do not ask")]
+# a listing's project, as every other station command takes it (`e4p jobs atx`), or as --project
+ProjectArg = Annotated[Optional[str], typer.Argument(help="only this project's", show_default=False)]
+ProjectOpt = Annotated[Optional[str], typer.Option("--project", help="the same as PROJECT", show_default=False)]
+
+
+def _one_project(arg: str | None, opt: str | None) -> str | None:
+    if arg is not None and opt is not None and arg != opt:
+        print(f"e4p: two projects given ({arg!r} and --project {opt!r}); give one", file=sys.stderr)
+        raise typer.Exit(2)
+    return arg if arg is not None else opt
 
 
 def _delete(url, key, yes: bool, fetch, question, delete, what: str) -> None:
@@ -318,7 +328,7 @@ def _print(obj, as_json: bool, show) -> None:
 
 
 PROJECT_COLUMNS = ["name", "action_key", "context_keys", "action_horizon", "sigma", "n_flow_times", "auto_diagnose"]
-DATASET_COLUMNS = ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "task_index",
+DATASET_COLUMNS = ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "tasks",
                    "created_at"]  # the project is the table's title
 
 
@@ -410,6 +420,8 @@ def datasets_show(dataset_id: int, url: UrlOpt = None, key: KeyOpt = None, as_js
     def show(d):
         record(d, DATASET_COLUMNS[:3] + ["format"] + DATASET_COLUMNS[3:] + ["sha256"],
                f"dataset {dataset_id} of {d['project']}")
+        if any(t["task"] for t in d["tasks"]):  # LeRobot's names for the numbers the policy is given
+            table([{"index": t["task_index"], **t} for t in d["tasks"]], ["index", "task", "episodes"], "tasks")
         table([{"feature": k, **v} for k, v in d["features"].items()], ["feature", "dtype", "shape"])
         st = d["stats"]["action_stats"]
         table([{"dim": i, **{k: st[k][i] for k in ("mean", "std", "min", "max")}} for i in range(len(st["mean"]))],
@@ -461,10 +473,13 @@ def _say_no_worker(what: str) -> None:
 
 
 @cli.command()
-def jobs(project: Optional[str] = None, status: Optional[str] = None, kind: Optional[str] = None,
+def jobs(project: ProjectArg = None, project_opt: ProjectOpt = None,
+         status: Annotated[Optional[str], typer.Option(help="queued, running, succeeded, failed or cancelled")] = None,
+         kind: Annotated[Optional[str], typer.Option(help="e.g. diagnose_pm, train")] = None,
          watch: Annotated[bool, typer.Option(help="refresh every 2 s until interrupted")] = False,
          url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """List jobs, newest first."""
+    project = _one_project(project, project_opt)
     with _client(url, key) as c:
         while True:
             rows = _run(lambda: c.jobs(project, status, kind))
@@ -611,8 +626,10 @@ def _ids(text: str, option: str, example: str = "3,4") -> list[int]:
 
 
 @runs_cli.command("list")
-def runs_list(project: Optional[str] = None, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: UrlOpt = None, key: KeyOpt = None,
+              as_json: JsonOpt = False) -> None:
     """Training runs (and t_tm probes), newest first: windows, status, step."""
+    project = _one_project(project, project_opt)
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
     _print(rows, as_json, lambda r: table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))

@@ -13,19 +13,25 @@ from rich.table import Table
 
 def table(rows: list[dict], columns: list[str], title: str | None = None) -> None:
     console = Console()
-    t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False)  # no side rules: room for the cells
-    if rows:  # a column no row fills (no task_index, no fps known) only takes room
-        columns = [c for c in columns if any(r.get(c) is not None for r in rows)]
+    # no edges, and between columns one space of padding beside the blank rule: room for the cells
+    t = Table(title=title, box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, padding=(0, 1, 0, 0))
+    if rows:  # a column no row fills (no tasks, no fps known) only takes room
+        columns = [c for c in columns if any(r.get(c) not in (None, []) for r in rows)]
     cells = [[cell(r.get(c), c) for c in columns] for r in rows]
-    # a time may break between its date and its hour; every other column is wanted whole
-    want = [10 if c.endswith("_at") else max([len(HEADERS.get(c, c))] + [len(row[i]) for row in cells])
-            for i, c in enumerate(columns)]
-    spare = console.width - sum(want) - (3 * (len(columns) - 1) + 2)  # a space and padding between, an edge each side
-    for c, w in zip(columns, want):
-        # a name keeps one line where the row leaves it room, else gives up what the row lacks and
-        # folds onto the next lines, whole; the others are left as wide as they want
-        least = 10 if c.endswith("_at") else max(8, w + min(spare, 0)) if c == "name" else None
-        t.add_column(HEADERS.get(c, c), overflow="fold", min_width=least)
+    widths = [max([len(HEADERS.get(c, c))] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
+    excess = sum(widths) + 2 * (len(columns) - 1) - console.width  # a blank rule and a space between
+    # What gives way when the row is too wide: first a time, between its date and its hour, then a
+    # name, folding (to 8 at least); every other column is wanted whole, and rich narrows the widest
+    # of what is left (a job's message). Set here as maximum widths: rich narrows the widest column
+    # first, whatever it is, and a minimum width then pushed the row past the terminal's edge.
+    for give, least in ((lambda c: c.endswith("_at"), 10), (lambda c: c == "name", 8)):
+        for i, c in enumerate(columns):
+            if excess > 0 and give(c) and widths[i] > least:
+                cut = min(excess, widths[i] - least)
+                widths[i] -= cut
+                excess -= cut
+    for c, w in zip(columns, widths):
+        t.add_column(HEADERS.get(c, c), overflow="fold", max_width=w)
     for row in cells:
         t.add_row(*row)
     console.print(t)
@@ -53,6 +59,8 @@ def cell(v, column: str = "") -> str:
         return size(v)
     if column == "progress" and isinstance(v, (int, float)):
         return f"{v:.0%}"
+    if column == "tasks" and isinstance(v, list):  # a dataset's: the numbers, named in `datasets show`
+        return ",".join(str(t["task_index"]) for t in v)
     if column.endswith("_at") and isinstance(v, str):
         return v[:16].replace("T", " ")  # to the minute, UTC as the API gives it
     if isinstance(v, float):
