@@ -222,11 +222,11 @@ class Client:
             raise ValueError(f"{path}: {why}")  # before packing and sending what the server would refuse
         tmp = None
         try:
+            name = name or path.resolve().name  # a folder's own name, not that of the zip it travels in
             if path.is_dir():
                 tmp = Path(tempfile.mkdtemp(prefix="e4p-pack-"))
                 path = pack_folder(path, tmp)
             digest = sha256_file(path)
-            name = name or path.name
             if resumable:
                 ds = self._tus_upload(path, digest, project, source, name, task_index, chunk_size, progress)
             else:

@@ -55,6 +55,8 @@ def test_every_call_of_the_contract(live, tmp_path):
     assert e.value.status == 422 and "must share one layout" in str(e.value)
     c.create_project("q", action_horizon=2)
     assert c.upload(folder, "q", "pm", name="umi-day1", resumable=False)["format"] == "lerobot-v3.0"
+    c.create_project("r", action_horizon=2)
+    assert c.upload(folder, "r", "pm")["name"] == "pm_lerobot"  # the folder's name, not that of its zip
     plug = write_zarr(gaussian_frames(6, 30, 2, 2.0, 3), tmp_path / "plug.zarr.zip")  # no task_index column
     tm = c.upload(plug, "q", "tm", task_index=1)  # resumable: the task goes in the tus metadata
     assert tm["task_index"] == 1 and tm["stats"]["context_stats"]["max"][-1] == 1
@@ -384,8 +386,11 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 1 and "422" in r.stderr and "n_chunks" in r.stderr, r.stderr
     r = _cli(svc, "runs", "compare", "p", str(run_id), "--json")
     assert json.loads(r.stdout)["runs"][0]["admission"] == "native"
-    r = _cli(svc, "runs", "list", "--project", "p")
+    r = _cli(svc, "runs", "list", "p")  # the project as every station command takes it, or as --project
     assert r.returncode == 0 and '{"pt": [0.0, 1.0]}' in r.stdout
+    assert _cli(svc, "runs", "list", "--project", "p").stdout == r.stdout
+    r = _cli(svc, "runs", "list", "p", "--project", "q")
+    assert r.returncode == 2 and "two projects given ('p' and --project 'q')" in r.stderr
     # the trained policy, downloaded and used as a lab would: raw context in, raw action chunks out
     r = _cli(svc, "runs", "checkpoint", str(run_id), "--out", str(tmp_path / "policy.safetensors"))
     assert r.returncode == 0 and "policy.safetensors" in r.stdout, r.stderr
@@ -407,8 +412,9 @@ def test_station_cli(live, tmp_path):
         assert r.returncode == 2 and says in r.stderr, r.stderr
     r = _cli(svc, "evaluate", "p", str(run_id), "--simulator", "peg")
     assert r.returncode == 1 and "422" in r.stderr and "'insert'" in r.stderr
-    r = _cli(svc, "jobs", "--project", "p", "--json")
+    r = _cli(svc, "jobs", "p", "--json")
     assert [j["kind"] for j in json.loads(r.stdout)] == ["evaluate", "train", "train"]  # newest first
+    assert json.loads(_cli(svc, "jobs", "--project", "p", "--json").stdout) == json.loads(r.stdout)
     r = _cli(svc, "admission", "p", "--format", "openpi")
     assert r.returncode == 0 and "PI0Pytorch" in r.stdout
     r = _cli(svc, "job", "999", "--json")
