@@ -1,11 +1,15 @@
 """auto_diagnose: boundaries follow the data a station uploads.
 
-A new pm dataset (or a new pt one, when pm exists) queues `diagnose_pm`; a new
-pt or tm dataset marks t_tm stale and queues `diagnose_tm`. Deleting a dataset
-marks the current boundaries computed from it stale and queues their diagnosis
-again (with the data that is left, if there is enough). At most one queued
-diagnosis per kind per project: a job already waiting will read every dataset
-present when it starts, so a second one would only repeat it.
+A new pm dataset (or a new pt one, when pm exists) marks t_pm stale and queues
+`diagnose_pm`; a new pt dataset marks t_tm stale and queues `diagnose_tm`. A new
+tm dataset changes neither (t_tm is read from a policy trained on pt alone), and
+queues `diagnose_tm` only while the project has no t_tm to admit it with.
+Deleting a dataset marks the current boundaries computed from it stale and
+queues their diagnosis again (with the data that is left, if there is enough).
+At most one queued diagnosis per kind per project: a job already waiting will
+read every dataset present when it starts, so a second one would only repeat
+it (and a queued one that finds the boundary already read from the same data,
+because the job before it started after the upload, ends at once).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
 
-from .boundaries import current, mark_t_tm_stale
+from .boundaries import current
 from .models import Dataset, Job, Project
 
 
@@ -34,12 +38,16 @@ def _enqueue(session, project: Project, kind: str) -> None:
 
 
 def on_dataset_created(session, project: Project, ds: Dataset) -> None:
+    bounds = current(session, project)
+    stale = {"pt": ("t_pm", "t_tm"), "pm": ("t_pm",), "tm": ()}[ds.source]
+    for kind in stale:
+        if bounds[kind] is not None:
+            bounds[kind].stale = True  # computed without this dataset
     if not project.auto_diagnose:
         return
     if ds.source in ("pm", "pt"):
         _enqueue(session, project, "diagnose_pm")
-    if ds.source in ("pt", "tm"):
-        mark_t_tm_stale(session, project)
+    if ds.source == "pt" or bounds["t_tm"] is None:
         _enqueue(session, project, "diagnose_tm")
 
 

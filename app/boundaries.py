@@ -32,9 +32,3 @@ def windows(bounds: dict[str, Boundary | None]) -> dict[str, list[float] | None]
     """ε4P's windows: pt everywhere, pm at high noise, tm at low noise; None without a boundary."""
     t_pm, t_tm = bounds.get("t_pm"), bounds.get("t_tm")
     return {"pt": [0.0, 1.0], "pm": [t_pm.value, 1.0] if t_pm else None, "tm": [0.0, t_tm.value] if t_tm else None}
-
-
-def mark_t_tm_stale(session: Session, project: Project) -> None:
-    b = current(session, project)["t_tm"]
-    if b is not None:
-        b.stale = True

@@ -1,5 +1,10 @@
-"""auto_diagnose: uploads queue diagnoses (one per kind at a time) and mark t_tm stale."""
+"""auto_diagnose: uploads queue diagnoses (one per kind at a time) and mark stale the boundaries they change."""
 
+import pytest
+from sqlalchemy import delete
+
+from app.db import get_database
+from app.models import Boundary, Job
 from e4p.data import write_parquet
 
 from ..helpers import gaussian_frames
@@ -15,7 +20,7 @@ def _queued(api):
     return sorted(j["kind"] for j in api.get("/jobs", params={"project": "p", "status": "queued"}).json())
 
 
-def test_uploads_queue_coalesced_diagnoses_and_mark_t_tm_stale(api, tmp_path):
+def test_uploads_queue_coalesced_diagnoses_and_mark_the_boundaries_stale(api, tmp_path):
     api.post("/projects", json={"name": "p", "action_horizon": 2})
     _upload(api, tmp_path, "pm", 1)
     assert _queued(api) == []  # pm before any pt: nothing to compare it with yet
@@ -43,11 +48,6 @@ def test_auto_diagnose_off_queues_nothing(api, tmp_path):
 
 
 def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_again(api, tmp_path):
-    from sqlalchemy import delete
-
-    from app.db import get_database
-    from app.models import Boundary, Job
-
     api.post("/projects", json={"name": "p", "action_horizon": 2})
     for source, seed in (("pt", 1), ("pt", 2), ("pm", 3)):
         _upload(api, tmp_path, source, seed)
@@ -66,3 +66,44 @@ def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_agai
     b = api.get("/projects/p/boundaries").json()
     assert (b["t_pm"]["stale"], b["t_tm"]["stale"]) == (True, True)
     assert _queued(api) == ["diagnose_pm"]  # the one already waiting; none for t_tm without pt data
+
+
+def _recorded(api, **dataset_ids):
+    """Both boundaries as the worker records them, from these datasets, and no job waiting."""
+    with get_database(api.app_settings.db_url).write() as s:
+        s.execute(delete(Job))
+        s.add_all([Boundary(project_id=1, kind="t_pm", value=0.7, settings={},
+                            dataset_ids={k: v for k, v in dataset_ids.items() if k in ("pt", "pm")}),
+                   Boundary(project_id=1, kind="t_tm", value=0.4, settings={}, dataset_ids={"pt": dataset_ids["pt"]})])
+
+
+def _stale(api):
+    b = api.get("/projects/p/boundaries").json()
+    return b["t_pm"]["stale"], b["t_tm"]["stale"]
+
+
+@pytest.mark.parametrize("auto", [True, False])
+def test_an_upload_marks_stale_only_the_boundaries_read_from_its_source(api, tmp_path, auto):
+    """t_pm reads pt and pm, t_tm a policy trained on pt alone: a tm upload leaves t_tm as it is
+    (it used to mark it stale and train the probe again, to the same t_tm), a pm upload leaves
+    t_tm, a pt upload changes both. Stale whether or not the project auto-diagnoses."""
+    api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": auto})
+    _upload(api, tmp_path, "pt", 1)
+    _upload(api, tmp_path, "pm", 2)
+    _recorded(api, pt=[1], pm=[2])
+    _upload(api, tmp_path, "tm", 3)
+    assert _stale(api) == (False, False) and _queued(api) == []
+    _upload(api, tmp_path, "pm", 4)
+    assert _stale(api) == (True, False) and _queued(api) == (["diagnose_pm"] if auto else [])
+    _recorded(api, pt=[1], pm=[2, 4])
+    _upload(api, tmp_path, "pt", 5)
+    assert _stale(api) == (True, True) and _queued(api) == (["diagnose_pm", "diagnose_tm"] if auto else [])
+
+
+def test_a_tm_upload_queues_diagnose_tm_while_the_project_has_no_t_tm(api, tmp_path):
+    api.post("/projects", json={"name": "p", "action_horizon": 2})
+    _upload(api, tmp_path, "pt", 1)
+    with get_database(api.app_settings.db_url).write() as s:
+        s.execute(delete(Job))  # as if the pt upload's diagnose_tm had failed
+    _upload(api, tmp_path, "tm", 2)
+    assert _queued(api) == ["diagnose_tm"]

@@ -165,3 +165,36 @@ def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):
         assert job["status"] == "cancelled" and time.time() - t0 < 10
         run = c.get(f"/runs/{run['id']}").json()
         assert run["status"] == "stopped" and run["checkpoint_sha256"] and 0 < run["step"] < 100000
+
+
+def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(service, tmp_path):
+    """A second auto-queued diagnosis of unchanged data (uploads in a row: the first job started
+    after the last one) returns the current boundary instead of training the probe again; new
+    pt data, other params or a diagnosis asked for by hand run in full."""
+    service.start_server(workers=1)
+    with service.client() as c:
+        assert c.post("/projects", json={"name": "p", "action_horizon": 2}).status_code == 201
+        _upload(c, tmp_path, "pt", 0.5, seed=1, n_episodes=20)
+        first = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")
+        n_runs = len(c.get("/runs", params={"project": "p"}).json())
+
+        def diagnose(kind="diagnose_tm", **params):
+            r = c.post("/projects/p/jobs", json={"kind": kind, "params": params})
+            assert r.status_code == 202, r.text
+            return wait_job(c, r.json()["id"], timeout=300)
+
+        _upload(c, tmp_path, "pm", 1.0, seed=2, n_episodes=20)  # t_pm too, the same way
+        t_pm = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_pm"], 300, "t_pm")
+        job = diagnose("diagnose_pm", auto=True)
+        assert "up to date: boundary" in job["message"] and job["result"]["boundary_id"] == t_pm["id"], job
+        assert job["result"]["t_pm_ci"] == [t_pm["ci_low"], t_pm["ci_high"]]
+        again = diagnose(auto=True)
+        assert again["status"] == "succeeded" and "up to date: boundary" in again["message"], again
+        assert again["result"]["boundary_id"] == first["id"] and again["result"]["t_tm"] == first["value"]
+        assert again["result"]["curve"] == c.get(f"/jobs/{first['job_id']}").json()["result"]["curve"]
+        assert len(c.get("/runs", params={"project": "p"}).json()) == n_runs  # no probe trained
+        assert c.get("/projects/p/boundaries").json()["t_tm"]["id"] == first["id"]
+        # other probe training, or by hand: a new probe and a new boundary
+        for job in (diagnose(auto=True, train_steps=300), diagnose()):
+            assert "up to date" not in job["message"] and job["result"]["boundary_id"] != first["id"], job
+        assert len(c.get("/runs", params={"project": "p"}).json()) == n_runs + 2

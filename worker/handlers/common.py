@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy import delete
 
+from app.boundaries import current
 from app.models import Boundary, Curve, Dataset, Project
 from app.storage import BlobStore
 from e4p.data import Chunks, Keys, read_chunks
@@ -85,3 +86,19 @@ def store_diagnosis(ctx, project: Project, curve_kind: str, curve: dict, boundar
         s.add(b)
         s.flush()
         return c.id, b.id
+
+
+def already_read(ctx, project: Project, kind: str, dataset_ids: dict, settings: dict) -> tuple[Boundary, dict] | None:
+    """The current boundary and its curve, where an auto-diagnosis would only repeat it: not
+    stale, read from these datasets with these settings. Uploads in a row queue a second
+    diagnosis while the first runs, and the first, started after the last upload, read it too
+    (a probe policy's training, for t_tm). A diagnosis asked for by name always runs."""
+    if not ctx.params.get("auto"):
+        return None
+    with ctx.db.read() as s:
+        b = current(s, project)[kind]
+        if (b is None or b.stale or b.dataset_ids != dataset_ids
+                or any((b.settings or {}).get(k) != v for k, v in settings.items())):
+            return None
+        c = s.get(Curve, b.curve_id) if b.curve_id is not None else None
+        return (b, c.data) if c is not None else None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from e4p.separability import diagnose_pm
 
-from .common import load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis
+from .common import already_read, load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis
 
 
 def run(ctx) -> dict:
@@ -12,17 +12,27 @@ def run(ctx) -> dict:
     project = load_project(ctx)
     pt_ids = resolve_ids(ctx, project, "pt", p.get("pt_dataset_ids"))
     pm_ids = resolve_ids(ctx, project, "pm", p.get("pm_dataset_ids"))
+    ids = {"pt": pt_ids, "pm": pm_ids}
+    settings = {k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")}
+    if (same := already_read(ctx, project, "t_pm", ids, settings)) is not None:
+        b, curve = same
+        ctx.progress(1.0, f"t_pm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date: boundary {b.id} "
+                          "was read from the same pt and pm datasets")
+        return _result(b.value, [b.ci_low, b.ci_high], b.id, b.curve_id, curve, ids)
     ctx.progress(0.01, f"reading pt datasets {pt_ids} and pm datasets {pm_ids}")
     pt, pm = load_chunks(ctx, project, pt_ids), load_chunks(ctx, project, pm_ids)
     ctx.check()
     res = diagnose_pm(pt, pm, n_flow_times=p["n_flow_times"], sigma=p["sigma"], n_bootstrap=p["n_bootstrap"],
                       seed=p["seed"], steps=p["steps"], progress=progress_hook(ctx, 0.05, 0.98))
     curve = res.to_dict()
-    settings = {k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")}
     settings.update(fit=res.fit, n_chunks={"pt": len(pt), "pm": len(pm)}, n_episodes=res.n_episodes)
     curve_id, boundary_id = store_diagnosis(ctx, project, "auc", curve, {
         "kind": "t_pm", "value": res.t_pm, "ci_low": res.t_pm_ci[0], "ci_high": res.t_pm_ci[1], "sigma": res.sigma,
-        "dataset_ids": {"pt": pt_ids, "pm": pm_ids}, "settings": settings, "warnings": res.warnings})
+        "dataset_ids": ids, "settings": settings, "warnings": res.warnings})
     ctx.progress(1.0, f"t_pm = {res.t_pm:.4f} [{res.t_pm_ci[0]:.4f}, {res.t_pm_ci[1]:.4f}]")
-    return {"t_pm": res.t_pm, "t_pm_ci": list(res.t_pm_ci), "boundary_id": boundary_id, "curve_id": curve_id,
-            "curve": curve, "dataset_ids": {"pt": pt_ids, "pm": pm_ids}}
+    return _result(res.t_pm, res.t_pm_ci, boundary_id, curve_id, curve, ids)
+
+
+def _result(t_pm: float, ci, boundary_id: int, curve_id: int, curve: dict, ids: dict) -> dict:
+    return {"t_pm": t_pm, "t_pm_ci": list(ci), "boundary_id": boundary_id, "curve_id": curve_id, "curve": curve,
+            "dataset_ids": ids}

@@ -12,7 +12,7 @@ from e4p.policy import FlowPolicy
 from e4p.reliance import diagnose_tm
 
 from ..runner import JobFailed
-from .common import load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis
+from .common import already_read, load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis
 from .train import ensure_run, train_run
 
 
@@ -23,10 +23,24 @@ def probe_params(p: dict, pt_ids: list[int]) -> dict:
             "checkpoint_every": 500, "log_every": 50}
 
 
+def _result(t_tm: float, ci: list[float], boundary_id: int, curve_id: int, run_id: int | None, curve: dict,
+            pt_ids: list[int]) -> dict:
+    return {"t_tm": t_tm, "t_tm_ci": list(ci), "boundary_id": boundary_id, "curve_id": curve_id, "run_id": run_id,
+            "curve": curve, "dataset_ids": {"pt": pt_ids}}
+
+
 def run(ctx) -> dict:
     p = ctx.params
     project = load_project(ctx)
     pt_ids = resolve_ids(ctx, project, "pt", p.get("pt_dataset_ids"))
+    settings = {k: p[k] for k in ("n_chunks", "n_partner_maps", "n_flow_times", "n_bootstrap", "seed")}
+    if p.get("run_id") is None:  # the probe's training is part of what t_tm is read with
+        settings.update(train_steps=p["train_steps"], batch_size=p["batch_size"])
+    if (same := already_read(ctx, project, "t_tm", {"pt": pt_ids}, settings)) is not None:
+        b, curve = same
+        ctx.progress(1.0, f"t_tm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date: boundary {b.id} "
+                          "was read from the same pt datasets")
+        return _result(b.value, [b.ci_low, b.ci_high], b.id, b.curve_id, b.run_id, curve, pt_ids)
     if p.get("run_id") is not None:
         with ctx.db.read() as s:
             run_row = s.get(Run, p["run_id"])
@@ -48,10 +62,8 @@ def run(ctx) -> dict:
                       n_flow_times=p["n_flow_times"], seed=p["seed"], n_bootstrap=p["n_bootstrap"],
                       progress=progress_hook(ctx, lo, 0.98))
     curve = res.to_dict()
-    settings = {k: p[k] for k in ("n_chunks", "n_partner_maps", "n_flow_times", "n_bootstrap", "seed")}
     curve_id, boundary_id = store_diagnosis(ctx, project, "reliance", curve, {
         "kind": "t_tm", "value": res.t_tm, "ci_low": res.t_tm_ci[0], "ci_high": res.t_tm_ci[1], "sigma": None,
         "run_id": run_id, "dataset_ids": {"pt": pt_ids}, "settings": settings, "warnings": res.warnings})
     ctx.progress(1.0, f"t_tm = {res.t_tm:.4f} [{res.t_tm_ci[0]:.4f}, {res.t_tm_ci[1]:.4f}]")
-    return {"t_tm": res.t_tm, "t_tm_ci": list(res.t_tm_ci), "boundary_id": boundary_id, "curve_id": curve_id,
-            "run_id": run_id, "curve": curve, "dataset_ids": {"pt": pt_ids}}
+    return _result(res.t_tm, res.t_tm_ci, boundary_id, curve_id, run_id, curve, pt_ids)
