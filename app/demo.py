@@ -32,7 +32,7 @@ def _diagnose(c: Client, project: str, probe_steps: int, say) -> dict:
     compare 3000-step runs with a boundary read off a 500-step policy)."""
     b = c.boundaries(project)
     jobs = []
-    if b["t_pm"] is None:
+    if b["t_pm"] is None or b["t_pm"]["stale"]:
         jobs.append(c.diagnose(project, "pm"))
     tm = b["t_tm"]
     if tm is None or tm["stale"] or _probe_steps(c, tm) not in (None, probe_steps):

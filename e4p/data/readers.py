@@ -299,7 +299,7 @@ def _media_features(info: dict) -> dict:
 
 
 @dataclass
-class _Opened:
+class Opened:
     """What `_open_batches` finds in an upload, before any batch is read."""
 
     format: str
@@ -310,7 +310,7 @@ class _Opened:
     task_names: dict[int, str] = field(default_factory=dict)
 
 
-def _lerobot_batches(root: Path, keys: Keys) -> _Opened:
+def _lerobot_batches(root: Path, keys: Keys) -> Opened:
     files = _lerobot_files(root)
     info_path = root / "meta" / "info.json"
     version, fps, media = "lerobot", None, {}
@@ -336,7 +336,7 @@ def _lerobot_batches(root: Path, keys: Keys) -> _Opened:
         for _, _, _, batches in opened:
             yield from batches
 
-    return _Opened(version, features, has_task, fps, gen(), _task_names(root / "meta") if has_task else {})
+    return Opened(version, features, has_task, fps, gen(), _task_names(root / "meta") if has_task else {})
 
 
 # ---------------------------------------------------------------- zarr replay buffer
@@ -443,7 +443,7 @@ def _renumbered(batches: Iterator[Batch], task_index: int, names: dict[int, str]
 def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path | None = None,
                  max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED, label: str | None = None,
                  task_index: int | None = None, default_task_index: int | None = None):
-    """Yield what an upload holds (`_Opened`: format, features, has_task, fps, batches, task_names)
+    """Yield what an upload holds (`Opened`: format, features, has_task, fps, batches, task_names)
     for any supported upload; `fps` is the rate the dataset declares (LeRobot's meta/info.json), or None.
 
     A `task_index` column, when the file has one (`has_task_index`), is the
@@ -475,7 +475,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
                 raise DatasetError("the file is empty", file=label)
             if head == b"PAR1":
                 features, has_task, batches = _parquet_batches(path, keys, label)
-                yield _Opened("parquet", features, has_task, None, batches)
+                yield Opened("parquet", features, has_task, None, batches)
                 return
             if archive_kind(path) is None:
                 raise DatasetError("not a Parquet file, zip or tar archive", file=label)
@@ -489,7 +489,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
             raise DatasetError("no such file or folder", file=str(path))
         if _is_zarr(root) or _is_zarr(root.parent):
             features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys, label)
-            yield _Opened("zarr", features, False, None, batches)
+            yield Opened("zarr", features, False, None, batches)
         else:
             yield _lerobot_batches(root, keys)
     finally:

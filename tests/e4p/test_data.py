@@ -561,7 +561,8 @@ def test_datasets_written_by_lerobot_itself_read_back_exactly(version, tmp_path)
 def test_a_renumbered_lerobot_file_keeps_its_task_name_under_the_new_number(tmp_path, frames):
     folder = write_lerobot(frames, tmp_path / "plug", task="plug the cable", task_id=0)
     assert scan(folder, horizon=5)[0].tasks == [{"task_index": 0, "task": "plug the cable", "episodes": 3}]
-    assert scan(folder, horizon=5, task_index=4)[0].tasks == [{"task_index": 4, "task": "plug the cable", "episodes": 3}]
+    assert scan(folder, horizon=5, task_index=4)[0].tasks == [
+        {"task_index": 4, "task": "plug the cable", "episodes": 3}]
     # a file without task_index takes the task given, unnamed; without one given, it shows none
     write_parquet(frames, tmp_path / "bare.parquet")
     assert scan(tmp_path / "bare.parquet", horizon=5, task_index=2)[0].tasks == [
