@@ -22,9 +22,9 @@ from .boundaries import current
 from .models import Dataset, Job, Project
 
 
-def _queued(session, project: Project, kind: str) -> bool:
+def _queued(session, project: Project, kind: str, statuses: tuple[str, ...] = ("queued",)) -> bool:
     return session.scalars(select(Job.id).where(Job.project_id == project.id, Job.kind == kind,
-                                                Job.status == "queued").limit(1)).first() is not None
+                                                Job.status.in_(statuses)).limit(1)).first() is not None
 
 
 def _enqueue(session, project: Project, kind: str) -> None:
@@ -47,8 +47,9 @@ def on_dataset_created(session, project: Project, ds: Dataset) -> None:
         return
     if ds.source in ("pm", "pt"):
         _enqueue(session, project, "diagnose_pm")
-    if ds.source == "pt" or bounds["t_tm"] is None:
-        _enqueue(session, project, "diagnose_tm")
+    if ds.source == "pt" or (bounds["t_tm"] is None and not _queued(session, project, "diagnose_tm",
+                                                                     ("queued", "running"))):
+        _enqueue(session, project, "diagnose_tm")  # a tm upload: t_tm is what admits it
 
 
 def on_sigma_changed(session, project: Project) -> None:

@@ -1,7 +1,7 @@
 """auto_diagnose: uploads queue diagnoses (one per kind at a time) and mark stale the boundaries they change."""
 
 import pytest
-from sqlalchemy import delete
+from sqlalchemy import delete, update
 
 from app.db import get_database
 from app.models import Boundary, Job
@@ -103,7 +103,11 @@ def test_an_upload_marks_stale_only_the_boundaries_read_from_its_source(api, tmp
 def test_a_tm_upload_queues_diagnose_tm_while_the_project_has_no_t_tm(api, tmp_path):
     api.post("/projects", json={"name": "p", "action_horizon": 2})
     _upload(api, tmp_path, "pt", 1)
-    with get_database(api.app_settings.db_url).write() as s:
-        s.execute(delete(Job))  # as if the pt upload's diagnose_tm had failed
+    with get_database(api.app_settings.db_url).write() as s:  # the pt upload's diagnose_tm, running
+        s.execute(update(Job).where(Job.kind == "diagnose_tm").values(status="running"))
     _upload(api, tmp_path, "tm", 2)
+    assert _queued(api) == []  # it will give the project its t_tm
+    with get_database(api.app_settings.db_url).write() as s:
+        s.execute(delete(Job))  # as if it had failed
+    _upload(api, tmp_path, "tm", 3)
     assert _queued(api) == ["diagnose_tm"]

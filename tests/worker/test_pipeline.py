@@ -186,10 +186,10 @@ def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(s
         _upload(c, tmp_path, "pm", 1.0, seed=2, n_episodes=20)  # t_pm too, the same way
         t_pm = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_pm"], 300, "t_pm")
         job = diagnose("diagnose_pm", auto=True)
-        assert "up to date: boundary" in job["message"] and job["result"]["boundary_id"] == t_pm["id"], job
+        assert "up to date (boundary" in job["message"] and job["result"]["boundary_id"] == t_pm["id"], job
         assert job["result"]["t_pm_ci"] == [t_pm["ci_low"], t_pm["ci_high"]]
         again = diagnose(auto=True)
-        assert again["status"] == "succeeded" and "up to date: boundary" in again["message"], again
+        assert again["status"] == "succeeded" and "up to date (boundary" in again["message"], again
         assert again["result"]["boundary_id"] == first["id"] and again["result"]["t_tm"] == first["value"]
         assert again["result"]["curve"] == c.get(f"/jobs/{first['job_id']}").json()["result"]["curve"]
         assert len(c.get("/runs", params={"project": "p"}).json()) == n_runs  # no probe trained

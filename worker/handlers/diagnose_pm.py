@@ -16,8 +16,8 @@ def run(ctx) -> dict:
     settings = {k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")}
     if (same := already_read(ctx, project, "t_pm", ids, settings)) is not None:
         b, curve = same
-        ctx.progress(1.0, f"t_pm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date: boundary {b.id} "
-                          "was read from the same pt and pm datasets")
+        # short: a job's message is a cell of the jobs table
+        ctx.progress(1.0, f"t_pm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date (boundary {b.id})")
         return _result(b.value, [b.ci_low, b.ci_high], b.id, b.curve_id, curve, ids)
     ctx.progress(0.01, f"reading pt datasets {pt_ids} and pm datasets {pm_ids}")
     pt, pm = load_chunks(ctx, project, pt_ids), load_chunks(ctx, project, pm_ids)

@@ -38,8 +38,8 @@ def run(ctx) -> dict:
         settings.update(train_steps=p["train_steps"], batch_size=p["batch_size"])
     if (same := already_read(ctx, project, "t_tm", {"pt": pt_ids}, settings)) is not None:
         b, curve = same
-        ctx.progress(1.0, f"t_tm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date: boundary {b.id} "
-                          "was read from the same pt datasets")
+        # short: a job's message is a cell of the jobs table
+        ctx.progress(1.0, f"t_tm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date (boundary {b.id})")
         return _result(b.value, [b.ci_low, b.ci_high], b.id, b.curve_id, b.run_id, curve, pt_ids)
     if p.get("run_id") is not None:
         with ctx.db.read() as s:
