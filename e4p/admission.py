@@ -108,6 +108,20 @@ class TimeSampler:
         u = self.u_lo[source_index] + (self.u_hi - self.u_lo)[source_index] * u
         return beta_cdf_inv(u).clamp(self.lo[source_index], self.hi[source_index])
 
+    def sample_time(self, source_index: torch.Tensor, generator: torch.Generator | None = None):
+        """A stand-in for a policy's `sample_time(bsize, device)` that draws one batch's times
+        from its sources' windows: LeRobot's pi0 and pi0.5 (0.4) take no time in
+        `policy.forward(batch)` and draw it there, so `policy.model.sample_time =
+        sampler.sample_time(batch["source_index"])` before the forward admits that batch."""
+
+        def sample_time(bsize: int, device) -> torch.Tensor:
+            if bsize != len(source_index):
+                raise ValueError(f"the policy draws times for {bsize} examples but the batch's source_index "
+                                 f"has {len(source_index)}: set sample_time again for each batch")
+            return self.sample(source_index.cpu(), generator).to(device)
+
+        return sample_time
+
 
 def source_weights(sizes: Mapping[str, int], weights: Mapping[str, float] | None = None) -> dict[str, float]:
     """π: proportional to dataset size unless given; normalised to sum to 1."""

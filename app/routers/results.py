@@ -98,18 +98,21 @@ def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep,
 
 
 SNIPPET = {
-    "lerobot": '''# LeRobot pi0 / SmolVLA: draw each sample's flow time from its source's window
+    "lerobot": '''# LeRobot: draw each sample's flow time from its source's window
 from e4p.admission import AdmissionWindows, TimeSampler
 sampler = TimeSampler(AdmissionWindows({windows}), {sources}, law="beta")
-# in the training step, with batch["source_index"] indexing {sources}:
-time = sampler.sample(batch["source_index"]).to(device)
-loss, _ = policy.forward(batch, time=time)
+# in the training step, with batch["source_index"] indexing {sources}, one of:
+# SmolVLA: SmolVLAPolicy.forward(batch, noise=None, time=None)
+loss, _ = policy.forward(batch, time=sampler.sample(batch["source_index"]).to(device))
+# pi0 / pi0.5 (LeRobot 0.4): forward(batch) takes no time; it draws one in policy.model.sample_time
+policy.model.sample_time = sampler.sample_time(batch["source_index"])
+loss, _ = policy.forward(batch)
 ''',
     "openpi": '''# openpi (PyTorch): PI0Pytorch.forward(observation, actions, noise=None, time=None)
 from e4p.admission import AdmissionWindows, TimeSampler
 sampler = TimeSampler(AdmissionWindows({windows}), {sources}, law="beta")
 time = sampler.sample(source_index).to(actions.device)  # replaces sample_time()
-loss = model(observation, actions, time=time)
+losses = model(observation, actions, time=time)
 ''',
 }
 

@@ -132,7 +132,14 @@ def test_external_reliance_curves_give_t_tm_and_windows(api, project):
     assert w == {"pt": [0.0, 1.0], "pm": None, "tm": [0.0, t_tm]}
     snippet = api.get("/projects/p/admission", params={"format": "openpi"}).text
     assert "TimeSampler" in snippet and f"{t_tm}" in snippet and "'pm'" not in snippet
-    assert "policy.forward(batch, time=time)" in api.get("/projects/p/admission", params={"format": "lerobot"}).text
+    lerobot = api.get("/projects/p/admission", params={"format": "lerobot"}).text
+    assert "sampler.sample_time(batch" in lerobot and "time=sampler.sample(batch" in lerobot
+    # both snippets run as pasted, against trainers that take (or draw) t as LeRobot's and openpi's do
+    drawn = _run_snippet(lerobot, source_index=[0, 1, 1, 0, 1])
+    assert len(drawn) == 2 and all(len(t) == 5 for t in drawn)  # SmolVLA's time=, then pi0's sample_time
+    assert all(0 < t[i] <= 1 for t in drawn for i in (0, 3)) and all(t[i] <= t_tm for t in drawn for i in (1, 2, 4))
+    [t] = _run_snippet(snippet, source_index=[1, 1, 0])
+    assert t[0] <= t_tm and t[1] <= t_tm and 0 < t[2] <= 1
     bad = {**body, "t": [0.0, 0.5, 0.25, 0.75, 1.0]}
     assert api.post("/projects/p/curves", json=bad).status_code == 422
     assert len(api.get("/projects/p/boundaries/history").json()) == 1
@@ -165,3 +172,35 @@ def test_compare_keeps_each_kind_of_evaluation(api, project):
     (row,) = api.get("/projects/p/runs/compare", params={"ids": str(run_id)}).json()["runs"]
     assert row["action_mse"] == 2.0 and row["success_rate"] == 0.5  # before: only the last one stored, job 9's
     assert row["evaluation"] == sim and row["evaluations"]["offline"]["action_mse"] == 2.0
+
+
+def _run_snippet(code: str, source_index: list[int]) -> list[list[float]]:
+    """Run an admission snippet as a training step would, with a policy that does what LeRobot's
+    and openpi's do with t: take it as `time=`, or draw it from `self.model.sample_time`."""
+    import torch
+
+    drawn = []
+
+    class Model(torch.nn.Module):
+        def sample_time(self, bsize, device):
+            return torch.full((bsize,), 0.5, device=device)
+
+        def forward(self, observation, actions, noise=None, time=None):  # openpi's PI0Pytorch
+            time = self.sample_time(actions.shape[0], actions.device) if time is None else time
+            drawn.append(time.tolist())
+            return torch.zeros_like(actions)
+
+    class Policy(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = Model()
+
+        def forward(self, batch, noise=None, time=None):  # SmolVLA's; pi0's takes no time
+            actions = batch["action"]
+            return self.model(None, actions, time=time).mean(), {}
+
+    index = torch.tensor(source_index)
+    actions = torch.zeros(len(source_index), 4, 2)
+    exec(code, {"policy": Policy(), "model": Model(), "batch": {"source_index": index, "action": actions},
+                "device": "cpu", "source_index": index, "observation": None, "actions": actions})
+    return drawn

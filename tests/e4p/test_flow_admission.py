@@ -70,3 +70,16 @@ def test_window_constructors_and_source_weights():
     with pytest.raises(ValueError, match=r"\['pt'\] missing"):  # π = 0 for pt, unsaid
         source_weights({"pt": 300, "pm": 100}, {"pm": 1})
     assert source_weights({"pt": 300, "pm": 100}, {"pt": 0, "pm": 1}) == {"pt": 0.0, "pm": 1.0}
+
+
+def test_sample_time_stands_in_for_a_policys_own_draw_for_one_batch():
+    """For LeRobot's pi0/pi0.5, which draw t in `model.sample_time(bsize, device)`: the batch's
+    sources' windows, and a clear error where the policy draws for another batch size."""
+    sampler = TimeSampler(AdmissionWindows.e4p(t_pm=0.7, t_tm=0.3), ["pt", "pm", "tm"])
+    index = torch.tensor([1, 2, 0, 1] * 250)
+    draw = sampler.sample_time(index, generator=torch.Generator().manual_seed(0))
+    t = draw(len(index), "cpu")
+    assert t.device.type == "cpu" and t.shape == (1000,)
+    assert (t[index == 1] >= 0.7).all() and (t[index == 2] <= 0.3).all() and t[index == 0].min() < 0.1
+    with pytest.raises(ValueError, match="draws times for 3 examples but the batch's source_index has 1000"):
+        draw(3, "cpu")
