@@ -198,3 +198,27 @@ def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(s
         for job in (diagnose(auto=True, train_steps=300), diagnose()):
             assert "up to date" not in job["message"] and job["result"]["boundary_id"] != first["id"], job
         assert len(c.get("/runs", params={"project": "p"}).json()) == n_runs + 2
+
+
+def test_a_diagnosis_that_read_its_data_before_an_upload_records_a_stale_boundary(service, tmp_path):
+    """A pm upload while diagnose_pm runs marks the boundary it finds stale, but the running job's
+    boundary, read without that dataset, becomes the current one when it ends: stale from the
+    start, so the boundaries never claim data they did not read."""
+    service.start_server(workers=1)
+    with service.client() as c:
+        assert c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False}).status_code == 201
+        _upload(c, tmp_path, "pt", 0.5, seed=1, n_episodes=20)
+        _upload(c, tmp_path, "pm", 1.0, seed=2, n_episodes=20)
+        job = c.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {"steps": 5000}}).json()
+        wait_until(lambda: c.get(f"/jobs/{job['id']}").json()["progress"] >= 0.05, 120, "the classifier to train")
+        (tmp_path / "late").mkdir()
+        late = _upload(c, tmp_path / "late", "pm", 1.0, seed=3, n_episodes=20)
+        done = wait_job(c, job["id"], timeout=300)
+        assert done["status"] == "succeeded" and done["result"]["dataset_ids"] == {"pt": [1], "pm": [2]}, done
+        b = c.get("/projects/p/boundaries").json()["t_pm"]
+        assert b["job_id"] == job["id"] and b["stale"] is True and late not in b["dataset_ids"]["pm"]
+        # named datasets are what was asked for: not stale for the ones left out
+        named = wait_job(c, c.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {
+            "steps": 100, "pm_dataset_ids": [2]}}).json()["id"], timeout=300)
+        b = c.get("/projects/p/boundaries").json()["t_pm"]
+        assert (b["job_id"], b["stale"], b["dataset_ids"]) == (named["id"], False, {"pt": [1], "pm": [2]})

@@ -75,14 +75,20 @@ def progress_hook(ctx, lo: float, hi: float):
 
 
 def store_diagnosis(ctx, project: Project, curve_kind: str, curve: dict, boundary: dict) -> tuple[int, int]:
-    """Replace this job's curve and boundary (a re-run after a crash never duplicates them)."""
+    """Replace this job's curve and boundary (a re-run after a crash never duplicates them).
+
+    The boundary is stale from the start where it read all of a source's datasets and that
+    source's datasets changed while it ran: an upload marks the boundary it finds stale, but
+    this newer one, read without it, then became the current one."""
     with ctx.db.write() as s:
         s.execute(delete(Boundary).where(Boundary.job_id == ctx.job_id))
         s.execute(delete(Curve).where(Curve.job_id == ctx.job_id))
         c = Curve(project_id=project.id, kind=curve_kind, job_id=ctx.job_id, data=curve)
         s.add(c)
         s.flush()
-        b = Boundary(project_id=project.id, job_id=ctx.job_id, curve_id=c.id, **boundary)
+        changed = any(source_dataset_ids(s, project, src) != sorted(ids) for src, ids in boundary["dataset_ids"].items()
+                      if ctx.params.get(f"{src}_dataset_ids") is None)
+        b = Boundary(project_id=project.id, job_id=ctx.job_id, curve_id=c.id, stale=changed, **boundary)
         s.add(b)
         s.flush()
         return c.id, b.id
