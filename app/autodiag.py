@@ -3,7 +3,8 @@
 A new pm dataset (or a new pt one, when pm exists) marks t_pm stale and queues
 `diagnose_pm`; a new pt dataset marks t_tm stale and queues `diagnose_tm`. A new
 tm dataset changes neither (t_tm is read from a policy trained on pt alone), and
-queues `diagnose_tm` only while the project has no t_tm to admit it with.
+queues `diagnose_tm` only while the project has no t_tm to admit it with (and
+none is being diagnosed).
 Deleting a dataset marks the current boundaries computed from it stale and
 queues their diagnosis again (with the data that is left, if there is enough).
 At most one queued diagnosis per kind per project: a job already waiting will

@@ -78,13 +78,14 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
 
 
 def task_set(stats: dict) -> set[int] | None:
-    """The tasks a dataset shows ({} without task_index); None where not known: a row described
-    before descriptions listed their tasks, and showing several (its context's last value spans
-    more than one)."""
+    """The tasks a dataset shows ({} without task_index); None where not known: more than its
+    description lists, or a row described before descriptions listed their tasks that shows
+    several (its context's last value spans more than one)."""
     if not stats.get("has_task_index"):
         return set()
     if "tasks" in stats:
-        return {t["task_index"] for t in stats["tasks"]}
+        tasks = {t["task_index"] for t in stats["tasks"]}
+        return tasks if len(tasks) == stats.get("n_tasks", len(tasks)) else None  # not all of them listed
     lo, hi = stats["context_stats"]["min"][-1], stats["context_stats"]["max"][-1]
     return {int(lo)} if lo == hi else None
 

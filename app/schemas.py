@@ -85,7 +85,8 @@ class DatasetOut(Out):
     task_index: int | None = None  # given at upload to a file without a task_index column
     fps: float | None = None  # frames per second (meta/info.json or the timestamps); None where not known
     # the tasks its demos show, as the policy's context numbers them (after any renumbering at upload);
-    # [] without task_index (and for a dataset described before tasks were listed: `describe` it again)
+    # [] without task_index (and for a dataset described before tasks were listed: `describe` it again).
+    # At most 1000 of them: stats.n_tasks says how many it shows
     tasks: list[DatasetTask] = []
     created_by: int | None = None  # the id of the key that uploaded it
     created_at: datetime

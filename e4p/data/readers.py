@@ -34,6 +34,9 @@ from .normalize import RunningStats
 from .rate import FrameRate, info_fps
 
 BATCH_ROWS = 65536
+# a description lists this many of a dataset's tasks at most: a language-conditioned dataset may hold
+# an instruction per episode, and every listing of the project's datasets carries the list
+LISTED_TASKS = 1000
 # a dataset most of whose chunks are padded gets a note: its episodes are short for the horizon
 PADDED_NOTE = 0.5
 # The threads that read a Parquet file's next row group ahead, shared by every scan. Not a pool
@@ -97,8 +100,10 @@ class Description:
     fps: float | None = None  # frames per second (meta/info.json, or the timestamps); None where not known
     notes: list[str] = field(default_factory=list)
     # the tasks the demos show, where the data numbers them: [{"task_index", "task" (LeRobot's
-    # name, or None), "episodes"}], after any renumbering; [] for a file without task_index
+    # name, or None), "episodes"}], after any renumbering; [] for a file without task_index.
+    # The first LISTED_TASKS of them, of n_tasks
     tasks: list[dict] = field(default_factory=list)
+    n_tasks: int = 0
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -616,7 +621,7 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
         has_task_index=task or applied is not None, task_index=applied, fps=fps, notes=notes,
         tasks=[{"task_index": t, "task": opened.task_names.get(t), "episodes": len(task_episodes[t])}
-               for t in sorted(task_episodes)])
+               for t in sorted(task_episodes)[:LISTED_TASKS]], n_tasks=len(task_episodes))
     frames = None
     if collect:
         frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),

@@ -463,3 +463,16 @@ def test_an_upload_that_fills_the_disk_is_a_507_and_leaves_nothing(small_disk, t
         assert len(patches) == 3  # the PATCH and its two retries, backing off between them
     finally:
         svc.close()
+
+
+def test_the_task_checks_take_a_dataset_of_more_tasks_than_it_lists_as_unknown():
+    from app.ingest import task_set
+
+    listed = [{"task_index": i, "task": None, "episodes": 1} for i in range(3)]
+    assert task_set({"has_task_index": True, "tasks": listed, "n_tasks": 3}) == {0, 1, 2}
+    assert task_set({"has_task_index": True, "tasks": listed, "n_tasks": 1200}) is None
+    assert task_set({"has_task_index": False}) == set()
+    # described before tasks were listed: the context's last value, where it holds one task
+    old = {"has_task_index": True, "context_stats": {"min": [0.5, 3.0], "max": [2.0, 3.0]}}
+    assert task_set(old) == {3}
+    assert task_set({**old, "context_stats": {"min": [0.5, 3.0], "max": [2.0, 4.0]}}) is None

@@ -568,3 +568,16 @@ def test_a_renumbered_lerobot_file_keeps_its_task_name_under_the_new_number(tmp_
     assert scan(tmp_path / "bare.parquet", horizon=5, task_index=2)[0].tasks == [
         {"task_index": 2, "task": None, "episodes": 3}]
     assert scan(tmp_path / "bare.parquet", horizon=5)[0].tasks == []
+
+
+def test_a_dataset_of_more_tasks_than_a_description_lists_says_how_many(tmp_path):
+    """A language-conditioned dataset may hold an instruction per episode: the description lists
+    the first LISTED_TASKS and counts them all."""
+    from e4p.data.readers import LISTED_TASKS
+
+    n = LISTED_TASKS + 7
+    frames = make_frames(n_episodes=n, length=2)
+    write_parquet(frames, tmp_path / "many.parquet", task_index=frames.episode)  # a task per episode
+    desc = scan(tmp_path / "many.parquet", horizon=2)[0]
+    assert desc.n_tasks == n and len(desc.tasks) == LISTED_TASKS
+    assert desc.tasks[-1] == {"task_index": LISTED_TASKS - 1, "task": None, "episodes": 1}
