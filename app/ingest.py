@@ -254,9 +254,11 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
 def dataset_out(ds: Dataset, project_name: str) -> dict:
     from .schemas import DatasetOut
 
-    columns = (c for c in DatasetOut.model_fields if c not in ("project", "fps", "tasks"))
+    columns = (c for c in DatasetOut.model_fields if c not in ("project", "fps", "tasks", "stats"))
+    # the tasks once, beside the statistics: a listing of a project's datasets carries every list
+    stats = {k: v for k, v in ds.stats.items() if k != "tasks"}
     return DatasetOut.model_validate({**{c: getattr(ds, c) for c in columns}, "project": project_name,
-                                      "fps": ds.stats.get("fps"), "tasks": ds.stats.get("tasks", [])}
+                                      "stats": stats, "fps": ds.stats.get("fps"), "tasks": ds.stats.get("tasks", [])}
                                      ).model_dump(mode="json")
 
 

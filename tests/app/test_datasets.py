@@ -392,6 +392,7 @@ def test_a_pt_dataset_of_several_lerobot_tasks_keeps_a_tm_dataset_off_each_of_th
     assert [(t["task_index"], t["task"]) for t in r.json()["tasks"]] == [(0, "insert the peg"),
                                                                           (1, "insert the peg slowly")]
     assert r.json()["features"]["observation.images.wrist"] == {"dtype": "video", "shape": [8, 8, 3]}
+    assert "tasks" not in r.json()["stats"] and r.json()["stats"]["n_tasks"] == 2  # the list once
     frames = make_frames(lengths=[30, 30], d=4, k=4, seed=3)
     tm = zip_folder(write_lerobot(frames, tmp_path / "plug", task="plug the cable", task_id=1), tmp_path / "tm.zip")
     r = api.post("/projects/p/datasets", params={"source": "tm", "name": "plug"}, content=tm.read_bytes())
