@@ -459,7 +459,7 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
     def show(d):
-        record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "sha256"],
+        record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "tasks", "sha256"],
                f"dataset {d['id']} of {d['project']}")
         _notes(d)
     _print(ds, as_json, show)
