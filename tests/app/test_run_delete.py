@@ -24,8 +24,10 @@ def _delete_runs(service: Service, tmp_path):
         assert c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False}).status_code == 201
         body = write_parquet(gaussian_frames(6, 20, 2, 1.0, 1), tmp_path / "pt.parquet").read_bytes()
         assert c.post("/projects/p/datasets", params={"source": "pt"}, content=body).status_code == 201
-        jobs = [c.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 20}})
-                .json()["id"] for _ in range(2)]
+        # two seeds: the same training twice can write the same checkpoint bytes, one blob that both
+        # runs hold (content-addressed), which the first run's deletion then rightly keeps
+        jobs = [c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "steps": 20, "seed": seed}}).json()["id"] for seed in (0, 1)]
         worker = service.start_worker()
         runs = [wait_job(c, j, timeout=120)["result"]["run_id"] for j in jobs]
         worker.stop()
@@ -33,6 +35,7 @@ def _delete_runs(service: Service, tmp_path):
         blob = service.data_dir / "blobs" / "sha256" / run["checkpoint_sha256"][:2] / run["checkpoint_sha256"]
         folder = service.data_dir / "runs" / str(runs[0])
         assert blob.exists() and folder.is_dir() and c.get(f"/runs/{runs[0]}/metrics").json()["step"]
+        assert c.get(f"/runs/{runs[1]}").json()["checkpoint_sha256"] != run["checkpoint_sha256"]
 
         reader = c.post("/keys", json={"name": "viewer", "scopes": ["read"], "projects": ["p"]}).json()["key"]
         r = c.delete(f"/runs/{runs[0]}", headers={"Authorization": f"Bearer {reader}"})
