@@ -449,7 +449,7 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
            task_index: Annotated[Optional[int], typer.Option(
                min=0, help="the task these demos show: for a file without a task_index column (a UMI zarr "
                            "beside LeRobot data; pt and pm default to the project's pt task), or to renumber a "
-                           "file of one task")] = None,
+                           "file's tasks from it (its lowest becomes this one)")] = None,
            resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """Upload a dataset file or folder (a folder is packed on the fly), resumably."""
     with _client(url, key) as c:

@@ -136,17 +136,19 @@ def check_tasks(datasets: list, source: str, desc, label: str) -> None:
             raise DatasetError(f"{shown}: the policy could not tell the target task's demos from the other task's. "
                                f"Delete that tm dataset and upload it again with task_index={free} {how}",
                                file=label, column="task_index")
-        # task_index at upload renumbers a file of one task; one of several has to be split or renumbered
-        fix = (f"Upload it with task_index={free} {how} to renumber it" if len(mine) == 1 else
-               "task_index at upload renumbers a file of one task only: upload each task's episodes as a "
-               f"dataset of its own, or renumber its task_index column from {free}")
-        raise DatasetError(f"{shown}: the policy could not tell the other task's demos from the target's. {fix}",
-                           file=label, column="task_index")
+        its = "it" if len(mine) == 1 else "its tasks from there"
+        raise DatasetError(f"{shown}: the policy could not tell the other task's demos from the target's. "
+                           f"Upload it with task_index={free} {how} to renumber {its}", file=label,
+                           column="task_index")
     pt_tasks = set().union(*[t for _, src, t in known if src == "pt"])
     if source == "pm" and pt_tasks and not mine <= pt_tasks:
+        # renumbered from pt's lowest task, do its tasks land on pt's?
         want = min(pt_tasks)
-        fix = (f"Upload it with task_index={want} {how}" if len(mine) == 1 else
-               "task_index at upload renumbers a file of one task only: renumber its task_index column to pt's")
+        fits = {t - min(mine) + want for t in mine} <= pt_tasks
+        fix = "Renumber its task_index column to pt's tasks"
+        if fits:
+            fix = f"Upload it with task_index={want} {how}" + (" to renumber its tasks from there" if len(mine) > 1
+                                                                else "")
         raise DatasetError(f"this pm dataset shows {_named(mine)} but the project's pt data shows "
                            f"{sorted(pt_tasks)}: pm is the target task recorded by another device, so it must show "
                            f"pt's task. {fix}", file=label, column="task_index")

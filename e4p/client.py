@@ -215,7 +215,7 @@ class Client:
         checked against the file's. `task_index` is the task the file's demos
         show: given to a file without a task_index column (a UMI zarr beside
         LeRobot data; pt and pm ones default to the project's pt task), or
-        renumbering a file of one task.
+        renumbering a file's tasks from it (its lowest becomes `task_index`).
         """
         path = Path(path)
         if path.is_dir() and (why := not_a_dataset(path)) is not None:

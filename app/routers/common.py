@@ -27,9 +27,9 @@ def check_source(source: str | None) -> str:
 
 
 TASK_INDEX = ("the task these demos show: given to a file without a task_index column (a UMI zarr, a bare "
-              "Parquet) in a project whose datasets have one, or renumbering a file of one task (LeRobot numbers "
-              "every dataset's tasks from 0); pt and pm files without the column default to the one task of the "
-              "project's pt datasets")
+              "Parquet) in a project whose datasets have one, or renumbering a file's tasks from it, its lowest "
+              "becoming this one (LeRobot numbers every dataset's tasks from 0); pt and pm files without the "
+              "column default to the one task of the project's pt datasets")
 
 
 def whole_number(value: str | None) -> bool:

@@ -96,7 +96,7 @@ class Description:
     context_stats: dict
     episode_length: dict
     has_task_index: bool = False
-    task_index: int | None = None  # the task given to the file: appended, or its one task renumbered (open_batches)
+    task_index: int | None = None  # the task given to the file: appended, or its lowest task renumbered to it
     fps: float | None = None  # frames per second (meta/info.json, or the timestamps); None where not known
     notes: list[str] = field(default_factory=list)
     # the tasks the demos show, where the data numbers them: [{"task_index", "task" (LeRobot's
@@ -313,6 +313,19 @@ class Opened:
     fps: float | None  # the rate the dataset declares (LeRobot's meta/info.json), or None
     batches: Iterator[Batch]
     task_names: dict[int, str] = field(default_factory=dict)
+    parquet_files: list[Path] = field(default_factory=list)  # where the task_index column is read from
+
+    def task_values(self) -> list[int]:
+        """The task_index values the data holds, read from that column alone (a small part of the
+        file) before the batches, so that renumbering knows the lowest."""
+        values: set[int] = set()
+        for f in self.parquet_files:
+            try:
+                col = pq.read_table(f, columns=[TASK_KEY]).column(TASK_KEY)
+            except (pa.ArrowException, OSError):
+                continue  # unreadable: the batches say where, with the reason
+            values.update(np.unique(np.asarray(col.drop_null().to_numpy(), np.int64)).tolist())
+        return sorted(values)
 
 
 def _lerobot_batches(root: Path, keys: Keys) -> Opened:
@@ -341,7 +354,7 @@ def _lerobot_batches(root: Path, keys: Keys) -> Opened:
         for _, _, _, batches in opened:
             yield from batches
 
-    return Opened(version, features, has_task, fps, gen(), _task_names(root / "meta") if has_task else {})
+    return Opened(version, features, has_task, fps, gen(), _task_names(root / "meta") if has_task else {}, files)
 
 
 # ---------------------------------------------------------------- zarr replay buffer
@@ -422,25 +435,11 @@ def _with_task(batches: Iterator[Batch], task_index: int) -> Iterator[Batch]:
         yield b
 
 
-def _renumbered(batches: Iterator[Batch], task_index: int, names: dict[int, str]) -> Iterator[Batch]:
-    """The file's own task_index column, of one task, set to `task_index` (LeRobot numbers
-    each dataset's tasks from 0, so two tasks' datasets arrive both as task 0). `names`, the
-    file's task names, is left holding its one task's name under the new number."""
-    own = None
+def _renumbered(batches: Iterator[Batch], shift: int) -> Iterator[Batch]:
+    """The file's own task_index column moved by `shift` (LeRobot numbers each dataset's tasks
+    from 0, so two tasks' datasets arrive both as task 0)."""
     for b in batches:
-        col = b.context[:, -1]
-        if len(col):
-            if own is None:
-                own = col[0]
-                name = names.get(int(own))
-                names.clear()
-                names.update({task_index: name} if name is not None else {})
-            other = np.flatnonzero(col != own)
-            if len(other):
-                raise DatasetError(f"the file shows several tasks ({own:g} and {col[other[0]]:g}); a task_index "
-                                   "given at upload renumbers a file of one task only", file=b.file, column=TASK_KEY,
-                                   row=b.row0 + int(other[0]))
-        b.context[:, -1] = task_index
+        b.context[:, -1] += shift
         yield b
 
 
@@ -454,15 +453,19 @@ def open_batches(path: str | Path, keys: Keys = Keys(), *, workdir: str | Path |
     A `task_index` column, when the file has one (`has_task_index`), is the
     context's last value. `task_index`, when given, is the task the file shows:
     a file without the column (a UMI zarr, a bare Parquet) gets it there, so that
-    it lines up with a project's LeRobot data, and a file whose column holds one
-    task is renumbered to it. `default_task_index` is given only to a file
-    without the column. Archives are unpacked (after safety checks) into a
+    it lines up with a project's LeRobot data, and a file with the column is
+    renumbered from it (its lowest task becomes `task_index`, the others keep
+    their spacing). `default_task_index` is given only to a file without the
+    column. Archives are unpacked (after safety checks) into a
     scratch folder under `workdir`, removed when the block exits. `label` names
     the file in errors (the uploader's file name rather than a temporary one).
     """
     with _open_batches(Path(path), keys, workdir, max_unpacked_bytes, label) as opened:
-        if opened.has_task and task_index is not None:
-            opened.batches = _renumbered(opened.batches, task_index, opened.task_names)
+        if opened.has_task and task_index is not None and (values := opened.task_values()):
+            # its lowest task becomes task_index, the others keep their places above it
+            shift = task_index - values[0]
+            opened.batches = _renumbered(opened.batches, shift)
+            opened.task_names = {t + shift: n for t, n in opened.task_names.items()}
         elif not opened.has_task and (fill := default_task_index if task_index is None else task_index) is not None:
             opened.batches = _with_task(opened.batches, fill)
         yield opened
@@ -480,7 +483,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
                 raise DatasetError("the file is empty", file=label)
             if head == b"PAR1":
                 features, has_task, batches = _parquet_batches(path, keys, label)
-                yield Opened("parquet", features, has_task, None, batches)
+                yield Opened("parquet", features, has_task, None, batches, parquet_files=[path])
                 return
             if archive_kind(path) is None:
                 raise DatasetError("not a Parquet file, zip or tar archive", file=label)

@@ -364,8 +364,13 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
     assert r.status_code == 422 and "the task of the project's tm dataset" in r.json()["detail"]["msg"]
     two = make_frames(seed=7)
     mixed = write_parquet(two, tmp_path / "mixed.parquet", task_index=np.where(two.episode < 2, 3, 4)).read_bytes()
-    r = api.post("/projects/p/datasets", params={"source": "tm", "task_index": 9}, content=mixed)
-    assert r.status_code == 422 and "several tasks (3 and 4)" in r.json()["detail"]["msg"]
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "mixed"}, content=mixed)
+    assert r.status_code == 201 and [t["task_index"] for t in r.json()["tasks"]] == [3, 4]  # its own
+    assert api.delete(f"/datasets/{r.json()['id']}").status_code == 204
+    # a file of two tasks renumbers from the task given: 3 becomes 9, 4 becomes 10
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "mixed", "task_index": 9}, content=mixed)
+    assert r.status_code == 201 and [t["task_index"] for t in r.json()["tasks"]] == [9, 10], r.text
+    assert (r.json()["stats"]["context_stats"]["min"][-1], r.json()["stats"]["context_stats"]["max"][-1]) == (9, 10)
     # tus metadata carries it too; a bad one is refused before any byte is sent
     status, state = _tus_upload(api, write_zarr(make_frames(seed=5), tmp_path / "t.zarr.zip").read_bytes(),
                                 project="p", source="tm", filename="t.zarr.zip", task_index=7)
@@ -375,7 +380,7 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
                                       "Upload-Metadata": tus_metadata(project="p", source="tm", task_index=-1)})
     assert r.status_code == 422 and "task_index must be a whole number" in r.json()["detail"]
     assert [d["name"] for d in api.get("/projects/p/datasets").json()] == ["teleop", "umi", "plug", "tm4", "pm5",
-                                                                           "t.zarr.zip"]
+                                                                           "mixed", "t.zarr.zip"]
     assert list(api.app_settings.tmp_dir.iterdir()) == []
 
 
@@ -408,7 +413,12 @@ def test_a_pt_dataset_of_several_lerobot_tasks_keeps_a_tm_dataset_off_each_of_th
     other = write_parquet(frames, tmp_path / "other.parquet", task_index=np.where(frames.episode < 1, 0, 5))
     r = api.post("/projects/p/datasets", params={"source": "pm"}, content=other.read_bytes())
     assert r.status_code == 422 and "shows task_index [0, 5] but the project's pt data shows [0, 1]" in r.text, r.text
-    assert "renumber its task_index column" in r.text
+    assert "Renumber its task_index column to pt's tasks" in r.text  # no renumbering from one number fits
+    moved = write_parquet(frames, tmp_path / "moved.parquet", task_index=np.where(frames.episode < 1, 5, 6))
+    r = api.post("/projects/p/datasets", params={"source": "pm"}, content=moved.read_bytes())
+    assert r.status_code == 422 and "Upload it with task_index=0" in r.text and "its tasks from there" in r.text
+    r = api.post("/projects/p/datasets", params={"source": "pm", "task_index": 0}, content=moved.read_bytes())
+    assert r.status_code == 201 and [t["task_index"] for t in r.json()["tasks"]] == [0, 1], r.text
 
 
 @pytest.fixture

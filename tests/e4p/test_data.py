@@ -268,9 +268,10 @@ def test_a_given_task_fills_a_file_without_task_index_and_renumbers_a_file_of_on
     assert not bare.has_task_index and bare.task_index is None and bare.context_dim == 2
     mixed = write_parquet(frames, tmp_path / "mixed.parquet", task_index=np.where(frames.episode == 2, 5, 1))
     assert scan(mixed, keys, horizon=5)[0].task_index is None  # its own two tasks, as they are
-    with pytest.raises(DatasetError, match=r"several tasks \(1 and 5\)") as e:
-        scan(mixed, keys, horizon=5, task_index=4)
-    assert e.value.column == "task_index" and e.value.row == 50  # the first frame of episode 2
+    # renumbered from the task given: its lowest task (1) becomes 4, the others keep their places above it
+    desc, got = scan(mixed, keys, horizon=5, collect=True, task_index=4)
+    np.testing.assert_array_equal(got.context[:, 2], np.where(frames.episode == 2, 8, 4))
+    assert desc.task_index == 4 and [(t["task_index"], t["episodes"]) for t in desc.tasks] == [(4, 2), (8, 1)]
     # chunks of a LeRobot pt and a UMI pm line up: one context width, the one task
     both = read_chunks([lerobot, umi], keys, 5, task_index=[None, 1], workdir=tmp_path)
     assert both.context.shape[1] == 3 and set(both.context[:, 2].tolist()) == {1.0}

@@ -74,7 +74,8 @@ def test_the_worker_reads_each_dataset_with_the_task_it_was_given_at_upload(serv
             d = job["result"]["description"]
             assert d["task_index"] == task and d["context_dim"] == 3
             assert d["context_stats"]["min"][-1] == d["context_stats"]["max"][-1] == task
-            assert c.get(f"/datasets/{ds['id']}").json()["stats"] == d  # the recomputed stats are those of the upload
+            got = c.get(f"/datasets/{ds['id']}").json()  # the recomputed stats are those of the upload
+            assert {**got["stats"], "tasks": got["tasks"]} == d and d["tasks"][0]["task_index"] == task
         assert c.get("/projects/p/boundaries").json()["t_pm"]["dataset_ids"] == {"pt": [1], "pm": [pm["id"]]}
         assert set(train["result"]["windows"]) == {"pt", "pm", "tm"}
 
