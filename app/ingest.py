@@ -131,7 +131,9 @@ def check_tasks(datasets: list, source: str, desc, label: str) -> None:
     for i, src, tasks in known:
         if {src, source} != {"pt", "tm"} or not mine & tasks:
             continue
-        shown = f"this {source} dataset shows {_named(mine & tasks)}, the task of the project's {src} dataset {i}"
+        both = mine & tasks
+        shown = (f"this {source} dataset shows {_named(both)}, the task{'s' if len(both) > 1 else ''} of the "
+                 f"project's {src} dataset {i}")
         if source == "pt":
             raise DatasetError(f"{shown}: the policy could not tell the target task's demos from the other task's. "
                                f"Delete that tm dataset and upload it again with task_index={free} {how}",

@@ -407,6 +407,14 @@ def test_a_pt_dataset_of_several_lerobot_tasks_keeps_a_tm_dataset_off_each_of_th
     r = api.post("/projects/p/datasets", params={"source": "tm", "name": "plug", "task_index": 2},
                  content=tm.read_bytes())
     assert r.status_code == 201 and r.json()["tasks"] == [{"task_index": 2, "task": "plug the cable", "episodes": 2}]
+    # another dataset of other tasks, numbered 0 and 1 as LeRobot numbers them: renumbered from 3
+    two_tasks = make_frames(lengths=[30, 30], d=4, k=4, seed=4)
+    others = write_parquet(two_tasks, tmp_path / "others.parquet", task_index=two_tasks.episode).read_bytes()
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "others"}, content=others)
+    assert r.status_code == 422 and "shows task_index [0, 1], the tasks of the project's pt dataset 1" in r.text
+    assert "Upload it with task_index=3" in r.text and "to renumber its tasks from there" in r.text, r.text
+    r = api.post("/projects/p/datasets", params={"source": "tm", "name": "others", "task_index": 3}, content=others)
+    assert r.status_code == 201 and [t["task_index"] for t in r.json()["tasks"]] == [3, 4], r.text
     # a pm file of both pt tasks is pt's task; one of another task is not, and one of several cannot be renumbered
     both = write_parquet(frames, tmp_path / "both.parquet", task_index=np.where(frames.episode < 1, 0, 1))
     assert api.post("/projects/p/datasets", params={"source": "pm"}, content=both.read_bytes()).status_code == 201
