@@ -548,6 +548,8 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
     if not as_json:  # a diagnosis's warnings (a classifier that never beat chance, pm on another scale)
         for w in ((j.get("result") or {}).get("curve") or {}).get("warnings", []):
             print(f"warning: {w}")
+        for source, why in ((j.get("params") or {}).get("left_out") or {}).items():
+            print(f"note: {source} left out of the run: {why}")  # a run trained without it
     if wait and j["status"] != "succeeded":
         raise typer.Exit(1)
 

@@ -170,6 +170,7 @@ def validate_train(session, project, params: dict) -> dict:
     admission = params.get("admission", "e4p")
     bounds = current(session, project)
     used: dict[str, int] = {}
+    left_out: dict[str, str] = {}  # source → why the run does without it
 
     def need(kind: str, source: str) -> float:
         b = bounds[kind]
@@ -186,6 +187,22 @@ def validate_train(session, project, params: dict) -> dict:
         elif admission in ("e4p", "opposite"):
             t_pm = need("t_pm", "pm") if "pm" in sources else None
             t_tm = need("t_tm", "tm") if "tm" in sources else None
+            # at an end of the axis a boundary admits its source nowhere (t_pm = 1: pm is told from
+            # pt at every flow time): a run of the project's data leaves that source out and says so;
+            # one that names the source (sources, datasets, weights) is refused
+            span = {"pm": (t_pm, 1.0) if admission == "e4p" else (0.0, t_pm),
+                    "tm": (0.0, t_tm) if admission == "e4p" else (t_tm, 1.0)}
+            for source in [s for s in sources if s in span and not span[s][1] > span[s][0]]:
+                b = bounds["t_" + source]
+                why = f"t_{source} = {b.value:g} (boundary {b.id}) admits {source} nowhere under {admission} admission"
+                named = "sources" in params or "datasets" in params or any(
+                    source in (params.get(w) or {}) for w in ("source_weights", "loss_weights"))
+                if named:
+                    raise ParamError(f"{why}: train without it (leave params.sources out, or give sources "
+                                     f"without {source!r})")
+                left_out[source] = why
+                del datasets[source]
+            sources = list(datasets)
             make = AdmissionWindows.e4p if admission == "e4p" else AdmissionWindows.opposite
             windows = make(t_pm, t_tm, sources)
         elif isinstance(admission, dict):
@@ -203,7 +220,7 @@ def validate_train(session, project, params: dict) -> dict:
     if time_law not in ("uniform", "beta"):
         raise ParamError("params.time_law must be 'uniform' or 'beta'")
     return {"datasets": datasets, "admission": admission if isinstance(admission, str) else "explicit",
-            "windows": windows.to_dict(), "boundary_ids": used,
+            "windows": windows.to_dict(), "boundary_ids": used, **({"left_out": left_out} if left_out else {}),
             "source_weights": _weights(params, "source_weights", sources),
             "loss_weights": _weights(params, "loss_weights", sources),
             "steps": _int(params, "steps", 2000, 1, 10_000_000),

@@ -34,8 +34,10 @@ def job_out(job: Job, project: str | None) -> dict:
 
 def enqueue(session, project: Project, kind: str, params: dict, *, priority: int = 0,
             max_attempts: int = 3) -> Job:
+    # a source a train job leaves out (its boundary admits it nowhere) is said where the job is listed
+    left_out = "; ".join(f"{why}: left out" for why in (params.get("left_out") or {}).values())
     job = Job(project_id=project.id, kind=kind, params=params, priority=priority, max_attempts=max_attempts,
-              message="queued")
+              message=f"queued ({left_out})" if left_out else "queued")
     session.add(job)
     session.flush()
     return job

@@ -204,3 +204,32 @@ def _run_snippet(code: str, source_index: list[int]) -> list[list[float]]:
     exec(code, {"policy": Policy(), "model": Model(), "batch": {"source_index": index, "action": actions},
                 "device": "cpu", "source_index": index, "observation": None, "actions": actions})
     return drawn
+
+
+def test_a_boundary_at_the_end_of_the_axis_leaves_its_source_out_of_an_e4p_run(api, project, tmp_path):
+    """t_pm = 1 (pm told from pt at every flow time, as a small or very different pm gives) admits pm
+    nowhere: an ε4P run of the project's data trains without it and says so, where it was a 422
+    about an empty window; a run that names pm is refused with what to do."""
+    from app.db import get_database
+    from app.models import Boundary
+
+    body = write_parquet(gaussian_frames(6, 20, 2, 1.0, seed=7), tmp_path / "tm.parquet").read_bytes()
+    assert api.post("/projects/p/datasets", params={"source": "tm"}, content=body).status_code == 201
+    with get_database(api.app_settings.db_url).write() as s:
+        s.add_all([Boundary(project_id=1, kind="t_pm", value=1.0, ci_low=1.0, ci_high=1.0, settings={},
+                            dataset_ids={"pt": [project["pt"]], "pm": [project["pm"]]}),
+                   Boundary(project_id=1, kind="t_tm", value=0.4, settings={}, dataset_ids={"pt": [project["pt"]]})])
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p"}})
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["params"]["windows"] == {"pt": [0.0, 1.0], "tm": [0.0, 0.4]} and "pm" not in job["params"]["datasets"]
+    assert job["params"]["left_out"] == {"pm": "t_pm = 1 (boundary 1) admits pm nowhere under e4p admission"}
+    assert job["message"] == "queued (t_pm = 1 (boundary 1) admits pm nowhere under e4p admission: left out)"
+    assert job["params"]["boundary_ids"] == {"t_pm": 1, "t_tm": 2}  # t_pm decided it
+    # the opposite windows put pm at [0, t_pm]: all of it
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "opposite"}})
+    assert r.json()["params"]["windows"] == {"pt": [0.0, 1.0], "pm": [0.0, 1.0], "tm": [0.4, 1.0]}
+    for named in ({"sources": ["pt", "pm"]}, {"datasets": {"pt": [project["pt"]], "pm": [project["pm"]]}},
+                  {"loss_weights": {"pm": 0.5}}):
+        r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p", **named}})
+        assert r.status_code == 422 and "admits pm nowhere under e4p admission: train without it" in r.text, r.text
