@@ -131,7 +131,7 @@ class Study:
                   "checkpoint_every": self.r.steps, "log_every": max(10, self.r.steps // 20), **extra}
         try:
             j = self.c.train(project, admission, **params)
-        except E4PError as e:  # e.g. the opposite of a window that covers [0, 1] is empty: say so, run the rest
+        except E4PError as e:  # e.g. t_pm = 1 admits the pm it names nowhere: say so, run the rest
             if e.status != 422:
                 raise
             self.skipped[" / ".join(map(str, key))] = str(e.detail)

@@ -21,9 +21,10 @@ def test_tiny_paper_tables_through_the_service(service, tmp_path):
                      "e4p / pt+tm", "e4p / pt+pm+tm"):
             name = f"{p} / {cell}"
             if cell.startswith("e4p") and name in skipped:
-                # tiny data can put a boundary at 0 or 1: the service refuses the empty window, and the
-                # table reports the refusal with its reason instead of dropping the cell
-                assert "empty" in skipped[name] and name not in cells
+                # tiny data can put a boundary at 0 or 1, which admits its source nowhere: a run that
+                # names that source's datasets is refused, and the table reports the refusal with its
+                # reason instead of dropping the cell
+                assert "admits" in skipped[name] and "nowhere" in skipped[name] and name not in cells
                 continue
             c = cells[name]
             assert c["seeds"] == 1 and 0.0 <= c["mean"] <= 1.0 and c["episodes"] == 20
