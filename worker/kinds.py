@@ -196,7 +196,7 @@ def validate_train(session, project, params: dict) -> dict:
                 b = bounds["t_" + source]
                 why = f"t_{source} = {b.value:g} (boundary {b.id}) admits {source} nowhere under {admission} admission"
                 named = "sources" in params or "datasets" in params or any(
-                    source in (params.get(w) or {}) for w in ("source_weights", "loss_weights"))
+                    isinstance(params.get(w), dict) and source in params[w] for w in ("source_weights", "loss_weights"))
                 if named:
                     raise ParamError(f"{why}: train without it (leave params.sources out, or give sources "
                                      f"without {source!r})")

@@ -233,3 +233,5 @@ def test_a_boundary_at_the_end_of_the_axis_leaves_its_source_out_of_an_e4p_run(a
                   {"loss_weights": {"pm": 0.5}}):
         r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p", **named}})
         assert r.status_code == 422 and "admits pm nowhere under e4p admission: train without it" in r.text, r.text
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p", "loss_weights": 5}})
+    assert r.status_code == 422 and "loss_weights" in r.text  # not a mapping: said as before, not a 500
