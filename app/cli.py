@@ -58,18 +58,15 @@ def _upgrade(settings) -> None:
         print(f"e4p: cannot use the data folder {settings.data_dir} (E4P_DATA_DIR): {e.strerror or e}"
               + (f": {e.filename}" if e.filename else ""), file=sys.stderr)
         raise typer.Exit(1) from None
+    shown = settings.db_url  # as given where it does not parse, else without its password
     try:
         url = make_url(settings.db_url)
+        shown = url.render_as_string(hide_password=True)
         if url.get_backend_name() not in ("sqlite", "postgresql"):
             raise ArgumentError(f"e4p runs on SQLite or PostgreSQL (postgresql+psycopg://user@host/db), "
                                 f"not {url.get_backend_name()}")
         upgrade(settings)
     except (ArgumentError, DBAPIError, NoSuchModuleError) as e:
-        shown = settings.db_url
-        try:
-            shown = make_url(settings.db_url).render_as_string(hide_password=True)
-        except ArgumentError:
-            pass
         reason = " ".join(str(getattr(e, "orig", None) or e).split("\n")[0].split())
         print(f"e4p: cannot use the database {shown} (E4P_DATABASE_URL): {reason}", file=sys.stderr)
         raise typer.Exit(1) from None

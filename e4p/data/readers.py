@@ -589,7 +589,8 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     with open_batches(path, keys, workdir=workdir, max_unpacked_bytes=max_unpacked_bytes, label=label,
                       task_index=task_index, default_task_index=default_task_index) as opened:
         fmt, feats, task, fps = opened.format, opened.features, opened.has_task, opened.fps
-        numbered = task or task_index is not None or default_task_index is not None
+        applied = task_index if task_index is not None or task else default_task_index
+        numbered = task or applied is not None  # the context's last value is a task
         for b in opened.batches:
             v.check(b)
             if numbered and len(b.episode):
@@ -611,7 +612,6 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     if fps is None and timed:
         fps, why = rate.fps()
         notes += [why] if why else []
-    applied = task_index if task_index is not None or task else default_task_index
     lengths = np.asarray(list(v.lengths.values()))
     # every episode's last H − 1 chunks run past its end, padded with its final action
     padded = len(lengths) * (horizon - 1) / v.n_frames
@@ -622,7 +622,7 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
-        has_task_index=task or applied is not None, task_index=applied, fps=fps, notes=notes,
+        has_task_index=numbered, task_index=applied, fps=fps, notes=notes,
         tasks=[{"task_index": t, "task": opened.task_names.get(t), "episodes": len(task_episodes[t])}
                for t in sorted(task_episodes)[:LISTED_TASKS]], n_tasks=len(task_episodes))
     frames = None
