@@ -1,10 +1,10 @@
 """Peak memory of a job's data path: reading chunks, diagnose_pm, and train_policy's set-up.
 
-A source's chunks are H times its frames (every frame starts a chunk of H actions), so
-what a job holds beyond them is what limits the dataset a worker machine can take.
-Each phase runs in a fresh process on the same Parquet files (d = 10 action and
+A source's chunks written out are H times its frames (every frame starts a chunk of H
+actions), so what a job holds of them is what limits the dataset a worker machine can
+take. Each phase runs in a fresh process on the same Parquet files (d = 10 action and
 context values, 600-frame episodes, H = 50) and prints its peak RSS against the bytes
-of the chunks it holds. `--code DIR` runs the phases on another checkout's e4p (a
+of the chunks written out (which a job reads from the frames, a batch at a time). `--code DIR` runs the phases on another checkout's e4p (a
 `git worktree` of an earlier commit) for a before/after comparison.
 
     .venv/bin/python bench/job_memory.py [--pm-episodes 600] [--pt-episodes 200] [--code DIR] [--quick]
@@ -39,7 +39,10 @@ elif phase == "train":
     from e4p.admission import AdmissionWindows
     from e4p.train import TrainConfig, train_policy
     train_policy({"pt": pt, "pm": pm}, AdmissionWindows.native(["pt", "pm"]), config=TrainConfig(steps=20))
-print(json.dumps({"chunk_bytes": pt.actions.nbytes + pm.actions.nbytes, "seconds": time.perf_counter() - t0,
+# the chunks' size written out, N·H·d float32 (read off the shape: an e4p whose chunks are views
+# of their frames would write them out to give .actions)
+size = lambda c: 4 * c.shape[0] * c.shape[1] * c.shape[2] if hasattr(c, "frames") else c.actions.nbytes
+print(json.dumps({"chunk_bytes": size(pt) + size(pm), "seconds": time.perf_counter() - t0,
                   "peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))
 """
 

@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from .batches import DeviceChunks
 from .data import Chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
@@ -119,7 +120,7 @@ def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_
     probe = np.sort(rng.choice(n_all, min(n_chunks, n_all), replace=False))
     partners = np.stack([partner_map(chunks.episode, rng)[probe] for _ in range(n_partner_maps)])  # [M, n]
     dev = torch.device(device) if device is not None else None
-    A = torch.from_numpy(chunks.actions)
+    A = DeviceChunks(chunks)  # on the CPU: each readout batch goes to `device`
     C = torch.from_numpy(chunks.context)
     grid = np.linspace(0.0, 1.0, n_flow_times)
     n = len(probe)

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .batches import DeviceChunks
 from .data import Chunks, Normalizer
 from .flow import interpolate
 from .nn import Progress, SinusoidalTime, default_device, mlp
@@ -145,8 +146,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     """
     if fit not in ("monotone", "raw"):
         raise ValueError("fit must be 'monotone' or 'raw'")
-    if pt.actions.shape[1:] != pm.actions.shape[1:]:
-        raise ValueError(f"pt chunks are {pt.actions.shape[1:]} but pm chunks are {pm.actions.shape[1:]}; "
+    if pt.shape[1:] != pm.shape[1:]:
+        raise ValueError(f"pt chunks are {pt.shape[1:]} but pm chunks are {pm.shape[1:]}; "
                          "both need the same horizon and action dimension")
     if not 0 < sigma < 0.5:
         raise ValueError("sigma must be in (0, 0.5)")
@@ -156,19 +157,19 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     torch.manual_seed(seed)
     dev = default_device(device)
 
-    a_pt, a_pm = pt.actions, pm.actions
+    f_pt, f_pm = pt.frames, pm.frames
     if normalize:
-        norm = Normalizer.fit(pt.actions[pt.mask])
-        a_pt, a_pm = norm.normalize(a_pt), norm.normalize(a_pm)
+        norm = Normalizer.fit(pt.frames, weights=pt.step_counts())
+        f_pt, f_pm = norm.normalize(f_pt), norm.normalize(f_pm)
     tr_pt, te_pt = _split_episodes(pt.episode, test_fraction, rng, "pt")
     tr_pm, te_pm = _split_episodes(pm.episode, test_fraction, rng, "pm")
 
-    X_pt, X_pm = torch.from_numpy(a_pt).to(dev), torch.from_numpy(a_pm).to(dev)
+    X_pt, X_pm = DeviceChunks(pt, f_pt, dev), DeviceChunks(pm, f_pm, dev)
     # early stopping on a validation split of the *training* episodes: at low t the
     # classifier can memorise individual chunks, which lowers its held-out AUC
     fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
     fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
-    model = TimeConditionedClassifier(a_pt.shape[2], hidden).to(dev)
+    model = TimeConditionedClassifier(pt.action_dim, hidden).to(dev)
     best_val = model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
                               batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
 
@@ -261,7 +262,7 @@ def scale_mismatch(pt: Chunks, pm: Chunks) -> str | None:
     separable up to pure noise: t_pm near 1 then says nothing of its precision. Read off
     the chunks' first actions, which are each frame once.
     """
-    a, b = pt.actions[:, 0].astype(np.float64), pm.actions[:, 0].astype(np.float64)
+    a, b = pt.first_actions().astype(np.float64), pm.first_actions().astype(np.float64)
     sd_pt, sd_pm = a.std(0), b.std(0)
     floor = 1e-6 * max(1.0, float(np.abs(a).max(initial=0)))  # a dimension constant in pt has no scale
     ratio = np.maximum(sd_pm, floor) / np.maximum(sd_pt, floor)

@@ -23,6 +23,7 @@ import torch
 import torch.distributed as dist
 
 from .admission import AdmissionWindows, TimeSampler, source_weights as normalise_weights
+from .batches import DeviceChunks
 from .data import Chunks, Normalizer
 from .flow import interpolate, target_velocity
 from .nn import default_device
@@ -100,7 +101,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
     empty = [s for s in sources if not len(sources[s])]
     if empty:
         raise ValueError(f"source(s) {empty} have no chunks")
-    shapes = {s: sources[s].actions.shape[1:] for s in names}
+    shapes = {s: sources[s].shape[1:] for s in names}
     if len(set(shapes.values())) != 1:
         raise ValueError(f"sources disagree on chunk shape (horizon, action dim): {shapes}")
     ctx_dims = {s: sources[s].context_dim for s in names}
@@ -113,7 +114,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
     dev = default_device(device)
 
     pt = sources["pt"]
-    norm = Normalizer.fit(pt.actions[pt.mask])
+    norm = Normalizer.fit(pt.frames, weights=pt.step_counts())
     ctx_norm = Normalizer.fit(pt.context) if pt.context_dim else Normalizer.identity(0)
     H, d = shapes["pt"]
     pc = policy_config or PolicyConfig(horizon=H, action_dim=d, context_dim=ctx_dims["pt"])
@@ -123,15 +124,11 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
     ema.load_state_dict(policy.state_dict())
     ema.requires_grad_(False)
 
-    # all sources in one tensor; an example of source s is offset[s] + U{0..size[s]-1}
-    A = np.empty((sum(len(sources[s]) for s in names), H, d), np.float32)  # normalised in place: no copies
-    at = 0
-    for s in names:
-        norm.normalize(sources[s].actions, out=A[at:at + len(sources[s])])
-        at += len(sources[s])
-    A = torch.from_numpy(A).to(dev)
-    C = torch.from_numpy(np.concatenate([sources[s].context for s in names])).to(dev)
-    M = torch.from_numpy(np.concatenate([sources[s].mask for s in names])).to(dev)
+    # all sources in one set, read from their normalised frames; an example of source s is
+    # offset[s] + U{0..size[s]-1}
+    joined = Chunks.concat([sources[s] for s in names])
+    A = DeviceChunks(joined, norm.normalize(joined.frames), dev)
+    C = torch.from_numpy(joined.context).to(dev)
     sizes = torch.tensor([len(sources[s]) for s in names])
     offsets = torch.cumsum(sizes, 0) - sizes
     pi_t = torch.tensor([pi[s] for s in names])
@@ -202,7 +199,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
                                minlength=len(names) * config.hist_bins).reshape(len(names), -1)
         t_lo.scatter_reduce_(0, src, t, "amin")
         t_hi.scatter_reduce_(0, src, t, "amax")
-        a, c, m = A[idx], C[idx], M[idx]
+        a, c, m = A[idx], C[idx], A.mask(idx)
         noise = torch.randn(a.shape, generator=gen).to(dev)
         t = t.to(dev)
         v = model(interpolate(a, noise, t), c, t)
@@ -244,11 +241,12 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
 
 def _fixed_val_batch(val: Chunks, norm: Normalizer, seed: int, dev, n: int = 2048):
     g = torch.Generator().manual_seed(seed + 7919)
-    idx = torch.randperm(len(val), generator=g)[:n]
-    a = torch.from_numpy(norm.normalize(val.actions))[idx].to(dev)
+    idx = torch.randperm(len(val), generator=g)[:n].numpy()
+    part = val.subset(idx)
+    a = torch.from_numpy(norm.normalize(part.actions)).to(dev)
     noise = torch.randn(a.shape, generator=g).to(dev)
     t = torch.rand(len(a), generator=g).to(dev)
-    return a, torch.from_numpy(val.context)[idx].to(dev), torch.from_numpy(val.mask)[idx].to(dev), noise, t
+    return a, torch.from_numpy(part.context).to(dev), torch.from_numpy(part.mask).to(dev), noise, t
 
 
 @torch.no_grad()
@@ -264,9 +262,10 @@ def action_error(policy: FlowPolicy, chunks: Chunks, *, steps: int = 10, seed: i
     """Offline evaluation: error of sampled chunks against held-out demonstrations (raw units)."""
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(chunks), min(n, len(chunks)), replace=False)
-    pred = policy.sample(chunks.context[idx], steps=steps, seed=seed)
-    err = ((pred - chunks.actions[idx]) ** 2).mean(-1)
-    m = chunks.mask[idx]
+    part = chunks.subset(idx)
+    pred = policy.sample(part.context, steps=steps, seed=seed)
+    actions, m = part.actions, part.mask
+    err = ((pred - actions) ** 2).mean(-1)
     mse = float((err * m).sum() / m.sum())
-    first = float(np.sqrt(((pred[:, 0] - chunks.actions[idx, 0]) ** 2).sum(-1)).mean())
+    first = float(np.sqrt(((pred[:, 0] - actions[:, 0]) ** 2).sum(-1)).mean())
     return {"action_mse": mse, "first_action_l2": first, "n_chunks": int(len(idx))}

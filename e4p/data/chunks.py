@@ -61,109 +61,162 @@ class Frames:
 
 @dataclass(frozen=True)
 class Chunks:
-    """Action chunks of horizon H, each with the context of its first frame.
+    """Action chunks of horizon H, each with the context of its first frame, held as views
+    into their frames: chunk n's step h is row `start[n] + min(h, length[n] − 1)` of `frames`.
 
-    `mask[n, h]` is False where the chunk ran past its episode's end and the
-    action was padded by repeating the episode's final action, as LeRobot's
-    `delta_timestamps` loader does.
+    A chunk starts at every frame, so its actions written out are H times the frames'
+    size (21 GB for a 1 GiB dataset at H = 50); a job gathers them a batch at a time
+    instead (`rows`, `take`, `e4p.batches.DeviceChunks`). `length[n]` counts the steps
+    inside the chunk's episode; past its end the final action repeats and `mask` is
+    False, as LeRobot's `delta_timestamps` loader pads.
     """
 
-    actions: np.ndarray  # [N, H, d] float32
+    frames: np.ndarray  # [T, d] float32, the actions the chunks are read from
+    start: np.ndarray  # [N] int64, each chunk's first row of `frames`
+    length: np.ndarray  # [N] int64 in 1..H, its steps before its episode ends
+    horizon: int
     context: np.ndarray  # [N, k] float32
     episode: np.ndarray  # [N] int64
-    mask: np.ndarray  # [N, H] bool
 
     def __post_init__(self) -> None:
-        if self.actions.ndim != 3:
-            raise ValueError(f"actions must be [N, H, d], got shape {self.actions.shape}")
-        n, h, _ = self.actions.shape
-        if self.context.shape[0] != n or self.episode.shape != (n,) or self.mask.shape != (n, h):
+        if self.frames.ndim != 2:
+            raise ValueError(f"frames must be [T, d], got shape {self.frames.shape}")
+        if self.horizon < 1:
+            raise ValueError("horizon must be at least 1")
+        n = len(self.start)
+        if self.length.shape != (n,) or self.context.ndim != 2 or len(self.context) != n or self.episode.shape != (n,):
             raise ValueError(
-                f"chunk arrays disagree: actions {self.actions.shape}, context {self.context.shape}, "
-                f"episode {self.episode.shape}, mask {self.mask.shape}"
+                f"chunk arrays disagree: start {self.start.shape}, length {self.length.shape}, "
+                f"context {self.context.shape}, episode {self.episode.shape}"
             )
+        if n and (self.length.min() < 1 or self.length.max() > self.horizon or self.start.min() < 0
+                  or (self.start + self.length).max() > len(self.frames)):
+            raise ValueError("a chunk's steps run outside its frames, or it has none, or more than the horizon")
 
     @classmethod
     def from_arrays(cls, actions, context=None, episode=None, mask=None) -> "Chunks":
-        """Build chunks from numpy-like arrays; missing context is empty, missing
-        episode ids make every chunk its own episode, missing mask is all valid."""
+        """Build chunks from a numpy-like [N, H, d] array of their actions; missing context
+        is empty, missing episode ids make every chunk its own episode. A `mask` [N, H] is
+        each chunk's valid steps followed by its padding (missing: all valid); a padded
+        step reads as the chunk's last valid action, as `make_chunks` pads."""
         actions = np.asarray(actions, dtype=np.float32)
-        n, h = actions.shape[:2]
+        if actions.ndim != 3:
+            raise ValueError(f"actions must be [N, H, d], got shape {actions.shape}")
+        n, h, d = actions.shape
         context = np.zeros((n, 0), np.float32) if context is None else np.asarray(context, np.float32)
         if context.ndim == 1:
             context = context[:, None]
         episode = np.arange(n, dtype=np.int64) if episode is None else np.asarray(episode, np.int64)
-        mask = np.ones((n, h), bool) if mask is None else np.asarray(mask, bool)
-        return cls(actions, context, episode, mask)
+        length = np.full(n, h, np.int64)
+        if mask is not None:
+            mask = np.asarray(mask, bool)
+            length = mask.sum(1).astype(np.int64)
+            if mask.shape != (n, h) or not (mask == (np.arange(h) < length[:, None])).all():
+                raise ValueError("each chunk's mask must be its valid steps, then its padding")
+        return cls(np.ascontiguousarray(actions.reshape(n * h, d)), np.arange(n, dtype=np.int64) * h, length, h,
+                   context, episode)
 
     def __len__(self) -> int:
-        return len(self.actions)
-
-    @property
-    def horizon(self) -> int:
-        return self.actions.shape[1]
+        return len(self.start)
 
     @property
     def action_dim(self) -> int:
-        return self.actions.shape[2]
+        return self.frames.shape[1]
 
     @property
     def context_dim(self) -> int:
         return self.context.shape[1]
 
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(N, H, d): the chunks' actions as `actions` would write them out."""
+        return len(self), self.horizon, self.action_dim
+
+    def rows(self, index=None) -> np.ndarray:
+        """[n, H] rows of `frames` that chunks `index` (all by default) read."""
+        start, length = (self.start, self.length) if index is None else (self.start[index], self.length[index])
+        return start[:, None] + np.minimum(np.arange(self.horizon), length[:, None] - 1)
+
+    def take(self, index) -> np.ndarray:
+        """The [n, H, d] actions of chunks `index`, written out."""
+        return self.frames[self.rows(np.asarray(index))]
+
+    @property
+    def actions(self) -> np.ndarray:
+        """All the chunks' actions written out, [N, H, d]: H times the frames' size, so for
+        small sets; a job takes what it needs (`take`, `subset`)."""
+        return self.frames[self.rows()]
+
+    @property
+    def mask(self) -> np.ndarray:
+        """[N, H] bool: False where a chunk's step is past its episode's end."""
+        return np.arange(self.horizon) < self.length[:, None]
+
+    def first_actions(self) -> np.ndarray:
+        """[N, d] each chunk's first action (every frame once, with stride 1)."""
+        return self.frames[self.start]
+
+    def step_counts(self) -> np.ndarray:
+        """[T] how many chunks' valid steps read each frame: what `actions[mask]` holds of
+        each, so statistics over it can be taken from the frames with these weights."""
+        n = len(self.frames) + 1
+        edges = np.bincount(self.start, minlength=n) - np.bincount(self.start + self.length, minlength=n)
+        return np.cumsum(edges[:-1])
+
     def subset(self, index) -> "Chunks":
+        """Chunks `index`, sharing these frames (no copy of them)."""
         index = np.asarray(index)
-        return Chunks(self.actions[index], self.context[index], self.episode[index], self.mask[index])
+        return Chunks(self.frames, self.start[index], self.length[index], self.horizon, self.context[index],
+                      self.episode[index])
 
     def select_episodes(self, episode_ids) -> "Chunks":
         return self.subset(np.flatnonzero(np.isin(self.episode, np.asarray(episode_ids))))
 
-    def with_actions(self, actions: np.ndarray) -> "Chunks":
-        return Chunks(np.asarray(actions, np.float32), self.context, self.episode, self.mask)
+    def with_frames(self, frames: np.ndarray) -> "Chunks":
+        """The same chunks read from other frames of the same rows (normalised ones, say)."""
+        frames = np.asarray(frames, np.float32)
+        if frames.shape[0] != self.frames.shape[0]:
+            raise ValueError(f"{len(frames)} frames for chunks read from {len(self.frames)}")
+        return Chunks(frames, self.start, self.length, self.horizon, self.context, self.episode)
 
     @staticmethod
     def concat(parts: list["Chunks"]) -> "Chunks":
-        """Concatenate chunk sets; episode ids are offset so that they stay distinct."""
-        out, offset = [], 0
+        """Concatenate chunk sets of one horizon; episode ids are offset so that they stay distinct."""
+        if len({p.horizon for p in parts}) > 1:
+            raise ValueError(f"chunks of different horizons: {sorted({p.horizon for p in parts})}")
+        out, offset, starts, row = [], 0, [], 0
         for p in parts:
             out.append(p.episode - p.episode.min() + offset if len(p) else p.episode)
             offset = (out[-1].max() + 1) if len(p) else offset
+            starts.append(p.start + row)
+            row += len(p.frames)
         return Chunks(
-            np.concatenate([p.actions for p in parts]),
+            np.concatenate([p.frames for p in parts]),
+            np.concatenate(starts),
+            np.concatenate([p.length for p in parts]),
+            parts[0].horizon,
             np.concatenate([p.context for p in parts]),
             np.concatenate(out),
-            np.concatenate([p.mask for p in parts]),
         )
 
 
 def make_chunks(frames: Frames, horizon: int, stride: int = 1) -> Chunks:
-    """Chunks starting at every `stride`-th frame of every episode.
+    """Chunks starting at every `stride`-th frame of every episode, read from its frames.
 
     The chunk starting at frame i holds actions i..i+H-1 of the same episode;
     past the episode's end the final action repeats and the mask is False.
-    The chunks are H times the frames' size, so they are written in place, an
-    episode at a time: gathered per episode and concatenated, a dataset's
-    chunks took 3.2 times their own size at the peak.
     """
     if horizon < 1:
         raise ValueError("horizon must be at least 1")
-    bounds = frames.episode_bounds()
-    n = sum(len(range(0, stop - start, stride)) for _, start, stop in bounds)
-    d, k = frames.actions.shape[1], frames.context.shape[1]
-    actions = np.empty((n, horizon, d), np.float32)
-    context = np.empty((n, k), np.float32)
-    episode = np.empty(n, np.int64)
-    mask = np.empty((n, horizon), bool)
-    steps = np.arange(horizon)
-    at = 0
-    for ep, start, stop in bounds:
-        length = stop - start
-        begin = np.arange(0, length, stride)
-        idx = begin[:, None] + steps[None, :]
-        rows = slice(at, at + len(begin))
-        mask[rows] = idx < length
-        actions[rows] = frames.actions[np.minimum(idx, length - 1) + start]
-        context[rows] = frames.context[start + begin]
-        episode[rows] = ep
-        at += len(begin)
-    return Chunks(actions, context, episode, mask)
+    if stride < 1:
+        raise ValueError("stride must be at least 1")
+    starts, lengths = [], []
+    for _, lo, hi in frames.episode_bounds():
+        begin = np.arange(lo, hi, stride, dtype=np.int64)
+        starts.append(begin)
+        lengths.append(np.minimum(hi - begin, horizon))
+    start = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+    length = np.concatenate(lengths) if lengths else np.zeros(0, np.int64)
+    actions = np.ascontiguousarray(frames.actions, np.float32)
+    return Chunks(actions, start, length, horizon, np.ascontiguousarray(frames.context[start], np.float32),
+                  frames.episode[start].astype(np.int64))

@@ -30,22 +30,35 @@ class Normalizer:
             raise ValueError(f"unknown normalisation mode {self.mode!r}: use 'meanstd' or 'quantile'")
 
     @classmethod
-    def fit(cls, values: np.ndarray, mode: str = "meanstd", *, quantile_rows: int = 1_000_000,
-            seed: int = 0) -> "Normalizer":
+    def fit(cls, values: np.ndarray, mode: str = "meanstd", *, weights: np.ndarray | None = None,
+            quantile_rows: int = 1_000_000, seed: int = 0) -> "Normalizer":
         """Statistics over all leading axes of `values` ([..., d]).
 
+        With `weights` (whole numbers, one per row) row i counts weights[i] times: the
+        statistics of `np.repeat(values, weights, 0)` without writing it out. A source's
+        chunk steps are its frames, each read by up to H chunks (`Chunks.step_counts`).
         Mean and std use every row; the q01/q99 quantiles (a sort) use at most
         `quantile_rows` rows drawn at random, which pins them to ~1e-4 in
         probability at a fraction of the cost on large datasets.
         """
         flat = np.asarray(values).reshape(-1, np.shape(values)[-1])
-        if len(flat) == 0:
+        w = None if weights is None else np.asarray(weights, np.int64).reshape(-1)
+        if w is not None and (len(w) != len(flat) or (len(w) and w.min() < 0)):
+            raise ValueError(f"weights must be {len(flat)} counts of at least 0, one per row")
+        count = len(flat) if w is None else int(w.sum())
+        if count == 0:
             raise ValueError("cannot fit normalisation statistics on no data")
-        sample = flat
-        if len(flat) > quantile_rows:
-            sample = flat[np.random.default_rng(seed).choice(len(flat), quantile_rows, replace=False)]
+        if count > quantile_rows:
+            pick = np.random.default_rng(seed).choice(count, quantile_rows, replace=False)
+            sample = flat[pick if w is None else np.searchsorted(np.cumsum(w), pick, side="right")]
+        else:
+            sample = flat if w is None else np.repeat(flat, w, 0)
         q01, q99 = np.quantile(sample.astype(np.float64), [0.01, 0.99], axis=0)
-        return cls(flat.mean(0, dtype=np.float64), flat.std(0, dtype=np.float64), q01, q99, mode, len(flat))
+        if w is None:
+            mean, std = flat.mean(0, dtype=np.float64), flat.std(0, dtype=np.float64)
+        else:
+            mean, std = _weighted_mean_std(flat, w, count)
+        return cls(mean, std, q01, q99, mode, count)
 
     @classmethod
     def identity(cls, dim: int) -> "Normalizer":
@@ -101,6 +114,19 @@ def _blockwise(x: np.ndarray, out: np.ndarray | None, fn) -> np.ndarray:
     for lo in range(0, len(rows), _BLOCK_ROWS):
         dst[lo:lo + _BLOCK_ROWS] = fn(rows[lo:lo + _BLOCK_ROWS])
     return out
+
+
+def _weighted_mean_std(x: np.ndarray, w: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column float64 mean and std of x's rows, row i counted w[i] times; two passes, in blocks."""
+    total = np.zeros(x.shape[1])
+    for lo in range(0, len(x), _BLOCK_ROWS):
+        total += w[lo:lo + _BLOCK_ROWS] @ x[lo:lo + _BLOCK_ROWS].astype(np.float64)
+    mean = total / count
+    m2 = np.zeros(x.shape[1])
+    for lo in range(0, len(x), _BLOCK_ROWS):
+        c = x[lo:lo + _BLOCK_ROWS] - mean
+        m2 += w[lo:lo + _BLOCK_ROWS] @ (c * c)
+    return mean, np.sqrt(m2 / count)
 
 
 # Rows folded side by side before a column reduction: numpy reduces a C-ordered

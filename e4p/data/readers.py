@@ -646,6 +646,6 @@ def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, *,
     tasks = list(task_index) if task_index is not None else [None] * len(paths)
     if len(tasks) != len(paths):
         raise ValueError(f"{len(paths)} paths but {len(tasks)} task indices")
-    # the frames joined, then chunked once: joining chunks would copy H times as much
+    # the frames joined, then chunked once (each chunk a view of its rows)
     return make_chunks(Frames.concat([read_frames(p, keys, horizon=horizon, task_index=t, **kw)
                                       for p, t in zip(paths, tasks)]), horizon)

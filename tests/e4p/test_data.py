@@ -377,6 +377,79 @@ def test_chunks_pad_with_last_action_and_mask(frames):
     assert c.mask[:17].all()
 
 
+def written_out(frames, horizon, stride=1):
+    """Chunks as the definition writes them: chunk i is actions i..i+H-1 of its episode, the
+    final action repeated past its end (masked), one chunk every `stride` frames."""
+    acts, masks = [], []
+    for _, lo, hi in frames.episode_bounds():
+        for i in range(lo, hi, stride):
+            steps = np.arange(i, i + horizon)
+            acts.append(frames.actions[np.minimum(steps, hi - 1)])
+            masks.append(steps < hi)
+    return np.stack(acts), np.stack(masks)
+
+
+@pytest.mark.parametrize("horizon,stride", [(1, 1), (4, 1), (7, 3), (40, 1)])
+def test_chunks_read_from_the_frames_are_the_chunks_written_out(frames, horizon, stride):
+    c = make_chunks(frames, horizon, stride)
+    want_a, want_m = written_out(frames, horizon, stride)
+    np.testing.assert_array_equal(c.actions, want_a)
+    np.testing.assert_array_equal(c.mask, want_m)
+    assert c.shape == want_a.shape
+    # a job's chunks hold their frames once, not H times: the dataset's own action array
+    assert np.shares_memory(c.frames, frames.actions) and c.frames.nbytes == frames.actions.nbytes
+    some = np.array([len(c) - 1, 0, 5, 5])
+    np.testing.assert_array_equal(c.take(some), want_a[some])
+    sub = c.subset(some)
+    assert sub.frames is c.frames
+    np.testing.assert_array_equal(sub.actions, want_a[some])
+    np.testing.assert_array_equal(sub.mask, want_m[some])
+    # each frame counted once per valid chunk step that reads it
+    np.testing.assert_array_equal(c.step_counts(), np.bincount(c.rows()[c.mask], minlength=len(c.frames)))
+
+
+def test_chunks_from_arrays_keep_their_actions_and_take_only_a_padding_mask():
+    a = np.random.default_rng(0).normal(size=(5, 3, 2)).astype(np.float32)
+    c = Chunks.from_arrays(a)
+    np.testing.assert_array_equal(c.actions, a)
+    mask = np.array([[1, 1, 1], [1, 1, 0], [1, 0, 0], [1, 1, 1], [1, 1, 0]], bool)
+    c = Chunks.from_arrays(a, mask=mask)
+    np.testing.assert_array_equal(c.mask, mask)
+    np.testing.assert_array_equal(c.actions[1], a[1, [0, 1, 1]])  # padded with its last valid action
+    with pytest.raises(ValueError, match="valid steps, then its padding"):
+        Chunks.from_arrays(a, mask=np.array([[1, 0, 1]] * 5, bool))
+
+
+@pytest.mark.parametrize("quantile_rows", [1_000_000, 50])
+def test_a_weighted_fit_is_the_fit_of_the_rows_repeated(quantile_rows):
+    rng = np.random.default_rng(3)
+    x = (rng.normal(size=(300, 4)) * [1, 10, 0.1, 1] + [0, 1e3, 0, -5]).astype(np.float32)
+    w = rng.integers(0, 6, 300)
+    got = Normalizer.fit(x, weights=w, quantile_rows=quantile_rows, seed=1)
+    want = Normalizer.fit(np.repeat(x, w, 0), quantile_rows=quantile_rows, seed=1)
+    assert got.count == want.count == w.sum()
+    np.testing.assert_array_equal(got.q01, want.q01)  # the same rows drawn, then the same sort
+    np.testing.assert_array_equal(got.q99, want.q99)
+    np.testing.assert_allclose(got.mean, want.mean, rtol=1e-12)
+    np.testing.assert_allclose(got.std, want.std, rtol=1e-9)
+    with pytest.raises(ValueError, match="one per row"):
+        Normalizer.fit(x, weights=w[:-1])
+
+
+def test_chunks_on_a_device_gather_the_chunks_written_out(frames):
+    import torch
+
+    from e4p.batches import DeviceChunks
+
+    c = make_chunks(frames, 6)
+    on = DeviceChunks(c)
+    idx = torch.tensor([0, 19, 20, len(c) - 1, 19])
+    np.testing.assert_array_equal(on[idx].numpy(), c.actions[idx.numpy()])
+    np.testing.assert_array_equal(on.mask(idx).numpy(), c.mask[idx.numpy()])
+    doubled = DeviceChunks(c, c.frames * 2)
+    np.testing.assert_array_equal(doubled[idx].numpy(), 2 * c.actions[idx.numpy()])
+
+
 def test_chunks_concat_keeps_episodes_distinct():
     a = Chunks.from_arrays(np.zeros((4, 2, 1)), episode=[0, 0, 1, 1])
     b = Chunks.from_arrays(np.ones((2, 2, 1)), episode=[0, 1])

@@ -105,8 +105,8 @@ def test_pm_on_another_scale_is_named_as_a_units_or_frame_mistake():
     imprecise = gaussian_chunks(30, 10, 2, 3, 1.5, seed=10)  # noisier: what pm is
     res = diagnose_pm(pt, imprecise, seed=0, n_bootstrap=20, steps=200)
     assert not any("another scale" in w for w in res.warnings)
-    mm = imprecise.with_actions(imprecise.actions * np.array([1000.0, 1.0, 1.0], np.float32))  # dim 0 in mm
-    mm = mm.with_actions(mm.actions + np.array([0.0, 0.0, 25.0], np.float32))  # dim 2 in another frame
+    mm = imprecise.with_frames(imprecise.frames * np.array([1000.0, 1.0, 1.0], np.float32))  # dim 0 in mm
+    mm = mm.with_frames(mm.frames + np.array([0.0, 0.0, 25.0], np.float32))  # dim 2 in another frame
     res = diagnose_pm(pt, mm, seed=0, n_bootstrap=20, steps=200)
     [said] = [w for w in res.warnings if "another scale" in w]
     assert re.match(r"pm's raw action dimension\(s\) 0 \(spread ×1\.\d+e\+03, mean [\d.]+ pt standard deviations "

@@ -57,7 +57,7 @@ def run(ctx) -> dict:
     ctx.check()
     pt = load_chunks(ctx, project, pt_ids)
     # the probe works in the policy's own (pt-normalised) action space
-    chunks = pt.with_actions(policy.normalizer.normalize(pt.actions))
+    chunks = pt.with_frames(policy.normalizer.normalize(pt.frames))
     res = diagnose_tm(policy.velocity, chunks, n_chunks=p["n_chunks"], n_partner_maps=p["n_partner_maps"],
                       n_flow_times=p["n_flow_times"], seed=p["seed"], n_bootstrap=p["n_bootstrap"],
                       progress=progress_hook(ctx, lo, 0.98))
