@@ -142,7 +142,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     four exact Gaussian cases × 3 seeds (`bench/diagnose.py --fit-accuracy`):
     mean |t_pm − exact| 0.0054 monotone vs 0.0055 raw, never worse in any case,
     so monotone is the default; `fit="raw"` reads the raw curve instead. Both
-    values are reported (`t_pm_monotone`, `t_pm_raw`).
+    values are reported (`t_pm_monotone`, `t_pm_raw`). `max_eval_chunks` caps, half
+    from each source, both the held-out evaluation and the classifier's validation draw.
     """
     if fit not in ("monotone", "raw"):
         raise ValueError("fit must be 'monotone' or 'raw'")
@@ -169,8 +170,11 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # classifier can memorise individual chunks, which lowers its held-out AUC
     fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
     fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
+    # the validation draw is noised once and kept, so it is capped as the held-out set is: at
+    # 15 % of the training chunks it was the one set a job held at H times its frames' size
+    val_pt, val_pm = _cap(tr_pt[val_pt], max_eval_chunks // 2, rng), _cap(tr_pm[val_pm], max_eval_chunks // 2, rng)
     model = TimeConditionedClassifier(pt.action_dim, hidden).to(dev)
-    best_val = model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], tr_pt[val_pt], tr_pm[val_pm], steps=steps,
+    best_val = model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], val_pt, val_pm, steps=steps,
                               batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
 
     # held-out evaluation: a fixed subsample (for cost), several noise draws per grid point

@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 
 from e4p.data import Chunks
-from e4p.separability import diagnose_pm
+from e4p.separability import TimeConditionedClassifier, diagnose_pm
 
 from ..helpers import gaussian_chunks
 
@@ -126,3 +126,21 @@ def test_a_t_pm_that_its_held_out_episodes_cannot_place_says_so():
     assert hi - lo >= 0.5
     assert any(f"interval [{lo:.2f}, {hi:.2f}]" in w and f"{res.n_episodes['pm_test']} held-out pm episodes" in w
                for w in res.warnings), res.warnings
+
+
+def test_the_classifier_validation_draw_is_capped_as_the_held_out_set(monkeypatch):
+    # the validation draw is held noised for the whole training: uncapped, 15 % of the training
+    # chunks at H times their frames' size was what a large dataset's job held
+    seen = {}
+    train_on = TimeConditionedClassifier.train_on
+
+    def spy(self, X0, X1, fit0, fit1, val0, val1, **kw):
+        seen["val"], seen["fit"] = (len(val0), len(val1)), (set(fit0.tolist()), set(fit1.tolist()))
+        seen["val_idx"] = (set(val0.tolist()), set(val1.tolist()))
+        return train_on(self, X0, X1, fit0, fit1, val0, val1, **kw)
+
+    monkeypatch.setattr(TimeConditionedClassifier, "train_on", spy)
+    pt, pm = gaussian_chunks(60, 40, 2, 2, 1.0, seed=1), gaussian_chunks(60, 40, 2, 2, 1.3, seed=2)
+    diagnose_pm(pt, pm, max_eval_chunks=100, steps=20, n_bootstrap=5, n_flow_times=4)
+    assert seen["val"] == (50, 50)
+    assert not seen["val_idx"][0] & seen["fit"][0] and not seen["val_idx"][1] & seen["fit"][1]
