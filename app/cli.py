@@ -93,6 +93,29 @@ def _bootstrap(settings) -> None:
         print(f"e4p: removed {cleaned} leftover temporary file(s) of interrupted uploads", flush=True)
 
 
+def _check_data_folder(settings, who: str) -> None:
+    """Stop a process whose data folder does not hold the files its database lists: a worker on
+    another host with a folder of its own failed every job it claimed, jobs that a worker reading
+    the service's folder would have run (and a server there answered 500 for checkpoints)."""
+    from sqlalchemy import select
+
+    from .db import get_database
+    from .models import Dataset
+    from .storage import SHARED_DATA_FOLDER, BlobStore
+
+    try:
+        with get_database(settings.db_url).read() as s:
+            newest = s.execute(select(Dataset.id, Dataset.sha256).order_by(Dataset.id.desc()).limit(5)).all()
+    except Exception:  # the database away at start: a worker waits for it, and there is nothing to compare
+        return
+    store = BlobStore(settings)
+    if newest and not any(store.path_for(sha).exists() for _, sha in newest):
+        ids = ", ".join(str(i) for i, _ in newest)
+        print(f"e4p: this {who}'s data folder {settings.data_dir} holds none of the files of the database's newest "
+              f"datasets ({ids}). {SHARED_DATA_FOLDER}", file=sys.stderr)
+        raise typer.Exit(1)
+
+
 def _listen(host: str, port: int) -> socket.socket:
     """The API's listening socket, bound before anything starts (uvicorn would bind it only
     after the workers started and the dashboard's address was printed)."""
@@ -156,6 +179,7 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, stop)
     _bootstrap(settings)
+    _check_data_folder(settings, "server")
     procs = None
     if workers > 0 and stop.signum is None:
         procs = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(workers)])
@@ -185,7 +209,9 @@ def worker(concurrency: Annotated[int, typer.Option(min=1, help="job processes")
     """Run job workers alone (any number, on any host sharing the database and data folder)."""
     from worker.runner import run_workers
 
-    _upgrade(get_settings())
+    settings = get_settings()
+    _upgrade(settings)
+    _check_data_folder(settings, "worker")
     run_workers(concurrency)
 
 

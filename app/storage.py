@@ -101,6 +101,12 @@ def run_folder(settings: Settings, run_id: int) -> Path:
     return settings.runs_dir / str(run_id)
 
 
+# what to do when a process's data folder lacks the files its database lists
+SHARED_DATA_FOLDER = ("Every process of one service reads the same data folder: a worker or server on another host "
+                      "needs the API's data folder mounted (shared storage, e.g. NFS) and E4P_DATA_DIR pointing at "
+                      "it; sharing the database is not enough.")
+
+
 class BlobStore:
     def __init__(self, settings: Settings):
         self.root = settings.blobs_dir / "sha256"

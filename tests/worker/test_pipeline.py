@@ -222,3 +222,42 @@ def test_a_diagnosis_that_read_its_data_before_an_upload_records_a_stale_boundar
             "steps": 100, "pm_dataset_ids": [2]}}).json()["id"], timeout=300)
         b = c.get("/projects/p/boundaries").json()["t_pm"]
         assert (b["job_id"], b["stale"], b["dataset_ids"]) == (named["id"], False, {"pt": [1], "pm": [2]})
+
+
+def test_a_worker_whose_data_folder_is_not_the_services_neither_starts_nor_takes_its_jobs(service, tmp_path):
+    # a worker "on another host": the service's database, a data folder of its own. It claimed
+    # jobs and failed each one on a missing file, jobs a worker reading the service's folder ran
+    import subprocess
+    import sys
+
+    from ..helpers import ROOT
+
+    service.start_server()
+    with service.client() as c:
+        _pt_only_project(c, tmp_path)
+        env = {**service.env, "E4P_DATA_DIR": str(tmp_path / "elsewhere"),
+               "E4P_DATABASE_URL": f"sqlite:///{service.data_dir / 'e4p.sqlite3'}"}
+        r = subprocess.run([sys.executable, "-m", "worker"], env=env, cwd=ROOT, capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert f"this worker's data folder {tmp_path / 'elsewhere'} holds none of the files" in r.stderr
+        assert "shared storage" in r.stderr and "Traceback" not in r.stderr
+        jid = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": 1}}).json()["id"]
+        assert c.get(f"/jobs/{jid}").json()["status"] == "queued"
+
+        # the service's own worker runs it; a file missing later (a folder that held only some of
+        # them) fails its job with what to do, not "no such file"
+        service.start_worker()
+        assert wait_job(c, jid)["status"] == "succeeded"
+        train, run = _train_past(c, 10, 120, steps=10)
+        assert wait_job(c, train)["status"] == "succeeded"
+        run = c.get(f"/runs/{run['id']}").json()
+        blob = service.data_dir / "blobs" / "sha256" / run["checkpoint_sha256"][:2] / run["checkpoint_sha256"]
+        blob.unlink()
+        r = c.get(f"/runs/{run['id']}/checkpoint")
+        assert r.status_code == 500 and "is not in this server's data folder" in r.json()["detail"], r.text
+        jid = c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": run["id"]}}).json()["id"]
+        job = wait_job(c, jid)
+        assert job["status"] == "failed" and job["attempts"] == 1, job
+        assert f"run {run['id']}'s checkpoint is not in this worker's data folder" in job["error"], job["error"]
+        assert c.get("/projects/p/datasets").status_code == 200  # the server answers on

@@ -6,7 +6,7 @@ from sqlalchemy import delete
 
 from app.boundaries import current
 from app.models import Boundary, Curve, Dataset, Project
-from app.storage import BlobStore
+from app.storage import SHARED_DATA_FOLDER, BlobStore
 from e4p.data import Chunks, Keys, read_chunks
 
 from ..kinds import source_dataset_ids
@@ -33,8 +33,17 @@ def load_dataset(ctx, dataset_id: int) -> tuple[Dataset, Project]:
         return ds, s.get(Project, ds.project_id)
 
 
+def stored(ctx, sha256: str, what: str):
+    """The path of a blob this job reads, or a JobFailed that says why it is not there."""
+    path = BlobStore(ctx.settings).path_for(sha256)
+    if not path.exists():
+        raise JobFailed(f"{what} is not in this worker's data folder ({ctx.settings.data_dir}), though the "
+                        f"database lists it. {SHARED_DATA_FOLDER}")
+    return path
+
+
 def blob_path(ctx, ds: Dataset):
-    return BlobStore(ctx.settings).path_for(ds.sha256)
+    return stored(ctx, ds.sha256, f"dataset {ds.id}'s file")
 
 
 def resolve_ids(ctx, project: Project, source: str, ids: list[int] | None) -> list[int]:
@@ -52,10 +61,9 @@ def resolve_ids(ctx, project: Project, source: str, ids: list[int] | None) -> li
 
 def dataset_files(ctx, ids: list[int]) -> tuple[list[str], list[int | None]]:
     """The datasets' blob paths, and the task each was given at upload (see e4p.data.open_batches)."""
-    store = BlobStore(ctx.settings)
     with ctx.db.read() as s:
         rows = [s.get(Dataset, i) for i in ids]
-    return [str(store.path_for(d.sha256)) for d in rows], [d.task_index for d in rows]
+    return [str(blob_path(ctx, d)) for d in rows], [d.task_index for d in rows]
 
 
 def load_chunks(ctx, project: Project, ids: list[int]) -> Chunks:

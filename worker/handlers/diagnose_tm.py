@@ -7,12 +7,11 @@ Without `run_id` it first trains the project's pt-only policy as a child run
 from __future__ import annotations
 
 from app.models import Run
-from app.storage import BlobStore
 from e4p.policy import FlowPolicy
 from e4p.reliance import diagnose_tm
 
 from ..runner import JobFailed
-from .common import already_read, load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis
+from .common import already_read, load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis, stored
 from .train import ensure_run, train_run
 
 
@@ -47,7 +46,7 @@ def run(ctx) -> dict:
         if run_row is None or run_row.checkpoint_sha256 is None:
             raise JobFailed(f"run {p['run_id']} has no checkpoint to probe")
         run_id = run_row.id
-        policy = FlowPolicy.load(BlobStore(ctx.settings).path_for(run_row.checkpoint_sha256))
+        policy = FlowPolicy.load(stored(ctx, run_row.checkpoint_sha256, f"run {run_id}'s checkpoint"))
         lo = 0.05
     else:
         ctx.progress(0.01, "training the pt-only policy to probe")

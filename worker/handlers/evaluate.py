@@ -5,13 +5,12 @@ simulated task (success rate)."""
 from __future__ import annotations
 
 from app.models import Run, iso, utcnow
-from app.storage import BlobStore
 from e4p.policy import FlowPolicy
 from e4p.train import action_error
 
 from ..runner import JobFailed
 from ..training import split_validation
-from .common import load_chunks, load_project
+from .common import load_chunks, load_project, stored
 
 
 def _offline(ctx, policy: FlowPolicy, p: dict, run: Run) -> dict:
@@ -54,7 +53,7 @@ def run(ctx) -> dict:
         row = s.get(Run, p["run_id"])
     if row is None or row.checkpoint_sha256 is None:
         raise JobFailed(f"run {p['run_id']} has no checkpoint to evaluate")
-    policy = FlowPolicy.load(BlobStore(ctx.settings).path_for(row.checkpoint_sha256))
+    policy = FlowPolicy.load(stored(ctx, row.checkpoint_sha256, f"run {row.id}'s checkpoint"))
     figures = _simulated(ctx, policy, p["simulator"]) if "simulator" in p else _offline(ctx, policy, p, row)
     figures["evaluated_at"] = iso(utcnow())
     with ctx.db.write() as s:
