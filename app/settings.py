@@ -59,6 +59,12 @@ class Settings(BaseSettings):
         return self.data_dir / "tmp"
 
     @property
+    def scratch_dir(self) -> Path:
+        """The job processes' scratch (an archive unpacked to be read), a folder each: apart from
+        tmp/, which the API empties when it starts, under a job of a worker still running."""
+        return self.data_dir / "scratch"
+
+    @property
     def uploads_dir(self) -> Path:
         return self.data_dir / "uploads"
 

@@ -25,7 +25,7 @@ from sqlalchemy.exc import OperationalError
 from app.db import get_database
 from app.settings import Settings, get_settings
 
-from .context import Heartbeat, JobContext, Stop
+from .context import Heartbeat, JobContext, Stop, clean_scratch
 from .queue import Queue
 from .registry import KINDS, load_plugins
 
@@ -109,6 +109,7 @@ def work(settings: Settings | None = None, *, worker_id: str | None = None, stop
     queue = Queue(db, settings.lease_seconds)
     worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
     stop = stop or threading.Event()
+    clean_scratch(settings.scratch_dir)
     kinds = sorted(KINDS)
     done = 0
     last_reap = 0.0

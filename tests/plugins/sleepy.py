@@ -38,3 +38,16 @@ def threads(ctx) -> dict:
 
 
 register(JobKind("threads", "tests.plugins.sleepy:threads", lambda session, project, params: {}))
+
+
+def scratch(ctx) -> dict:
+    """Hold a file in the job's scratch folder for params.seconds, as a reader holds an unpacked
+    archive; whether it was still there at the end."""
+    ctx.scratch.mkdir(parents=True, exist_ok=True)
+    held = ctx.scratch / "unpacked"
+    held.write_text("an archive's contents, while they are read")
+    run(ctx)
+    return {"kept": held.exists(), "folder": str(ctx.scratch)}
+
+
+register(JobKind("scratch", "tests.plugins.sleepy:scratch", _validate))

@@ -123,6 +123,36 @@ def test_a_dead_job_process_is_replaced_and_its_job_runs_again_at_once(tmp_path)
         svc.close()
 
 
+def test_a_restarted_api_leaves_a_running_jobs_unpacked_archive_and_a_dead_jobs_is_removed(service, tmp_path):
+    # the API empties tmp/ when it starts; the workers unpacked archives there, so restarting the
+    # API (docker compose's api, `e4p serve --workers 0` beside `e4p worker`) removed the files a
+    # running job was reading, and the job failed on a file that had vanished
+    import socket
+    import subprocess
+
+    scratch = service.data_dir / "scratch"
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    left = scratch / f"{socket.gethostname()}-{dead.pid}"  # a SIGKILLed job process's leftovers
+    left.mkdir(parents=True)
+    (left / "unpacked").write_text("x")
+    elsewhere = scratch / f"another-host-{dead.pid}"  # that host's to clean
+    elsewhere.mkdir()
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        service.start_worker()
+        r = c.post("/projects/p/jobs", json={"kind": "scratch", "params": {"seconds": 6}})
+        jid = r.json()["id"]
+        _wait_status(c, jid, "running")
+        assert not left.exists() and elsewhere.exists()
+        service.server.stop()
+        service.start_server(workers=0)  # the API starts again while the job holds its files
+        job = wait_job(c, jid, timeout=60)
+        assert job["status"] == "succeeded" and job["result"]["kept"] is True, job
+        assert Path(job["result"]["folder"]).parent == scratch
+
+
 def test_the_server_knows_which_worker_processes_are_alive(service):
     """What a station waiting on a queued job needs: is anything there to run it."""
     _alive_workers(service)

@@ -69,7 +69,7 @@ def dataset_files(ctx, ids: list[int]) -> tuple[list[str], list[int | None]]:
 def load_chunks(ctx, project: Project, ids: list[int]) -> Chunks:
     paths, tasks = dataset_files(ctx, ids)
     return read_chunks(paths, project_keys(project), project.action_horizon, task_index=tasks,
-                       workdir=ctx.settings.tmp_dir)
+                       workdir=ctx.scratch)
 
 
 def progress_hook(ctx, lo: float, hi: float):

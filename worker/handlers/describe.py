@@ -12,7 +12,7 @@ def run(ctx) -> dict:
     ds, project = load_dataset(ctx, ctx.params["dataset_id"])
     ctx.progress(0.1, f"reading dataset {ds.id} ({ds.size_bytes} bytes)")
     desc, _ = scan(blob_path(ctx, ds), project_keys(project), horizon=project.action_horizon,
-                   workdir=ctx.settings.tmp_dir, task_index=ds.task_index)
+                   workdir=ctx.scratch, task_index=ds.task_index)
     ctx.check()
     d = desc.to_dict()
     # idempotent: a re-run after a crash overwrites the same fields with the same values

@@ -51,7 +51,7 @@ def _spec(ctx, project, params: dict, run_dir: Path) -> dict:
             "source_weights": params.get("source_weights"), "loss_weights": params.get("loss_weights"),
             **{k: params[k] for k in ("steps", "batch_size", "lr", "seed", "time_law", "val_fraction",
                                       "checkpoint_every", "log_every")},
-            "checkpoint": str(run_dir / "train.ckpt"), "workdir": str(ctx.settings.tmp_dir),
+            "checkpoint": str(run_dir / "train.ckpt"), "workdir": str(ctx.scratch),
             "events": str(run_dir / "events.jsonl"), "stop_file": str(run_dir / "STOP"),
             "policy_out": str(run_dir / "policy.safetensors"), "result_out": str(run_dir / "result.json")}
 
