@@ -65,7 +65,7 @@ class Chunks:
     into their frames: chunk n's step h is row `start[n] + min(h, length[n] − 1)` of `frames`.
 
     A chunk starts at every frame, so its actions written out are H times the frames'
-    size (21 GB for a 1 GiB dataset at H = 50); a job gathers them a batch at a time
+    size (21 GB at H = 50 for bench/upload.py's 1 GiB file); a job gathers them a batch at a time
     instead (`rows`, `take`, `e4p.batches.DeviceChunks`). `length[n]` counts the steps
     inside the chunk's episode; past its end the final action repeats and `mask` is
     False, as LeRobot's `delta_timestamps` loader pads.
@@ -110,8 +110,10 @@ class Chunks:
         length = np.full(n, h, np.int64)
         if mask is not None:
             mask = np.asarray(mask, bool)
+            if mask.shape != (n, h):
+                raise ValueError(f"mask must be [N, H] = {(n, h)}, got shape {mask.shape}")
             length = mask.sum(1).astype(np.int64)
-            if mask.shape != (n, h) or not (mask == (np.arange(h) < length[:, None])).all():
+            if not (mask == (np.arange(h) < length[:, None])).all():
                 raise ValueError("each chunk's mask must be its valid steps, then its padding")
         return cls(np.ascontiguousarray(actions.reshape(n * h, d)), np.arange(n, dtype=np.int64) * h, length, h,
                    context, episode)

@@ -418,6 +418,8 @@ def test_chunks_from_arrays_keep_their_actions_and_take_only_a_padding_mask():
     np.testing.assert_array_equal(c.actions[1], a[1, [0, 1, 1]])  # padded with its last valid action
     with pytest.raises(ValueError, match="valid steps, then its padding"):
         Chunks.from_arrays(a, mask=np.array([[1, 0, 1]] * 5, bool))
+    with pytest.raises(ValueError, match=r"mask must be \[N, H\] = \(5, 3\), got shape \(5,\)"):
+        Chunks.from_arrays(a, mask=np.ones(5, bool))
 
 
 @pytest.mark.parametrize("quantile_rows", [1_000_000, 50])
