@@ -60,8 +60,8 @@ class Settings(BaseSettings):
 
     @property
     def scratch_dir(self) -> Path:
-        """The job processes' scratch (an archive unpacked to be read), a folder each: apart from
-        tmp/, which the API empties when it starts, under a job of a worker still running."""
+        """The job processes' scratch (an archive unpacked to be read), a folder each; kept apart
+        from tmp/, which the API empties when it starts, even while a worker's job reads from it."""
         return self.data_dir / "scratch"
 
     @property
