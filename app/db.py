@@ -15,6 +15,7 @@ from functools import lru_cache
 from typing import Iterator
 
 from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from .settings import Settings, get_settings
@@ -58,6 +59,7 @@ class Database:
         self.write_engine = make_engine(url, immediate=True) if self.sqlite else self.read_engine
         self._read = sessionmaker(self.read_engine, expire_on_commit=False)
         self._write = sessionmaker(self.write_engine, expire_on_commit=False)
+        self._prepared: dict = {}
 
     @contextmanager
     def read(self) -> Iterator[Session]:
@@ -82,10 +84,63 @@ class Database:
             key = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big", signed=True)
             session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": key})
 
+    def prepared_read(self, statement) -> "PreparedRead":
+        """`statement` compiled once for the read engine (see PreparedRead)."""
+        if (prepared := self._prepared.get(statement)) is None:
+            prepared = self._prepared[statement] = PreparedRead(self.read_engine, statement)
+        return prepared
+
     def dispose(self) -> None:
         self.read_engine.dispose()
         if self.write_engine is not self.read_engine:
             self.write_engine.dispose()
+
+
+class PreparedRead:
+    """One SELECT, compiled once for its engine's dialect and run on a pooled DBAPI connection.
+
+    For the job poll, most of the service's requests: SQLAlchemy's execution of an already
+    compiled statement (the connection's begin, the execution context, the result object) took
+    126 µs of a poll's 187 µs of CPU, and the query itself 27 µs. The columns are converted by
+    their own types' result processors (JSON text to dicts, SQLite's date strings to datetimes),
+    so a row reads as the same dict a Core `.mappings()` row gives. A SQLite read here is one
+    autocommit statement; on PostgreSQL the driver's implicit transaction is rolled back as the
+    connection goes back to the pool.
+    """
+
+    def __init__(self, engine: Engine, statement):
+        dialect = engine.dialect
+        compiled = statement.compile(dialect=dialect)
+        self.engine, self.sql = engine, str(compiled)
+        self.order = list(compiled.positiontup) if compiled.positional else None
+        # each parameter as its type binds it (a datetime as SQLite's stored text, say)
+        self.bind = {name: b.type.dialect_impl(dialect).bind_processor(dialect) for name, b in compiled.binds.items()}
+        self.columns = list(statement.selected_columns)
+        self.keys = [c.key for c in self.columns]
+        self.convert = None  # from the first cursor: a type's processor may depend on the driver's type code
+
+    def first(self, **params) -> dict | None:
+        """The first row as {column key: value}, or None; `params` by the statement's bind names."""
+        params = {k: (f(v) if (f := self.bind.get(k)) is not None else v) for k, v in params.items()}
+        args = tuple(params[name] for name in self.order) if self.order is not None else params
+        driver_error = self.engine.dialect.loaded_dbapi.Error
+        conn = self.engine.raw_connection()
+        try:
+            cursor = conn.cursor()
+            cursor.execute(self.sql, args)
+            row = cursor.fetchone()
+            if self.convert is None:
+                dialect = self.engine.dialect
+                self.convert = [c.type.dialect_impl(dialect).result_processor(dialect, d[1])
+                                for c, d in zip(self.columns, cursor.description)]
+            cursor.close()
+        except driver_error as e:  # as SQLAlchemy raises it (a database away: OperationalError, a 503)
+            raise DBAPIError.instance(self.sql, args, e, driver_error) from e
+        finally:
+            conn.close()  # back to the pool
+        if row is None:
+            return None
+        return {k: (f(v) if f is not None else v) for k, f, v in zip(self.keys, self.convert, row)}
 
 
 @lru_cache

@@ -29,3 +29,9 @@ def alive_since(lease_seconds: float):
 def count_alive(conn, lease_seconds: float) -> int:
     """Alive workers; `conn` is a Connection or a Session."""
     return conn.execute(_COUNT_ALIVE, {"since": _cutoff(lease_seconds)}).scalar_one()
+
+
+def count_alive_probe(db, lease_seconds: float) -> int:
+    """`count_alive` by the database's prepared read: /healthz's probe, on every request."""
+    row = db.prepared_read(_COUNT_ALIVE).first(since=_cutoff(lease_seconds))
+    return next(iter(row.values()))

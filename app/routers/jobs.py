@@ -73,19 +73,20 @@ def _job_and_project(session, job_id: int) -> tuple[Job, str | None]:
     return job, proj.name if proj else None
 
 
-# A station's poll: one indexed Core query for the job and its project's name, no
-# ORM identity map; the two Session.get calls it replaces were 60 % of the request's CPU.
+# A station's poll: one indexed query for the job and its project's name, compiled once and run
+# past SQLAlchemy's execution (Database.prepared_read); the two Session.get calls it replaced
+# were 60 % of the request's CPU, and SQLAlchemy's execution of this query 126 of 187 µs.
 _POLL = (select(*(getattr(Job, c) for c in _FIELDS), Project.name.label("project"))
          .outerjoin(Project, Project.id == Job.project_id).where(Job.id == bindparam("id")))
 
 
 def poll_job(db: Database, job_id: int) -> dict | None:
     """The job as JobOut shows it (its project by name), or None."""
-    with db.read_engine.connect() as conn:
-        row = conn.execute(_POLL, {"id": job_id}).mappings().first()
+    row = db.prepared_read(_POLL).first(id=job_id)
     if row is None:
         return None
-    return {**row, **{c: iso(row[c]) for c in _TIMES}}
+    row.update({c: iso(row[c]) for c in _TIMES})
+    return row
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut)

@@ -8,7 +8,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from ..deps import DbDep, SettingsDep
 from ..metrics import REGISTRY
-from ..workers import count_alive
+from ..workers import count_alive_probe
 
 router = APIRouter(tags=["operations"])
 
@@ -18,8 +18,7 @@ async def healthz(db: DbDep, settings: SettingsDep) -> dict:
     """The API and its database are up; `workers`: the worker processes alive (0: queued jobs wait)."""
     # async, the probe inline: a liveness check should not queue behind the threadpool
     try:
-        with db.read_engine.connect() as conn:
-            workers = count_alive(conn, settings.lease_seconds)  # also the database's probe
+        workers = count_alive_probe(db, settings.lease_seconds)  # also the database's probe
     except Exception as e:
         raise HTTPException(503, f"database unreachable: {e}") from None
     return {"status": "ok", "workers": workers}

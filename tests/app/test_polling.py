@@ -136,3 +136,89 @@ def test_worker_lowers_its_sessions_autogroup_only_when_the_session_is_its_own(o
         assert autogroup.split()[-1] == "7"
     else:
         assert autogroup == Path("/proc/self/autogroup").read_text()
+
+
+def _database(tmp_path, engine):
+    """A migrated Database on a SQLite file or a fresh PostgreSQL database (skipped where there is
+    none), and what drops it."""
+    from app.db import Database, upgrade
+
+    from ..helpers import pg_database
+
+    drop = lambda: None  # noqa: E731
+    if engine == "postgres":
+        pg = pg_database()
+        if pg is None:
+            pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
+        url, drop = pg
+    else:
+        url = f"sqlite:///{tmp_path / 'e4p.sqlite3'}"
+    settings = Settings(data_dir=tmp_path / "var", database_url=url)
+    upgrade(settings)
+    return Database(settings.db_url), drop
+
+
+@pytest.mark.parametrize("engine", ["sqlite", "postgres"])
+def test_the_prepared_liveness_count_binds_its_cutoff_as_the_orm_does(tmp_path, engine, monkeypatch):
+    # /healthz counts the workers seen since a cutoff datetime, run past SQLAlchemy's execution
+    # with the cutoff bound as its column's type binds it: the same count at the lease's edge
+    from datetime import timedelta
+
+    import app.workers
+    from app.models import Worker, utcnow
+
+    db, drop = _database(tmp_path, engine)
+    try:
+        now = utcnow().replace(microsecond=0)  # a whole second: the text forms differ most there
+        with db.write() as s:
+            for i, ago in enumerate([0, 5, 29.999999, 30, 30.000001, 60]):
+                s.add(Worker(id=f"w{i}", host="h", pid=i, kinds=[], started_at=now, seen_at=now - timedelta(seconds=ago)))
+        monkeypatch.setattr(app.workers, "_cutoff", lambda lease: now - timedelta(seconds=lease))
+        for lease, alive in ((0, 1), (5, 2), (29.999999, 3), (30, 4), (30.000001, 5), (60, 6)):
+            with db.read() as s:
+                assert app.workers.count_alive(s, lease) == alive
+            assert app.workers.count_alive_probe(db, lease) == alive, lease
+        db.dispose()
+    finally:
+        drop()
+
+
+@pytest.mark.parametrize("engine", ["sqlite", "postgres"])
+def test_the_prepared_poll_reads_a_job_as_the_orm_does(tmp_path, engine):
+    # the poll runs its compiled query on the DBAPI connection, with each column's own type
+    # conversion: JSON params and results, datetimes (text in SQLite), NULLs, on both databases
+    from datetime import datetime
+
+    import sqlalchemy.exc
+    from sqlalchemy import select
+
+    from app.routers.jobs import poll_job
+
+    db, drop = _database(tmp_path, engine)
+    try:
+        with db.write() as s:
+            project = Project(name="p", action_key="action", context_keys=["observation.state"], action_horizon=5)
+            s.add(project)
+            s.flush()
+            done = enqueue(s, project, "describe", {"dataset_id": 1, "nested": {"x": [1.5, None, "é"]}})
+            done.status, done.progress, done.attempts, done.worker_id = "succeeded", 1.0, 2, "host:1:abc"
+            done.started_at, done.finished_at = datetime(2026, 12, 16, 1, 2, 3, 456789), datetime(2026, 12, 16, 1, 3)
+            done.result, done.error = {"t_pm": 0.8125, "curve": [0.5, 0.25]}, None
+            queued = enqueue(s, project, "describe", {"dataset_id": 2})
+            orphan = Job(kind="describe", params={}, message="queued")  # a job of no project
+            s.add(orphan)
+            s.flush()
+            ids = [done.id, queued.id, orphan.id]
+        with db.read() as s:
+            for job_id in ids:
+                job = s.get(Job, job_id)
+                name = s.scalar(select(Project.name).where(Project.id == job.project_id)) if job.project_id else None
+                assert poll_job(db, job_id) == job_out(job, name)
+        assert poll_job(db, max(ids) + 1) is None
+        with db.write() as s:  # a driver error reaches the app as SQLAlchemy's, which answers it with a 503
+            s.execute(__import__("sqlalchemy").text("ALTER TABLE jobs RENAME TO jobs_away"))
+        with pytest.raises(sqlalchemy.exc.DBAPIError):
+            poll_job(db, ids[0])
+        db.dispose()
+    finally:
+        drop()
