@@ -239,16 +239,21 @@ def pg_database():
     return f"{base.replace('postgresql://', 'postgresql+psycopg://')}/{name}", drop
 
 
-@contextmanager
-def postgres_service(tmp_path: Path):
-    """A `Service` with the `service` fixture's settings on a fresh database of the machine's
-    PostgreSQL, or the test skipped where there is none."""
+def pg_database_or_skip():
+    """`pg_database()`'s (url, drop), or the test skipped where PostgreSQL is not reachable."""
     import pytest
 
     pg = pg_database()
     if pg is None:
         pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-    url, drop = pg
+    return pg
+
+
+@contextmanager
+def postgres_service(tmp_path: Path):
+    """A `Service` with the `service` fixture's settings on a fresh database of the machine's
+    PostgreSQL, or the test skipped where there is none."""
+    url, drop = pg_database_or_skip()
     svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_LEASE_SECONDS=3, E4P_HEARTBEAT_SECONDS=0.5,
                   E4P_POLL_SECONDS=0.1, E4P_PLUGINS="tests.plugins.sleepy")
     try:

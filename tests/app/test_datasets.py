@@ -17,7 +17,7 @@ import pytest
 from e4p.client import Client, E4PError
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import ADMIN, Service, make_frames, pg_database, tus_metadata, tus_url
+from ..helpers import ADMIN, Service, make_frames, pg_database_or_skip, tus_metadata, tus_url
 
 
 @pytest.fixture
@@ -266,10 +266,7 @@ def test_deleting_a_dataset_while_its_bytes_upload_elsewhere_never_loses_the_blo
     # 2 of 60 rounds here then left a dataset whose blob was gone.
     env = {}
     if database == "postgres":
-        pg = pg_database()
-        if pg is None:
-            pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-        env["E4P_DATABASE_URL"], drop = pg
+        env["E4P_DATABASE_URL"], drop = pg_database_or_skip()
     svc = Service(tmp_path / "var", **env)
     try:
         svc.start_server(workers=0)

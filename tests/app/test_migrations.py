@@ -9,17 +9,14 @@ from app.db import upgrade
 from app.models import Base
 from app.settings import Settings
 
-from ..helpers import pg_database
+from ..helpers import pg_database_or_skip
 
 
 @pytest.mark.parametrize("database", ["sqlite", "postgres"])
 def test_the_migrated_schema_is_the_models_schema(tmp_path, database):
     url = None
     if database == "postgres":
-        pg = pg_database()
-        if pg is None:
-            pytest.skip("PostgreSQL is not reachable at 127.0.0.1:5432")
-        url, drop = pg
+        url, drop = pg_database_or_skip()
     try:
         settings = Settings(data_dir=tmp_path / "var", **({"database_url": url} if url else {}))
         upgrade(settings)

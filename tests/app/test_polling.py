@@ -143,14 +143,11 @@ def _database(tmp_path, engine):
     none), and what drops it."""
     from app.db import Database, upgrade
 
-    from ..helpers import pg_database
+    from ..helpers import pg_database_or_skip
 
     drop = lambda: None  # noqa: E731
     if engine == "postgres":
-        pg = pg_database()
-        if pg is None:
-            pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-        url, drop = pg
+        url, drop = pg_database_or_skip()
     else:
         url = f"sqlite:///{tmp_path / 'e4p.sqlite3'}"
     settings = Settings(data_dir=tmp_path / "var", database_url=url)

@@ -134,12 +134,9 @@ def test_a_postgres_cut_off_under_a_running_server_is_a_503_then_recovers(tmp_pa
     # then the database refuses every connection (a restart or failover), then comes back
     import psycopg
 
-    from ..helpers import PG_ADMIN_URL, Service, pg_database
+    from ..helpers import PG_ADMIN_URL, Service, pg_database_or_skip
 
-    made = pg_database()
-    if made is None:
-        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-    url, drop = made
+    url, drop = pg_database_or_skip()
     name = url.rsplit("/", 1)[1]
     svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_PLUGINS="tests.plugins.sleepy")
     admin = psycopg.connect(PG_ADMIN_URL, autocommit=True)

@@ -4,15 +4,12 @@ import time
 
 import pytest
 
-from ..helpers import PG_ADMIN_URL, Service, pg_database, wait_job
+from ..helpers import PG_ADMIN_URL, Service, pg_database_or_skip, wait_job
 
 
 def test_a_job_that_ends_while_the_database_is_away_is_finished_by_its_first_attempt(tmp_path):
     psycopg = pytest.importorskip("psycopg")
-    made = pg_database()
-    if made is None:
-        pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-    url, drop = made
+    url, drop = pg_database_or_skip()
     name = url.rsplit("/", 1)[1]
     svc = Service(tmp_path / "var", E4P_DATABASE_URL=url, E4P_PLUGINS="tests.plugins.sleepy", E4P_LEASE_SECONDS=3,
                   E4P_HEARTBEAT_SECONDS=0.5, E4P_POLL_SECONDS=0.1)
