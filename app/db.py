@@ -124,8 +124,9 @@ class PreparedRead:
         params = {k: (f(v) if (f := self.bind.get(k)) is not None else v) for k, v in params.items()}
         args = tuple(params[name] for name in self.order) if self.order is not None else params
         driver_error = self.engine.dialect.loaded_dbapi.Error
-        conn = self.engine.raw_connection()
+        conn = None
         try:
+            conn = self.engine.raw_connection()  # a connection the pool cannot make raises the driver's error
             cursor = conn.cursor()
             cursor.execute(self.sql, args)
             row = cursor.fetchone()
@@ -137,7 +138,8 @@ class PreparedRead:
         except driver_error as e:  # as SQLAlchemy raises it (a database away: OperationalError, a 503)
             raise DBAPIError.instance(self.sql, args, e, driver_error) from e
         finally:
-            conn.close()  # back to the pool
+            if conn is not None:
+                conn.close()  # back to the pool
         if row is None:
             return None
         return {k: (f(v) if f is not None else v) for k, f, v in zip(self.keys, self.convert, row)}
