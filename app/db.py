@@ -112,6 +112,7 @@ class PreparedRead:
         dialect = engine.dialect
         compiled = statement.compile(dialect=dialect)
         self.engine, self.sql = engine, str(compiled)
+        self.driver_error = dialect.loaded_dbapi.Error
         self.order = list(compiled.positiontup) if compiled.positional else None
         # each parameter as its type binds it (a datetime as SQLite's stored text, say)
         self.bind = {name: b.type.dialect_impl(dialect).bind_processor(dialect) for name, b in compiled.binds.items()}
@@ -123,7 +124,6 @@ class PreparedRead:
         """The first row as {column key: value}, or None; `params` by the statement's bind names."""
         params = {k: (f(v) if (f := self.bind.get(k)) is not None else v) for k, v in params.items()}
         args = tuple(params[name] for name in self.order) if self.order is not None else params
-        driver_error = self.engine.dialect.loaded_dbapi.Error
         conn = None
         try:
             conn = self.engine.raw_connection()  # a connection the pool cannot make raises the driver's error
@@ -135,8 +135,8 @@ class PreparedRead:
                 self.convert = [c.type.dialect_impl(dialect).result_processor(dialect, d[1])
                                 for c, d in zip(self.columns, cursor.description)]
             cursor.close()
-        except driver_error as e:  # as SQLAlchemy raises it (a database away: OperationalError, a 503)
-            raise DBAPIError.instance(self.sql, args, e, driver_error) from e
+        except self.driver_error as e:  # as SQLAlchemy raises it (a database away: OperationalError, a 503)
+            raise DBAPIError.instance(self.sql, args, e, self.driver_error) from e
         finally:
             if conn is not None:
                 conn.close()  # back to the pool

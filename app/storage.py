@@ -107,6 +107,12 @@ SHARED_DATA_FOLDER = ("Every process of one service reads the same data folder: 
                       "it; sharing the database is not enough.")
 
 
+def not_in_data_folder(what: str, who: str, settings: Settings) -> str:
+    """What a `who` (worker, server) says when `what` (a dataset's file) is missing from its data folder."""
+    return (f"{what} is not in this {who}'s data folder ({settings.data_dir}), though the database lists it. "
+            f"{SHARED_DATA_FOLDER}")
+
+
 class BlobStore:
     def __init__(self, settings: Settings):
         self.root = settings.blobs_dir / "sha256"

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -12,6 +9,8 @@ from pathlib import Path
 
 from app.db import Database
 from app.settings import Settings
+
+from .processes import scratch_folder
 
 
 class Stop(Exception):
@@ -54,31 +53,7 @@ class JobContext:
     @property
     def scratch(self) -> Path:
         """This job process's scratch folder (where it unpacks an archive to read it)."""
-        return self.settings.scratch_dir / f"{socket.gethostname()}-{os.getpid()}"
-
-
-def clean_scratch(scratch_dir: Path) -> int:
-    """Remove the scratch folders this host's ended job processes left (a SIGKILL, the
-    out-of-memory killer), and this process's own (its pid's last holder's); another host's
-    folders are that host's to clean. Returns how many were removed."""
-    host, n = socket.gethostname(), 0
-    for entry in scratch_dir.iterdir() if scratch_dir.is_dir() else []:
-        name, _, pid = entry.name.rpartition("-")
-        if name != host or not pid.isdigit() or (int(pid) != os.getpid() and _alive(int(pid))):
-            continue
-        shutil.rmtree(entry, ignore_errors=True)
-        n += 1
-    return n
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    return True
+        return scratch_folder(self.settings.scratch_dir)
 
 
 class Heartbeat(threading.Thread):

@@ -17,20 +17,8 @@ import sys
 import torch
 import torch.distributed as dist
 
+from .processes import gone
 from .training import execute, summary, write_json
-
-
-def gone(pid: int | None) -> bool:
-    """Whether process `pid` no longer exists."""
-    if pid is None:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:  # alive, under another user
-        return False
-    return False
 
 
 def main(spec_path: str) -> None:

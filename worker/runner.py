@@ -25,7 +25,8 @@ from sqlalchemy.exc import OperationalError
 from app.db import get_database
 from app.settings import Settings, get_settings
 
-from .context import Heartbeat, JobContext, Stop, clean_scratch
+from .context import Heartbeat, JobContext, Stop
+from .processes import clean_scratch
 from .queue import Queue
 from .registry import KINDS, load_plugins
 

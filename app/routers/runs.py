@@ -13,7 +13,7 @@ from sqlalchemy import select
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..ingest import release_blob
 from ..models import Job, Project, Run, RunMetric, iso
-from ..storage import SHARED_DATA_FOLDER, BlobStore, run_folder
+from ..storage import BlobStore, not_in_data_folder, run_folder
 
 router = APIRouter(tags=["runs"])
 
@@ -71,8 +71,7 @@ def run_checkpoint(run_id: RowId, key: CurrentKey, session: ReadSession, setting
         raise HTTPException(409, f"run {run_id} has no checkpoint yet (status {r.status})")
     path = BlobStore(settings).path_for(r.checkpoint_sha256)
     if not path.exists():  # the worker that trained it wrote it to a data folder of its own
-        raise HTTPException(500, f"run {run_id}'s checkpoint is not in this server's data folder "
-                                 f"({settings.data_dir}), though the database lists it. {SHARED_DATA_FOLDER}")
+        raise HTTPException(500, not_in_data_folder(f"run {run_id}'s checkpoint", "server", settings))
     digest = base64.b64encode(bytes.fromhex(r.checkpoint_sha256)).decode()
     return FileResponse(path, media_type="application/octet-stream", filename=f"run-{run_id}.safetensors",
                         headers={"Content-Digest": f"sha-256=:{digest}:", "X-Checkpoint-SHA256": r.checkpoint_sha256})

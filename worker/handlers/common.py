@@ -6,7 +6,7 @@ from sqlalchemy import delete
 
 from app.boundaries import current
 from app.models import Boundary, Curve, Dataset, Project
-from app.storage import SHARED_DATA_FOLDER, BlobStore
+from app.storage import BlobStore, not_in_data_folder
 from e4p.data import Chunks, Keys, read_chunks
 
 from ..kinds import source_dataset_ids
@@ -37,8 +37,7 @@ def stored(ctx, sha256: str, what: str):
     """The path of a blob this job reads, or a JobFailed that says why it is not there."""
     path = BlobStore(ctx.settings).path_for(sha256)
     if not path.exists():
-        raise JobFailed(f"{what} is not in this worker's data folder ({ctx.settings.data_dir}), though the "
-                        f"database lists it. {SHARED_DATA_FOLDER}")
+        raise JobFailed(not_in_data_folder(what, "worker", ctx.settings))
     return path
 
 
