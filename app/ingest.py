@@ -1,25 +1,28 @@
 """A received file becomes a dataset: validate with e4p's readers, then store.
 
 Shared by the one-shot upload and the tus upload, so both go through exactly
-the same validation. Runs in a worker thread (it reads the whole file once,
-while the file is flushed to disk beside it).
+the same validation. Runs in a worker thread: it reads the whole file once,
+while the file is flushed to disk and its SHA-256 finishes beside it. What the
+digest decides (a corrupt transfer, the same bytes already stored) stops that
+read as soon as the digest is known.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
-from e4p.data import DatasetError, Keys, scan
+from e4p.data import DatasetError, Keys, Stopped, scan
 from e4p.data.rate import same_rate
 
 from .db import Database
 from .models import Dataset, Project, Run
 from .settings import Settings
-from .storage import BlobStore
+from .storage import BlobStore, Hashing
 
 
 @dataclass
@@ -32,6 +35,12 @@ class OtherSource(DatasetError):
     """These bytes are already a dataset of another source of the project: a 409."""
 
     status = 409
+
+
+class DigestMismatch(DatasetError):
+    """The body is not the bytes its Content-Digest names: a 400, and nothing kept."""
+
+    status = 400
 
 
 class ProjectGone(DatasetError):
@@ -199,35 +208,79 @@ def _same_task(ds: Dataset, task_index: int | None) -> Dataset:
     return ds
 
 
-def ingest(db: Database, settings: Settings, project: Project, source: str, name: str, temp: Path, sha256: str,
-           size: int, key_id: int | None, *, on_created=None, label: str | None = None,
+class _Digest:
+    """What an upload's SHA-256 decides, asked for while the validating read runs: a
+    Content-Digest it contradicts (raises DigestMismatch), a dataset these bytes
+    already are, or bytes that are already another source's (raises OtherSource)."""
+
+    def __init__(self, db: Database, project: Project, source: str, hashing: Hashing, expected: str | None,
+                 label: str):
+        self.db, self.project, self.source, self.hashing = db, project, source, hashing
+        self.expected, self.label = expected, label
+        self.sha256: str | None = None
+        self.existing: Dataset | None = None
+
+    def decided(self) -> bool:
+        """Whether the digest is known and leaves the validating read nothing to do (the
+        `stop` of `scan`); False while it is still being computed."""
+        return self.hashing.done() and self.settle()
+
+    def settle(self) -> bool:
+        """Wait for the digest and check it (once); True when it answers the upload by itself."""
+        if self.sha256 is None:
+            sha = self.hashing.result()
+            if self.expected is not None and self.expected != sha:
+                raise DigestMismatch(f"Content-Digest says sha-256 {self.expected} but the body hashes to {sha}; "
+                                     "the upload was corrupted in transit and nothing was kept")
+            self.existing = find_existing(self.db, self.project.id, self.source, sha)
+            if self.existing is None:
+                with self.db.read() as s:  # before the validating read ends; again under the blob's lock
+                    check_one_source(s, self.project, self.source, sha, self.label)
+            self.sha256 = sha
+        return self.existing is not None
+
+
+def ingest(db: Database, settings: Settings, project: Project, source: str, name: str | None, temp: Path,
+           digest: Hashing, size: int, key_id: int | None, *, expected_sha256: str | None = None,
+           on_created: Callable | None = None, label: str | None = None,
            task_index: int | None = None) -> Ingested:
     """Validate `temp` and record it as a dataset of `project`; the same bytes for
-    the same project and source return the existing dataset. `task_index` is the
-    task the file shows: given to a file without a task_index column (by default
-    pt's, for pt and pm: `default_task`), or renumbering a file of one task.
-    Raises DatasetError (nothing kept) when the file is not a
-    valid dataset. `temp` is consumed."""
+    the same project and source return the existing dataset. `digest` is the
+    file's SHA-256 being computed; `expected_sha256` the one its sender stated
+    (DigestMismatch when it differs). `name` defaults to the source and digest.
+    `task_index` is the task the file shows: given to a file without a
+    task_index column (by default pt's, for pt and pm: `default_task`), or
+    renumbering a file of one task. Raises DatasetError (nothing kept) when the
+    file is not a valid dataset. `temp` is consumed."""
     store = BlobStore(settings)
-    label = label or name
+    label = label or name or f"the {source} upload"
+    known = _Digest(db, project, source, digest, expected_sha256, label)
     try:
-        existing = find_existing(db, project.id, source, sha256)
-        if existing is not None:
-            return Ingested(_same_task(existing, task_index), False)
-        with db.read() as s:  # before the validating read; again below, under the blob's lock
-            check_one_source(s, project, source, sha256, label)
-        flushed = store.flush_soon(temp)
         others = project_datasets(db, project)  # read once: the default task and the task checks
-        desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)), horizon=project.action_horizon,
-                       workdir=settings.tmp_dir, max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4,
-                       label=label, task_index=task_index,
-                       default_task_index=default_task(others, source) if task_index is None else None)
+        desc = flushed = None
+        if not known.decided():  # a digest already known (a small file) spares the read of a duplicate
+            flushed = store.flush_soon(temp)
+            try:
+                desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)),
+                               horizon=project.action_horizon, workdir=settings.tmp_dir,
+                               max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4, label=label,
+                               task_index=task_index, stop=known.decided,
+                               default_task_index=default_task(others, source) if task_index is None else None)
+            except Stopped:
+                pass
+            except DatasetError:
+                if expected_sha256 is not None:
+                    known.settle()  # a body corrupted in transit is a digest mismatch, not a bad file
+                raise
+        if known.settle():
+            return Ingested(_same_task(known.existing, task_index), False)
+        sha256 = known.sha256
         check_layout(db, project, desc, label)
         check_tasks(others, source, desc, label)
         check_rate(others, desc, project.action_horizon, label)
         flushed.result()  # the file is on disk before its row can say so
-        row = Dataset(project_id=project.id, source=source, name=name, sha256=sha256, size_bytes=size,
-                      format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
+        row = Dataset(project_id=project.id, source=source, name=name or f"{source}-{sha256[:12]}", sha256=sha256,
+                      size_bytes=size, format=desc.format, n_episodes=desc.n_episodes, n_frames=desc.n_frames,
                       features=desc.features, stats=desc.to_dict(), task_index=desc.task_index, created_by=key_id)
         try:
             with db.write() as s:
@@ -252,6 +305,7 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
             return Ingested(_same_task(existing, task_index), False)
         return Ingested(row, True)
     finally:
+        digest.cancel()  # a no-op once it is done
         temp.unlink(missing_ok=True)
 
 
@@ -266,6 +320,6 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                      ).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks",
+__all__ = ["DatasetError", "DigestMismatch", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks",
            "dataset_out", "default_task", "find_existing", "ingest", "one_task", "project_datasets", "release_blob",
            "task_set"]

@@ -1,10 +1,10 @@
 """The content-addressed blob store and the streaming of request bodies into it.
 
 A body streams into a temporary file under `tmp/` while its SHA-256 is
-computed, is validated by the caller, and only then fsynced and renamed to
-`blobs/sha256/ab/<digest>`. A rename within one file system is atomic, so a
-blob is either absent or complete; whatever is left in `tmp/` after a crash is
-removed at the next start.
+computed (`Hashing`, a step behind the writer), is validated by the caller,
+and only then fsynced and renamed to `blobs/sha256/ab/<digest>`. A rename
+within one file system is atomic, so a blob is either absent or complete;
+whatever is left in `tmp/` after a crash is removed at the next start.
 """
 
 from __future__ import annotations
@@ -12,11 +12,12 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import os
+import threading
 import uuid
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import AsyncIterator
+from typing import AsyncIterator, Callable
 
 from .settings import Settings
 
@@ -25,10 +26,79 @@ class BodyTooLarge(Exception):
     pass
 
 
+class Hashing:
+    """The SHA-256 of a file, computed in a thread of its own while the caller goes on.
+
+    With `following`, the file is still being written: the thread hashes what
+    `wrote(n)` has reported and waits for more until `finish()`, reading back from
+    the page cache. An upload's hash then no longer holds its body back (SHA-256
+    runs at 0.2–1.3 GB/s on one core, by whether the CPU has SHA instructions, and
+    the body arrives at up to 1 GB/s), and it can go on beside the validating read.
+    `cancel()` stops it where its answer is no longer wanted (a bad file, an error).
+    """
+
+    _BLOCK = 1 << 20
+
+    def __init__(self, path: Path, *, following: bool = False):
+        self._path, self._h = path, hashlib.sha256()
+        self._lock = threading.Condition()
+        self._written, self._finished, self._cancelled = 0, not following, False
+        self._future: Future[str] = Future()
+        if not following:
+            self._written = os.stat(path).st_size
+        threading.Thread(target=self._run, name="upload-hash", daemon=True).start()
+
+    def wrote(self, n: int) -> None:
+        with self._lock:
+            self._written += n
+            self._lock.notify()
+
+    def finish(self) -> None:
+        """The file is complete: hash to its end."""
+        with self._lock:
+            self._finished = True
+            self._lock.notify()
+
+    def cancel(self) -> None:
+        with self._lock:
+            self._cancelled = True
+            self._lock.notify()
+
+    def done(self) -> bool:
+        return self._future.done()
+
+    def result(self) -> str:
+        """The hex digest, once the file is hashed to its end (raises what the hashing raised)."""
+        return self._future.result()
+
+    def _run(self) -> None:
+        try:
+            with open(self._path, "rb") as f:
+                pos = 0
+                while True:
+                    with self._lock:
+                        while pos == self._written and not self._finished and not self._cancelled:
+                            self._lock.wait()
+                        if self._cancelled:
+                            raise OSError(f"hashing of {self._path.name} was cancelled")
+                        end, last = self._written, self._finished
+                    while pos < end and not self._cancelled:
+                        block = f.read(min(self._BLOCK, end - pos))
+                        if not block:
+                            raise OSError(f"{self._path.name} ended at byte {pos}, before the {end} written")
+                        self._h.update(block)  # releases the GIL
+                        pos += len(block)
+                    if last and pos == end:
+                        break
+            self._future.set_result(self._h.hexdigest())
+        except BaseException as e:  # noqa: BLE001 - handed to whoever waits on result()
+            self._future.set_exception(e)
+
+
 @dataclass
 class Received:
     path: Path
-    sha256: str
+    digest: Hashing  # its SHA-256, finishing in the background
     size: int
 
 
@@ -52,21 +122,30 @@ def _update_all(h, parts: list[bytes]) -> None:
         h.update(p)
 
 
-async def write_stream(f, chunks: AsyncIterator[bytes], limit: int, h=None) -> int:
-    """Write `chunks` to the open file `f` at its position, updating the hash `h`;
-    returns the bytes written. Raises BodyTooLarge past `limit` bytes, before
-    writing the chunk that crosses it; on any error what was handed to the
-    threads is written before it propagates, so the file ends on a chunk boundary.
+def _write(f, parts: list[bytes], wrote: Callable[[int], None] | None) -> None:
+    f.writelines(parts)
+    if wrote is not None:
+        f.flush()  # in the file, so a reader of it sees every byte reported
+        wrote(sum(map(len, parts)))
 
-    The event loop only gathers the body: each 4 MiB of it is written and hashed
-    in two threads while the loop gathers the next (both release the GIL), so
-    receiving, hashing and the copy into the page cache overlap. A write on the
+
+async def write_stream(f, chunks: AsyncIterator[bytes], limit: int, h=None,
+                       wrote: Callable[[int], None] | None = None) -> int:
+    """Write `chunks` to the open file `f` at its position, updating the hash `h`
+    and reporting each batch written to `wrote`; returns the bytes written.
+    Raises BodyTooLarge past `limit` bytes, before writing the chunk that crosses
+    it; on any error what was handed to the threads is written before it
+    propagates, so the file ends on a chunk boundary.
+
+    The event loop only gathers the body: each 4 MiB of it is written (and hashed,
+    with `h`) in threads while the loop gathers the next (both release the GIL),
+    so receiving, hashing and the copy into the page cache overlap. A write on the
     loop blocked it for ~1 ms per MiB and halved the ingest rate.
     """
     size, batch, batch_bytes, in_flight = 0, [], 0, []
 
     def hand_off(parts: list[bytes]) -> list[Future]:
-        return [_IO.submit(f.writelines, parts)] + ([_IO.submit(_update_all, h, parts)] if h is not None else [])
+        return [_IO.submit(_write, f, parts, wrote)] + ([_IO.submit(_update_all, h, parts)] if h is not None else [])
 
     async def settle() -> None:
         # one batch in flight at a time: writes stay in order, memory stays ~2 batches
@@ -127,18 +206,21 @@ class BlobStore:
         return self.tmp / f"upload-{uuid.uuid4().hex}.part"
 
     async def receive(self, chunks: AsyncIterator[bytes], limit: int) -> Received:
-        """Stream `chunks` to a new temp file, hashing as it goes; raises
+        """Stream `chunks` to a new temp file, its hash following the writes
+        (`Received.digest` may still be finishing when this returns); raises
         BodyTooLarge past `limit` bytes. The temp file is removed on any error.
         The file is not fsynced here: `commit` does that before the rename."""
         path = self.new_temp()
-        h = hashlib.sha256()
-        try:
-            with open(path, "wb") as f:
-                size = await write_stream(f, chunks, limit, h)
-        except BaseException:
-            path.unlink(missing_ok=True)
-            raise
-        return Received(path, h.hexdigest(), size)
+        with open(path, "wb") as f:
+            digest = Hashing(path, following=True)
+            try:
+                size = await write_stream(f, chunks, limit, wrote=digest.wrote)
+            except BaseException:
+                digest.cancel()
+                path.unlink(missing_ok=True)
+                raise
+        digest.finish()
+        return Received(path, digest, size)
 
     def flush_soon(self, temp: Path) -> Future:
         """Start flushing a temp file to disk in the background, so `commit`'s fsync finds

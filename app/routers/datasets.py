@@ -16,7 +16,7 @@ from starlette.requests import ClientDisconnect
 from ..autodiag import on_dataset_created, on_dataset_deleted
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import IdempotencyKey, remember, replay
-from ..ingest import DatasetError, dataset_out, ingest, release_blob
+from ..ingest import DatasetError, DigestMismatch, dataset_out, ingest, release_blob
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..storage import BlobStore, BodyTooLarge
@@ -88,19 +88,18 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
         raise HTTPException(400, "the client disconnected before the body was complete; nothing was kept") from None
     UPLOAD_BYTES.inc(got.size)
     if got.size == 0:
+        got.digest.cancel()
         got.path.unlink(missing_ok=True)
         raise HTTPException(422, "the request body is empty: send the dataset file itself as the body")
-    if want is not None and want != got.sha256:
-        got.path.unlink(missing_ok=True)
-        raise HTTPException(400, f"Content-Digest says sha-256 {want} but the body hashes to {got.sha256}; "
-                                 "the upload was corrupted in transit and nothing was kept")
     t1 = time.perf_counter()
     # curl -d's mark: not one newline byte in the whole file (looked for before ingest consumes it)
     stripped = media_type(content_type) == FORM_DATA and await run_in_threadpool(_no_newline, got.path)
     try:
-        res = await run_in_threadpool(ingest, db, settings, proj, source, name or f"{source}-{got.sha256[:12]}",
-                                      got.path, got.sha256, got.size, key.key_id, on_created=on_dataset_created,
+        res = await run_in_threadpool(ingest, db, settings, proj, source, name, got.path, got.digest, got.size,
+                                      key.key_id, expected_sha256=want, on_created=on_dataset_created,
                                       task_index=task_index)
+    except DigestMismatch as e:
+        raise HTTPException(400, e.message) from None
     except DatasetError as e:
         err = dataset_error(e)
         if stripped and err.status_code == 422:

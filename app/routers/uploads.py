@@ -26,14 +26,12 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import delete, select
 from starlette.requests import ClientDisconnect
 
-from e4p.hashing import sha256_file as file_sha256
-
 from ..autodiag import on_dataset_created
 from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Project, Upload, utcnow
-from ..storage import BodyTooLarge, upload_part, write_stream
+from ..storage import BodyTooLarge, Hashing, upload_part, write_stream
 from .common import check_name, check_source, check_task_index, dataset_error, whole_number
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
@@ -296,13 +294,14 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
 
 
 async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -> Response:
-    sha = await run_in_threadpool(file_sha256, part)
     # move out of uploads/ first: ingest consumes its temp file whatever the outcome
     temp = _finishing(settings, up.id)
     os.replace(part, temp)
     try:
-        res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, sha, up.length, key_id,
-                                      on_created=on_dataset_created, label=up.filename, task_index=up.task_index)
+        # its SHA-256 computed beside the validating read (Hashing), not before it
+        res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, Hashing(temp), up.length,
+                                      key_id, on_created=on_dataset_created, label=up.filename,
+                                      task_index=up.task_index)
     except DatasetError as e:
         with db.write() as s:
             if (row := s.get(Upload, up.id)) is not None:  # gone with its project, if that was deleted

@@ -2,13 +2,13 @@
 
 from .archive import unpack
 from .chunks import Chunks, Frames, make_chunks
-from .errors import DatasetError
+from .errors import DatasetError, Stopped
 from .normalize import Normalizer, RunningStats
 from .readers import Description, Keys, open_batches, read_chunks, read_frames, scan
 from .writers import write_lerobot, write_parquet, write_zarr, zip_folder
 
 __all__ = [
     "Chunks", "Frames", "make_chunks", "DatasetError", "Normalizer", "RunningStats", "Description", "Keys",
-    "open_batches", "read_chunks", "read_frames", "scan", "unpack", "write_lerobot", "write_parquet",
+    "open_batches", "read_chunks", "read_frames", "scan", "Stopped", "unpack", "write_lerobot", "write_parquet",
     "write_zarr", "zip_folder",
 ]

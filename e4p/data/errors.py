@@ -17,6 +17,10 @@ class DatasetError(ValueError):
         return {"msg": str(self), "file": self.file, "column": self.column, "row": self.row}
 
 
+class Stopped(Exception):
+    """A scan its caller stopped (`scan(stop=…)`): the answer was no longer wanted."""
+
+
 def disk_full(e: BaseException) -> bool:
     """This machine's disk (or quota) filling: its trouble, not a corrupt upload's."""
     return isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT)

@@ -21,7 +21,7 @@ from concurrent.futures import ThreadPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
 from .chunks import Frames, run_bounds
-from .errors import DatasetError
+from .errors import DatasetError, Stopped
 from .normalize import RunningStats
 from .rate import FrameRate, info_fps
 
@@ -573,13 +573,16 @@ class _Validator:
 def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bool = False,
          workdir: str | Path | None = None, max_unpacked_bytes: int = DEFAULT_MAX_UNPACKED,
          label: str | None = None, task_index: int | None = None,
-         default_task_index: int | None = None) -> tuple[Description, Frames | None]:
+         default_task_index: int | None = None,
+         stop: Callable[[], bool] | None = None) -> tuple[Description, Frames | None]:
     """Validate a dataset and describe it, streaming; with `collect`, also return its frames.
 
     `task_index` is the task the file shows, `default_task_index` that of a file
     without a task_index column (`open_batches`); the description's `task_index`
     is the one applied, if any. Raises `DatasetError`
-    naming the file, column and row of the first problem.
+    naming the file, column and row of the first problem. `stop` is asked before
+    each batch; when it says True the scan raises `Stopped` (an upload whose hash,
+    computed beside the scan, shows it a duplicate).
     """
     v = _Validator(keys)
     act_stats = ctx_stats = None
@@ -592,6 +595,8 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         applied = task_index if task_index is not None or task else default_task_index
         numbered = task or applied is not None  # the context's last value is a task
         for b in opened.batches:
+            if stop is not None and stop():
+                raise Stopped()
             v.check(b)
             if numbered and len(b.episode):
                 starts = run_bounds(b.episode)[:-1]  # an episode's task is its first frame's

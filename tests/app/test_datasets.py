@@ -161,6 +161,9 @@ BAD = {
     "unknown project": (lambda tp: parquet_bytes(tp), {"project": "nope"}, 404, "no project named 'nope'"),
     "digest mismatch": (lambda tp: parquet_bytes(tp), {"headers": {"Content-Digest": "sha-256=:" + base64.b64encode(
         b"\0" * 32).decode() + ":"}}, 400, "the upload was corrupted in transit"),
+    # cut short in transit: the digest of the whole file decides it (400), not the broken Parquet
+    "truncated body with its digest": (lambda tp: parquet_bytes(tp)[:700], {"digest_of": parquet_bytes},
+                                       400, "the upload was corrupted in transit"),
     "malformed digest": (lambda tp: parquet_bytes(tp), {"headers": {"Content-Digest": "md5=abc"}}, 400, "sha-256"),
     "empty body": (lambda tp: b"", {}, 422, "body is empty"),
     "non-utf8 name": (lambda tp: parquet_bytes(tp), {"name": b"caf\xe9".decode("latin-1").encode("latin-1")}, 422,
@@ -185,8 +188,11 @@ def test_bad_input_is_refused_and_leaves_nothing(api, project, tmp_path, case):
         # raw percent-encoded Latin-1 byte in the query string, as a misconfigured station sends it
         r = api.post("/projects/p/datasets?source=pt&name=caf%E9", content=body)
     else:
-        r = upload(api, body, source=kw.get("source", "pt"), headers=kw.get("headers"),
-                   project=kw.get("project", "p"))
+        headers = kw.get("headers")
+        if "digest_of" in kw:
+            headers = {"Content-Digest": "sha-256=:" + base64.b64encode(hashlib.sha256(
+                kw["digest_of"](tmp_path)).digest()).decode() + ":"}
+        r = upload(api, body, source=kw.get("source", "pt"), headers=headers, project=kw.get("project", "p"))
     assert r.status_code == status, r.text
     detail = r.json()["detail"]
     assert message in (detail if isinstance(detail, str) else detail["msg"])
@@ -492,3 +498,27 @@ def test_the_task_checks_take_a_dataset_of_more_tasks_than_it_lists_as_unknown()
     old = {"has_task_index": True, "context_stats": {"min": [0.5, 3.0], "max": [2.0, 3.0]}}
     assert task_set(old) == {3}
     assert task_set({**old, "context_stats": {"min": [0.5, 3.0], "max": [2.0, 4.0]}}) is None
+
+
+def test_an_uploads_hash_follows_its_writes_and_stops_when_cancelled(tmp_path):
+    from app.storage import Hashing
+
+    body = np.random.default_rng(0).bytes(3 * Hashing._BLOCK + 12345)
+    path = tmp_path / "body.part"
+    with open(path, "wb") as f:
+        following = Hashing(path, following=True)
+        for i in range(0, len(body), 700_001):  # pieces that straddle its read blocks
+            f.write(body[i:i + 700_001])
+            f.flush()
+            following.wrote(len(body[i:i + 700_001]))
+        time.sleep(0.05)
+        assert not following.done()  # caught up, and waiting for more until told the file is complete
+        following.finish()
+    assert following.result() == hashlib.sha256(body).hexdigest()
+    assert Hashing(path).result() == hashlib.sha256(body).hexdigest()  # a file already whole
+    with open(path, "ab") as f:
+        waiting = Hashing(path, following=True)
+        waiting.wrote(len(body))
+        waiting.cancel()
+    with pytest.raises(OSError, match="cancelled"):
+        waiting.result()

@@ -11,8 +11,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, make_chunks, read_chunks, scan,
-                      write_lerobot, write_parquet, write_zarr, zip_folder)
+from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, Stopped, make_chunks, read_chunks,
+                      scan, write_lerobot, write_parquet, write_zarr, zip_folder)
 from e4p.data.normalize import column_mean_m2, column_min_max
 
 from ..helpers import ROOT, gaussian_frames, make_frames
@@ -507,6 +507,23 @@ def test_many_row_groups_read_ahead_keep_rows_and_episodes(tmp_path):
     with pytest.raises(DatasetError) as e:
         scan(tmp_path / "bad.parquet", horizon=30)
     assert e.value.row == 261 and e.value.column == "action"
+
+
+def test_a_scan_asks_to_stop_before_each_batch_and_stops_when_told(tmp_path):
+    # what an upload's digest, computed beside the scan, uses to end a duplicate's read early
+    n, length = 300, 30
+    act = np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32)
+    table = pa.table({"action": pa.FixedSizeListArray.from_arrays(pa.array(act.ravel()), 3),
+                      "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(act[:, :2].ravel()), 2),
+                      "episode_index": np.arange(n) // length, "frame_index": np.arange(n) % length})
+    pq.write_table(table, tmp_path / "ok.parquet", row_group_size=25)
+    asked = []
+    desc, _ = scan(tmp_path / "ok.parquet", horizon=30, stop=lambda: asked.append(1) and False)
+    assert len(asked) == 12 and desc.n_frames == n  # one batch per row group of 25
+    asked.clear()
+    with pytest.raises(Stopped):
+        scan(tmp_path / "ok.parquet", horizon=30, stop=lambda: asked.append(1) or len(asked) == 4)
+    assert len(asked) == 4
 
 
 def test_normalizer_modes():
