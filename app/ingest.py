@@ -320,6 +320,6 @@ def dataset_out(ds: Dataset, project_name: str) -> dict:
                                      ).model_dump(mode="json")
 
 
-__all__ = ["DatasetError", "DigestMismatch", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate", "check_tasks",
-           "dataset_out", "default_task", "find_existing", "ingest", "one_task", "project_datasets", "release_blob",
-           "task_set"]
+__all__ = ["DatasetError", "DigestMismatch", "Ingested", "OtherSource", "ProjectGone", "blob_lock", "check_rate",
+           "check_tasks", "dataset_out", "default_task", "find_existing", "ingest", "one_task", "project_datasets",
+           "release_blob", "task_set"]

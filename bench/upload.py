@@ -3,7 +3,7 @@
 For each size: write a valid LeRobot-layout Parquet file, time `cp` of it to the
 data folder's disk (and cp + fsync, since the server fsyncs), then time an
 upload through the real server (streamed to disk, hashed, fsynced, validated by
-a full streaming read, renamed into the blob store) and read the server's peak
+a full streaming read beside the hash, renamed into the blob store) and read the server's peak
 RSS. Prints the ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
 (goal < 300 MB whatever the size), and, as the ceiling of that ratio, cp_time
 over the time the same client takes to POST the file to a bare uvicorn app that
@@ -201,8 +201,8 @@ def main() -> None:
                           f"{r['size'] / r['upload'] / 1e6:>5.0f} {r['cp'] / r['upload']:>9.2f} "
                           f"{r['cp_fsync'] / r['upload']:>16.2f} {r['discard']:>9.2f} {r['cp'] / r['discard']:>10.2f} "
                           f"{r['sha256']:>8.2f} {r['cpu']:>6.2f} {r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
-        print("upload = the client's POST: receive (stream to disk + SHA-256, in threads) then ingest (full validating\n"
-              "read, fsync beside it, rename), as the server logs them; cp and cp+sync are medians of 3; discard s is\n"
+        print("upload = the client's POST: receive (stream to disk, the SHA-256 following in a thread) then ingest (the\n"
+              "rest of the SHA-256 beside the full validating read and an fsync, rename), as the server logs them; cp and cp+sync are medians of 3; discard s is\n"
               "the same client's POST of the same file to a bare uvicorn app that drops the body (bench/discard_app.py):\n"
               "cp/discard bounds cp/upload for any server on uvicorn here; sha256 s is hashlib alone on the file, a\n"
               "floor the contract's digest puts under any upload; CPU s is the server's and the client's CPU time during\n"
