@@ -230,8 +230,9 @@ def test_an_abandoned_upload_expires_and_frees_its_disk(tmp_path):
         assert not parts[asked].exists()  # the PATCH left no file behind
         r = httpx.patch(alive, content=body[sent:], headers=_h(**patch, **{"Upload-Offset": str(sent)}))
         assert r.status_code == 204 and "e4p-dataset-id" in r.headers  # finished: a dataset
-        assert json.loads(next(line for line in svc.server.output().splitlines()
-                               if "uploads_expired" in line))["count"] == 2
+        # both by the sweep, in one or two of its rounds (they went quiet a PATCH apart)
+        assert sum(json.loads(line)["count"] for line in svc.server.output().splitlines()
+                   if "uploads_expired" in line) == 2
     finally:
         svc.close()
 
