@@ -211,8 +211,10 @@ class Client:
 
         Resumable uploads (tus) survive a dropped connection or a restarted
         server, and pick up where they stopped if called again with the same
-        file; every chunk carries a SHA-256 checksum, and the dataset's digest is
-        checked against the file's. `task_index` is the task the file's demos
+        file; every chunk carries a SHA-1 checksum (tus's own algorithm: a chunk
+        corrupted in transit is sent again, and SHA-1 costs half what SHA-256
+        does on a CPU without SHA instructions, on both ends), and the dataset's
+        SHA-256 is checked against the file's. `task_index` is the task the file's demos
         show: given to a file without a task_index column (a UMI zarr beside
         LeRobot data; pt and pm ones default to the project's pt task), or
         renumbering a file's tasks from it (its lowest becomes `task_index`).
@@ -315,11 +317,11 @@ class Client:
                 while offset < size:
                     f.seek(offset)
                     chunk = f.read(chunk_size)
-                    check = base64.b64encode(hashlib.sha256(chunk).digest()).decode()
+                    check = base64.b64encode(hashlib.sha1(chunk).digest()).decode()
                     try:
                         last = self.http.patch(url, content=chunk, headers={
                             **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
-                            "Upload-Checksum": f"sha256 {check}"})
+                            "Upload-Checksum": f"sha1 {check}"})
                     except httpx.TransportError:
                         last = None
                     if last is not None and last.status_code == 204:

@@ -1,5 +1,6 @@
 """e4p.client.Client and the station CLI against the real server process."""
 
+import hashlib
 import json
 import os
 import socket
@@ -260,6 +261,37 @@ def test_resumable_upload_survives_a_server_restart(live, tmp_path):
     received = next(float(line.split()[-1]) for line in httpx.get(svc.url + "/metrics").text.splitlines()
                     if line.startswith("e4p_upload_bytes_total"))
     assert 0 < received < size
+
+
+class CorruptSecondChunk(httpx.HTTPTransport):
+    """A real connection that flips one byte of the second tus chunk on the way, once."""
+
+    def __init__(self):
+        super().__init__()
+        self.patches, self.corrupted, self.refused = 0, 0, 0
+
+    def handle_request(self, request):
+        if request.method == "PATCH":
+            self.patches += 1
+            if self.patches == 2:
+                body = bytearray(request.read())
+                body[len(body) // 2] ^= 0xFF
+                request = httpx.Request("PATCH", request.url, headers=request.headers, content=bytes(body))
+                self.corrupted += 1
+        response = super().handle_request(request)
+        self.refused += response.status_code == 460
+        return response
+
+
+def test_a_chunk_corrupted_on_the_way_is_caught_by_its_checksum_and_sent_again(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(40, 300, 2, 1.0, 3), tmp_path / "a.parquet")
+    flaky = Client(svc.url, ADMIN, transport=CorruptSecondChunk(), backoff=0.1, state_dir=tmp_path / "s")
+    ds = flaky.upload(path, "p", "pt", chunk_size=64 * 1024)
+    sent = flaky.http._transport
+    assert (sent.corrupted, sent.refused) == (1, 1)  # the server's 460, and the chunk again
+    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_episodes"] == 40
 
 
 def _cli(svc, *args, env_extra=None):
