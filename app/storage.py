@@ -73,7 +73,9 @@ class Hashing:
 
     def _run(self) -> None:
         try:
-            with open(self._path, "rb") as f:
+            buf = bytearray(self._BLOCK)  # one buffer, as e4p.hashing reads: fresh blocks page-fault anew
+            view = memoryview(buf)
+            with open(self._path, "rb", buffering=0) as f:
                 pos = 0
                 while True:
                     with self._lock:
@@ -83,11 +85,11 @@ class Hashing:
                             raise OSError(f"hashing of {self._path.name} was cancelled")
                         end, last = self._written, self._finished
                     while pos < end and not self._cancelled:
-                        block = f.read(min(self._BLOCK, end - pos))
-                        if not block:
+                        n = f.readinto(view[:min(self._BLOCK, end - pos)])
+                        if not n:
                             raise OSError(f"{self._path.name} ended at byte {pos}, before the {end} written")
-                        self._h.update(block)  # releases the GIL
-                        pos += len(block)
+                        self._h.update(view[:n])  # releases the GIL
+                        pos += n
                     if last and pos == end:
                         break
             self._future.set_result(self._h.hexdigest())
