@@ -32,7 +32,7 @@ class Hashing:
     With `following`, the file is still being written: the thread hashes what
     `wrote(n)` has reported and waits for more until `finish()`, reading back from
     the page cache. An upload's hash then no longer holds its body back (SHA-256
-    runs at 0.2–1.3 GB/s on one core, by whether the CPU has SHA instructions, and
+    runs at 0.15–1.3 GB/s on one core, by whether the CPU has SHA instructions, and
     the body arrives at up to 1 GB/s), and it can go on beside the validating read.
     `cancel()` stops it where its answer is no longer wanted (a bad file, an error).
     """
