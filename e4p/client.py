@@ -228,7 +228,10 @@ class Client:
             if path.is_dir():
                 tmp = Path(tempfile.mkdtemp(prefix="e4p-pack-"))
                 path = pack_folder(path, tmp)
-            digest = sha256_file(path)
+            # the digest first (the resume key, and what the stored dataset is checked against): on a
+            # CPU without SHA instructions a 20 GiB file takes two minutes, so it gets a bar of its own
+            with _progress_bar(path.stat().st_size, f"hash {path.name}", progress) as bar:
+                digest = sha256_file(path, bar.update)
             if resumable:
                 ds = self._tus_upload(path, digest, project, source, name, task_index, chunk_size, progress)
             else:

@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import Callable
 
 
-def sha256_file(path: str | Path) -> str:
-    # file_digest reads into one buffer: reading 1 GiB in fresh 1 MiB blocks took 1.0 CPU-second
-    # here in a new process (each block's pages faulted in anew), into one buffer 0.25
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+def sha256_file(path: str | Path, progress: Callable[[int], object] | None = None) -> str:
+    """The file's SHA-256 (hex); `progress` is told the bytes of each block hashed."""
+    h = hashlib.sha256()
+    # one buffer read into: reading 1 GiB in fresh 1 MiB blocks took 1.0 CPU-second here in a new
+    # process (each block's pages faulted in anew), into one buffer 0.25
+    buf = memoryview(bytearray(1 << 20))
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(buf):
+            h.update(buf[:n])
+            if progress is not None:
+                progress(n)
+    return h.hexdigest()
