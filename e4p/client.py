@@ -75,6 +75,10 @@ def _show_progress(wanted: bool | None) -> bool:
     return (os.environ.get("E4P_PROGRESS") == "1" or sys.stderr.isatty()) if wanted is None else wanted
 
 
+# what an upload's bar says while its last bytes are answered: the server reads every value first
+VALIDATING = "the server validates it"
+
+
 def _progress_bar(total: int, desc: str, enabled: bool | None):
     from tqdm import tqdm
 
@@ -257,6 +261,7 @@ class Client:
                     while block := f.read(1 << 20):
                         bar.update(len(block))
                         yield block
+                bar.set_postfix_str(VALIDATING)
 
         task = {"task_index": task_index} if task_index is not None else {}
         headers = {"Content-Digest": f"sha-256=:{base64.b64encode(bytes.fromhex(digest)).decode()}:",
@@ -264,8 +269,10 @@ class Client:
                    "Content-Length": str(size)}
         params = {"source": source, "name": name, **task}
         try:
-            return self._json("POST", f"/projects/{project}/datasets", params=params,
-                              content=Body(), headers=headers, idempotent=True)
+            ds = self._json("POST", f"/projects/{project}/datasets", params=params,
+                            content=Body(), headers=headers, idempotent=True)
+            bar.set_postfix_str("validated")
+            return ds
         finally:
             bar.close()
 
@@ -320,6 +327,8 @@ class Client:
                 while offset < size:
                     f.seek(offset)
                     chunk = f.read(chunk_size)
+                    if offset + len(chunk) == size:  # its answer waits for the server's validating read
+                        bar.set_postfix_str(VALIDATING)
                     check = base64.b64encode(hashlib.sha1(chunk).digest()).decode()
                     try:
                         last = self.http.patch(url, content=chunk, headers={
@@ -348,6 +357,7 @@ class Client:
                                        f"{url} (at byte {offset} of {size}; e4p upload again resumes from there)")
                     if stuck:
                         time.sleep(min(self.backoff * 2 ** (stuck - 1), 10.0))
+            bar.set_postfix_str("validated")
         finally:
             bar.close()
         self._remember(key, None)

@@ -357,6 +357,7 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "100%" in r.stderr and "upload pt.parquet" in r.stderr  # the progress bar
     assert r.stderr.index("hash pt.parquet") < r.stderr.index("upload pt.parquet")  # the digest's first
+    assert e4p.client.VALIDATING in r.stderr  # what the last chunk waits for
     assert "pt.parquet" in r.stdout  # the table
     (tmp_path / "bad.bin").write_bytes(b"garbage")
     r = _cli(svc, "upload", str(tmp_path / "bad.bin"), "--project", "p", "--source", "pt")
