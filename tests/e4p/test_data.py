@@ -490,20 +490,24 @@ def test_running_stats_merge_batches_exactly():
     np.testing.assert_array_equal(out["max"], x.max(0))
 
 
-def test_many_row_groups_read_ahead_keep_rows_and_episodes(tmp_path):
-    # row groups of 25 frames, episodes of 30: episodes straddle groups, read one group ahead
-    n, length = 300, 30
-    act = np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32)
+def _in_row_groups(path, act: np.ndarray, length: int = 30, group: int = 25) -> None:
+    """`act` [n, 3] as a Parquet file of row groups of `group` frames and episodes of `length`."""
+    n = len(act)
     table = pa.table({"action": pa.FixedSizeListArray.from_arrays(pa.array(act.ravel()), 3),
                       "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(act[:, :2].ravel()), 2),
                       "episode_index": np.arange(n) // length, "frame_index": np.arange(n) % length})
-    pq.write_table(table, tmp_path / "ok.parquet", row_group_size=25)
+    pq.write_table(table, path, row_group_size=group)
+
+
+def test_many_row_groups_read_ahead_keep_rows_and_episodes(tmp_path):
+    # row groups of 25 frames, episodes of 30: episodes straddle groups, read one group ahead
+    act = np.random.default_rng(0).normal(size=(300, 3)).astype(np.float32)
+    _in_row_groups(tmp_path / "ok.parquet", act)
     desc, frames = scan(tmp_path / "ok.parquet", horizon=30, collect=True)
     assert desc.n_episodes == 10 and desc.episode_length == {"min": 30, "max": 30, "mean": 30.0}
     np.testing.assert_array_equal(frames.actions, act)
     act[261, 2] = np.nan  # in the 11th of 12 row groups
-    table = table.set_column(0, "action", pa.FixedSizeListArray.from_arrays(pa.array(act.ravel()), 3))
-    pq.write_table(table, tmp_path / "bad.parquet", row_group_size=25)
+    _in_row_groups(tmp_path / "bad.parquet", act)
     with pytest.raises(DatasetError) as e:
         scan(tmp_path / "bad.parquet", horizon=30)
     assert e.value.row == 261 and e.value.column == "action"
@@ -511,15 +515,10 @@ def test_many_row_groups_read_ahead_keep_rows_and_episodes(tmp_path):
 
 def test_a_scan_asks_to_stop_before_each_batch_and_stops_when_told(tmp_path):
     # what an upload's digest, computed beside the scan, uses to end a duplicate's read early
-    n, length = 300, 30
-    act = np.random.default_rng(0).normal(size=(n, 3)).astype(np.float32)
-    table = pa.table({"action": pa.FixedSizeListArray.from_arrays(pa.array(act.ravel()), 3),
-                      "observation.state": pa.FixedSizeListArray.from_arrays(pa.array(act[:, :2].ravel()), 2),
-                      "episode_index": np.arange(n) // length, "frame_index": np.arange(n) % length})
-    pq.write_table(table, tmp_path / "ok.parquet", row_group_size=25)
+    _in_row_groups(tmp_path / "ok.parquet", np.random.default_rng(0).normal(size=(300, 3)).astype(np.float32))
     asked = []
     desc, _ = scan(tmp_path / "ok.parquet", horizon=30, stop=lambda: asked.append(1) and False)
-    assert len(asked) == 12 and desc.n_frames == n  # one batch per row group of 25
+    assert len(asked) == 12 and desc.n_frames == 300  # one batch per row group of 25
     asked.clear()
     with pytest.raises(Stopped):
         scan(tmp_path / "ok.parquet", horizon=30, stop=lambda: asked.append(1) or len(asked) == 4)
