@@ -269,9 +269,10 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
             except Stopped:
                 pass
             except DatasetError:
-                if expected_sha256 is not None:
-                    known.settle()  # a body corrupted in transit is a digest mismatch, not a bad file
-                raise
+                # the digest decides first, as where it was known before the read: a body corrupted in
+                # transit is a digest mismatch (not a bad file), and bytes already stored are that dataset
+                if not known.settle():
+                    raise
         if known.settle():
             return Ingested(_same_task(known.existing, task_index), False)
         sha256 = known.sha256
