@@ -522,3 +522,42 @@ def test_an_uploads_hash_follows_its_writes_and_stops_when_cancelled(tmp_path):
         waiting.cancel()
     with pytest.raises(OSError, match="cancelled"):
         waiting.result()
+
+
+def test_a_duplicates_validating_read_stops_once_its_digest_shows_it(api, project, tmp_path, monkeypatch):
+    """A digest still being computed when the read starts: once it shows bytes already stored, the
+    read stops at its next batch, and the answer is the dataset they are."""
+    from sqlalchemy import select
+
+    import app.ingest
+    from app.db import get_database
+    from app.models import Project
+    from app.storage import Hashing
+
+    body = write_parquet(make_frames(), tmp_path / "a.parquet", row_group_size=30).read_bytes()  # 4 batches
+    first = upload(api, body).json()
+    settings = api.app_settings
+    db = get_database(settings.db_url)
+    with db.read() as s:
+        proj = s.scalars(select(Project).where(Project.name == first["project"])).one()
+    temp = settings.tmp_dir / "again.part"
+    temp.write_bytes(body)
+    digest = Hashing(temp, following=True)
+    digest.wrote(len(body))  # every byte on disk, the digest not yet final
+    asked, real_scan = [], app.ingest.scan
+
+    def scan(*args, stop, **kw):
+        def asking():
+            asked.append(1)
+            if len(asked) == 1:
+                digest.finish()  # the digest completes as the read reaches its first batch
+                digest.result()
+            return stop()
+        return real_scan(*args, stop=asking, **kw)
+
+    monkeypatch.setattr(app.ingest, "scan", scan)
+    got = app.ingest.ingest(db, settings, proj, "pt", "again", temp, digest, len(body), None)
+    assert not got.created and got.dataset.id == first["id"]
+    assert asked == [1]  # stopped at the first of its four batches
+    blob = settings.blobs_dir / "sha256" / first["sha256"][:2] / first["sha256"]
+    assert not temp.exists() and stored(api)[:2] == (1, [blob])
