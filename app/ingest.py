@@ -256,23 +256,23 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
     label = label or name or f"the {source} upload"
     known = _Digest(db, project, source, digest, expected_sha256, label)
     try:
+        if known.decided():  # a digest already known (a small file) spares a duplicate the read
+            return Ingested(_same_task(known.existing, task_index), False)
         others = project_datasets(db, project)  # read once: the default task and the task checks
-        desc = flushed = None
-        if not known.decided():  # a digest already known (a small file) spares the read of a duplicate
-            flushed = store.flush_soon(temp)
-            try:
-                desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)),
-                               horizon=project.action_horizon, workdir=settings.tmp_dir,
-                               max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4, label=label,
-                               task_index=task_index, stop=known.decided,
-                               default_task_index=default_task(others, source) if task_index is None else None)
-            except Stopped:
-                pass
-            except DatasetError:
-                # the digest decides first, as where it was known before the read: a body corrupted in
-                # transit is a digest mismatch (not a bad file), and bytes already stored are that dataset
-                if not known.settle():
-                    raise
+        flushed = store.flush_soon(temp)
+        try:
+            desc, _ = scan(temp, Keys(project.action_key, tuple(project.context_keys)),
+                           horizon=project.action_horizon, workdir=settings.tmp_dir,
+                           max_unpacked_bytes=max(settings.max_upload_bytes, 1) * 4, label=label,
+                           task_index=task_index, stop=known.decided,
+                           default_task_index=default_task(others, source) if task_index is None else None)
+        except Stopped:  # the digest, done meanwhile, showed these bytes already stored: answered below
+            pass
+        except DatasetError:
+            # the digest decides first, as where it was known before the read: a body corrupted in
+            # transit is a digest mismatch (not a bad file), and bytes already stored are that dataset
+            if not known.settle():
+                raise
         if known.settle():
             return Ingested(_same_task(known.existing, task_index), False)
         sha256 = known.sha256
