@@ -24,7 +24,7 @@ from typing import Annotated, Literal, Optional
 import typer
 
 from .settings import get_settings
-from .terminal import record, table
+from .terminal import cell, record, table
 
 cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, add_completion=False,
                   pretty_exceptions_enable=False)
@@ -491,6 +491,17 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
 JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attempts"]
 
 
+def _job_record(j: dict, title: str) -> None:
+    """A job's fields, then its result's, one line each (the boundary or run it made, its figures): a
+    part too long for a line (a diagnosis's curve, a run's time histograms) says it is in --json."""
+    result = j.get("result") or {}
+    shown = {}
+    for k, v in result.items():
+        text = cell(v)
+        shown[f"result.{k}"] = text if len(text) <= 120 else f"({len(v)} entries: e4p job {j['id']} --json)"
+    record({**j, **shown}, JOB_COLUMNS + ["error"] + list(shown), title)
+
+
 def _say_no_worker(what: str) -> None:
     print(f"e4p: no worker is running: {what} wait until one starts (e4p worker)", file=sys.stderr)
 
@@ -522,7 +533,7 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
     """One job, with its result."""
     with _client(url, key) as c:
         j = _run(lambda: c.job(job_id))
-    _print(j, as_json, lambda x: record(x, JOB_COLUMNS + ["error"], f"job {job_id}"))
+    _print(j, as_json, lambda x: _job_record(x, f"job {job_id}"))
 
 
 @cli.command()
@@ -567,7 +578,7 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
     j = _run(submit)
     if wait:
         j = _run(lambda: c.wait(j))
-    _print(j, as_json, lambda x: record(x, JOB_COLUMNS + ["error"], title))
+    _print(j, as_json, lambda x: _job_record(x, title))
     if not as_json:  # a diagnosis's warnings (a classifier that never beat chance, pm on another scale)
         for w in ((j.get("result") or {}).get("curve") or {}).get("warnings", []):
             print(f"warning: {w}")

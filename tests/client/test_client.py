@@ -3,6 +3,7 @@
 import hashlib
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -312,6 +313,9 @@ def test_a_pm_recorded_in_millimetres_is_named_as_such_by_e4p_diagnose(live, tmp
     r = _cli(svc, "diagnose", "mm", "pm", "--wait", "-p", "steps=100", "-p", "n_bootstrap=10")
     assert r.returncode == 0, r.stderr
     assert "warning: pm's raw action dimension(s) 0 (spread ×" in r.stdout and "same units and frame" in r.stdout
+    t_pm = c.boundaries("mm")["t_pm"]["value"]  # and the boundary it found; the curve is left to --json
+    assert re.search(rf"result\.t_pm +{t_pm:.4g}\b", r.stdout), r.stdout
+    assert re.search(r"result\.curve +\(\d+ entries: e4p job \d+ --json\)", r.stdout), r.stdout
     r = _cli(svc, "boundaries", "mm")
     assert "warning: t_pm: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
 
@@ -453,6 +457,8 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 0 and "PI0Pytorch" in r.stdout
     r = _cli(svc, "job", "999", "--json")
     assert r.returncode == 1 and "no job with id 999" in r.stderr
+    r = _cli(svc, "job", str(job["id"]))  # the table shows what the run made, as --json does
+    assert r.returncode == 0 and re.search(rf"result\.run_id +{run_id}\b", r.stdout), r.stdout
 
 
 def test_a_broken_config_file_is_named_not_a_traceback(tmp_path):
