@@ -595,7 +595,7 @@ def diagnose(project: str, which: Annotated[Literal["pm", "tm"], typer.Argument(
     """Queue diagnose_pm or diagnose_tm (and with --wait, follow it to the end)."""
     params = _params(param)
     with _client(url, key) as c:
-        _submit_and_maybe_wait(c, lambda: c.diagnose(project, which, **params), wait, as_json, f"diagnose_{which}")
+        _submit_and_maybe_wait(c, lambda: c.submit(project, f"diagnose_{which}", params), wait, as_json, f"diagnose_{which}")
 
 
 @cli.command()
@@ -614,15 +614,20 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
 
 
 @cli.command()
-def train(project: str, admission: str = "e4p", steps: int = 2000, seed: int = 0,
+def train(project: str,
+          admission: Annotated[str, typer.Option(
+              help="e4p, native, opposite, or each source's window as JSON: '{\"pt\": [0, 1], \"pm\": [0.6, 1]}'")
+          ] = "e4p",
+          steps: int = 2000, seed: int = 0,
           sources: Annotated[Optional[str], typer.Option(help="comma-separated, e.g. pt,pm")] = None,
           nproc: int = 1, param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
           as_json: JsonOpt = False) -> None:
-    """Queue a training run with ε4P ('e4p'), 'native' or 'opposite' admission."""
-    params = {"steps": steps, "seed": seed, "nproc": nproc, **({"sources": sources.split(",")} if sources else {}),
-              **_params(param)}
+    """Queue a training run with ε4P ('e4p'), 'native', 'opposite' or explicit admission windows."""
+    # -p overrides an option of the same name, --admission included, as it does the job's other params
+    params = {"admission": _params([f"admission={admission}"])["admission"], "steps": steps, "seed": seed,
+              "nproc": nproc, **({"sources": sources.split(",")} if sources else {}), **_params(param)}
     with _client(url, key) as c:
-        _submit_and_maybe_wait(c, lambda: c.train(project, admission, **params), wait, as_json, "train")
+        _submit_and_maybe_wait(c, lambda: c.submit(project, "train", params), wait, as_json, "train")
 
 
 @cli.command()

@@ -418,6 +418,15 @@ def test_station_cli(live, tmp_path):
     queued = json.loads(r.stdout)["params"]
     assert (queued["batch_size"], queued["loss_weights"], queued["time_law"]) == (32, {"pt": 0.5}, "beta")
     c.cancel(json.loads(r.stdout)["id"])
+    # explicit windows, as JSON to --admission or to -p (which overrides an option of its name)
+    for args in (["--admission", '{"pt": [0, 1]}'], ["--admission", "e4p", "-p", 'admission={"pt": [0, 1]}']):
+        r = _cli(svc, "train", "p", "--steps", "10", *args, "--json")
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["params"]["windows"] == {"pt": [0.0, 1.0]}
+        c.cancel(json.loads(r.stdout)["id"])
+    r = _cli(svc, "train", "p", "-p", "admission=native", "--json")  # a bare word, over --admission's default
+    assert r.returncode == 0 and json.loads(r.stdout)["params"]["admission"] == "native", r.stderr
+    c.cancel(json.loads(r.stdout)["id"])
     r = _cli(svc, "train", "p", "-p", "batch_size")
     assert r.returncode == 2 and "key=value" in r.stderr
     r = _cli(svc, "diagnose", "p", "tm", "-p", "n_chunk=64")  # misspelt: the server names the ones it takes
@@ -451,7 +460,7 @@ def test_station_cli(live, tmp_path):
     r = _cli(svc, "evaluate", "p", str(run_id), "--simulator", "peg")
     assert r.returncode == 1 and "422" in r.stderr and "'insert'" in r.stderr
     r = _cli(svc, "jobs", "p", "--json")
-    assert [j["kind"] for j in json.loads(r.stdout)] == ["evaluate", "train", "train"]  # newest first
+    assert [j["kind"] for j in json.loads(r.stdout)] == ["evaluate"] + ["train"] * 5  # newest first
     assert json.loads(_cli(svc, "jobs", "--project", "p", "--json").stdout) == json.loads(r.stdout)
     r = _cli(svc, "admission", "p", "--format", "openpi")
     assert r.returncode == 0 and "PI0Pytorch" in r.stdout
