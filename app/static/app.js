@@ -147,9 +147,11 @@ async function refresh() {
     const m = await api(`/runs/${runId}/metrics?limit=10000`);
     if (state.project !== name) return;
     // validation is measured every 200 steps and at the end, so a short run has one point: draw
-    // the points, or a lone one would be a line of zero length, invisible
+    // the points, or a lone one would be a line of zero length, invisible. The train loss is logged
+    // every log_every steps and at the end: a run no longer than that has one point too
     const val = pts(m.step, m.val_loss).filter((q) => q.y !== null);
-    data = [{ label: "train loss", data: pts(m.step, m.loss), borderColor: "#2a6df4", pointRadius: 0 }];
+    const train = pts(m.step, m.loss).filter((q) => q.y !== null);
+    data = [{ label: "train loss", data: train, borderColor: "#2a6df4", backgroundColor: "#2a6df4", pointRadius: train.length === 1 ? 3 : 0 }];
     // a run with val_fraction 0 has no validation loss: no legend entry for a curve that is not there
     if (val.length) data.push({ label: "validation loss", data: val, borderColor: "#d12", backgroundColor: "#d12", pointRadius: 3 });
   }

@@ -133,8 +133,9 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
         const px = y.ticks.filter((t) => t.label !== '').map((t) => y.getPixelForValue(t.value));
         return px.slice(1).map((p, i) => Math.abs(p - px[i])); }""")
     assert len(gaps) >= 2 and min(gaps) >= 12, gaps
-    # a run that held nothing out has no validation curve, so no legend entry for one
-    bare_run = c.wait(c.train("atx", "native", steps=20, log_every=10, val_fraction=0), timeout=120,
+    # a run that held nothing out has no validation curve, so no legend entry for one; and a run no
+    # longer than log_every has one train loss, at its last step, drawn as a point too
+    bare_run = c.wait(c.train("atx", "native", steps=10, log_every=20, val_fraction=0), timeout=120,
                       check=True)["result"]["run_id"]
     page.reload()
     page.wait_for_selector(f"#runs a[data-run='{bare_run}']", timeout=15000)
@@ -142,6 +143,8 @@ def test_the_loss_chart_shows_a_lone_validation_point_and_follows_the_chosen_pro
     page.wait_for_function(f"() => document.getElementById('loss-caption').textContent === "
                            f"'Loss curve of run {bare_run}'", timeout=15000)
     assert page.evaluate("window.e4pCharts.loss.data.datasets.map(d => d.label)") == ["train loss"]
+    assert [p["x"] for p in page.evaluate("window.e4pCharts.loss.data.datasets[0].data")] == [10]
+    assert page.evaluate("window.e4pCharts.loss.getDatasetMeta(0).data[0].options.radius") > 0
     # the pt-only policy that diagnose_tm trains is listed as its probe, not as one more native run
     probe = c.wait(c.diagnose("atx", "tm", train_steps=20, n_chunks=32, n_bootstrap=10), timeout=120,
                    check=True)["result"]["run_id"]
