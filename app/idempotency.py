@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Callable
 
 from fastapi import Header
 from fastapi.responses import JSONResponse
+from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from .db import Database
 from .models import IdempotencyRecord
@@ -15,16 +17,27 @@ IdempotencyKey = Annotated[str | None, Header(max_length=200, description=(
     "any unique string; a retry of this POST with the same key gets the first answer back"))]
 
 
-def replay(db: Database, key_id: int, key: str | None, route: str) -> JSONResponse | None:
+def replay(db: Database, key_id: int, key: str | None, route: str,
+           gone: Callable[[Session, dict], bool] | None = None) -> JSONResponse | None:
+    """The first answer to this key's POST, or None to act on it. `gone(session, body)` says whether
+    what that answer described has been deleted since: then the record is dropped and the POST acts
+    anew. A station that keys an upload by its file's digest, uploading it again after the dataset was
+    deleted, was told the deleted dataset still existed, and nothing was stored."""
     if not key:
         return None
     with db.read() as s:
         rec = s.get(IdempotencyRecord, (key_id, key))
+        stale = rec is not None and rec.route == route and gone is not None and gone(s, rec.body)
     if rec is None:
         return None
     if rec.route != route:
         return JSONResponse({"detail": f"Idempotency-Key {key!r} was already used for {rec.route}; "
                                        "use a new key for a different request"}, status_code=422)
+    if stale:
+        with db.write() as s:
+            s.execute(delete(IdempotencyRecord).where(IdempotencyRecord.key_id == key_id,
+                                                      IdempotencyRecord.key == key))
+        return None
     return JSONResponse(rec.body, status_code=rec.status_code, headers={"Idempotent-Replayed": "true"})
 
 

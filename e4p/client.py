@@ -30,6 +30,7 @@ from typing import Any, Callable
 from urllib.parse import urljoin
 
 import httpx
+from httpx import USE_CLIENT_DEFAULT
 
 from .data.archive import is_media
 from .data.readers import not_a_dataset
@@ -77,6 +78,11 @@ def _show_progress(wanted: bool | None) -> bool:
 
 # what an upload's bar says while its last bytes are answered: the server reads every value first
 VALIDATING = "the server validates it"
+# That answer waits for the server's validating read of the whole file: about 1.5 s a GiB on a fast
+# 2-core server, up to 10 on a slow one. So its read timeout is the client's own and a minute more
+# for each GiB: a flat 60 s timed a 20 GiB upload out, sent it all again (one-shot) or lost the
+# dataset it became (tus).
+VALIDATE_S_PER_GIB = 60.0
 
 
 def _progress_bar(total: int, desc: str, enabled: bool | None):
@@ -140,6 +146,12 @@ class Client:
 
     def close(self) -> None:
         self.http.close()
+
+    def _validated_answer(self, size: int) -> httpx.Timeout:
+        """The timeouts of a request whose answer waits for the server to validate `size` bytes."""
+        t = self.http.timeout
+        read = None if t.read is None else t.read + size / 2**30 * VALIDATE_S_PER_GIB
+        return httpx.Timeout(read, connect=t.connect, write=t.write, pool=t.pool)
 
     def __enter__(self) -> "Client":
         return self
@@ -265,12 +277,14 @@ class Client:
 
         task = {"task_index": task_index} if task_index is not None else {}
         headers = {"Content-Digest": f"sha-256=:{base64.b64encode(bytes.fromhex(digest)).decode()}:",
-                   "Idempotency-Key": "-".join(map(str, ["upload", digest, project, source, *task.values()])),
+                   # this call's retries get its first answer; a later call is a new upload (the same
+                   # bytes get their dataset back by digest, or are stored again if it was deleted)
+                   "Idempotency-Key": f"upload-{uuid.uuid4().hex}",
                    "Content-Length": str(size)}
         params = {"source": source, "name": name, **task}
         try:
-            ds = self._json("POST", f"/projects/{project}/datasets", params=params,
-                            content=Body(), headers=headers, idempotent=True)
+            ds = self._json("POST", f"/projects/{project}/datasets", params=params, content=Body(),
+                            headers=headers, idempotent=True, timeout=self._validated_answer(size))
             bar.set_postfix_str("validated")
             return ds
         finally:
@@ -320,51 +334,81 @@ class Client:
             self._remember(key, url)
         bar = _progress_bar(size, f"upload {path.name}", progress)
         bar.update(offset)
-        last: httpx.Response | None = None
-        stuck = 0  # PATCHes in a row that moved the offset nowhere
         try:
-            with open(path, "rb") as f:
-                while offset < size:
-                    f.seek(offset)
-                    chunk = f.read(chunk_size)
-                    if offset + len(chunk) == size:  # its answer waits for the server's validating read
-                        bar.set_postfix_str(VALIDATING)
-                    check = base64.b64encode(hashlib.sha1(chunk).digest()).decode()
-                    try:
-                        last = self.http.patch(url, content=chunk, headers={
-                            **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
-                            "Upload-Checksum": f"sha1 {check}"})
-                    except httpx.TransportError:
-                        last = None
-                    if last is not None and last.status_code == 204:
-                        offset = int(last.headers["Upload-Offset"])
-                        bar.n = offset
-                        bar.refresh()
-                        stuck = 0
-                        continue
-                    if last is not None and 400 <= last.status_code < 500 and last.status_code not in (409, 423, 460):
-                        self._remember(key, None)
-                        raise E4PError(last.status_code, _detail(last), "PATCH", url)
-                    # lost connection, a 5xx, a wrong offset or a corrupted chunk: ask where we are and go
-                    # on, backing off as `request` does, and give up (resumable later) when nothing moves:
-                    # a server answering every PATCH with 507 (its disk full) was sent them in a busy loop
-                    moved = self._tus_offset(url, tus)
-                    stuck = 0 if moved > offset else stuck + 1
-                    offset = moved
-                    if stuck > self.retries:
-                        raise E4PError(last.status_code if last is not None else None,
-                                       _detail(last) if last is not None else "no answer", "PATCH",
-                                       f"{url} (at byte {offset} of {size}; e4p upload again resumes from there)")
-                    if stuck:
-                        time.sleep(min(self.backoff * 2 ** (stuck - 1), 10.0))
+            ds_id = self._tus_send(path, url, offset, size, key, tus, chunk_size, bar)
+            while ds_id is None:
+                # the last answer was lost (a timeout, a restart): the upload's state says what became of it
+                ds_id, offset = self._tus_outcome(url, key)
+                if ds_id is None:  # its bytes lost with a restart while it was validated: sent again
+                    bar.n = offset
+                    bar.set_postfix_str("sent again: the server restarted while it validated")
+                    ds_id = self._tus_send(path, url, offset, size, key, tus, chunk_size, bar)
             bar.set_postfix_str("validated")
         finally:
             bar.close()
         self._remember(key, None)
-        ds_id = last.headers.get("E4P-Dataset-Id") if last is not None else None
-        if ds_id is None:
-            ds_id = self._json("GET", "/uploads/" + url.rstrip("/").rsplit("/", 1)[1])["dataset_id"]
         return self.dataset(int(ds_id))
+
+    def _tus_send(self, path: Path, url: str, offset: int, size: int, key: str, tus: dict, chunk_size: int,
+                  bar) -> str | None:
+        """PATCH the file from `offset` to its end; the dataset it became, or None where the answer to
+        the last chunk (which names it) was lost."""
+        last: httpx.Response | None = None
+        stuck = 0  # PATCHes in a row that moved the offset nowhere
+        with open(path, "rb") as f:
+            while offset < size:
+                f.seek(offset)
+                chunk = f.read(chunk_size)
+                final = offset + len(chunk) == size
+                if final:  # its answer waits for the server's validating read
+                    bar.set_postfix_str(VALIDATING)
+                check = base64.b64encode(hashlib.sha1(chunk).digest()).decode()
+                try:
+                    last = self.http.patch(url, content=chunk, headers={
+                        **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
+                        "Upload-Checksum": f"sha1 {check}"},
+                        timeout=self._validated_answer(size) if final else USE_CLIENT_DEFAULT)
+                except httpx.TransportError:
+                    last = None
+                if last is not None and last.status_code == 204:
+                    offset = int(last.headers["Upload-Offset"])
+                    bar.n = offset
+                    bar.refresh()
+                    stuck = 0
+                    continue
+                if last is not None and 400 <= last.status_code < 500 and last.status_code not in (409, 423, 460):
+                    self._remember(key, None)
+                    raise E4PError(last.status_code, _detail(last), "PATCH", url)
+                # lost connection, a 5xx, a wrong offset or a corrupted chunk: ask where we are and go
+                # on, backing off as `request` does, and give up (resumable later) when nothing moves:
+                # a server answering every PATCH with 507 (its disk full) was sent them in a busy loop
+                moved = self._tus_offset(url, tus)
+                stuck = 0 if moved > offset else stuck + 1
+                offset = moved
+                if stuck > self.retries:
+                    raise E4PError(last.status_code if last is not None else None,
+                                   _detail(last) if last is not None else "no answer", "PATCH",
+                                   f"{url} (at byte {offset} of {size}; e4p upload again resumes from there)")
+                if stuck:
+                    time.sleep(min(self.backoff * 2 ** (stuck - 1), 10.0))
+        return last.headers.get("E4P-Dataset-Id") if last is not None else None
+
+    def _tus_outcome(self, url: str, key: str) -> tuple[str | None, int]:
+        """What a complete upload became, asked of the server while it validates the upload (with
+        backoff): its dataset, or None and the offset to send from again, where the server lost the
+        bytes (restarted while it validated them). A validation that failed raises its 422."""
+        delay = self.backoff
+        while True:
+            state = self._json("GET", "/uploads/" + url.rstrip("/").rsplit("/", 1)[1])
+            if state["status"] == "finished":
+                return str(state["dataset_id"]), state["length"]
+            if state["status"] == "failed":
+                self._remember(key, None)  # as a 4xx to a PATCH does: sending it again cannot help
+                raise E4PError(422, state["error"], "PATCH", url)
+            if state["status"] == "open":
+                return None, state["offset"]
+            time.sleep(delay)  # validating
+            delay = min(delay * 2, 5.0)
 
     def _tus_offset(self, url: str, tus: dict) -> int:
         return int(self.request("HEAD", url, headers=tus).headers["Upload-Offset"])

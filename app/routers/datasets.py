@@ -54,6 +54,13 @@ def _check_not_multipart(content_type: str | None) -> None:
                                  "curl --data-binary @FILE (or e4p upload FILE)")
 
 
+def _dataset_gone(s, answer: dict) -> bool:
+    """Whether the dataset a recorded upload answer describes was deleted since (its id and digest: an
+    id SQLite gave again to a later dataset is not it)."""
+    ds = s.get(Dataset, answer["id"])
+    return ds is None or ds.sha256 != answer["sha256"]
+
+
 @router.post("/projects/{project}/datasets", status_code=201, openapi_extra=UPLOAD_BODY,
              responses={200: {"description": "the same bytes were already uploaded: the existing dataset"}})
 async def upload_dataset(project: str, request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
@@ -72,7 +79,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
     name = check_name(name)
     want = expected_sha256(content_digest)
     route = f"POST /projects/{project}/datasets?source={source}&name={name}&task_index={task_index}"
-    if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
+    if (replayed := replay(db, key.key_id, idempotency_key, route, gone=_dataset_gone)) is not None:
         return replayed
     limit = settings.max_upload_bytes
     if whole_number(content_length) and int(content_length) > limit:

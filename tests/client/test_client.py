@@ -295,6 +295,55 @@ def test_a_chunk_corrupted_on_the_way_is_caught_by_its_checksum_and_sent_again(l
     assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_episodes"] == 40
 
 
+class LoseTheValidatedAnswer(httpx.HTTPTransport):
+    """A real connection whose answer to an upload's last bytes (the one that waits for the server's
+    validating read) times out once, after the server has sent it; it keeps each request's read timeout."""
+
+    def __init__(self):
+        super().__init__()
+        self.read_timeouts, self.lost = {}, 0
+
+    def handle_request(self, request):
+        final = request.method == "POST" and request.url.path.endswith("/datasets") or (
+            request.method == "PATCH" and request.headers.get("Upload-Offset") is not None
+            and int(request.headers["Upload-Offset"]) + int(request.headers["Content-Length"]) == self.size)
+        key = f"{request.method} {'final' if final else 'chunk'}"
+        self.read_timeouts.setdefault(key, request.extensions["timeout"]["read"])
+        response = super().handle_request(request)
+        if final and not self.lost:
+            response.read()
+            self.lost += 1
+            raise httpx.ReadTimeout("timed out waiting for the validated answer", request=request)
+        return response
+
+
+def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(40, 300, 2, 1.0, 3), tmp_path / "a.parquet")
+    size = path.stat().st_size
+    for resumable, final in ((True, "PATCH final"), (False, "POST final")):
+        lossy = LoseTheValidatedAnswer()
+        lossy.size = size
+        flaky = Client(svc.url, ADMIN, transport=lossy, backoff=0.1, state_dir=tmp_path / "s", timeout=30.0)
+        ds = flaky.upload(path, "p", "pt", chunk_size=64 * 1024, resumable=resumable)  # was a TypeError (tus)
+        assert lossy.lost == 1 and ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        # the answer to the last bytes waits the longer the file is: 30 s and a minute a GiB here
+        assert lossy.read_timeouts[final] == pytest.approx(30.0 + size / 2**30 * 60.0)
+        assert lossy.read_timeouts.get("PATCH chunk", 30.0) == 30.0
+        assert [d["id"] for d in c.datasets("p")] == [ds["id"]]
+        c.delete_dataset(ds["id"])
+    # a last chunk that fails its validation, its answer lost: the upload's state says why
+    (tmp_path / "bad.bin").write_bytes(b"garbage" * 10_000)
+    lossy = LoseTheValidatedAnswer()
+    lossy.size = 70_000
+    flaky = Client(svc.url, ADMIN, transport=lossy, backoff=0.1, state_dir=tmp_path / "s")
+    with pytest.raises(E4PError) as e:
+        flaky.upload(tmp_path / "bad.bin", "p", "pt", chunk_size=64 * 1024)
+    assert lossy.lost == 1 and e.value.status == 422 and "not a Parquet file, zip or tar" in str(e.value)
+    assert c.datasets("p") == []
+
+
 def _cli(svc, *args, env_extra=None):
     env = {**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT), "COLUMNS": "200",
            **(env_extra or {})}
