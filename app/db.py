@@ -150,8 +150,8 @@ def get_database(url: str | None = None) -> Database:
     return Database(url or get_settings().db_url)
 
 
-def upgrade(settings: Settings | None = None) -> None:
-    """Upgrade the database to the Alembic head (SQLite and Postgres share the migrations)."""
+def upgrade(settings: Settings | None = None, revision: str = "head") -> None:
+    """Upgrade the database to the Alembic head, or to `revision` (SQLite and Postgres share the migrations)."""
     import logging
     from pathlib import Path
 
@@ -166,4 +166,4 @@ def upgrade(settings: Settings | None = None) -> None:
     cfg = Config()
     cfg.set_main_option("script_location", str(here))
     cfg.set_main_option("sqlalchemy.url", settings.db_url.replace("%", "%%"))
-    command.upgrade(cfg, "head")
+    command.upgrade(cfg, revision)

@@ -22,12 +22,19 @@ class Base(DeclarativeBase):
     pass
 
 
+# The ids the API shows (keys, projects, datasets, jobs, curves, boundaries, runs) are never given
+# again once deleted, as PostgreSQL's sequences never give them: without AUTOINCREMENT SQLite gave the
+# newest row's id, deleted, to the next row, so a station's dataset 10, a lab's run 4, a boundary's
+# provenance, named another row after a deletion.
+NEVER_REUSED = {"sqlite_autoincrement": True}
+
 SOURCES = ("pt", "pm", "tm")
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 class ApiKey(Base):
     __tablename__ = "api_keys"
+    __table_args__ = NEVER_REUSED
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     prefix: Mapped[str] = mapped_column(String(16))
@@ -40,6 +47,7 @@ class ApiKey(Base):
 
 class Project(Base):
     __tablename__ = "projects"
+    __table_args__ = NEVER_REUSED
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(100), unique=True)
     action_key: Mapped[str] = mapped_column(String(200), default="action")
@@ -53,7 +61,7 @@ class Project(Base):
 
 class Dataset(Base):
     __tablename__ = "datasets"
-    __table_args__ = (UniqueConstraint("project_id", "source", "sha256", name="uq_dataset_content"),)
+    __table_args__ = (UniqueConstraint("project_id", "source", "sha256", name="uq_dataset_content"), NEVER_REUSED)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
     source: Mapped[str] = mapped_column(String(2))
@@ -91,7 +99,7 @@ class Upload(Base):
 
 class Job(Base):
     __tablename__ = "jobs"
-    __table_args__ = (Index("ix_jobs_claim", "status", "priority", "id"),)
+    __table_args__ = (Index("ix_jobs_claim", "status", "priority", "id"), NEVER_REUSED)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int | None] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True,
                                                    nullable=True)
@@ -144,7 +152,7 @@ class Curve(Base):
     """A diagnostic curve (AUC(t) for pm, reliance for tm) with its bands, one per producing job."""
 
     __tablename__ = "curves"
-    __table_args__ = (UniqueConstraint("job_id", "kind", name="uq_curve_job"),)
+    __table_args__ = (UniqueConstraint("job_id", "kind", name="uq_curve_job"), NEVER_REUSED)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
     kind: Mapped[str] = mapped_column(String(10))  # auc | reliance
@@ -158,7 +166,7 @@ class Boundary(Base):
     but for `stale`; the current boundary is the newest of its kind."""
 
     __tablename__ = "boundaries"
-    __table_args__ = (UniqueConstraint("job_id", "kind", name="uq_boundary_job"),)
+    __table_args__ = (UniqueConstraint("job_id", "kind", name="uq_boundary_job"), NEVER_REUSED)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
     kind: Mapped[str] = mapped_column(String(4))  # t_pm | t_tm
@@ -180,6 +188,7 @@ class Run(Base):
     """A training run: the windows it used, π, where they came from, curves, checkpoint, evaluations."""
 
     __tablename__ = "runs"
+    __table_args__ = NEVER_REUSED
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"), index=True)
     job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), unique=True,

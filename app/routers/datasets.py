@@ -55,8 +55,8 @@ def _check_not_multipart(content_type: str | None) -> None:
 
 
 def _dataset_gone(s, answer: dict) -> bool:
-    """Whether the dataset a recorded upload answer describes was deleted since (its id and digest: an
-    id SQLite gave again to a later dataset is not it)."""
+    """Whether the dataset a recorded upload answer describes was deleted since (its id and digest: a
+    database made before migration 0005 may have given a deleted dataset's id to a later one)."""
     ds = s.get(Dataset, answer["id"])
     return ds is None or ds.sha256 != answer["sha256"]
 

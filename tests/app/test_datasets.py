@@ -117,11 +117,11 @@ def test_content_digest_and_idempotency_key(api, project, tmp_path):
     r2 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})
     assert r2.status_code == 201 and r2.json() == r.json() and r2.headers["idempotent-replayed"] == "true"
     # the dataset deleted, the same upload with the same key (a station keying by the file's digest) is
-    # stored again, not told of the deleted dataset: SQLite gives the new one the same id, so the answer
-    # would even look right, with nothing stored
+    # stored again, not told of the deleted dataset, and under a new id (SQLite gave the deleted one's)
     assert api.delete(f"/datasets/{r.json()['id']}").status_code == 204
     r3 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})
     assert r3.status_code == 201 and "idempotent-replayed" not in r3.headers, r3.text
+    assert r3.json()["id"] > r.json()["id"]
     assert api.get(f"/datasets/{r3.json()['id']}").json()["sha256"] == r.json()["sha256"]
     assert [d["id"] for d in api.get("/projects/p/datasets").json()] == [r3.json()["id"]]
     r4 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})  # its retry: replayed

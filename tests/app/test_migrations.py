@@ -3,7 +3,7 @@
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import create_engine
+from sqlalchemy import create_engine, text
 
 from app.db import upgrade
 from app.models import Base
@@ -26,6 +26,41 @@ def test_the_migrated_schema_is_the_models_schema(tmp_path, database):
         engine.dispose()
         # a model change without its migration shows here as what `alembic revision --autogenerate` would write
         assert diff == []
+    finally:
+        if url:
+            drop()
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgres"])
+def test_an_id_once_deleted_is_never_given_again_and_upgrading_keeps_every_row(tmp_path, database):
+    """A database made before 0005 keeps its rows, ids and links; after it, the newest dataset
+    deleted, the next one gets a new id (SQLite gave the deleted one's again)."""
+    url = None
+    if database == "postgres":
+        url, drop = pg_database_or_skip()
+    dataset = text("INSERT INTO datasets (project_id, source, name, sha256, size_bytes, format, n_episodes, n_frames, "
+                   "features, stats, created_at) VALUES (:p, 'pt', :n, :n, 1, 'parquet', 1, 2, '{}', '{}', "
+                   "'2026-12-01 00:00:00') RETURNING id")
+    try:
+        settings = Settings(data_dir=tmp_path / "var", **({"database_url": url} if url else {}))
+        upgrade(settings, "0004")
+        engine = create_engine(settings.db_url)
+        with engine.begin() as conn:
+            p = conn.execute(text(
+                "INSERT INTO projects (name, action_key, context_keys, action_horizon, sigma, n_flow_times, "
+                "auto_diagnose, created_at) VALUES ('p', 'action', '[]', 2, 0.05, 24, true, '2026-12-01 00:00:00') "
+                "RETURNING id")).scalar_one()
+            made = [conn.execute(dataset, {"p": p, "n": n}).scalar_one() for n in ("d1", "d2")]
+        engine.dispose()
+        upgrade(settings)
+        engine = create_engine(settings.db_url)
+        with engine.begin() as conn:
+            assert conn.execute(text("SELECT id, project_id, name FROM datasets ORDER BY id")).all() == [
+                (made[0], p, "d1"), (made[1], p, "d2")]
+            conn.execute(text("DELETE FROM datasets WHERE id = :i"), {"i": made[1]})
+            again = conn.execute(dataset, {"p": p, "n": "d3"}).scalar_one()
+        engine.dispose()
+        assert again > made[1]
     finally:
         if url:
             drop()
