@@ -29,6 +29,11 @@ from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import urljoin
 
+try:
+    import fcntl
+except ImportError:  # Windows: no lock on the resume state (one upload at a time there)
+    fcntl = None
+
 import httpx
 from httpx import USE_CLIENT_DEFAULT
 
@@ -300,15 +305,21 @@ class Client:
             return {}
 
     def _remember(self, key: str, url: str | None) -> None:
-        state = self._resume_urls()
-        if url is None:
-            state.pop(key, None)
-        else:
-            state[key] = url
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        tmp = self._state_file().with_suffix(".tmp")
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, self._state_file())
+        # under a lock: a station's uploads side by side (`e4p upload a & e4p upload b`) each read,
+        # changed and wrote the file, and one lost the other's entry, so that upload, interrupted,
+        # could not resume and started again from its first byte
+        with open(self.state_dir / "uploads.lock", "a") as lock:
+            if fcntl is not None:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+            state = self._resume_urls()
+            if url is None:
+                state.pop(key, None)
+            else:
+                state[key] = url
+            tmp = self._state_file().with_suffix(".tmp")
+            tmp.write_text(json.dumps(state))
+            os.replace(tmp, self._state_file())
 
     def _tus_upload(self, path: Path, digest: str, project, source, name, task_index, chunk_size, progress) -> dict:
         size = path.stat().st_size

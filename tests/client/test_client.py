@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import multiprocessing
 import os
 import re
 import socket
@@ -517,6 +518,26 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 1 and "no job with id 999" in r.stderr
     r = _cli(svc, "job", str(job["id"]))  # the table shows what the run made, as --json does
     assert r.returncode == 0 and re.search(rf"result\.run_id +{run_id}\b", r.stdout), r.stdout
+
+
+def _remember_many(station: int, state_dir: str) -> None:
+    c = Client("http://127.0.0.1:9", ADMIN, state_dir=state_dir)
+    for j in range(50):
+        c._remember(f"upload {station}-{j}", f"http://127.0.0.1:9/api/v1/uploads/{station}-{j}")
+
+
+def test_uploads_side_by_side_keep_each_others_resume_state(tmp_path):
+    """`e4p upload a & e4p upload b` on one station: each upload's resume entry survives the other's
+    writes (they raced: entries were lost, and a write could fail with FileNotFoundError)."""
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_remember_many, args=(i, str(tmp_path))) for i in range(4)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    assert [p.exitcode for p in procs] == [0] * 4
+    state = Client("http://127.0.0.1:9", ADMIN, state_dir=tmp_path)._resume_urls()
+    assert len(state) == 200 and state["upload 3-49"].endswith("/uploads/3-49")
 
 
 def test_a_broken_config_file_is_named_not_a_traceback(tmp_path):
