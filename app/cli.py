@@ -595,7 +595,8 @@ def diagnose(project: str, which: Annotated[Literal["pm", "tm"], typer.Argument(
     """Queue diagnose_pm or diagnose_tm (and with --wait, follow it to the end)."""
     params = _params(param)
     with _client(url, key) as c:
-        _submit_and_maybe_wait(c, lambda: c.submit(project, f"diagnose_{which}", params), wait, as_json, f"diagnose_{which}")
+        kind = f"diagnose_{which}"
+        _submit_and_maybe_wait(c, lambda: c.submit(project, kind, params), wait, as_json, kind)
 
 
 @cli.command()
