@@ -223,11 +223,40 @@ def upgrade() -> None:
 
 
 def _db():
+    """The service's database, for `e4p keys`, never a new one: run from another folder than the
+    server's, `e4p keys create` made a database of its own under ./var, and printed a key that no
+    server knew (a 401 on every call of the station given it)."""
     from .db import get_database
 
     settings = get_settings()
+    if (where := _not_set_up(settings.db_url)) is not None:
+        print(f"e4p: no e4p database {where}: run e4p keys where e4p serve runs, with its E4P_DATA_DIR "
+              f"(here {settings.data_dir}) or E4P_DATABASE_URL; `e4p serve` or `e4p upgrade` makes one",
+              file=sys.stderr)
+        raise typer.Exit(1)
     _upgrade(settings)
     return get_database(settings.db_url)
+
+
+def _not_set_up(db_url: str) -> str | None:
+    """Where the database would be, if `e4p serve` or `e4p upgrade` never made it there; None when it
+    did, or when asking fails (`_upgrade` then names why the database cannot be used)."""
+    from sqlalchemy import create_engine, inspect
+    from sqlalchemy.engine import make_url
+
+    try:
+        url = make_url(db_url)
+        if url.get_backend_name() == "sqlite":
+            return None if url.database and Path(url.database).exists() else f"at {url.database}"
+        engine = create_engine(url)
+        try:
+            with engine.connect() as conn:
+                made = inspect(conn).has_table("alembic_version")
+        finally:
+            engine.dispose()
+        return None if made else f"in {url.render_as_string(hide_password=True)}"
+    except Exception:  # noqa: BLE001 - a bad URL or a refused connection: `_upgrade` says which
+        return None
 
 
 @keys_cli.command("create")

@@ -107,9 +107,16 @@ def test_keys_on_the_command_line(api, tmp_path):
 
     env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "PYTHONPATH": str(ROOT)}
 
-    def e4p(*args):
+    def e4p(*args, env=env):
         return subprocess.run([sys.executable, "-m", "app.cli", "keys", *args], env=env, capture_output=True,
                               text=True, cwd=ROOT)
+
+    # run away from the server's data folder: refused, where it made a database of its own and a key
+    # no server knew
+    elsewhere = tmp_path / "elsewhere"
+    r = e4p("create", "--name", "station-1", env={**env, "E4P_DATA_DIR": str(elsewhere)})
+    assert r.returncode == 1 and f"no e4p database at {elsewhere / 'e4p.sqlite3'}" in r.stderr, r.stderr
+    assert not elsewhere.exists() and "e4p_" not in r.stdout
 
     # mistakes are usage errors naming them, and create nothing: a key for a misspelt project could do nothing
     for args, says in ((["--projects", "atx"], "no project named 'atx' (the projects are [])"),
