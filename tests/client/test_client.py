@@ -196,16 +196,22 @@ def test_refusals_carry_the_servers_message(live, tmp_path):
 class LoseFirstAnswer(httpx.HTTPTransport):
     """A real connection whose first answer to a matching request is lost on the way back."""
 
+    error = httpx.ReadError  # the connection reset after the server answered
+
     def __init__(self, match: str):
         super().__init__()
         self.match, self.lost = match, 0
 
+    def loses(self, request) -> bool:
+        return request.method == "POST" and self.match in request.url.path
+
     def handle_request(self, request):
+        loses = self.loses(request)
         response = super().handle_request(request)
-        if request.method == "POST" and self.match in request.url.path and not self.lost:
+        if loses and not self.lost:
             response.read()
             self.lost += 1
-            raise httpx.ReadError("connection reset after the server answered", request=request)
+            raise self.error("the server's answer was lost on its way back", request=request)
         return response
 
 
@@ -296,26 +302,23 @@ def test_a_chunk_corrupted_on_the_way_is_caught_by_its_checksum_and_sent_again(l
     assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_episodes"] == 40
 
 
-class LoseTheValidatedAnswer(httpx.HTTPTransport):
+class LoseTheValidatedAnswer(LoseFirstAnswer):
     """A real connection whose answer to an upload's last bytes (the one that waits for the server's
     validating read) times out once, after the server has sent it; it keeps each request's read timeout."""
 
-    def __init__(self):
-        super().__init__()
-        self.read_timeouts, self.lost = {}, 0
+    error = httpx.ReadTimeout
 
-    def handle_request(self, request):
-        final = request.method == "POST" and request.url.path.endswith("/datasets") or (
+    def __init__(self, size: int):
+        super().__init__("/datasets")
+        self.size, self.read_timeouts = size, {}
+
+    def loses(self, request) -> bool:
+        final = super().loses(request) or (
             request.method == "PATCH" and request.headers.get("Upload-Offset") is not None
             and int(request.headers["Upload-Offset"]) + int(request.headers["Content-Length"]) == self.size)
-        key = f"{request.method} {'final' if final else 'chunk'}"
-        self.read_timeouts.setdefault(key, request.extensions["timeout"]["read"])
-        response = super().handle_request(request)
-        if final and not self.lost:
-            response.read()
-            self.lost += 1
-            raise httpx.ReadTimeout("timed out waiting for the validated answer", request=request)
-        return response
+        self.read_timeouts.setdefault(f"{request.method} {'final' if final else 'chunk'}",
+                                      request.extensions["timeout"]["read"])
+        return final
 
 
 def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset(live, tmp_path):
@@ -324,8 +327,7 @@ def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset
     path = write_parquet(gaussian_frames(40, 300, 2, 1.0, 3), tmp_path / "a.parquet")
     size = path.stat().st_size
     for resumable, final in ((True, "PATCH final"), (False, "POST final")):
-        lossy = LoseTheValidatedAnswer()
-        lossy.size = size
+        lossy = LoseTheValidatedAnswer(size)
         flaky = Client(svc.url, ADMIN, transport=lossy, backoff=0.1, state_dir=tmp_path / "s", timeout=30.0)
         ds = flaky.upload(path, "p", "pt", chunk_size=64 * 1024, resumable=resumable)  # was a TypeError (tus)
         assert lossy.lost == 1 and ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
@@ -336,8 +338,7 @@ def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset
         c.delete_dataset(ds["id"])
     # a last chunk that fails its validation, its answer lost: the upload's state says why
     (tmp_path / "bad.bin").write_bytes(b"garbage" * 10_000)
-    lossy = LoseTheValidatedAnswer()
-    lossy.size = 70_000
+    lossy = LoseTheValidatedAnswer(70_000)
     flaky = Client(svc.url, ADMIN, transport=lossy, backoff=0.1, state_dir=tmp_path / "s")
     with pytest.raises(E4PError) as e:
         flaky.upload(tmp_path / "bad.bin", "p", "pt", chunk_size=64 * 1024)
