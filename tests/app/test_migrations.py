@@ -1,15 +1,19 @@
 """The migrations build exactly the schema the models declare, on SQLite and PostgreSQL."""
 
+import os
+import subprocess
+import sys
+
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import create_engine, text
+from sqlalchemy import create_engine, inspect, text
 
 from app.db import upgrade
 from app.models import Base
 from app.settings import Settings
 
-from ..helpers import pg_database_or_skip
+from ..helpers import ROOT, pg_database_or_skip
 
 
 @pytest.mark.parametrize("database", ["sqlite", "postgres"])
@@ -61,6 +65,34 @@ def test_an_id_once_deleted_is_never_given_again_and_upgrading_keeps_every_row(t
             again = conn.execute(dataset, {"p": p, "n": "d3"}).scalar_one()
         engine.dispose()
         assert again > made[1]
+    finally:
+        if url:
+            drop()
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgres"])
+def test_processes_started_together_upgrade_one_at_a_time(tmp_path, database):
+    """`e4p serve` and `e4p worker` started together (compose's api and worker) each upgrade the
+    database: every one succeeds and the schema is built once (two at once failed, and SQLite's
+    table rebuild of 0005 left its copy behind)."""
+    url = None
+    if database == "postgres":
+        url, drop = pg_database_or_skip()
+    try:
+        settings = Settings(data_dir=tmp_path / "var", **({"database_url": url} if url else {}))
+        if url is None:
+            upgrade(settings, "0004")  # SQLite from before its rebuild; PostgreSQL from nothing
+        env = {**os.environ, "E4P_DATA_DIR": str(settings.data_dir), "PYTHONPATH": str(ROOT),
+               **({"E4P_DATABASE_URL": url} if url else {})}
+        procs = [subprocess.Popen([sys.executable, "-m", "app.cli", "upgrade"], env=env, cwd=ROOT, text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(4)]
+        outs = [p.communicate(timeout=120) for p in procs]
+        assert [p.returncode for p in procs] == [0] * 4, [err[-500:] for _, err in outs]
+        engine = create_engine(settings.db_url)
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).all() == [("0005",)]
+            assert not [t for t in inspect(conn).get_table_names() if t.startswith("_alembic_tmp")]
+        engine.dispose()
     finally:
         if url:
             drop()
