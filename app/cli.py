@@ -47,6 +47,7 @@ def _upgrade(settings) -> None:
     """Upgrade the database to the latest migration, or exit 1 naming the data folder or the
     database and why it cannot be used: a wrong E4P_DATABASE_URL or E4P_DATA_DIR was a
     traceback from deep in the driver or pathlib."""
+    from alembic.util import CommandError
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
 
@@ -69,6 +70,11 @@ def _upgrade(settings) -> None:
     except (ArgumentError, DBAPIError, NoSuchModuleError) as e:
         reason = " ".join(str(getattr(e, "orig", None) or e).split("\n")[0].split())
         print(f"e4p: cannot use the database {shown} (E4P_DATABASE_URL): {reason}", file=sys.stderr)
+        raise typer.Exit(1) from None
+    except CommandError as e:  # a database a newer e4p upgraded, this one rolled back onto it: a traceback
+        print(f"e4p: cannot use the database {shown} (E4P_DATABASE_URL): {e}; a newer e4p upgraded it past "
+              "the migrations this one has: run that e4p, or restore the database's backup from before it",
+              file=sys.stderr)
         raise typer.Exit(1) from None
 
 

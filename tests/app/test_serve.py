@@ -4,6 +4,7 @@ import gc
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
@@ -13,6 +14,8 @@ from pathlib import Path
 import httpx
 
 from app.cli import _StopOnSignal
+from app.db import upgrade
+from app.settings import Settings
 
 from ..helpers import ROOT, running, wait_until
 
@@ -151,6 +154,17 @@ def test_a_database_or_data_folder_it_cannot_use_is_named_not_a_traceback(tmp_pa
                                text=True, timeout=60)
             assert r.returncode == 1 and "cannot use the database" in r.stderr and says in r.stderr, r.stderr
             assert "Traceback" not in r.stderr and "secret" not in r.stderr and "dashboard" not in r.stdout
+    # a database a newer e4p upgraded, this one rolled back onto it
+    newer = Settings(data_dir=tmp_path / "newer")
+    upgrade(newer)
+    with sqlite3.connect(newer.data_dir / "e4p.sqlite3") as conn:
+        conn.execute("UPDATE alembic_version SET version_num = '0099'")
+    env = {**os.environ, "E4P_DATA_DIR": str(newer.data_dir), "PYTHONPATH": str(ROOT)}
+    for args in (["serve", "--port", str(_free_port())], ["worker"], ["upgrade"]):
+        r = subprocess.run([sys.executable, "-m", "app.cli", *args], env=env, cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 1 and "Can't locate revision identified by '0099'" in r.stderr, r.stderr
+        assert "a newer e4p upgraded it" in r.stderr and "Traceback" not in r.stderr, r.stderr
     # a data folder that cannot be made: under a file
     (tmp_path / "file").write_text("")
     env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "file" / "var"), "PYTHONPATH": str(ROOT)}
