@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator, model_validator
 
 from e4p.data import Keys
 
@@ -26,13 +27,23 @@ class Out(BaseModel):
 
 class ProjectCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(pattern=NAME_PATTERN, description="letters, digits, '_', '.', '-'; starts with a letter or digit")
+    name: str = Field(description="letters, digits, '_', '.', '-'; starts with a letter or digit",
+                      json_schema_extra={"pattern": NAME_PATTERN})
     action_key: str = Field("action", min_length=1, max_length=200)
     context_keys: list[str] = Field(default_factory=lambda: ["observation.state"], max_length=32)
     action_horizon: int = Field(50, ge=1, le=1000)
     sigma: float = Field(0.05, gt=0, lt=0.5)
     n_flow_times: int = Field(24, ge=2, le=256)
     auto_diagnose: bool = True
+
+    @field_validator("name", mode="before")
+    @classmethod
+    def _name(cls, v):
+        # said in words: pydantic's own message quoted the regular expression at a new user
+        if isinstance(v, str) and not re.fullmatch(NAME_PATTERN, v):
+            raise ValueError(f"a project name is 1 to 100 letters, digits, '_', '.' or '-', starting with a letter "
+                             f"or digit (it is part of the API's paths); got {v!r}")
+        return v
 
     @model_validator(mode="after")
     def _keys(self) -> ProjectCreate:

@@ -22,7 +22,10 @@ def test_project_lifecycle(api):
 @pytest.mark.parametrize("body", [{"name": "../x"}, {"name": ""}, {"name": "a", "sigma": 0.7},
                                   {"name": "a", "action_horizon": 0}, {"name": "a", "bogus": 1}])
 def test_bad_project_bodies_are_422(api, body):
-    assert api.post("/projects", json=body).status_code == 422
+    r = api.post("/projects", json=body)
+    assert r.status_code == 422
+    if body.get("name") in ("../x", ""):  # the rule in words, not pydantic's regular expression
+        assert "a project name is 1 to 100 letters, digits" in r.json()["detail"][0]["msg"], r.text
     assert api.get("/projects").json() == []
 
 
