@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import timedelta
 from typing import Annotated, Callable
 
 from fastapi import Header
@@ -11,7 +12,12 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .db import Database
-from .models import IdempotencyRecord
+from .models import IdempotencyRecord, utcnow
+
+# How long a key's first answer is kept for its retries: a client retries within minutes (e4p.client
+# backs off to 10 s between tries). Kept forever, every POST's answer (an upload's, with the dataset's
+# statistics) grew the table without end.
+KEEP_HOURS = 24
 
 IdempotencyKey = Annotated[str | None, Header(max_length=200, description=(
     "any unique string; a retry of this POST with the same key gets the first answer back"))]
@@ -49,3 +55,10 @@ def remember(db: Database, key_id: int, key: str | None, route: str, status: int
             s.add(IdempotencyRecord(key_id=key_id, key=key, route=route, status_code=status, body=body))
     except IntegrityError:
         pass  # a concurrent retry stored the same answer first
+
+
+def forget_old(db: Database) -> int:
+    """The periodic sweep: drop the answers kept longer than KEEP_HOURS. Returns how many."""
+    with db.write() as s:
+        cutoff = utcnow() - timedelta(hours=KEEP_HOURS)
+        return s.execute(delete(IdempotencyRecord).where(IdempotencyRecord.created_at < cutoff)).rowcount

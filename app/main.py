@@ -20,6 +20,7 @@ from e4p.data.errors import disk_full
 from worker.registry import load_plugins
 
 from .bodylimit import JsonBodyLimit
+from . import idempotency
 from .db import Database
 from .fastpoll import JobPollFastPath
 from .keycache import KeyCache
@@ -39,13 +40,15 @@ def _first_line(e: OperationalError) -> str:
 
 async def _expire_uploads_every(db: Database, settings: Settings) -> None:
     """Remove expired tus uploads now and then (at start, then a quarter of the expiry
-    period apart, at most an hour): a station that gives up never asks for its upload again."""
+    period apart, at most an hour): a station that gives up never asks for its upload again.
+    Idempotency-Key answers older than a day go in the same sweep."""
     period = min(3600.0, max(1.0, settings.upload_expiry_hours * 3600 / 4))
     while True:
         try:
             if n := await asyncio.to_thread(uploads.expire_uploads, db, settings):
                 log.info(json.dumps({"event": "uploads_expired", "count": n,
                                      "after_hours": settings.upload_expiry_hours}))
+            await asyncio.to_thread(idempotency.forget_old, db)
         except OperationalError as e:  # the database away for a moment: try again next time
             log.warning(json.dumps({"event": "upload_expiry_error", "error": _first_line(e)}))
         except Exception:

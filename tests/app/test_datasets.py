@@ -8,16 +8,23 @@ import tarfile
 import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
+from datetime import timedelta
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select, update
 
+from app.db import get_database
+from app.idempotency import KEEP_HOURS
+from app.main import create_app
+from app.models import IdempotencyRecord, utcnow
 from e4p.client import Client, E4PError
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import ADMIN, Service, make_frames, pg_database_or_skip, tus_metadata, tus_url
+from ..helpers import ADMIN, Service, make_frames, pg_database_or_skip, tus_metadata, tus_url, wait_until
 
 
 @pytest.fixture
@@ -126,6 +133,19 @@ def test_content_digest_and_idempotency_key(api, project, tmp_path):
     assert [d["id"] for d in api.get("/projects/p/datasets").json()] == [r3.json()["id"]]
     r4 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})  # its retry: replayed
     assert r4.json() == r3.json() and r4.headers["idempotent-replayed"] == "true"
+    # a day later the answer is forgotten (the server's sweep, at its start and hourly): the same key
+    # acts again, here answered by the stored bytes' dataset
+    db = get_database(api.app_settings.db_url)
+    with db.write() as s:
+        s.execute(update(IdempotencyRecord).values(created_at=utcnow() - timedelta(hours=KEEP_HOURS, minutes=1)))
+    with TestClient(create_app(api.app_settings), base_url="http://testserver/api/v1",
+                    headers={"Authorization": f"Bearer {ADMIN}"}):
+        def kept():
+            with db.read() as s:
+                return s.scalars(select(IdempotencyRecord)).all()
+        wait_until(lambda: not kept(), 10, "the sweep")
+    r5 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})
+    assert r5.status_code == 200 and "idempotent-replayed" not in r5.headers and r5.json()["id"] == r3.json()["id"]
 
 
 def _zip(entries: dict) -> bytes:
