@@ -412,8 +412,9 @@ class Client:
         while True:
             state = self._json("GET", "/uploads/" + url.rstrip("/").rsplit("/", 1)[1])
             if state["status"] == "finished" and state["dataset_id"] is None:
+                self._remember(key, None)  # or the next try would resume this upload, and end here again
                 raise E4PError(404, f"upload {state['id']} became a dataset that has been deleted since; upload "
-                                    "the file again to store it again", "GET", url)
+                                    "the file again to store it anew", "GET", url)
             if state["status"] == "finished":
                 return str(state["dataset_id"]), state["length"]
             if state["status"] == "failed":

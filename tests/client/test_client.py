@@ -205,11 +205,15 @@ class LoseFirstAnswer(httpx.HTTPTransport):
     def loses(self, request) -> bool:
         return request.method == "POST" and self.match in request.url.path
 
+    def before_losing(self) -> None:
+        """What happens on the server between its answer and the client's next request."""
+
     def handle_request(self, request):
         loses = self.loses(request)
         response = super().handle_request(request)
         if loses and not self.lost:
             response.read()
+            self.before_losing()
             self.lost += 1
             raise self.error("the server's answer was lost on its way back", request=request)
         return response
@@ -336,6 +340,16 @@ def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset
         assert lossy.read_timeouts.get("PATCH chunk", 30.0) == 30.0
         assert [d["id"] for d in c.datasets("p")] == [ds["id"]]
         c.delete_dataset(ds["id"])
+    # the dataset deleted before the lost answer is asked for: said, and the next try stores it anew (the
+    # resume state kept pointing at the finished upload, and every try ended there)
+    lossy = LoseTheValidatedAnswer(size)
+    lossy.before_losing = lambda: c.delete_dataset(c.datasets("p")[0]["id"])
+    flaky = Client(svc.url, ADMIN, transport=lossy, backoff=0.1, state_dir=tmp_path / "s")
+    with pytest.raises(E4PError, match="has been deleted since; upload the file again"):
+        flaky.upload(path, "p", "pt", chunk_size=64 * 1024)
+    again = Client(svc.url, ADMIN, state_dir=tmp_path / "s").upload(path, "p", "pt", chunk_size=64 * 1024)
+    assert [d["id"] for d in c.datasets("p")] == [again["id"]]
+    c.delete_dataset(again["id"])
     # a last chunk that fails its validation, its answer lost: the upload's state says why
     (tmp_path / "bad.bin").write_bytes(b"garbage" * 10_000)
     lossy = LoseTheValidatedAnswer(70_000)
