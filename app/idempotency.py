@@ -20,7 +20,7 @@ from .models import IdempotencyRecord, utcnow
 KEEP_HOURS = 24
 
 IdempotencyKey = Annotated[str | None, Header(max_length=200, description=(
-    "any unique string; a retry of this POST with the same key gets the first answer back"))]
+    "any unique string; a retry of this POST with the same key within a day gets the first answer back"))]
 
 
 def replay(db: Database, key_id: int, key: str | None, route: str,
