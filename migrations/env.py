@@ -33,19 +33,26 @@ def one_upgrade_at_a_time(engine):
             fcntl.flock(lock, fcntl.LOCK_EX)
             yield
         return
-    with engine.connect() as conn:  # held on a connection of its own, released when it closes
+    with engine.connect() as conn:  # held on a connection of its own
         conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": UPGRADE_LOCK})
         conn.commit()
-        yield
+        try:
+            yield
+        finally:  # a session lock outlives the `with`: the pool keeps its connection open
+            conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": UPGRADE_LOCK})
+            conn.commit()
 
 
 def run() -> None:
     engine = create_engine(url)
-    with one_upgrade_at_a_time(engine), engine.connect() as conn:
-        context.configure(connection=conn, target_metadata=Base.metadata, render_as_batch=url.startswith("sqlite"))
-        with context.begin_transaction():
-            context.run_migrations()
-    engine.dispose()
+    try:
+        with one_upgrade_at_a_time(engine), engine.connect() as conn:
+            context.configure(connection=conn, target_metadata=Base.metadata,
+                              render_as_batch=url.startswith("sqlite"))
+            with context.begin_transaction():
+                context.run_migrations()
+    finally:
+        engine.dispose()
 
 
 run()
