@@ -595,6 +595,14 @@ ParamOpt = Annotated[Optional[list[str]], typer.Option(
                           "parses: -p batch_size=128 -p 'source_weights={\"pt\": 0.7, \"pm\": 0.3}'")]
 
 
+def _json_or_word(v: str):
+    """A param's value as given on the command line: JSON when it parses, else the bare word (time_law=beta)."""
+    try:
+        return json.loads(v)
+    except json.JSONDecodeError:
+        return v
+
+
 def _params(pairs: list[str] | None) -> dict:
     out = {}
     for pair in pairs or []:
@@ -602,10 +610,7 @@ def _params(pairs: list[str] | None) -> dict:
         if not sep or not k:
             print(f"e4p: --param takes key=value, got {pair!r}", file=sys.stderr)
             raise typer.Exit(2)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v  # a bare word: time_law=beta
+        out[k] = _json_or_word(v)
     return out
 
 
@@ -660,8 +665,8 @@ def train(project: str,
           as_json: JsonOpt = False) -> None:
     """Queue a training run with ε4P ('e4p'), 'native', 'opposite' or explicit admission windows."""
     # -p overrides an option of the same name, --admission included, as it does the job's other params
-    params = {"admission": _params([f"admission={admission}"])["admission"], "steps": steps, "seed": seed,
-              "nproc": nproc, **({"sources": sources.split(",")} if sources else {}), **_params(param)}
+    params = {"admission": _json_or_word(admission), "steps": steps, "seed": seed, "nproc": nproc,
+              **({"sources": sources.split(",")} if sources else {}), **_params(param)}
     with _client(url, key) as c:
         _submit_and_maybe_wait(c, lambda: c.submit(project, "train", params), wait, as_json, "train")
 
