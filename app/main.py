@@ -38,7 +38,7 @@ def _first_line(e: OperationalError) -> str:
     return str(e.orig or e).splitlines()[0]
 
 
-async def _expire_uploads_every(db: Database, settings: Settings) -> None:
+async def _sweep_every(db: Database, settings: Settings) -> None:
     """Remove expired tus uploads now and then (at start, then a quarter of the expiry
     period apart, at most an hour): a station that gives up never asks for its upload again.
     Idempotency-Key answers older than a day go in the same sweep."""
@@ -70,7 +70,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        sweep = asyncio.create_task(_expire_uploads_every(db, settings))
+        sweep = asyncio.create_task(_sweep_every(db, settings))
         yield
         sweep.cancel()
         db.dispose()
