@@ -101,12 +101,38 @@ class TimeSampler:
                 bad = [self.sources[i] for i in torch.flatnonzero(empty).tolist()]
                 raise ValueError(f"the Beta time law puts no mass on the window of {bad}")
 
-    def sample(self, source_index: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        u = torch.rand(source_index.shape, generator=generator)
+    def sample(self, source_index, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One flow time per element of `source_index` (positions in `sources`: a tensor on any
+        device, an array or a list), returned on the index's device.
+
+        The draw is made on the generator's device (the CPU without one) and moved: a trainer's
+        batch is on its GPU by the time it reaches the loss, while the windows are a handful of
+        numbers, and the same generator gives the same times wherever the batch lives.
+        """
+        index = torch.as_tensor(source_index)
+        device = index.device
+        if index.is_floating_point():
+            if not torch.equal(index, index.round()):
+                raise ValueError("source_index must hold whole numbers: positions in the sampler's "
+                                 f"sources {self.sources}")
+        elif index.dtype == torch.bool or index.is_complex():
+            raise ValueError(f"source_index must be integer positions in {self.sources}, not {index.dtype}")
+        where = generator.device if generator is not None else torch.device("cpu")
+        index = index.to(where, torch.long)
+        # an index out of range on a GPU is a device-side assert that ends the process's CUDA context
+        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= len(self.sources)):
+            bad = sorted({int(i) for i in index.flatten().tolist() if not 0 <= i < len(self.sources)})
+            raise ValueError(f"source_index holds {bad[:5]}; the sampler's sources are "
+                             + ", ".join(f"{i}: {s}" for i, s in enumerate(self.sources)))
+        lo, hi = self.lo.to(where), self.hi.to(where)
+        u = torch.rand(index.shape, generator=generator, device=where)
         if self.law == "uniform":
-            return self.lo[source_index] + (self.hi - self.lo)[source_index] * u
-        u = self.u_lo[source_index] + (self.u_hi - self.u_lo)[source_index] * u
-        return beta_cdf_inv(u).clamp(self.lo[source_index], self.hi[source_index])
+            t = lo[index] + (hi - lo)[index] * u
+        else:
+            u_lo, u_hi = self.u_lo.to(where), self.u_hi.to(where)
+            u = u_lo[index] + (u_hi - u_lo)[index] * u
+            t = beta_cdf_inv(u).clamp(lo[index], hi[index])
+        return t.to(device)
 
     def sample_time(self, source_index: torch.Tensor, generator: torch.Generator | None = None):
         """A stand-in for a policy's `sample_time(bsize, device)` that draws one batch's times
@@ -118,7 +144,7 @@ class TimeSampler:
             if bsize != len(source_index):
                 raise ValueError(f"the policy draws times for {bsize} examples but the batch's source_index "
                                  f"has {len(source_index)}: set sample_time again for each batch")
-            return self.sample(source_index.cpu(), generator).to(device)
+            return self.sample(source_index, generator).to(device)
 
         return sample_time
 

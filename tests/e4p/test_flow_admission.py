@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 from scipy import stats
@@ -83,3 +84,30 @@ def test_sample_time_stands_in_for_a_policys_own_draw_for_one_batch():
     assert (t[index == 1] >= 0.7).all() and (t[index == 2] <= 0.3).all() and t[index == 0].min() < 0.1
     with pytest.raises(ValueError, match="draws times for 3 examples but the batch's source_index has 1000"):
         draw(3, "cpu")
+
+
+def test_sample_takes_a_trainers_index_as_it_comes_and_names_a_bad_one():
+    """A trainer's batch holds source_index as a tensor (on its GPU by then), an array or a
+    list; an index outside the sources is refused by name, not an IndexError (or, on a GPU, a
+    device-side assert that ends the process's CUDA context)."""
+    sampler = TimeSampler(AdmissionWindows.e4p(t_pm=0.7, t_tm=0.3), ["pt", "pm", "tm"])
+    as_tensor = sampler.sample(torch.tensor([1, 2, 0]), torch.Generator().manual_seed(3))
+    for index in ([1, 2, 0], np.array([1, 2, 0]), torch.tensor([1.0, 2.0, 0.0])):
+        assert torch.equal(sampler.sample(index, torch.Generator().manual_seed(3)), as_tensor)
+    assert as_tensor[0] >= 0.7 and as_tensor[1] <= 0.3
+    for bad, msg in (([0, 3], r"holds \[3\]; the sampler's sources are 0: pt, 1: pm, 2: tm"),
+                     ([-1], r"holds \[-1\]"), ([0.5], "whole numbers"), (torch.tensor([True]), "integer")):
+        with pytest.raises(ValueError, match=msg):
+            sampler.sample(bad)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("law", ["uniform", "beta"])
+def test_sample_on_a_gpu_batch_returns_there_with_the_cpu_draw(law):
+    sampler = TimeSampler(AdmissionWindows.e4p(t_pm=0.7, t_tm=0.3), ["pt", "pm", "tm"], law)
+    index = torch.tensor([1, 2, 0, 1] * 8)
+    on_cpu = sampler.sample(index, torch.Generator().manual_seed(5))
+    on_gpu = sampler.sample(index.cuda(), torch.Generator().manual_seed(5))
+    assert on_gpu.device.type == "cuda" and torch.equal(on_gpu.cpu(), on_cpu)
+    draw = sampler.sample_time(index.cuda(), torch.Generator().manual_seed(5))
+    assert torch.equal(draw(len(index), "cuda").cpu(), on_cpu)
