@@ -70,12 +70,22 @@ class FlowPolicy(nn.Module):
 
     @torch.no_grad()
     def sample(self, context: np.ndarray | torch.Tensor, *, steps: int = 10, seed: int | None = None) -> np.ndarray:
-        """Raw action chunks [B,H,d] for raw contexts [B,k], by Euler integration."""
-        ctx = torch.as_tensor(np.asarray(context, np.float32), device=self.ctx_shift.device)
+        """Raw action chunks [B,H,d] for raw contexts [B,k] (one chunk [H,d] for one context [k]),
+        by Euler integration. The context is what the policy was trained on: a served run's is
+        its project's context_keys in order, then the task index when the data has one."""
+        ctx = torch.as_tensor(context).to(self.ctx_shift.device, torch.float32)
+        one = ctx.ndim == 1
+        ctx = ctx[None] if one else ctx
+        k = self.config.context_dim
+        if ctx.ndim != 2 or ctx.shape[1] not in ({k} if k else {0, 1}):  # no context: [B, 0], or a dummy [B, 1]
+            raise ValueError(f"context has shape {list(ctx.shape[1:])} per "
+                             f"example; this policy takes {k} values (its context_keys in order, then the "
+                             "task index where its data has one), as [B, k] or one [k]")
         gen = torch.Generator(device=ctx.device).manual_seed(seed) if seed is not None else None
         x = euler_sample(self.velocity, ctx, (len(ctx), self.config.horizon, self.config.action_dim),
                          steps=steps, generator=gen)
-        return self.normalizer.denormalize(x.cpu().numpy())
+        chunks = self.normalizer.denormalize(x.cpu().numpy())
+        return chunks[0] if one else chunks
 
     # ---- persistence: safetensors weights, config and normalisers in its metadata
     def save(self, path: str | Path) -> Path:

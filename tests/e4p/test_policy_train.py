@@ -35,6 +35,20 @@ def test_policy_save_load_and_export_give_the_same_velocity(tmp_path):
         FlowPolicy.load(tmp_path / "junk.safetensors")
 
 
+def test_sample_takes_one_context_or_a_batch_and_names_the_width_it_needs():
+    """A lab's robot loop holds one observation: [k] gives one chunk [H, d], [B, k] a batch; a
+    context of the wrong width (the task index left off) says what the policy takes, where it
+    was a matmul's shape error."""
+    torch.manual_seed(0)
+    p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
+    batch = p.sample(np.array([[0.1, 0.2, 0.0], [0.3, 0.1, 0.0]]), seed=4)
+    assert batch.shape == (2, 4, 2)
+    np.testing.assert_allclose(p.sample([0.1, 0.2, 0.0], seed=4), p.sample(torch.tensor([[0.1, 0.2, 0.0]]), seed=4)[0])
+    for bad, shape in ((np.zeros((1, 2)), r"\[2\]"), (np.zeros(4), r"\[4\]"), (np.zeros((1, 3, 1)), r"\[3, 1\]")):
+        with pytest.raises(ValueError, match=shape + " per example; this policy takes 3 values"):
+            p.sample(bad)
+
+
 def test_probe_runs_on_every_adapter_alike(tmp_path):
     torch.manual_seed(0)
     p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
