@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 
+from e4p.admission import AdmissionWindows, TimeSampler
 from e4p.stats import t_tm_from_curves
 
 from ..boundaries import boundary_out, current, windows
@@ -122,8 +123,25 @@ def admission(project: str, key: CurrentKey, session: ReadSession,
               format: Annotated[Literal["json", "lerobot", "openpi"], Query()] = "json"):
     """The windows to train with: pt [0,1], pm [t_pm,1], tm [0,t_tm] (null without a boundary)."""
     require(key, "read", project)
-    w = windows(current(session, get_project(session, project)))
+    bounds = current(session, get_project(session, project))
+    w = windows(bounds)
     if format == "json":
         return w
-    known = {s: v for s, v in w.items() if v is not None}
-    return PlainTextResponse(SNIPPET[format].format(windows=known, sources=list(known)))
+    # the snippet must run as pasted: a source without its boundary, or whose boundary admits it
+    # nowhere (t_pm = 1, t_tm = 0: an empty window, which AdmissionWindows refuses), is left out
+    # with a comment saying why, and the sources list (what source_index counts) goes without it
+    known, notes = {}, []
+    for source, window in w.items():
+        b = bounds.get(f"t_{source}")
+        if window is None:
+            notes.append(f"# {source} left out: the project has no t_{source} yet (queue diagnose_{source})")
+            continue
+        try:
+            TimeSampler(AdmissionWindows({source: window}), [source], law="beta")
+        except ValueError:
+            notes.append(f"# {source} left out: t_{source} = {b.value:g} (boundary {b.id}) admits it nowhere; "
+                         f"train without its data")
+            continue
+        known[source] = window
+    return PlainTextResponse("".join(n + "\n" for n in notes)
+                             + SNIPPET[format].format(windows=known, sources=list(known)))

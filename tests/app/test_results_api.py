@@ -145,6 +145,23 @@ def test_external_reliance_curves_give_t_tm_and_windows(api, project):
     assert len(api.get("/projects/p/boundaries/history").json()) == 1
 
 
+def test_admission_snippets_leave_out_a_source_admitted_nowhere_and_still_run(api, project):
+    """t_tm = 0 (context reliance dominates everywhere) gives tm the empty window [0, 0], which
+    AdmissionWindows refuses: the snippet leaves tm out and says why, as training does, and pm
+    without a t_pm yet is named too, where both went unsaid."""
+    body = {"t": [0.0, 0.5, 1.0], "d_act": [0.1, 0.1, 0.1], "d_ctx": [1.0, 1.0, 1.0]}
+    b = api.post("/projects/p/curves", json=body).json()["t_tm"]
+    assert b["value"] == 0.0
+    assert api.get("/projects/p/admission").json() == {"pt": [0.0, 1.0], "pm": None, "tm": [0.0, 0.0]}
+    for fmt in ("openpi", "lerobot"):
+        code = api.get("/projects/p/admission", params={"format": fmt}).text
+        assert f"# tm left out: t_tm = 0 (boundary {b['id']}) admits it nowhere" in code
+        assert "# pm left out: the project has no t_pm yet (queue diagnose_pm)" in code
+        assert "['pt'], law=" in code
+        drawn = _run_snippet(code, source_index=[0, 0, 0])
+        assert drawn and all(len(t) == 3 and all(0 < x <= 1 for x in t) for t in drawn)
+
+
 def test_curves_and_runs_404_with_a_reason(api, project):
     r = api.get("/projects/p/curves", params={"kind": "auc"})
     assert r.status_code == 404 and "queue a diagnosis job first" in r.json()["detail"]
