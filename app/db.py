@@ -18,6 +18,7 @@ from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
+from .finite import dumps as finite_dumps
 from .settings import Settings, get_settings
 
 
@@ -27,10 +28,10 @@ def is_sqlite(url: str) -> bool:
 
 def make_engine(url: str, *, immediate: bool = False) -> Engine:
     if not is_sqlite(url):
-        return create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10)
+        return create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10, json_serializer=finite_dumps)
     # SQLite connections are cheap: enough for every threadpool worker to hold one
     engine = create_engine(url, connect_args={"timeout": 30, "check_same_thread": False}, pool_size=20,
-                           max_overflow=40, pool_timeout=10)
+                           max_overflow=40, pool_timeout=10, json_serializer=finite_dumps)
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record):

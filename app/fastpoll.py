@@ -16,10 +16,10 @@ import re
 from types import SimpleNamespace
 
 from fastapi import HTTPException
-from fastapi.responses import JSONResponse
 from sqlalchemy.exc import OperationalError
 
 from .deps import MAX_ROW_ID, bearer_token, require
+from .responses import JSONResponse
 from .routers.jobs import poll_job
 
 PATH = re.compile(r"/api/v1/jobs/([1-9][0-9]{0,18})")

@@ -6,13 +6,13 @@ from datetime import timedelta
 from typing import Annotated, Callable
 
 from fastapi import Header
-from fastapi.responses import JSONResponse
 from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .db import Database
 from .models import IdempotencyRecord, utcnow
+from .responses import JSONResponse
 
 # How long a key's first answer is kept for its retries: a client retries within minutes (e4p.client
 # backs off to 10 s between tries). Kept forever, every POST's answer (an upload's, with the dataset's

@@ -9,9 +9,9 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI, Request
-from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from sqlalchemy.exc import OperationalError
@@ -25,6 +25,7 @@ from .db import Database
 from .fastpoll import JobPollFastPath
 from .keycache import KeyCache
 from .metrics import REGISTRY, MetricsMiddleware, QueueCollector
+from .responses import JSONResponse
 from .routers import datasets, jobs, keys, ops, projects, results, runs, uploads
 from .routers.common import media_type
 from .settings import Settings, get_settings
@@ -76,7 +77,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         db.dispose()
 
     # FastAPI's /docs would load Swagger UI from a CDN, blank on a lab network without internet
-    app = FastAPIOffline(title="e4p", version="0.1.0", lifespan=lifespan,
+    app = FastAPIOffline(title="e4p", version="0.1.0", lifespan=lifespan, default_response_class=JSONResponse,
                          description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
                                      "boundaries, train admission-controlled policies.")
     app.state.settings, app.state.db, app.state.key_cache = settings, db, KeyCache()
@@ -105,7 +106,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return JSONResponse({"detail": f"this endpoint takes a JSON body, and this one came as "
                                            f"{media or 'no Content-Type'}: send it with Content-Type: application/json "
                                            "(curl -H 'Content-Type: application/json' -d '{...}')"}, status_code=415)
-        return await request_validation_exception_handler(request, exc)
+        # FastAPI's own answer, through the response that writes a NaN the client sent (and the
+        # error echoes back) as null: the stock one raised on it, a 500 for a 422
+        return JSONResponse({"detail": jsonable_encoder(exc.errors())}, status_code=422)
 
     @app.exception_handler(OperationalError)
     async def _database_away(request: Request, exc: OperationalError):

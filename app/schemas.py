@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from datetime import datetime
 from typing import Any, Literal
@@ -109,6 +110,20 @@ class JobCreate(BaseModel):
     params: dict = Field(default_factory=dict)
     priority: int = Field(0, ge=-1000, le=1000)
     max_attempts: int | None = Field(None, ge=1, le=20)
+
+    @field_validator("params")
+    @classmethod
+    def _finite(cls, v: dict) -> dict:
+        # Python's json (httpx's, requests') writes NaN and Infinity; a job stored with one ran on
+        # it (loss_weights' ∞ passed `>= 0`) and its poll could not be answered
+        def walk(x, where: str) -> None:
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ValueError(f"{where} is {x}: every number in a job's params must be finite")
+            for k, y in (x.items() if isinstance(x, dict) else enumerate(x) if isinstance(x, list) else ()):
+                walk(y, f"{where}.{k}" if isinstance(x, dict) else f"{where}[{k}]")
+
+        walk(v, "params")
+        return v
 
 
 class JobOut(Out):

@@ -126,6 +126,9 @@ def t_tm_from_curves(t, d_act, d_ctx) -> tuple[float, str | None]:
         raise ValueError("t, d_act and d_ctx must be 1-D lists of the same length (at least 2)")
     if not (np.isfinite(t).all() and np.isfinite(d_act).all() and np.isfinite(d_ctx).all()):
         raise ValueError("curves must be finite numbers")
+    if (d_act < 0).any() or (d_ctx < 0).any():
+        raise ValueError("d_act and d_ctx are mean squared distances, each divided by a positive one: "
+                         "none is negative")
     if (np.diff(t) <= 0).any() or t[0] < 0 or t[-1] > 1:
         raise ValueError("t must increase strictly within [0, 1]")
     return last_nonnegative(t, d_act - d_ctx)

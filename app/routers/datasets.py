@@ -9,7 +9,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from starlette.requests import ClientDisconnect
 
@@ -19,6 +18,7 @@ from ..idempotency import IdempotencyKey, remember, replay
 from ..ingest import DatasetError, DigestMismatch, dataset_out, ingest, release_blob
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
+from ..responses import JSONResponse
 from ..storage import BlobStore, BodyTooLarge
 from .common import TASK_INDEX, check_name, check_source, dataset_error, expected_sha256, media_type, whole_number
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query
-from fastapi.responses import JSONResponse
 from sqlalchemy import bindparam, select
 
 from worker.registry import KINDS, ParamError, get_kind
@@ -14,6 +13,7 @@ from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..idempotency import IdempotencyKey, remember, replay
 from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
+from ..responses import JSONResponse
 from ..schemas import JobCreate, JobOut
 from ..workers import alive_since
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 
 from fastapi import APIRouter, HTTPException, Request
-from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 
@@ -16,6 +15,7 @@ from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, req
 from ..idempotency import IdempotencyKey, remember, replay
 from ..ingest import release_blob
 from ..models import ApiKey, Dataset, Job, Project, Run, Upload
+from ..responses import JSONResponse
 from ..schemas import ProjectCreate, ProjectOut, ProjectUpdate
 from ..storage import run_folder, upload_part
 

@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query
-from fastapi.responses import JSONResponse, PlainTextResponse
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi.responses import PlainTextResponse
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy import select
 
-from e4p.admission import AdmissionWindows, TimeSampler
 from e4p.stats import t_tm_from_curves
 
 from ..boundaries import boundary_out, current, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
 from ..idempotency import IdempotencyKey, remember, replay
 from ..models import Boundary, Curve, iso
+from ..responses import JSONResponse
 
 router = APIRouter(prefix="/projects/{project}", tags=["boundaries"])
 
@@ -69,6 +70,15 @@ class RelianceCurves(BaseModel):
     d_ctx_low: list[float] | None = None
     d_ctx_high: list[float] | None = None
     source: str = Field("external", max_length=200, description="where the curves were measured, e.g. 'pi05 probe'")
+
+    @model_validator(mode="after")
+    def _bands_follow_t(self) -> "RelianceCurves":
+        # stored as sent and served to the dashboard: a NaN here was a 500 on every later read
+        for name in ("d_act_low", "d_act_high", "d_ctx_low", "d_ctx_high"):
+            band = getattr(self, name)
+            if band is not None and (len(band) != len(self.t) or not all(math.isfinite(x) for x in band)):
+                raise ValueError(f"{name} must hold one finite number per t ({len(self.t)})")
+        return self
 
 
 @router.post("/curves", status_code=201)
@@ -136,9 +146,7 @@ def admission(project: str, key: CurrentKey, session: ReadSession,
         if window is None:
             notes.append(f"# {source} left out: the project has no t_{source} yet (queue diagnose_{source})")
             continue
-        try:
-            TimeSampler(AdmissionWindows({source: window}), [source], law="beta")
-        except ValueError:
+        if not window[1] > window[0]:  # training's own rule (worker/kinds.py)
             notes.append(f"# {source} left out: t_{source} = {b.value:g} (boundary {b.id}) admits it nowhere; "
                          f"train without its data")
             continue

@@ -70,6 +70,22 @@ def test_fast_path_answers_a_cached_key_with_the_routes_exact_bytes(api, fast_ca
     assert 'e4p_http_requests_total{method="GET",route="/api/v1/jobs/{job_id}",status="200"} 2.0' in text
 
 
+def test_a_job_holding_a_non_finite_number_is_served_with_null_by_both_paths(api, fast_calls):
+    """JSON has no NaN or Infinity: a result holding one (a diverged run's loss) was a 500 on
+    every poll of the job and on every listing of its project's jobs."""
+    ids = _queue_jobs(api)
+    with get_database(api.app_settings.db_url).write() as s:
+        job = s.get(Job, ids["a"])
+        job.status, job.result = "succeeded", {"final_loss": float("nan"), "curve": [0.5, float("inf")], "steps": 3}
+    for query in ("", "?by=route"):  # the fast path answers the plain poll, the route one with a query
+        r = api.get(f"/jobs/{ids['a']}{query}")
+        assert r.status_code == 200, r.text
+        assert r.json()["result"] == {"final_loss": None, "curve": [0.5, None], "steps": 3}
+    assert fast_calls == [ids["a"]]
+    listed = api.get("/jobs", params={"project": "a"})
+    assert listed.status_code == 200 and listed.json()[0]["result"]["curve"] == [0.5, None]
+
+
 @pytest.mark.parametrize("case", ["other project", "no such job", "id too large", "query string",
                                   "no key", "unknown key", "no read scope"])
 def test_everything_but_a_plain_success_gets_the_routes_answer(api, fast_calls, case):

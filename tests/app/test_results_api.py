@@ -1,6 +1,7 @@
 """Diagnosis and training job requests, boundaries from external curves, admission snippets."""
 
 import ast
+import json
 import re
 
 import pytest
@@ -143,6 +144,39 @@ def test_external_reliance_curves_give_t_tm_and_windows(api, project):
     bad = {**body, "t": [0.0, 0.5, 0.25, 0.75, 1.0]}
     assert api.post("/projects/p/curves", json=bad).status_code == 422
     assert len(api.get("/projects/p/boundaries/history").json()) == 1
+
+
+@pytest.mark.parametrize("path,body,message", [
+    # what Python's json writes for float("nan") and float("inf"), echoed in FastAPI's 422 (a 500 before)
+    ("/projects", '{"name": "q", "action_horizon": Infinity}', "Input should be a finite number"),
+    ("/projects", '{"name": "q", "sigma": NaN}', "sigma"),
+    ("/projects/p/jobs", '{"kind": "train", "params": {"admission": "native", "loss_weights": {"pt": 1, "pm": Infinity}}}',
+     "params.loss_weights.pm is inf: every number in a job's params must be finite"),
+    ("/projects/p/jobs", '{"kind": "diagnose_pm", "params": {"sigma": [0.1, NaN]}}', "params.sigma[1] is nan"),
+])
+def test_non_finite_numbers_in_a_body_are_a_422_and_queue_nothing(api, project, path, body, message):
+    r = api.post(path, content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and message in json.dumps(r.json()["detail"]), r.text
+    assert _jobs(api) == [] and [p["name"] for p in api.get("/projects").json()] == ["p"]
+
+
+@pytest.mark.parametrize("body,message", [
+    # Python's json, httpx's included, writes NaN and Infinity unless told not to
+    ('{"t": [0, 0.5, 1], "d_act": [1, 0.5, 0.1], "d_ctx": [0, 0.5, 1], "d_act_low": [NaN, 0.4, 0]}',
+     "d_act_low must hold one finite number per t (3)"),
+    ('{"t": [0, 0.5, 1], "d_act": [1, 0.5, 0.1], "d_ctx": [0, 0.5, 1], "d_ctx_high": [1, Infinity, 1]}',
+     "d_ctx_high must hold one finite number per t (3)"),
+    ('{"t": [0, 0.5, 1], "d_act": [1, 0.5, 0.1], "d_ctx": [0, 0.5, 1], "d_ctx_low": [0, 0.4]}',
+     "d_ctx_low must hold one finite number per t (3)"),
+    ('{"t": [0, 0.5, 1], "d_act": [1, -0.5, 0.1], "d_ctx": [0, 0.5, 1]}', "none is negative"),
+])
+def test_bad_external_curves_are_refused_and_store_nothing(api, project, body, message):
+    """A NaN band was stored (with a t_tm beside it) and its answer a 500; the curve then
+    could not be served to anyone, the dashboard included."""
+    r = api.post("/projects/p/curves", content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and message in str(r.json()["detail"]), r.text
+    assert api.get("/projects/p/boundaries/history").json() == []
+    assert api.get("/projects/p/curves", params={"kind": "reliance"}).status_code == 404
 
 
 def test_admission_snippets_leave_out_a_source_admitted_nowhere_and_still_run(api, project):

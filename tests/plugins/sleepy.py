@@ -1,6 +1,6 @@
 """Test plugin job kinds: `sleep` runs for params.seconds, honouring cancel, and
 records each attempt so the tests can count executions; `threads` reports the
-thread budget of the job process it runs in."""
+thread budget of the job process it runs in; `not_finite` returns NaN and infinities."""
 
 from __future__ import annotations
 
@@ -51,3 +51,11 @@ def scratch(ctx) -> dict:
 
 
 register(JobKind("scratch", "tests.plugins.sleepy:scratch", _validate))
+
+
+def not_finite(ctx) -> dict:
+    """A result as a diverged training leaves one: numbers JSON has no word for."""
+    return {"loss": float("nan"), "curve": [0.5, float("inf"), -float("inf")], "steps": 3}
+
+
+register(JobKind("not_finite", "tests.plugins.sleepy:not_finite", lambda session, project, params: {}))

@@ -1,5 +1,6 @@
 """The job queue across real processes: end to end, crashes, cancel, shutdown, concurrency."""
 
+import contextlib
 import os
 import signal
 import time
@@ -78,6 +79,22 @@ def test_the_worker_reads_each_dataset_with_the_task_it_was_given_at_upload(serv
             assert {**got["stats"], "tasks": got["tasks"]} == d and d["tasks"][0]["task_index"] == task
         assert c.get("/projects/p/boundaries").json()["t_pm"]["dataset_ids"] == {"pt": [1], "pm": [pm["id"]]}
         assert set(train["result"]["windows"]) == {"pt", "pm", "tm"}
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgres"])
+def test_a_result_holding_nan_or_infinity_is_recorded_and_served_as_null(service, tmp_path, database):
+    """JSON has no NaN or Infinity: PostgreSQL's json type refused the worker's write of such a
+    result (the job ran again and failed), and on SQLite every poll of the job was a 500."""
+    with (postgres_service(tmp_path) if database == "postgres" else contextlib.nullcontext(service)) as svc:
+        svc.start_server(workers=1)
+        with svc.client() as c:
+            _project(c)
+            r = c.post("/projects/p/jobs", json={"kind": "not_finite"})
+            assert r.status_code == 202, r.text
+            job = wait_job(c, r.json()["id"], timeout=60)
+            assert job["status"] == "succeeded" and job["attempts"] == 1, job
+            assert job["result"] == {"loss": None, "curve": [0.5, None, None], "steps": 3}
+            assert c.get("/jobs", params={"project": "p"}).json()[0]["result"]["loss"] is None
 
 
 def test_sigkilled_worker_job_is_reclaimed_with_one_result(service):
