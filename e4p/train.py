@@ -30,6 +30,10 @@ from .nn import default_device
 from .policy import FlowPolicy, PolicyConfig
 
 
+class Diverged(ValueError):
+    """The loss became NaN or infinite: from there on the weights are too, so training stops."""
+
+
 @dataclass
 class TrainConfig:
     steps: int = 2000
@@ -216,6 +220,11 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
         if step % config.log_every == 0 or step == config.steps:
             # .item() is a device sync point: only on log steps
             lv = float(_mean_over_ranks(loss.detach()).item())
+            if not math.isfinite(lv):  # every rank sees the same mean, so all stop here together
+                raise Diverged(f"the training loss is {lv} at step {step} of {config.steps}: the run diverged "
+                               f"and its weights cannot recover; train again with a lower learning rate (lr "
+                               f"{config.lr:g}), or check each source's action scale against pt's (datasets' "
+                               "action statistics)")
             losses.append((step, lv))
             event = {"step": step, "steps": config.steps, "loss": lv, "lr": sched.get_last_lr()[0]}
             if val_batch is not None and (step % config.val_every == 0 or step == config.steps):

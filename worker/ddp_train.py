@@ -31,8 +31,15 @@ def main(spec_path: str) -> None:
         events.write(json.dumps(event) + "\n")
         events.flush()
 
-    res = execute(spec, callback=callback if rank == 0 else None,
-                  should_stop=lambda: os.path.exists(spec["stop_file"]) or gone(spec.get("owner_pid")))
+    try:
+        res = execute(spec, callback=callback if rank == 0 else None,
+                      should_stop=lambda: os.path.exists(spec["stop_file"]) or gone(spec.get("owner_pid")))
+    except ValueError as e:  # e4p's word for input it cannot train on (a diverged loss): the job fails
+        # at once rather than being retried, as it does in one process. Every rank raises at the
+        # same step (the loss is their mean), so none is left waiting in a collective.
+        if rank == 0:
+            write_json(spec["result_out"], {"error": f"{type(e).__name__}: {e}"})
+        leave(1)
     if rank == 0:
         res.policy.save(spec["policy_out"])
         write_json(spec["result_out"], summary(res))
@@ -43,13 +50,13 @@ def main(spec_path: str) -> None:
     leave()
 
 
-def leave() -> None:
+def leave(code: int = 0) -> None:
     """Exit without tearing the process group down. After the barrier, rank 0 of a test run still
     aborted once in its teardown ("terminate called without an active exception": a gloo thread
     destroyed while joinable); nothing is left to do that needs it, and the kernel closes its sockets."""
     sys.stdout.flush()
     sys.stderr.flush()
-    os._exit(0)
+    os._exit(code)
 
 
 if __name__ == "__main__":

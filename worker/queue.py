@@ -19,10 +19,19 @@ from sqlalchemy import and_, delete, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 
 from app.db import Database
-from app.models import Job, Worker, utcnow
+from app.models import Job, Run, Worker, utcnow
 
 # a worker not seen for this long is forgotten (one seen within a lease is alive; app.workers)
 FORGET_WORKERS_AFTER = timedelta(days=1)
+
+
+def end_runs(s, job_ids: list[int], status: str) -> None:
+    """A training run ends with its job: one still marked running when its job failed (an error,
+    attempts used up, its worker lost) or was cancelled without its handler stopping it (the
+    handler marks the runs it finishes itself) is failed or stopped with it, not running forever."""
+    if job_ids:
+        s.execute(update(Run).where(Run.job_id.in_(job_ids), Run.status == "running")
+                  .values(status="stopped" if status == "cancelled" else "failed", finished_at=utcnow()))
 
 
 @dataclass
@@ -56,6 +65,8 @@ class Queue:
                     job.status = "failed"
                     job.error = (f"lease expired on attempt {job.attempts} of {job.max_attempts}: the worker "
                                  "stopped heartbeating (killed, or its machine lost); giving up")
+            for status in ("failed", "cancelled"):
+                end_runs(s, [j.id for j in jobs if j.status == status], status)
             s.execute(delete(Worker).where(Worker.seen_at < now - FORGET_WORKERS_AFTER))
         return len(jobs)
 
@@ -121,7 +132,10 @@ class Queue:
         if message is not None:
             values["message"] = message[:2000]
         with self.db.write() as s:
-            return s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)).rowcount == 1
+            mine = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)).rowcount == 1
+            if mine and status in ("failed", "cancelled"):
+                end_runs(s, [job_id], status)
+            return mine
 
     def retry(self, job_id: int, worker_id: str, error: str) -> bool:
         """Put a failed attempt back in the queue (or fail it when attempts are used up)."""
@@ -132,6 +146,7 @@ class Queue:
             job.error = error[:10000]
             if job.attempts >= job.max_attempts:
                 job.status, job.finished_at = "failed", utcnow()
+                end_runs(s, [job_id], "failed")
             else:
                 job.status, job.worker_id, job.lease_expires_at = "queued", None, None
                 job.message = f"attempt {job.attempts} failed; queued again"

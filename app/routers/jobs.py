@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Query
 from sqlalchemy import bindparam, select
 
+from worker.queue import end_runs
 from worker.registry import KINDS, ParamError, get_kind
 
 from ..db import Database
@@ -144,6 +145,7 @@ def cancel_job(job_id: RowId, key: CurrentKey, db: DbDep) -> dict:
         job.cancel_requested = True
         if job.status == "queued":
             job.status, job.finished_at, job.message = "cancelled", utcnow(), "cancelled before it started"
+            end_runs(s, [job.id], "cancelled")  # the run an earlier, failed attempt of it began
         else:
             job.message = "cancel requested"
         out = job_out(job, project)

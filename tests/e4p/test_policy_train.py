@@ -11,7 +11,7 @@ from e4p.admission import AdmissionWindows
 from e4p.data import Chunks
 from e4p.policy import FlowPolicy, PolicyConfig, callable_velocity, export_velocity, load_exported_velocity
 from e4p.reliance import diagnose_tm
-from e4p.train import TrainConfig, action_error, train_policy
+from e4p.train import Diverged, TrainConfig, action_error, train_policy
 
 from ..helpers import ROOT, free_port
 from .ddp_train import task
@@ -100,6 +100,20 @@ def test_another_tasks_index_does_not_blow_up_training():
     alone = train_policy({"pt": pt}, AdmissionWindows.native(["pt"]), config=small_config())
     peak = lambda r: max(loss for _, loss in r.losses)  # noqa: E731
     assert peak(res) < 2 * peak(alone)  # the first steps' loss is no larger than pt's alone
+
+
+def test_a_diverging_run_stops_at_its_first_non_finite_loss_and_says_why():
+    """pm recorded at 1e20 the scale of pt (normalised by pt's statistics) overflows float32 in
+    the loss: training went on with NaN weights to the end, and the service could not store its
+    NaN loss (a NOT NULL column), so the job ran three times and failed with an IntegrityError."""
+    pm = task(1)
+    huge = Chunks.from_arrays(pm.actions * 1e20, pm.context, pm.episode)
+    events = []
+    with pytest.raises(Diverged, match=r"the training loss is (nan|inf) at step 20 of 200: the run diverged"):
+        train_policy({"pt": task(0), "pm": huge}, AdmissionWindows.native(["pt", "pm"]), config=small_config(),
+                     callback=events.append)
+    assert events == []  # the first log step found it; nothing non-finite was reported as a loss
+    assert issubclass(Diverged, ValueError)  # the worker fails a ValueError at once, without retrying
 
 
 def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):

@@ -167,6 +167,26 @@ def test_cancel_stops_training_and_keeps_the_last_weights(service, tmp_path):
         assert run["status"] == "stopped" and run["checkpoint_sha256"] and 0 < run["step"] < 100000
 
 
+@pytest.mark.parametrize("nproc", [1, 2])
+def test_a_diverging_run_fails_once_with_the_reason_and_its_run_is_failed(service, tmp_path, nproc):
+    """pm recorded at 1e20 pt's scale overflows the loss. The NaN loss could not be stored (run_metrics'
+    NOT NULL), so the job ran three times and failed with an IntegrityError, and its run stayed
+    'running' for good; a run whose job failed otherwise (attempts used up, worker lost) did too."""
+    service.start_server(workers=1)
+    with service.client() as c:
+        _pt_only_project(c, tmp_path)
+        _upload(c, tmp_path, "pm", 1e20, seed=2, n_episodes=20)
+        r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "batch_size": 64, "steps": 200, "log_every": 10, "nproc": nproc}})
+        assert r.status_code == 202, r.text
+        job = wait_job(c, r.json()["id"], timeout=120)
+        assert job["status"] == "failed" and job["attempts"] == 1, job  # torchrun's ranks too: not retried
+        assert "Diverged: the training loss is" in job["error"] and "lower learning rate" in job["error"]
+        [run] = c.get("/runs", params={"project": "p"}).json()
+        assert run["status"] == "failed" and run["finished_at"] and run["job_id"] == job["id"]
+        assert c.get(f"/runs/{run['id']}/metrics").status_code == 200
+
+
 def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(service, tmp_path):
     """A second auto-queued diagnosis of unchanged data (uploads in a row: the first job started
     after the last one) returns the current boundary instead of training the probe again; new

@@ -370,3 +370,51 @@ def test_each_job_process_gets_its_share_of_the_cores(service):
                 assert w.events("workers_started")[0]["threads_per_job"] == want
             finally:
                 w.stop(20)
+
+
+def test_a_run_ends_with_its_job_however_the_job_ends(api):
+    """A run is marked running by its handler, which can only mark the ends it sees. A job
+    that failed its last attempt, whose worker was lost past max_attempts, or that was cancelled
+    while queued again after a failed attempt left its run 'running' for good."""
+    from datetime import timedelta
+
+    from app.db import get_database
+    from app.models import Job, Project, Run, utcnow
+    from app.routers.jobs import enqueue
+    from worker.queue import Queue
+
+    assert api.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+    db = get_database(api.app_settings.db_url)
+    queue = Queue(db, lease_seconds=30)
+
+    def job_with_run(max_attempts: int) -> tuple[int, int]:
+        with db.write() as s:
+            job = enqueue(s, s.query(Project).filter_by(name="p").one(), "sleep", {"seconds": 1},
+                          max_attempts=max_attempts)
+            s.flush()
+            run = Run(project_id=job.project_id, job_id=job.id, admission="native", windows={}, config={},
+                      dataset_ids={})
+            s.add(run)
+            s.flush()
+            return job.id, run.id
+
+    def run_status(run_id: int) -> tuple[str, bool]:
+        with db.read() as s:
+            run = s.get(Run, run_id)
+            return run.status, run.finished_at is not None
+
+    last, last_run = job_with_run(max_attempts=1)  # its one attempt raises: retry fails it
+    assert queue.claim("w1").id == last
+    assert queue.retry(last, "w1", "RuntimeError: boom") and run_status(last_run) == ("failed", True)
+
+    lost, lost_run = job_with_run(max_attempts=1)  # its worker stops heartbeating
+    assert queue.claim("w1").id == lost
+    with db.write() as s:
+        s.get(Job, lost).lease_expires_at = utcnow() - timedelta(seconds=1)
+    assert queue.reap() == 1 and run_status(lost_run) == ("failed", True)
+
+    again, again_run = job_with_run(max_attempts=3)  # failed once, queued again, then cancelled
+    assert queue.claim("w1").id == again
+    assert queue.retry(again, "w1", "RuntimeError: boom") and run_status(again_run) == ("running", False)
+    assert api.post(f"/jobs/{again}/cancel").json()["status"] == "cancelled"
+    assert run_status(again_run) == ("stopped", True)

@@ -25,7 +25,7 @@ from e4p.hashing import sha256_file as file_sha256
 from e4p.policy import FlowPolicy
 
 from ..context import Stop
-from ..runner import THREAD_VARS
+from ..runner import THREAD_VARS, JobFailed
 from ..training import checkpoint_step, execute, summary
 from .common import dataset_files, load_project
 
@@ -177,6 +177,9 @@ def _torchrun(ctx, spec: dict, nproc: int, on_event, lock) -> tuple[FlowPolicy, 
     drain()
     log.close()
     if proc.returncode != 0:
+        failed = Path(spec["result_out"])
+        if failed.exists() and "error" in (said := json.loads(failed.read_text())):
+            raise JobFailed(said["error"])
         tail = (run_dir / "torchrun.log").read_text(errors="replace")[-3000:]
         raise RuntimeError(f"torchrun exited with {proc.returncode}:\n{tail}")
     return FlowPolicy.load(spec["policy_out"]), json.loads(Path(spec["result_out"]).read_text())
