@@ -34,6 +34,14 @@ def end_runs(s, job_ids: list[int], status: str) -> None:
                   .values(status="stopped" if status == "cancelled" else "failed", finished_at=utcnow()))
 
 
+def failed_message(error: str) -> str:
+    """What a failed job's message says: why, in the error's first line. The message is what every
+    list shows (the dashboard's jobs, `e4p jobs`); it kept the job's last progress ("claimed",
+    "step 40/2000") or said only "failed", and the reason was in `error`, which no list shows."""
+    first = error.strip().splitlines()[0] if error.strip() else "no reason given"
+    return f"failed: {first[:300]}"
+
+
 @dataclass
 class Claimed:
     id: int
@@ -65,6 +73,7 @@ class Queue:
                     job.status = "failed"
                     job.error = (f"lease expired on attempt {job.attempts} of {job.max_attempts}: the worker "
                                  "stopped heartbeating (killed, or its machine lost); giving up")
+                    job.message = failed_message(job.error)
             for status in ("failed", "cancelled"):
                 end_runs(s, [j.id for j in jobs if j.status == status], status)
             s.execute(delete(Worker).where(Worker.seen_at < now - FORGET_WORKERS_AFTER))
@@ -146,6 +155,7 @@ class Queue:
             job.error = error[:10000]
             if job.attempts >= job.max_attempts:
                 job.status, job.finished_at = "failed", utcnow()
+                job.message = failed_message(f"attempt {job.attempts} of {job.max_attempts}: {error}")
                 end_runs(s, [job_id], "failed")
             else:
                 job.status, job.worker_id, job.lease_expires_at = "queued", None, None

@@ -27,7 +27,7 @@ from app.settings import Settings, get_settings
 
 from .context import Heartbeat, JobContext, Stop
 from .processes import clean_scratch
-from .queue import Queue
+from .queue import Queue, failed_message
 from .registry import KINDS, load_plugins
 
 log = logging.getLogger("e4p.worker")
@@ -89,7 +89,8 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         # e4p raises ValueError for inputs it cannot use: retrying would fail the same way
         hb.done.set()
         hb.join()
-        _settle(queue.finish, claimed.id, worker_id, "failed", error=f"{type(e).__name__}: {e}", message="failed")
+        error = f"{type(e).__name__}: {e}"
+        _settle(queue.finish, claimed.id, worker_id, "failed", error=error, message=failed_message(error))
     except Exception as e:
         hb.done.set()
         hb.join()
