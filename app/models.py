@@ -211,6 +211,12 @@ class Run(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
 
+    def no_checkpoint(self) -> str:
+        """Why there are no weights to use: one still training has none yet, one that failed never will."""
+        if self.status == "failed":
+            return f"run {self.id} failed before it had a checkpoint (job {self.job_id}'s error says why)"
+        return f"run {self.id} has no checkpoint yet (status {self.status})"
+
 
 class RunMetric(Base):
     __tablename__ = "run_metrics"

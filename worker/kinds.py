@@ -105,7 +105,7 @@ def _run_with_checkpoint(session, project, run_id):
     if run is None or run.project_id != project.id:
         raise ParamError(f"run {run_id} does not exist in project {project.name!r}")
     if run.checkpoint_sha256 is None:
-        raise ParamError(f"run {run_id} has no checkpoint yet (status {run.status})", conflict=True)
+        raise ParamError(run.no_checkpoint(), conflict=True)
     return run
 
 

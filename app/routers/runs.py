@@ -68,7 +68,7 @@ def run_checkpoint(run_id: RowId, key: CurrentKey, session: ReadSession, setting
     """The policy weights (safetensors, config and normalisers in its metadata), with their SHA-256."""
     r, _ = _run(session, run_id, key)
     if r.checkpoint_sha256 is None:
-        raise HTTPException(409, f"run {run_id} has no checkpoint yet (status {r.status})")
+        raise HTTPException(409, r.no_checkpoint())
     path = BlobStore(settings).path_for(r.checkpoint_sha256)
     if not path.exists():  # the worker that trained it wrote it to a data folder of its own
         raise HTTPException(500, not_in_data_folder(f"run {run_id}'s checkpoint", "server", settings))

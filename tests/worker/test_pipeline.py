@@ -186,6 +186,11 @@ def test_a_diverging_run_fails_once_with_the_reason_and_its_run_is_failed(servic
         [run] = c.get("/runs", params={"project": "p"}).json()
         assert run["status"] == "failed" and run["finished_at"] and run["job_id"] == job["id"]
         assert c.get(f"/runs/{run['id']}/metrics").status_code == 200
+        why = f"run {run['id']} failed before it had a checkpoint (job {job['id']}'s error says why)"
+        r = c.get(f"/runs/{run['id']}/checkpoint")
+        assert r.status_code == 409 and r.json()["detail"] == why  # not "no checkpoint yet"
+        r = c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": run["id"]}})
+        assert r.status_code == 409 and r.json()["detail"] == why
 
 
 def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(service, tmp_path):
