@@ -11,6 +11,11 @@ from torch import nn
 Progress = Callable[[float, str], None]
 
 
+class Diverged(ValueError):
+    """A loss became NaN or infinite: from there on the weights are too, so training stops.
+    A ValueError: the input cannot be trained on as it is (the worker fails it without retrying)."""
+
+
 def default_device(device: str | torch.device | None = None) -> torch.device:
     if device is not None:
         return torch.device(device)

@@ -24,7 +24,7 @@ from torch import nn
 from .batches import DeviceChunks
 from .data import Chunks, Normalizer
 from .flow import interpolate
-from .nn import Progress, SinusoidalTime, default_device, mlp
+from .nn import Diverged, Progress, SinusoidalTime, default_device, mlp
 from .stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
                     isotonic_nonincreasing, percentile_band)
 
@@ -98,6 +98,11 @@ class TimeConditionedClassifier(nn.Module):
                 self.eval()
                 with torch.no_grad():
                     vl = (nn.functional.binary_cross_entropy_with_logits(self(vx, vt), vy, reduction="none") * vw).sum()
+                if not torch.isfinite(vl):  # NaN is never < best: no weights were kept, a TypeError followed
+                    raise Diverged(f"the source classifier's validation loss is {vl.item()} at step {step} of "
+                                   f"{steps}: pm's actions, normalised by pt's statistics, overflow it (pm on a far "
+                                   "larger scale than pt: compare the datasets' action statistics, check units "
+                                   "and frame), or its training diverged (a lower lr)")
                 if vl.item() < best:
                     best, best_state = vl.item(), {k: v.clone() for k, v in self.state_dict().items()}
                 report(step / steps, f"classifier step {step}/{steps}, validation loss {vl.item():.4f}")

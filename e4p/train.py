@@ -26,12 +26,8 @@ from .admission import AdmissionWindows, TimeSampler, source_weights as normalis
 from .batches import DeviceChunks
 from .data import Chunks, Normalizer
 from .flow import interpolate, target_velocity
-from .nn import default_device
+from .nn import Diverged, default_device
 from .policy import FlowPolicy, PolicyConfig
-
-
-class Diverged(ValueError):
-    """The loss became NaN or infinite: from there on the weights are too, so training stops."""
 
 
 @dataclass

@@ -7,6 +7,7 @@ import pytest
 from scipy import stats
 
 from e4p.data import Chunks
+from e4p.nn import Diverged
 from e4p.separability import TimeConditionedClassifier, diagnose_pm
 
 from ..helpers import gaussian_chunks
@@ -88,6 +89,18 @@ def test_bad_inputs_are_refused():
         diagnose_pm(a, gaussian_chunks(4, 5, 3, 2, 1.0, seed=0))
     with pytest.raises(ValueError, match="at least 2"):
         diagnose_pm(a, Chunks.from_arrays(np.zeros((5, 2, 2)), episode=np.zeros(5)))
+
+
+def test_pm_on_a_scale_that_overflows_the_classifier_is_refused_with_the_reason():
+    """pm recorded at 1e20 pt's scale (normalised by pt's statistics) makes every validation loss
+    NaN: no weights were ever kept and load_state_dict(None) raised a TypeError, which the worker
+    retried three times and showed as a traceback."""
+    pt = gaussian_chunks(20, 10, 2, 2, 1.0, seed=5)
+    pm = gaussian_chunks(20, 10, 2, 2, 1.0, seed=6)
+    huge = Chunks.from_arrays(pm.actions * 1e20, pm.context, pm.episode)
+    with pytest.raises(Diverged, match=r"validation loss is nan at step 0 of 50: pm's actions, normalised by "
+                                       r"pt's statistics, overflow it"):
+        diagnose_pm(pt, huge, seed=0, steps=50, n_bootstrap=10)
 
 
 def test_a_classifier_that_never_beat_chance_says_so():
