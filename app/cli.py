@@ -47,11 +47,13 @@ def _upgrade(settings) -> None:
     """Upgrade the database to the latest migration, or exit 1 naming the data folder or the
     database and why it cannot be used: a wrong E4P_DATABASE_URL or E4P_DATA_DIR was a
     traceback from deep in the driver or pathlib."""
-    from alembic.util import CommandError
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
 
-    from .db import upgrade
+    from .db import quiet_alembic, upgrade
+
+    quiet_alembic()
+    from alembic.util import CommandError
 
     try:
         settings.ensure_dirs()

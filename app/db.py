@@ -151,13 +151,19 @@ def get_database(url: str | None = None) -> Database:
     return Database(url or get_settings().db_url)
 
 
+def quiet_alembic() -> None:
+    """Call before alembic is first imported: it logs each of its plugins at INFO then ("setup
+    plugin alembic.autogenerate.schemas", seven lines at every start); its "Running upgrade" lines stay."""
+    import logging
+
+    logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
+
+
 def upgrade(settings: Settings | None = None, revision: str = "head") -> None:
     """Upgrade the database to the Alembic head, or to `revision` (SQLite and Postgres share the migrations)."""
-    import logging
     from pathlib import Path
 
-    # alembic logs each of its plugins at INFO as it is imported; its "Running upgrade" lines stay
-    logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
+    quiet_alembic()
     from alembic import command
     from alembic.config import Config
 

@@ -69,6 +69,25 @@ def _serve_and_read_address(tmp_path, host: str, port: int) -> str:
         proc.wait(timeout=30)
 
 
+def test_a_first_start_says_what_it_upgraded_without_alembics_plugin_lines(tmp_path):
+    """`make run`'s first start printed seven "setup plugin alembic.autogenerate.…" lines before
+    the migrations: the CLI imported alembic before it quieted that logger."""
+    env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(_free_port()), "--workers", "0"],
+                            env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    said = []
+    try:
+        for line in proc.stdout:
+            said.append(line)
+            if line.startswith("e4p: dashboard "):
+                break
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert any(line.startswith("Running upgrade 0004 -> 0005") for line in said), said
+    assert not [line for line in said if "setup plugin" in line]
+
+
 def test_serve_prints_an_address_a_browser_can_open(tmp_path):
     port = _free_port()
     line = _serve_and_read_address(tmp_path, "0.0.0.0", port)  # a station's machine cannot open 0.0.0.0
