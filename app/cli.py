@@ -821,7 +821,18 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
 
 
 def main(argv: list[str] | None = None) -> None:
-    cli(args=argv, prog_name="e4p")
+    from pydantic import ValidationError
+
+    from .settings import settings_problems
+
+    try:
+        cli(args=argv, prog_name="e4p")
+    except ValidationError as e:  # an E4P_ variable it cannot use: a pydantic traceback said so before
+        if e.title != "Settings":
+            raise
+        for line in settings_problems(e):
+            print(f"e4p: {line}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

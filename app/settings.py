@@ -6,7 +6,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -16,17 +16,17 @@ class Settings(BaseSettings):
     data_dir: Path = Path("./var")
     database_url: str | None = None  # default: SQLite in the data folder
     admin_key: str | None = None  # bootstrap admin key instead of a generated one
-    max_upload_bytes: int = 20 * 2**30
-    lease_seconds: float = 30.0
-    heartbeat_seconds: float = 2.0
-    poll_seconds: float = 0.5
-    max_attempts: int = 3
-    worker_nice: int = 10  # worker processes run at this niceness, below the API
+    max_upload_bytes: int = Field(20 * 2**30, gt=0)
+    lease_seconds: float = Field(30.0, gt=0)
+    heartbeat_seconds: float = Field(2.0, gt=0)
+    poll_seconds: float = Field(0.5, gt=0)  # 0 or less: an idle worker claiming in a busy loop
+    max_attempts: int = Field(3, ge=1)
+    worker_nice: int = Field(10, ge=0, le=19)  # worker processes run at this niceness, below the API
     # CPU threads of each job process (torch, OpenMP, BLAS); 0: the CPUs this process may use
     # shared among the job processes, at least 1 (worker.runner.job_threads)
     job_threads: int = Field(0, ge=0)
     plugins: str = ""  # comma-separated modules that register extra job kinds
-    log_level: str = "INFO"
+    log_level: Literal["CRITICAL", "ERROR", "WARNING", "INFO", "DEBUG"] = "INFO"
     # which requests get a JSON access-log line: "all"; "changes" (the default: everything
     # but fast successful reads, since a station polling every second would otherwise
     # write a line a second each; /metrics counts every request either way); "off"
@@ -34,6 +34,20 @@ class Settings(BaseSettings):
     # an open tus upload that receives no bytes for this long is removed with its part file (the
     # tus expiration extension): an abandoned multi-GB upload would otherwise hold its disk forever
     upload_expiry_hours: float = Field(168.0, gt=0)
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _level_name(cls, v):
+        return v.upper() if isinstance(v, str) else v
+
+    @model_validator(mode="after")
+    def _heartbeats_within_a_lease(self) -> "Settings":
+        # a lease that runs out between two heartbeats takes every job from a healthy worker
+        if self.heartbeat_seconds >= self.lease_seconds:
+            raise ValueError(f"E4P_HEARTBEAT_SECONDS ({self.heartbeat_seconds:g}) must be below E4P_LEASE_SECONDS "
+                             f"({self.lease_seconds:g}): a job's lease would run out between heartbeats and the "
+                             "job be taken from the worker running it")
+        return self
 
     @field_validator("data_dir")
     @classmethod
@@ -79,6 +93,20 @@ class Settings(BaseSettings):
     def ensure_dirs(self) -> None:
         for d in (self.data_dir, self.tmp_dir, self.uploads_dir, self.blobs_dir, self.runs_dir):
             d.mkdir(parents=True, exist_ok=True)
+
+
+def settings_problems(e: ValidationError) -> list[str]:
+    """One line per bad setting, named by its environment variable (pydantic's own text names
+    the field and quotes the model)."""
+    lines = []
+    for err in e.errors():
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["loc"]:
+            name = "E4P_" + str(err["loc"][0]).upper()
+            lines.append(f"{name}={err.get('input')!s}: {msg}")
+        else:
+            lines.append(msg)
+    return lines
 
 
 @lru_cache

@@ -12,6 +12,7 @@ import weakref
 from pathlib import Path
 
 import httpx
+import pytest
 
 from app.cli import _StopOnSignal
 from app.db import upgrade
@@ -46,6 +47,26 @@ def test_serve_and_worker_refuse_impossible_numbers_before_starting(tmp_path):
                            text=True, timeout=60)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "var" / "e4p.sqlite3").exists()
+
+
+@pytest.mark.parametrize("env,says", [
+    ({"E4P_UPLOAD_EXPIRY_HOURS": "0"}, "e4p: E4P_UPLOAD_EXPIRY_HOURS=0: Input should be greater than 0"),
+    ({"E4P_LEASE_SECONDS": "abc"}, "e4p: E4P_LEASE_SECONDS=abc: Input should be a valid number"),
+    # these started: a busy-looping worker, jobs taken from healthy workers, jobs that never ran
+    ({"E4P_POLL_SECONDS": "-1"}, "e4p: E4P_POLL_SECONDS=-1: Input should be greater than 0"),
+    ({"E4P_LEASE_SECONDS": "1", "E4P_HEARTBEAT_SECONDS": "2"},
+     "e4p: E4P_HEARTBEAT_SECONDS (2) must be below E4P_LEASE_SECONDS (1)"),
+    ({"E4P_MAX_ATTEMPTS": "0"}, "e4p: E4P_MAX_ATTEMPTS=0: Input should be greater than or equal to 1"),
+    ({"E4P_LOG_LEVEL": "verbose"}, "e4p: E4P_LOG_LEVEL=VERBOSE: Input should be 'CRITICAL'"),
+])
+def test_a_setting_it_cannot_use_is_named_by_its_variable_before_anything_starts(tmp_path, env, says):
+    """An E4P_ variable out of range was a pydantic traceback (or, for most, started anyway)."""
+    env = {**os.environ, "E4P_DATA_DIR": str(tmp_path / "var"), "PYTHONPATH": str(ROOT), **env}
+    for args in (["serve", "--port", str(_free_port())], ["worker"], ["upgrade"]):
+        r = subprocess.run([sys.executable, "-m", "app.cli", *args], env=env, cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "var").exists()
 
 
 def _free_port(family=socket.AF_INET, host="127.0.0.1") -> int:
