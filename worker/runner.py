@@ -89,7 +89,8 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         # e4p raises ValueError for inputs it cannot use: retrying would fail the same way
         hb.done.set()
         hb.join()
-        error = f"{type(e).__name__}: {e}"
+        # a JobFailed is the handler's own reason, said in words; an exception's name says what failed
+        error = str(e) if isinstance(e, JobFailed) else f"{type(e).__name__}: {e}"
         _settle(queue.finish, claimed.id, worker_id, "failed", error=error, message=failed_message(error))
     except Exception as e:
         hb.done.set()
