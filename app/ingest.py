@@ -82,7 +82,7 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
         fix = ("upload it with task_index=N, the task its demos show (the query parameter, tus metadata "
                "'task_index', or e4p upload --task-index)" if have[2] and not got[2] else
                "add or drop task_index, or check the project's context_keys")
-        raise DatasetError(f"this dataset has {say(*got)} but project {project.name!r}'s datasets have {say(*have)}; "
+        raise DatasetError(f"this dataset has {say(*got)} but the datasets of project {project.name!r} have {say(*have)}; "
                            f"every source of a project must share one layout: {fix}", file=label)
 
 

@@ -56,6 +56,7 @@ def test_every_call_of_the_contract(live, tmp_path):
     with pytest.raises(E4PError) as e:  # a folder, packed on the fly, but with a task index pt lacks
         c.upload(folder, "p", "pm")
     assert e.value.status == 422 and "must share one layout" in str(e.value)
+    assert "but the datasets of project 'p' have 2 action values and 2 context values" in str(e.value)  # not 'p''s
     c.create_project("q", action_horizon=2)
     assert c.upload(folder, "q", "pm", name="umi-day1", resumable=False)["format"] == "lerobot-v3.0"
     c.create_project("r", action_horizon=2)
