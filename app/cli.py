@@ -190,7 +190,11 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     _check_data_folder(settings, "server")
     procs = None
     if workers > 0 and stop.signum is None:
-        procs = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(workers)])
+        from worker.processes import die_with_parent
+
+        serve_pid = os.getpid()  # the workers stop with serve, even one killed by SIGKILL
+        procs = subprocess.Popen([sys.executable, "-m", "worker", "--concurrency", str(workers)],
+                                 preexec_fn=lambda: die_with_parent(serve_pid))
     try:
         base = _address(host, port)
         print(f"e4p: dashboard {base}/   API docs {base}/docs   data {settings.data_dir}   "

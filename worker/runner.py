@@ -26,7 +26,7 @@ from app.db import get_database
 from app.settings import Settings, get_settings
 
 from .context import Heartbeat, JobContext, Stop
-from .processes import clean_scratch
+from .processes import clean_scratch, die_with_parent
 from .queue import Queue, failed_message
 from .registry import KINDS, load_plugins
 
@@ -211,7 +211,7 @@ def stop_on_signals(stop: threading.Event) -> None:
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-def _child(index: int, worker_id: str, threads: int) -> None:
+def _child(index: int, worker_id: str, threads: int, supervisor: int) -> None:
     # before anything imports torch (handlers load on first use): OpenMP sizes its pool once
     for var in THREAD_VARS:
         os.environ[var] = str(threads)
@@ -221,6 +221,7 @@ def _child(index: int, worker_id: str, threads: int) -> None:
     os.nice(settings.worker_nice)
     stop = threading.Event()
     stop_on_signals(stop)
+    die_with_parent(supervisor)  # after the handler: a supervisor gone stops this one as a shutdown does
     work(worker_id=worker_id, stop=stop)
 
 
@@ -250,7 +251,7 @@ class _Slot:
 
     def start(self) -> None:
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}.{self.index}:{uuid.uuid4().hex[:6]}"
-        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id, self.threads),
+        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id, self.threads, os.getpid()),
                                      name=f"e4p-worker-{self.index}")
         self.proc.start()
         self.started, self.restart_at = time.monotonic(), None

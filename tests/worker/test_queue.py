@@ -322,6 +322,30 @@ def test_sigterm_to_serve_alone_stops_its_workers_and_releases_their_job(service
         assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"], job
 
 
+@pytest.mark.parametrize("killed", ["serve", "supervisor"])
+def test_workers_stop_and_release_their_job_when_what_started_them_is_sigkilled(service, killed):
+    """SIGKILL (or the out-of-memory killer) leaves no one to pass a SIGTERM on: serve killed so
+    left its worker supervisor and job process claiming jobs on their own, reparented to init
+    (three such, busy on one core, outlived the tests that started them), and a supervisor
+    killed so left its job process. The kernel now sends each a SIGTERM when its parent ends."""
+    service.start_server(workers=1)
+    with service.client() as c:
+        _project(c)
+        jid = _sleep_job(c, 120)
+        _wait_status(c, jid, "running")
+        serve = service.server.p
+        [supervisor] = [int(x) for x in Path(f"/proc/{serve.pid}/task/{serve.pid}/children").read_text().split()]
+        [job] = service.server.job_pids()
+        os.kill(serve.pid if killed == "serve" else supervisor, signal.SIGKILL)
+        left = [supervisor, job] if killed == "serve" else [job]
+        wait_until(lambda: not [p for p in left if running(p)], 30, f"the workers to stop after {killed}'s SIGKILL")
+        if killed == "serve":
+            serve.wait(10)
+            service.start_server(workers=0)
+        released = c.get(f"/jobs/{jid}").json()
+        assert released["status"] == "queued" and released["attempts"] == 0 and "released" in released["message"]
+
+
 def _run_many(service, n_jobs=50, concurrency=4):
     with service.client() as c:
         _project(c)
