@@ -35,11 +35,11 @@ def end_runs(s, job_ids: list[int], status: str) -> None:
 
 
 def failed_message(error: str) -> str:
-    """What a failed job's message says: why, in the error's first line. The message is what every
-    list shows (the dashboard's jobs, `e4p jobs`); it kept the job's last progress ("claimed",
-    "step 40/2000") or said only "failed", and the reason was in `error`, which no list shows."""
-    first = error.strip().splitlines()[0] if error.strip() else "no reason given"
-    return f"failed: {first[:300]}"
+    """What a failed job's message says: why, in the error's first line (its status says that it
+    failed). The message is what every list shows (the dashboard's jobs, `e4p jobs`); it kept the
+    job's last progress ("claimed", "step 40/2000") or said only "failed", and the reason was in
+    `error`, which no list shows."""
+    return error.strip().splitlines()[0][:300] if error.strip() else "no reason given"
 
 
 @dataclass

@@ -361,6 +361,45 @@ def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset
     assert c.datasets("p") == []
 
 
+class AnswerLateToTheLastChunk(httpx.HTTPTransport):
+    """A real connection on which the tus upload's last chunk is sent in full, but its answer
+    (which waits for the server's validating read) is not waited for: the client's read times
+    out at once, while the server is still validating. Keeps what the upload's state said."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size, self.said, self.sent = size, [], None
+
+    def handle_request(self, request):
+        if request.method == "PATCH" and int(request.headers["Upload-Offset"]) + int(
+                request.headers["Content-Length"]) == self.size and self.sent is None:
+            self.sent = threading.Thread(target=lambda: super(AnswerLateToTheLastChunk, self).handle_request(
+                request).read())
+            self.sent.start()
+            time.sleep(0.05)
+            raise httpx.ReadTimeout("no answer yet: the server is validating", request=request)
+        response = super().handle_request(request)
+        if request.method == "GET" and "/uploads/" in request.url.path:
+            response.read()
+            self.said.append(response.json()["status"])
+        return response
+
+
+def test_a_tus_upload_whose_answer_times_out_while_the_server_validates_waits_for_the_validation(live, tmp_path):
+    """The client asks the upload's state while the server is still validating it, and waits: only
+    the case where the answer is lost after the server finished was exercised."""
+    svc, c = live
+    c.create_project("v", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(2000, 500, 14, 1.0, 3), tmp_path / "big.parquet")  # ~110 MB
+    size = path.stat().st_size
+    late = AnswerLateToTheLastChunk(size)
+    ds = Client(svc.url, ADMIN, transport=late, backoff=0.05, state_dir=tmp_path / "s").upload(
+        path, "v", "pt", chunk_size=32 << 20)
+    late.sent.join(60)
+    assert late.said[0] == "validating" and late.said[-1] == "finished", late.said
+    assert ds["n_frames"] == 2000 * 500 and [d["id"] for d in c.datasets("v")] == [ds["id"]]
+
+
 def _cli(svc, *args, env_extra=None):
     env = {**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT), "COLUMNS": "200",
            **(env_extra or {})}

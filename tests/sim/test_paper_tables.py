@@ -68,4 +68,4 @@ def test_tiny_paper_tables_through_the_service(service, tmp_path):
         assert job["status"] == "failed" and "trained on simulator data" in job["error"]
         # the handler's reason as it said it, in the error and in the message every list shows
         assert job["error"].startswith("this run's policy maps 2 context values to 2-D actions")
-        assert job["message"].startswith("failed: this run's policy maps")
+        assert job["message"].startswith("this run's policy maps")

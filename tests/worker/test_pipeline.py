@@ -182,7 +182,7 @@ def test_a_diverging_run_fails_once_with_the_reason_and_its_run_is_failed(servic
         job = wait_job(c, r.json()["id"], timeout=120)
         assert job["status"] == "failed" and job["attempts"] == 1, job  # torchrun's ranks too: not retried
         assert "Diverged: the training loss is" in job["error"] and "lower learning rate" in job["error"]
-        assert job["message"].startswith("failed: ") and "Diverged: the training loss is" in job["message"]
+        assert job["message"].startswith("Diverged: the training loss is")  # the reason, where every list shows it
         [run] = c.get("/runs", params={"project": "p"}).json()
         assert run["status"] == "failed" and run["finished_at"] and run["job_id"] == job["id"]
         assert c.get(f"/runs/{run['id']}/metrics").status_code == 200

@@ -227,7 +227,7 @@ def test_lease_expiry_past_max_attempts_fails_with_the_reason(service):
         job = wait_job(c, jid, timeout=30)
         assert job["status"] == "failed" and job["attempts"] == 1
         assert "lease expired on attempt 1 of 1" in job["error"]
-        assert job["message"].startswith("failed: lease expired on attempt 1 of 1: the worker stopped heartbeating")
+        assert job["message"].startswith("lease expired on attempt 1 of 1: the worker stopped heartbeating")
 
 
 def test_cancel_queued_and_running_jobs(service):
@@ -432,7 +432,7 @@ def test_a_run_ends_with_its_job_however_the_job_ends(api):
     assert queue.claim("w1").id == last
     assert queue.retry(last, "w1", "RuntimeError: boom\nTraceback ...") and run_status(last_run) == ("failed", True)
     with db.read() as s:  # why, where every list shows it (it kept the last progress, e.g. "claimed")
-        assert s.get(Job, last).message == "failed: attempt 1 of 1: RuntimeError: boom"
+        assert s.get(Job, last).message == "attempt 1 of 1: RuntimeError: boom"
 
     lost, lost_run = job_with_run(max_attempts=1)  # its worker stops heartbeating
     assert queue.claim("w1").id == lost
