@@ -358,7 +358,10 @@ class Client:
         finally:
             bar.close()
         self._remember(key, None)
-        return self.dataset(int(ds_id))
+        # from the upload's state, which the upload scope may read: GET /datasets/{id} needs `read`,
+        # which a station's upload-only key lacks (its dataset was stored, and this raised a 403)
+        described = self._upload_state(url).get("dataset")
+        return described if described is not None else self.dataset(int(ds_id))
 
     def _tus_send(self, path: Path, url: str, offset: int, size: int, key: str, tus: dict, chunk_size: int,
                   bar) -> str | None:
@@ -410,7 +413,7 @@ class Client:
         bytes (restarted while it validated them). A validation that failed raises its 422."""
         delay = self.backoff
         while True:
-            state = self._json("GET", "/uploads/" + url.rstrip("/").rsplit("/", 1)[1])
+            state = self._upload_state(url)
             if state["status"] == "finished" and state["dataset_id"] is None:
                 self._remember(key, None)  # or the next try would resume this upload, and end here again
                 raise E4PError(404, f"upload {state['id']} became a dataset that has been deleted since; upload "
@@ -424,6 +427,9 @@ class Client:
                 return None, state["offset"]
             time.sleep(delay)  # validating
             delay = min(delay * 2, 5.0)
+
+    def _upload_state(self, url: str) -> dict:
+        return self._json("GET", "/uploads/" + url.rstrip("/").rsplit("/", 1)[1])
 
     def _tus_offset(self, url: str, tus: dict) -> int:
         return int(self.request("HEAD", url, headers=tus).headers["Upload-Offset"])

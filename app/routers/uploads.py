@@ -28,9 +28,9 @@ from starlette.requests import ClientDisconnect
 
 from ..autodiag import on_dataset_created
 from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
-from ..ingest import DatasetError, ingest
+from ..ingest import DatasetError, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
-from ..models import Project, Upload, utcnow
+from ..models import Dataset, Project, Upload, utcnow
 from ..storage import BodyTooLarge, Hashing, upload_part, write_stream
 from .common import check_name, check_source, check_task_index, dataset_error, whole_number
 
@@ -205,14 +205,20 @@ def head_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDe
 
 @router.get("/{upload_id}")
 def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> dict:
-    """The upload's state as JSON (not part of tus): offset, status, the dataset it became."""
+    """The upload's state as JSON (not part of tus): offset, status, the dataset it became (its
+    description, as a one-shot upload's answer gives it: a station's key may lack `read`)."""
     up, proj = _load_open(db, settings, upload_id, key)
     expires = _expires_at(settings, up)
+    dataset = None
+    if up.dataset_id is not None:
+        with db.read() as s:
+            ds = s.get(Dataset, up.dataset_id)
+            dataset = dataset_out(ds, proj.name) if ds is not None else None
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
             "task_index": up.task_index, "length": up.length, "offset": _offset(settings, up),
             "status": "validating" if up.status == "open" and _finishing(settings, up.id).exists() else up.status,
-            "dataset_id": up.dataset_id, "expires_at": expires.isoformat() + "Z" if expires else None,
-            "error": up.error}
+            "dataset_id": dataset["id"] if dataset else None, "dataset": dataset,
+            "expires_at": expires.isoformat() + "Z" if expires else None, "error": up.error}
 
 
 def _parse_checksum(header: str | None):

@@ -361,6 +361,27 @@ def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset
     assert c.datasets("p") == []
 
 
+def test_a_station_key_that_may_only_upload_gets_its_dataset_back(live, tmp_path):
+    """A key with the upload scope alone: a resumable upload stored the dataset and then raised a
+    403 (the client read the dataset back by GET /datasets/{id}, which needs `read`), so `e4p
+    upload` failed with the data stored. The upload's own state now describes it."""
+    svc, c = live
+    c.create_project("st", action_horizon=2, auto_diagnose=False)
+    station = c.create_key("station-up", ["upload"], ["st"])["key"]
+    up = Client(svc.url, station, state_dir=tmp_path / "s")
+    for seed, resumable in ((1, True), (2, False)):
+        path = write_parquet(gaussian_frames(6, 30, 2, 1.0, seed), tmp_path / f"u{seed}.parquet")
+        ds = up.upload(path, "st", "pt", resumable=resumable)
+        assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_frames"] == 180
+        assert ds == c.dataset(ds["id"])  # as a reading key sees it
+    with pytest.raises(E4PError, match="lacks the 'read' scope"):
+        up.dataset(ds["id"])  # the key still reads nothing else
+    path = write_parquet(gaussian_frames(6, 30, 2, 1.0, 3), tmp_path / "u3.parquet")
+    r = _cli(svc, "upload", str(path), "--project", "st", "--source", "pt", env_extra={"E4P_API_KEY": station})
+    assert r.returncode == 0 and "dataset 3 of st" in r.stdout, r.stderr
+    assert len(c.datasets("st")) == 3
+
+
 class AnswerLateToTheLastChunk(httpx.HTTPTransport):
     """A real connection on which the tus upload's last chunk is sent in full, but its answer
     (which waits for the server's validating read) is not waited for: the client's read times
