@@ -146,6 +146,7 @@ class Client:
         self.base_url = _server_root(base_url)
         self.retries, self.backoff = retries, backoff
         self.state_dir = Path(state_dir or os.environ.get("E4P_STATE_DIR") or Path.home() / ".cache" / "e4p")
+        self._said_no_state = False
         self.http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {api_key}"},
                                  timeout=timeout, transport=transport)
 
@@ -301,25 +302,34 @@ class Client:
     def _resume_urls(self) -> dict:
         try:
             return json.loads(self._state_file().read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
+        except (OSError, json.JSONDecodeError):  # none yet, or a folder this process may not read
             return {}
 
     def _remember(self, key: str, url: str | None) -> None:
-        self.state_dir.mkdir(parents=True, exist_ok=True)
-        # under a lock: a station's uploads side by side (`e4p upload a & e4p upload b`) each read,
-        # changed and wrote the file, and one lost the other's entry, so that upload, interrupted,
-        # could not resume and started again from its first byte
-        with open(self.state_dir / "uploads.lock", "a") as lock:
-            if fcntl is not None:
-                fcntl.flock(lock, fcntl.LOCK_EX)
-            state = self._resume_urls()
-            if url is None:
-                state.pop(key, None)
-            else:
-                state[key] = url
-            tmp = self._state_file().with_suffix(".tmp")
-            tmp.write_text(json.dumps(state))
-            os.replace(tmp, self._state_file())
+        try:
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+            # under a lock: a station's uploads side by side (`e4p upload a & e4p upload b`) each read,
+            # changed and wrote the file, and one lost the other's entry, so that upload, interrupted,
+            # could not resume and started again from its first byte
+            with open(self.state_dir / "uploads.lock", "a") as lock:
+                if fcntl is not None:
+                    fcntl.flock(lock, fcntl.LOCK_EX)
+                state = self._resume_urls()
+                if url is None:
+                    state.pop(key, None)
+                else:
+                    state[key] = url
+                tmp = self._state_file().with_suffix(".tmp")
+                tmp.write_text(json.dumps(state))
+                os.replace(tmp, self._state_file())
+        except OSError as e:
+            # a station in a container with a read-only home: the upload goes on, as a restart of
+            # this process could not resume it; said once (it raised, and no upload could start)
+            if not self._said_no_state:
+                self._said_no_state = True
+                log.warning(f"cannot keep the uploads' resume state in {self.state_dir} ({e.strerror or e}): an "
+                            "upload this process does not finish starts again from its first byte; set "
+                            "E4P_STATE_DIR to a folder it may write")
 
     def _tus_upload(self, path: Path, digest: str, project, source, name, task_index, chunk_size, progress) -> dict:
         size = path.stat().st_size

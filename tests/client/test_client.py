@@ -361,6 +361,21 @@ def test_an_upload_whose_validated_answer_is_lost_or_slow_still_gets_its_dataset
     assert c.datasets("p") == []
 
 
+def test_an_upload_goes_on_where_the_resume_state_cannot_be_kept(live, tmp_path, caplog):
+    """A station in a container with a read-only home (here: the state folder's parent is a
+    file): the client could not write ~/.cache/e4p and no resumable upload could start."""
+    svc, c = live
+    c.create_project("ro", action_horizon=2, auto_diagnose=False)
+    (tmp_path / "home").write_text("a file, not a folder")
+    station = Client(svc.url, ADMIN, state_dir=tmp_path / "home" / ".cache" / "e4p")
+    for seed in (1, 2):
+        path = write_parquet(gaussian_frames(6, 30, 2, 1.0, seed), tmp_path / f"r{seed}.parquet")
+        assert station.upload(path, "ro", "pt")["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    said = [r.getMessage() for r in caplog.records if "resume state" in r.getMessage()]
+    assert len(said) == 1 and "set E4P_STATE_DIR to a folder it may write" in said[0]  # once, not per chunk
+    assert len(c.datasets("ro")) == 2
+
+
 def test_a_station_key_that_may_only_upload_gets_its_dataset_back(live, tmp_path):
     """A key with the upload scope alone: a resumable upload stored the dataset and then raised a
     403 (the client read the dataset back by GET /datasets/{id}, which needs `read`), so `e4p
