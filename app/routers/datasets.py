@@ -14,7 +14,7 @@ from starlette.requests import ClientDisconnect
 
 from ..autodiag import on_dataset_created, on_dataset_deleted
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
-from ..idempotency import IdempotencyKey, remember, replay
+from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..ingest import DatasetError, DigestMismatch, dataset_out, ingest, release_blob
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
@@ -79,7 +79,9 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
     name = check_name(name)
     want = expected_sha256(content_digest)
     route = f"POST /projects/{project}/datasets?source={source}&name={name}&task_index={task_index}"
-    if (replayed := replay(db, key.key_id, idempotency_key, route, gone=_dataset_gone)) is not None:
+    # the body is not read yet: its length (and digest, where sent) tell a retry from another file
+    asked = fingerprint(content_length, want)
+    if (replayed := replay(db, key.key_id, idempotency_key, route, gone=_dataset_gone, request=asked)) is not None:
         return replayed
     limit = settings.max_upload_bytes
     if whole_number(content_length) and int(content_length) > limit:
@@ -117,7 +119,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                          "ingest_s": round(time.perf_counter() - t1, 3)}))
     body = dataset_out(res.dataset, project)
     status = 201 if res.created else 200
-    remember(db, key.key_id, idempotency_key, route, status, body)
+    remember(db, key.key_id, idempotency_key, route, status, body, request=asked)
     return JSONResponse(body, status_code=status)
 
 

@@ -12,7 +12,7 @@ from worker.registry import KINDS, ParamError, get_kind
 
 from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
-from ..idempotency import IdempotencyKey, remember, replay
+from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
 from ..responses import JSONResponse
 from ..schemas import JobCreate, JobOut
@@ -49,8 +49,8 @@ def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settin
                idempotency_key: IdempotencyKey = None):
     """Queue a job (admin). Params are checked now; a bad one is a 422 and nothing is queued."""
     require(key, "admin", project)
-    route = f"POST /projects/{project}/jobs"
-    if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
+    route, asked = f"POST /projects/{project}/jobs", fingerprint(body.model_dump())
+    if (replayed := replay(db, key.key_id, idempotency_key, route, request=asked)) is not None:
         return replayed
     with db.write() as s:
         proj = get_project(s, project)
@@ -62,7 +62,7 @@ def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settin
         job = enqueue(s, proj, body.kind, params, priority=body.priority,
                       max_attempts=body.max_attempts or settings.max_attempts)
         out = job_out(job, project)
-    remember(db, key.key_id, idempotency_key, route, 202, out)
+    remember(db, key.key_id, idempotency_key, route, 202, out, request=asked)
     return JSONResponse(out, status_code=202)
 
 

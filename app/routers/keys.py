@@ -7,7 +7,7 @@ from sqlalchemy import select
 
 from ..auth import create_key, revoke_key
 from ..deps import RowId, CurrentKey, DbDep, ReadSession, require
-from ..idempotency import IdempotencyKey, remember, replay
+from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import ApiKey
 from ..schemas import KeyCreate, KeyOut
 
@@ -18,7 +18,8 @@ router = APIRouter(prefix="/keys", tags=["keys"])
 def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: IdempotencyKey = None) -> dict:
     """Create a key; the response is the only time its secret is shown."""
     require(key, "admin")
-    if (replayed := replay(db, key.key_id, idempotency_key, "POST /keys")) is not None:
+    asked = fingerprint(body.model_dump())
+    if (replayed := replay(db, key.key_id, idempotency_key, "POST /keys", request=asked)) is not None:
         return replayed
     with db.write() as s:
         try:
@@ -30,7 +31,7 @@ def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: Idempo
     # stored nowhere in plain text. The retry learns which key the first try made instead.
     remember(db, key.key_id, idempotency_key, "POST /keys", 409, {"detail": (
         f"this request already created key {row.id} ({body.name!r}), whose secret was shown only in the "
-        f"answer to it; if that answer was lost, revoke key {row.id} and create another")})
+        f"answer to it; if that answer was lost, revoke key {row.id} and create another")}, request=asked)
     return {**out, "key": secret}
 
 

@@ -12,7 +12,7 @@ from e4p.data import Keys
 
 from ..autodiag import on_sigma_changed
 from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
-from ..idempotency import IdempotencyKey, remember, replay
+from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..ingest import release_blob
 from ..models import ApiKey, Dataset, Job, Project, Run, Upload
 from ..responses import JSONResponse
@@ -27,7 +27,8 @@ def create_project(body: ProjectCreate, key: CurrentKey, db: DbDep, idempotency_
     """Create a project (admin)."""
     require(key, "admin")
     # a retry whose first answer was lost gets that 201 back, not a 409 for its own project
-    if (replayed := replay(db, key.key_id, idempotency_key, "POST /projects")) is not None:
+    asked = fingerprint(body.model_dump())
+    if (replayed := replay(db, key.key_id, idempotency_key, "POST /projects", request=asked)) is not None:
         return replayed
     try:
         with db.write() as s:
@@ -37,7 +38,7 @@ def create_project(body: ProjectCreate, key: CurrentKey, db: DbDep, idempotency_
             out = ProjectOut.model_validate(p).model_dump(mode="json")
     except IntegrityError:
         raise HTTPException(409, f"a project named {body.name!r} already exists") from None
-    remember(db, key.key_id, idempotency_key, "POST /projects", 201, out)
+    remember(db, key.key_id, idempotency_key, "POST /projects", 201, out, request=asked)
     return JSONResponse(out, status_code=201)
 
 

@@ -14,7 +14,7 @@ from e4p.stats import t_tm_from_curves
 
 from ..boundaries import boundary_out, current, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
-from ..idempotency import IdempotencyKey, remember, replay
+from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import Boundary, Curve, iso
 from ..responses import JSONResponse
 
@@ -86,8 +86,8 @@ def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep,
                 idempotency_key: IdempotencyKey = None):
     """Store reliance curves measured elsewhere and derive t_tm from them by the same rule."""
     require(key, "admin", project)
-    route = f"POST /projects/{project}/curves"
-    if (replayed := replay(db, key.key_id, idempotency_key, route)) is not None:
+    route, asked = f"POST /projects/{project}/curves", fingerprint(body.model_dump())
+    if (replayed := replay(db, key.key_id, idempotency_key, route, request=asked)) is not None:
         return replayed  # a retry adds no second t_tm version
     try:
         t_tm, warning = t_tm_from_curves(body.t, body.d_act, body.d_ctx)
@@ -104,7 +104,7 @@ def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep,
         s.add(b)
         s.flush()
         out = {"curve": _curve_out(c), "t_tm": boundary_out(b)}
-    remember(db, key.key_id, idempotency_key, route, 201, out)
+    remember(db, key.key_id, idempotency_key, route, 201, out, request=asked)
     return JSONResponse(out, status_code=201)
 
 

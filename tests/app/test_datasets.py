@@ -146,6 +146,11 @@ def test_content_digest_and_idempotency_key(api, project, tmp_path):
         wait_until(lambda: not kept(), 10, "the sweep")
     r5 = upload(api, body, headers={"Content-Digest": good, "Idempotency-Key": "k1"})
     assert r5.status_code == 200 and "idempotent-replayed" not in r5.headers and r5.json()["id"] == r3.json()["id"]
+    # another file under the same key is refused, not answered with the first one's dataset
+    other = parquet_bytes(tmp_path, make_frames(n_episodes=3, seed=9), "b.parquet")
+    other_digest = "sha-256=:" + base64.b64encode(hashlib.sha256(other).digest()).decode() + ":"
+    r6 = upload(api, other, headers={"Content-Digest": other_digest, "Idempotency-Key": "k1"})
+    assert r6.status_code == 422 and "a different body" in r6.json()["detail"], r6.text
 
 
 def _zip(entries: dict) -> bytes:

@@ -146,6 +146,30 @@ def test_external_reliance_curves_give_t_tm_and_windows(api, project):
     assert len(api.get("/projects/p/boundaries/history").json()) == 1
 
 
+def test_one_idempotency_key_sent_with_different_requests_is_refused_not_replayed(api, project):
+    """A station that sent one fixed Idempotency-Key with every POST got its first job back for
+    each later one, and nothing else was queued: another body under a used key is now a 422 (the
+    IETF draft's answer); a retry of the same body still gets the first answer."""
+    same = {"Idempotency-Key": "station-3"}
+    first = api.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": project["pt"]}},
+                     headers=same)
+    assert first.status_code == 202
+    retry = api.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": project["pt"]}},
+                     headers=same)
+    assert retry.json() == first.json() and retry.headers["idempotent-replayed"] == "true"
+    other = api.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": project["pm"]}},
+                     headers=same)
+    assert other.status_code == 422 and "already used for another POST /projects/p/jobs (a different body)" in \
+        other.json()["detail"]
+    assert [j["id"] for j in _jobs(api)] == [first.json()["id"]]
+    # the key's first route still says so; a project under another body too
+    assert "already used for POST /projects/p/jobs" in api.post("/projects", json={"name": "q"}, headers=same).text
+    assert api.post("/projects", json={"name": "q"}, headers={"Idempotency-Key": "k2"}).status_code == 201
+    r = api.post("/projects", json={"name": "r"}, headers={"Idempotency-Key": "k2"})
+    assert r.status_code == 422 and "a different body" in r.json()["detail"]
+    assert sorted(p["name"] for p in api.get("/projects").json()) == ["p", "q"]
+
+
 @pytest.mark.parametrize("path,body,message", [
     # what Python's json writes for float("nan") and float("inf"), echoed in FastAPI's 422 (a 500 before)
     ("/projects", '{"name": "q", "action_horizon": Infinity}', "Input should be a finite number"),
