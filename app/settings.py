@@ -38,7 +38,8 @@ class Settings(BaseSettings):
     @field_validator("log_level", mode="before")
     @classmethod
     def _level_name(cls, v):
-        return v.upper() if isinstance(v, str) else v
+        v = v.strip().upper() if isinstance(v, str) else v
+        return "WARNING" if v == "WARN" else v  # logging's own alias
 
     @model_validator(mode="after")
     def _heartbeats_within_a_lease(self) -> "Settings":
