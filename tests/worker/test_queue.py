@@ -302,32 +302,14 @@ def test_sigterm_releases_the_claim_without_spending_an_attempt(service):
         assert "worker_exit" not in w.output()  # every job process exited cleanly
 
 
-def test_sigterm_to_serve_alone_stops_its_workers_and_releases_their_job(service):
+@pytest.mark.parametrize("sig,to", [(signal.SIGTERM, "serve"), (signal.SIGKILL, "serve"), (signal.SIGKILL, "supervisor")])
+def test_serve_or_its_supervisor_stopped_alone_stops_their_workers_and_releases_the_job(service, sig, to):
     """`kill <serve pid>` (not the process group, as a terminal's Ctrl-C is): serve stops the
-    worker processes it started before it exits, and their running job goes back to the queue."""
-    service.start_server(workers=1)
-    with service.client() as c:
-        _project(c)
-        jid = _sleep_job(c, 120)
-        _wait_status(c, jid, "running")
-        serve = service.server.p
-        supervisor = [int(x) for x in Path(f"/proc/{serve.pid}/task/{serve.pid}/children").read_text().split()]
-        jobs = service.server.job_pids()
-        assert len(supervisor) == 1 and len(jobs) == 1
-        os.kill(serve.pid, signal.SIGTERM)
-        assert serve.wait(60) in (0, 128 + signal.SIGTERM)
-        assert not [p for p in supervisor + jobs if running(p)], "serve exited and left its workers running"
-        service.start_server(workers=0)
-        job = c.get(f"/jobs/{jid}").json()
-        assert job["status"] == "queued" and job["attempts"] == 0 and "released" in job["message"], job
-
-
-@pytest.mark.parametrize("killed", ["serve", "supervisor"])
-def test_workers_stop_and_release_their_job_when_what_started_them_is_sigkilled(service, killed):
-    """SIGKILL (or the out-of-memory killer) leaves no one to pass a SIGTERM on: serve killed so
-    left its worker supervisor and job process claiming jobs on their own, reparented to init
-    (three such, busy on one core, outlived the tests that started them), and a supervisor
-    killed so left its job process. The kernel now sends each a SIGTERM when its parent ends."""
+    worker processes it started before it exits, and their running job goes back to the queue.
+    SIGKILL (or the out-of-memory killer) leaves no one to pass a SIGTERM on: serve killed so left
+    its worker supervisor and job process claiming jobs on their own, reparented to init (three
+    such, busy on one core, outlived the tests that started them), and a supervisor killed so
+    left its job process. The kernel now sends each a SIGTERM when its parent ends."""
     service.start_server(workers=1)
     with service.client() as c:
         _project(c)
@@ -336,10 +318,14 @@ def test_workers_stop_and_release_their_job_when_what_started_them_is_sigkilled(
         serve = service.server.p
         [supervisor] = [int(x) for x in Path(f"/proc/{serve.pid}/task/{serve.pid}/children").read_text().split()]
         [job] = service.server.job_pids()
-        os.kill(serve.pid if killed == "serve" else supervisor, signal.SIGKILL)
-        left = [supervisor, job] if killed == "serve" else [job]
-        wait_until(lambda: not [p for p in left if running(p)], 30, f"the workers to stop after {killed}'s SIGKILL")
-        if killed == "serve":
+        os.kill(serve.pid if to == "serve" else supervisor, sig)
+        left = [supervisor, job] if to == "serve" else [job]
+        if sig == signal.SIGTERM:  # serve waits for them before it exits
+            assert serve.wait(60) in (0, 128 + signal.SIGTERM)
+            assert not [p for p in left if running(p)], "serve exited and left its workers running"
+        else:
+            wait_until(lambda: not [p for p in left if running(p)], 30, f"the workers to stop after {to}'s SIGKILL")
+        if to == "serve":
             serve.wait(10)
             service.start_server(workers=0)
         released = c.get(f"/jobs/{jid}").json()
