@@ -61,6 +61,12 @@ def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settin
             raise HTTPException(409 if e.conflict else 422, str(e)) from None
         job = enqueue(s, proj, body.kind, params, priority=body.priority,
                       max_attempts=body.max_attempts or settings.max_attempts)
+        # a kind the API knows but no live worker claims (a plugin in the API's E4P_PLUGINS only, or
+        # workers of an older e4p) waits for good, and said only "queued"
+        live = s.scalars(select(Worker.kinds).where(alive_since(settings.lease_seconds))).all()
+        if live and not any(body.kind in (kinds or []) for kinds in live):
+            job.message = (f"queued: none of the {len(live)} live worker processes takes {body.kind!r} jobs (they "
+                           "load other plugins, or are an older e4p): give them the server's E4P_PLUGINS")
         out = job_out(job, project)
     remember(db, key.key_id, idempotency_key, route, 202, out, request=asked)
     return JSONResponse(out, status_code=202)

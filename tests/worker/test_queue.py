@@ -332,6 +332,33 @@ def test_serve_or_its_supervisor_stopped_alone_stops_their_workers_and_releases_
         assert released["status"] == "queued" and released["attempts"] == 0 and "released" in released["message"]
 
 
+def test_a_job_no_live_worker_takes_says_so_when_queued(service, tmp_path):
+    """A kind the API knows from its E4P_PLUGINS but the workers do not load (or workers of an
+    older e4p) stays queued for good, and its message said only "queued"."""
+    service.start_server(workers=0)
+    env = {k: v for k, v in service.env.items() if k != "E4P_PLUGINS"}
+    w = Proc(["worker"], env, tmp_path / "plain-worker.log").start()
+    try:
+        with service.client() as c:
+            _project(c)
+            wait_until(lambda: c.get("/healthz").json()["workers"] == 1, 30, "the worker to be seen")
+            r = c.post("/projects/p/jobs", json={"kind": "sleep", "params": {"seconds": 0.1}})
+            assert r.status_code == 202
+            assert r.json()["message"] == ("queued: none of the 1 live worker processes takes 'sleep' jobs (they "
+                                           "load other plugins, or are an older e4p): give them the server's "
+                                           "E4P_PLUGINS")
+            time.sleep(1.0)
+            assert c.get(f"/jobs/{r.json()['id']}").json()["status"] == "queued"
+            # a kind the worker takes is queued as before, and runs
+            body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
+            ds = c.post("/projects/p/datasets", params={"source": "pt"}, content=body).json()
+            described = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": ds["id"]}})
+            assert described.status_code == 202 and described.json()["message"] == "queued"
+            assert wait_job(c, described.json()["id"], timeout=60)["status"] == "succeeded"
+    finally:
+        w.stop(10)
+
+
 def _run_many(service, n_jobs=50, concurrency=4):
     with service.client() as c:
         _project(c)
