@@ -53,8 +53,9 @@ def replay(db: Database, key_id: int, key: str | None, route: str,
         stale = same and gone is not None and gone(s, rec.body)
     if rec is None:
         return None
-    if rec.route.partition(" #")[0] != route:
-        return JSONResponse({"detail": f"Idempotency-Key {key!r} was already used for {rec.route.partition(' #')[0]}; "
+    first_route = rec.route.partition(" #")[0]
+    if first_route != route:
+        return JSONResponse({"detail": f"Idempotency-Key {key!r} was already used for {first_route}; "
                                        "use a new key for a different request"}, status_code=422)
     if not same:
         return JSONResponse({"detail": f"Idempotency-Key {key!r} was already used for another {route} (a "

@@ -140,6 +140,8 @@ class Queue:
             values["error"] = error[:10000]
         if message is not None:
             values["message"] = message[:2000]
+        elif status == "failed" and error is not None:
+            values["message"] = failed_message(error)
         with self.db.write() as s:
             mine = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)).rowcount == 1
             if mine and status in ("failed", "cancelled"):

@@ -27,7 +27,7 @@ from app.settings import Settings, get_settings
 
 from .context import Heartbeat, JobContext, Stop
 from .processes import clean_scratch, die_with_parent
-from .queue import Queue, failed_message
+from .queue import Queue
 from .registry import KINDS, load_plugins
 
 log = logging.getLogger("e4p.worker")
@@ -91,7 +91,7 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         hb.join()
         # a JobFailed is the handler's own reason, said in words; an exception's name says what failed
         error = str(e) if isinstance(e, JobFailed) else f"{type(e).__name__}: {e}"
-        _settle(queue.finish, claimed.id, worker_id, "failed", error=error, message=failed_message(error))
+        _settle(queue.finish, claimed.id, worker_id, "failed", error=error)  # its message: the error's first line
     except Exception as e:
         hb.done.set()
         hb.join()

@@ -217,7 +217,7 @@ def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDe
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
             "task_index": up.task_index, "length": up.length, "offset": _offset(settings, up),
             "status": "validating" if up.status == "open" and _finishing(settings, up.id).exists() else up.status,
-            "dataset_id": dataset["id"] if dataset else None, "dataset": dataset,
+            "dataset_id": up.dataset_id, "dataset": dataset,
             "expires_at": expires.isoformat() + "Z" if expires else None, "error": up.error}
 
 
