@@ -73,6 +73,15 @@ def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_bo
     are turned into t_tm by exactly the same rule.
     """
     d_act, d_ctx, d_both = (np.asarray(x, np.float64) for x in (d_act, d_ctx, d_both))
+    t = np.asarray(t, np.float64)
+    if not (d_act.ndim == 3 and d_act.shape == d_ctx.shape == d_both.shape and d_act.shape[2] == len(t)):
+        raise ValueError(f"d_act, d_ctx and d_both must each be [maps, chunks, {len(t)} flow times]; got "
+                         f"{d_act.shape}, {d_ctx.shape} and {d_both.shape}")
+    # a NaN would compare false everywhere and read as "context dominates at every t" (t_tm = 0)
+    for name, x in (("d_act", d_act), ("d_ctx", d_ctx), ("d_both", d_both)):
+        if not np.isfinite(x).all() or (x < 0).any():
+            raise ValueError(f"{name} holds {'negative' if np.isfinite(x).all() else 'NaN or infinite'} values: "
+                             "each delta is a squared distance between two readouts, finite and ≥ 0")
     rng = np.random.default_rng(seed)
     n_maps, n = d_act.shape[:2]
 
@@ -155,6 +164,13 @@ def _readout(velocity: VelocityFn, x: torch.Tensor, c: torch.Tensor, t: float, b
         if dev is not None:
             xb, cb, tb = xb.to(dev), cb.to(dev), tb.to(dev)
         v = velocity(xb, cb, tb)
-        out.append(action_readout(xb, v, tb).double().flatten(1).cpu())
+        if v.shape != xb.shape:  # a [B, d] or flattened answer would broadcast or fail far from here
+            raise ValueError(f"velocity returned shape {tuple(v.shape)} for x_t of shape {tuple(xb.shape)}: "
+                             "it must return one velocity per action entry, [B, H, d]")
+        a = action_readout(xb, v, tb).double().flatten(1).cpu()
+        if not torch.isfinite(a).all():
+            raise ValueError(f"velocity returned NaN or infinite values at t = {t:.3f}: the model has diverged, "
+                             "or chunks.actions are not in the space it was trained in (its normaliser)")
+        out.append(a)
     return torch.cat(out)
 

@@ -93,3 +93,32 @@ def test_never_crossing_is_reported():
     assert res.t_tm == 1.0 and "action reliance dominates" in res.warnings[0]
     res = curves_from_deltas(t, ones, 2 * ones, 3 * ones)
     assert res.t_tm == 0.0 and "context reliance dominates" in res.warnings[0]
+
+
+def test_a_velocity_that_diverged_or_answers_another_shape_is_refused():
+    """A lab's own model that returns NaN read as t_tm = 0 ("context dominates at every t"), and a
+    [B, d] answer broadcast against [B, H, d] far from where it came from."""
+    chunks, W = gaussian_task(n_episodes=20)
+    vel = optimal_velocity(W)
+
+    def nan_at_high_noise(x, c, t):
+        v = vel(x, c, t)
+        return torch.where(t[:, None, None] > 0.5, torch.full_like(v, float("nan")), v)
+
+    with pytest.raises(ValueError, match="NaN or infinite values at t = 0.750"):
+        diagnose_tm(nan_at_high_noise, chunks, n_chunks=32, n_flow_times=5, n_bootstrap=10)
+    with pytest.raises(ValueError, match=r"shape \(640, 2\) for x_t of shape \(640, 4, 2\)"):
+        diagnose_tm(lambda x, c, t: vel(x, c, t)[:, 0], chunks, n_chunks=32, n_flow_times=5, n_bootstrap=10)
+
+
+def test_deltas_measured_elsewhere_must_be_squared_distances():
+    t = np.linspace(0, 1, 5)
+    ones = np.ones((1, 10, 5))
+    nan = ones.copy()
+    nan[0, 3, 4] = np.nan
+    with pytest.raises(ValueError, match="d_ctx holds NaN or infinite values"):
+        curves_from_deltas(t, ones, nan, 3 * ones)
+    with pytest.raises(ValueError, match="d_both holds negative values"):
+        curves_from_deltas(t, ones, ones, -ones)
+    with pytest.raises(ValueError, match=r"\[maps, chunks, 5 flow times\]"):
+        curves_from_deltas(t, ones[..., :4], ones[..., :4], ones[..., :4])
