@@ -222,9 +222,28 @@ def worker(concurrency: Annotated[int, typer.Option(min=1, help="job processes")
     from worker.runner import run_workers
 
     settings = get_settings()
+    _wait_for_setup(settings)
     _upgrade(settings)
     _check_data_folder(settings, "worker")
     run_workers(concurrency)
+
+
+def _wait_for_setup(settings, every: float = 1.0) -> None:
+    """Wait for `e4p serve` (or `e4p upgrade`) to make the database, saying so once. A worker started
+    from another folder than the server's made a database of its own under ./var and idled on it for
+    good, silently; one started beside the server (docker compose starts both at once) may just be
+    early."""
+    where = _not_set_up(settings.db_url)
+    if where is None:
+        return
+    print(f"e4p: no e4p database {where} yet; waiting for `e4p serve` or `e4p upgrade` to make it. A worker "
+          f"runs the jobs of the server whose database it shares: give it that server's E4P_DATA_DIR (here "
+          f"{settings.data_dir}) or E4P_DATABASE_URL", file=sys.stderr, flush=True)
+    try:
+        while _not_set_up(settings.db_url) is not None:
+            time.sleep(every)
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
 
 
 @cli.command()

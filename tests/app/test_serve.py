@@ -18,7 +18,7 @@ from app.cli import _StopOnSignal
 from app.db import upgrade
 from app.settings import Settings
 
-from ..helpers import ROOT, running, wait_until
+from ..helpers import ROOT, Proc, Service, running, wait_until
 
 
 def test_serve_on_a_port_in_use_says_so_and_starts_nothing(tmp_path):
@@ -212,3 +212,22 @@ def test_a_database_or_data_folder_it_cannot_use_is_named_not_a_traceback(tmp_pa
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and f"cannot use the data folder {tmp_path / 'file' / 'var'} (E4P_DATA_DIR)" in r.stderr
     assert "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_worker_started_away_from_its_servers_database_waits_for_it_and_says_so(tmp_path):
+    # from another folder than the server's, `e4p worker` made a database of its own under ./var
+    # and idled on it for good without a word; beside a server still starting, it may just be early
+    svc = Service(tmp_path / "var")
+    worker = Proc(["app.cli", "worker"], svc.env, tmp_path / "worker.log").start()
+    try:
+        wait_until(lambda: "waiting for `e4p serve` or `e4p upgrade`" in worker.output(), 60, "the worker waiting")
+        assert f"give it that server's E4P_DATA_DIR (here {tmp_path / 'var'})" in worker.output()
+        time.sleep(1.5)
+        assert not (tmp_path / "var").exists()  # no database, no folder of its own
+        svc.start_server(workers=0)
+        wait_until(lambda: httpx.get(svc.url + "/healthz").json()["workers"] == 1, 60,
+                   "the server counting the worker that waited")
+    finally:
+        worker.stop(20)
+        svc.close()
+    assert "Traceback" not in worker.output()
