@@ -11,6 +11,7 @@ trainer's `sample_time` hook.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from numbers import Real
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -47,26 +48,30 @@ class AdmissionWindows:
     @classmethod
     def e4p(cls, t_pm: float | None = None, t_tm: float | None = None, sources: Sequence[str] = SOURCES
             ) -> "AdmissionWindows":
-        w = {"pt": (0.0, 1.0)}
-        if "pm" in sources:
-            if t_pm is None:
-                raise ValueError("ε4P admission of pm needs t_pm")
-            w["pm"] = (t_pm, 1.0)
-        if "tm" in sources:
-            if t_tm is None:
-                raise ValueError("ε4P admission of tm needs t_tm")
-            w["tm"] = (0.0, t_tm)
-        return cls(w)
+        """pm at high noise [t_pm, 1], tm at low noise [0, t_tm], pt everywhere."""
+        return cls._from_boundaries("ε4P", sources, t_pm, t_tm, pm=lambda t: (t, 1.0), tm=lambda t: (0.0, t))
 
     @classmethod
     def opposite(cls, t_pm: float | None = None, t_tm: float | None = None, sources: Sequence[str] = SOURCES
                  ) -> "AdmissionWindows":
         """The ablation: pm at low noise [0, t_pm], tm at high noise [t_tm, 1]."""
+        return cls._from_boundaries("opposite", sources, t_pm, t_tm, pm=lambda t: (0.0, t), tm=lambda t: (t, 1.0))
+
+    @classmethod
+    def _from_boundaries(cls, name: str, sources: Sequence[str], t_pm, t_tm, **span) -> "AdmissionWindows":
         w = {"pt": (0.0, 1.0)}
-        if "pm" in sources:
-            w["pm"] = (0.0, t_pm)
-        if "tm" in sources:
-            w["tm"] = (t_tm, 1.0)
+        for source, t in (("pm", t_pm), ("tm", t_tm)):
+            if source not in sources:
+                continue
+            if t is None:
+                raise ValueError(f"{name} admission of {source} needs t_{source}")
+            w[source] = lo, hi = span[source](t)
+            # a boundary at an end of the axis is a finding (t_pm = 1: pm is told from pt at every
+            # flow time), not a mistake: say which, and what to do, rather than "the window is empty"
+            if isinstance(t, Real) and 0 <= t <= 1 and not hi > lo:
+                raise ValueError(f"t_{source} = {t:g} admits {source} nowhere under {name} admission (its window "
+                                 f"[{lo:g}, {hi:g}] is empty): train without {source}, e.g. sources "
+                                 f"{[s for s in sources if s != source]}")
         return cls(w)
 
     def __getitem__(self, source: str) -> tuple[float, float]:

@@ -64,6 +64,25 @@ def test_window_constructors_and_source_weights():
     assert AdmissionWindows.opposite(0.6, 0.4).to_dict() == {"pt": [0, 1], "pm": [0, 0.6], "tm": [0.4, 1]}
     with pytest.raises(ValueError, match="needs t_tm"):
         AdmissionWindows.e4p(t_pm=0.5)
+    with pytest.raises(ValueError, match="opposite admission of pm needs t_pm"):  # was "got (0.0, None)"
+        AdmissionWindows.opposite(t_tm=0.5)
+
+
+@pytest.mark.parametrize("make,t_pm,t_tm,says", [
+    # diagnose_pm's t_pm = 1 (pm told from pt at every flow time) passed on as the README does: was
+    # "window for 'pm' is [1.0, 1.0], which is empty"
+    (AdmissionWindows.e4p, np.float64(1.0), 0.4, "t_pm = 1 admits pm nowhere under ε4P admission"),
+    (AdmissionWindows.e4p, 0.7, np.float32(0.0), "t_tm = 0 admits tm nowhere under ε4P admission"),
+    (AdmissionWindows.opposite, 0.0, 0.4, "t_pm = 0 admits pm nowhere under opposite admission"),
+])
+def test_a_boundary_at_an_end_of_the_axis_says_to_train_without_its_source(make, t_pm, t_tm, says):
+    with pytest.raises(ValueError, match=says) as e:
+        make(t_pm=t_pm, t_tm=t_tm)
+    source = says.split()[4]
+    assert f"train without {source}, e.g. sources {[s for s in ('pt', 'pm', 'tm') if s != source]}" in str(e.value)
+    # and without it, the other windows are as the boundaries put them
+    kept = make(t_pm=t_pm, t_tm=t_tm, sources=[s for s in ("pt", "pm", "tm") if s != source]).to_dict()
+    assert source not in kept and kept["pt"] == [0, 1]
     assert source_weights({"pt": 300, "pm": 100}) == {"pt": 0.75, "pm": 0.25}
     assert source_weights({"pt": 300, "pm": 100}, {"pt": 1, "pm": 1}) == {"pt": 0.5, "pm": 0.5}
     with pytest.raises(ValueError, match="without data"):
