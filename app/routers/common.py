@@ -19,6 +19,17 @@ def media_type(content_type: str | None) -> str:
     return (content_type or "").split(";")[0].strip().lower()
 
 
+def check_identity(content_encoding: str | None) -> None:
+    """Refuse a compressed body (Content-Encoding: gzip, as a station's HTTP library may send to save
+    bandwidth): stored as it came, it read as "not a Parquet file, zip or tar archive". RFC 9110
+    answers a content coding the server does not take with a 415 naming what it takes."""
+    codings = [c.strip().lower() for c in (content_encoding or "").split(",") if c.strip()]
+    if any(c != "identity" for c in codings):
+        raise HTTPException(415, f"Content-Encoding {content_encoding!r} is not taken: send the file's own bytes, "
+                                 "without a Content-Encoding (a .tar.gz archive goes up as it is; "
+                                 "Parquet and zarr compress inside the file)", headers={"Accept-Encoding": "identity"})
+
+
 def check_source(source: str | None) -> str:
     if source not in SOURCES:
         raise HTTPException(422, f"source must be one of pt, pm, tm (got {source!r}): pt = precise target-task "

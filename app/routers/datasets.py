@@ -20,7 +20,8 @@ from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..responses import JSONResponse
 from ..storage import BlobStore, BodyTooLarge
-from .common import TASK_INDEX, check_name, check_source, dataset_error, expected_sha256, media_type, whole_number
+from .common import (TASK_INDEX, check_identity, check_name, check_source, dataset_error, expected_sha256, media_type,
+                     whole_number)
 
 router = APIRouter(tags=["datasets"])
 log = logging.getLogger("e4p.upload")
@@ -69,10 +70,12 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
                          content_digest: Annotated[str | None, Header()] = None,
                          idempotency_key: IdempotencyKey = None,
                          content_length: Annotated[str | None, Header()] = None,
-                         content_type: Annotated[str | None, Header(include_in_schema=False)] = None):
+                         content_type: Annotated[str | None, Header(include_in_schema=False)] = None,
+                         content_encoding: Annotated[str | None, Header(include_in_schema=False)] = None):
     """Upload one dataset file as the request body; 201 once stored and validated."""
     require(key, "upload", project)
     _check_not_multipart(content_type)
+    check_identity(content_encoding)
     with db.read() as s:
         proj = get_project(s, project)
     source = check_source(source)

@@ -32,7 +32,7 @@ from ..ingest import DatasetError, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project, Upload, utcnow
 from ..storage import BodyTooLarge, Hashing, upload_part, write_stream
-from .common import check_name, check_source, check_task_index, dataset_error, whole_number
+from .common import check_identity, check_name, check_source, check_task_index, dataset_error, whole_number
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
 
@@ -239,11 +239,13 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
                        tus_resumable: Annotated[str | None, Header()] = None,
                        upload_offset: Annotated[str | None, Header()] = None,
                        upload_checksum: Annotated[str | None, Header()] = None,
-                       content_type: Annotated[str | None, Header()] = None) -> Response:
+                       content_type: Annotated[str | None, Header()] = None,
+                       content_encoding: Annotated[str | None, Header(include_in_schema=False)] = None) -> Response:
     _check_resumable(tus_resumable)
     up, proj = _load_open(db, settings, upload_id, key)
     if content_type != "application/offset+octet-stream":
         raise HTTPException(415, "PATCH body must have Content-Type application/offset+octet-stream")
+    check_identity(content_encoding)  # a gzipped chunk's bytes are not the file's: its offsets would be wrong
     if up.status == "failed":
         # what its validation said, again: a client that lost that answer (HEAD says offset 0) learns it here
         raise HTTPException(422, up.error or f"upload {upload_id} failed validation", headers=_tus_headers())

@@ -1,6 +1,7 @@
 """One-shot uploads: formats, dedup, idempotency, and bad input as a new user sends it."""
 
 import base64
+import gzip
 import hashlib
 import io
 import subprocess
@@ -209,6 +210,9 @@ BAD = {
                                  + parquet_bytes(tp) + b"\r\n--x--\r\n",
                                  {"headers": {"Content-Type": "multipart/form-data; boundary=x"}}, 415,
                                  "curl --data-binary @FILE"),
+    # a station's HTTP library compressing the body: stored as it came, it read as "not a Parquet file"
+    "gzip-encoded body": (lambda tp: gzip.compress(parquet_bytes(tp)), {"headers": {"Content-Encoding": "gzip"}},
+                          415, "Content-Encoding 'gzip' is not taken: send the file's own bytes"),
     "form data (curl -d)": (lambda tp: parquet_bytes(tp).replace(b"\n", b"").replace(b"\r", b""),
                             {"headers": {"Content-Type": "application/x-www-form-urlencoded"}}, 422,
                             "curl -d @FILE drops a file's newline bytes"),
@@ -229,6 +233,8 @@ def test_bad_input_is_refused_and_leaves_nothing(api, project, tmp_path, case):
                 kw["digest_of"](tmp_path)).digest()).decode() + ":"}
         r = upload(api, body, source=kw.get("source", "pt"), headers=headers, project=kw.get("project", "p"))
     assert r.status_code == status, r.text
+    if case == "gzip-encoded body":
+        assert r.headers["accept-encoding"] == "identity"
     detail = r.json()["detail"]
     assert message in (detail if isinstance(detail, str) else detail["msg"])
     n, blobs, tmp = stored(api)

@@ -1,6 +1,7 @@
 """Resumable uploads with the real tuspy client, and uploads cut off by a server crash."""
 
 import base64
+import gzip
 import hashlib
 import json
 import os
@@ -115,6 +116,9 @@ def test_tus_protocol_errors(running, tmp_path):
     assert r.status_code == 409 and "resume from there" in r.json()["detail"]
     r = httpx.patch(loc, content=body[:100], headers={**patch, "Tus-Resumable": "0.2"})
     assert r.status_code == 412
+    r = httpx.patch(loc, content=gzip.compress(body[:100]), headers={**patch, "Content-Encoding": "gzip"})
+    assert r.status_code == 415 and "send the file's own bytes" in r.json()["detail"]
+    assert httpx.head(loc, headers=_h()).headers["upload-offset"] == "0"  # nothing of it was kept
     # "²" passes str.isdigit but not int(): a clear 400, not a 500
     r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "\xb2".encode("latin-1")})
     assert r.status_code == 400 and "Upload-Offset" in r.json()["detail"]
