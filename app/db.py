@@ -10,7 +10,9 @@ jobs. Reads use a second engine with ordinary deferred transactions.
 from __future__ import annotations
 
 import hashlib
+import time
 from contextlib import contextmanager
+from datetime import datetime, timedelta
 from functools import lru_cache
 from typing import Iterator
 
@@ -19,7 +21,13 @@ from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from .finite import dumps as finite_dumps
+from .models import utcnow
 from .settings import Settings, get_settings
+
+
+# how often Database.now reads the database's clock again (a host's clock drifts slowly, or jumps when
+# NTP steps it: a minute bounds how long a jump goes unnoticed)
+CLOCK_REREAD_SECONDS = 60.0
 
 
 def is_sqlite(url: str) -> bool:
@@ -53,14 +61,43 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
 class Database:
     """The read and write session factories of one database."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, *, clock=utcnow):
         self.url = url
+        self.clock = clock  # this host's clock, naive UTC (a test gives it a host's whose clock is off)
         self.sqlite = is_sqlite(url)
         self.read_engine = make_engine(url)
         self.write_engine = make_engine(url, immediate=True) if self.sqlite else self.read_engine
         self._read = sessionmaker(self.read_engine, expire_on_commit=False)
         self._write = sessionmaker(self.write_engine, expire_on_commit=False)
         self._prepared: dict = {}
+        self._clock_offset = timedelta(0)
+        self._clock_read_at: float | None = None  # monotonic time of the last reading; None: never read
+
+    def now(self) -> datetime:
+        """The database's clock, as naive UTC: what leases and worker presence are written and judged by.
+
+        Hosts sharing a PostgreSQL each judged them by their own clock: a worker host 40 s ahead saw
+        every running job's lease as expired and took the jobs from their workers, and one 40 s behind
+        had its own taken. The offset of the database's clock from this host's is read once a minute
+        (a reading that fails keeps the last one). SQLite lives on one host: its clock is this one."""
+        if self.sqlite:
+            return self.clock()
+        tick = time.monotonic()
+        if self._clock_read_at is None or tick - self._clock_read_at > CLOCK_REREAD_SECONDS:
+            try:
+                self._clock_offset = self._read_clock_offset()
+            except DBAPIError:
+                if self._clock_read_at is None:
+                    raise  # a database away: the caller's statement would have failed too
+            self._clock_read_at = tick
+        return self.clock() + self._clock_offset
+
+    def _read_clock_offset(self) -> timedelta:
+        with self.read_engine.connect() as conn:
+            before = self.clock()
+            theirs = conn.execute(text("SELECT clock_timestamp() AT TIME ZONE 'UTC'")).scalar_one()
+            after = self.clock()
+        return theirs - (before + (after - before) / 2)
 
     @contextmanager
     def read(self) -> Iterator[Session]:

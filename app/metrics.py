@@ -32,7 +32,7 @@ class QueueCollector:
         g = GaugeMetricFamily("e4p_jobs", "Jobs by status", labels=["status"])
         with self.db.read() as s:
             counts = dict(s.execute(select(Job.status, func.count()).group_by(Job.status)).all())
-            alive = count_alive(s, self.lease_seconds)
+            alive = count_alive(s, self.db, self.lease_seconds)
         for st in JOB_STATUSES:
             g.add_metric([st], counts.get(st, 0))
         yield g

@@ -11,27 +11,27 @@ from datetime import timedelta
 
 from sqlalchemy import bindparam, func, select
 
-from .models import Worker, utcnow
+from .models import Worker
 
 # built once: /healthz runs it on every probe, and building the statement each time cost as much as running it
 _COUNT_ALIVE = select(func.count()).select_from(Worker).where(Worker.seen_at >= bindparam("since"))
 
 
-def _cutoff(lease_seconds: float):
-    """A worker seen at or after this is alive."""
-    return utcnow() - timedelta(seconds=lease_seconds)
+def _cutoff(db, lease_seconds: float):
+    """A worker seen at or after this is alive: by the database's clock, as workers write `seen_at`."""
+    return db.now() - timedelta(seconds=lease_seconds)
 
 
-def alive_since(lease_seconds: float):
-    return Worker.seen_at >= _cutoff(lease_seconds)
+def alive_since(db, lease_seconds: float):
+    return Worker.seen_at >= _cutoff(db, lease_seconds)
 
 
-def count_alive(conn, lease_seconds: float) -> int:
-    """Alive workers; `conn` is a Connection or a Session."""
-    return conn.execute(_COUNT_ALIVE, {"since": _cutoff(lease_seconds)}).scalar_one()
+def count_alive(conn, db, lease_seconds: float) -> int:
+    """Alive workers; `conn` is a Connection or a Session of `db`."""
+    return conn.execute(_COUNT_ALIVE, {"since": _cutoff(db, lease_seconds)}).scalar_one()
 
 
 def count_alive_probe(db, lease_seconds: float) -> int:
     """`count_alive` by the database's prepared read: /healthz's probe, on every request."""
-    row = db.prepared_read(_COUNT_ALIVE).first(since=_cutoff(lease_seconds))
+    row = db.prepared_read(_COUNT_ALIVE).first(since=_cutoff(db, lease_seconds))
     return next(iter(row.values()))

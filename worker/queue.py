@@ -60,7 +60,7 @@ class Queue:
     def reap(self) -> int:
         """Settle expired leases that may not be retried: cancelled if cancel
         was asked, failed once attempts are used up. Returns rows changed."""
-        now = utcnow()
+        now = self.db.now()
         expired = and_(Job.status == "running", Job.lease_expires_at < now,
                        or_(Job.cancel_requested.is_(True), Job.attempts >= Job.max_attempts))
         with self.db.write() as s:
@@ -81,7 +81,7 @@ class Queue:
 
     def seen(self, worker_id: str, kinds: list[str]) -> None:
         """Say that this worker process is alive and idle (its presence row, written or renewed)."""
-        now = utcnow()
+        now = self.db.now()
         insert = sqlite.insert if self.db.sqlite else postgresql.insert
         stmt = insert(Worker).values(id=worker_id, host=socket.gethostname()[:255], pid=os.getpid(), kinds=kinds,
                                      job_id=None, started_at=now, seen_at=now)
@@ -94,7 +94,7 @@ class Queue:
             s.execute(delete(Worker).where(Worker.id == worker_id))
 
     def claim(self, worker_id: str, kinds: list[str] | None = None) -> Claimed | None:
-        now = utcnow()
+        now = self.db.now()
         ready = or_(and_(Job.status == "queued", Job.cancel_requested.is_(False)),
                     and_(Job.status == "running", Job.lease_expires_at < now, Job.attempts < Job.max_attempts,
                          Job.cancel_requested.is_(False)))
@@ -117,7 +117,7 @@ class Queue:
     def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
                   message: str | None = None) -> tuple[bool, bool]:
         """Renew the lease (and store progress). Returns (still ours, cancel requested)."""
-        now = utcnow()
+        now = self.db.now()
         values: dict = {"lease_expires_at": now + self.lease, "heartbeat_at": now}
         if progress is not None:
             values["progress"] = max(0.0, min(1.0, float(progress)))
@@ -131,7 +131,7 @@ class Queue:
 
     def finish(self, job_id: int, worker_id: str, status: str, *, result: dict | None = None,
                error: str | None = None, message: str | None = None) -> bool:
-        values: dict = {"status": status, "finished_at": utcnow(), "lease_expires_at": None}
+        values: dict = {"status": status, "finished_at": self.db.now(), "lease_expires_at": None}
         if status == "succeeded":
             values["progress"] = 1.0
         if result is not None:
@@ -156,7 +156,7 @@ class Queue:
                 return False
             job.error = error[:10000]
             if job.attempts >= job.max_attempts:
-                job.status, job.finished_at = "failed", utcnow()
+                job.status, job.finished_at = "failed", self.db.now()
                 job.message = failed_message(f"attempt {job.attempts} of {job.max_attempts}: {error}")
                 end_runs(s, [job_id], "failed")
             else:
@@ -170,7 +170,7 @@ class Queue:
         The attempt stays spent: the process died with the job."""
         with self.db.write() as s:
             return s.execute(update(Job).where(Job.worker_id == worker_id, Job.status == "running").values(
-                lease_expires_at=utcnow(), message=why[:2000])).rowcount
+                lease_expires_at=self.db.now(), message=why[:2000])).rowcount
 
     def release(self, job_id: int, worker_id: str) -> bool:
         """Give a claim back on shutdown without spending an attempt."""

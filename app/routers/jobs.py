@@ -63,7 +63,7 @@ def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settin
                       max_attempts=body.max_attempts or settings.max_attempts)
         # a kind the API knows but no live worker claims (a plugin in the API's E4P_PLUGINS only, or
         # workers of an older e4p) waits for good, and said only "queued"
-        live = s.scalars(select(Worker.kinds).where(alive_since(settings.lease_seconds))).all()
+        live = s.scalars(select(Worker.kinds).where(alive_since(db, settings.lease_seconds))).all()
         if live and not any(body.kind in (kinds or []) for kinds in live):
             job.message = (f"queued: none of the {len(live)} live worker processes takes {body.kind!r} jobs (they "
                            "load other plugins, or are an older e4p): give them the server's E4P_PLUGINS")
@@ -130,11 +130,11 @@ def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
 
 
 @router.get("/workers")
-def list_workers(key: CurrentKey, session: ReadSession, settings: SettingsDep) -> list[dict]:
+def list_workers(key: CurrentKey, session: ReadSession, db: DbDep, settings: SettingsDep) -> list[dict]:
     """The worker processes seen in the last day, most recently seen first (admin): host, pid, the
     kinds each claims, the job it runs, and whether it is alive (seen within a lease)."""
     require(key, "admin")
-    alive = alive_since(settings.lease_seconds)
+    alive = alive_since(db, settings.lease_seconds)
     rows = session.execute(select(Worker, alive.label("alive")).order_by(Worker.seen_at.desc())).all()
     return [{"id": w.id, "host": w.host, "pid": w.pid, "kinds": w.kinds, "job_id": w.job_id,
              "started_at": iso(w.started_at), "seen_at": iso(w.seen_at), "alive": bool(a)} for w, a in rows]

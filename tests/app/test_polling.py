@@ -186,10 +186,10 @@ def test_the_prepared_liveness_count_binds_its_cutoff_as_the_orm_does(tmp_path, 
         with db.write() as s:
             for i, ago in enumerate([0, 5, 29.999999, 30, 30.000001, 60]):
                 s.add(Worker(id=f"w{i}", host="h", pid=i, kinds=[], started_at=now, seen_at=now - timedelta(seconds=ago)))
-        monkeypatch.setattr(app.workers, "_cutoff", lambda lease: now - timedelta(seconds=lease))
+        monkeypatch.setattr(app.workers, "_cutoff", lambda db, lease: now - timedelta(seconds=lease))
         for lease, alive in ((0, 1), (5, 2), (29.999999, 3), (30, 4), (30.000001, 5), (60, 6)):
             with db.read() as s:
-                assert app.workers.count_alive(s, lease) == alive
+                assert app.workers.count_alive(s, db, lease) == alive
             assert app.workers.count_alive_probe(db, lease) == alive, lease
         db.dispose()
     finally:

@@ -215,6 +215,52 @@ def _alive_workers(service):
         assert c.get("/workers", headers={"Authorization": "Bearer nope"}).status_code == 401
 
 
+@pytest.mark.parametrize("skew_s", [60, -60])
+def test_hosts_whose_clocks_disagree_keep_each_others_jobs_and_see_each_other_alive_postgres(tmp_path, skew_s):
+    """Workers on several hosts share one PostgreSQL, and each judged leases and presence by its own
+    clock: a host a minute ahead saw every running job's lease as expired and took the job from its
+    worker; one a minute behind wrote leases the others took as expired, and was not alive to the API."""
+    from datetime import timedelta
+
+    from app.db import Database, upgrade
+    from app.models import Project, utcnow
+    from app.routers.jobs import enqueue
+    from app.settings import Settings
+    from app.workers import count_alive
+    from worker.queue import Queue
+
+    from ..helpers import pg_database_or_skip
+
+    url, drop = pg_database_or_skip()
+    hosts = []
+    try:
+        settings = Settings(data_dir=tmp_path / "var", database_url=url)
+        upgrade(settings)
+        api = Database(settings.db_url)  # the API's host, its clock right
+        on_time = Database(settings.db_url)
+        off = Database(settings.db_url, clock=lambda: utcnow() + timedelta(seconds=skew_s))
+        hosts = [api, on_time, off]
+        with api.write() as s:
+            s.add(Project(name="p", context_keys=[], action_horizon=5, auto_diagnose=False))
+            s.flush()
+            job_id = enqueue(s, s.query(Project).filter_by(name="p").one(), "sleep", {"seconds": 60}, max_attempts=3).id
+        # the worker that claims first is the one whose leases the other would take as expired
+        (first, a), (second, b) = ((Queue(on_time, 30), "on-time"), (Queue(off, 30), "off"))[::1 if skew_s > 0 else -1]
+        first.seen(a, ["sleep"])
+        assert first.claim(a).id == job_id
+        assert first.heartbeat(job_id, a) == (True, False)
+        second.seen(b, ["sleep"])
+        assert second.claim(b) is None  # the lease it holds has 30 s to run, whoever looks
+        assert first.heartbeat(job_id, a) == (True, False)
+        with api.read() as s:
+            assert count_alive(s, api, 30) == 2  # both seen now, by the API's clock
+        assert abs((off.now() - on_time.now()).total_seconds()) < 1  # both read the database's clock
+    finally:
+        for db in hosts:
+            db.dispose()
+        drop()
+
+
 def test_lease_expiry_past_max_attempts_fails_with_the_reason(service):
     service.start_server(workers=0)
     with service.client() as c:
