@@ -178,8 +178,12 @@ def job_threads(setting: int, concurrency: int) -> int:
         return setting
     if os.environ.get("OMP_NUM_THREADS", "").isdigit() and int(os.environ["OMP_NUM_THREADS"]) > 0:
         return int(os.environ["OMP_NUM_THREADS"])
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cpus // concurrency)
+    # the CPUs this process may run on: its affinity, and a container's CPU quota (docker --cpus, a
+    # Kubernetes limit), which the affinity does not show: a 2-CPU pod on a 64-core host gave each
+    # job 64 threads, throttled to 2 cores' time
+    from joblib import cpu_count
+
+    return max(1, cpu_count() // concurrency)
 
 
 def stop_on_signals(stop: threading.Event) -> None:

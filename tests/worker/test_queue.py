@@ -1,8 +1,12 @@
 """The job queue across real processes: end to end, crashes, cancel, shutdown, concurrency."""
 
 import contextlib
+import json
 import os
+import shutil
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -11,7 +15,7 @@ import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import Proc, Service, make_frames, postgres_service, running, wait_job, wait_until
+from ..helpers import ROOT, Proc, Service, make_frames, postgres_service, running, wait_job, wait_until
 
 
 def _project(c, name="p"):
@@ -454,6 +458,54 @@ def test_each_job_process_gets_its_share_of_the_cores(service):
                 assert w.events("workers_started")[0]["threads_per_job"] == want
             finally:
                 w.stop(20)
+
+
+IN_CGROUP = """#!/bin/sh
+# run "$@" in the cgroup $E4P_TEST_CGROUP, seen from inside as a container sees its own: a cgroup
+# namespace rooted there, and the cpu hierarchy mounted again in a mount namespace of its own
+echo $$ > "$E4P_TEST_CGROUP/cgroup.procs"
+exec unshare --cgroup --mount --propagation private sh -c \\
+  'umount /sys/fs/cgroup/cpu && mount -t cgroup -o cpu cgroup /sys/fs/cgroup/cpu && exec "$0" "$@"' "$@"
+"""
+
+
+def test_a_containers_cpu_limit_sizes_each_jobs_threads(service, tmp_path):
+    """A container's CPU quota (docker --cpus, a Kubernetes CPU limit) does not show in the CPU
+    affinity: in a 1-CPU container on this 2-core machine each job got 2 threads, throttled to one
+    core's time (on a 64-core host, 64). Here the worker runs in a cgroup of its own limited to one
+    CPU, which it sees as a container sees its own."""
+    root = Path("/sys/fs/cgroup/cpu")
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs 2 CPUs to limit to 1")
+    if os.geteuid() != 0 or not (root / "cpu.cfs_quota_us").exists() or not shutil.which("unshare"):
+        pytest.skip("needs root, cgroup v1's cpu controller and unshare to make a container's CPU limit")
+    service.start_server(workers=0)
+    cgroup = root / f"e4p-test-{os.getpid()}"
+    cgroup.mkdir()
+    wrapper = tmp_path / "in-cgroup.sh"
+    wrapper.write_text(IN_CGROUP)
+    wrapper.chmod(0o755)
+    env = {k: v for k, v in service.env.items() if k not in ("OMP_NUM_THREADS", "E4P_JOB_THREADS")}
+    log = tmp_path / "limited-worker.log"
+    try:
+        (cgroup / "cpu.cfs_quota_us").write_text("100000")  # one period's time per period: one CPU
+        with open(log, "ab") as out:
+            p = subprocess.Popen([str(wrapper), sys.executable, "-m", "worker"], cwd=ROOT, stdout=out,
+                                 stderr=subprocess.STDOUT, env={**env, "E4P_TEST_CGROUP": str(cgroup)},
+                                 start_new_session=True)
+        try:
+            with service.client() as c:
+                _project(c)
+                job = wait_job(c, c.post("/projects/p/jobs", json={"kind": "threads", "params": {}}).json()["id"], 60)
+                assert job["result"] == {"torch": 1, "omp": "1"}, (job, log.read_text())
+        finally:
+            os.killpg(p.pid, signal.SIGTERM)
+            p.wait(30)
+        started = [json.loads(ln) for ln in log.read_text().splitlines() if '"workers_started"' in ln]
+        assert started[0]["threads_per_job"] == 1
+    finally:
+        wait_until(lambda: not (cgroup / "cgroup.procs").read_text().strip(), 30, "the cgroup to empty")
+        cgroup.rmdir()
 
 
 def test_a_run_ends_with_its_job_however_the_job_ends(api):
