@@ -705,7 +705,8 @@ def evaluate(project: str, run_id: int,
              datasets: Annotated[Optional[str], typer.Option(
                  help="offline: comma-separated pt dataset ids to score on, every episode of them (default: "
                       "the pt episodes the run's training held out)")] = None,
-             wait: bool = False, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
+             param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+             as_json: JsonOpt = False) -> None:
     """Queue an evaluation of a run: offline action error on the pt episodes it held out (or on pt datasets
     named), or closed-loop success in the simulator."""
     if simulator is None and episodes is not None:
@@ -719,6 +720,7 @@ def evaluate(project: str, run_id: int,
         params["simulator"] = {"task": simulator, **({"episodes": episodes} if episodes is not None else {})}
     if datasets is not None:
         params["dataset_ids"] = _ids(datasets, "--datasets")
+    params.update(_params(param))  # n_chunks, steps, seed, or a whole simulator spec: there was no way to give them
     with _client(url, key) as c:
         _submit_and_maybe_wait(c, lambda: c.evaluate(project, run_id, **params), wait, as_json, "evaluate")
 

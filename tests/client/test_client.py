@@ -588,9 +588,11 @@ def test_station_cli(live, tmp_path):
     r = _cli(svc, "runs", "checkpoint", "999")
     assert r.returncode == 1 and "no run with id 999" in r.stderr and not (ROOT / "run-999.safetensors").exists()
     pt_id = c.datasets("p", source="pt")[0]["id"]
-    r = _cli(svc, "evaluate", "p", str(run_id), "--datasets", str(pt_id), "--wait", "--json")
+    r = _cli(svc, "evaluate", "p", str(run_id), "--datasets", str(pt_id), "-p", "n_chunks=64", "-p", "seed=3",
+             "--wait", "--json")
     assert r.returncode == 0, r.stderr
     ev = json.loads(r.stdout)
+    assert (ev["params"]["n_chunks"], ev["params"]["seed"]) == (64, 3)  # -p: evaluate's other params
     assert ev["status"] == "succeeded" and ev["result"]["dataset_ids"] == [pt_id] and ev["result"]["action_mse"] > 0
     assert c.run(run_id)["evaluation"][str(ev["id"])]["action_mse"] == ev["result"]["action_mse"]
     for args, says in ((["--episodes", "5"], "--episodes needs --simulator"),
