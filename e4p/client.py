@@ -401,7 +401,10 @@ class Client:
                     stuck = 0
                     continue
                 if last is not None and 400 <= last.status_code < 500 and last.status_code not in (409, 423, 460):
-                    self._remember(key, None)
+                    # a refused key (revoked, rotated mid-upload) says nothing of the upload, which any key
+                    # that may upload to its project resumes: kept, or its bytes were sent again from zero
+                    if last.status_code not in (401, 403):
+                        self._remember(key, None)
                     raise E4PError(last.status_code, _detail(last), "PATCH", url)
                 # lost connection, a 5xx, a wrong offset or a corrupted chunk: ask where we are and go
                 # on, backing off as `request` does, and give up (resumable later) when nothing moves:

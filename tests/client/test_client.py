@@ -276,6 +276,41 @@ def test_resumable_upload_survives_a_server_restart(live, tmp_path):
     assert 0 < received < size
 
 
+def test_an_upload_cut_off_by_its_keys_revocation_resumes_with_the_new_key(live, tmp_path):
+    # a station's key rotated mid-upload: the 401 made the client forget the upload, so the next
+    # `e4p upload` with the new key sent the whole file again (and the old upload held its bytes
+    # on the server's disk until it expired)
+    svc, admin = live
+    admin.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(400, 300, 2, 1.0, 3), tmp_path / "big.parquet")
+    size, chunk = path.stat().st_size, 256 * 1024
+    old, new = (admin.create_key(name, ["upload", "read"], ["p"]) for name in ("station-old", "station-new"))
+
+    def revoke_midway():
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            parts = list((svc.data_dir / "uploads").glob("*.part"))
+            if parts and parts[0].stat().st_size >= size // 3:
+                admin.revoke_key(old["id"])
+                return
+            time.sleep(0.01)
+
+    t = threading.Thread(target=revoke_midway)
+    t.start()
+    with Client(svc.url, old["key"], state_dir=tmp_path / "station", backoff=0.2) as c:
+        with pytest.raises(E4PError) as e:
+            c.upload(path, "p", "pt", chunk_size=chunk)
+    t.join()
+    assert e.value.status == 401
+    with Client(svc.url, new["key"], state_dir=tmp_path / "station", backoff=0.2) as c:
+        ds = c.upload(path, "p", "pt", chunk_size=chunk)
+    assert ds["size_bytes"] == size
+    received = next(float(line.split()[-1]) for line in httpx.get(svc.url + "/metrics").text.splitlines()
+                    if line.startswith("e4p_upload_bytes_total"))
+    assert received <= size + 2 * chunk  # the rest of the file, not all of it again
+    assert list((svc.data_dir / "uploads").glob("*.part")) == []
+
+
 class CorruptSecondChunk(httpx.HTTPTransport):
     """A real connection that flips one byte of the second tus chunk on the way, once."""
 
