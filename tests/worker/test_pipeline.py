@@ -106,6 +106,22 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         assert len(rel["d_act"]) == 24 and rel["d_act"][0] == pytest.approx(1.0, abs=1e-6)
 
 
+def test_a_job_whose_dataset_was_deleted_while_it_was_queued_fails_once_saying_so(service, tmp_path):
+    # a train or evaluate job names its datasets when queued; one deleted before a worker took the
+    # job failed on None's sha256, an AttributeError retried to the last attempt
+    service.start_server(workers=0)
+    with service.client() as c:
+        _pt_only_project(c, tmp_path)
+        extra = _upload(c, tmp_path, "pt", 1.0, seed=2, n_episodes=20)
+        jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 10}}).json()["id"]
+        assert c.delete(f"/datasets/{extra}").status_code == 204
+        service.start_worker()
+        job = wait_job(c, jid, timeout=60)
+        assert (job["status"], job["attempts"]) == ("failed", 1), job
+        assert job["message"] == (f"dataset(s) [{extra}] were deleted after the job was queued: queue it again "
+                                  "(its datasets are chosen when it is queued)")
+
+
 def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp_path):
     service.start_server(workers=0)
     with service.client() as c:

@@ -52,16 +52,25 @@ def resolve_ids(ctx, project: Project, source: str, ids: list[int] | None) -> li
             ids = source_dataset_ids(s, project, source)
         missing = [i for i in ids if s.get(Dataset, i) is None]
     if missing:
-        raise JobFailed(f"dataset(s) {missing} were deleted after the job was queued")
+        raise _deleted(missing)
     if not ids:
         raise JobFailed(f"project {project.name!r} has no {source} dataset")
     return ids
+
+
+def _deleted(ids: list[int]) -> JobFailed:
+    return JobFailed(f"dataset(s) {ids} were deleted after the job was queued: queue it again (its datasets "
+                     "are chosen when it is queued)")
 
 
 def dataset_files(ctx, ids: list[int]) -> tuple[list[str], list[int | None]]:
     """The datasets' blob paths, and the task each was given at upload (see e4p.data.open_batches)."""
     with ctx.db.read() as s:
         rows = [s.get(Dataset, i) for i in ids]
+    # a train or evaluate job names its datasets when queued: one deleted since failed on None's
+    # sha256 (an AttributeError, retried to the last attempt)
+    if missing := [i for i, d in zip(ids, rows) if d is None]:
+        raise _deleted(missing)
     return [str(blob_path(ctx, d)) for d in rows], [d.task_index for d in rows]
 
 
