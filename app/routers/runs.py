@@ -121,7 +121,7 @@ def compare_runs(project: str, key: CurrentKey, session: ReadSession,
     require(key, "read", project)
     proj = get_project(session, project)
     try:
-        run_ids = [int(x) for x in ids.split(",") if x.strip()]
+        run_ids = list(dict.fromkeys(int(x) for x in ids.split(",") if x.strip()))  # each once, in order
     except ValueError:
         raise HTTPException(422, "ids must be comma-separated integers, e.g. ids=3,4,7") from None
     if not run_ids or len(run_ids) > 100 or any(not 0 < i < 2**63 for i in run_ids):

@@ -247,6 +247,9 @@ def test_compare_keeps_each_kind_of_evaluation(api, project):
     (row,) = api.get("/projects/p/runs/compare", params={"ids": str(run_id)}).json()["runs"]
     assert row["action_mse"] == 2.0 and row["success_rate"] == 0.5  # before: only the last one stored, job 9's
     assert row["evaluation"] == sim and row["evaluations"]["offline"]["action_mse"] == 2.0
+    # a run named twice (the dashboard lists every run of the project) is one column of the comparison
+    rows = api.get("/projects/p/runs/compare", params={"ids": f"{run_id},{run_id}"}).json()["runs"]
+    assert [r["run_id"] for r in rows] == [run_id]
 
 
 def _run_snippet(code: str, source_index: list[int]) -> list[list[float]]:
