@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
@@ -49,6 +50,22 @@ class Settings(BaseSettings):
                              f"({self.lease_seconds:g}): a job's lease would run out between heartbeats and the "
                              "job be taken from the worker running it")
         return self
+
+    @field_validator("plugins")
+    @classmethod
+    def _importable(cls, v: str) -> str:
+        # a misspelt module, or one off PYTHONPATH, was a traceback from the API's startup after serve
+        # had printed the dashboard's address, and a worker restarting its job processes for good.
+        # Found, not imported: a plugin may import what the API process must not load (torch)
+        for name in filter(None, (m.strip() for m in v.split(","))):
+            try:
+                found = importlib.util.find_spec(name) is not None
+            except (ImportError, ValueError):
+                found = False
+            if not found:
+                raise ValueError(f"no module {name!r} to import: a plugin is a module on PYTHONPATH or installed, "
+                                 "named as `import` names it (my_lab.e4p_kinds)")
+        return v
 
     @field_validator("data_dir")
     @classmethod

@@ -58,6 +58,9 @@ def test_serve_and_worker_refuse_impossible_numbers_before_starting(tmp_path):
      "e4p: E4P_HEARTBEAT_SECONDS (2) must be below E4P_LEASE_SECONDS (1)"),
     ({"E4P_MAX_ATTEMPTS": "0"}, "e4p: E4P_MAX_ATTEMPTS=0: Input should be greater than or equal to 1"),
     ({"E4P_LOG_LEVEL": "verbose"}, "e4p: E4P_LOG_LEVEL=VERBOSE: Input should be 'CRITICAL'"),
+    # was a traceback after serve printed its address, and a worker restarting its job processes for good
+    ({"E4P_PLUGINS": "tests.plugins.sleepy, my_lab.kinds"}, "e4p: E4P_PLUGINS=tests.plugins.sleepy, my_lab.kinds: "
+                                                          "no module 'my_lab.kinds' to import"),
 ])
 def test_a_setting_it_cannot_use_is_named_by_its_variable_before_anything_starts(tmp_path, env, says):
     """An E4P_ variable out of range was a pydantic traceback (or, for most, started anyway)."""
