@@ -479,9 +479,11 @@ def test_a_containers_cpu_limit_sizes_each_jobs_threads(service, tmp_path):
         pytest.skip("needs 2 CPUs to limit to 1")
     if os.geteuid() != 0 or not (root / "cpu.cfs_quota_us").exists() or not shutil.which("unshare"):
         pytest.skip("needs root, cgroup v1's cpu controller and unshare to make a container's CPU limit")
-    service.start_server(workers=0)
     cgroup = root / f"e4p-test-{os.getpid()}"
-    cgroup.mkdir()
+    try:
+        cgroup.mkdir()
+    except OSError as e:  # a container's read-only cgroup tree
+        pytest.skip(f"cannot make a cgroup here: {e}")
     wrapper = tmp_path / "in-cgroup.sh"
     wrapper.write_text(IN_CGROUP)
     wrapper.chmod(0o755)
@@ -489,6 +491,11 @@ def test_a_containers_cpu_limit_sizes_each_jobs_threads(service, tmp_path):
     log = tmp_path / "limited-worker.log"
     try:
         (cgroup / "cpu.cfs_quota_us").write_text("100000")  # one period's time per period: one CPU
+        tried = subprocess.run([str(wrapper), "true"], env={**env, "E4P_TEST_CGROUP": str(cgroup)},
+                               capture_output=True, text=True)
+        if tried.returncode != 0:  # no namespaces to make (a container without CAP_SYS_ADMIN)
+            pytest.skip(f"cannot run a process as a container's here: {tried.stderr.strip()}")
+        service.start_server(workers=0)
         with open(log, "ab") as out:
             p = subprocess.Popen([str(wrapper), sys.executable, "-m", "worker"], cwd=ROOT, stdout=out,
                                  stderr=subprocess.STDOUT, env={**env, "E4P_TEST_CGROUP": str(cgroup)},
