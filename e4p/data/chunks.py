@@ -106,6 +106,13 @@ class Chunks:
         context = np.zeros((n, 0), np.float32) if context is None else np.asarray(context, np.float32)
         if context.ndim == 1:
             context = context[:, None]
+        # a lab's own arrays, unlike a dataset the readers checked: a NaN read later as a classifier
+        # that diverged "because pm's scale overflows it", or as a policy that diverged in training
+        for name, x in (("actions", actions), ("context", context)):
+            if not np.isfinite(x).all():
+                bad = int(np.flatnonzero(~np.isfinite(x.reshape(n, -1)).all(1))[0])
+                raise ValueError(f"{name} hold NaN or infinite values, first in chunk {bad} (or values beyond "
+                                 "float32's ±3.4e38): the flow path and the diagnostics need finite numbers")
         episode = np.arange(n, dtype=np.int64) if episode is None else np.asarray(episode, np.int64)
         length = np.full(n, h, np.int64)
         if mask is not None:

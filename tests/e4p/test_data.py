@@ -420,6 +420,15 @@ def test_chunks_from_arrays_keep_their_actions_and_take_only_a_padding_mask():
         Chunks.from_arrays(a, mask=np.array([[1, 0, 1]] * 5, bool))
     with pytest.raises(ValueError, match=r"mask must be \[N, H\] = \(5, 3\), got shape \(5,\)"):
         Chunks.from_arrays(a, mask=np.ones(5, bool))
+    # a NaN reached diagnose_pm, which said its classifier diverged on pm's scale
+    bad = a.copy()
+    bad[3, 1, 0] = np.nan
+    with pytest.raises(ValueError, match="actions hold NaN or infinite values, first in chunk 3"):
+        Chunks.from_arrays(bad)
+    with pytest.raises(ValueError, match="context hold NaN or infinite values, first in chunk 2"):
+        Chunks.from_arrays(a, context=np.array([[0.0], [1.0], [np.inf], [0.0], [0.0]]))
+    with pytest.raises(ValueError, match="beyond float32"), np.errstate(over="ignore"):
+        Chunks.from_arrays(np.full((2, 3, 2), 1e39))  # finite in float64
 
 
 @pytest.mark.parametrize("quantile_rows", [1_000_000, 50])
