@@ -81,6 +81,9 @@ class FlowPolicy(nn.Module):
             raise ValueError(f"context has shape {list(ctx.shape[1:])} per "
                              f"example; this policy takes {k} values (its context_keys in order, then the "
                              "task index where its data has one), as [B, k] or one [k]")
+        if not torch.isfinite(ctx).all():  # a sensor's NaN became a chunk of NaN commands for the robot
+            bad = torch.nonzero(~torch.isfinite(ctx).all(1))[0].item()
+            raise ValueError(f"context {'' if one else f'{bad} '}holds NaN or infinite values: no actions for it")
         gen = torch.Generator(device=ctx.device).manual_seed(seed) if seed is not None else None
         x = euler_sample(self.velocity, ctx, (len(ctx), self.config.horizon, self.config.action_dim),
                          steps=steps, generator=gen)

@@ -47,6 +47,11 @@ def test_sample_takes_one_context_or_a_batch_and_names_the_width_it_needs():
     for bad, shape in ((np.zeros((1, 2)), r"\[2\]"), (np.zeros(4), r"\[4\]"), (np.zeros((1, 3, 1)), r"\[3, 1\]")):
         with pytest.raises(ValueError, match=shape + " per example; this policy takes 3 values"):
             p.sample(bad)
+    # a sensor's NaN in the robot loop: a chunk of NaN commands came back
+    with pytest.raises(ValueError, match="context holds NaN or infinite values"):
+        p.sample([0.1, float("nan"), 0.0])
+    with pytest.raises(ValueError, match="context 1 holds NaN or infinite values"):
+        p.sample(np.array([[0.1, 0.2, 0.0], [0.3, np.inf, 0.0]]))
 
 
 def test_probe_runs_on_every_adapter_alike(tmp_path):
