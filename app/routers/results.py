@@ -112,7 +112,8 @@ SNIPPET = {
     "lerobot": '''# LeRobot: draw each sample's flow time from its source's window
 from e4p.admission import AdmissionWindows, TimeSampler
 sampler = TimeSampler(AdmissionWindows({windows}), {sources}, law="beta")
-# in the training step, with batch["source_index"] indexing {sources}, one of:
+# in the training step, with batch["source_index"] indexing {sources} (MultiLeRobotDataset's
+# batch["dataset_index"] is one, with its repos in that order), one of:
 # SmolVLA: SmolVLAPolicy.forward(batch, noise=None, time=None)
 loss, _ = policy.forward(batch, time=sampler.sample(batch["source_index"]).to(device))
 # pi0 / pi0.5 (LeRobot 0.4): forward(batch) takes no time; it draws one in policy.model.sample_time
