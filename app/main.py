@@ -88,6 +88,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     REGISTRY.register(collector)
     REGISTRY._e4p_collectors = [collector]
     app.add_middleware(JobPollFastPath)  # inside the metrics: fast-path polls are counted too
+    app.add_middleware(uploads.TusResumableOnEveryAnswer)
     app.add_middleware(MetricsMiddleware, access_log=settings.access_log)
     app.add_middleware(JsonBodyLimit)  # outermost: a body too large is refused before anything reads it
 

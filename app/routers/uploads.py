@@ -45,6 +45,28 @@ def _tus_headers(**extra) -> dict:
     return {"Tus-Resumable": TUS_VERSION, **{k.replace("_", "-"): str(v) for k, v in extra.items()}}
 
 
+class TusResumableOnEveryAnswer:
+    """tus 1.0: every answer but OPTIONS's carries Tus-Resumable, errors included. The routes put it
+    on their own; a refused key (401), a refused body (415, 422), a full disk (507) came from code
+    that knows nothing of tus, without it."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] == "OPTIONS" or not scope["path"].startswith("/api/v1/uploads"):
+            return await self.app(scope, receive, send)
+
+        async def tagged(message):
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                if not any(k.lower() == b"tus-resumable" for k, _ in headers):
+                    message = {**message, "headers": headers + [(b"tus-resumable", TUS_VERSION.encode())]}
+            await send(message)
+
+        await self.app(scope, receive, tagged)
+
+
 def _check_resumable(value: str | None) -> None:
     if value != TUS_VERSION:
         raise HTTPException(412, f"Tus-Resumable must be {TUS_VERSION}", headers=_tus_headers(Tus_Version=TUS_VERSION))

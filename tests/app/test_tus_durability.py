@@ -118,10 +118,13 @@ def test_tus_protocol_errors(running, tmp_path):
     assert r.status_code == 412
     r = httpx.patch(loc, content=gzip.compress(body[:100]), headers={**patch, "Content-Encoding": "gzip"})
     assert r.status_code == 415 and "send the file's own bytes" in r.json()["detail"]
+    assert r.headers["tus-resumable"] == "1.0.0"  # tus: on every answer but OPTIONS's, errors included
+    refused = httpx.head(loc, headers={**_h(), "Authorization": "Bearer nope"})
+    assert (refused.status_code, refused.headers["tus-resumable"]) == (401, "1.0.0")
     assert httpx.head(loc, headers=_h()).headers["upload-offset"] == "0"  # nothing of it was kept
     # "²" passes str.isdigit but not int(): a clear 400, not a 500
     r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "\xb2".encode("latin-1")})
-    assert r.status_code == 400 and "Upload-Offset" in r.json()["detail"]
+    assert r.status_code == 400 and "Upload-Offset" in r.json()["detail"] and r.headers["tus-resumable"] == "1.0.0"
     meta = tus_metadata(project="p", source="pt")
     r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": "\xb2".encode("latin-1"),
                                                                    "Upload-Metadata": meta}))
