@@ -7,6 +7,14 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def first_nonfinite_row(x: np.ndarray) -> int | None:
+    """The first row of [n, ...] `x` holding a NaN or an infinity, or None. The whole-array test
+    comes first: the per-row reduction, needed only to name the row, is ~15× slower."""
+    if np.isfinite(x).all():
+        return None
+    return int(np.flatnonzero(~np.isfinite(x.reshape(len(x), -1)).all(1))[0])
+
+
 def run_bounds(episode: np.ndarray) -> np.ndarray:
     """Where each run of one episode id starts in `episode` (non-empty), then its length: run i is
     rows bounds[i]:bounds[i + 1]."""
@@ -109,8 +117,7 @@ class Chunks:
         # a lab's own arrays, unlike a dataset the readers checked: a NaN read later as a classifier
         # that diverged "because pm's scale overflows it", or as a policy that diverged in training
         for name, x in (("actions", actions), ("context", context)):
-            if not np.isfinite(x).all():
-                bad = int(np.flatnonzero(~np.isfinite(x.reshape(n, -1)).all(1))[0])
+            if (bad := first_nonfinite_row(x)) is not None:
                 raise ValueError(f"{name} hold NaN or infinite values, first in chunk {bad} (or values beyond "
                                  "float32's ±3.4e38): the flow path and the diagnostics need finite numbers")
         episode = np.arange(n, dtype=np.int64) if episode is None else np.asarray(episode, np.int64)

@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
-from .chunks import Frames, run_bounds
+from .chunks import Frames, first_nonfinite_row, run_bounds
 from .errors import DatasetError, Stopped
 from .normalize import RunningStats
 from .rate import FrameRate, info_fps
@@ -527,9 +527,7 @@ class _Validator:
             raise DatasetError(f"action/context width {dims} differs from earlier rows {self.dims}",
                                file=b.file, row=b.row0)
         for arr, col in ((b.actions, self.keys.action), (b.context, ",".join(self.keys.context) or "context")):
-            # whole-array test first: a per-row reduction (needed only to name the row) is ~15× slower
-            if not np.isfinite(arr).all():
-                bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+            if (bad := first_nonfinite_row(arr)) is not None:
                 raise DatasetError("value is NaN or infinite", file=b.file, column=col, row=b.row0 + bad)
         self._check_order(b)
         self.n_frames += len(b.actions)
