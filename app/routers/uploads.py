@@ -42,7 +42,9 @@ CHECKSUMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
 
 
 def _tus_headers(**extra) -> dict:
-    return {"Tus-Resumable": TUS_VERSION, **{k.replace("_", "-"): str(v) for k, v in extra.items()}}
+    """tus headers by their names with '_' for '-'. Tus-Resumable, on every answer but OPTIONS's,
+    is TusResumableOnEveryAnswer's to add."""
+    return {k.replace("_", "-"): str(v) for k, v in extra.items()}
 
 
 class TusResumableOnEveryAnswer:
@@ -101,8 +103,7 @@ def _load(db, upload_id: str) -> tuple[Upload, Project]:
     with db.read() as s:
         up = s.get(Upload, upload_id)
         if up is None:
-            raise HTTPException(404, f"no upload {upload_id!r} (never created, terminated, or expired)",
-                                headers=_tus_headers())
+            raise HTTPException(404, f"no upload {upload_id!r} (never created, terminated, or expired)")
         return up, s.get(Project, up.project_id)
 
 
@@ -167,14 +168,14 @@ def _load_open(db, settings, upload_id: str, key) -> tuple[Upload, Project]:
     require(key, "upload", proj.name)
     if _expired(settings, up) and expire(db, settings, up):
         raise HTTPException(410, f"upload {upload_id} expired: no bytes arrived for {settings.upload_expiry_hours:g} "
-                                 "hours (E4P_UPLOAD_EXPIRY_HOURS), so it was removed; start a new upload",
-                            headers=_tus_headers())
+                                 "hours (E4P_UPLOAD_EXPIRY_HOURS), so it was removed; start a new upload")
     return up, proj
 
 
 @router.options("", status_code=204)
 def tus_options(settings: SettingsDep) -> Response:
-    return Response(status_code=204, headers=_tus_headers(Tus_Version=TUS_VERSION, Tus_Extension=EXTENSIONS,
+    return Response(status_code=204, headers=_tus_headers(Tus_Resumable=TUS_VERSION, Tus_Version=TUS_VERSION,
+                                                          Tus_Extension=EXTENSIONS,
                                                           Tus_Max_Size=settings.max_upload_bytes,
                                                           Tus_Checksum_Algorithm=",".join(CHECKSUMS)))
 
@@ -270,9 +271,9 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
     check_identity(content_encoding)  # a gzipped chunk's bytes are not the file's: its offsets would be wrong
     if up.status == "failed":
         # what its validation said, again: a client that lost that answer (HEAD says offset 0) learns it here
-        raise HTTPException(422, up.error or f"upload {upload_id} failed validation", headers=_tus_headers())
+        raise HTTPException(422, up.error or f"upload {upload_id} failed validation")
     if up.status != "open":
-        raise HTTPException(409, f"upload {upload_id} is already {up.status}", headers=_tus_headers())
+        raise HTTPException(409, f"upload {upload_id} is already {up.status}")
     if not whole_number(upload_offset):
         raise HTTPException(400, "Upload-Offset header must be the byte offset this chunk starts at")
     if _finishing(settings, upload_id).exists():
@@ -290,7 +291,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         with db.read() as s:
             if s.get(Upload, upload_id) is None:  # expired (or terminated) since it was loaded
                 os.unlink(part)  # the part this PATCH's open created again
-                raise HTTPException(404, f"no upload {upload_id!r} (expired or terminated)", headers=_tus_headers())
+                raise HTTPException(404, f"no upload {upload_id!r} (expired or terminated)")
         start = os.fstat(f.fileno()).st_size
         if int(upload_offset) != start:
             raise HTTPException(409, f"Upload-Offset {upload_offset} does not match the server's offset {start}; "
@@ -354,4 +355,4 @@ def terminate_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: Setti
         if row is not None:
             s.delete(row)
     upload_part(settings, upload_id).unlink(missing_ok=True)
-    return Response(status_code=204, headers=_tus_headers())
+    return Response(status_code=204)
