@@ -50,6 +50,9 @@ ASK_FOR_WORKERS_AFTER_S = 10.0
 # once it has seen the job: its job runs on in the workers meanwhile
 SERVER_AWAY_GIVE_UP_S = 600.0
 log = logging.getLogger("e4p.client")
+# the station's state (in E4P_STATE_DIR): where each unfinished tus upload is, and its file's digest
+RESUME_URLS, DIGESTS = "uploads.json", "digests.json"
+MAX_STATE_ENTRIES = 256  # each file's; the oldest go first (uploads that failed and were never resumed)
 
 
 class E4PError(Exception):
@@ -102,6 +105,12 @@ def pack_folder(folder: Path, dest_dir: Path) -> Path:
     leaving out LeRobot's camera streams (videos/, images/), which e4p never reads."""
     # stored, not deflated: Parquet and zarr chunks are compressed already
     return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False, skip=is_media)
+
+
+def _file_identity(path: Path) -> str:
+    """What tells a file from its rewritten self without reading it (the digest kept under it)."""
+    st = path.stat()
+    return f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_dev}|{st.st_ino}"
 
 
 def _server_root(url: str) -> str:
@@ -244,20 +253,20 @@ class Client:
         path = Path(path)
         if path.is_dir() and (why := not_a_dataset(path)) is not None:
             raise ValueError(f"{path}: {why}")  # before packing and sending what the server would refuse
+        if path.exists() and not (path.is_dir() or path.is_file()):
+            # a pipe's open() waited for a writer for good; a socket went up as an empty file
+            raise ValueError(f"{path}: not a file or folder (a pipe, socket or device): upload the file it holds")
         tmp = None
         try:
             name = name or path.resolve().name  # a folder's own name, not that of the zip it travels in
             if path.is_dir():
                 tmp = Path(tempfile.mkdtemp(prefix="e4p-pack-"))
                 path = pack_folder(path, tmp)
-            # the digest first (the resume key, and what the stored dataset is checked against): on a
-            # CPU without SHA instructions a 20 GiB file takes two minutes, so it gets a bar of its own
-            with _progress_bar(path.stat().st_size, f"hash {path.name}", progress) as bar:
-                digest = sha256_file(path, bar.update)
             if resumable:
-                ds = self._tus_upload(path, digest, project, source, name, task_index, chunk_size, progress)
+                ds, digest = self._tus_upload(path, project, source, name, task_index, chunk_size, progress,
+                                              cache_digest=tmp is None)
             else:
-                ds = self._post_upload(path, digest, project, source, name, task_index, progress)
+                ds, digest = self._post_upload(path, project, source, name, task_index, progress)
             if ds["sha256"] != digest:
                 raise E4PError(None, f"server stored sha256 {ds['sha256']} but the file hashes to {digest}",
                                "POST", "upload")
@@ -266,7 +275,14 @@ class Client:
             if tmp is not None:
                 shutil.rmtree(tmp, ignore_errors=True)
 
-    def _post_upload(self, path: Path, digest: str, project, source, name, task_index, progress) -> dict:
+    def _hash(self, path: Path, progress) -> str:
+        # the digest (the resume key, and what the stored dataset is checked against): on a CPU
+        # without SHA instructions a 20 GiB file takes two minutes, so it gets a bar of its own
+        with _progress_bar(path.stat().st_size, f"hash {path.name}", progress) as bar:
+            return sha256_file(path, bar.update)
+
+    def _post_upload(self, path: Path, project, source, name, task_index, progress) -> tuple[dict, str]:
+        digest = self._hash(path, progress)  # the body's Content-Digest, so sent before the body
         size = path.stat().st_size
         bar = _progress_bar(size, f"upload {path.name}", progress)
 
@@ -292,20 +308,20 @@ class Client:
             ds = self._json("POST", f"/projects/{project}/datasets", params=params, content=Body(),
                             headers=headers, idempotent=True, timeout=self._validated_answer(size))
             bar.set_postfix_str("validated")
-            return ds
+            return ds, digest
         finally:
             bar.close()
 
-    def _state_file(self) -> Path:
-        return self.state_dir / "uploads.json"
-
-    def _resume_urls(self) -> dict:
+    def _state(self, name: str) -> dict:
         try:
-            return json.loads(self._state_file().read_text())
+            return json.loads((self.state_dir / name).read_text())
         except (OSError, json.JSONDecodeError):  # none yet, or a folder this process may not read
             return {}
 
-    def _remember(self, key: str, url: str | None) -> None:
+    def _resume_urls(self) -> dict:
+        return self._state(RESUME_URLS)
+
+    def _remember(self, key: str, url: str | None, name: str = RESUME_URLS) -> None:
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
             # under a lock: a station's uploads side by side (`e4p upload a & e4p upload b`) each read,
@@ -314,14 +330,15 @@ class Client:
             with open(self.state_dir / "uploads.lock", "a") as lock:
                 if fcntl is not None:
                     fcntl.flock(lock, fcntl.LOCK_EX)
-                state = self._resume_urls()
-                if url is None:
-                    state.pop(key, None)
-                else:
+                state = self._state(name)
+                state.pop(key, None)  # and put back last: the oldest entries are the first dropped
+                if url is not None:
                     state[key] = url
-                tmp = self._state_file().with_suffix(".tmp")
+                for old in list(state)[:-MAX_STATE_ENTRIES]:
+                    del state[old]
+                tmp = (self.state_dir / name).with_suffix(".tmp")
                 tmp.write_text(json.dumps(state))
-                os.replace(tmp, self._state_file())
+                os.replace(tmp, self.state_dir / name)
         except OSError as e:
             # a station in a container with a read-only home: the upload goes on, as a restart of
             # this process could not resume it; said once (it raised, and no upload could start)
@@ -331,10 +348,28 @@ class Client:
                             "upload this process does not finish starts again from its first byte; set "
                             "E4P_STATE_DIR to a folder it may write")
 
-    def _tus_upload(self, path: Path, digest: str, project, source, name, task_index, chunk_size, progress) -> dict:
+    def _tus_upload(self, path: Path, project, source, name, task_index, chunk_size, progress, *,
+                    cache_digest: bool) -> tuple[dict, str]:
         size = path.stat().st_size
-        key = f"{self.base_url}|{project}|{source}|{digest}" + (f"|{task_index}" if task_index is not None else "")
         tus = {"Tus-Resumable": "1.0.0"}
+        # the file's digest is kept while its upload may be resumed: `e4p upload` again after a
+        # dropped connection hashed all 20 GiB anew (minutes without SHA instructions) before it
+        # asked the server where the upload stood
+        ident = _file_identity(path) if cache_digest else None
+        digest = self._state(DIGESTS).get(ident) if ident else None
+        created = None
+        if digest is None:
+            # created before the file is hashed: a misspelt project, a key or source refused, a file
+            # over the server's limit are told at once, not after the minutes the hash takes
+            created = self._tus_create(path, size, project, source, name, task_index, tus)
+            try:
+                digest = self._hash(path, progress)
+            except BaseException:  # interrupted (Ctrl-C) or unreadable: nothing left open on the server
+                self._tus_terminate(created, tus)
+                raise
+            if ident:
+                self._remember(ident, digest, DIGESTS)
+        key = f"{self.base_url}|{project}|{source}|{digest}" + (f"|{task_index}" if task_index is not None else "")
         url = self._resume_urls().get(key)
         offset = None
         if url:
@@ -345,13 +380,10 @@ class Client:
                 if e.status not in (404, 410):
                     raise
                 url = None  # the server forgot it (terminated, or finished and cleaned): start again
-        if url is None:
-            meta = {"project": project, "source": source, "name": name, "filename": path.name,
-                    **({"task_index": str(task_index)} if task_index is not None else {})}
-            enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in meta.items())
-            r = self.request("POST", "/uploads", idempotent=False,
-                             headers={**tus, "Upload-Length": str(size), "Upload-Metadata": enc})
-            url, offset = urljoin(f"{self.base_url}{API}/uploads", r.headers["Location"]), 0
+        if url is not None and created is not None:
+            self._tus_terminate(created, tus)  # an earlier upload of these bytes goes on from its offset
+        elif url is None:
+            url, offset = created or self._tus_create(path, size, project, source, name, task_index, tus), 0
             self._remember(key, url)
         bar = _progress_bar(size, f"upload {path.name}", progress)
         bar.update(offset)
@@ -368,10 +400,26 @@ class Client:
         finally:
             bar.close()
         self._remember(key, None)
+        if ident:
+            self._remember(ident, None, DIGESTS)
         # from the upload's state, which the upload scope may read: GET /datasets/{id} needs `read`,
         # which a station's upload-only key lacks (its dataset was stored, and this raised a 403)
         described = self._upload_state(url).get("dataset")
-        return described if described is not None else self.dataset(int(ds_id))
+        return (described if described is not None else self.dataset(int(ds_id))), digest
+
+    def _tus_create(self, path: Path, size: int, project, source, name, task_index, tus: dict) -> str:
+        meta = {"project": project, "source": source, "name": name, "filename": path.name,
+                **({"task_index": str(task_index)} if task_index is not None else {})}
+        enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in meta.items())
+        r = self.request("POST", "/uploads", idempotent=False,
+                         headers={**tus, "Upload-Length": str(size), "Upload-Metadata": enc})
+        return urljoin(f"{self.base_url}{API}/uploads", r.headers["Location"])
+
+    def _tus_terminate(self, url: str, tus: dict) -> None:
+        try:
+            self.request("DELETE", url, headers=tus)
+        except E4PError:
+            pass  # an empty upload the server removes when it expires
 
     def _tus_send(self, path: Path, url: str, offset: int, size: int, key: str, tus: dict, chunk_size: int,
                   bar) -> str | None:

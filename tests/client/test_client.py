@@ -311,6 +311,78 @@ def test_an_upload_cut_off_by_its_keys_revocation_resumes_with_the_new_key(live,
     assert list((svc.data_dir / "uploads").glob("*.part")) == []
 
 
+class DropAfterPatches(httpx.HTTPTransport):
+    """A real connection that goes down for good after `n` PATCHes (a station's network lost)."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.n, self.patches = n, 0
+
+    def handle_request(self, request):
+        if request.method == "PATCH":
+            self.patches += 1
+            if self.patches > self.n:
+                raise httpx.ConnectError("network unreachable", request=request)
+        return super().handle_request(request)
+
+
+def _received(svc) -> float:
+    return next(float(line.split()[-1]) for line in httpx.get(svc.url + "/metrics").text.splitlines()
+                if line.startswith("e4p_upload_bytes_total"))
+
+
+def test_a_refused_upload_is_told_before_the_file_is_hashed(live, tmp_path, capfd):
+    """A misspelt project, a source or key refused, a file over the limit: told after hashing the
+    whole file (minutes for 20 GiB on a CPU without SHA instructions), now at once."""
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(40, 30, 2, 1.0, 3), tmp_path / "a.parquet")
+    reader = c.create_key("reader", ["read"], ["p"])
+    with Client(svc.url, reader["key"], state_dir=tmp_path / "state", backoff=0.2) as no_upload:
+        for client, project, source, status in ((c, "q", "pt", 404), (c, "p", "xx", 422),
+                                                (no_upload, "p", "pt", 403)):
+            with pytest.raises(E4PError) as e:
+                client.upload(path, project, source, progress=True)
+            assert e.value.status == status
+            assert "hash a.parquet" not in capfd.readouterr().err
+    assert list((svc.data_dir / "uploads").glob("*.part")) == []
+    c.upload(path, "p", "pt", progress=True)  # and one that goes through hashes it, with its bar
+    assert "hash a.parquet" in capfd.readouterr().err
+
+
+def test_an_interrupted_upload_resumes_without_hashing_the_file_again(live, tmp_path, capfd):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(400, 300, 2, 1.0, 3), tmp_path / "big.parquet")
+    size, chunk = path.stat().st_size, 256 * 1024
+    state = tmp_path / "station"
+    with Client(svc.url, ADMIN, state_dir=state, backoff=0.05, retries=2, transport=DropAfterPatches(3)) as cut:
+        with pytest.raises(E4PError, match="resumes from there"):
+            cut.upload(path, "p", "pt", chunk_size=chunk, progress=True)
+    assert "hash big.parquet" in capfd.readouterr().err
+    with Client(svc.url, ADMIN, state_dir=state, backoff=0.2) as again:
+        ds = again.upload(path, "p", "pt", chunk_size=chunk, progress=True)
+    assert "hash big.parquet" not in capfd.readouterr().err  # it asked the server where it stood, at once
+    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["size_bytes"] == size
+    assert _received(svc) <= size + chunk  # the rest of the file, not all of it again
+    assert json.loads((state / "digests.json").read_text()) == {}  # kept only while it may be resumed
+
+    # the same bytes elsewhere (copied to another disk) are hashed, and resume the upload of their digest
+    path2 = write_parquet(gaussian_frames(400, 300, 2, 1.0, 4), tmp_path / "big2.parquet")
+    with Client(svc.url, ADMIN, state_dir=state, backoff=0.05, retries=2, transport=DropAfterPatches(3)) as cut:
+        with pytest.raises(E4PError, match="resumes from there"):
+            cut.upload(path2, "p", "pt", chunk_size=chunk)
+    copy = tmp_path / "copied" / "big2.parquet"
+    copy.parent.mkdir()
+    copy.write_bytes(path2.read_bytes())
+    before = _received(svc)
+    with Client(svc.url, ADMIN, state_dir=state, backoff=0.2) as again:
+        ds2 = again.upload(copy, "p", "pt", chunk_size=chunk)
+    assert ds2["sha256"] == hashlib.sha256(copy.read_bytes()).hexdigest() != ds["sha256"]
+    assert _received(svc) - before <= copy.stat().st_size - 2 * chunk  # the 3 chunks sent before: not again
+    assert list((svc.data_dir / "uploads").glob("*.part")) == []  # the upload it made to ask first: removed
+
+
 class CorruptSecondChunk(httpx.HTTPTransport):
     """A real connection that flips one byte of the second tus chunk on the way, once."""
 
@@ -555,10 +627,12 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 2 and "it holds the datasets ['day1', 'day2']: upload each one" in r.stderr, r.stderr
     with pytest.raises(ValueError, match="upload the folder that holds data/ and meta/"):
         c.upload(tmp_path / "station" / "day1" / "data", "p", "pt")
-    with socket.socket(socket.AF_UNIX) as sock:  # there, but open() fails (ENXIO): exit 1 with the reason
+    os.mkfifo(tmp_path / "station.fifo")  # its open() waited for a writer for good
+    with socket.socket(socket.AF_UNIX) as sock:  # went up as an empty file
         sock.bind(str(tmp_path / "station.sock"))
-        r = _cli(svc, "upload", str(tmp_path / "station.sock"), "--project", "p", "--source", "pt")
-    assert r.returncode == 1 and "No such device or address" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        for odd in ("station.sock", "station.fifo"):
+            r = _cli(svc, "upload", str(tmp_path / odd), "--project", "p", "--source", "pt")
+            assert r.returncode == 2 and "not a file or folder (a pipe, socket or device)" in r.stderr, r.stderr
     plug = write_zarr(gaussian_frames(4, 30, 2, 1.0, 2), tmp_path / "plug.zarr.zip")
     r = _cli(svc, "upload", str(plug), "--project", "p", "--source", "tm", "--task-index", "3")
     assert r.returncode == 1 and "with task_index" in r.stderr and "without task_index" in r.stderr  # p has none
