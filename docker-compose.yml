@@ -13,6 +13,7 @@ x-e4p: &e4p
     E4P_ADMIN_KEY: ${E4P_ADMIN_KEY:-}
     E4P_MAX_UPLOAD_BYTES: ${E4P_MAX_UPLOAD_BYTES:-21474836480}
     E4P_UPLOAD_EXPIRY_HOURS: ${E4P_UPLOAD_EXPIRY_HOURS:-168}
+    E4P_ROOT_PATH: ${E4P_ROOT_PATH:-}  # behind a proxy that serves e4p under a path
 
 services:
   api:

@@ -11,7 +11,7 @@ from pathlib import Path
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from sqlalchemy.exc import OperationalError
@@ -63,6 +63,46 @@ DASHBOARD_HEADERS = {
     "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer"}
 
 
+class ServedUnder:
+    """e4p behind a reverse proxy that serves it under a path (E4P_ROOT_PATH, e.g. /e4p), whether the
+    proxy strips the path off (nginx `proxy_pass http://e4p:8000/;`) or passes it on. Outermost,
+    it takes the path off, so that the middlewares see the API's own paths either way;
+    `UnderItsPath`, innermost, puts it back with ASGI's root_path, from which the routes and static
+    files are found and the URLs the server hands out are made. Without them a tus upload's
+    Location pointed past the proxy: the client sent its chunks, and its key, to whatever the host
+    serves at /api/v1, and the dashboard's links and its API calls went there too."""
+
+    def __init__(self, app, prefix: str):
+        self.app, self.prefix = app, prefix
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        path, prefix = scope["path"], self.prefix
+        if path == prefix and scope["type"] == "http":  # the dashboard's relative links need its slash
+            query = scope.get("query_string", b"").decode("latin-1")
+            await RedirectResponse(prefix + "/" + (f"?{query}" if query else ""), status_code=308)(scope, receive, send)
+            return
+        if path.startswith(prefix + "/"):
+            raw = scope.get("raw_path") or b""  # still percent-encoded; the prefix is plain ASCII
+            scope = {**scope, "path": path[len(prefix):],
+                     "raw_path": raw[len(prefix):] if raw.startswith(prefix.encode() + b"/") else raw}
+        await self.app(scope, receive, send)
+
+
+class UnderItsPath:
+    """The proxy's path put back in front of the API's own path, as ASGI has it (see ServedUnder)."""
+
+    def __init__(self, app, prefix: str):
+        self.app, self.prefix = app, prefix
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] in ("http", "websocket"):
+            scope = {**scope, "root_path": self.prefix, "path": self.prefix + scope["path"],
+                     "raw_path": self.prefix.encode() + (scope.get("raw_path") or scope["path"].encode())}
+        await self.app(scope, receive, send)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.ensure_dirs()
@@ -87,10 +127,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         REGISTRY.unregister(old)
     REGISTRY.register(collector)
     REGISTRY._e4p_collectors = [collector]
+    if settings.root_path:
+        app.add_middleware(UnderItsPath, prefix=settings.root_path)  # innermost: routes see the path
     app.add_middleware(JobPollFastPath)  # inside the metrics: fast-path polls are counted too
     app.add_middleware(uploads.TusResumableOnEveryAnswer)
     app.add_middleware(MetricsMiddleware, access_log=settings.access_log)
-    app.add_middleware(JsonBodyLimit)  # outermost: a body too large is refused before anything reads it
+    app.add_middleware(JsonBodyLimit)  # a body too large is refused before anything reads it
+    if settings.root_path:
+        app.add_middleware(ServedUnder, prefix=settings.root_path)  # outermost: the path all others see
 
     @app.exception_handler(Exception)
     async def _unhandled(request: Request, exc: Exception):

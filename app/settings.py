@@ -35,6 +35,9 @@ class Settings(BaseSettings):
     # an open tus upload that receives no bytes for this long is removed with its part file (the
     # tus expiration extension): an abandoned multi-GB upload would otherwise hold its disk forever
     upload_expiry_hours: float = Field(168.0, gt=0)
+    # the path a reverse proxy serves e4p under (https://lab.example/e4p/ → "/e4p"): the URLs the
+    # server hands out (a tus upload's Location, the API docs' schema) carry it
+    root_path: str = ""
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -65,6 +68,15 @@ class Settings(BaseSettings):
             if not found:
                 raise ValueError(f"no module {name!r} to import: a plugin is a module on PYTHONPATH or installed, "
                                  "named as `import` names it (my_lab.e4p_kinds)")
+        return v
+
+    @field_validator("root_path")
+    @classmethod
+    def _a_path(cls, v: str) -> str:
+        v = v.strip().rstrip("/")
+        if v and (not v.startswith("/") or "//" in v or not v.isascii() or any(c in v for c in "?#% ")):
+            raise ValueError(f"{v!r} is not a path: give the path the proxy serves e4p under, as /e4p "
+                             "(no scheme or host, no query)")
         return v
 
     @field_validator("data_dir")

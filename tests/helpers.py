@@ -171,6 +171,51 @@ class Service:
             self.server.stop(20)
 
 
+NGINX = next((p for p in ("/usr/sbin/nginx", "/usr/bin/nginx") if Path(p).exists()), None)
+
+
+class Nginx:
+    """A real nginx in front of a server, serving it under `prefix` with the prefix stripped off
+    (`location /e4p/ { proxy_pass http://127.0.0.1:PORT/; }`), as a lab's reverse proxy does."""
+
+    def __init__(self, folder: Path, upstream_port: int, prefix: str = "/e4p"):
+        folder.mkdir(parents=True, exist_ok=True)
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}{prefix}"
+        temp = " ".join(f"{kind}_temp_path {folder / kind};" for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))
+        (folder / "nginx.conf").write_text(f"""
+            {"user root;" if os.geteuid() == 0 else ""}
+            worker_processes 1; daemon off; pid {folder / 'nginx.pid'}; error_log {folder / 'error.log'};
+            events {{ worker_connections 256; }}
+            http {{
+                access_log off; {temp}
+                server {{
+                    listen 127.0.0.1:{self.port};
+                    location {prefix}/ {{
+                        proxy_pass http://127.0.0.1:{upstream_port}/;
+                        proxy_set_header Host $host:$server_port;
+                        proxy_http_version 1.1; client_max_body_size 0;
+                        proxy_request_buffering off; proxy_buffering off;
+                    }}
+                }}
+            }}""")
+        self.p = subprocess.Popen([NGINX, "-p", str(folder), "-c", str(folder / "nginx.conf")],
+                                  stdout=subprocess.DEVNULL, stderr=open(folder / "stderr.log", "ab"))
+        wait_until(lambda: self.p.poll() is not None or _listening(self.port), 20, "nginx to listen")
+        if self.p.poll() is not None:
+            raise RuntimeError("nginx exited:\n" + (folder / "stderr.log").read_text()
+                               + (folder / "error.log").read_text(errors="replace"))
+
+    def stop(self) -> None:
+        self.p.terminate()
+        self.p.wait(10)
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
 def running(pid: int) -> bool:
     """Whether process `pid` exists and is not a zombie."""
     try:

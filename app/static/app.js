@@ -1,6 +1,6 @@
 // The e4p dashboard: only the public API, with the user's key kept in sessionStorage.
 "use strict";
-const API = "/api/v1";
+const API = "api/v1"; // relative to the page: under a proxy's path (E4P_ROOT_PATH) too
 // a link may name the project to open: /#project=NAME (e4p demo prints one)
 const linked = new URLSearchParams(location.hash.slice(1)).get("project");
 const state = { key: sessionStorage.getItem("e4p-key") || "", me: null, project: linked, runId: null };

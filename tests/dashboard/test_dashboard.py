@@ -10,7 +10,7 @@ import pytest
 from e4p.client import Client
 from e4p.data import write_lerobot, write_parquet
 
-from ..helpers import ADMIN, ROOT, gaussian_frames, wait_until
+from ..helpers import ADMIN, NGINX, ROOT, Nginx, Service, gaussian_frames, wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = ROOT / "tests" / "artifacts"
@@ -222,3 +222,27 @@ def test_the_api_docs_render_without_the_internet(service, page):
     page.goto(service.url + "/redoc")
     page.wait_for_function("() => document.body.innerText.includes('Upload Dataset')", timeout=20000)
     assert offsite == []
+
+
+@pytest.mark.skipif(NGINX is None, reason="nginx is not installed (.ci/run installs it)")
+def test_the_dashboard_behind_a_proxy_that_serves_it_under_a_path(tmp_path, page):
+    # its links and API calls went to the host's root: no style, no script, nothing shown
+    svc = Service(tmp_path / "var", E4P_ROOT_PATH="/e4p")
+    svc.start_server(workers=1)
+    proxy = Nginx(tmp_path / "nginx", svc.port)
+    try:
+        with Client(proxy.url, ADMIN, state_dir=tmp_path / "state") as c:
+            c.create_project("atx", action_horizon=2, auto_diagnose=False)
+            c.upload(write_parquet(gaussian_frames(4, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "atx", "pt")
+        _login(page, proxy.url, ADMIN)
+        page.wait_for_selector("#datasets >> text=pt.parquet", timeout=15000)
+        page.wait_for_selector("#workers >> text=workers running: 1", timeout=15000)  # /healthz's, under the path
+        assert page.evaluate("getComputedStyle(document.querySelector('header')).display") == "flex"
+        page.click("text=API docs")
+        page.wait_for_selector(".opblock-summary-path[data-path='/api/v1/projects']", timeout=20000)
+        assert page.url == proxy.url + "/docs"
+        # the curves are not diagnosed (404); nothing else failed to load
+        assert all("404" in e and "/e4p/api/v1/projects/atx/curves?kind=" in e for e in page.errors), page.errors
+    finally:
+        proxy.stop()
+        svc.close()
