@@ -303,6 +303,14 @@ def _media_features(info: dict) -> dict:
             if isinstance(f, dict) and f.get("dtype") in ("video", "image")}
 
 
+def _numeric_features(info: dict) -> list[str]:
+    """meta/info.json's features that may be an action or context: all but cameras, text and LeRobot's
+    bookkeeping columns."""
+    return [name for name, f in info["features"].items() if isinstance(f, dict)
+            and f.get("dtype") not in ("video", "image", "string")
+            and name not in (EPISODE_KEY, FRAME_KEY, TASK_KEY, TIME_KEY, "index")]
+
+
 @dataclass
 class Opened:
     """What `_open_batches` finds in an upload, before any batch is read."""
@@ -341,6 +349,11 @@ def _lerobot_batches(root: Path, keys: Keys) -> Opened:
             raise DatasetError("meta/info.json is not a JSON object", file="meta/info.json")
         version = f"lerobot-{info.get('codebase_version', 'unknown')}"
         fps, media = info_fps(info), _media_features(info)
+        for col in (keys.action, *keys.context):
+            if col in media:  # a v3.0 video was "missing" from the data files, a v2.1 image "a struct"
+                raise DatasetError(f"{col!r} is a camera ({media[col]['dtype']} in meta/info.json): the action and "
+                                   "context are numbers from the data files; this dataset's are "
+                                   f"{_numeric_features(info)}", file="meta/info.json", column=col)
     if not files:
         raise DatasetError(not_a_dataset(root), file=root.name)
     opened = [(f, *_parquet_batches(f, keys, str(f.relative_to(root)), describe=i == 0)) for i, f in enumerate(files)]

@@ -659,6 +659,20 @@ def test_datasets_written_by_lerobot_itself_read_back_exactly(version, tmp_path)
         assert desc.features["action"] == {"dtype": "float32", "shape": [4]}
 
 
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_a_camera_named_as_context_is_named_as_a_camera(version):
+    # a project whose context_keys name the wrist camera: v3.0's video was "required column is
+    # missing" (it lives under videos/), v2.1's PNG "column has type struct<bytes: binary, ...>"
+    for keys in (Keys("action", ("observation.state", "observation.images.wrist")),
+                 Keys("observation.images.wrist", ("observation.state",))):
+        with pytest.raises(DatasetError) as e:
+            scan(LEROBOT_SAVED / f"so101-{version}", keys, horizon=5)
+        kind = "video" if version == "v3.0" else "image"
+        assert str(e.value) == (f"'observation.images.wrist' is a camera ({kind} in meta/info.json): the action and "
+                                "context are numbers from the data files; this dataset's are ['action', "
+                                "'observation.state'] (file 'meta/info.json', column 'observation.images.wrist')")
+
+
 def test_a_renumbered_lerobot_file_keeps_its_task_name_under_the_new_number(tmp_path, frames):
     folder = write_lerobot(frames, tmp_path / "plug", task="plug the cable", task_id=0)
     assert scan(folder, horizon=5)[0].tasks == [{"task_index": 0, "task": "plug the cable", "episodes": 3}]
