@@ -112,19 +112,20 @@ def _run_with_checkpoint(session, project, run_id):
 def validate_diagnose_tm(session, project, params: dict) -> dict:
     _only(params, {"run_id", "pt_dataset_ids", "n_chunks", "n_partner_maps", "n_flow_times", "n_bootstrap",
                    "train_steps", "batch_size", "seed", "auto"}, "diagnose_tm")
+    # before the run's checkpoint, which may be a 409 to ask again later: the numbers' 422 first
+    plain = {"n_chunks": _int(params, "n_chunks", 256, 8, 100_000),
+             "n_partner_maps": _int(params, "n_partner_maps", 5, 1, 100),
+             "n_flow_times": _int(params, "n_flow_times", project.n_flow_times, 2, 256),
+             "n_bootstrap": _int(params, "n_bootstrap", 200, 10, 5000),
+             "train_steps": _int(params, "train_steps", 2000, 10, 1_000_000),
+             "batch_size": _int(params, "batch_size", 256, 2, 65536),
+             "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
     run_id = params.get("run_id")
     if run_id is not None:
         _run_with_checkpoint(session, project, run_id)
     pt = params.get("pt_dataset_ids")
     _dataset_ids(session, project, "pt", pt)
-    return {"run_id": run_id, "pt_dataset_ids": pt,
-            "n_chunks": _int(params, "n_chunks", 256, 8, 100_000),
-            "n_partner_maps": _int(params, "n_partner_maps", 5, 1, 100),
-            "n_flow_times": _int(params, "n_flow_times", project.n_flow_times, 2, 256),
-            "n_bootstrap": _int(params, "n_bootstrap", 200, 10, 5000),
-            "train_steps": _int(params, "train_steps", 2000, 10, 1_000_000),
-            "batch_size": _int(params, "batch_size", 256, 2, 65536),
-            "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
+    return {"run_id": run_id, "pt_dataset_ids": pt, **plain}
 
 
 def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
@@ -150,6 +151,17 @@ def validate_train(session, project, params: dict) -> dict:
 
     _only(params, {"datasets", "sources", "admission", "source_weights", "loss_weights", "steps", "batch_size", "lr",
                    "seed", "nproc", "time_law", "val_fraction", "checkpoint_every", "log_every"}, "train")
+    # first: `steps=-5` was answered "no t_pm yet: queue diagnose_pm", and refused only once it had run
+    time_law = params.get("time_law", "uniform")
+    if time_law not in ("uniform", "beta"):
+        raise ParamError("params.time_law must be 'uniform' or 'beta'")
+    plain = {"steps": _int(params, "steps", 2000, 1, 10_000_000),
+             "batch_size": _int(params, "batch_size", 256, 2, 65536),
+             "lr": _float(params, "lr", 1e-3, 0, 1, open_lo=True),
+             "seed": _int(params, "seed", 0, 0, 2**31 - 1), "nproc": _int(params, "nproc", 1, 1, 64),
+             "time_law": time_law, "val_fraction": _float(params, "val_fraction", 0.1, 0, 0.5),
+             "checkpoint_every": _int(params, "checkpoint_every", 500, 1, 10_000_000),
+             "log_every": _int(params, "log_every", 50, 1, 100_000)}
     datasets = params.get("datasets")
     if datasets is None:
         explicit = "sources" in params
@@ -216,20 +228,10 @@ def validate_train(session, project, params: dict) -> dict:
         if isinstance(e, ParamError):
             raise
         raise ParamError(f"admission windows: {e}") from None
-    time_law = params.get("time_law", "uniform")
-    if time_law not in ("uniform", "beta"):
-        raise ParamError("params.time_law must be 'uniform' or 'beta'")
     return {"datasets": datasets, "admission": admission if isinstance(admission, str) else "explicit",
             "windows": windows.to_dict(), "boundary_ids": used, **({"left_out": left_out} if left_out else {}),
             "source_weights": _weights(params, "source_weights", sources),
-            "loss_weights": _weights(params, "loss_weights", sources),
-            "steps": _int(params, "steps", 2000, 1, 10_000_000),
-            "batch_size": _int(params, "batch_size", 256, 2, 65536),
-            "lr": _float(params, "lr", 1e-3, 0, 1, open_lo=True),
-            "seed": _int(params, "seed", 0, 0, 2**31 - 1), "nproc": _int(params, "nproc", 1, 1, 64),
-            "time_law": time_law, "val_fraction": _float(params, "val_fraction", 0.1, 0, 0.5),
-            "checkpoint_every": _int(params, "checkpoint_every", 500, 1, 10_000_000),
-            "log_every": _int(params, "log_every", 50, 1, 100_000)}
+            "loss_weights": _weights(params, "loss_weights", sources), **plain}
 
 
 def _simulator(params: dict) -> dict:
@@ -258,14 +260,16 @@ def validate_evaluate(session, project, params: dict) -> dict:
     # with a simulator, its episodes, steps and seed go inside params.simulator
     _only(params, {"run_id", "simulator"} if sim else {"run_id", "simulator", "dataset_ids", "n_chunks", "steps", "seed"},
           "evaluate with a simulator" if sim else "evaluate")
+    # before the run's checkpoint, which may be a 409 to ask again later: the params' 422 first
+    plain = ({"simulator": _simulator(params)} if sim else
+             {"n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
+              "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)})
     run = _run_with_checkpoint(session, project, params.get("run_id"))
     if sim:
-        return {"run_id": run.id, "simulator": _simulator(params)}
+        return {"run_id": run.id, **plain}
     held_out = params.get("dataset_ids") is None
     ids = _held_out_of(session, run) if held_out else _dataset_ids(session, project, "pt", params["dataset_ids"])
-    return {"run_id": run.id, "dataset_ids": ids, "held_out": held_out,
-            "n_chunks": _int(params, "n_chunks", 1024, 1, 1_000_000),
-            "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)}
+    return {"run_id": run.id, "dataset_ids": ids, "held_out": held_out, **plain}
 
 
 def _held_out_of(session, run) -> list[int]:

@@ -37,6 +37,9 @@ def _jobs(api):
     ({"admission": "native", "source_weights": {"tm": 1}}, 422, "source_weights must map trained sources"),
     ({"admission": "native", "source_weights": {"pm": 0.5}}, 422, "['pt'] missing (give 0 to leave a source out)"),
     ({"admission": "native", "steps": 0}, 422, "params.steps"),
+    # a bad number is told before a boundary still to come (it was "no t_pm yet", then a 422 later)
+    ({"admission": "e4p", "steps": -5}, 422, "params.steps must be an integer in [1, 10000000], got -5"),
+    ({"admission": "e4p", "time_law": "gauss"}, 422, "params.time_law must be 'uniform' or 'beta'"),
 ])
 def test_bad_train_requests_queue_nothing(api, project, params, status, message):
     r = api.post("/projects/p/jobs", json={"kind": "train", "params": params})

@@ -207,6 +207,10 @@ def test_a_diverging_run_fails_once_with_the_reason_and_its_run_is_failed(servic
         assert r.status_code == 409 and r.json()["detail"] == why  # not "no checkpoint yet"
         r = c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": run["id"]}})
         assert r.status_code == 409 and r.json()["detail"] == why
+        # a bad number is told first, not after the 409 has been dealt with
+        for kind, bad in (("evaluate", {"steps": 0}), ("diagnose_tm", {"n_chunks": 1})):
+            r = c.post("/projects/p/jobs", json={"kind": kind, "params": {"run_id": run["id"], **bad}})
+            assert r.status_code == 422 and r.json()["detail"].startswith(f"params.{next(iter(bad))} must be"), r.text
 
 
 def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(service, tmp_path):
