@@ -213,6 +213,26 @@ def test_a_diverging_run_fails_once_with_the_reason_and_its_run_is_failed(servic
             assert r.status_code == 422 and r.json()["detail"].startswith(f"params.{next(iter(bad))} must be"), r.text
 
 
+def test_more_ranks_than_the_worker_has_devices_fail_at_once_with_the_reason(service, tmp_path):
+    # nproc=64 on this 2-CPU machine ran 64 ranks, each holding all the data: 17 GB of 24, slowly
+    import torch
+    from joblib import cpu_count
+
+    have = torch.cuda.device_count() if torch.cuda.is_available() else cpu_count()
+    if have >= 64:
+        pytest.skip("this worker has 64 devices or more: no nproc the API takes is too many")
+    service.start_server(workers=1)
+    with service.client() as c:
+        _pt_only_project(c, tmp_path)
+        r = c.post("/projects/p/jobs", json={"kind": "train", "params": {
+            "admission": "native", "steps": 50, "nproc": have + 1}})
+        job = wait_job(c, r.json()["id"], timeout=60)
+    assert job["status"] == "failed" and job["attempts"] == 1, job
+    assert f"nproc {have + 1} asks for more ranks than this worker's {have} " in job["error"]
+    assert f"give nproc {have} or less" in job["error"]
+    assert processes_with("worker.ddp_train") == []  # no rank was started
+
+
 def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(service, tmp_path):
     """A second auto-queued diagnosis of unchanged data (uploads in a row: the first job started
     after the last one) returns the current boundary instead of training the probe again; new

@@ -144,7 +144,25 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _ranks_fit(nproc: int) -> None:
+    """torchrun's ranks fit this worker: a GPU each, or without one a CPU each. Each rank is a
+    process holding the whole of the run's data: nproc=64 on this 2-CPU machine ran 64 of them, on
+    17 GB of its 24, each at a 64th of the speed."""
+    import torch
+
+    if torch.cuda.is_available():
+        have, what = torch.cuda.device_count(), "GPU(s): one rank a GPU"
+    else:
+        from joblib import cpu_count  # a container's CPU limit counts
+
+        have, what = cpu_count(), "CPU(s) and no GPU: each rank is a process holding the whole dataset"
+    if nproc > have:
+        raise JobFailed(f"nproc {nproc} asks for more ranks than this worker's {have} {what}; give nproc "
+                        f"{have} or less (or run the job on a worker with more)")
+
+
 def _torchrun(ctx, spec: dict, nproc: int, on_event, lock) -> tuple[FlowPolicy, dict]:
+    _ranks_fit(nproc)
     run_dir = Path(spec["checkpoint"]).parent
     for name in ("events", "stop_file", "result_out"):
         Path(spec[name]).unlink(missing_ok=True)
