@@ -27,7 +27,7 @@ import time
 import uuid
 from pathlib import Path
 from typing import Any, Callable
-from urllib.parse import urljoin
+from urllib.parse import urljoin, urlsplit
 
 try:
     import fcntl
@@ -413,7 +413,15 @@ class Client:
         enc = ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in meta.items())
         r = self.request("POST", "/uploads", idempotent=False,
                          headers={**tus, "Upload-Length": str(size), "Upload-Metadata": enc})
-        return urljoin(f"{self.base_url}{API}/uploads", r.headers["Location"])
+        url = urljoin(f"{self.base_url}{API}/uploads", r.headers["Location"])
+        if (under := urlsplit(self.base_url).path) and not url.startswith(self.base_url + "/"):
+            # a proxy serving e4p under a path the server was not told of: the chunks (and this key)
+            # would go to whatever else the host serves there
+            self._tus_terminate(url.replace(url.split(API, 1)[0], self.base_url, 1), tus)
+            raise E4PError(None, f"the server named its upload {r.headers['Location']}, outside {self.base_url}: "
+                                 f"it is served under {under} and was not told so (set E4P_ROOT_PATH={under} "
+                                 "where it runs)", "POST", "/uploads")
+        return url
 
     def _tus_terminate(self, url: str, tus: dict) -> None:
         try:

@@ -7,7 +7,7 @@ from urllib.parse import urljoin
 import httpx
 import pytest
 
-from e4p.client import Client
+from e4p.client import Client, E4PError
 from e4p.data import write_parquet
 
 from ..helpers import ADMIN, NGINX, Nginx, Service, gaussian_frames
@@ -66,6 +66,22 @@ def test_a_real_nginx_that_strips_the_path_off(under_e4p, tmp_path):
         _the_dashboard_and_docs_load(proxy.url)
     finally:
         proxy.stop()
+
+
+@pytest.mark.skipif(NGINX is None, reason="nginx is not installed (.ci/run installs it)")
+def test_a_server_not_told_of_its_path_is_named_by_the_client(tmp_path):
+    svc = Service(tmp_path / "var").start_server()
+    proxy = Nginx(tmp_path / "nginx", svc.port)
+    try:
+        with Client(proxy.url, ADMIN, state_dir=tmp_path / "state") as c:
+            c.create_project("p", action_horizon=2, auto_diagnose=False)  # plain calls go through
+            path = write_parquet(gaussian_frames(4, 30, 2, 1.0, 3), tmp_path / "a.parquet")
+            with pytest.raises(E4PError, match=r"served under /e4p and was not told so \(set E4P_ROOT_PATH=/e4p"):
+                c.upload(path, "p", "pt")
+        assert list((svc.data_dir / "uploads").glob("*.part")) == []  # the upload it made: removed
+    finally:
+        proxy.stop()
+        svc.close()
 
 
 def test_a_root_path_that_is_not_a_path_stops_the_server(tmp_path):
