@@ -438,7 +438,9 @@ class Client:
         with open(path, "rb") as f:
             while offset < size:
                 f.seek(offset)
-                chunk = f.read(chunk_size)
+                # no further than the length the upload was created with: a file a recorder still
+                # appends to sent its new bytes too, and the server refused that chunk (413) for good
+                chunk = f.read(min(chunk_size, size - offset))
                 final = offset + len(chunk) == size
                 if final:  # its answer waits for the server's validating read
                     bar.set_postfix_str(VALIDATING)

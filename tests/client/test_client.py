@@ -326,6 +326,33 @@ class DropAfterPatches(httpx.HTTPTransport):
         return super().handle_request(request)
 
 
+class AppendAfterFirstPatch(httpx.HTTPTransport):
+    """A real connection; after the first PATCH the file grows, as one a recorder still writes."""
+
+    def __init__(self, path):
+        super().__init__()
+        self.path, self.patches = path, 0
+
+    def handle_request(self, request):
+        response = super().handle_request(request)
+        if request.method == "PATCH":
+            self.patches += 1
+            if self.patches == 1:
+                with open(self.path, "ab") as f:
+                    f.write(b"\0" * 100_000)
+        return response
+
+
+def test_a_file_that_grows_while_it_goes_up_sends_the_bytes_it_was_hashed_with(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(40, 30, 2, 1.0, 3), tmp_path / "a.parquet")
+    want = hashlib.sha256(path.read_bytes()).hexdigest()
+    with Client(svc.url, ADMIN, state_dir=tmp_path / "s", transport=AppendAfterFirstPatch(path)) as grows:
+        ds = grows.upload(path, "p", "pt", chunk_size=16 * 1024)  # was a 413: chunk runs past Upload-Length
+    assert ds["sha256"] == want and ds["n_episodes"] == 40
+
+
 def _received(svc) -> float:
     return next(float(line.split()[-1]) for line in httpx.get(svc.url + "/metrics").text.splitlines()
                 if line.startswith("e4p_upload_bytes_total"))
