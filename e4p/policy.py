@@ -103,10 +103,15 @@ class FlowPolicy(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "cpu") -> "FlowPolicy":
-        from safetensors import safe_open
+        from safetensors import SafetensorError, safe_open
 
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata()
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata()
+        except SafetensorError as e:  # said "Error while deserializing header: header too small" alone
+            raise ValueError(f"{path} is not a whole safetensors file ({e}): an e4p policy is the file "
+                             "`e4p runs checkpoint` downloads (checked against its SHA-256) or FlowPolicy.save "
+                             "writes") from None
         if not meta or meta.get("format") != "e4p.FlowPolicy/1":
             raise ValueError(f"{path} is not an e4p policy checkpoint")
         policy = cls(PolicyConfig(**json.loads(meta["config"])), Normalizer.from_dict(json.loads(meta["normalizer"])),

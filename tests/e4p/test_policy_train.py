@@ -33,6 +33,13 @@ def test_policy_save_load_and_export_give_the_same_velocity(tmp_path):
     with pytest.raises(ValueError, match="not an e4p policy"):
         (tmp_path / "junk.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}      ")
         FlowPolicy.load(tmp_path / "junk.safetensors")
+    # a download cut short, a torch.save file: safetensors' own error alone ("header too small")
+    whole = (tmp_path / "p.safetensors").read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(whole[:len(whole) // 2])
+    torch.save(p.state_dict(), tmp_path / "torch.pt")
+    for bad in ("cut.safetensors", "torch.pt"):
+        with pytest.raises(ValueError, match=f"{bad} is not a whole safetensors file .*`e4p runs checkpoint`"):
+            FlowPolicy.load(tmp_path / bad)
 
 
 def test_sample_takes_one_context_or_a_batch_and_names_the_width_it_needs():
