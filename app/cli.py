@@ -80,12 +80,36 @@ def _upgrade(settings) -> None:
         raise typer.Exit(1) from None
 
 
-def _bootstrap(settings) -> None:
+def _hold_data_folder(settings, port: int):
+    """One `e4p serve` to a data folder, held by a lock for its life (the kernel lets go of it
+    however the server ends). A second one, on another port (`make run` while an earlier server
+    still ran), emptied tmp/ as it started, under the first one's uploads and their validation."""
+    import fcntl
+
+    f = open(settings.data_dir / "serve.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "another e4p serve"
+        print(f"e4p: {holder} serves the data folder {settings.data_dir} already: use that server (its workers "
+              "are its own), or stop it first, or give this one another E4P_DATA_DIR", file=sys.stderr)
+        raise typer.Exit(1) from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"e4p serve (pid {os.getpid()} on {socket.gethostname()}, port {port})\n")
+    f.flush()
+    return f
+
+
+def _bootstrap(settings, port: int):
+    """Set the data folder up for this server; returns the lock it holds it by."""
     from .auth import bootstrap_admin
     from .db import get_database
     from .storage import BlobStore
 
     _upgrade(settings)
+    held = _hold_data_folder(settings, port)
     db = get_database(settings.db_url)
     with db.write() as s:
         key = bootstrap_admin(s, settings)
@@ -99,6 +123,7 @@ def _bootstrap(settings) -> None:
     cleaned = BlobStore(settings).clean_tmp()
     if cleaned:
         print(f"e4p: removed {cleaned} leftover temporary file(s) of interrupted uploads", flush=True)
+    return held
 
 
 def _check_data_folder(settings, who: str) -> None:
@@ -186,7 +211,7 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     stop = _StopOnSignal()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, stop)
-    _bootstrap(settings)
+    held = _bootstrap(settings, port)  # noqa: F841 (the lock lasts as long as this reference)
     _check_data_folder(settings, "server")
     procs = None
     if workers > 0 and stop.signum is None:

@@ -234,3 +234,26 @@ def test_a_worker_started_away_from_its_servers_database_waits_for_it_and_says_s
         worker.stop(20)
         svc.close()
     assert "Traceback" not in worker.output()
+
+
+def test_a_second_serve_on_a_data_folder_in_use_is_refused_and_leaves_the_first_ones_uploads(tmp_path):
+    """`make run` while an earlier server still served the folder (on another port): it started,
+    and emptied tmp/ under the first one's uploads and their validation."""
+    first = Service(tmp_path / "var").start_server()
+    second = Service(tmp_path / "var")
+    try:
+        in_flight = tmp_path / "var" / "tmp" / "upload-in-flight.part"  # what a one-shot upload streams into
+        in_flight.write_bytes(b"PAR1 half a file")
+        r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(second.port), "--workers", "1"],
+                           env=second.env, cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert (f"e4p: e4p serve (pid {first.server.p.pid} on {socket.gethostname()}, port {first.port}) serves the "
+                f"data folder {tmp_path / 'var'} already") in r.stderr
+        assert "another E4P_DATA_DIR" in r.stderr and "dashboard" not in r.stdout and "workers_started" not in r.stderr
+        assert in_flight.exists() and httpx.get(first.url + "/healthz").status_code == 200
+        first.server.kill()  # however it ends, the folder is free again: the next one cleans up after it
+        second.start_server()
+        assert not in_flight.exists()
+    finally:
+        second.close()
+        first.close()
