@@ -424,7 +424,7 @@ def _run(fn):
         print(f"e4p: {e}", file=sys.stderr)
         raise typer.Exit(1)
     except OSError as e:  # a file to upload that cannot be read (or vanished while it went up)
-        print(f"e4p: {e.strerror or e}: {e.filename}" if e.filename else f"e4p: {e}", file=sys.stderr)
+        print(f"e4p: {e.strerror or e}" + (f": {e.filename}" if e.filename else ""), file=sys.stderr)
         raise typer.Exit(1)
 
 

@@ -16,6 +16,7 @@ speaks HTTP; the method code never imports it.)
 from __future__ import annotations
 
 import base64
+import errno
 import hashlib
 import json
 import logging
@@ -261,7 +262,15 @@ class Client:
             name = name or path.resolve().name  # a folder's own name, not that of the zip it travels in
             if path.is_dir():
                 tmp = Path(tempfile.mkdtemp(prefix="e4p-pack-"))
-                path = pack_folder(path, tmp)
+                try:
+                    path = pack_folder(path, tmp)
+                except OSError as e:
+                    if e.errno != errno.ENOSPC:
+                        raise
+                    # /tmp is often a small tmpfs: the folder's size in RAM is more than it holds
+                    raise OSError(e.errno, f"no room in {tmp.parent} to pack {path.name} into one zip before it goes "
+                                           "up: set TMPDIR to a folder on a disk with room for it, or zip it "
+                                           "there yourself and upload the zip") from None
             if resumable:
                 ds, digest = self._tus_upload(path, project, source, name, task_index, chunk_size, progress,
                                               cache_digest=tmp is None)

@@ -749,6 +749,26 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 0 and re.search(rf"result\.run_id +{run_id}\b", r.stdout), r.stdout
 
 
+def test_a_folder_with_no_room_to_pack_it_says_where_to_make_room(live, tmp_path):
+    # /tmp a small tmpfs (as on many desktops): "No space left on device: /tmp/e4p-pack-…/day1.zip"
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    folder = write_lerobot(gaussian_frames(100, 100, 2, 1.0, 1), tmp_path / "day1")
+    assert sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) > 128 * 1024
+    small = tmp_path / "small"
+    small.mkdir()
+    script = (f"mount -t tmpfs -o size=64k tmpfs {small} || exit 99; "
+              f"exec {sys.executable} -m app.cli upload {folder} --project p --source pt")
+    r = subprocess.run(["unshare", "--mount", "sh", "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT,
+                       env={**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT),
+                            "TMPDIR": str(small)})
+    if r.returncode == 99 or "unshare failed" in r.stderr:
+        pytest.skip(f"no mount namespace with a small tmpfs here: {r.stderr.strip()}")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert f"e4p: no room in {small} to pack day1 into one zip before it goes up: set TMPDIR" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and c.datasets("p") == []
+
+
 def _remember_many(station: int, state_dir: str) -> None:
     c = Client("http://127.0.0.1:9", ADMIN, state_dir=state_dir)
     for j in range(50):
