@@ -211,7 +211,7 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
     stop = _StopOnSignal()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, stop)
-    held = _bootstrap(settings, port)  # noqa: F841 (the lock lasts as long as this reference)
+    held = _bootstrap(settings, port)  # the data folder, until this server has stopped
     _check_data_folder(settings, "server")
     procs = None
     if workers > 0 and stop.signum is None:
@@ -237,6 +237,7 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
                 procs.wait(timeout=40)
             except subprocess.TimeoutExpired:
                 procs.kill()
+        held.close()
     if stop.signum is not None:
         raise SystemExit(128 + stop.signum)
 

@@ -330,7 +330,8 @@ class Client:
     def _resume_urls(self) -> dict:
         return self._state(RESUME_URLS)
 
-    def _remember(self, key: str, url: str | None, name: str = RESUME_URLS) -> None:
+    def _remember(self, key: str, value: str | None, name: str = RESUME_URLS) -> None:
+        """Keep `value` under `key` in the state file `name` (an upload's URL, a file's digest); None forgets it."""
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
             # under a lock: a station's uploads side by side (`e4p upload a & e4p upload b`) each read,
@@ -341,8 +342,8 @@ class Client:
                     fcntl.flock(lock, fcntl.LOCK_EX)
                 state = self._state(name)
                 state.pop(key, None)  # and put back last: the oldest entries are the first dropped
-                if url is not None:
-                    state[key] = url
+                if value is not None:
+                    state[key] = value
                 for old in list(state)[:-MAX_STATE_ENTRIES]:
                     del state[old]
                 tmp = (self.state_dir / name).with_suffix(".tmp")
