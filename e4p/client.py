@@ -21,7 +21,9 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
+import ssl
 import sys
 import tempfile
 import time
@@ -114,6 +116,22 @@ def _file_identity(path: Path) -> str:
     return f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_dev}|{st.st_ino}"
 
 
+def _tls_refusal(e: Exception, base_url: str) -> str | None:
+    """What to do about a TLS handshake that failed, or None where `e` is no TLS failure. It was
+    retried six times (16 s) and said "is e4p serve running there?" of a server that was."""
+    cause = e
+    while cause is not None and not isinstance(cause, ssl.SSLError):
+        cause = cause.__cause__ or cause.__context__
+    if cause is None:
+        return None
+    if isinstance(cause, ssl.SSLCertVerificationError):
+        return (f"{base_url}'s TLS certificate is not trusted on this machine ({cause.verify_message}): give it "
+                "the certificate of the authority that signed it, SSL_CERT_FILE=/path/to/ca.pem")
+    if cause.reason in ("WRONG_VERSION_NUMBER", "RECORD_LAYER_FAILURE", "HTTP_REQUEST", "PACKET_LENGTH_TOO_LONG"):
+        return f"{base_url} does not answer in TLS ({cause.reason}): is its address http:// rather than https://?"
+    return f"the TLS handshake with {base_url} failed: {cause}"
+
+
 def _server_root(url: str) -> str:
     """The server's root URL from what a person types: http:// added when no scheme is given
     (as curl does), and the API's own /api/v1 taken off (a 404 on every call otherwise)."""
@@ -188,6 +206,8 @@ class Client:
             try:
                 r = self.http.request(method, url, **kw)
             except httpx.TransportError as e:
+                if (why := _tls_refusal(e, self.base_url)) is not None:  # no retry mends it
+                    raise E4PError(None, why, method, path) from None
                 last = e
                 continue
             if r.status_code >= 500:
@@ -682,4 +702,8 @@ def _detail(r: httpx.Response):
     try:
         return r.json().get("detail", r.text)
     except (ValueError, AttributeError):
-        return r.text or r.reason_phrase
+        pass
+    # not e4p's answer: a proxy's HTML page ("The plain HTTP request was sent to HTTPS port"), by its title
+    if "html" in r.headers.get("content-type", "") and (m := re.search(r"<title>(.*?)</title>", r.text, re.S | re.I)):
+        return f"{' '.join(m[1].split())} (a page from {r.headers.get('server') or 'something'} in front of e4p)"
+    return r.text or r.reason_phrase

@@ -79,6 +79,11 @@ def test_a_server_not_told_of_its_path_is_named_by_the_client(tmp_path):
             with pytest.raises(E4PError, match=r"served under /e4p and was not told so \(set E4P_ROOT_PATH=/e4p"):
                 c.upload(path, "p", "pt")
         assert list((svc.data_dir / "uploads").glob("*.part")) == []  # the upload it made: removed
+        # the proxy's address without its path: the proxy's own page, by its title (it was the whole HTML)
+        with Client(proxy.url.removesuffix("/e4p"), ADMIN, state_dir=tmp_path / "state") as c:
+            with pytest.raises(E4PError) as e:
+                c.projects()
+        assert e.value.status == 404 and re.search(r": 404 Not Found \(a page from nginx/[\d.]+ in front of e4p\)$", str(e.value)), str(e.value)
     finally:
         proxy.stop()
         svc.close()

@@ -769,6 +769,58 @@ def test_a_folder_with_no_room_to_pack_it_says_where_to_make_room(live, tmp_path
     assert "Traceback" not in r.stderr and c.datasets("p") == []
 
 
+@pytest.fixture
+def tls_server(tmp_path):
+    """A real TLS server with a self-signed certificate (a lab's own CA, or none), answering as e4p does."""
+    import http.server
+    import shutil
+    import ssl
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs openssl to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
+                    "-days", "1", "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"],
+                   check=True, capture_output=True)
+
+    class Answer(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", "2")
+            self.end_headers()
+            self.wfile.write(b"[]")
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Answer)
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(cert, key)
+    server.socket = ctx.wrap_socket(server.socket, server_side=True)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"https://127.0.0.1:{server.server_address[1]}", cert
+    server.shutdown()
+
+
+def test_a_tls_certificate_not_trusted_here_or_no_tls_at_all_is_named_at_once(live, tls_server, tmp_path, monkeypatch):
+    # both were retried six times (16 s), then "is e4p serve running there?" of a server that was
+    svc, _ = live
+    url, cert = tls_server
+    for where, says in ((url, f"{url}'s TLS certificate is not trusted on this machine (self-signed certificate): "
+                              "give it the certificate of the authority that signed it, SSL_CERT_FILE="),
+                        (svc.url.replace("http://", "https://"), "does not answer in TLS (WRONG_VERSION_NUMBER): is "
+                                                                 "its address http:// rather than https://?")):
+        with Client(where, ADMIN, state_dir=tmp_path / "s", backoff=1.0) as c:
+            started = time.monotonic()
+            with pytest.raises(E4PError) as e:
+                c.projects()
+            assert says in str(e.value) and time.monotonic() - started < 1.0  # no backoff: not retried
+    monkeypatch.setenv("SSL_CERT_FILE", str(cert))  # as the message says: then it is reached
+    with Client(url, ADMIN, state_dir=tmp_path / "s") as c:
+        assert c.projects() == []
+
+
 def _remember_many(station: int, state_dir: str) -> None:
     c = Client("http://127.0.0.1:9", ADMIN, state_dir=state_dir)
     for j in range(50):
