@@ -63,7 +63,7 @@ class FlowPolicy(nn.Module):
         """v̂(x_t, c, t): x_t [B,H,d] normalised, context [B,k] raw, t [B]."""
         b = x_t.shape[0]
         ctx = (context - self.ctx_shift) / self.ctx_scale if self.config.context_dim else torch.zeros(b, 1, device=x_t.device)
-        h = torch.cat([x_t.reshape(b, -1), self.context_encoder(ctx), self.time(t)], dim=-1)
+        h = torch.cat([x_t.flatten(1), self.context_encoder(ctx), self.time(t)], dim=-1)  # B = 0 too
         return self.denoiser(h).reshape(x_t.shape)
 
     forward = velocity

@@ -59,6 +59,11 @@ def test_sample_takes_one_context_or_a_batch_and_names_the_width_it_needs():
         p.sample([0.1, float("nan"), 0.0])
     with pytest.raises(ValueError, match="context 1 holds NaN or infinite values"):
         p.sample(np.array([[0.1, 0.2, 0.0], [0.3, np.inf, 0.0]]))
+    # steps=-1 returned the starting noise as the robot's actions; 0 divided by zero
+    for steps in (-1, 0, 2.5, True):
+        with pytest.raises(ValueError, match=f"steps must be a whole number of Euler steps, at least 1.*got {steps}"):
+            p.sample([0.1, 0.2, 0.0], steps=steps)
+    assert p.sample(np.zeros((0, 3))).shape == (0, 4, 2)  # an empty batch: none, not a reshape error
 
 
 def test_probe_runs_on_every_adapter_alike(tmp_path):
