@@ -5,11 +5,12 @@
 
 from __future__ import annotations
 
-import numbers
 
 from typing import Callable
 
 import torch
+
+from .checks import count
 
 Velocity = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -40,9 +41,8 @@ def action_readout(x_t: torch.Tensor, v: torch.Tensor, t: torch.Tensor) -> torch
 def euler_sample(velocity: Velocity, context: torch.Tensor, shape: tuple[int, ...], *, steps: int = 10,
                  generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
     """Integrate dx/dt = v from t = 1 (noise) down to t = 0 with `steps` Euler steps."""
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
-        # steps=0 divided by zero; a negative count returned the starting noise as the actions
-        raise ValueError(f"steps must be a whole number of Euler steps, at least 1 (10 is usual), got {steps!r}")
+    # steps=0 divided by zero; a negative count returned the starting noise as the actions
+    count("steps", steps, 1, "Euler steps")
     x = noise if noise is not None else torch.randn(shape, generator=generator, device=context.device)
     dt = 1.0 / steps
     for k in range(steps):

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .batches import DeviceChunks
+from .checks import count
 from .data import Chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
@@ -120,6 +121,10 @@ def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_
     of `chunks` from other episodes. The four readouts per (chunk, partner map,
     t) go through `velocity` in batches of up to `batch_size`.
     """
+    count("n_flow_times", n_flow_times, 2)  # 0 or 1: a crossing read off a grid of no interval
+    for name, value in (("n_chunks", n_chunks), ("n_partner_maps", n_partner_maps), ("n_bootstrap", n_bootstrap),
+                        ("batch_size", batch_size)):
+        count(name, value)
     report = progress or (lambda f, m: None)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)

@@ -15,6 +15,7 @@ Oquab, 2017).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -22,6 +23,7 @@ import torch
 from torch import nn
 
 from .batches import DeviceChunks
+from .checks import count, within
 from .data import Chunks, Normalizer
 from .flow import interpolate
 from .nn import Diverged, Progress, SinusoidalTime, default_device, mlp
@@ -157,6 +159,14 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                          "both need the same horizon and action dimension")
     if not 0 < sigma < 0.5:
         raise ValueError("sigma must be in (0, 0.5)")
+    # n_flow_times=0 or 1 read t_pm = 1 off a grid of no interval; steps=0 failed in torch's scheduler
+    count("n_flow_times", n_flow_times, 2)
+    for name, value in (("steps", steps), ("n_bootstrap", n_bootstrap), ("n_noise_draws", n_noise_draws),
+                        ("batch_size", batch_size), ("hidden", hidden)):
+        count(name, value)
+    count("max_eval_chunks", max_eval_chunks, 2)
+    within("test_fraction", test_fraction, 0, 1, open_lo=True, open_hi=True)
+    within("lr", lr, 0, math.inf, open_lo=True, open_hi=True)
     report = progress or (lambda f, m: None)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)

@@ -24,6 +24,7 @@ import torch.distributed as dist
 
 from .admission import AdmissionWindows, TimeSampler, source_weights as normalise_weights
 from .batches import DeviceChunks
+from .checks import count, within
 from .data import Chunks, Normalizer
 from .flow import interpolate, target_velocity
 from .nn import Diverged, default_device
@@ -46,10 +47,15 @@ class TrainConfig:
     hist_bins: int = 20
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError("steps and batch_size must be positive")
-        if not 0 <= self.ema_decay < 1:
-            raise ValueError("ema_decay must be in [0, 1)")
+        # checkpoint_every=0 or log_every=0 was a ZeroDivisionError at the first step; lr=0 trained nothing
+        for name in ("steps", "batch_size", "val_every", "checkpoint_every", "log_every", "hist_bins"):
+            count(name, getattr(self, name))
+        count("warmup", self.warmup, 0)
+        within("lr", self.lr, 0, math.inf, open_lo=True, open_hi=True)
+        within("weight_decay", self.weight_decay, 0, math.inf, open_hi=True)
+        within("ema_decay", self.ema_decay, 0, 1, open_hi=True)
+        if self.time_law not in ("uniform", "beta"):
+            raise ValueError(f"time_law must be 'uniform' or 'beta', got {self.time_law!r}")
 
 
 @dataclass

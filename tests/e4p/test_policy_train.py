@@ -177,3 +177,17 @@ def test_sampled_time_ranges_stay_inside_windows():
     lo, hi = res.t_ranges["pm"]
     assert 0.62 <= lo < 0.65 and 0.97 < hi <= 1.0
     assert res.t_ranges["pt"][0] < 0.05
+
+
+@pytest.mark.parametrize("bad,says", [
+    ({"checkpoint_every": 0}, "checkpoint_every must be a whole number, at least 1, got 0"),  # ZeroDivisionError
+    ({"log_every": 0}, "log_every must be a whole number, at least 1, got 0"),  # at the first step
+    ({"lr": 0.0}, r"lr must be a number in \(0, inf\), got 0.0"),  # trained nothing, quietly
+    ({"steps": -1}, "steps must be a whole number, at least 1, got -1"),
+    ({"warmup": -5}, "warmup must be a whole number, at least 0, got -5"),
+    ({"ema_decay": 1.0}, r"ema_decay must be a number in \[0, 1\), got 1.0"),
+    ({"time_law": "gauss"}, "time_law must be 'uniform' or 'beta', got 'gauss'"),
+])
+def test_a_training_config_out_of_range_is_named_by_its_field(bad, says):
+    with pytest.raises(ValueError, match=says):
+        TrainConfig(**bad)

@@ -111,6 +111,16 @@ def test_a_velocity_that_diverged_or_answers_another_shape_is_refused():
         diagnose_tm(lambda x, c, t: vel(x, c, t)[:, 0], chunks, n_chunks=32, n_flow_times=5, n_bootstrap=10)
 
 
+def test_counts_out_of_range_are_named_by_their_parameter():
+    chunks, W = gaussian_task(n_episodes=20)
+    for bad, says in (({"n_flow_times": 1}, "n_flow_times must be a whole number, at least 2, got 1"),
+                      ({"n_chunks": 0}, "n_chunks must be a whole number, at least 1, got 0"),
+                      ({"n_partner_maps": 0}, "n_partner_maps must be a whole number, at least 1, got 0"),
+                      ({"batch_size": 0}, "batch_size must be a whole number, at least 1, got 0")):
+        with pytest.raises(ValueError, match=says):
+            diagnose_tm(optimal_velocity(W), chunks, **{"n_bootstrap": 10, **bad})
+
+
 def test_deltas_measured_elsewhere_must_be_squared_distances():
     t = np.linspace(0, 1, 5)
     ones = np.ones((1, 10, 5))

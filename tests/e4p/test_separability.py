@@ -89,6 +89,18 @@ def test_bad_inputs_are_refused():
         diagnose_pm(a, gaussian_chunks(4, 5, 3, 2, 1.0, seed=0))
     with pytest.raises(ValueError, match="at least 2"):
         diagnose_pm(a, Chunks.from_arrays(np.zeros((5, 2, 2)), episode=np.zeros(5)))
+    # n_flow_times=0 or 1 answered t_pm = 1; steps=0 was torch's "Expected positive integer
+    # total_steps", n_bootstrap=0 numpy's "need at least one array to stack"
+    b = gaussian_chunks(4, 5, 2, 2, 2.0, seed=1)
+    for bad, says in (({"n_flow_times": 1}, "n_flow_times must be a whole number, at least 2, got 1"),
+                      ({"n_flow_times": 0}, "n_flow_times must be a whole number, at least 2, got 0"),
+                      ({"steps": 0}, "steps must be a whole number, at least 1, got 0"),
+                      ({"n_bootstrap": 0}, "n_bootstrap must be a whole number, at least 1, got 0"),
+                      ({"steps": 2.5}, "steps must be a whole number, at least 1, got 2.5"),
+                      ({"test_fraction": 1.0}, r"test_fraction must be a number in \(0, 1\), got 1.0"),
+                      ({"lr": float("nan")}, r"lr must be a number in \(0, inf\), got nan")):
+        with pytest.raises(ValueError, match=says):
+            diagnose_pm(a, b, **bad)
 
 
 def test_pm_on_a_scale_that_overflows_the_classifier_is_refused_with_the_reason():
