@@ -15,6 +15,7 @@ validate and describe a dataset far larger than memory; `read_frames` keeps them
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -27,6 +28,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..checks import count
 from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
 from .chunks import Frames, first_nonfinite_row, run_bounds
 from .errors import DatasetError, Stopped
@@ -595,6 +597,10 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     each batch; when it says True the scan raises `Stopped` (an upload whose hash,
     computed beside the scan, shows it a duplicate).
     """
+    count("horizon", horizon, 1, "frames")  # 2.5 was taken
+    for name, value in (("task_index", task_index), ("default_task_index", default_task_index)):
+        if value is not None:
+            count(name, value, 0)  # -1 went into every context as the task
     v = _Validator(keys)
     act_stats = ctx_stats = None
     kept: list[Batch] = []
@@ -653,12 +659,17 @@ def read_frames(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, **kw
     return scan(path, keys, horizon=horizon, collect=True, **kw)[1]
 
 
-def read_chunks(paths: Sequence[str | Path], keys: Keys, horizon: int, *,
+def read_chunks(paths: str | Path | Sequence[str | Path], keys: Keys, horizon: int, *,
                 task_index: Sequence[int | None] | None = None, **kw):
-    """Chunks of several datasets of one source, episode ids kept distinct across them;
-    `task_index[i]`, when not None, is the task `paths[i]` shows (`open_batches`)."""
+    """Chunks of several datasets of one source (or of one, given its path alone), episode ids kept
+    distinct across them; `task_index[i]`, when not None, is the task `paths[i]` shows (`open_batches`)."""
     from .chunks import make_chunks
 
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]  # one dataset: a string's characters were read as paths, "/" first
+    paths = list(paths)
+    if not paths:
+        raise ValueError("read_chunks needs the path of at least one dataset")
     tasks = list(task_index) if task_index is not None else [None] * len(paths)
     if len(tasks) != len(paths):
         raise ValueError(f"{len(paths)} paths but {len(tasks)} task indices")

@@ -573,6 +573,15 @@ def test_chunks_of_several_datasets_are_each_ones_chunks_with_distinct_episodes(
     for name in ("actions", "context", "episode", "mask"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     assert list(np.unique(got.episode)) == [0, 1, 2, 3, 4]
+    # one dataset by its path alone: its characters were read as paths, "/" first ("not a LeRobot
+    # dataset folder; it holds ['bin', 'boot', ...]")
+    for one in (str(paths[1]), paths[1]):
+        np.testing.assert_array_equal(read_chunks(one, Keys(), 4).actions, make_chunks(parts[1], 4).actions)
+    for bad, says in ((dict(paths=[]), "needs the path of at least one dataset"),
+                      (dict(horizon=2.5), "horizon must be a whole number of frames, at least 1, got 2.5"),
+                      (dict(task_index=[-1]), "task_index must be a whole number, at least 0, got -1")):
+        with pytest.raises(ValueError, match=says):
+            read_chunks(**{"paths": paths[:1], "keys": Keys(), "horizon": 4, **bad})
 
 
 @pytest.mark.parametrize("mode", ["meanstd", "quantile"])
