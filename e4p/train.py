@@ -115,7 +115,13 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
         raise ValueError(f"sources disagree on context width: {ctx_dims}")
     sampler = TimeSampler(windows, names, config.time_law)
     pi = normalise_weights({s: len(sources[s]) for s in names}, source_weights)
-    lw = {s: float((loss_weights or {}).get(s, 1.0)) for s in names}
+    # named as source_weights are: a source without data, or a negative weight (gradient ascent on
+    # that source's loss, to divergence), was taken as given
+    unknown = sorted(set(loss_weights or {}) - set(names))
+    if unknown:
+        raise ValueError(f"loss weights name sources without data: {unknown}")
+    lw = {s: within(f"loss weight of {s!r}", (loss_weights or {}).get(s, 1.0), 0, math.inf, open_hi=True)
+          for s in names}
     rank, world = _rank_world()
     dev = default_device(device)
 

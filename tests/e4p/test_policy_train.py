@@ -13,7 +13,7 @@ from e4p.policy import FlowPolicy, PolicyConfig, callable_velocity, export_veloc
 from e4p.reliance import diagnose_tm
 from e4p.train import Diverged, TrainConfig, action_error, train_policy
 
-from ..helpers import ROOT, free_port
+from ..helpers import ROOT, free_port, gaussian_chunks
 from .ddp_train import task
 
 
@@ -191,3 +191,14 @@ def test_sampled_time_ranges_stay_inside_windows():
 def test_a_training_config_out_of_range_is_named_by_its_field(bad, says):
     with pytest.raises(ValueError, match=says):
         TrainConfig(**bad)
+
+
+def test_loss_weights_are_checked_as_source_weights_are():
+    # a negative weight was taken as given: gradient ascent on that source's loss
+    pt = gaussian_chunks(10, 5, 4, 2, 0.5, seed=1)
+    for weights, says in (({"pt": -1}, r"loss weight of 'pt' must be a number in \[0, inf\), got -1"),
+                          ({"pt": float("nan")}, "loss weight of 'pt' must be a number"),
+                          ({"pm": 0.5}, r"loss weights name sources without data: \['pm'\]")):
+        with pytest.raises(ValueError, match=says):
+            train_policy({"pt": pt}, AdmissionWindows.native(["pt"]), config=TrainConfig(steps=2),
+                         loss_weights=weights)
