@@ -772,7 +772,7 @@ def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: U
 
 @runs_cli.command("checkpoint")
 def runs_checkpoint(run_id: int, out: Annotated[Optional[Path], typer.Option(
-                        "--out", help="where to write it (default run-<id>.safetensors here)")] = None,
+                        "--out", help="the file to write, or a folder for run-<id>.safetensors (default: here)")] = None,
                     url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Download a run's policy (safetensors), checked against the server's SHA-256."""
     dest = out or Path(f"run-{run_id}.safetensors")

@@ -683,15 +683,22 @@ class Client:
             after = page["next_after_step"]
 
     def checkpoint(self, run_id: int, dest: str | Path) -> Path:
-        """Download a run's policy weights, checking them against the server's SHA-256."""
+        """Download a run's policy weights, checking them against the server's SHA-256; `dest` is
+        the file, or a folder to put run-<id>.safetensors in."""
         dest = Path(dest)
+        if dest.is_dir():  # was "Is a directory: out.part", with the whole download left in out.part
+            dest = dest / f"run-{run_id}.safetensors"
         r = self.request("GET", f"/runs/{run_id}/checkpoint")
         want = r.headers["X-Checkpoint-SHA256"]
         if hashlib.sha256(r.content).hexdigest() != want:
             raise E4PError(None, f"checkpoint of run {run_id} arrived corrupted (sha256 mismatch)", "GET", "checkpoint")
         tmp = dest.with_name(dest.name + ".part")
-        tmp.write_bytes(r.content)
-        os.replace(tmp, dest)
+        try:
+            tmp.write_bytes(r.content)
+            os.replace(tmp, dest)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # nothing half-written left beside where it was to go
+            raise
         return dest
 
     def compare(self, project: str, run_ids: list[int]) -> dict:

@@ -723,6 +723,14 @@ def test_station_cli(live, tmp_path):
     assert policy.sample(np.zeros((3, 2)), seed=0).shape == (3, 2, 2)
     r = _cli(svc, "runs", "checkpoint", "999")
     assert r.returncode == 1 and "no run with id 999" in r.stderr and not (ROOT / "run-999.safetensors").exists()
+    # a folder given: the file goes in it ("Is a directory: policies.part", the download left in policies.part)
+    (tmp_path / "policies").mkdir()
+    r = _cli(svc, "runs", "checkpoint", str(run_id), "--out", str(tmp_path / "policies"))
+    assert r.returncode == 0 and f"run-{run_id}.safetensors" in r.stdout, r.stderr
+    assert FlowPolicy.load(tmp_path / "policies" / f"run-{run_id}.safetensors").config.horizon == 2
+    r = _cli(svc, "runs", "checkpoint", str(run_id), "--out", str(tmp_path / "no-such-folder" / "p.safetensors"))
+    assert r.returncode == 1 and "No such file or directory" in r.stderr
+    assert not (tmp_path / "policies.part").exists() and not list(tmp_path.glob("**/*.part"))
     pt_id = c.datasets("p", source="pt")[0]["id"]
     r = _cli(svc, "evaluate", "p", str(run_id), "--datasets", str(pt_id), "-p", "n_chunks=64", "-p", "seed=3",
              "--wait", "--json")
