@@ -79,6 +79,17 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
+def _rank_device(device, rank: int) -> torch.device:
+    """This process's device. Under torchrun on GPUs each rank takes its own (LOCAL_RANK) and makes
+    it current, as NCCL needs: "cuda" alone put every rank on cuda:0, where NCCL refuses two ranks
+    ("Duplicate GPU detected") and the other GPUs sat idle."""
+    dev = default_device(device)
+    if dev.type == "cuda" and dev.index is None and _rank_world()[1] > 1:
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count())
+        torch.cuda.set_device(dev)
+    return dev
+
+
 def _mean_over_ranks(x: torch.Tensor) -> torch.Tensor:
     _, world = _rank_world()
     if world > 1:
@@ -123,7 +134,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
     lw = {s: within(f"loss weight of {s!r}", (loss_weights or {}).get(s, 1.0), 0, math.inf, open_hi=True)
           for s in names}
     rank, world = _rank_world()
-    dev = default_device(device)
+    dev = _rank_device(device, rank)
 
     pt = sources["pt"]
     norm = Normalizer.fit(pt.frames, weights=pt.step_counts())

@@ -169,6 +169,19 @@ def test_torchrun_two_cpu_processes_match_one(tmp_path):
     assert abs(np.log(two[-5:].mean() / one[-5:].mean())) < 0.3
     # both ranks' samples are counted: the global batch matches one process
     assert sum(map(sum, two_run["hist"].values())) == 300 * 128
+    assert two_run["devices"] == ["cpu", "cpu"]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or torch.cuda.device_count() < 2, reason="needs two CUDA devices")
+def test_torchrun_on_two_gpus_trains_each_rank_on_its_own(tmp_path):
+    # "cuda" alone put both ranks on cuda:0, which NCCL refuses ("Duplicate GPU detected")
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CUDA_VISIBLE_DEVICES": "0,1"}
+    ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          str(free_port()), str(ROOT / "tests/e4p/ddp_train.py"), str(tmp_path / "two.json"), "nccl"],
+                         env=env, timeout=300, capture_output=True, text=True)
+    assert ddp.returncode == 0, ddp.stdout[-2000:] + ddp.stderr[-4000:]
+    run = json.load(open(tmp_path / "two.json"))
+    assert run["devices"] == ["cuda:0", "cuda:1"] and sum(map(sum, run["hist"].values())) == 300 * 128
 
 
 def test_sampled_time_ranges_stay_inside_windows():
