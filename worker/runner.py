@@ -215,10 +215,36 @@ def stop_on_signals(stop: threading.Event) -> None:
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
-def _child(index: int, worker_id: str, threads: int, supervisor: int) -> None:
+def visible_gpus() -> list[str]:
+    """This host's GPUs as CUDA numbers them, without loading CUDA (the supervisor never imports
+    torch): CUDA_VISIBLE_DEVICES where it is set, else one per GPU the NVIDIA driver lists."""
+    if (given := os.environ.get("CUDA_VISIBLE_DEVICES")) is not None:
+        return [d.strip() for d in given.split(",") if d.strip()]
+    try:
+        return [str(i) for i in range(len(os.listdir("/proc/driver/nvidia/gpus")))]
+    except OSError:  # no NVIDIA driver: no GPU
+        return []
+
+
+def gpu_share(index: int, concurrency: int, gpus: list[str]) -> list[str]:
+    """The GPUs job process `index` of `concurrency` is given. Each job took "cuda", device 0: on an
+    8-GPU host `--concurrency 4` ran every job on the first GPU and left seven idle. Now each process
+    gets its own share (whole GPUs, so that a torchrun job's ranks each have one), or, with fewer GPUs
+    than processes, one in turn; a lone process keeps them all."""
+    if concurrency <= 1 or not gpus:
+        return gpus
+    if len(gpus) >= concurrency:
+        per = len(gpus) // concurrency
+        return gpus[index * per:(index + 1) * per]
+    return [gpus[index % len(gpus)]]
+
+
+def _child(index: int, worker_id: str, threads: int, supervisor: int, gpus: list[str] | None = None) -> None:
     # before anything imports torch (handlers load on first use): OpenMP sizes its pool once
     for var in THREAD_VARS:
         os.environ[var] = str(threads)
+    if gpus is not None:  # and CUDA reads which devices it may see once, when it starts
+        os.environ["CUDA_VISIBLE_DEVICES"] = ",".join(gpus)
     settings = get_settings()
     logging.basicConfig(level=settings.log_level, format="%(message)s")
     # below the API's priority: a training job must not make station polls wait for a core
@@ -247,16 +273,16 @@ class _Slot:
     # a process that dies this soon after starting is crash-looping: back off
     QUICK_S, MAX_BACKOFF_S = 10.0, 60.0
 
-    def __init__(self, ctx, index: int, threads: int):
-        self.ctx, self.index, self.threads = ctx, index, threads
+    def __init__(self, ctx, index: int, threads: int, gpus: list[str] | None = None):
+        self.ctx, self.index, self.threads, self.gpus = ctx, index, threads, gpus
         self.quick_deaths = 0
         self.restart_at: float | None = None
         self.start()
 
     def start(self) -> None:
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}.{self.index}:{uuid.uuid4().hex[:6]}"
-        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id, self.threads, os.getpid()),
-                                     name=f"e4p-worker-{self.index}")
+        self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id, self.threads, os.getpid(),
+                                                          self.gpus), name=f"e4p-worker-{self.index}")
         self.proc.start()
         self.started, self.restart_at = time.monotonic(), None
 
@@ -294,10 +320,12 @@ def run_workers(concurrency: int = 1) -> None:
     stopping = threading.Event()
     stop_on_signals(stopping)
     threads = job_threads(settings.job_threads, concurrency)
-    slots = [_Slot(ctx, i, threads) for i in range(concurrency)]
+    gpus = visible_gpus()
+    shares = [gpu_share(i, concurrency, gpus) if gpus and concurrency > 1 else None for i in range(concurrency)]
+    slots = [_Slot(ctx, i, threads, shares[i]) for i in range(concurrency)]
     log.info(json.dumps({"event": "workers_started", "concurrency": concurrency,
                          "pids": [s.proc.pid for s in slots], "threads_per_job": threads, "nice": settings.worker_nice,
-                         "session_autogroup_nice": autogroup}))
+                         "session_autogroup_nice": autogroup, **({"gpus_per_job": shares} if gpus else {})}))
     while not stopping.wait(0.5):
         for slot in slots:
             if slot.proc.is_alive():

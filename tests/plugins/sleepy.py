@@ -34,7 +34,8 @@ def threads(ctx) -> dict:
 
     import torch
 
-    return {"torch": torch.get_num_threads(), "omp": os.environ.get("OMP_NUM_THREADS")}
+    return {"torch": torch.get_num_threads(), "omp": os.environ.get("OMP_NUM_THREADS"),
+            "gpus": os.environ.get("CUDA_VISIBLE_DEVICES")}
 
 
 register(JobKind("threads", "tests.plugins.sleepy:threads", lambda session, project, params: {}))

@@ -445,7 +445,8 @@ def test_each_job_process_gets_its_share_of_the_cores(service):
     cpus = len(os.sched_getaffinity(0))
     with service.client() as c:
         _project(c)
-        env = {k: v for k, v in service.env.items() if k not in ("OMP_NUM_THREADS", "E4P_JOB_THREADS")}
+        env = {k: v for k, v in service.env.items()
+               if k not in ("OMP_NUM_THREADS", "E4P_JOB_THREADS", "CUDA_VISIBLE_DEVICES")}
         for concurrency, extra, want in ((2, {}, max(1, cpus // 2)),
                                          (1, {"OMP_NUM_THREADS": "2"}, 2),  # an explicit OpenMP setting is kept
                                          (1, {"OMP_NUM_THREADS": "2", "E4P_JOB_THREADS": "1"}, 1)):
@@ -454,8 +455,35 @@ def test_each_job_process_gets_its_share_of_the_cores(service):
             try:
                 r = c.post("/projects/p/jobs", json={"kind": "threads", "params": {}})
                 job = wait_job(c, r.json()["id"], timeout=60)
-                assert job["result"] == {"torch": min(want, cpus), "omp": str(want)}, (extra, job)  # torch caps at the CPUs
+                assert job["result"]["torch"] == min(want, cpus) and job["result"]["omp"] == str(want), (extra, job)
                 assert w.events("workers_started")[0]["threads_per_job"] == want
+            finally:
+                w.stop(20)
+
+
+def test_each_job_process_gets_its_own_gpus(service):
+    """Every job took "cuda", device 0: `e4p worker --concurrency 4` on an 8-GPU host ran all four on
+    the first GPU. The GPUs here are the ones CUDA_VISIBLE_DEVICES names, as on a host that has them
+    (this machine has none; the split is the same)."""
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        for concurrency, visible, want, shares in (
+                (2, "0,1,2,3", {"0,1", "2,3"}, [["0", "1"], ["2", "3"]]),
+                (3, "4,5", {"4", "5"}, [["4"], ["5"], ["4"]]),  # fewer GPUs than processes: one each, in turn
+                (1, "0,1,2,3", {"0,1,2,3"}, [None])):  # a lone process keeps them all
+            w = Proc(["worker", "--concurrency", str(concurrency)], {**service.env, "CUDA_VISIBLE_DEVICES": visible},
+                     service.data_dir.parent / f"gpus-{concurrency}.log").start()
+            try:
+                seen = set()
+                for _ in range(4 * concurrency):  # jobs side by side, so that every process takes some
+                    ids = [c.post("/projects/p/jobs", json={"kind": "threads", "params": {}}).json()["id"]
+                           for _ in range(concurrency)]
+                    seen |= {wait_job(c, i, timeout=60)["result"]["gpus"] for i in ids}
+                    if seen >= want:
+                        break
+                assert seen == want, (concurrency, visible, seen)
+                assert w.events("workers_started")[0]["gpus_per_job"] == shares
             finally:
                 w.stop(20)
 
