@@ -79,14 +79,20 @@ def _rank_world() -> tuple[int, int]:
     return 0, 1
 
 
-def _rank_device(device, rank: int) -> torch.device:
-    """This process's device. Under torchrun on GPUs each rank takes its own (LOCAL_RANK) and makes
-    it current, as NCCL needs: "cuda" alone put every rank on cuda:0, where NCCL refuses two ranks
+def local_gpu(rank: int = 0) -> torch.device:
+    """A data-parallel rank's own GPU (LOCAL_RANK, else `rank`), made current, as NCCL needs before
+    its process group starts: "cuda" alone put every rank on cuda:0, where NCCL refuses two ranks
     ("Duplicate GPU detected") and the other GPUs sat idle."""
+    dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count())
+    torch.cuda.set_device(dev)
+    return dev
+
+
+def _rank_device(device, rank: int) -> torch.device:
+    """This process's device: under torchrun on GPUs, its rank's own."""
     dev = default_device(device)
     if dev.type == "cuda" and dev.index is None and _rank_world()[1] > 1:
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count())
-        torch.cuda.set_device(dev)
+        dev = local_gpu(rank)
     return dev
 
 

@@ -17,14 +17,16 @@ import sys
 import torch
 import torch.distributed as dist
 
+from e4p.train import local_gpu
+
 from .processes import gone
 from .training import execute, summary, write_json
 
 
 def main(spec_path: str) -> None:
     spec = json.load(open(spec_path))
-    if torch.cuda.is_available():  # this rank's GPU, current before NCCL starts (e4p.train._rank_device)
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)) % torch.cuda.device_count())
+    if torch.cuda.is_available():
+        local_gpu()  # this rank's own, current before NCCL starts
     dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     rank = dist.get_rank()
     events = open(spec["events"], "a") if rank == 0 else None
