@@ -217,9 +217,16 @@ THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 def visible_gpus() -> list[str]:
     """This host's GPUs as CUDA numbers them, without loading CUDA (the supervisor never imports
-    torch): CUDA_VISIBLE_DEVICES where it is set, else one per GPU the NVIDIA driver lists."""
+    torch): CUDA_VISIBLE_DEVICES where it is set; in a container given some GPUs (docker --gpus,
+    a Kubernetes GPU limit: NVIDIA_VISIBLE_DEVICES), as many as it was given, numbered from 0;
+    else one per GPU the NVIDIA driver lists."""
     if (given := os.environ.get("CUDA_VISIBLE_DEVICES")) is not None:
         return [d.strip() for d in given.split(",") if d.strip()]
+    granted = os.environ.get("NVIDIA_VISIBLE_DEVICES", "all").strip()
+    if granted in ("none", "void", ""):
+        return []
+    if granted != "all":
+        return [str(i) for i in range(len([d for d in granted.split(",") if d.strip()]))]
     try:
         return [str(i) for i in range(len(os.listdir("/proc/driver/nvidia/gpus")))]
     except OSError:  # no NVIDIA driver: no GPU

@@ -468,12 +468,16 @@ def test_each_job_process_gets_its_own_gpus(service):
     service.start_server(workers=0)
     with service.client() as c:
         _project(c)
-        for concurrency, visible, want, shares in (
-                (2, "0,1,2,3", {"0,1", "2,3"}, [["0", "1"], ["2", "3"]]),
-                (3, "4,5", {"4", "5"}, [["4"], ["5"], ["4"]]),  # fewer GPUs than processes: one each, in turn
-                (1, "0,1,2,3", {"0,1,2,3"}, [None])):  # a lone process keeps them all
-            w = Proc(["worker", "--concurrency", str(concurrency)], {**service.env, "CUDA_VISIBLE_DEVICES": visible},
-                     service.data_dir.parent / f"gpus-{concurrency}.log").start()
+        bare = {k: v for k, v in service.env.items() if k not in ("CUDA_VISIBLE_DEVICES", "NVIDIA_VISIBLE_DEVICES")}
+        for n, (concurrency, visible, want, shares) in enumerate((
+                (2, {"CUDA_VISIBLE_DEVICES": "0,1,2,3"}, {"0,1", "2,3"}, [["0", "1"], ["2", "3"]]),
+                # fewer GPUs than processes: one each, in turn
+                (3, {"CUDA_VISIBLE_DEVICES": "4,5"}, {"4", "5"}, [["4"], ["5"], ["4"]]),
+                # a container given two of the host's GPUs (docker --gpus '"device=2,3"'): CUDA numbers them 0, 1
+                (2, {"NVIDIA_VISIBLE_DEVICES": "GPU-5f1c,GPU-9a2e"}, {"0", "1"}, [["0"], ["1"]]),
+                (1, {"CUDA_VISIBLE_DEVICES": "0,1,2,3"}, {"0,1,2,3"}, [None]))):  # a lone process keeps them all
+            w = Proc(["worker", "--concurrency", str(concurrency)], {**bare, **visible},
+                     service.data_dir.parent / f"gpus-{n}.log").start()
             try:
                 seen = set()
                 for _ in range(4 * concurrency):  # jobs side by side, so that every process takes some
@@ -532,7 +536,7 @@ def test_a_containers_cpu_limit_sizes_each_jobs_threads(service, tmp_path):
             with service.client() as c:
                 _project(c)
                 job = wait_job(c, c.post("/projects/p/jobs", json={"kind": "threads", "params": {}}).json()["id"], 60)
-                assert job["result"] == {"torch": 1, "omp": "1"}, (job, log.read_text())
+                assert (job["result"]["torch"], job["result"]["omp"]) == (1, "1"), (job, log.read_text())
         finally:
             os.killpg(p.pid, signal.SIGTERM)
             p.wait(30)
