@@ -20,6 +20,7 @@ import torch
 from .flow import beta_cdf, beta_cdf_inv
 
 SOURCES = ("pt", "pm", "tm")
+TIME_LAWS = ("uniform", "beta")  # TimeSampler's `law`: the paper's, and openpi's and LeRobot's
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,7 @@ class TimeSampler:
     """
 
     def __init__(self, windows: AdmissionWindows, sources: Sequence[str], law: str = "uniform"):
-        if law not in ("uniform", "beta"):
+        if law not in TIME_LAWS:
             raise ValueError("law must be 'uniform' or 'beta'")
         missing = [s for s in sources if s not in windows.windows]
         if missing:

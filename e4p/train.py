@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from .admission import AdmissionWindows, TimeSampler, source_weights as normalise_weights
+from .admission import TIME_LAWS, AdmissionWindows, TimeSampler, source_weights as normalise_weights
 from .batches import DeviceChunks
 from .checks import count, within
 from .data import Chunks, Normalizer
@@ -54,7 +54,7 @@ class TrainConfig:
         within("lr", self.lr, 0, math.inf, open_lo=True, open_hi=True)
         within("weight_decay", self.weight_decay, 0, math.inf, open_hi=True)
         within("ema_decay", self.ema_decay, 0, 1, open_hi=True)
-        if self.time_law not in ("uniform", "beta"):
+        if self.time_law not in TIME_LAWS:
             raise ValueError(f"time_law must be 'uniform' or 'beta', got {self.time_law!r}")
 
 

@@ -147,13 +147,13 @@ def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
 
 def validate_train(session, project, params: dict) -> dict:
     from app.boundaries import current
-    from e4p.admission import AdmissionWindows
+    from e4p.admission import TIME_LAWS, AdmissionWindows
 
     _only(params, {"datasets", "sources", "admission", "source_weights", "loss_weights", "steps", "batch_size", "lr",
                    "seed", "nproc", "time_law", "val_fraction", "checkpoint_every", "log_every"}, "train")
     # first: `steps=-5` was answered "no t_pm yet: queue diagnose_pm", and refused only once it had run
     time_law = params.get("time_law", "uniform")
-    if time_law not in ("uniform", "beta"):
+    if time_law not in TIME_LAWS:
         raise ParamError("params.time_law must be 'uniform' or 'beta'")
     plain = {"steps": _int(params, "steps", 2000, 1, 10_000_000),
              "batch_size": _int(params, "batch_size", 256, 2, 65536),

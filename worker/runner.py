@@ -233,13 +233,14 @@ def visible_gpus() -> list[str]:
         return []
 
 
-def gpu_share(index: int, concurrency: int, gpus: list[str]) -> list[str]:
+def gpu_share(index: int, concurrency: int, gpus: list[str]) -> list[str] | None:
     """The GPUs job process `index` of `concurrency` is given. Each job took "cuda", device 0: on an
     8-GPU host `--concurrency 4` ran every job on the first GPU and left seven idle. Now each process
     gets its own share (whole GPUs, so that a torchrun job's ranks each have one), or, with fewer GPUs
-    than processes, one in turn; a lone process keeps them all."""
+    than processes, one in turn. None for a lone process, or where there is no GPU: it keeps what
+    it was started with."""
     if concurrency <= 1 or not gpus:
-        return gpus
+        return None
     if len(gpus) >= concurrency:
         per = len(gpus) // concurrency
         return gpus[index * per:(index + 1) * per]
@@ -328,7 +329,7 @@ def run_workers(concurrency: int = 1) -> None:
     stop_on_signals(stopping)
     threads = job_threads(settings.job_threads, concurrency)
     gpus = visible_gpus()
-    shares = [gpu_share(i, concurrency, gpus) if gpus and concurrency > 1 else None for i in range(concurrency)]
+    shares = [gpu_share(i, concurrency, gpus) for i in range(concurrency)]
     slots = [_Slot(ctx, i, threads, shares[i]) for i in range(concurrency)]
     log.info(json.dumps({"event": "workers_started", "concurrency": concurrency,
                          "pids": [s.proc.pid for s in slots], "threads_per_job": threads, "nice": settings.worker_nice,
