@@ -90,11 +90,26 @@ def _finishing(settings, upload_id: str) -> Path:
     return settings.tmp_dir / f"tus-{upload_id}.part"
 
 
+# The uploads this server is finishing (validating, storing, recording), from the moment their part
+# leaves uploads/ until their row says finished or failed. The file in tmp/ did not mark it to the end:
+# ingest consumes it before the row is written, and in that gap the sweep took the upload for one whose
+# bytes were lost and expired it by its creation time (the dataset stored, its upload gone: the client's
+# GET after the 204 was a 404), and GET said "open" at offset 0 (a client that lost the answer sent it all
+# again). One server to a data folder (`e4p serve` holds it), so this process's word, with the file, is
+# the whole truth.
+_FINISHING: set[str] = set()
+
+
+def _being_finished(settings, upload_id: str) -> bool:
+    """Whether the upload's bytes are all in and being validated and recorded."""
+    return upload_id in _FINISHING or _finishing(settings, upload_id).exists()
+
+
 def _offset(settings, up: Upload) -> int:
     """The upload's offset: the size of its part file (what was fsynced), or all of it once
     complete. With neither file (a crash while it was validated) it starts again from 0."""
     part = upload_part(settings, up.id)
-    if up.status == "finished" or _finishing(settings, up.id).exists():
+    if up.status == "finished" or _being_finished(settings, up.id):
         return up.length
     return part.stat().st_size if part.exists() else 0
 
@@ -121,7 +136,7 @@ def _expires_at(settings, up: Upload) -> datetime | None:
 
 def _expired(settings, up: Upload) -> bool:
     at = _expires_at(settings, up)
-    return at is not None and at <= utcnow() and not _finishing(settings, up.id).exists()
+    return at is not None and at <= utcnow() and not _being_finished(settings, up.id)
 
 
 def _http_date(at: datetime) -> str:
@@ -239,7 +254,7 @@ def read_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDe
             dataset = dataset_out(ds, proj.name) if ds is not None else None
     return {"id": up.id, "project": proj.name, "source": up.source, "name": up.name, "filename": up.filename,
             "task_index": up.task_index, "length": up.length, "offset": _offset(settings, up),
-            "status": "validating" if up.status == "open" and _finishing(settings, up.id).exists() else up.status,
+            "status": "validating" if up.status == "open" and _being_finished(settings, up.id) else up.status,
             "dataset_id": up.dataset_id, "dataset": dataset,
             "expires_at": expires.isoformat() + "Z" if expires else None, "error": up.error}
 
@@ -276,7 +291,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         raise HTTPException(409, f"upload {upload_id} is already {up.status}")
     if not whole_number(upload_offset):
         raise HTTPException(400, "Upload-Offset header must be the byte offset this chunk starts at")
-    if _finishing(settings, upload_id).exists():
+    if _being_finished(settings, upload_id):
         raise HTTPException(409, f"upload {upload_id} is complete and being validated; GET /api/v1/uploads/"
                                  f"{upload_id} for its status", headers=_tus_headers(Upload_Offset=up.length))
     checksum = _parse_checksum(upload_checksum)
@@ -327,21 +342,25 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
 async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -> Response:
     # move out of uploads/ first: ingest consumes its temp file whatever the outcome
     temp = _finishing(settings, up.id)
-    os.replace(part, temp)
+    _FINISHING.add(up.id)
     try:
-        # its SHA-256 computed beside the validating read (Hashing), not before it
-        res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, Hashing(temp), up.length,
-                                      key_id, on_created=on_dataset_created, label=up.filename,
-                                      task_index=up.task_index)
-    except DatasetError as e:
+        os.replace(part, temp)
+        try:
+            # its SHA-256 computed beside the validating read (Hashing), not before it
+            res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, Hashing(temp),
+                                          up.length, key_id, on_created=on_dataset_created, label=up.filename,
+                                          task_index=up.task_index)
+        except DatasetError as e:
+            with db.write() as s:
+                if (row := s.get(Upload, up.id)) is not None:  # gone with its project, if that was deleted
+                    row.status, row.error = "failed", e.to_dict()
+            raise dataset_error(e) from None
         with db.write() as s:
-            if (row := s.get(Upload, up.id)) is not None:  # gone with its project, if that was deleted
-                row.status, row.error = "failed", e.to_dict()
-        raise dataset_error(e) from None
-    with db.write() as s:
-        if (row := s.get(Upload, up.id)) is not None:
-            row.status, row.dataset_id = "finished", res.dataset.id
-    return Response(status_code=204, headers=_tus_headers(Upload_Offset=up.length, E4P_Dataset_Id=res.dataset.id))
+            if (row := s.get(Upload, up.id)) is not None:
+                row.status, row.dataset_id = "finished", res.dataset.id
+        return Response(status_code=204, headers=_tus_headers(Upload_Offset=up.length, E4P_Dataset_Id=res.dataset.id))
+    finally:
+        _FINISHING.discard(up.id)  # the row says what became of it by now
 
 
 @router.delete("/{upload_id}", status_code=204)
