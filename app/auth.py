@@ -1,7 +1,9 @@
 """API keys: random, shown once, stored as SHA-256 hashes, with scopes and project limits.
 
 Scopes: `read` (every GET in its projects), `upload` (datasets and uploads in
-its projects), `admin` (keys, projects, jobs; implies the others).
+its projects), `admin` (keys, projects, jobs; implies the others). An admin key
+limited to projects is their lead's: it manages only keys limited to (some of)
+them, and what spans the server (another project, the workers) is not its own.
 """
 
 from __future__ import annotations
@@ -28,7 +30,11 @@ def create_key(session: Session, name: str, scopes: list[str], projects: list[st
     bad = [s for s in scopes if s not in SCOPES]
     if bad or not scopes:
         raise ValueError(f"scopes must be a non-empty subset of {list(SCOPES)}, got {scopes}")
-    if projects:
+    scopes = list(dict.fromkeys(scopes))
+    if projects is not None:
+        if not projects:  # a key that may see no project can do nothing: a list emptied by mistake
+            raise ValueError("projects must name at least one project; leave it out for a key on every project")
+        projects = list(dict.fromkeys(projects))
         # a misspelt project made a key that could do nothing, and said nothing
         have = set(session.scalars(select(Project.name)))
         if missing := [p for p in projects if p not in have]:
@@ -61,6 +67,11 @@ class Principal:
 
     def sees(self, project: str) -> bool:
         return self.projects is None or project in self.projects
+
+    def manages(self, projects: list[str] | None) -> bool:
+        """Whether this key may make, list or revoke a key limited to `projects` (None: every
+        project): a key limited to projects hands out, and takes back, no more than they."""
+        return self.projects is None or (projects is not None and set(projects) <= set(self.projects))
 
 
 def lookup(session: Session, key: str) -> Principal | None:

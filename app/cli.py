@@ -325,8 +325,9 @@ def keys_create(name: Annotated[str, typer.Option()],
 
     with _db().write() as s:
         try:
+            # --projects "$EMPTY" is a list emptied by mistake, refused by create_key, not a key on every project
             key, row = create_key(s, name, [x.strip() for x in scopes.split(",")],
-                                  [p.strip() for p in projects.split(",") if p.strip()] if projects else None)
+                                  [p.strip() for p in projects.split(",") if p.strip()] if projects is not None else None)
         except ValueError as e:  # a misspelt scope or project: nothing created
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None

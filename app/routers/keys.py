@@ -18,6 +18,9 @@ router = APIRouter(prefix="/keys", tags=["keys"])
 def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: IdempotencyKey = None) -> dict:
     """Create a key; the response is the only time its secret is shown."""
     require(key, "admin")
+    if not key.manages(body.projects):  # else a project's lead could make itself a key on every project
+        raise HTTPException(403, f"this key ({key.name!r}) is limited to projects {list(key.projects)}: the keys "
+                                 "it makes must be limited to them too (give projects, some of those)")
     asked = fingerprint(body.model_dump())
     if (replayed := replay(db, key.key_id, idempotency_key, "POST /keys", request=asked)) is not None:
         return replayed
@@ -38,15 +41,19 @@ def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: Idempo
 @router.get("", response_model=list[KeyOut])
 def list_keys(key: CurrentKey, session: ReadSession) -> list[ApiKey]:
     require(key, "admin")
-    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
+    return [k for k in session.scalars(select(ApiKey).order_by(ApiKey.id)) if key.manages(k.projects)]
 
 
 @router.post("/{key_id}/revoke", response_model=KeyOut)
 def revoke(key_id: RowId, request: Request, key: CurrentKey, db: DbDep) -> ApiKey:
     require(key, "admin")
     with db.write() as s:
-        if s.get(ApiKey, key_id) is None:
+        row = s.get(ApiKey, key_id)
+        if row is None:
             raise HTTPException(404, f"no key with id {key_id}")
+        if not key.manages(row.projects):  # the server's own admin key, or another project's
+            raise HTTPException(403, f"this key ({key.name!r}) is limited to projects {list(key.projects)}: it may "
+                                     f"revoke only keys limited to them, and key {key_id} is not")
         revoke_key(s, key_id)
         row = s.get(ApiKey, key_id)
     request.app.state.key_cache.clear()

@@ -81,6 +81,39 @@ def test_keys_scopes_and_project_limits(api):
     assert api.get("/projects", headers=h(reader)).status_code == 401
 
 
+def test_a_projects_admin_key_manages_only_that_projects_keys(api):
+    # a lab's project lead holds an admin key limited to its project: it cancels jobs, deletes
+    # datasets and makes station keys there, and must not make itself a key on every project
+    for name in ("a", "b"):
+        api.post("/projects", json={"name": name, "action_horizon": 5})
+    lead = {"Authorization": f"Bearer {make_key(api, ['admin'], ['a'])}"}
+    other = make_key(api, ["read"], ["b"])
+    for projects in (None, ["b"], ["a", "b"]):
+        r = api.post("/keys", json={"name": "x", "scopes": ["admin"], "projects": projects}, headers=lead)
+        assert r.status_code == 403 and "limited to projects ['a']" in r.json()["detail"], r.text
+    r = api.post("/keys", json={"name": "station", "scopes": ["upload", "upload"], "projects": ["a", "a"]},
+                 headers=lead)
+    assert r.status_code == 201 and r.json()["projects"] == ["a"] and r.json()["scopes"] == ["upload"], r.text
+    station = r.json()["id"]
+    assert [k["name"] for k in api.get("/keys", headers=lead).json()] == ["station-admin", "station"]
+    everyone = {k["name"]: k["id"] for k in api.get("/keys").json()}
+    assert set(everyone) == {"admin (E4P_ADMIN_KEY)", "station-admin", "station-read", "station"}
+    for kid in (everyone["admin (E4P_ADMIN_KEY)"], everyone["station-read"]):
+        r = api.post(f"/keys/{kid}/revoke", headers=lead)
+        assert r.status_code == 403 and f"key {kid} is not" in r.json()["detail"], r.text
+    assert api.get("/projects", headers={"Authorization": f"Bearer {other}"}).status_code == 200  # still valid
+    assert api.post(f"/keys/{station}/revoke", headers=lead).json()["revoked_at"] is not None
+    r = api.post("/projects", json={"name": "c"}, headers=lead)
+    assert r.status_code == 403 and "creating a project needs an admin key on every" in r.json()["detail"]
+    r = api.get("/workers", headers=lead)
+    assert r.status_code == 403 and "GET /healthz" in r.json()["detail"]
+    assert api.get("/workers").status_code == 200
+    # a list emptied by mistake is not a key on every project, nor one on none
+    r = api.post("/keys", json={"name": "x", "scopes": ["read"], "projects": []})
+    assert r.status_code == 422 and "at least one project" in r.json()["detail"], r.text
+    assert "x" not in {k["name"] for k in api.get("/keys").json()}
+
+
 def test_health_and_metrics(api):
     assert api.get("/healthz").json() == {"status": "ok", "workers": 0}
     api.get("/projects")
@@ -123,7 +156,10 @@ def test_keys_on_the_command_line(api, tmp_path):
 
     # mistakes are usage errors naming them, and create nothing: a key for a misspelt project could do nothing
     for args, says in ((["--projects", "atx"], "no project named 'atx' (the projects are [])"),
-                       (["--scopes", "uplod"], "scopes must be a non-empty subset")):
+                       (["--scopes", "uplod"], "scopes must be a non-empty subset"),
+                       # --projects "$PROJECT" with the variable unset: not a key on every project
+                       (["--projects", ""], "projects must name at least one project"),
+                       (["--projects", " , "], "projects must name at least one project")):
         r = e4p("create", "--name", "station-1", *args)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
     r = api.post("/keys", json={"name": "s", "scopes": ["read"], "projects": ["atx"]})  # and over HTTP
