@@ -848,7 +848,7 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
                                                     "datasets beside the first ones")] = "30,10,10",
          seed: int = 0, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """The tour: simulated pt/pm/tm data → both boundaries → native and ε4P runs → closed-loop success."""
-    from .demo import run_demo
+    from .demo import DemoRefused, run_demo
 
     counts = _ids(episodes, "--episodes", "30,60,10")
     if len(counts) != 3 or min(counts) < 1:
@@ -858,8 +858,12 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
 
     with _client(url, key) as c:
         say = (lambda s: print(s, file=sys.stderr)) if as_json else print
-        res = _run(lambda: run_demo(c, project=project, steps=steps, eval_episodes=eval_episodes, seed=seed, say=say,
-                                    episodes=tuple(counts)))
+        try:
+            res = _run(lambda: run_demo(c, project=project, steps=steps, eval_episodes=eval_episodes, seed=seed,
+                                        say=say, episodes=tuple(counts)))
+        except DemoRefused as e:
+            print(f"e4p: {e}", file=sys.stderr)
+            raise typer.Exit(1) from None
         base = c.base_url
     rows = [{"run": r["run_id"], "admission": r["admission"], "windows": r["windows"],
              "success": r["success_rate"], "95% interval": [round(r["evaluations"]["simulator"]["ci_low"], 3),

@@ -44,11 +44,32 @@ def _diagnose(c: Client, project: str, probe_steps: int, say) -> dict:
     return c.boundaries(project)
 
 
+class DemoRefused(Exception):
+    """The demo cannot run with this key, or in this project; nothing was uploaded."""
+
+
+def _check_may_run(c: Client, project: str) -> None:
+    """Refuse before anything is uploaded: the demo queues jobs (an admin's), and it trains on every
+    dataset of its project, so a lab's own project would get simulated demos mixed into its data
+    and runs trained on both."""
+    me = c.request("GET", "/whoami").json()
+    if "admin" not in me["scopes"]:
+        raise DemoRefused(f"the demo creates a project and queues jobs, which takes an admin key; this key "
+                            f"({me['name']!r}) has {', '.join(me['scopes'])}")
+    if any(p["name"] == project for p in c.projects()):
+        theirs = sorted({d["name"] for d in c.datasets(project)} - {f"sim-{s}" for s in ("pt", "pm", "tm")})
+        if theirs:
+            raise DemoRefused(f"project {project!r} holds datasets the demo did not make ({', '.join(theirs[:3])}"
+                                f"{', …' if len(theirs) > 3 else ''}): the demo would upload simulated demos into "
+                                "it and train on all of them; give it a project of its own (--project NAME)")
+
+
 def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: tuple[int, int, int] = (30, 10, 10),
              eval_episodes: int = 200, seed: int = 0, say=print) -> dict:
     from e4p.sim import write_demonstrations
 
     t0 = time.monotonic()
+    _check_may_run(c, project)
     if not any(p["name"] == project for p in c.projects()):
         c.create_project(project, action_horizon=16, auto_diagnose=False)
         say(f"created project {project!r} (action chunks of 16)")

@@ -55,6 +55,32 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
         assert len(c.get("/jobs", params={"kind": "diagnose_pm"}).json()) == 1
 
 
+def test_demo_refuses_a_project_holding_a_labs_own_data_and_a_key_that_cannot_queue_jobs(service, tmp_path):
+    # `e4p demo --project atx` typed for the lab's project uploaded simulated demos into it and trained
+    # on them with the lab's; a station's key uploaded all three before its first job was refused
+    from e4p.data import write_parquet
+
+    from ..helpers import gaussian_frames
+
+    service.start_server(workers=0)
+    write_parquet(gaussian_frames(4, 30, 2, 1.0, seed=1), tmp_path / "teleop.parquet")
+    with service.client() as c:
+        assert c.post("/projects", json={"name": "atx", "action_horizon": 16, "auto_diagnose": False}).status_code == 201
+        r = c.post("/projects/atx/datasets", params={"source": "pt", "name": "teleop-day1"},
+                   content=(tmp_path / "teleop.parquet").read_bytes())
+        assert r.status_code == 201, r.text
+        station = c.post("/keys", json={"name": "station-3", "scopes": ["upload", "read"]}).json()["key"]
+    env = {**service.env, "E4P_URL": service.url, "E4P_API_KEY": ADMIN}
+    for key, says in ((ADMIN, "project 'atx' holds datasets the demo did not make (teleop-day1)"),
+                      (station, "takes an admin key; this key ('station-3') has read, upload")):
+        r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--project", "atx"], cwd=ROOT,
+                           env={**env, "E4P_API_KEY": key}, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 1 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    with service.client() as c:
+        assert [d["name"] for d in c.get("/projects/atx/datasets").json()] == ["teleop-day1"]
+        assert c.get("/jobs").json() == []
+
+
 def test_demo_episode_counts_are_three_and_whole():
     for bad in ("30,10", "30,x,10", "30,0,10"):
         r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--episodes", bad], cwd=ROOT,
