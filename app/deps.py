@@ -75,7 +75,9 @@ def require(principal: Principal, scope: str, project: str | None = None) -> Non
     if not principal.has(scope):
         raise HTTPException(403, f"this key ({principal.name!r}) lacks the {scope!r} scope needed for this call")
     if project is not None and not principal.sees(project):
-        raise HTTPException(403, f"this key ({principal.name!r}) is not allowed on project {project!r}")
+        # its own projects named: a misspelt project name reads as a wrong key otherwise
+        raise HTTPException(403, f"this key ({principal.name!r}) is not allowed on project {project!r}; it may use "
+                                 f"{', '.join(map(repr, principal.projects)) or 'none (their projects were deleted)'}")
 
 
 def get_project(session: Session, name: str, *, for_update: bool = False) -> Project:

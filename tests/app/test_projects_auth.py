@@ -66,7 +66,7 @@ def test_keys_scopes_and_project_limits(api):
     assert r.status_code == 401 and "invalid" in r.json()["detail"]
     assert [p["name"] for p in api.get("/projects", headers=h(station)).json()] == ["a"]
     r = api.get("/projects/b", headers=h(station))
-    assert r.status_code == 403 and "not allowed on project 'b'" in r.json()["detail"]
+    assert r.status_code == 403 and "not allowed on project 'b'; it may use 'a'" in r.json()["detail"]
     r = api.get("/jobs?project=b", headers=h(station))
     assert r.status_code == 403
     r = api.post("/projects", json={"name": "c"}, headers=h(station))
