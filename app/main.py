@@ -185,7 +185,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
-    @app.get("/", include_in_schema=False)
+    @app.api_route("/", methods=["GET", "HEAD"], include_in_schema=False)
     def dashboard() -> FileResponse:
         # the page holds an admin's key (sessionStorage): nothing but its own files may run in it,
         # nothing may frame it, and no other site learns its address

@@ -24,6 +24,11 @@ async def healthz(db: DbDep, settings: SettingsDep) -> dict:
     return {"status": "ok", "workers": workers}
 
 
+# HEAD as well: uptime monitors (UptimeRobot's default) and `curl -I` ask with it, and a 405 reads as
+# down. Outside the schema: one route with both methods gives both one operation id
+router.add_api_route("/healthz", healthz, methods=["HEAD"], include_in_schema=False)
+
+
 @router.get("/metrics")
 def metrics() -> Response:
     return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)

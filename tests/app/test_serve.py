@@ -127,6 +127,19 @@ def test_serve_prints_an_address_a_browser_can_open(tmp_path):
     assert line.startswith(f"e4p: dashboard http://[::1]:{port}/ ")  # was http://::1:port, not a URL
 
 
+def test_an_uptime_monitor_asking_with_head_finds_the_server_up(tmp_path):
+    # UptimeRobot's HTTP monitor and `curl -I` ask with HEAD: a 405 there read as the service down
+    svc = Service(tmp_path / "var")
+    try:
+        svc.start_server(workers=0)
+        for path in ("/healthz", "/api/v1/healthz", "/"):
+            r = httpx.head(svc.url + path)
+            assert r.status_code == 200 and r.content == b"", (path, r.status_code)
+            assert int(r.headers["content-length"]) == len(httpx.get(svc.url + path).content) > 0, path
+    finally:
+        svc.close()
+
+
 def _children(pid: int) -> list[int]:
     return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
 
