@@ -6,6 +6,9 @@ x-e4p: &e4p
   image: e4p:latest
   # started again when they exit: an api that came up before PostgreSQL was ready, a host reboot
   restart: unless-stopped
+  # an init as PID 1 (tini): it reaps what job processes leave behind (torchrun's ranks, when a job
+  # process dies under them), which e4p itself as PID 1 would keep as zombies, and forwards SIGTERM
+  init: true
   volumes: ["e4p-data:/data"]
   environment:
     E4P_DATA_DIR: /data
@@ -24,6 +27,8 @@ services:
     <<: *e4p
     command: ["e4p", "worker", "--concurrency", "1"]
     depends_on: [api]
+    # on a GPU host (NVIDIA Container Toolkit; build with a CUDA torch: TORCH_SPEC in the Dockerfile):
+    # deploy: {resources: {reservations: {devices: [{driver: nvidia, count: all, capabilities: [gpu]}]}}}
   postgres:
     profiles: ["postgres"]
     image: postgres:15

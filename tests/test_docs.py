@@ -28,6 +28,8 @@ def test_the_deployment_files_set_only_settings_the_code_reads():
             if v.startswith("E4P_")}
     used |= set(re.findall(r"\bENV (E4P_\w+)", (ROOT / "Dockerfile").read_text()))
     assert used and used <= SETTINGS, used - SETTINGS
+    # e4p as PID 1 would keep the zombies of what its job processes leave behind (torchrun's ranks)
+    assert all(s.get("init") for name, s in compose["services"].items() if name != "postgres"), compose["services"]
 
 
 def _readme_block(heading: str) -> str:
