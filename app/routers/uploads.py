@@ -199,9 +199,16 @@ def tus_options(settings: SettingsDep) -> Response:
 def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: SettingsDep,
                   tus_resumable: Annotated[str | None, Header()] = None,
                   upload_length: Annotated[str | None, Header()] = None,
-                  upload_metadata: Annotated[str | None, Header()] = None) -> Response:
+                  upload_metadata: Annotated[str | None, Header()] = None,
+                  upload_concat: Annotated[str | None, Header()] = None) -> Response:
     """Create an upload; metadata `project`, `source`, `name`, `filename`, optional `task_index`."""
     _check_resumable(tus_resumable)
+    if upload_concat is not None:
+        # tus-js-client's parallelUploads sends parts as `partial` uploads without asking the server's
+        # extensions: each part would be validated as a whole dataset file and refused as a broken one
+        raise HTTPException(400, "Upload-Concat: this server does not take the concatenation extension "
+                                 "(Tus-Extension does not list it); send the file as one upload "
+                                 "(tus-js-client: parallelUploads 1)")
     meta = _metadata(upload_metadata)
     project = meta.get("project")
     if not project:

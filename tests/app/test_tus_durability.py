@@ -129,6 +129,11 @@ def test_tus_protocol_errors(running, tmp_path):
     r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Length": "\xb2".encode("latin-1"),
                                                                    "Upload-Metadata": meta}))
     assert r.status_code == 400 and "Upload-Length" in r.json()["detail"]
+    for concat in ("partial", f"final;{loc}"):  # tus-js-client's parallelUploads: parts, then their sum
+        r = httpx.post(running.url + "/api/v1/uploads", headers=_h(**{"Upload-Concat": concat, "Upload-Metadata": meta,
+                                                                       **({"Upload-Length": "100"} if concat == "partial"
+                                                                          else {})}))
+        assert r.status_code == 400 and "parallelUploads 1" in r.json()["detail"], (concat, r.text)
     r = httpx.patch(loc, content=body + b"extra", headers=patch)
     assert r.status_code == 413
     opts = httpx.options(running.url + "/api/v1/uploads", headers=_h())
