@@ -625,7 +625,8 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
 
 @cli.command()
 def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """The worker processes the server has seen (an admin key on every project): alive, or when last seen; `e4p worker` starts one."""
+    """The worker processes the server has seen (an admin key on every project): alive, or when last
+    seen; `e4p worker` starts one."""
     with _client(url, key) as c:
         rows = _run(c.workers)
     _print(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
