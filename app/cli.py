@@ -326,8 +326,8 @@ def keys_create(name: Annotated[str, typer.Option()],
     with _db().write() as s:
         try:
             # --projects "$EMPTY" is a list emptied by mistake, refused by create_key, not a key on every project
-            key, row = create_key(s, name, [x.strip() for x in scopes.split(",")],
-                                  [p.strip() for p in projects.split(",") if p.strip()] if projects is not None else None)
+            listed = None if projects is None else [p.strip() for p in projects.split(",") if p.strip()]
+            key, row = create_key(s, name, [x.strip() for x in scopes.split(",")], listed)
         except ValueError as e:  # a misspelt scope or project: nothing created
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
@@ -625,8 +625,7 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
 
 @cli.command()
 def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """The worker processes the server has seen (an admin key on every project): alive, or when last
-    seen; `e4p worker` starts one."""
+    """The worker processes the server has seen, alive or when last seen (an admin key on every project)."""
     with _client(url, key) as c:
         rows = _run(c.workers)
     _print(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
