@@ -40,7 +40,7 @@ except ImportError:  # Windows: no lock on the resume state (one upload at a tim
 import httpx
 from httpx import USE_CLIENT_DEFAULT
 
-from .data.archive import is_media
+from .data.archive import never_read
 from .data.readers import not_a_dataset
 from .data.writers import zip_folder
 from .hashing import sha256_file
@@ -105,9 +105,10 @@ def _progress_bar(total: int, desc: str, enabled: bool | None):
 
 def pack_folder(folder: Path, dest_dir: Path) -> Path:
     """Zip a dataset folder (a LeRobot dataset, a zarr store) with its name as the top entry,
-    leaving out LeRobot's camera streams (videos/, images/), which e4p never reads."""
+    leaving out what e4p never reads: LeRobot's camera streams (videos/, images/) and hidden
+    folders (a Hub clone's .git/, with every file again as an LFS object)."""
     # stored, not deflated: Parquet and zarr chunks are compressed already
-    return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False, skip=is_media)
+    return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False, skip=never_read)
 
 
 def _file_identity(path: Path) -> str:

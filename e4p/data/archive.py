@@ -4,7 +4,8 @@ Uploads come from stations we do not control: an archive entry may try to
 escape the folder (`../x`, `/etc/x`), be a link, or declare far more bytes
 than it holds compressed (a zip bomb). Each is refused before anything is
 written, and nothing is written past the byte limit. A LeRobot dataset's
-camera streams (`videos/`, `images/`) are skipped: the readers never open them.
+camera streams (`videos/`, `images/`) and hidden folders (a Hub clone's `.git/`)
+are skipped: the readers never open them.
 """
 
 from __future__ import annotations
@@ -34,6 +35,16 @@ def is_media(relpath: str | PurePosixPath) -> bool:
     if parts and parts[0] in MEDIA_DIRS:  # videos/… at the top, unless "videos" wraps the dataset
         return len(parts) < 2 or parts[1] not in root
     return len(parts) > 2 and parts[0] not in root and parts[1] in MEDIA_DIRS  # name/videos/…
+
+
+def never_read(relpath: str | PurePosixPath) -> bool:
+    """Whether a path inside a dataset (or inside the folder an archive wraps it in) is one no
+    reader opens: a LeRobot media folder, or anything inside a hidden folder (a dataset cloned
+    from the Hugging Face Hub with git holds its files again in .git/lfs/objects, and one
+    downloaded there a .cache/huggingface/) or macOS's __MACOSX/. Zarr's own .zarray and .zattrs
+    are hidden files, not folders, and stay."""
+    parts = PurePosixPath(str(relpath).replace("\\", "/")).parts
+    return is_media(relpath) or any(p.startswith(".") or p == "__MACOSX" for p in parts[:-1])
 
 
 def _check_member_name(archive: str, name: str) -> PurePosixPath:
@@ -96,7 +107,7 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
         infos = zf.infolist()
         for info in infos:
             _check_member_name(label, info.filename)
-        infos = [info for info in infos if not is_media(info.filename)]  # checked, but never unpacked
+        infos = [info for info in infos if not never_read(info.filename)]  # checked, but never unpacked
         total = 0
         for info in infos:
             total += info.file_size
@@ -144,7 +155,7 @@ def _unpack_tar(path: Path, dest: Path, label: str, max_bytes: int) -> None:
                 raise DatasetError(f"archive entry {m.name!r} is a link or device; only files and folders are accepted "
                                    "(a Hugging Face snapshot folder is links into its cache: pack it with tar -h, "
                                    "which follows them, or give the folder itself to e4p upload)", file=label)
-        members = [m for m in members if not is_media(m.name)]  # checked, but never unpacked
+        members = [m for m in members if not never_read(m.name)]  # checked, but never unpacked
         total = sum(m.size for m in members)
         if total > max_bytes:
             raise DatasetError(f"archive declares {total} bytes unpacked, above the limit of {max_bytes} bytes",

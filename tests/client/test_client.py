@@ -36,7 +36,10 @@ def live(service, tmp_path):
 
 def test_a_folder_goes_up_without_its_camera_streams(tmp_path):
     root = write_lerobot(gaussian_frames(4, 30, 2, 1.0, 1), tmp_path / "ds")
-    for rel in ("videos/observation.images.top/chunk-000/file-000.mp4", "images/observation.images.top/0.png"):
+    # and without the hidden folders of a Hub clone (git clone …/datasets/lerobot/pusht holds every file
+    # again under .git/lfs/objects) or download (.cache/huggingface/), which went up with it
+    for rel in ("videos/observation.images.top/chunk-000/file-000.mp4", "images/observation.images.top/0.png",
+                ".git/lfs/objects/3f/a1/3fa1", ".git/HEAD", ".cache/huggingface/download/data/x.parquet.metadata"):
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         (root / rel).write_bytes(b"\0" * 1000)
     names = zipfile.ZipFile(pack_folder(root, tmp_path)).namelist()

@@ -131,15 +131,18 @@ def test_lerobot_folders_and_archives(tmp_path, frames, version, pack):
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("unpack-")] == []  # scratch removed
 
 
+@pytest.mark.parametrize("unread", ["videos/observation.images.top/chunk-000/file-000.mp4",
+                                    ".git/lfs/objects/3f/a1/3fa1c0"])  # a Hub clone's: every file again
 @pytest.mark.parametrize("pack", ["zip", "tar"])
-def test_lerobot_camera_streams_are_neither_unpacked_nor_counted(tmp_path, frames, pack):
+def test_lerobot_camera_streams_are_neither_unpacked_nor_counted(tmp_path, frames, pack, unread):
     """A real LeRobot dataset is mostly its MP4s, which e4p never reads: an archive of one within
-    the unpack limit by its data alone is read, whatever its videos weigh (before: refused as too big)."""
+    the unpack limit by its data alone is read, whatever its videos weigh (before: refused as too big).
+    So is a git clone of one from the Hugging Face Hub, whose .git/ holds its files a second time."""
     root = write_lerobot(frames, tmp_path / "ds", version="v3.0")
-    video = root / "videos" / "observation.images.top" / "chunk-000" / "file-000.mp4"
+    video = root / unread
     video.parent.mkdir(parents=True)
     video.write_bytes(np.random.default_rng(0).bytes(2 << 20))  # incompressible, like H.264
-    data_bytes = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and "videos" not in p.parts)
+    data_bytes = sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and p != video)
     if pack == "zip":
         path = zip_folder(root, tmp_path / "ds.zip")
     else:
