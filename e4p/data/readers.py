@@ -184,10 +184,24 @@ def _first_row(pf: pq.ParquetFile, label: str) -> pa.RecordBatch | None:
         raise DatasetError(f"Parquet data is truncated or corrupt ({e})", file=label, row=0) from None
 
 
+# what a file holds in a git clone made without Git LFS (a Hugging Face Hub dataset cloned where
+# git-lfs is not installed, or with GIT_LFS_SKIP_SMUDGE=1): a few lines naming the content, not it
+LFS_POINTER = b"version https://git-lfs.github.com/spec/"
+
+
+def _lfs_pointer(path: Path, label: str) -> None:
+    with open(path, "rb") as f:
+        if f.read(len(LFS_POINTER)) == LFS_POINTER:
+            raise DatasetError("a Git LFS pointer, not the file it stands for: the dataset was cloned without its "
+                               "LFS content; run `git lfs pull` in the clone (or download it with `huggingface-cli "
+                               "download --repo-type dataset`) and upload it again", file=label)
+
+
 def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(path)
     except (pa.ArrowException, OSError) as e:
+        _lfs_pointer(path, label)
         raise DatasetError(f"not a readable Parquet file ({e})", file=label) from None
 
 
@@ -501,6 +515,7 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
                 yield Opened("parquet", features, has_task, None, batches, parquet_files=[path])
                 return
             if archive_kind(path) is None:
+                _lfs_pointer(path, label)
                 raise DatasetError("not a Parquet file, zip or tar archive", file=label)
             if workdir is not None:
                 Path(workdir).mkdir(parents=True, exist_ok=True)

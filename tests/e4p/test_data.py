@@ -352,6 +352,21 @@ def test_truncated_and_garbage_files(tmp_path, frames):
         scan(tmp_path / "e.bin")
 
 
+def test_a_dataset_cloned_without_git_lfs_says_to_pull_its_files(tmp_path, frames):
+    # `git clone https://huggingface.co/datasets/…` where git-lfs is not installed leaves a pointer
+    # of three lines in place of each Parquet file; it read as "Parquet magic bytes not found"
+    pointer = (b"version https://git-lfs.github.com/spec/v1\n"
+               b"oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e2ca24d17e2393\nsize 48213\n")
+    root = write_lerobot(frames, tmp_path / "ds", version="v3.0")
+    for f in (root / "data").rglob("*.parquet"):
+        f.write_bytes(pointer)
+    (tmp_path / "one.parquet").write_bytes(pointer)  # and one file uploaded on its own
+    for path, label in ((root, "data/chunk-000/file-000.parquet"), (tmp_path / "one.parquet", "one.parquet")):
+        with pytest.raises(DatasetError, match="a Git LFS pointer, not the file it stands for") as e:
+            scan(path, horizon=5)
+        assert "git lfs pull" in str(e.value) and e.value.file == label
+
+
 @pytest.mark.parametrize("member", ["../evil.parquet", "/etc/evil.parquet", "a/../../evil.parquet"])
 def test_zip_with_escaping_paths_is_refused(tmp_path, member):
     with zipfile.ZipFile(tmp_path / "x.zip", "w") as zf:
