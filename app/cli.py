@@ -676,6 +676,8 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
             print(f"warning: {w}")
         for source, why in ((j.get("params") or {}).get("left_out") or {}).items():
             print(f"note: {source} left out of the run: {why}")  # a run trained without it
+        for why in ((j.get("params") or {}).get("stale") or {}).values():
+            print(f"warning: {why}")
     if wait and j["status"] != "succeeded":
         raise typer.Exit(1)
 

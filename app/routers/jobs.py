@@ -35,10 +35,12 @@ def job_out(job: Job, project: str | None) -> dict:
 
 def enqueue(session, project: Project, kind: str, params: dict, *, priority: int = 0,
             max_attempts: int = 3) -> Job:
-    # a source a train job leaves out (its boundary admits it nowhere) is said where the job is listed
-    left_out = "; ".join(f"{why}: left out" for why in (params.get("left_out") or {}).values())
+    # a source a train job leaves out (its boundary admits it nowhere), and a stale boundary its
+    # windows are read from, are said where the job is listed
+    notes = "; ".join([f"{why}: left out" for why in (params.get("left_out") or {}).values()]
+                      + list((params.get("stale") or {}).values()))
     job = Job(project_id=project.id, kind=kind, params=params, priority=priority, max_attempts=max_attempts,
-              message=f"queued ({left_out})" if left_out else "queued")
+              message=f"queued ({notes})" if notes else "queued")
     session.add(job)
     session.flush()
     return job

@@ -119,6 +119,31 @@ def test_train_params_are_resolved_when_queued(api, project):
     assert p["windows"] == {"pt": [0, 1], "pm": [0, 1]} and p["boundary_ids"] == {}
 
 
+def test_a_run_queued_on_a_stale_boundary_says_so_and_names_the_diagnosis_replacing_it(api, project, tmp_path):
+    # a station uploads a day of pm data (auto_diagnose marks t_pm stale and queues diagnose_pm) and
+    # queues an e4p run at once: the run's windows are fixed now, from the old t_pm, and nothing said so
+    from app.db import get_database
+    from app.models import Boundary
+
+    with get_database(api.app_settings.db_url).write() as s:
+        s.add(Boundary(project_id=1, kind="t_pm", value=0.7, ci_low=0.6, ci_high=0.8, settings={},
+                       dataset_ids={"pt": [project["pt"]], "pm": [project["pm"]]}))
+    fresh = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p"}}).json()
+    assert "stale" not in fresh["params"] and fresh["message"] == "queued"
+    assert api.patch("/projects/p", json={"auto_diagnose": True}).status_code == 200
+    body = write_parquet(gaussian_frames(6, 20, 2, 2.5, seed=9), tmp_path / "pm2.parquet").read_bytes()
+    assert api.post("/projects/p/datasets", params={"source": "pm"}, content=body).status_code == 201
+    [diag] = [j for j in api.get("/jobs", params={"kind": "diagnose_pm"}).json() if j["status"] == "queued"]
+    job = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p"}}).json()
+    why = (f"t_pm = 0.7 (boundary 1) is stale, computed before the project's data or σ changed; diagnose_pm job "
+           f"{diag['id']}, queued, reads it again: queue the run once that has run to train with the new one")
+    assert job["params"]["windows"]["pm"] == [0.7, 1.0] and job["params"]["stale"] == {"t_pm": why}
+    assert job["message"] == f"queued ({why})"
+    # a native run reads no boundary: nothing to say
+    native = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native"}}).json()
+    assert "stale" not in native["params"]
+
+
 def test_external_reliance_curves_give_t_tm_and_windows(api, project):
     assert api.get("/projects/p/boundaries").json() == {"t_pm": None, "t_tm": None}
     body = {"t": [0.0, 0.25, 0.5, 0.75, 1.0], "d_act": [1.0, 0.8, 0.5, 0.2, 0.1],
