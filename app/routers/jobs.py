@@ -46,10 +46,32 @@ def enqueue(session, project: Project, kind: str, params: dict, *, priority: int
     return job
 
 
+# a diagnosis asked for while the same one waits to start is that one: it reads the project's data
+# when it starts, so a second would only repeat it (an upload's auto-diagnosis, then `e4p diagnose`)
+COALESCED = ("diagnose_pm", "diagnose_tm")
+
+
+def _waiting_twin(session, project: Project, body, params: dict) -> Job | None:
+    """A queued job of the project that would run as `params` would: its kind, params (asked for
+    by name or by auto_diagnose alike), priority and, where given, attempts. Locked, skipping one a
+    worker is claiming: that one has started, so it may have read the data before this request."""
+    def same(p: dict) -> dict:
+        return {k: v for k, v in p.items() if k != "auto"}
+
+    q = (select(Job).where(Job.project_id == project.id, Job.kind == body.kind, Job.status == "queued",
+                           Job.cancel_requested.is_(False), Job.priority == body.priority)
+         .order_by(Job.id).with_for_update(skip_locked=True))
+    for job in session.scalars(q):
+        if same(job.params) == same(params) and body.max_attempts in (None, job.max_attempts):
+            return job
+    return None
+
+
 @router.post("/projects/{project}/jobs", status_code=202)
 def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settings: SettingsDep,
                idempotency_key: IdempotencyKey = None):
-    """Queue a job (admin). Params are checked now; a bad one is a 422 and nothing is queued."""
+    """Queue a job (admin). Params are checked now; a bad one is a 422 and nothing is queued. A
+    diagnosis the same as one queued and not yet started is a 200 with that job."""
     require(key, "admin", project)
     route, asked = f"POST /projects/{project}/jobs", fingerprint(body.model_dump())
     if (replayed := replay(db, key.key_id, idempotency_key, route, request=asked)) is not None:
@@ -61,17 +83,23 @@ def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settin
             params = kind.validate(s, proj, dict(body.params))
         except ParamError as e:
             raise HTTPException(409 if e.conflict else 422, str(e)) from None
-        job = enqueue(s, proj, body.kind, params, priority=body.priority,
-                      max_attempts=body.max_attempts or settings.max_attempts)
-        # a kind the API knows but no live worker claims (a plugin in the API's E4P_PLUGINS only, or
-        # workers of an older e4p) waits for good, and said only "queued"
-        live = s.scalars(select(Worker.kinds).where(alive_since(db, settings.lease_seconds))).all()
-        if live and not any(body.kind in (kinds or []) for kinds in live):
-            job.message = (f"queued: none of the {len(live)} live worker processes takes {body.kind!r} jobs (they "
-                           "load other plugins, or are an older e4p): give them the server's E4P_PLUGINS")
-        out = job_out(job, project)
-    remember(db, key.key_id, idempotency_key, route, 202, out, request=asked)
-    return JSONResponse(out, status_code=202)
+        twin = _waiting_twin(s, proj, body, params) if body.kind in COALESCED else None
+        if twin is not None:
+            if not params.get("auto"):  # asked for by name: it runs even where it would repeat the boundary
+                twin.params = {**twin.params, "auto": False}
+            out, status = job_out(twin, project), 200
+        else:
+            job = enqueue(s, proj, body.kind, params, priority=body.priority,
+                          max_attempts=body.max_attempts or settings.max_attempts)
+            # a kind the API knows but no live worker claims (a plugin in the API's E4P_PLUGINS only, or
+            # workers of an older e4p) waits for good, and said only "queued"
+            live = s.scalars(select(Worker.kinds).where(alive_since(db, settings.lease_seconds))).all()
+            if live and not any(body.kind in (kinds or []) for kinds in live):
+                job.message = (f"queued: none of the {len(live)} live worker processes takes {body.kind!r} jobs "
+                               "(they load other plugins, or are an older e4p): give them the server's E4P_PLUGINS")
+            out, status = job_out(job, project), 202
+    remember(db, key.key_id, idempotency_key, route, status, out, request=asked)
+    return JSONResponse(out, status_code=status)
 
 
 def _job_and_project(session, job_id: int) -> tuple[Job, str | None]:

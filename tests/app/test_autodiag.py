@@ -40,6 +40,35 @@ def test_uploads_queue_coalesced_diagnoses_and_mark_the_boundaries_stale(api, tm
     assert r.status_code == 422 and "'diagnose_pm'" in r.json()["detail"] and "'train'" in r.json()["detail"]
 
 
+def test_a_diagnosis_asked_for_while_the_same_one_waits_is_that_one(api, tmp_path):
+    # the README's flow: the uploads queue diagnose_pm, then `e4p diagnose atx pm --wait` queued a
+    # second, which read the same data again (a probe policy trained twice, for t_tm)
+    api.post("/projects", json={"name": "p", "action_horizon": 2})
+    _upload(api, tmp_path, "pt", 1)
+    _upload(api, tmp_path, "pm", 2)
+    auto = {j["kind"]: j for j in api.get("/jobs", params={"project": "p"}).json()}
+    for kind in ("diagnose_pm", "diagnose_tm"):
+        r = api.post("/projects/p/jobs", json={"kind": kind})
+        assert r.status_code == 200 and r.json()["id"] == auto[kind]["id"], r.text
+        assert r.json()["params"]["auto"] is False  # asked for by name: it runs even where it would repeat
+    assert _queued(api) == ["diagnose_pm", "diagnose_tm"]
+    # another diagnosis (other params, priority or attempts) is a job of its own, as is one asked for
+    # while the first has started (it may have read the data before this request)
+    for body in ({"kind": "diagnose_pm", "params": {"n_bootstrap": 50}}, {"kind": "diagnose_pm", "priority": 5},
+                 {"kind": "diagnose_pm", "max_attempts": 1}):
+        assert api.post("/projects/p/jobs", json=body).status_code == 202, body
+    with get_database(api.app_settings.db_url).write() as s:
+        s.execute(update(Job).where(Job.id == auto["diagnose_tm"]["id"]).values(status="running"))
+    r = api.post("/projects/p/jobs", json={"kind": "diagnose_tm"})
+    assert r.status_code == 202 and r.json()["id"] != auto["diagnose_tm"]["id"]
+    # a retry of a request under its Idempotency-Key gets the same answer back
+    h = {"Idempotency-Key": "k1"}
+    first = api.post("/projects/p/jobs", json={"kind": "diagnose_pm"}, headers=h)
+    again = api.post("/projects/p/jobs", json={"kind": "diagnose_pm"}, headers=h)
+    answers = {(r.status_code, r.json()["id"]) for r in (first, again)}
+    assert answers == {(200, auto["diagnose_pm"]["id"])}
+
+
 def test_auto_diagnose_off_queues_nothing(api, tmp_path):
     api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
     _upload(api, tmp_path, "pt", 1)
