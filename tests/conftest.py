@@ -8,7 +8,7 @@ from app.db import get_database, upgrade
 from app.main import create_app
 from app.settings import Settings
 
-from .helpers import ADMIN, Service
+from .helpers import ADMIN, Service, pg_database_or_skip
 
 
 @pytest.fixture
@@ -18,9 +18,7 @@ def settings(tmp_path, request) -> Settings:
                        **getattr(request, "param", {})})
 
 
-@pytest.fixture
-def api(settings):
-    """The app in-process on a real SQLite file (for request/response behaviour)."""
+def _in_process(settings):
     upgrade(settings)
     with get_database(settings.db_url).write() as s:
         bootstrap_admin(s, settings)
@@ -29,6 +27,22 @@ def api(settings):
         c.app_settings = settings
         yield c
     get_database.cache_clear()
+
+
+@pytest.fixture
+def api(settings):
+    """The app in-process on a real SQLite file (for request/response behaviour)."""
+    yield from _in_process(settings)
+
+
+@pytest.fixture
+def pg_api(settings):
+    """`api` on a fresh database of the machine's PostgreSQL; skipped where there is none."""
+    url, drop = pg_database_or_skip()
+    try:
+        yield from _in_process(settings.model_copy(update={"database_url": url}))
+    finally:
+        drop()
 
 
 @pytest.fixture

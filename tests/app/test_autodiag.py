@@ -40,9 +40,11 @@ def test_uploads_queue_coalesced_diagnoses_and_mark_the_boundaries_stale(api, tm
     assert r.status_code == 422 and "'diagnose_pm'" in r.json()["detail"] and "'train'" in r.json()["detail"]
 
 
-def test_a_diagnosis_asked_for_while_the_same_one_waits_is_that_one(api, tmp_path):
+@pytest.mark.parametrize("backend", ["api", "pg_api"])  # the twin is looked up FOR UPDATE SKIP LOCKED
+def test_a_diagnosis_asked_for_while_the_same_one_waits_is_that_one(backend, request, tmp_path):
     # the README's flow: the uploads queue diagnose_pm, then `e4p diagnose atx pm --wait` queued a
     # second, which read the same data again (a probe policy trained twice, for t_tm)
+    api = request.getfixturevalue(backend)
     api.post("/projects", json={"name": "p", "action_horizon": 2})
     _upload(api, tmp_path, "pt", 1)
     _upload(api, tmp_path, "pm", 2)
