@@ -288,6 +288,12 @@ def test_a_diagnosis_that_read_its_data_before_an_upload_records_a_stale_boundar
             "steps": 100, "pm_dataset_ids": [2]}}).json()["id"], timeout=300)
         b = c.get("/projects/p/boundaries").json()["t_pm"]
         assert (b["job_id"], b["stale"], b["dataset_ids"]) == (named["id"], False, {"pt": [1], "pm": [2]})
+        # read with another σ than the project's (given, or the project's changed while it waited: a
+        # diagnosis asked for by name keeps the σ it was queued with): stale, as a new σ makes t_pm
+        other = wait_job(c, c.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {
+            "steps": 100, "pm_dataset_ids": [2], "sigma": 0.03}}).json()["id"], timeout=300)
+        b = c.get("/projects/p/boundaries").json()["t_pm"]
+        assert (b["job_id"], b["stale"], b["sigma"]) == (other["id"], True, 0.03)
 
 
 def test_a_worker_whose_data_folder_is_not_the_services_neither_starts_nor_takes_its_jobs(service, tmp_path):

@@ -95,7 +95,8 @@ def store_diagnosis(ctx, project: Project, curve_kind: str, curve: dict, boundar
 
     The boundary is stale from the start where it read all of a source's datasets and that
     source's datasets changed while it ran: an upload marks the boundary it finds stale, but
-    this newer one, read without it, then became the current one."""
+    this newer one, read without it, then became the current one. So is a t_pm read with another
+    σ than the project's now (changed while the job waited or ran, or given in its params)."""
     with ctx.db.write() as s:
         s.execute(delete(Boundary).where(Boundary.job_id == ctx.job_id))
         s.execute(delete(Curve).where(Curve.job_id == ctx.job_id))
@@ -104,6 +105,8 @@ def store_diagnosis(ctx, project: Project, curve_kind: str, curve: dict, boundar
         s.flush()
         changed = any(source_dataset_ids(s, project, src) != sorted(ids) for src, ids in boundary["dataset_ids"].items()
                       if ctx.params.get(f"{src}_dataset_ids") is None)
+        if boundary.get("sigma") is not None:
+            changed = changed or boundary["sigma"] != s.get(Project, project.id).sigma
         b = Boundary(project_id=project.id, job_id=ctx.job_id, curve_id=c.id, stale=changed, **boundary)
         s.add(b)
         s.flush()
