@@ -247,10 +247,12 @@ def _stale(session, project, bounds: dict) -> dict[str, str]:
         if not b.stale:
             continue
         diag = f"diagnose_{kind[2:]}"
-        job = session.scalars(select(Job.id).where(Job.project_id == project.id, Job.kind == diag,
-                                                   Job.status.in_(("queued", "running"))).order_by(Job.id)).first()
-        after = (f"{diag} job {job}, queued, reads it again: queue the run once that has run to train with the new "
-                 f"one" if job is not None else f"queue {diag} to read it again")
+        # the newest: a diagnosis running since before the change would read the old data
+        job = session.execute(select(Job.id, Job.status).where(
+            Job.project_id == project.id, Job.kind == diag, Job.status.in_(("queued", "running")))
+            .order_by(Job.id.desc())).first()
+        after = (f"{diag} job {job.id}, {job.status}, reads it again: queue the run once that has run to train with "
+                 "the new one" if job is not None else f"queue {diag} to read it again")
         out[kind] = (f"{kind} = {b.value:g} (boundary {b.id}) is stale, computed before the project's data or σ "
                      f"changed; {after}")
     return out
