@@ -81,16 +81,31 @@ def lookup(session: Session, key: str) -> Principal | None:
     return Principal(row.id, row.name, frozenset(row.scopes), tuple(row.projects) if row.projects is not None else None)
 
 
-def bootstrap_admin(session: Session, settings) -> str | None:
-    """Ensure an admin key exists. Returns a newly generated key (to print once), else None.
+ENV_ADMIN = "admin (E4P_ADMIN_KEY)"
 
-    With E4P_ADMIN_KEY set, that key is made the admin key if it is not stored yet.
+
+def bootstrap_admin(session: Session, settings) -> tuple[str | None, list[int]]:
+    """Ensure an admin key exists. Returns a newly generated key (to print once) or None, and the
+    ids of the keys a changed E4P_ADMIN_KEY revoked.
+
+    With E4P_ADMIN_KEY set, that key is made the admin key if it is not stored yet, and replaces
+    the one set before it: rotating a leaked key by the variable left the leaked one valid. One
+    revoked is refused (ValueError), not brought back (it was a duplicate key, an IntegrityError).
     """
     if settings.admin_key:
-        if lookup(session, settings.admin_key) is None:
-            create_key(session, "admin (E4P_ADMIN_KEY)", ["admin"], key=settings.admin_key)
-        return None
+        digest = hash_key(settings.admin_key)
+        row = session.scalars(select(ApiKey).where(ApiKey.key_hash == digest)).first()
+        if row is not None and row.revoked_at is not None:
+            raise ValueError(f"E4P_ADMIN_KEY is key {row.id} ({row.name!r}), which was revoked: set E4P_ADMIN_KEY "
+                             "to a new key, or unset it for a generated one")
+        if row is None:
+            create_key(session, ENV_ADMIN, ["admin"], key=settings.admin_key)
+        before = session.scalars(select(ApiKey).where(ApiKey.name == ENV_ADMIN, ApiKey.key_hash != digest,
+                                                      ApiKey.revoked_at.is_(None))).all()
+        for k in before:
+            k.revoked_at = utcnow()
+        return None, [k.id for k in before]
     if session.scalars(select(ApiKey).where(ApiKey.revoked_at.is_(None))).first() is not None:
-        return None
+        return None, []
     key, _ = create_key(session, "admin (bootstrap)", ["admin"])
-    return key
+    return key, []

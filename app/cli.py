@@ -111,8 +111,14 @@ def _bootstrap(settings, port: int):
     _upgrade(settings)
     held = _hold_data_folder(settings, port)
     db = get_database(settings.db_url)
-    with db.write() as s:
-        key = bootstrap_admin(s, settings)
+    try:
+        with db.write() as s:
+            key, replaced = bootstrap_admin(s, settings)
+    except ValueError as e:  # E4P_ADMIN_KEY names a revoked key
+        print(f"e4p: {e}", file=sys.stderr)
+        raise typer.Exit(1) from None
+    for kid in replaced:
+        print(f"e4p: revoked key {kid}, the E4P_ADMIN_KEY set before this one", flush=True)
     if key:
         path = settings.data_dir / "admin.key"
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)

@@ -140,6 +140,38 @@ def test_an_uptime_monitor_asking_with_head_finds_the_server_up(tmp_path):
         svc.close()
 
 
+def test_a_new_e4p_admin_key_replaces_the_one_before_and_a_revoked_one_is_refused(tmp_path):
+    # an operator rotates a leaked admin key by setting E4P_ADMIN_KEY anew: the leaked one stayed valid
+    leaked, fresh = "e4p_" + "l" * 43, "e4p_" + "f" * 43
+    first = Service(tmp_path / "var", E4P_ADMIN_KEY=leaked)
+    try:
+        first.start_server()
+        with first.client(leaked) as c:
+            assert c.post("/keys", json={"name": "station", "scopes": ["upload"]}).status_code == 201
+    finally:
+        first.close()
+    second = Service(tmp_path / "var", E4P_ADMIN_KEY=fresh)
+    try:
+        second.start_server()
+        with second.client(leaked) as c:
+            assert c.get("/projects").status_code == 401
+        with second.client(fresh) as c:
+            keys = {k["name"]: k for k in c.get("/keys").json()}
+            assert keys["station"]["revoked_at"] is None  # only the variable's own key is replaced
+            assert [k["revoked_at"] is None for k in c.get("/keys").json() if k["name"] == "admin (E4P_ADMIN_KEY)"] \
+                == [False, True]
+        second.close()
+        assert "revoked key 1, the E4P_ADMIN_KEY set before this one" in second.server.output()
+        # set back to the revoked one (a restart with the old environment): refused, not made valid again
+        env = {**second.env, "E4P_ADMIN_KEY": leaked}
+        r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--port", str(_free_port()), "--workers", "0"],
+                           env=env, cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1 and "E4P_ADMIN_KEY is key 1 ('admin (E4P_ADMIN_KEY)'), which was revoked" in r.stderr
+        assert "Traceback" not in r.stderr, r.stderr
+    finally:
+        second.close()
+
+
 def _children(pid: int) -> list[int]:
     return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
 
