@@ -205,6 +205,30 @@ def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
         raise DatasetError(f"not a readable Parquet file ({e})", file=label) from None
 
 
+# A row group is decoded whole (the reader holds one and reads the next ahead), and compressed
+# constant values take next to no room: 11 MB of Parquet decoded to 0.64 GB, so an upload of a few
+# hundred MB could take the API's memory. Real files hold at most ~1M rows a group (pyarrow's
+# default), a few hundred MB decoded at most.
+MAX_ROW_GROUP_BYTES = 2**29
+_VALUE_BYTES = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12}
+
+
+def _check_row_groups(pf: pq.ParquetFile, cols: list[str], label: str) -> None:
+    """Refuse a row group whose columns read would decode to more than MAX_ROW_GROUP_BYTES, from
+    the footer alone: each leaf column chunk counts its values (rows × width for a vector)."""
+    md = pf.metadata
+    leaves = [i for i in range(md.num_columns)
+              if any((path := md.schema.column(i).path) == c or path.startswith(c + ".") for c in cols)]
+    for g in range(md.num_row_groups):
+        rg = md.row_group(g)
+        decoded = sum(rg.column(i).num_values * _VALUE_BYTES.get(rg.column(i).physical_type, 8) for i in leaves)
+        if decoded > MAX_ROW_GROUP_BYTES:
+            raise DatasetError(f"row group {g} holds {rg.num_rows} rows, {decoded / 2**30:.1f} GiB once decoded, above "
+                               f"the {MAX_ROW_GROUP_BYTES / 2**20:.0f} MiB a row group may hold (a file is read a row "
+                               "group at a time): write it with smaller row groups, e.g. pyarrow.parquet.write_table("
+                               "table, path, row_group_size=100_000)", file=label)
+
+
 def _parquet_batches(path: Path, keys: Keys, label: str, *,
                      describe: bool = True) -> tuple[dict, bool, Iterator[Batch]]:
     """The file's features (with `describe`), whether it has task_index, and its batches. The file
@@ -217,10 +241,11 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
             if col not in names:
                 raise DatasetError(f"required column is missing; the file has {sorted(names)}", file=label,
                                    column=col)
+        has_task, has_time = TASK_KEY in names, TIME_KEY in names
+        cols = ([keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
+                + ([TIME_KEY] if has_time else []))
+        _check_row_groups(pf, cols, label)
         features = _parquet_features(schema, _first_row(pf, label)) if describe else {}
-    has_task, has_time = TASK_KEY in names, TIME_KEY in names
-    cols = ([keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
-            + ([TIME_KEY] if has_time else []))
 
     def gen() -> Iterator[Batch]:
         row0 = 0

@@ -352,6 +352,25 @@ def test_truncated_and_garbage_files(tmp_path, frames):
         scan(tmp_path / "e.bin")
 
 
+def test_a_row_group_that_would_decode_past_the_limit_is_refused_from_its_footer(tmp_path, monkeypatch):
+    # constant values compress to nothing: 11 MB of Parquet held 10M frames in one row group, 0.64 GB
+    # decoded, and the reader took 2.4 GB to refuse it (an upload of a few hundred MB, the API's memory)
+    import e4p.data.readers as readers
+
+    monkeypatch.setattr(readers, "MAX_ROW_GROUP_BYTES", 2**20)  # the same rule at a test's scale
+    n = 20_000
+    table = pa.table({"action": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(n * 14, np.float32)), 14),
+                      "observation.state": pa.array([[0.0, 0.0]] * n, pa.list_(pa.float32())),
+                      "episode_index": np.zeros(n, np.int64), "frame_index": np.arange(n)})
+    pq.write_table(table, tmp_path / "one.parquet", row_group_size=n)
+    assert (tmp_path / "one.parquet").stat().st_size < 2**20 // 4  # small on disk
+    with pytest.raises(DatasetError, match=r"row group 0 holds 20000 rows, 0.0 GiB once decoded, above the 1 MiB"):
+        scan(tmp_path / "one.parquet", horizon=5)
+    pq.write_table(table, tmp_path / "groups.parquet", row_group_size=2000)  # as the message says to write it
+    desc, _ = scan(tmp_path / "groups.parquet", horizon=5)
+    assert desc.n_frames == n
+
+
 def test_a_dataset_cloned_without_git_lfs_says_to_pull_its_files(tmp_path, frames):
     # `git clone https://huggingface.co/datasets/…` where git-lfs is not installed leaves a pointer
     # of three lines in place of each Parquet file; it read as "Parquet magic bytes not found"
