@@ -29,7 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..checks import count
-from .archive import DEFAULT_MAX_UNPACKED, archive_kind, unpack
+from .archive import DEFAULT_MAX_UNPACKED, MAX_COMPRESSION_RATIO, archive_kind, unpack
 from .chunks import Frames, first_nonfinite_row, run_bounds
 from .errors import DatasetError, Stopped
 from .normalize import RunningStats
@@ -205,11 +205,13 @@ def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
         raise DatasetError(f"not a readable Parquet file ({e})", file=label) from None
 
 
-# A row group is decoded whole (the reader holds one and reads the next ahead), and compressed
-# constant values take next to no room: 11 MB of Parquet decoded to 0.64 GB, so an upload of a few
-# hundred MB could take the API's memory. Real files hold at most ~1M rows a group (pyarrow's
-# default), a few hundred MB decoded at most.
+# A Parquet row group, or a zarr chunk, is decoded whole (the reader holds one and reads the next
+# ahead), and compressed constant values take next to no room: 11 MB of Parquet decoded to 0.64 GB,
+# so an upload of a few hundred MB could take the API's memory. Real files hold at most ~1M rows a
+# group (pyarrow's default), a few hundred MB decoded at most; replay buffers chunk far finer.
 MAX_ROW_GROUP_BYTES = 2**29
+# a replay buffer's episodes are read whole (meta/episode_ends); real ones hold thousands
+MAX_EPISODES = 10_000_000
 _VALUE_BYTES = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12}
 
 
@@ -417,7 +419,8 @@ def _is_zarr(root: Path) -> bool:
     return any((root / m).exists() for m in (".zgroup", "zarr.json")) and (root / "meta").is_dir()
 
 
-def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Batch]]:
+def _zarr_batches(root: Path, keys: Keys, label: str,
+                  max_bytes: int = DEFAULT_MAX_UNPACKED) -> tuple[dict, Iterator[Batch]]:
     import zarr  # imported here: only zarr uploads pay for it
 
     try:
@@ -425,9 +428,18 @@ def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Ba
         # UMI store's camera frames need one (imagecodecs' JPEG XL) that only UMI registers
         g = zarr.open_group(str(root), mode="r", use_consolidated=False)
         data, meta = g["data"], g["meta"]
-        ends = np.asarray(meta["episode_ends"][:], np.int64)
+        ends_array = meta["episode_ends"]
     except Exception as e:  # zarr raises many types for a malformed store
         raise DatasetError(f"not a zarr replay buffer with data/ and meta/episode_ends ({e})", file=label) from None
+    # a store's arrays declare their shape, and a chunk never written reads as the fill value: a
+    # store of 76 KB declared 50M frames and took 1.25 GB to scan, one of a few KB any number
+    if ends_array.ndim != 1 or ends_array.shape[0] > MAX_EPISODES:
+        raise DatasetError(f"meta/episode_ends has shape {list(ends_array.shape)}: a list of at most {MAX_EPISODES} "
+                           "episode ends", file=label, column="episode_ends")
+    try:
+        ends = np.asarray(ends_array[:], np.int64)
+    except Exception as e:
+        raise DatasetError(f"cannot read meta/episode_ends ({e})", file=label, column="episode_ends") from None
 
     # the folder's names, not data.keys() or `in data`, which open arrays (and their codecs)
     have = sorted(p.name for p in (root / "data").iterdir() if p.is_dir())
@@ -459,16 +471,35 @@ def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Ba
         if arr.shape[0] != n:
             raise DatasetError(f"data/{name} has {arr.shape[0]} rows but meta/episode_ends ends at {n}",
                                file=label, column=name)
+        chunk = int(np.prod(arr.chunks)) * arr.dtype.itemsize
+        if chunk > MAX_ROW_GROUP_BYTES:
+            raise DatasetError(f"data/{name} is stored in chunks of {list(arr.chunks)}, {chunk / 2**20:.0f} MiB each "
+                               f"once decoded, above the {MAX_ROW_GROUP_BYTES / 2**20:.0f} MiB a chunk may hold (one "
+                               "is decoded whole to read any of it): store it in smaller chunks", file=label,
+                               column=name)
         features[name] = {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]) or [1]}
+    decoded = sum(n * int(np.prod(arr.shape[1:])) * 4 for _, arr in arrays)  # read as float32
+    if decoded > max_bytes:
+        raise DatasetError(f"the replay buffer declares {n} frames, {decoded / 2**30:.1f} GiB once decoded, above the "
+                           f"limit of {max_bytes} bytes", file=label)
+    # as for an archive's entries: real data does not compress 200-fold, and chunks never written
+    # take no room at all
+    stored = sum(f.stat().st_size for name, _ in arrays for f in (root / "data" / name).rglob("*") if f.is_file())
+    if decoded > 2**30 and decoded > MAX_COMPRESSION_RATIO * stored:
+        raise DatasetError(f"the replay buffer declares {n} frames, {decoded / 2**30:.1f} GiB once decoded, from "
+                           f"{stored} bytes of {', '.join('data/' + k for k, _ in arrays)}: refusing it as a likely "
+                           "decompression bomb (or a store whose chunks were never written)", file=label)
     if (np.diff(np.concatenate([[0], ends])) <= 0).any():
         raise DatasetError("meta/episode_ends must be strictly increasing", file=label, column="episode_ends")
-    episode = np.repeat(np.arange(len(ends)), np.diff(np.concatenate([[0], ends])))
     starts = np.concatenate([[0], ends[:-1]])
-    frame = np.arange(n) - np.repeat(starts, np.diff(np.concatenate([[0], ends])))
 
     def gen() -> Iterator[Batch]:
         for lo in range(0, n, BATCH_ROWS):
             hi = min(lo + BATCH_ROWS, n)
+            # each batch's episodes and frames from the ends, not arrays of every frame's up front
+            rows = np.arange(lo, hi)
+            episode = np.searchsorted(ends, rows, side="right")
+            frame = rows - starts[episode]
             try:
                 mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
                 ts = np.asarray(times[lo:hi], np.float64) if times is not None else None
@@ -476,7 +507,7 @@ def _zarr_batches(root: Path, keys: Keys, label: str) -> tuple[dict, Iterator[Ba
                 raise DatasetError(f"cannot read rows {lo}–{hi} of the replay buffer ({e})", file=label,
                                    row=lo) from None
             yield Batch(mats[0], np.concatenate(mats[1:], 1) if len(mats) > 1 else np.zeros((hi - lo, 0), np.float32),
-                        episode[lo:hi], frame[lo:hi], label, lo, ts)
+                        episode, frame, label, lo, ts)
 
     return features, gen()
 
@@ -551,7 +582,8 @@ def _open_batches(path: Path, keys: Keys, workdir, max_unpacked_bytes: int, labe
         else:
             raise DatasetError("no such file or folder", file=str(path))
         if _is_zarr(root) or _is_zarr(root.parent):
-            features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys, label)
+            features, batches = _zarr_batches(root if _is_zarr(root) else root.parent, keys, label,
+                                              max_unpacked_bytes)
             yield Opened("zarr", features, False, None, batches)
         else:
             yield _lerobot_batches(root, keys)

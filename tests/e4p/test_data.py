@@ -371,6 +371,50 @@ def test_a_row_group_that_would_decode_past_the_limit_is_refused_from_its_footer
     assert desc.n_frames == n
 
 
+def _declared_zarr(path, n, *, chunks=100_000, episodes=None):
+    """A replay buffer's metadata alone: arrays of n frames whose chunks were never written (each reads
+    as the fill value), as a few KB of JSON declare them."""
+    import zarr
+
+    g = zarr.open_group(str(path), mode="w", zarr_format=2)
+    d, m = g.create_group("data"), g.create_group("meta")
+    d.create_array("action", shape=(n, 14), chunks=(chunks, 14), dtype="float32", fill_value=0.0)
+    d.create_array("state", shape=(n, 2), chunks=(chunks, 2), dtype="float32", fill_value=0.0)
+    if episodes is None:
+        m.create_array("episode_ends", data=np.array([n]))
+    else:
+        m.create_array("episode_ends", shape=(episodes,), chunks=(1_000_000,), dtype="int64", fill_value=n)
+    return path
+
+
+@pytest.mark.parametrize("store,says", [
+    # 76 KB of store declared 50M frames, and the scan took 1.25 GB; 20M here, 1.2 GiB decoded
+    (dict(n=20_000_000), "declares 20000000 frames, 1.2 GiB once decoded, from 640 bytes of data/action, "
+                         "data/state: refusing it as a likely decompression bomb"),  # the bytes: their .zarray
+    (dict(n=20_000_000, chunks=20_000_000), "data/action is stored in chunks of [20000000, 14], 1068 MiB each"),
+    (dict(n=100, episodes=20_000_000), "meta/episode_ends has shape [20000000]: a list of at most 10000000"),
+])
+def test_a_replay_buffer_declaring_far_more_than_it_holds_is_refused_before_it_is_read(tmp_path, store, says):
+    path = _declared_zarr(tmp_path / "buffer.zarr", **store)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(DatasetError) as e:
+        scan(path, Keys("action", ("observation.state",)), horizon=5)
+    assert says in str(e.value), str(e.value)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # KiB: nothing of it decoded
+
+
+def test_a_replay_buffers_episodes_and_frames_are_read_batch_by_batch(tmp_path, monkeypatch):
+    import e4p.data.readers as readers
+
+    monkeypatch.setattr(readers, "BATCH_ROWS", 7)  # batches that cut episodes anywhere
+    frames = make_frames()
+    desc, got = scan(write_zarr(frames, tmp_path / "b.zarr.zip"), Keys("action", ("observation.state",)),
+                     horizon=5, collect=True, workdir=tmp_path)
+    np.testing.assert_array_equal(got.episode, frames.episode - frames.episode.min())
+    np.testing.assert_array_equal(got.frame_index, frames.frame_index)
+    np.testing.assert_allclose(got.actions, frames.actions)
+
+
 def test_a_dataset_cloned_without_git_lfs_says_to_pull_its_files(tmp_path, frames):
     # `git clone https://huggingface.co/datasets/…` where git-lfs is not installed leaves a pointer
     # of three lines in place of each Parquet file; it read as "Parquet magic bytes not found"
