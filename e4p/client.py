@@ -467,7 +467,10 @@ class Client:
         last: httpx.Response | None = None
         stuck = 0  # PATCHes in a row that moved the offset nowhere
         with open(path, "rb") as f:
-            while offset < size:
+            # at the end already: the server holds every byte but has not taken the upload for
+            # validation (it was stopped while it fsynced the last chunk). An empty last chunk makes it
+            # do so; without it the client asked the upload's state, "open", in a loop for good.
+            while offset < size or (offset == size and last is None):
                 f.seek(offset)
                 # no further than the length the upload was created with: a file a recorder still
                 # appends to sent its new bytes too, and the server refused that chunk (413) for good

@@ -549,7 +549,11 @@ class AnswerLateToTheLastChunk(httpx.HTTPTransport):
             self.sent = threading.Thread(target=lambda: super(AnswerLateToTheLastChunk, self).handle_request(
                 request).read())
             self.sent.start()
-            time.sleep(0.05)
+            # the read times out once the server holds the whole chunk (it fsyncs it, then validates):
+            # a fixed 50 ms was, on a loaded machine, before the chunk was all sent
+            head = {k: request.headers[k] for k in ("Authorization", "Tus-Resumable")}
+            while int(httpx.head(str(request.url), headers=head).headers["Upload-Offset"]) < self.size:
+                time.sleep(0.01)
             raise httpx.ReadTimeout("no answer yet: the server is validating", request=request)
         response = super().handle_request(request)
         if request.method == "GET" and "/uploads/" in request.url.path:
@@ -569,8 +573,47 @@ def test_a_tus_upload_whose_answer_times_out_while_the_server_validates_waits_fo
     ds = Client(svc.url, ADMIN, transport=late, backoff=0.05, state_dir=tmp_path / "s").upload(
         path, "v", "pt", chunk_size=32 << 20)
     late.sent.join(60)
-    assert late.said[0] == "validating" and late.said[-1] == "finished", late.said
+    # "open" while the server fsyncs the chunk it holds whole, then "validating" until it is "finished"
+    first = late.said.index("validating")
+    assert set(late.said[:first]) <= {"open"} and late.said[-1] == "finished", late.said
     assert ds["n_frames"] == 2000 * 500 and [d["id"] for d in c.datasets("v")] == [ds["id"]]
+
+
+class ServerStoppedWhileItFsyncedTheLastChunk(httpx.HTTPTransport):
+    """The last chunk reaches the server's file whole, and the server stops before it takes the
+    upload for validation (killed while it fsynced the chunk): the part file holds every byte, the
+    upload is open, and the PATCH has no answer."""
+
+    def __init__(self, part_dir):
+        super().__init__()
+        self.part_dir, self.size, self.done = part_dir, None, False
+
+    def handle_request(self, request):
+        if request.method == "PATCH" and not self.done and int(request.headers["Upload-Offset"]) + int(
+                request.headers["Content-Length"]) == self.size:
+            self.done = True
+            upload_id = request.url.path.rstrip("/").rsplit("/", 1)[1]
+            with open(self.part_dir / f"{upload_id}.part", "ab") as f:
+                f.write(request.read())
+            raise httpx.RemoteProtocolError("the server went away", request=request)
+        return super().handle_request(request)
+
+
+def test_an_upload_whose_server_stopped_holding_all_its_bytes_is_finished_not_asked_after_for_good(live, tmp_path):
+    # the client found the upload open at its full length, sent nothing (no bytes were left to
+    # send) and asked its state again, "open", in a loop that never ended
+    svc, c = live
+    c.create_project("f", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(20, 30, 2, 1.0, 4), tmp_path / "f.parquet")
+    stopped = ServerStoppedWhileItFsyncedTheLastChunk(svc.data_dir / "uploads")
+    stopped.size = path.stat().st_size
+    got = {}
+    client = Client(svc.url, ADMIN, transport=stopped, backoff=0.05, state_dir=tmp_path / "s")
+    t = threading.Thread(target=lambda: got.update(ds=client.upload(path, "f", "pt")), daemon=True)
+    t.start()
+    t.join(60)
+    assert not t.is_alive() and stopped.done, "the upload never ended"
+    assert got["ds"]["n_episodes"] == 20 and [d["id"] for d in c.datasets("f")] == [got["ds"]["id"]]
 
 
 def _cli(svc, *args, env_extra=None):
