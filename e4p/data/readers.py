@@ -212,15 +212,19 @@ def _open_parquet(path: Path, label: str) -> pq.ParquetFile:
 MAX_ROW_GROUP_BYTES = 2**29
 # a replay buffer's episodes are read whole (meta/episode_ends); real ones hold thousands
 MAX_EPISODES = 10_000_000
+# what a file or store may decode to, at least, before its compression ratio is held against it
+BOMB_FLOOR = 2**30
 _VALUE_BYTES = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12}
 
 
-def _check_row_groups(pf: pq.ParquetFile, cols: list[str], label: str) -> None:
-    """Refuse a row group whose columns read would decode to more than MAX_ROW_GROUP_BYTES, from
+def _check_row_groups(pf: pq.ParquetFile, cols: list[str], size: int, label: str) -> None:
+    """Refuse a row group whose columns read would decode to more than MAX_ROW_GROUP_BYTES, and a
+    file whose would decode to 200 times its `size` (as an archive's entries may not expand), from
     the footer alone: each leaf column chunk counts its values (rows × width for a vector)."""
     md = pf.metadata
     leaves = [i for i in range(md.num_columns)
               if any((path := md.schema.column(i).path) == c or path.startswith(c + ".") for c in cols)]
+    total = 0
     for g in range(md.num_row_groups):
         rg = md.row_group(g)
         decoded = sum(rg.column(i).num_values * _VALUE_BYTES.get(rg.column(i).physical_type, 8) for i in leaves)
@@ -229,6 +233,10 @@ def _check_row_groups(pf: pq.ParquetFile, cols: list[str], label: str) -> None:
                                f"the {MAX_ROW_GROUP_BYTES / 2**20:.0f} MiB a row group may hold (a file is read a row "
                                "group at a time): write it with smaller row groups, e.g. pyarrow.parquet.write_table("
                                "table, path, row_group_size=100_000)", file=label)
+        total += decoded
+    if total > BOMB_FLOOR and total > MAX_COMPRESSION_RATIO * size:
+        raise DatasetError(f"{md.num_rows} rows, {total / 2**30:.1f} GiB once decoded from {size} bytes: refusing it "
+                           "as a likely decompression bomb", file=label)
 
 
 def _parquet_batches(path: Path, keys: Keys, label: str, *,
@@ -246,7 +254,7 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
         has_task, has_time = TASK_KEY in names, TIME_KEY in names
         cols = ([keys.action, *keys.context, EPISODE_KEY, FRAME_KEY] + ([TASK_KEY] if has_task else [])
                 + ([TIME_KEY] if has_time else []))
-        _check_row_groups(pf, cols, label)
+        _check_row_groups(pf, cols, path.stat().st_size, label)
         features = _parquet_features(schema, _first_row(pf, label)) if describe else {}
 
     def gen() -> Iterator[Batch]:
@@ -372,10 +380,12 @@ class Opened:
         values: set[int] = set()
         for f in self.parquet_files:
             try:
-                col = pq.read_table(f, columns=[TASK_KEY]).column(TASK_KEY)
+                with pq.ParquetFile(f) as pf:
+                    for g in range(pf.num_row_groups):  # a row group at a time, as the batches are read
+                        col = pf.read_row_group(g, columns=[TASK_KEY]).column(TASK_KEY)
+                        values.update(np.unique(np.asarray(col.drop_null().to_numpy(), np.int64)).tolist())
             except (pa.ArrowException, OSError):
                 continue  # unreadable: the batches say where, with the reason
-            values.update(np.unique(np.asarray(col.drop_null().to_numpy(), np.int64)).tolist())
         return sorted(values)
 
 
@@ -485,7 +495,7 @@ def _zarr_batches(root: Path, keys: Keys, label: str,
     # as for an archive's entries: real data does not compress 200-fold, and chunks never written
     # take no room at all
     stored = sum(f.stat().st_size for name, _ in arrays for f in (root / "data" / name).rglob("*") if f.is_file())
-    if decoded > 2**30 and decoded > MAX_COMPRESSION_RATIO * stored:
+    if decoded > BOMB_FLOOR and decoded > MAX_COMPRESSION_RATIO * stored:
         raise DatasetError(f"the replay buffer declares {n} frames, {decoded / 2**30:.1f} GiB once decoded, from "
                            f"{stored} bytes of {', '.join('data/' + k for k, _ in arrays)}: refusing it as a likely "
                            "decompression bomb (or a store whose chunks were never written)", file=label)

@@ -369,6 +369,15 @@ def test_a_row_group_that_would_decode_past_the_limit_is_refused_from_its_footer
     pq.write_table(table, tmp_path / "groups.parquet", row_group_size=2000)  # as the message says to write it
     desc, _ = scan(tmp_path / "groups.parquet", horizon=5)
     assert desc.n_frames == n
+    # in row groups of any size, a file may not decode to 200 times its bytes (as an archive's entries)
+    monkeypatch.setattr(readers, "MAX_ROW_GROUP_BYTES", 2**29)
+    monkeypatch.setattr(readers, "BOMB_FLOOR", 2**20)
+    zeros = table.set_column(3, "frame_index", pa.array(np.zeros(n, np.int64)))
+    pq.write_table(pa.concat_tables([zeros] * 10), tmp_path / "bomb.parquet", row_group_size=50_000,
+                   compression="zstd")
+    with pytest.raises(DatasetError, match=r"200000 rows, 0.0 GiB once decoded from \d+ bytes: refusing it as a "
+                                           "likely decompression bomb"):
+        scan(tmp_path / "bomb.parquet", horizon=5)
 
 
 def _declared_zarr(path, n, *, chunks=100_000, episodes=None):
