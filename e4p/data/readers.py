@@ -474,7 +474,8 @@ def _zarr_batches(root: Path, keys: Keys, label: str,
             times = data[TIME_KEY]
         except Exception:
             pass
-        if times is not None and (times.ndim != 1 or times.shape[0] != n):
+        if times is not None and (times.ndim != 1 or times.shape[0] != n
+                                  or times.chunks[0] * times.dtype.itemsize > MAX_ROW_GROUP_BYTES):
             times = None
     features = {}
     for name, arr in arrays:
