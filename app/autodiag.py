@@ -28,13 +28,23 @@ def _queued(session, project: Project, kind: str, statuses: tuple[str, ...] = ("
                                                 Job.status.in_(statuses)).limit(1)).first() is not None
 
 
+def same_diagnosis(a: dict, b: dict) -> bool:
+    """Whether two diagnoses' params read the same (asked for by name or by auto_diagnose alike)."""
+    return {k: v for k, v in a.items() if k != "auto"} == {k: v for k, v in b.items() if k != "auto"}
+
+
 def _enqueue(session, project: Project, kind: str) -> None:
-    if _queued(session, project, kind):
-        return
     try:
         params = get_kind(kind).validate(session, project, {"auto": True})
     except ParamError:
         return  # e.g. pm uploaded before any pt: nothing to diagnose yet
+    # one waiting that reads what this one would covers it (it reads the datasets when it starts);
+    # one asked for by name on some datasets only, or with another σ, does not, and kept it from
+    # being queued: the upload, or the new σ, was never diagnosed
+    waiting = session.scalars(select(Job.params).where(Job.project_id == project.id, Job.kind == kind,
+                                                       Job.status == "queued"))
+    if any(same_diagnosis(w, params) for w in waiting):
+        return
     session.add(Job(project_id=project.id, kind=kind, params=params, message="queued by auto_diagnose"))
 
 

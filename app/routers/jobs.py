@@ -10,6 +10,7 @@ from sqlalchemy import bindparam, select
 from worker.queue import end_runs
 from worker.registry import KINDS, ParamError, get_kind
 
+from ..autodiag import same_diagnosis
 from ..db import Database
 from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
@@ -55,14 +56,11 @@ def _waiting_twin(session, project: Project, body, params: dict) -> Job | None:
     """A queued job of the project that would run as `params` would: its kind, params (asked for
     by name or by auto_diagnose alike), priority and, where given, attempts. Locked, skipping one a
     worker is claiming: that one has started, so it may have read the data before this request."""
-    def same(p: dict) -> dict:
-        return {k: v for k, v in p.items() if k != "auto"}
-
     q = (select(Job).where(Job.project_id == project.id, Job.kind == body.kind, Job.status == "queued",
                            Job.cancel_requested.is_(False), Job.priority == body.priority)
          .order_by(Job.id).with_for_update(skip_locked=True))
     for job in session.scalars(q):
-        if same(job.params) == same(params) and body.max_attempts in (None, job.max_attempts):
+        if same_diagnosis(job.params, params) and body.max_attempts in (None, job.max_attempts):
             return job
     return None
 

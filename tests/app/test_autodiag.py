@@ -71,6 +71,30 @@ def test_a_diagnosis_asked_for_while_the_same_one_waits_is_that_one(backend, req
     assert answers == {(200, auto["diagnose_pm"]["id"])}
 
 
+def test_a_diagnosis_named_on_some_data_or_another_sigma_does_not_stand_in_for_the_auto_one(api, tmp_path):
+    # a queued diagnose_pm of dataset 2 alone (or with the σ of before) kept every later upload, and
+    # a new σ, from being diagnosed: any queued job of the kind counted as the auto-diagnosis
+    api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+    _upload(api, tmp_path, "pt", 1)
+    _upload(api, tmp_path, "pm", 2)
+    named = api.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {"pm_dataset_ids": [2]}}).json()
+    with get_database(api.app_settings.db_url).write() as s:
+        s.add(Boundary(project_id=1, kind="t_pm", value=0.6, sigma=0.05, settings={},
+                       dataset_ids={"pt": [1], "pm": [2]}))
+    assert api.patch("/projects/p", json={"auto_diagnose": True}).status_code == 200
+    _upload(api, tmp_path, "pm", 3)
+    pm_jobs = api.get("/jobs", params={"project": "p", "kind": "diagnose_pm", "status": "queued"}).json()
+    assert [j["params"]["pm_dataset_ids"] for j in pm_jobs] == [None, [2]]  # newest first: the upload's
+    auto = pm_jobs[0]
+    with get_database(api.app_settings.db_url).write() as s:
+        s.execute(delete(Job).where(Job.id == auto["id"]))
+        s.execute(update(Job).where(Job.id == named["id"]).values(params={**named["params"], "pm_dataset_ids": None}))
+    # a new σ: the named job keeps the one it was queued with, so one with the new σ is queued beside it
+    assert api.patch("/projects/p", json={"sigma": 0.1}).status_code == 200
+    pm_jobs = api.get("/jobs", params={"project": "p", "kind": "diagnose_pm", "status": "queued"}).json()
+    assert [(j["params"]["sigma"], j["params"]["auto"]) for j in pm_jobs] == [(0.1, True), (0.05, False)]
+
+
 def test_auto_diagnose_off_queues_nothing(api, tmp_path):
     api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
     _upload(api, tmp_path, "pt", 1)
