@@ -80,6 +80,15 @@ def require(principal: Principal, scope: str, project: str | None = None) -> Non
                                  f"{', '.join(map(repr, principal.projects)) or 'none (their projects were deleted)'}")
 
 
+def require_every_project(principal: Principal, doing: str) -> None:
+    """An admin key on every project, for what spans them (`doing` says what): one limited to
+    projects is their lead's."""
+    require(principal, "admin")
+    if principal.projects is not None:
+        raise HTTPException(403, f"this key ({principal.name!r}) is limited to projects {list(principal.projects)}; "
+                                 f"{doing} needs an admin key on every project")
+
+
 def get_project(session: Session, name: str, *, for_update: bool = False) -> Project:
     q = select(Project).where(Project.name == name)
     project = session.scalars(q.with_for_update() if for_update else q).first()

@@ -12,7 +12,8 @@ from worker.registry import KINDS, ParamError, get_kind
 
 from ..autodiag import same_diagnosis
 from ..db import Database
-from ..deps import CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require, visible
+from ..deps import (CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require,
+                    require_every_project, visible)
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
 from ..responses import JSONResponse
@@ -161,11 +162,8 @@ def list_jobs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
 def list_workers(key: CurrentKey, session: ReadSession, db: DbDep, settings: SettingsDep) -> list[dict]:
     """The worker processes seen in the last day, most recently seen first (admin): host, pid, the
     kinds each claims, the job it runs, and whether it is alive (seen within a lease)."""
-    require(key, "admin")
-    if key.projects is not None:  # the workers, and the jobs they hold, are every project's
-        raise HTTPException(403, f"this key ({key.name!r}) is limited to projects {list(key.projects)}; the workers "
-                                 "serve every project, so listing them needs an admin key on all of them "
-                                 "(GET /healthz says how many are alive)")
+    # the workers, and the jobs they hold, are every project's
+    require_every_project(key, "listing the workers (GET /healthz says how many are alive)")
     alive = alive_since(db, settings.lease_seconds)
     rows = session.execute(select(Worker, alive.label("alive")).order_by(Worker.seen_at.desc())).all()
     return [{"id": w.id, "host": w.host, "pid": w.pid, "kinds": w.kinds, "job_id": w.job_id,

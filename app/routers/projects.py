@@ -11,7 +11,7 @@ from sqlalchemy.exc import IntegrityError
 from e4p.data import Keys
 
 from ..autodiag import on_sigma_changed
-from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require
+from ..deps import CurrentKey, DbDep, ReadSession, SettingsDep, get_project, require, require_every_project
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..ingest import release_blob
 from ..models import ApiKey, Dataset, Job, Project, Run, Upload
@@ -25,10 +25,7 @@ router = APIRouter(prefix="/projects", tags=["projects"])
 @router.post("", status_code=201, response_model=ProjectOut)
 def create_project(body: ProjectCreate, key: CurrentKey, db: DbDep, idempotency_key: IdempotencyKey = None):
     """Create a project (an admin key on every project: one limited to projects could not see it)."""
-    require(key, "admin")
-    if key.projects is not None:
-        raise HTTPException(403, f"this key ({key.name!r}) is limited to projects {list(key.projects)}; creating a "
-                                 "project needs an admin key on every project")
+    require_every_project(key, "creating a project")
     # a retry whose first answer was lost gets that 201 back, not a 409 for its own project
     asked = fingerprint(body.model_dump())
     if (replayed := replay(db, key.key_id, idempotency_key, "POST /projects", request=asked)) is not None:
