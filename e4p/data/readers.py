@@ -217,6 +217,12 @@ BOMB_FLOOR = 2**30
 _VALUE_BYTES = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12}
 
 
+def _likely_bomb(decoded: int, stored: int) -> bool:
+    """As for an archive's entries: real data does not compress 200-fold (and zarr chunks never
+    written take no room at all)."""
+    return decoded > BOMB_FLOOR and decoded > MAX_COMPRESSION_RATIO * stored
+
+
 def _check_row_groups(pf: pq.ParquetFile, cols: list[str], size: int, label: str) -> None:
     """Refuse a row group whose columns read would decode to more than MAX_ROW_GROUP_BYTES, and a
     file whose would decode to 200 times its `size` (as an archive's entries may not expand), from
@@ -234,7 +240,7 @@ def _check_row_groups(pf: pq.ParquetFile, cols: list[str], size: int, label: str
                                "group at a time): write it with smaller row groups, e.g. pyarrow.parquet.write_table("
                                "table, path, row_group_size=100_000)", file=label)
         total += decoded
-    if total > BOMB_FLOOR and total > MAX_COMPRESSION_RATIO * size:
+    if _likely_bomb(total, size):
         raise DatasetError(f"{md.num_rows} rows, {total / 2**30:.1f} GiB once decoded from {size} bytes: refusing it "
                            "as a likely decompression bomb", file=label)
 
@@ -493,10 +499,8 @@ def _zarr_batches(root: Path, keys: Keys, label: str,
     if decoded > max_bytes:
         raise DatasetError(f"the replay buffer declares {n} frames, {decoded / 2**30:.1f} GiB once decoded, above the "
                            f"limit of {max_bytes} bytes", file=label)
-    # as for an archive's entries: real data does not compress 200-fold, and chunks never written
-    # take no room at all
     stored = sum(f.stat().st_size for name, _ in arrays for f in (root / "data" / name).rglob("*") if f.is_file())
-    if decoded > BOMB_FLOOR and decoded > MAX_COMPRESSION_RATIO * stored:
+    if _likely_bomb(decoded, stored):
         raise DatasetError(f"the replay buffer declares {n} frames, {decoded / 2**30:.1f} GiB once decoded, from "
                            f"{stored} bytes of {', '.join('data/' + k for k, _ in arrays)}: refusing it as a likely "
                            "decompression bomb (or a store whose chunks were never written)", file=label)
