@@ -48,20 +48,22 @@ class DemoRefused(Exception):
     """The demo cannot run with this key, or in this project; nothing was uploaded."""
 
 
-def _check_may_run(c: Client, project: str) -> None:
+def _check_may_run(c: Client, project: str) -> bool:
     """Refuse before anything is uploaded: the demo queues jobs (an admin's), and it trains on every
     dataset of its project, so a lab's own project would get simulated demos mixed into its data
-    and runs trained on both."""
+    and runs trained on both. Returns whether the project exists."""
     me = c.request("GET", "/whoami").json()
     if "admin" not in me["scopes"]:
         raise DemoRefused(f"the demo creates a project and queues jobs, which takes an admin key; this key "
                             f"({me['name']!r}) has {', '.join(me['scopes'])}")
-    if any(p["name"] == project for p in c.projects()):
-        theirs = sorted({d["name"] for d in c.datasets(project)} - {f"sim-{s}" for s in ("pt", "pm", "tm")})
-        if theirs:
-            raise DemoRefused(f"project {project!r} holds datasets the demo did not make ({', '.join(theirs[:3])}"
-                                f"{', …' if len(theirs) > 3 else ''}): the demo would upload simulated demos into "
-                                "it and train on all of them; give it a project of its own (--project NAME)")
+    if not any(p["name"] == project for p in c.projects()):
+        return False
+    theirs = sorted({d["name"] for d in c.datasets(project)} - {f"sim-{s}" for s in ("pt", "pm", "tm")})
+    if theirs:
+        raise DemoRefused(f"project {project!r} holds datasets the demo did not make ({', '.join(theirs[:3])}"
+                            f"{', …' if len(theirs) > 3 else ''}): the demo would upload simulated demos into "
+                            "it and train on all of them; give it a project of its own (--project NAME)")
+    return True
 
 
 def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: tuple[int, int, int] = (30, 10, 10),
@@ -69,8 +71,7 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     from e4p.sim import write_demonstrations
 
     t0 = time.monotonic()
-    _check_may_run(c, project)
-    if not any(p["name"] == project for p in c.projects()):
+    if not _check_may_run(c, project):
         c.create_project(project, action_horizon=16, auto_diagnose=False)
         say(f"created project {project!r} (action chunks of 16)")
     with tempfile.TemporaryDirectory(prefix="e4p-demo-") as tmp:
