@@ -238,10 +238,14 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
         loss.backward()
         opt.step()
         sched.step()
+        step += 1
+        # the EMA bias-corrected as Adam's moments are: an average of the trained weights alone.
+        # Started from the initial weights and lerped by 1 - decay, it kept decay^step of them,
+        # so a 300-step run's policy was a fifth random init (validation 2.02 against 1.85)
+        weight = (1 - config.ema_decay) / (1 - config.ema_decay ** step)
         with torch.no_grad():
             for pe, pp in zip(ema.parameters(), policy.parameters()):
-                pe.lerp_(pp, 1 - config.ema_decay)
-        step += 1
+                pe.lerp_(pp, weight)
         if step % config.log_every == 0 or step == config.steps:
             # .item() is a device sync point: only on log steps
             lv = float(_mean_over_ranks(loss.detach()).item())

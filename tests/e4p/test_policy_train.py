@@ -152,6 +152,26 @@ def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):
     np.testing.assert_allclose([l for _, l in rest.losses], [l for _, l in full.losses], rtol=1e-5)
 
 
+def test_the_ema_averages_the_trained_weights_alone(tmp_path):
+    # bias-corrected: after step 1 the EMA is that step's weights, after step 2 the weights of
+    # steps 1 and 2 in the ratio decay : 1. Started from the initial weights it kept decay^step of
+    # them: 0.995 after one step, a fifth of a 300-step run's policy
+    srcs, w = {"pt": task(0)}, AdmissionWindows.native(["pt"])
+    beta = 0.9
+    ck = tmp_path / "train.ckpt"
+    train_policy(srcs, w, config=small_config(steps=1, ema_decay=beta, warmup=0, lr=1e-2), checkpoint=ck)
+    one = torch.load(ck, weights_only=False)
+    for name, p in one["model"].items():
+        torch.testing.assert_close(one["ema"][name], p)
+    train_policy(srcs, w, config=small_config(steps=2, ema_decay=beta, warmup=0, lr=1e-2), checkpoint=ck)
+    two = torch.load(ck, weights_only=False)
+    assert two["step"] == 2
+    for name, p in two["model"].items():
+        torch.testing.assert_close(two["ema"][name], (beta * one["model"][name] + p) / (1 + beta), rtol=0, atol=1e-6)
+    # the steps moved the weights far beyond that tolerance, so the checks tell the averages apart
+    assert (two["model"]["denoiser.0.weight"] - one["model"]["denoiser.0.weight"]).abs().max() > 1e-3
+
+
 def test_torchrun_two_cpu_processes_match_one(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     script = str(ROOT / "tests/e4p/ddp_train.py")
