@@ -68,6 +68,10 @@ def first_within(t: np.ndarray, dev: np.ndarray, sigma: float) -> float | None:
     return float(t[k - 1] + (d0 - sigma) / (d0 - d1) * (t[k] - t[k - 1]))
 
 
+# what an undertrained probe's curves call for
+TRAIN_LONGER = "Train it longer (diagnose_tm's train_steps, or probe a run trained longer)"
+
+
 def last_nonnegative(t: np.ndarray, diff: np.ndarray) -> tuple[float, str | None]:
     """max{t : diff(t) ≥ 0}, linearly interpolated between the grid points around
     the last crossing; 1.0 when diff ≥ 0 everywhere, 0.0 when it never is."""
@@ -75,7 +79,9 @@ def last_nonnegative(t: np.ndarray, diff: np.ndarray) -> tuple[float, str | None
     if len(ok) == 0:
         return 0.0, "the curves never cross: context reliance dominates at every flow time (t_tm = 0)"
     if len(ok) == len(t):
-        return 1.0, "the curves never cross: action reliance dominates at every flow time (t_tm = 1)"
+        return 1.0, ("the curves never cross: action reliance dominates at every flow time (t_tm = 1). A trained "
+                     "probe's readout at t = 1 is E[a | c], blind to the noised action: unless the context tells "
+                     f"nothing of the action, this one has not learned to cancel the noise. {TRAIN_LONGER}")
     k = int(ok[-1])
     value = 1.0 if k == len(t) - 1 else _crossing(t, diff, k)
     return value, _crossed_back(t, diff, value)
@@ -101,7 +107,7 @@ def _crossed_back(t: np.ndarray, diff: np.ndarray, t_tm: float) -> str | None:
     return (f"the curves cross more than once: d_act falls below d_ctx at t = {first:.3f} and is above it again "
             f"up to t = {t_tm:.3f}, where t_tm is read (the last t with d_act ≥ d_ctx). A trained probe crosses "
             "once; reliance on the noised action that returns at high noise marks one not yet trained to "
-            "cancel the noise: train it longer (diagnose_tm's train_steps, or probe a run trained longer)")
+            f"cancel the noise. {TRAIN_LONGER}")
 
 
 def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:

@@ -90,7 +90,8 @@ def test_never_crossing_is_reported():
     t = np.linspace(0, 1, 5)
     ones = np.ones((1, 10, 5))
     res = curves_from_deltas(t, 2 * ones, ones, 3 * ones)
-    assert res.t_tm == 1.0 and "action reliance dominates" in res.warnings[0]
+    # at t = 1 a trained probe ignores the noised action: reliance on it everywhere says to train longer
+    assert res.t_tm == 1.0 and "action reliance dominates" in res.warnings[0] and "train_steps" in res.warnings[0]
     res = curves_from_deltas(t, ones, 2 * ones, 3 * ones)
     assert res.t_tm == 0.0 and "context reliance dominates" in res.warnings[0]
 
