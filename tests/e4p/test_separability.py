@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from e4p.data import Chunks
+from e4p.data import Chunks, Frames
+from e4p.data.chunks import make_chunks
 from e4p.nn import Diverged
 from e4p.separability import TimeConditionedClassifier, diagnose_pm
 
@@ -81,6 +82,24 @@ def test_identical_sources_are_at_chance_everywhere():
     pm = gaussian_chunks(60, 10, 2, 2, 1.0, seed=6)
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=50)
     assert res.t_pm == 0.0 and np.abs(res.auc - 0.5).max() < 0.08
+
+
+def test_sources_of_one_action_law_in_episodes_of_other_lengths_are_at_chance():
+    """pm of pt's very law, N(0, I) i.i.d. per frame, in episodes a fifth as long (a handheld
+    device's quicker demos): the exact AUC is 0.5 at every t, so t_pm = 0. The chunks that run past
+    an episode's end repeat its last action, and pm held four times as many of them: the classifier
+    learnt the padding and read AUC(0) ≈ 0.70, t_pm = 0.76."""
+    def chunks(n_episodes, length, seed):
+        rng = np.random.default_rng(seed)
+        n = n_episodes * length
+        return make_chunks(Frames(rng.normal(size=(n, 3)).astype(np.float32), np.zeros((n, 0), np.float32),
+                                  np.repeat(np.arange(n_episodes), length), np.tile(np.arange(length), n_episodes)), 16)
+
+    pt, pm = chunks(40, 100, 1), chunks(60, 20, 2)
+    res = diagnose_pm(pt, pm, seed=0, n_flow_times=12, n_bootstrap=50)
+    assert res.t_pm == 0.0 and (res.ci_low < 0.5).all() and (res.ci_high > 0.5).all(), (res.t_pm, res.ci_low, res.ci_high)
+    with pytest.raises(ValueError, match="pm has no chunk of 16 steps inside one episode: its episodes are shorter"):
+        diagnose_pm(pt, chunks(10, 12, 3))
 
 
 def test_bad_inputs_are_refused():
