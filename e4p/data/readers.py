@@ -144,6 +144,36 @@ def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int)
     return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
 
 
+def _to_index(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
+    """An index column (episode_index, frame_index) as int64, exactly. Read through float32 as
+    the vectors are, ids past 2**24 ran together (episode 16777217 read as 16777216: an id made
+    of a recording's time merged the episodes of minutes), and 0.5 read as episode 0."""
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    if col.null_count:
+        bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
+        raise DatasetError("missing value", file=file, column=name, row=row0 + bad)
+    if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+        one_each = (col.type.list_size == 1 if pa.types.is_fixed_size_list(col.type)
+                    else bool((np.asarray(col.value_lengths()) == 1).all()))
+        if not one_each:  # (a vector of one, as info.json's shape [1] says, is the number)
+            raise DatasetError("holds vectors; expected one whole number a row", file=file, column=name)
+        col = col.flatten()
+        if col.null_count:
+            bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
+            raise DatasetError("missing value", file=file, column=name, row=row0 + bad)
+    if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
+        raise DatasetError(f"column has type {col.type}; expected whole numbers", file=file, column=name)
+    raw = np.asarray(col.to_numpy(zero_copy_only=False))
+    if raw.dtype.kind == "f":
+        whole = np.isfinite(raw) & (raw == np.round(raw)) & (np.abs(raw) < 2.0**63)
+        if not whole.all():
+            bad = int(np.flatnonzero(~whole)[0])
+            raise DatasetError(f"{float(raw[bad]):g} is not a whole number: {name} numbers the recording", file=file,
+                               column=name, row=row0 + bad)
+    return raw.astype(np.int64)
+
+
 def _dtype(t: pa.DataType) -> str:
     """numpy's name for a number type (float32, as LeRobot's info.json and a zarr store say it;
     Arrow says float), Arrow's for anything else (an image struct, a string)."""
@@ -285,8 +315,8 @@ def _parquet_batches(path: Path, keys: Keys, label: str, *,
                         if has_task:
                             ctx.append(_to_matrix(rb.column(TASK_KEY), TASK_KEY, label, row0))
                         context = np.concatenate(ctx, axis=1) if ctx else np.zeros((n, 0), np.float32)
-                        ep = _to_matrix(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)[:, 0].astype(np.int64)
-                        fr = _to_matrix(rb.column(FRAME_KEY), FRAME_KEY, label, row0)[:, 0].astype(np.int64)
+                        ep = _to_index(rb.column(EPISODE_KEY), EPISODE_KEY, label, row0)
+                        fr = _to_index(rb.column(FRAME_KEY), FRAME_KEY, label, row0)
                         ts = _timestamps(rb.column(TIME_KEY)) if has_time else None
                         yield Batch(acts, context, ep, fr, label, row0, ts)
                         row0 += n

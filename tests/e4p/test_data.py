@@ -306,6 +306,7 @@ def test_keys_that_would_leak_the_action_or_bookkeeping_into_the_context_are_ref
     ("short", ("episode 0 has 10 frames, fewer than one action chunk", "episode_index", 0)),
     ("interleaved", ("continues after other episodes", "episode_index", 15)),
     ("ragged", ("vector of length 2", "action", 4)),
+    ("half_episode", ("0.5 is not a whole number: episode_index numbers the recording", "episode_index", 10)),
 ])
 def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
     n = 20
@@ -329,6 +330,8 @@ def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
             "episode_index": ep, "frame_index": fr}
     if case == "ragged":
         cols["action"][4] = [1.0, 2.0]
+    if case == "half_episode":  # read as episode 0, the episode before it
+        cols["episode_index"] = np.r_[np.zeros(10), np.full(10, 0.5)]
     if case == "no_action":
         cols.pop("action")
     _write_table(tmp_path / "bad.parquet", **cols)
@@ -336,6 +339,17 @@ def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
         scan(tmp_path / "bad.parquet", horizon=horizon)
     msg, column, row = expect
     assert msg in str(e.value) and e.value.column == column and e.value.row == row and e.value.file == "bad.parquet"
+
+
+@pytest.mark.parametrize("first", [2**24, 1_700_000_000_000])  # past float32's whole numbers; a time in ms
+def test_episode_ids_past_float32s_whole_numbers_stay_apart(tmp_path, first):
+    """Episode ids were read through float32: 2**24 and 2**24 + 1 became one episode (a frame gap),
+    and ids made of a recording's time in ms merged the episodes of two minutes."""
+    ids = np.r_[np.full(10, first), np.full(10, first + 1), np.full(10, first + 60_000)].astype(np.int64)
+    _write_table(tmp_path / "big.parquet", action=[[float(i)] for i in range(30)],
+                 **{"observation.state": [[0.0]] * 30}, episode_index=ids, frame_index=np.tile(np.arange(10), 3))
+    desc, frames = scan(tmp_path / "big.parquet", horizon=4, collect=True)
+    assert desc.n_episodes == 3 and frames.episode.tolist() == ids.tolist()
 
 
 def test_truncated_and_garbage_files(tmp_path, frames):
