@@ -113,13 +113,19 @@ class Description:
 
 # ---------------------------------------------------------------- Parquet
 
+def _refuse_nulls(values: pa.Array, name: str, file: str, row0: int, what: str = "missing value",
+                  per_row: int = 1) -> None:
+    """A DatasetError naming the row of the first null in `values` (`per_row` of them a row)."""
+    if values.null_count:
+        bad = int(np.flatnonzero(np.asarray(values.is_null()))[0]) // per_row
+        raise DatasetError(what, file=file, column=name, row=row0 + bad)
+
+
 def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
     """A Parquet column as a float [n, dim] matrix: list columns are vectors, scalars dim 1."""
     if isinstance(col, pa.ChunkedArray):
         col = col.combine_chunks()
-    if col.null_count:
-        bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
-        raise DatasetError("missing value", file=file, column=name, row=row0 + bad)
+    _refuse_nulls(col, name, file, row0)
     t = col.type
     if pa.types.is_fixed_size_list(t):
         width = t.list_size
@@ -136,9 +142,7 @@ def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int)
         width, values = 1, col
     else:
         raise DatasetError(f"column has type {t}; expected numbers or lists of numbers", file=file, column=name)
-    if values.null_count:
-        bad = int(np.flatnonzero(np.asarray(values.is_null()))[0]) // max(width, 1)
-        raise DatasetError("missing value inside a vector", file=file, column=name, row=row0 + bad)
+    _refuse_nulls(values, name, file, row0, "missing value inside a vector", per_row=max(width, 1))
     if not (pa.types.is_integer(values.type) or pa.types.is_floating(values.type) or pa.types.is_boolean(values.type)):
         raise DatasetError(f"vector elements have type {values.type}; expected numbers", file=file, column=name)
     return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
@@ -150,18 +154,14 @@ def _to_index(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) 
     of a recording's time merged the episodes of minutes), and 0.5 read as episode 0."""
     if isinstance(col, pa.ChunkedArray):
         col = col.combine_chunks()
-    if col.null_count:
-        bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
-        raise DatasetError("missing value", file=file, column=name, row=row0 + bad)
+    _refuse_nulls(col, name, file, row0)
     if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
         one_each = (col.type.list_size == 1 if pa.types.is_fixed_size_list(col.type)
                     else bool((np.asarray(col.value_lengths()) == 1).all()))
         if not one_each:  # (a vector of one, as info.json's shape [1] says, is the number)
             raise DatasetError("holds vectors; expected one whole number a row", file=file, column=name)
         col = col.flatten()
-        if col.null_count:
-            bad = int(np.flatnonzero(np.asarray(col.is_null()))[0])
-            raise DatasetError("missing value", file=file, column=name, row=row0 + bad)
+        _refuse_nulls(col, name, file, row0, "missing value inside a vector")
     if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
         raise DatasetError(f"column has type {col.type}; expected whole numbers", file=file, column=name)
     raw = np.asarray(col.to_numpy(zero_copy_only=False))
