@@ -46,6 +46,7 @@ class SeparabilityResult:
     n_episodes: dict
     t_pm_raw: float = float("nan")  # the rule read off the raw curve
     t_pm_monotone: float = float("nan")  # ... and off the monotone fit
+    n_chunks: dict = field(default_factory=dict)  # of each source, those read: inside their episodes
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -262,7 +263,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
         n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": n_test["pt"],
                     "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": n_test["pm"]},
-        warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"])
+        warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"],
+        n_chunks={"pt": len(pt), "pm": len(pm)})
 
 
 # a t_pm interval this wide (of the [0, 1] axis) says the held-out episodes cannot place t_pm

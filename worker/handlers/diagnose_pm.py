@@ -25,7 +25,7 @@ def run(ctx) -> dict:
     res = diagnose_pm(pt, pm, n_flow_times=p["n_flow_times"], sigma=p["sigma"], n_bootstrap=p["n_bootstrap"],
                       seed=p["seed"], steps=p["steps"], progress=progress_hook(ctx, 0.05, 0.98))
     curve = res.to_dict()
-    settings.update(fit=res.fit, n_chunks={"pt": len(pt), "pm": len(pm)}, n_episodes=res.n_episodes)
+    settings.update(fit=res.fit, n_chunks=res.n_chunks, n_episodes=res.n_episodes)
     curve_id, boundary_id = store_diagnosis(ctx, project, "auc", curve, {
         "kind": "t_pm", "value": res.t_pm, "ci_low": res.t_pm_ci[0], "ci_high": res.t_pm_ci[1], "sigma": res.sigma,
         "dataset_ids": ids, "settings": settings, "warnings": res.warnings})
