@@ -87,8 +87,8 @@ def test_identical_sources_are_at_chance_everywhere():
 def test_sources_of_one_action_law_in_episodes_of_other_lengths_are_at_chance():
     """pm of pt's very law, N(0, I) i.i.d. per frame, in episodes a fifth as long (a handheld
     device's quicker demos): the exact AUC is 0.5 at every t, so t_pm = 0. The chunks that run past
-    an episode's end repeat its last action, and pm held four times as many of them: the classifier
-    learnt the padding and read AUC(0) ≈ 0.70, t_pm = 0.76."""
+    an episode's end repeat its last action, 75 % of pm's against 15 % of pt's: the classifier learnt
+    the padding and read AUC(0) = 0.74, t_pm = 0.77."""
     def chunks(n_episodes, length, seed):
         rng = np.random.default_rng(seed)
         n = n_episodes * length
