@@ -121,8 +121,9 @@ def _refuse_nulls(values: pa.Array, name: str, file: str, row0: int, what: str =
         raise DatasetError(what, file=file, column=name, row=row0 + bad)
 
 
-def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
-    """A Parquet column as a float [n, dim] matrix: list columns are vectors, scalars dim 1."""
+def _column_values(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> tuple[pa.Array, int]:
+    """A Parquet column's numbers, flat, and how many a row: list columns are vectors, scalars one.
+    Refuses nulls, ragged vectors and what is not a number, naming the row."""
     if isinstance(col, pa.ChunkedArray):
         col = col.combine_chunks()
     _refuse_nulls(col, name, file, row0)
@@ -145,6 +146,12 @@ def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int)
     _refuse_nulls(values, name, file, row0, "missing value inside a vector", per_row=max(width, 1))
     if not (pa.types.is_integer(values.type) or pa.types.is_floating(values.type) or pa.types.is_boolean(values.type)):
         raise DatasetError(f"vector elements have type {values.type}; expected numbers", file=file, column=name)
+    return values, width
+
+
+def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
+    """A Parquet column as a float [n, dim] matrix: list columns are vectors, scalars dim 1."""
+    values, width = _column_values(col, name, file, row0)
     return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
 
 
@@ -152,19 +159,13 @@ def _to_index(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) 
     """An index column (episode_index, frame_index) as int64, exactly. Read through float32 as
     the vectors are, ids past 2**24 ran together (episode 16777217 read as 16777216: an id made
     of a recording's time merged the episodes of minutes), and 0.5 read as episode 0."""
-    if isinstance(col, pa.ChunkedArray):
-        col = col.combine_chunks()
-    _refuse_nulls(col, name, file, row0)
-    if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
-        one_each = (col.type.list_size == 1 if pa.types.is_fixed_size_list(col.type)
-                    else bool((np.asarray(col.value_lengths()) == 1).all()))
-        if not one_each:  # (a vector of one, as info.json's shape [1] says, is the number)
-            raise DatasetError("holds vectors; expected one whole number a row", file=file, column=name)
-        col = col.flatten()
-        _refuse_nulls(col, name, file, row0, "missing value inside a vector")
-    if not (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)):
-        raise DatasetError(f"column has type {col.type}; expected whole numbers", file=file, column=name)
-    raw = np.asarray(col.to_numpy(zero_copy_only=False))
+    values, width = _column_values(col, name, file, row0)
+    if width != 1 and len(values):  # (a vector of one, as info.json's shape [1] says, is the number)
+        raise DatasetError(f"holds vectors of {width} values; expected one whole number a row", file=file,
+                           column=name)
+    if pa.types.is_boolean(values.type):
+        raise DatasetError("column has type bool; expected whole numbers", file=file, column=name)
+    raw = np.asarray(values.to_numpy(zero_copy_only=False))
     if raw.dtype.kind == "f":
         whole = np.isfinite(raw) & (raw == np.round(raw)) & (np.abs(raw) < 2.0**63)
         if not whole.all():
