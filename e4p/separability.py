@@ -199,7 +199,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     te_pm = _cap(te_pm, max_eval_chunks // 2, rng)
     A = torch.cat([X_pt[torch.from_numpy(te_pt)], X_pm[torch.from_numpy(te_pm)]])
     y = np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])
-    groups = np.concatenate([pt.episode[te_pt], pm.episode[te_pm] + pt.episode.max() + 1])
+    # pm's ids moved past pt's: a lab's own ids may be negative, and pm's -200..-1 shifted by pt's
+    # max + 1 alone landed on pt's held-out episodes, which then counted as pm (AUC 0.87 read 0.79)
+    groups = np.concatenate([pt.episode[te_pt], pm.episode[te_pm] - pm.episode.min() + pt.episode.max() + 1])
     grid = np.linspace(0.0, 1.0, n_flow_times)
     scores = np.zeros((n_flow_times, n_noise_draws, len(A)), np.float32)
 

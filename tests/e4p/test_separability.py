@@ -103,6 +103,18 @@ def test_sources_of_one_action_law_in_episodes_of_other_lengths_are_at_chance():
         diagnose_pm(pt, chunks(10, 12, 3))
 
 
+def test_the_episode_ids_a_lab_numbers_its_sources_by_do_not_change_the_answer():
+    """Episode ids are labels: pm numbered -200..-1 (a lab's own arrays) reads what 0..199 does.
+    Shifted by pt's largest id + 1 alone they landed on pt's ids, and the held-out pt episodes that
+    shared an id with a pm one counted as pm: AUC(0) 0.87 read 0.79."""
+    pt = gaussian_chunks(200, 20, 4, 2, 1.0, seed=1)
+    pm = gaussian_chunks(200, 20, 4, 2, 1.5, seed=2)
+    negative = Chunks(pm.frames, pm.start, pm.length, pm.horizon, pm.context, pm.episode - 200)
+    a, b = (diagnose_pm(pt, x, seed=0, steps=200, n_flow_times=6, n_bootstrap=20) for x in (pm, negative))
+    np.testing.assert_array_equal(a.auc, b.auc)
+    assert a.t_pm == b.t_pm and a.auc[0] > 0.8
+
+
 def test_bad_inputs_are_refused():
     a = gaussian_chunks(4, 5, 2, 2, 1.0, seed=0)
     with pytest.raises(ValueError, match="same horizon"):
