@@ -139,16 +139,28 @@ class Envs:
         delta = delta * np.minimum(1.0, t.max_step / np.maximum(norm, 1e-12))
         delta = delta + self.rng.normal(0, t.actuation_noise, delta.shape)
         new = self.pos + delta
-        # the wall is touched if the segment's crossing of y = 0, or its end inside the
-        # wall band, lies outside the slot
-        off = np.abs(new[:, 0] - self.socket) >= t.clearance
-        in_band = (new[:, 1] < 0) & (new[:, 1] > -t.depth)
-        crossing = (self.pos[:, 1] >= 0) & (new[:, 1] < 0)
-        frac = np.where(crossing, self.pos[:, 1] / np.maximum(self.pos[:, 1] - new[:, 1], 1e-12), 0)
-        x_cross = self.pos[:, 0] + frac * (new[:, 0] - self.pos[:, 0])
-        hit = (in_band & off) | (crossing & (np.abs(x_cross - self.socket) >= t.clearance))
+        hit = self._through_wall(self.pos, new)
         self.pos = np.where(live[:, None], new, self.pos)
         self.steps += live
         self.contact |= live & hit
         self.success |= live & ~hit & (new[:, 1] <= -t.depth)
         self.done |= live & (hit | (new[:, 1] <= -t.depth) | (self.steps >= t.max_steps))
+
+    def _through_wall(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Whether the segment a → b touches the wall: the part of it inside the band
+        -depth ≤ y ≤ 0 has an end outside the slot (x is linear along it, so its ends
+        are its extremes). Checking only the crossing of y = 0 and the end point let a
+        peg leave the band's bottom through the wall (from inside the slot at y = -0.03 to
+        2.5 clearances aside at y = -0.05) and count as inserted."""
+        t = self.task
+        y0, dy = a[:, 1], b[:, 1] - a[:, 1]
+        flat = np.abs(dy) < 1e-15
+        step = np.where(flat, 1.0, dy)
+        s_top, s_bottom = -y0 / step, (-t.depth - y0) / step
+        s_lo = np.where(flat, 0.0, np.clip(np.minimum(s_top, s_bottom), 0, 1))
+        s_hi = np.where(flat, 1.0, np.clip(np.maximum(s_top, s_bottom), 0, 1))
+        meets = np.where(flat, (y0 <= 0) & (y0 >= -t.depth),
+                         (np.maximum(s_top, s_bottom) >= 0) & (np.minimum(s_top, s_bottom) <= 1))
+        x0, dx = a[:, 0], b[:, 0] - a[:, 0]
+        off = [np.abs(x0 + s * dx - self.socket) >= t.clearance for s in (s_lo, s_hi)]
+        return meets & (off[0] | off[1])

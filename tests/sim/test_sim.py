@@ -81,6 +81,20 @@ def test_a_diagonal_move_through_the_wall_edge_is_a_contact():
     assert envs.contact.tolist() == [True, False]
 
 
+def test_a_peg_that_leaves_the_wall_band_through_its_side_is_a_contact_not_an_insertion():
+    """Inside the slot at y = -0.03, then a step to 2.5 clearances aside at y = -0.05: the move
+    ends below the wall, but crosses its bottom face at x = 0.02, inside the wall. Only the crossing
+    of the top face and the end point were checked, so this read as inserted. The same goes for a
+    peg that climbs out of the slot aslant and for a move that never leaves the band."""
+    task = replace(get_task("insert"), actuation_noise=0.0)
+    c = task.clearance
+    start = np.array([[0.0, -0.03], [0.0, -0.03], [0.0, -0.01], [0.0, -0.02], [0.0, -0.04]])
+    envs = Envs(task, np.zeros(5), start, np.zeros((5, 4)), np.random.default_rng(0))
+    envs.step(np.array([[2.5 * c, -0.05], [0.5 * c, -0.05], [3 * c, 0.01], [1.5 * c, -0.03], [0.0, -0.06]]))
+    assert envs.contact.tolist() == [True, False, True, True, False]
+    assert envs.success.tolist() == [False, True, False, False, True]
+
+
 def test_pm_recording_errors_have_the_documented_sizes():
     task = get_task("insert")
     c = task.clearance
