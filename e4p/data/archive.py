@@ -56,6 +56,19 @@ def _check_member_name(archive: str, name: str) -> PurePosixPath:
     return p
 
 
+def _refuse_clashes(archive: str, entries: list[tuple[str, bool]]) -> None:
+    """Refuse an archive that holds one path as a file and as a folder (`ds/data` and
+    `ds/data/file-000.parquet`): unpacking it failed on the folder's mkdir, an OSError that
+    left the upload a 500."""
+    files = {_check_member_name(archive, name): name for name, is_dir in entries if not is_dir}
+    for name, is_dir in entries:
+        p = _check_member_name(archive, name)
+        for folder in ([p] if is_dir else []) + list(p.parents):
+            if folder in files:
+                raise DatasetError(f"archive entry {name!r} lies in {files[folder]!r}, which the archive also holds "
+                                   "as a file: one path cannot be both", file=archive)
+
+
 def archive_kind(path: Path) -> str | None:
     """'zip', 'tar' or None, from the file's content rather than its name."""
     if zipfile.is_zipfile(path):
@@ -108,6 +121,7 @@ def _unpack_zip(path: Path, dest: Path, label: str, max_bytes: int) -> None:
         for info in infos:
             _check_member_name(label, info.filename)
         infos = [info for info in infos if not never_read(info.filename)]  # checked, but never unpacked
+        _refuse_clashes(label, [(info.filename, info.is_dir()) for info in infos])
         total = 0
         for info in infos:
             total += info.file_size
@@ -156,6 +170,7 @@ def _unpack_tar(path: Path, dest: Path, label: str, max_bytes: int) -> None:
                                    "(a Hugging Face snapshot folder is links into its cache: pack it with tar -h, "
                                    "which follows them, or give the folder itself to e4p upload)", file=label)
         members = [m for m in members if not never_read(m.name)]  # checked, but never unpacked
+        _refuse_clashes(label, [(m.name, m.isdir()) for m in members])
         total = sum(m.size for m in members)
         if total > max_bytes:
             raise DatasetError(f"archive declares {total} bytes unpacked, above the limit of {max_bytes} bytes",

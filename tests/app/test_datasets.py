@@ -189,6 +189,9 @@ BAD = {
     "zip with ../": (lambda tp: _zip({"../../evil.parquet": b"x"}), {}, 422, "climbs out"),
     "zip with absolute path": (lambda tp: _zip({"/tmp/evil.parquet": b"x"}), {}, 422, "absolute path"),
     "zip bomb": (lambda tp: _zip({"data/chunk-000/file-000.parquet": b"\0" * (60 * 2**20)}), {}, 422, "zip bomb"),
+    # one path both a file and a folder: unpacking failed on the folder's mkdir, a 500
+    "zip with a file where a folder is": (lambda tp: _zip({"ds/data": b"x", "ds/data/chunk-000/file-000.parquet": b"y"}),
+                                          {}, 422, "which the archive also holds as a file"),
     "no action column": (lambda tp: _bad_parquet(tp, lambda c: c.pop("action")), {}, 422, "required column"),
     "nan action": (lambda tp: _bad_parquet(tp, _nan), {}, 422, "NaN or infinite"),
     "inf action": (lambda tp: _bad_parquet(tp, _inf), {}, 422, "NaN or infinite"),

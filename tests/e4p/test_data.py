@@ -1,3 +1,4 @@
+import io
 import json
 import os
 import resource
@@ -460,6 +461,27 @@ def test_zip_with_escaping_paths_is_refused(tmp_path, member):
     with pytest.raises(DatasetError, match="absolute path|climbs out"):
         scan(tmp_path / "x.zip", workdir=tmp_path / "w")
     assert not (tmp_path / "evil.parquet").exists()
+
+
+@pytest.mark.parametrize("pack", ["zip", "tar"])
+def test_an_archive_holding_one_path_as_a_file_and_a_folder_is_refused(tmp_path, pack):
+    entries = {"ds/meta/info.json": b"{}", "ds/data": b"x", "ds/data/chunk-000/file-000.parquet": b"y"}
+    path = tmp_path / f"clash.{pack}"
+    if pack == "zip":
+        with zipfile.ZipFile(path, "w") as zf:
+            for name, data in entries.items():
+                zf.writestr(name, data)
+    else:
+        with tarfile.open(path, "w") as tf:
+            for name, data in entries.items():
+                info = tarfile.TarInfo(name)
+                info.size = len(data)
+                tf.addfile(info, io.BytesIO(data))
+    (tmp_path / "w").mkdir()
+    with pytest.raises(DatasetError, match="'ds/data/chunk-000/file-000.parquet' lies in 'ds/data', which the "
+                                           "archive also holds as a file"):
+        scan(path, workdir=tmp_path / "w")
+    assert list((tmp_path / "w").iterdir()) == []
 
 
 def test_zip_bomb_is_refused_before_unpacking(tmp_path):
