@@ -661,7 +661,9 @@ class _Validator:
                                file=b.file, row=b.row0)
         for arr, col in ((b.actions, self.keys.action), (b.context, ",".join(self.keys.context) or "context")):
             if (bad := first_nonfinite_row(arr)) is not None:
-                raise DatasetError("value is NaN or infinite", file=b.file, column=col, row=b.row0 + bad)
+                # 1e300 is finite, but not in float32, which the values are read in: it read as "NaN or infinite"
+                raise DatasetError("value is NaN or infinite, or beyond float32's ±3.4e38 (the values are read as "
+                                   "float32)", file=b.file, column=col, row=b.row0 + bad)
         self._check_order(b)
         self.n_frames += len(b.actions)
 

@@ -302,6 +302,7 @@ def test_keys_that_would_leak_the_action_or_bookkeeping_into_the_context_are_ref
 @pytest.mark.parametrize("case,expect", [
     ("nan", ("value is NaN or infinite", "action", 7)),
     ("inf_ctx", ("value is NaN or infinite", "observation.state", 3)),
+    ("beyond_float32", ("or beyond float32's ±3.4e38", "action", 2)),  # finite, and said "NaN or infinite" alone
     ("gap", ("frame gap in episode 0", "frame_index", 5)),
     ("no_action", ("required column is missing", "action", None)),
     ("short", ("episode 0 has 10 frames, fewer than one action chunk", "episode_index", 0)),
@@ -331,6 +332,8 @@ def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
             "episode_index": ep, "frame_index": fr}
     if case == "ragged":
         cols["action"][4] = [1.0, 2.0]
+    if case == "beyond_float32":
+        cols["action"][2] = [1e300, 0.0, 0.0]
     if case == "half_episode":  # read as episode 0, the episode before it
         cols["episode_index"] = np.r_[np.zeros(10), np.full(10, 0.5)]
     if case == "no_action":
