@@ -152,7 +152,8 @@ def _column_values(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: 
 def _to_matrix(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
     """A Parquet column as a float [n, dim] matrix: list columns are vectors, scalars dim 1."""
     values, width = _column_values(col, name, file, row0)
-    return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
+    with np.errstate(over="ignore"):  # a value past float32's range becomes inf, which the validator names
+        return np.asarray(values.to_numpy(zero_copy_only=False), np.float32).reshape(len(col), width)
 
 
 def _to_index(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> np.ndarray:
