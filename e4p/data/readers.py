@@ -548,7 +548,8 @@ def _zarr_batches(root: Path, keys: Keys, label: str,
             episode = np.searchsorted(ends, rows, side="right")
             frame = rows - starts[episode]
             try:
-                mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
+                with np.errstate(over="ignore"):  # past float32's range: inf, refused by the validator
+                    mats = [np.asarray(a[lo:hi], np.float32).reshape(hi - lo, -1) for _, a in arrays]
                 ts = np.asarray(times[lo:hi], np.float64) if times is not None else None
             except Exception as e:  # a chunk file missing, truncated or not decodable
                 raise DatasetError(f"cannot read rows {lo}–{hi} of the replay buffer ({e})", file=label,
