@@ -30,10 +30,12 @@ def _int(params: dict, name: str, default: int, lo: int, hi: int) -> int:
     return v
 
 
-def _float(params: dict, name: str, default: float, lo: float, hi: float, *, open_lo=False) -> float:
+def _float(params: dict, name: str, default: float, lo: float, hi: float, *, open_lo=False, open_hi=False) -> float:
     v = params.get(name, default)
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not (lo < v if open_lo else lo <= v) or v > hi:
-        raise ParamError(f"params.{name} must be a number in {'(' if open_lo else '['}{lo}, {hi}], got {v!r}")
+    if (not isinstance(v, (int, float)) or isinstance(v, bool) or not (lo < v if open_lo else lo <= v)
+            or not (v < hi if open_hi else v <= hi)):
+        raise ParamError(f"params.{name} must be a number in {'(' if open_lo else '['}{lo}, {hi}{')' if open_hi else ']'}, "
+                         f"got {v!r}")
     return float(v)
 
 
@@ -90,7 +92,9 @@ def validate_diagnose_pm(session, project, params: dict) -> dict:
     _dataset_ids(session, project, "pm", pm)
     return {"pt_dataset_ids": pt, "pm_dataset_ids": pm,
             "n_flow_times": _int(params, "n_flow_times", project.n_flow_times, 2, 256),
-            "sigma": _float(params, "sigma", project.sigma, 0, 0.5, open_lo=True),
+            # open at 0.5 as diagnose_pm and a project's σ are: |AUC − 0.5| ≤ 0.5 holds everywhere, and the
+            # job was queued to fail in the worker ("sigma must be in (0, 0.5)")
+            "sigma": _float(params, "sigma", project.sigma, 0, 0.5, open_lo=True, open_hi=True),
             "n_bootstrap": _int(params, "n_bootstrap", 200, 10, 5000),
             "steps": _int(params, "steps", 800, 50, 100_000),
             "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}

@@ -48,6 +48,18 @@ def test_bad_train_requests_queue_nothing(api, project, params, status, message)
     assert _jobs(api) == []
 
 
+@pytest.mark.parametrize("sigma,status", [(0.5, 422), (0.0, 422), (0.49, 202)])
+def test_a_diagnosis_sigma_is_taken_where_diagnose_pm_takes_it(api, project, sigma, status):
+    """σ = 0.5 was queued and failed in the worker ("sigma must be in (0, 0.5)"): |AUC − 0.5| ≤ 0.5
+    holds at every t. It is refused when asked, as a project's σ of 0.5 is."""
+    r = api.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {"sigma": sigma}})
+    assert r.status_code == status, r.text
+    if status == 422:
+        assert r.json()["detail"] == f"params.sigma must be a number in (0, 0.5), got {sigma!r}"
+        assert _jobs(api) == []
+    assert api.patch("/projects/p", json={"sigma": 0.5}).status_code == 422
+
+
 @pytest.mark.parametrize("kind,params,unknown", [
     ("train", {"admission": "native", "pi": {"pt": 0.5, "pm": 0.5}}, "['pi']"),  # source_weights, misspelt
     ("train", {"admission": "native", "windows": {"pt": [0, 1], "pm": [0.5, 1]}}, "['windows']"),  # admission's
