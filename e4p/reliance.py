@@ -26,7 +26,8 @@ from .checks import count
 from .data import Chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
-from .stats import last_nonnegative, percentile_band, t_tm_from_curves  # noqa: F401  (re-exported)
+from .stats import cluster_bootstrap_counts, last_nonnegative, percentile_band
+from .stats import t_tm_from_curves  # noqa: F401  (re-exported)
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -67,11 +68,23 @@ def partner_map(episode: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_both: np.ndarray, *,
-                       n_bootstrap: int = 200, seed: int = 0) -> RelianceResult:
+                       n_bootstrap: int = 200, seed: int = 0, episodes: np.ndarray | None = None,
+                       partner_episodes: np.ndarray | None = None) -> RelianceResult:
     """Reliance curves, bands and t_tm from per-sample deltas of shape [maps, chunks, T].
 
     Exposed so that curves measured elsewhere (a lab's own probe on its GPUs)
     are turned into t_tm by exactly the same rule.
+
+    With `episodes` ([chunks]: each chunk's episode) and `partner_episodes` ([maps,
+    chunks]: its partner's), the bands are a bootstrap over whole episodes: each
+    resample draws episodes with replacement and weighs a (chunk, partner) pair by
+    the product of their episodes' multiplicities, the pairs a probe of the resampled
+    data would form. Chunks of one episode share its context and motion, and every
+    pair's two ends are drawn from the same episodes, so resampling chunks one by one
+    (without them) counted as independent what is not. On Gaussian data with an exact
+    t_tm, probed by the exact denoiser (200 draws each), its 95% interval held the exact
+    value in 34% of draws of 40 episodes of 10 chunks, 30% of 20 of 20, 64% of 100 of 5
+    and 80% of 400 of 1; the episode-pair interval in 94%, 89%, 94% and 98%.
     """
     d_act, d_ctx, d_both = (np.asarray(x, np.float64) for x in (d_act, d_ctx, d_both))
     t = np.asarray(t, np.float64)
@@ -85,19 +98,42 @@ def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_bo
                              "each delta is a squared distance between two readouts, finite and ≥ 0")
     rng = np.random.default_rng(seed)
     n_maps, n = d_act.shape[:2]
+    if (episodes is None) != (partner_episodes is None):
+        raise ValueError("give both episodes and partner_episodes (an episode bootstrap weighs each pair by both "
+                         "ends' episodes), or neither")
+    if episodes is not None and (np.shape(episodes) != (n,) or np.shape(partner_episodes) != (n_maps, n)):
+        raise ValueError(f"episodes must be [{n}] and partner_episodes [{n_maps}, {n}] (one per chunk, and one per "
+                         f"partner), got {list(np.shape(episodes))} and {list(np.shape(partner_episodes))}")
 
-    def ratios(w: np.ndarray | None = None):
-        # w: [B, n] chunk weights of bootstrap resamples
-        if w is None:
-            den = d_both.mean((0, 1))
-            return d_act.mean((0, 1)) / np.maximum(den, 1e-30), d_ctx.mean((0, 1)) / np.maximum(den, 1e-30)
-        sa, sc, sb = (np.einsum("bn,mnt->bt", w, x) for x in (d_act, d_ctx, d_both))
-        return sa / np.maximum(sb, 1e-30), sc / np.maximum(sb, 1e-30)
-
-    act, ctx = ratios()
+    den = d_both.mean((0, 1))
+    act, ctx = d_act.mean((0, 1)) / np.maximum(den, 1e-30), d_ctx.mean((0, 1)) / np.maximum(den, 1e-30)
     t_tm, warning = last_nonnegative(t, act - ctx)
-    w = rng.multinomial(n, np.full(n, 1 / n), size=n_bootstrap).astype(np.float64)
-    b_act, b_ctx = ratios(w)
+    if episodes is None:  # chunks resampled one by one, each with its partners
+        chunk_counts = rng.multinomial(n, np.full(n, 1 / n), size=n_bootstrap).astype(np.float64)
+
+        def weights(rows: slice) -> np.ndarray:
+            return np.broadcast_to(chunk_counts[rows][:, None, :], (len(chunk_counts[rows]), n_maps, n))
+    else:
+        _, ends = np.unique(np.concatenate([np.ravel(episodes), np.ravel(partner_episodes)]), return_inverse=True)
+        counts = cluster_bootstrap_counts(np.zeros(ends.max() + 1), n_bootstrap, rng)  # [B, episodes]
+        own, theirs = ends[:n], ends[n:].reshape(n_maps, n)
+
+        def weights(rows: slice) -> np.ndarray:
+            c = counts[rows]
+            return c[:, own][:, None, :] * c[:, theirs]
+
+    b_act, b_ctx = np.zeros((n_bootstrap, len(t))), np.zeros((n_bootstrap, len(t)))
+    formed = np.ones(n_bootstrap, bool)
+    block = max(1, (1 << 22) // (n_maps * n))  # resamples weighed at a time: [block, maps, chunks] floats
+    for lo in range(0, n_bootstrap, block):
+        rows = slice(lo, lo + block)
+        w = weights(rows)
+        sa, sc, sb = (np.einsum("bmn,mnt->bt", w, x) for x in (d_act, d_ctx, d_both))
+        b_act[rows], b_ctx[rows] = sa / np.maximum(sb, 1e-30), sc / np.maximum(sb, 1e-30)
+        formed[rows] = w.sum((1, 2)) > 0
+    # a resample of one episode drawn again and again forms no pair (partners are from other
+    # episodes): it says nothing, where its zeros read as t_tm = 1 (one in 9 draws of 3 episodes)
+    b_act, b_ctx = (b_act[formed], b_ctx[formed]) if formed.any() else (act[None], ctx[None])
     a_lo, a_hi = percentile_band(b_act)
     c_lo, c_hi = percentile_band(b_ctx)
     t_lo, t_hi = percentile_band(np.array([last_nonnegative(t, a - c)[0] for a, c in zip(b_act, b_ctx)]))
@@ -156,7 +192,8 @@ def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_
         deltas[1, :, :, k] = ((base - ahat[2]) ** 2).sum(-1).numpy()
         deltas[2, :, :, k] = ((base - ahat[3]) ** 2).sum(-1).numpy()
         report((k + 1) / n_flow_times * 0.9, f"reliance probe t={tk:.3f} ({k + 1}/{n_flow_times})")
-    result = curves_from_deltas(grid, deltas[0], deltas[1], deltas[2], n_bootstrap=n_bootstrap, seed=seed)
+    result = curves_from_deltas(grid, deltas[0], deltas[1], deltas[2], n_bootstrap=n_bootstrap, seed=seed,
+                                episodes=chunks.episode[probe], partner_episodes=chunks.episode[partners])
     report(1.0, f"t_tm = {result.t_tm:.4f}")
     return result
 

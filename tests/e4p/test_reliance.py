@@ -133,3 +133,62 @@ def test_deltas_measured_elsewhere_must_be_squared_distances():
         curves_from_deltas(t, ones, ones, -ones)
     with pytest.raises(ValueError, match=r"\[maps, chunks, 5 flow times\]"):
         curves_from_deltas(t, ones[..., :4], ones[..., :4], ones[..., :4])
+
+
+def test_t_tm_interval_holds_the_exact_t_tm_as_often_as_it_says():
+    """60 draws of 40 episodes of 10 chunks (one context each), each probed by the exact denoiser:
+    the 95% interval must hold the exact t_tm in about 95% of them. Resampling chunks one by one
+    held it in 34% (chunks of one episode share its context, and every partner comes from the same
+    40 episodes); whole episodes, each pair weighed by both its ends', hold it in 94% (200 draws)."""
+    fine = np.linspace(0, 1, 200001)
+    held = []
+    for seed in range(60):
+        chunks, W = gaussian_task(n_episodes=40, per=10, seed=seed)
+        a, c = exact_curves(fine, W)
+        t_exact = fine[np.flatnonzero(a >= c)[-1]]
+        lo, hi = diagnose_tm(optimal_velocity(W), chunks, seed=seed).t_tm_ci
+        held.append(lo <= t_exact <= hi)
+    assert 0.85 <= np.mean(held) <= 1.0, np.mean(held)
+
+
+def _deltas(n_episodes, copies, seed=0):
+    """One chunk an episode, written `copies` times in it: deltas [1 map, chunks, 6 t], with d_act
+    falling and d_ctx rising, so the curves cross once; partners one episode on."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, 6)
+    act = rng.gamma(4, size=(n_episodes, 1)) * (1 - t)
+    ctx = rng.gamma(4, size=(n_episodes, 1)) * t
+    episodes = np.arange(n_episodes)
+    rep = lambda x: np.repeat(x, copies, axis=0)  # noqa: E731
+    d_act, d_ctx = rep(act)[None], rep(ctx)[None]
+    return t, d_act, d_ctx, d_act + d_ctx, rep(episodes), rep((episodes + 1) % n_episodes)[None]
+
+
+def test_an_episode_bootstrap_does_not_narrow_as_an_episode_holds_more_chunks():
+    """Chunks of one episode written out 10 times over are no more evidence than one: the episode
+    bootstrap's bands are exactly those of one chunk an episode, where resampling chunks one by one
+    narrowed them about √10-fold."""
+    t, a, c, b, ep, partner = _deltas(30, 1)
+    one = curves_from_deltas(t, a, c, b, episodes=ep, partner_episodes=partner)
+    t, a, c, b, ep, partner = _deltas(30, 10)
+    ten = curves_from_deltas(t, a, c, b, episodes=ep, partner_episodes=partner)
+    for name in ("d_act_low", "d_act_high", "d_ctx_low", "d_ctx_high"):
+        np.testing.assert_allclose(getattr(ten, name), getattr(one, name), rtol=1e-12)
+    assert ten.t_tm_ci == pytest.approx(one.t_tm_ci, rel=1e-12) and ten.t_tm == one.t_tm
+    by_chunk = curves_from_deltas(t, a, c, b)
+    assert (by_chunk.d_act_high - by_chunk.d_act_low)[1] < 0.5 * (one.d_act_high - one.d_act_low)[1]
+    with pytest.raises(ValueError, match="give both episodes and partner_episodes"):
+        curves_from_deltas(t, a, c, b, episodes=ep)
+    with pytest.raises(ValueError, match=r"partner_episodes \[1, 300\]"):
+        curves_from_deltas(t, a, c, b, episodes=ep, partner_episodes=partner[:, :5])
+
+
+def test_a_resample_that_forms_no_pair_is_not_read_as_t_tm_1():
+    """Of 3 episodes, one resample in 9 draws one episode three times, and no chunk of it has a
+    partner in it: its sums are 0, and 0 ≥ 0 read as d_act ≥ d_ctx everywhere, t_tm = 1, which put
+    the interval's top at 1 for curves where context dominates at every t (t_tm = 0)."""
+    t = np.linspace(0, 1, 5)
+    ones = np.ones((1, 3, 5))
+    res = curves_from_deltas(t, ones, 2 * ones, 3 * ones, episodes=np.arange(3),
+                             partner_episodes=np.array([[1, 2, 0]]))
+    assert res.t_tm == 0.0 and res.t_tm_ci == (0.0, 0.0)
