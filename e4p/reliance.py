@@ -24,6 +24,7 @@ import torch
 from .batches import DeviceChunks
 from .checks import count
 from .data import Chunks
+from .data.chunks import whole_chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
 from .stats import cluster_bootstrap_counts, last_nonnegative, percentile_band
@@ -164,9 +165,13 @@ def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_
     report = progress or (lambda f, m: None)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
-    n_all = len(chunks)
-    if n_all == 0:
+    if len(chunks) == 0:
         raise ValueError("no chunks to probe")
+    # chunks and partners inside their episodes only: a policy trained with the padding masked (as
+    # e4p's and LeRobot's are) was never taught what to output past an episode's end, and a padded
+    # chunk's repeated last action is not the motion it models
+    chunks = whole_chunks(chunks, "probed")
+    n_all = len(chunks)
     probe = np.sort(rng.choice(n_all, min(n_chunks, n_all), replace=False))
     partners = np.stack([partner_map(chunks.episode, rng)[probe] for _ in range(n_partner_maps)])  # [M, n]
     dev = torch.device(device) if device is not None else None

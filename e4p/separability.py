@@ -25,6 +25,7 @@ from torch import nn
 from .batches import DeviceChunks
 from .checks import count, within
 from .data import Chunks, Normalizer
+from .data.chunks import whole_chunks
 from .flow import interpolate
 from .nn import Diverged, Progress, SinusoidalTime, default_device, mlp
 from .stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
@@ -158,7 +159,11 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     if pt.shape[1:] != pm.shape[1:]:
         raise ValueError(f"pt chunks are {pt.shape[1:]} but pm chunks are {pm.shape[1:]}; "
                          "both need the same horizon and action dimension")
-    pt, pm = _whole_chunks(pt, "pt"), _whole_chunks(pm, "pm")
+    # only chunks inside their episodes: one past its end repeats the final action, and a source of
+    # shorter episodes (a handheld device's quicker demos) holds more of them, so the classifier told
+    # the sources apart by episode length, not precision (pm of pt's very action law, in episodes of
+    # 20 frames against 100, read t_pm = 0.76 where the exact answer is 0)
+    pt, pm = whole_chunks(pt, "pt"), whole_chunks(pm, "pm")
     if not 0 < sigma < 0.5:
         raise ValueError("sigma must be in (0, 0.5)")
     # n_flow_times=0 or 1 read t_pm = 1 off a grid of no interval; steps=0 failed in torch's scheduler
@@ -299,19 +304,6 @@ def scale_mismatch(pt: Chunks, pm: Chunks) -> str | None:
     return (f"pm's raw action dimension(s) {said}{more} are on another scale than pt's: check that both sources "
             "record the action in the same units and frame (millimetres beside metres, an end-effector pose "
             "beside joint angles) before reading t_pm as pm's imprecision")
-
-
-def _whole_chunks(chunks: Chunks, name: str) -> Chunks:
-    """The chunks whose H steps all lie inside their episode. One that runs past its episode's
-    end repeats the final action, and a source of shorter episodes (a handheld device's quicker
-    demos) holds more such chunks: the classifier told the sources apart by that padding, by
-    episode length, not precision (pm of pt's very action law, in episodes of 20 frames against
-    100, read t_pm = 0.76 where the exact answer is 0)."""
-    whole = np.flatnonzero(chunks.length == chunks.horizon)
-    if not len(whole):
-        raise ValueError(f"{name} has no chunk of {chunks.horizon} steps inside one episode: its episodes are "
-                         "shorter than the action horizon")
-    return chunks if len(whole) == len(chunks) else chunks.subset(whole)
 
 
 def _cap(index: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:

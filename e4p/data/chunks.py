@@ -216,6 +216,17 @@ class Chunks:
         )
 
 
+def whole_chunks(chunks: Chunks, name: str) -> Chunks:
+    """The chunks whose H steps all lie inside their episode, for a diagnostic to read: one that runs
+    past its episode's end repeats the final action, which is neither the source's motion nor what a
+    policy trained with the padding masked was taught to output."""
+    whole = np.flatnonzero(chunks.length == chunks.horizon)
+    if not len(whole):
+        raise ValueError(f"no {name} chunk of {chunks.horizon} steps lies inside one episode: its episodes are "
+                         "shorter than the action horizon")
+    return chunks if len(whole) == len(chunks) else chunks.subset(whole)
+
+
 def make_chunks(frames: Frames, horizon: int, stride: int = 1) -> Chunks:
     """Chunks starting at every `stride`-th frame of every episode, read from its frames.
 

@@ -192,3 +192,26 @@ def test_a_resample_that_forms_no_pair_is_not_read_as_t_tm_1():
     res = curves_from_deltas(t, ones, 2 * ones, 3 * ones, episodes=np.arange(3),
                              partner_episodes=np.array([[1, 2, 0]]))
     assert res.t_tm == 0.0 and res.t_tm_ci == (0.0, 0.0)
+
+
+def test_chunks_that_run_past_their_episodes_end_are_not_probed():
+    """Eight of each episode's ten chunks start on its last frame: their one action repeated is not
+    the law the policy models (nor what one trained with the padding masked was taught to output).
+    Probed, they moved t_tm to 0.380 [0.372, 0.388], off the exact 0.395; the whole chunks alone
+    read it within their interval."""
+    chunks, W = gaussian_task(n_episodes=400, per=10, seed=0)
+    padded = (np.arange(len(chunks)) % 10) >= 2
+    a = chunks.actions.copy()
+    a[padded, 1:] = a[padded, :1]
+    mask = np.ones((len(chunks), H), bool)
+    mask[padded, 1:] = False
+    res = diagnose_tm(optimal_velocity(W), Chunks.from_arrays(a, chunks.context, chunks.episode, mask=mask),
+                      n_chunks=2000, seed=0)
+    fine = np.linspace(0, 1, 200001)
+    d_act, d_ctx = exact_curves(fine, W)
+    t_exact = fine[np.flatnonzero(d_act >= d_ctx)[-1]]
+    assert res.t_tm_ci[0] <= t_exact <= res.t_tm_ci[1], (res.t_tm_ci, t_exact)
+    assert res.n_chunks == 800  # the whole chunks, two an episode
+    with pytest.raises(ValueError, match="no probed chunk of 4 steps lies inside one episode"):
+        diagnose_tm(optimal_velocity(W), Chunks.from_arrays(a[padded], chunks.context[padded], chunks.episode[padded],
+                                                            mask=mask[padded]))

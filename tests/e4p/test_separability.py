@@ -99,7 +99,7 @@ def test_sources_of_one_action_law_in_episodes_of_other_lengths_are_at_chance():
     res = diagnose_pm(pt, pm, seed=0, n_flow_times=12, n_bootstrap=50)
     assert res.t_pm == 0.0 and (res.ci_low < 0.5).all() and (res.ci_high > 0.5).all(), (res.t_pm, res.ci_low, res.ci_high)
     assert res.n_chunks == {"pt": 40 * 85, "pm": 60 * 5}  # each episode's chunks of 16 steps inside it
-    with pytest.raises(ValueError, match="pm has no chunk of 16 steps inside one episode: its episodes are shorter"):
+    with pytest.raises(ValueError, match="no pm chunk of 16 steps lies inside one episode: its episodes are shorter"):
         diagnose_pm(pt, chunks(10, 12, 3))
 
 
