@@ -839,12 +839,21 @@ def sim_generate(out: Annotated[Path, typer.Argument(help="where to write: a fol
     from e4p.sim import PmKnobs, write_demonstrations
 
     fmt = format or {".parquet": "parquet", ".zip": "lerobot-zip"}.get(out.suffix, "lerobot")
+    if fmt == "lerobot" and out.is_dir() and any(out.iterdir()):
+        # written into, it mixed two datasets: a run of 30 episodes over one of 60 rewrote
+        # meta/ and file-000 and left the first run's file-001 beside them
+        print(f"e4p: {out} is a folder that holds files already: give a new (or empty) folder for the dataset",
+              file=sys.stderr)
+        raise typer.Exit(2)
     try:
         path = write_demonstrations(out, source=source, episodes=episodes, task=task, conditions=conditions,
                                     seed=seed, pm=PmKnobs(offset, jitter, latency), format=fmt)
     except ValueError as e:
         print(f"e4p: {e}", file=sys.stderr)
         raise typer.Exit(2)
+    except OSError as e:  # a traceback said it of a folder that could not be made
+        print(f"e4p: cannot write {out}: {e.strerror or e}", file=sys.stderr)
+        raise typer.Exit(1)
     print(f"e4p: wrote {episodes} {source} episodes to {path}")
 
 

@@ -154,3 +154,11 @@ def test_sim_generate_on_the_command_line(tmp_path):
     bad = e4p("generate", str(tmp_path / "x"), "--source", "pt", "--episodes", "4", "--task", "peg")
     assert bad.returncode == 2 and "unknown simulator task 'peg'" in bad.stderr
     assert not (tmp_path / "x").exists()
+    # a folder that holds a dataset already is not written into: two runs' files mixed in it
+    assert e4p("generate", str(tmp_path / "pt"), "--source", "pt", "--episodes", "3").returncode == 0
+    again = e4p("generate", str(tmp_path / "pt"), "--source", "pm", "--episodes", "3")
+    assert again.returncode == 2 and "holds files already: give a new (or empty) folder" in again.stderr
+    assert scan(tmp_path / "pt", horizon=16)[0].n_episodes == 3
+    (tmp_path / "a-file").write_text("")  # a folder inside a file cannot be made, even by root
+    cannot = e4p("generate", str(tmp_path / "a-file" / "pt"), "--source", "pt", "--episodes", "3")
+    assert cannot.returncode == 1 and "cannot write" in cannot.stderr and "Traceback" not in cannot.stderr
