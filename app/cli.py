@@ -780,11 +780,11 @@ def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: U
 
 
 @runs_cli.command("checkpoint")
-def runs_checkpoint(run_id: int, out: Annotated[Optional[Path], typer.Option(
+def runs_checkpoint(run_id: int, out: Annotated[Optional[str], typer.Option(
                         "--out", help="the file to write, or a folder for run-<id>.safetensors (default: here)")] = None,
                     url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Download a run's policy (safetensors), checked against the server's SHA-256."""
-    dest = out or Path(f"run-{run_id}.safetensors")
+    dest = out or f"run-{run_id}.safetensors"  # a str: its trailing slash says a folder
     with _client(url, key) as c:
         path = _run(lambda: c.checkpoint(run_id, dest))
     print(f"e4p: run {run_id}'s policy written to {path} ({path.stat().st_size:,} bytes); "

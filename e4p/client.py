@@ -688,8 +688,13 @@ class Client:
 
     def checkpoint(self, run_id: int, dest: str | Path) -> Path:
         """Download a run's policy weights, checking them against the server's SHA-256; `dest` is
-        the file, or a folder to put run-<id>.safetensors in."""
+        the file, or a folder to put run-<id>.safetensors in (one that exists, or a path written
+        with a trailing slash, which is made)."""
+        # Path() drops a trailing slash: `--out checkpoints/` wrote a file named checkpoints
+        folder = isinstance(dest, str) and dest.endswith(("/", os.sep))
         dest = Path(dest)
+        if folder:
+            dest.mkdir(parents=True, exist_ok=True)
         if dest.is_dir():  # was "Is a directory: out.part", with the whole download left in out.part
             dest = dest / f"run-{run_id}.safetensors"
         r = self.request("GET", f"/runs/{run_id}/checkpoint")

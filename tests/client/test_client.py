@@ -93,6 +93,8 @@ def test_every_call_of_the_contract(live, tmp_path):
     assert c.run(run_id)["windows"]["pm"][0] == pytest.approx(c.boundaries("p")["t_pm"]["value"])
     assert c.metrics(run_id)["step"] == [10, 20, 30, 40]
     assert c.checkpoint(run_id, tmp_path / "policy.safetensors").stat().st_size == c.run(run_id)["checkpoint_size"]
+    # a folder named with its trailing slash is made and holds it, where Path() had dropped the slash
+    assert c.checkpoint(run_id, f"{tmp_path}/ckpts/") == tmp_path / "ckpts" / f"run-{run_id}.safetensors"
     ev = c.wait(c.evaluate("p", run_id), timeout=60)
     assert c.compare("p", [run_id])["runs"][0]["action_mse"] == ev["result"]["action_mse"]
     assert [r["id"] for r in c.runs("p")] == [run_id]
