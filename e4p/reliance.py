@@ -27,7 +27,7 @@ from .data import Chunks
 from .data.chunks import whole_chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
-from .stats import cluster_bootstrap_counts, last_nonnegative, percentile_band
+from .stats import TRAIN_LONGER, cluster_bootstrap_counts, last_nonnegative, percentile_band
 from .stats import t_tm_from_curves  # noqa: F401  (re-exported)
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -137,14 +137,24 @@ def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_bo
     b_act, b_ctx = (b_act[formed], b_ctx[formed]) if formed.any() else (act[None], ctx[None])
     a_lo, a_hi = percentile_band(b_act)
     c_lo, c_hi = percentile_band(b_ctx)
-    t_lo, t_hi = percentile_band(np.array([last_nonnegative(t, a - c)[0] for a, c in zip(b_act, b_ctx)]))
+    boot = [last_nonnegative(t, a - c) for a, c in zip(b_act, b_ctx)]
+    t_lo, t_hi = percentile_band(np.array([v for v, _ in boot]))
+    warnings = [warning] if warning else []
+    # resamples whose d_act is back above d_ctx at high noise (or never falls below it): the ones
+    # that lift the interval's top, where the curves of all the data cross once
+    back = float(np.mean([said is not None and v > 0 for v, said in boot]))
+    if not warnings and back > 0.025:
+        warnings.append(f"in {back:.0%} of the episode resamples d_act is above d_ctx again at high noise, which "
+                        f"puts t_tm's interval top at {t_hi:.3f}: a trained probe crosses once, and one whose "
+                        f"reliance on the noised action returns at high noise has not learned to cancel the noise "
+                        f"there. {TRAIN_LONGER}")
     per_map = []
     for m in range(n_maps):
         den = np.maximum(d_both[m].mean(0), 1e-30)
         per_map.append(last_nonnegative(t, (d_act[m].mean(0) - d_ctx[m].mean(0)) / den)[0])
     return RelianceResult(t=np.asarray(t), d_act=act, d_ctx=ctx, d_act_low=a_lo, d_act_high=a_hi, d_ctx_low=c_lo,
                           d_ctx_high=c_hi, t_tm=t_tm, t_tm_ci=(float(t_lo), float(t_hi)), t_tm_per_map=per_map,
-                          n_chunks=n, n_partner_maps=n_maps, warnings=[warning] if warning else [])
+                          n_chunks=n, n_partner_maps=n_maps, warnings=warnings)
 
 
 def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_partner_maps: int = 5,

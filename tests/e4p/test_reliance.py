@@ -215,3 +215,20 @@ def test_chunks_that_run_past_their_episodes_end_are_not_probed():
     with pytest.raises(ValueError, match="no probed chunk of 4 steps lies inside one episode"):
         diagnose_tm(optimal_velocity(W), Chunks.from_arrays(a[padded], chunks.context[padded], chunks.episode[padded],
                                                             mask=mask[padded]))
+
+
+def test_resamples_whose_curves_cross_back_at_high_noise_are_said_to_mark_an_undertrained_probe():
+    """d_act dips below d_ctx and, at t = 1, ends just under it on average: the curves of all the
+    data cross once. But half the episodes end above (a probe that has not learned to cancel the
+    noise for them), so a third of the resamples cross back and t_tm's interval reaches 1, which
+    said nothing of why. Episodes alike at the end (the same mean) give no such warning."""
+    t = np.linspace(0, 1, 11)
+    for ends, warned in ((np.tile([0.6, 1.3], 10), True), (np.full(20, 0.95), False)):
+        d_act = ((1 - t) ** 2 + t**2 * ends[:, None])[None]
+        d_ctx = np.broadcast_to(np.sqrt(t), d_act.shape)
+        res = curves_from_deltas(t, d_act, d_ctx, np.ones_like(d_act), episodes=np.arange(20),
+                                 partner_episodes=((np.arange(20) + 1) % 20)[None])
+        assert 0.2 < res.t_tm < 0.4 and (res.t_tm_ci[1] == 1.0) == warned, res.t_tm_ci
+        assert bool(res.warnings) == warned, res.warnings
+        if warned:
+            assert "d_act is above d_ctx again at high noise" in res.warnings[0] and "train_steps" in res.warnings[0]
