@@ -80,6 +80,9 @@ def main() -> None:
               f"({ts(probe['finished_at']) - ts(probe['created_at']):.1f} s)")
         print(f"  t_pm = {b['t_pm']['value']:.3f} [{b['t_pm']['ci_low']:.3f}, {b['t_pm']['ci_high']:.3f}], "
               f"t_tm = {b['t_tm']['value']:.3f} [{b['t_tm']['ci_low']:.3f}, {b['t_tm']['ci_high']:.3f}]")
+        for kind in ("t_pm", "t_tm"):  # what the diagnostics could not vouch for
+            for w in b[kind]["warnings"]:
+                print(f"  warning: {kind}: {w}")
         print(f"first upload to both boundaries over HTTP: {total:.1f} s "
               f"({len([j for j in jobs.values() if j['kind'].startswith('diagnose')])} diagnosis jobs ran, "
               "coalesced by auto_diagnose)")
