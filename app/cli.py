@@ -808,6 +808,9 @@ def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyO
         compared = _run(lambda: c.compare(project, run_ids))
     _print(compared, as_json, lambda t: table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
                                                           "action_mse", "success_rate"], f"{project}: runs compared"))
+    if not as_json:
+        for w in compared.get("warnings", []):
+            print(f"e4p: warning: {w}", file=sys.stderr)
 
 
 @cli.command("admission")

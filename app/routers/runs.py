@@ -145,4 +145,17 @@ def compare_runs(project: str, key: CurrentKey, session: ReadSession,
                      "evaluations": by_kind})
     return {"project": project,
             "columns": ["run_id", "admission", "windows", "pi", "final_val_loss", "action_mse", "success_rate"],
-            "runs": rows}
+            "runs": rows, "warnings": _scored_apart(rows)}
+
+
+def _scored_apart(rows: list[dict]) -> list[str]:
+    """What makes the runs' success rates no comparison: each run's is its newest simulator
+    evaluation, and runs scored on different tasks or conditions (one on the precise insert, one
+    on the coarse slot) stood side by side as if one had done better."""
+    scored = {r["run_id"]: (sim.get("task"), sim.get("conditions")) for r in rows
+              if (sim := r["evaluations"].get("simulator"))}
+    if len(set(scored.values())) < 2:
+        return []
+    said = ", ".join(f"run {i} on {task!r} ({conditions} conditions)" for i, (task, conditions) in scored.items())
+    return [f"the success rates were scored on different simulator tasks or conditions ({said}): they do not "
+            "compare; evaluate the runs on one (e4p evaluate PROJECT RUN --simulator TASK)"]

@@ -270,6 +270,35 @@ def test_curves_and_runs_404_with_a_reason(api, project):
     assert r.status_code == 422 and "run 5 does not exist" in r.json()["detail"]
 
 
+def test_compare_says_when_the_success_rates_come_from_different_simulator_tasks(api, project):
+    """One run scored on the precise insert, one on the coarse slot: their success rates stood side
+    by side as if the second had done better. The comparison says they do not compare."""
+    from app.db import get_database
+    from app.models import Project, Run
+
+    def sim(task, rate, conditions="full"):
+        return {"kind": "simulator", "task": task, "conditions": conditions, "success_rate": rate, "ci_low": 0.0,
+                "ci_high": 1.0}
+
+    ids = []
+    with get_database(api.app_settings.db_url).write() as s:
+        pid = s.query(Project).filter_by(name="p").one().id
+        for evaluation in ({"3": sim("coarse", 0.9), "5": sim("insert", 0.2)}, {"4": sim("insert", 0.3)},
+                           {"6": sim("coarse", 0.95)}, {"8": sim("insert", 0.25, "narrow")}):
+            run = Run(project_id=pid, admission="native", windows={"pt": [0, 1]}, dataset_ids={"pt": [project["pt"]]},
+                      config={}, evaluation=evaluation)
+            s.add(run)
+            s.flush()
+            ids.append(run.id)
+    compare = lambda *runs: api.get("/projects/p/runs/compare", params={"ids": ",".join(map(str, runs))}).json()  # noqa: E731
+    assert compare(ids[0], ids[1])["warnings"] == []  # each run's newest: both on 'insert'
+    (said,) = compare(ids[1], ids[2])["warnings"]
+    assert f"run {ids[1]} on 'insert' (full conditions), run {ids[2]} on 'coarse' (full conditions)" in said
+    assert "they do not compare" in said
+    assert compare(ids[1], ids[3])["warnings"] != []  # the same task where a teleop station collects: narrow
+    assert compare(ids[2])["warnings"] == []
+
+
 def test_compare_keeps_each_kind_of_evaluation(api, project):
     """A run scored offline and in the simulator shows both figures, each its newest (by job id)."""
     from app.db import get_database
