@@ -31,12 +31,12 @@ def _int(params: dict, name: str, default: int, lo: int, hi: int) -> int:
 
 
 def _float(params: dict, name: str, default: float, lo: float, hi: float, *, open_lo=False, open_hi=False) -> float:
-    v = params.get(name, default)
-    if (not isinstance(v, (int, float)) or isinstance(v, bool) or not (lo < v if open_lo else lo <= v)
-            or not (v < hi if open_hi else v <= hi)):
-        raise ParamError(f"params.{name} must be a number in {'(' if open_lo else '['}{lo}, {hi}{')' if open_hi else ']'}, "
-                         f"got {v!r}")
-    return float(v)
+    from e4p.checks import within  # the library's own range check (and message), for a 422 here
+
+    try:
+        return within(f"params.{name}", params.get(name, default), lo, hi, open_lo=open_lo, open_hi=open_hi)
+    except ValueError as e:
+        raise ParamError(str(e)) from None
 
 
 def source_dataset_ids(session, project, source: str) -> list[int]:
