@@ -68,6 +68,20 @@ def partner_map(episode: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return order[k]
 
 
+def require_varying_context(chunks: Chunks) -> None:
+    """Refuse chunks whose context is one and the same everywhere (a project reading no context
+    columns, or a constant one): swapping it changes nothing, so d_ctx is 0 at every flow time and
+    t_tm reads 1 whatever the policy learned, with a warning to train longer that would not help."""
+    c = chunks.context
+    if len(c) and (c == c[:1]).all():
+        what = ("is empty (the project reads no context columns)" if c.shape[1] == 0
+                else f"is the same in every frame (all {c.shape[1]} of its values)")
+        raise ValueError(f"t_tm cannot be read from these chunks: their context {what}, so no policy can rely on "
+                         "it and d_ctx is 0 at every flow time. The reliance probe needs context that tells one "
+                         "episode from another: give the project context_keys that vary across episodes "
+                         "(e.g. observation.state)")
+
+
 def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_both: np.ndarray, *,
                        n_bootstrap: int = 200, seed: int = 0, episodes: np.ndarray | None = None,
                        partner_episodes: np.ndarray | None = None) -> RelianceResult:
@@ -181,6 +195,7 @@ def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_
     # e4p's and LeRobot's are) was never taught what to output past an episode's end, and a padded
     # chunk's repeated last action is not the motion it models
     chunks = whole_chunks(chunks, "probed")
+    require_varying_context(chunks)
     n_all = len(chunks)
     probe = np.sort(rng.choice(n_all, min(n_chunks, n_all), replace=False))
     partners = np.stack([partner_map(chunks.episode, rng)[probe] for _ in range(n_partner_maps)])  # [M, n]

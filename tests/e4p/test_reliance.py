@@ -232,3 +232,16 @@ def test_resamples_whose_curves_cross_back_at_high_noise_are_said_to_mark_an_und
         assert bool(res.warnings) == warned, res.warnings
         if warned:
             assert "d_act is above d_ctx again at high noise" in res.warnings[0] and "train_steps" in res.warnings[0]
+
+
+@pytest.mark.parametrize("width", [0, 3])
+def test_chunks_whose_context_never_changes_are_refused_rather_than_read_as_t_tm_1(width):
+    # with nothing to swap d_ctx is 0 at every t: t_tm read 1 with advice to train the probe longer
+    chunks, W = gaussian_task(n_episodes=50)
+    same = Chunks.from_arrays(chunks.actions, np.ones((len(chunks), width)), chunks.episode)
+    with pytest.raises(ValueError, match="t_tm cannot be read from these chunks: their context is "
+                       + ("empty" if width == 0 else "the same in every frame")):
+        diagnose_tm(optimal_velocity(W[:, :width]), same)
+    varied = Chunks.from_arrays(chunks.actions, chunks.context[:, :width] if width else chunks.context[:, :1],
+                                chunks.episode)
+    assert diagnose_tm(optimal_velocity(W[:, :max(width, 1)]), varied, n_bootstrap=20).t_tm < 1
