@@ -74,16 +74,26 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
         other = s.scalars(select(Dataset).where(Dataset.project_id == project.id).order_by(Dataset.id).limit(1)).first()
     if other is None:
         return
-    have = (other.stats.get("action_dim"), other.stats.get("context_dim"), other.stats.get("has_task_index"))
-    got = (desc.action_dim, desc.context_dim, desc.has_task_index)
+    have = (other.stats.get("action_dim"), other.stats.get("context_dim"), bool(other.stats.get("has_task_index")))
+    got = (desc.action_dim, desc.context_dim, bool(desc.has_task_index))
     if have != got:
         def say(a, c, t):
             return f"{a} action values and {c} context values per frame ({'with' if t else 'without'} task_index)"
-        fix = ("upload it with task_index=N, the task its demos show (the query parameter, tus metadata "
-               "'task_index', or e4p upload --task-index)" if have[2] and not got[2] else
-               "add or drop task_index, or check the project's context_keys")
+        # say what differs: a 3-D action beside 2-D ones was told to give task_index, which fixes nothing
+        fixes = []
+        if got[0] != have[0]:
+            fixes.append(f"its action ({project.action_key!r}) must hold their {have[0]} values per frame: one robot's "
+                         "action space, in one order")
+        if got[1] - got[2] != have[1] - have[2]:  # task_index, where there is one, is the context's last value
+            fixes.append(f"its context ({', '.join(map(repr, project.context_keys)) or 'no columns'}) must hold "
+                         f"their {have[1] - have[2]} values besides task_index: check the project's context_keys")
+        if have[2] and not got[2]:
+            fixes.append("upload it with task_index=N, the task its demos show (the query parameter, tus metadata "
+                         "'task_index', or e4p upload --task-index)")
+        elif got[2] and not have[2]:
+            fixes.append("drop its task_index column, which the project's datasets lack")
         raise DatasetError(f"this dataset has {say(*got)} but the datasets of project {project.name!r} have {say(*have)}; "
-                           f"every source of a project must share one layout: {fix}", file=label)
+                           f"every source of a project must share one layout: {'; '.join(fixes)}", file=label)
 
 
 def task_set(stats: dict) -> set[int] | None:

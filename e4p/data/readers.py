@@ -762,7 +762,7 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
     if padded > PADDED_NOTE:
         notes.append(f"{padded:.0%} of this dataset's action chunks run past their episode's end (padded with its "
                      f"last action): its episodes average {lengths.mean():.0f} frames against chunks of {horizon}, "
-                     f"and t_pm is read from the {1 - padded:.0%} inside them")
+                     f"and t_pm and t_tm are read from the {1 - padded:.0%} inside them")
     desc = Description(
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
         features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),

@@ -117,6 +117,25 @@ def test_a_source_at_another_frame_rate_is_refused_naming_both_rates(api, projec
     assert r.json()["fps"] is None
 
 
+def test_a_dataset_of_another_layout_is_told_what_differs_and_only_that(api, project, tmp_path):
+    assert upload(api, parquet_bytes(tmp_path)).status_code == 201  # 3 action values, 2 context, no task_index
+    cases = {  # a 4-D action was told to give task_index, which the project's data has not and needs not
+        "action": (make_frames(d=4, seed=1), "its action ('action') must hold their 3 values per frame"),
+        "context": (make_frames(k=5, seed=2), "its context ('observation.state') must hold their 2 values "
+                                              "besides task_index"),
+    }
+    for what, (frames, said) in cases.items():
+        r = upload(api, parquet_bytes(tmp_path, frames, f"{what}.parquet"), source="pm", name=what)
+        msg = r.json()["detail"]["msg"]
+        assert r.status_code == 422 and said in msg and "task_index=N" not in msg and msg.count(";") == 1, msg
+    task = write_lerobot(make_frames(seed=3), tmp_path / "tasked", task_id=0)
+    r = upload(api, zip_folder(task, tmp_path / "tasked.zip").read_bytes(), source="pm", name="tasked")
+    msg = r.json()["detail"]["msg"]
+    assert r.status_code == 422 and "share one layout: drop its task_index column, which the project's datasets " \
+                                    "lack" in msg, msg
+    assert len(api.get("/projects/p/datasets").json()) == 1
+
+
 def test_content_digest_and_idempotency_key(api, project, tmp_path):
     body = parquet_bytes(tmp_path)
     good = "sha-256=:" + base64.b64encode(hashlib.sha256(body).digest()).decode() + ":"

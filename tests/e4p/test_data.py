@@ -248,7 +248,7 @@ def test_a_dataset_whose_episodes_are_short_for_the_horizon_says_so(tmp_path):
     path = write_parquet(make_frames(lengths=[12, 10, 11]), tmp_path / "a.parquet")
     assert scan(path, horizon=10)[0].notes == [
         "82% of this dataset's action chunks run past their episode's end (padded with its last action): its "
-        "episodes average 11 frames against chunks of 10, and t_pm is read from the 18% inside them"]  # 3 × 9 of 33
+        "episodes average 11 frames against chunks of 10, and t_pm and t_tm are read from the 18% inside them"]  # 3 × 9 of 33
     assert scan(path, horizon=6)[0].notes == []  # 15 of 33
 
 
