@@ -48,9 +48,10 @@ def record(row: dict, columns: list[str], title: str) -> None:
     Console().print(t)
 
 
-# a table's header for a field whose API name would take most of an 80-column terminal's row
+# a table's header for a field whose API name would take most of an 80-column terminal's row, or
+# misread it: a dataset's `tasks` are its task numbers, and "tasks  1" read as a count of one
 HEADERS = {"n_episodes": "episodes", "n_frames": "frames", "size_bytes": "size", "task_index": "task",
-           "action_horizon": "horizon", "n_flow_times": "flow times", "auto_diagnose": "auto",
+           "tasks": "task", "action_horizon": "horizon", "n_flow_times": "flow times", "auto_diagnose": "auto",
            "created_at": "created", "started_at": "started", "seen_at": "seen", "computed_at": "computed"}
 
 

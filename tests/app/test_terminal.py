@@ -48,4 +48,5 @@ def test_a_row_wider_than_the_terminal_breaks_its_time_then_folds_its_name_and_l
     lines = out.splitlines()
     assert max(len(line) for line in lines) <= 80, out
     assert "0,12" in out and "2026-12-15" in out and "17:56" in out, out
+    assert "task" in lines[1].split() and "tasks" not in out, out  # task numbers, not a count
     assert "".join(line[12:30] for line in lines[3:]).replace(" ", "") == "umi-session-00.zarr.zip", out
