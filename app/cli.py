@@ -648,9 +648,16 @@ def cancel(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt
     _print(j, as_json, lambda x: record(x, JOB_COLUMNS, f"job {job_id}"))
 
 
-ParamOpt = Annotated[Optional[list[str]], typer.Option(
-    "--param", "-p", help="any other param of the job kind (docs/jobs.md), key=value, the value as JSON when it "
-                          "parses: -p batch_size=128 -p 'source_weights={\"pt\": 0.7, \"pm\": 0.3}'")]
+def _param_opt(example: str):
+    """The -p option, with an example of the command's own kind (evaluate's showed train's source_weights)."""
+    return Annotated[Optional[list[str]], typer.Option(
+        "--param", "-p", help=f"any other param of the job kind (docs/jobs.md), key=value, the value as JSON when "
+                              f"it parses: {example}")]
+
+
+DiagnoseParamOpt = _param_opt("-p seed=1 -p n_bootstrap=1000 (pm: -p steps=2000; tm: -p train_steps=4000)")
+TrainParamOpt = _param_opt("-p batch_size=128 -p 'source_weights={\"pt\": 0.7, \"pm\": 0.3}'")
+EvaluateParamOpt = _param_opt("-p n_chunks=4096 -p steps=20")
 
 
 def _json_or_word(v: str):
@@ -690,7 +697,7 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
 
 @cli.command()
 def diagnose(project: str, which: Annotated[Literal["pm", "tm"], typer.Argument(help="pm or tm")] = "pm",
-             param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+             param: DiagnoseParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
              as_json: JsonOpt = False) -> None:
     """Queue diagnose_pm or diagnose_tm (and with --wait, follow it to the end)."""
     params = _params(param)
@@ -721,7 +728,7 @@ def train(project: str,
           ] = "e4p",
           steps: int = 2000, seed: int = 0,
           sources: Annotated[Optional[str], typer.Option(help="comma-separated, e.g. pt,pm")] = None,
-          nproc: int = 1, param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+          nproc: int = 1, param: TrainParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
           as_json: JsonOpt = False) -> None:
     """Queue a training run with ε4P ('e4p'), 'native', 'opposite' or explicit admission windows."""
     # -p overrides an option of the same name, --admission included, as it does the job's other params
@@ -740,7 +747,7 @@ def evaluate(project: str, run_id: int,
              datasets: Annotated[Optional[str], typer.Option(
                  help="offline: comma-separated pt dataset ids to score on, every episode of them (default: "
                       "the pt episodes the run's training held out)")] = None,
-             param: ParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
+             param: EvaluateParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
              as_json: JsonOpt = False) -> None:
     """Queue an evaluation of a run: offline action error on the pt episodes it held out (or on pt datasets
     named), or closed-loop success in the simulator."""
