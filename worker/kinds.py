@@ -8,6 +8,8 @@ trains with exactly the windows (and boundary versions) it was queued with.
 
 from __future__ import annotations
 
+import json
+
 from sqlalchemy import select
 
 from .registry import JobKind, ParamError, register
@@ -113,6 +115,21 @@ def _run_with_checkpoint(session, project, run_id):
     return run
 
 
+def _pt_only(run) -> None:
+    """t_tm is read from a policy trained on pt alone, over the whole flow-time axis (the paper's
+    target policy). An ε4P or native run has learned tm's (and pm's) actions too, and its reliance
+    differs: probing one made its t_tm the project's current boundary, which the next ε4P run took
+    (0.128 read off the probe, 0.230 off the ε4P run trained with it)."""
+    others = sorted(s for s, w in (run.pi or {}).items() if s != "pt" and w > 0)
+    pt_window = [float(x) for x in (run.windows or {}).get("pt", [0.0, 1.0])]
+    if others or pt_window != [0.0, 1.0]:
+        what = (f"trained on {', '.join(['pt', *others])} (π {json.dumps(run.pi)})" if others
+                else f"trained pt on the window {pt_window} only")
+        raise ParamError(f"run {run.id} {what}: t_tm is read from a policy trained on pt alone over all of [0, 1]. "
+                         "Probe a pt-only run (admission native, sources [\"pt\"]), or leave run_id out and "
+                         "diagnose_tm trains one")
+
+
 def validate_diagnose_tm(session, project, params: dict) -> dict:
     _only(params, {"run_id", "pt_dataset_ids", "n_chunks", "n_partner_maps", "n_flow_times", "n_bootstrap",
                    "train_steps", "batch_size", "seed", "auto"}, "diagnose_tm")
@@ -126,7 +143,7 @@ def validate_diagnose_tm(session, project, params: dict) -> dict:
              "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
     run_id = params.get("run_id")
     if run_id is not None:
-        _run_with_checkpoint(session, project, run_id)
+        _pt_only(_run_with_checkpoint(session, project, run_id))
     pt = params.get("pt_dataset_ids")
     _dataset_ids(session, project, "pt", pt)
     return {"run_id": run_id, "pt_dataset_ids": pt, **plain}

@@ -382,3 +382,33 @@ def test_a_boundary_at_the_end_of_the_axis_leaves_its_source_out_of_an_e4p_run(a
         assert r.status_code == 422 and "admits pm nowhere under e4p admission: train without it" in r.text, r.text
     r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p", "loss_weights": 5}})
     assert r.status_code == 422 and "loss_weights" in r.text  # not a mapping: said as before, not a 500
+
+
+def test_diagnose_tm_probes_only_a_run_trained_on_pt_alone_over_all_of_the_axis(api, project):
+    """t_tm is read from a pt-only policy. Probing an ε4P run (pt, pm and tm) was queued, and its
+    t_tm (0.230 where the probe read 0.128) became the boundary the next ε4P run trained with."""
+    from app.db import get_database
+    from app.models import Project, Run
+
+    runs = {}
+    with get_database(api.app_settings.db_url).write() as s:
+        pid = s.query(Project).filter_by(name="p").one().id
+        for name, windows, pi in (("e4p", {"pt": [0, 1], "pm": [0.7, 1]}, {"pt": 0.5, "pm": 0.5}),
+                                  ("pm weighed 0", {"pt": [0, 1], "pm": [0, 1]}, {"pt": 1.0, "pm": 0.0}),
+                                  ("pt on half", {"pt": [0, 0.5]}, {"pt": 1.0}),
+                                  ("pt only", {"pt": [0.0, 1.0]}, {"pt": 1.0})):
+            run = Run(project_id=pid, admission="native", windows=windows, pi=pi, dataset_ids={"pt": [project["pt"]]},
+                      config={}, status="succeeded", checkpoint_sha256="0" * 64)
+            s.add(run)
+            s.flush()
+            runs[name] = run.id
+    probe = lambda name: api.post("/projects/p/jobs", json={"kind": "diagnose_tm",  # noqa: E731
+                                                            "params": {"run_id": runs[name]}})
+    r = probe("e4p")
+    assert r.status_code == 422 and r.json()["detail"].startswith(
+        f'run {runs["e4p"]} trained on pt, pm (π {{"pt": 0.5, "pm": 0.5}}): t_tm is read from a policy trained on '
+        "pt alone over all of [0, 1]"), r.text
+    r = probe("pt on half")
+    assert r.status_code == 422 and "trained pt on the window [0.0, 0.5] only" in r.json()["detail"], r.text
+    assert _jobs(api) == []
+    assert probe("pm weighed 0").status_code == probe("pt only").status_code == 202
