@@ -25,10 +25,10 @@ def _only(params: dict, allowed: set[str], kind: str) -> None:
         raise ParamError(f"{kind} has no param(s) {sorted(unknown)}; it takes {sorted(allowed)}")
 
 
-def _int(params: dict, name: str, default: int, lo: int, hi: int) -> int:
+def _int(params: dict, name: str, default: int, lo: int, hi: int, where: str = "params") -> int:
     v = params.get(name, default)
     if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-        raise ParamError(f"params.{name} must be an integer in [{lo}, {hi}], got {v!r}")
+        raise ParamError(f"{where}.{name} must be an integer in [{lo}, {hi}], got {v!r}")
     return v
 
 
@@ -295,9 +295,11 @@ def _simulator(params: dict) -> dict:
     conditions = sim.get("conditions", "full")
     if conditions not in ("full", "narrow"):
         raise ParamError("params.simulator.conditions must be 'full' (the whole task) or 'narrow' (the teleop range)")
-    return {"task": sim["task"], "conditions": conditions, "episodes": _int(sim, "episodes", 200, 1, 100_000),
-            "execute": _int(sim, "execute", 8, 1, 1000), "steps": _int(sim, "steps", 10, 1, 1000),
-            "seed": _int(sim, "seed", 0, 0, 2**31 - 1)}
+    # named where they are: "params.episodes" sent a user to a param evaluate does not take
+    where = "params.simulator"
+    return {"task": sim["task"], "conditions": conditions, "episodes": _int(sim, "episodes", 200, 1, 100_000, where),
+            "execute": _int(sim, "execute", 8, 1, 1000, where), "steps": _int(sim, "steps", 10, 1, 1000, where),
+            "seed": _int(sim, "seed", 0, 0, 2**31 - 1, where)}
 
 
 def validate_evaluate(session, project, params: dict) -> dict:

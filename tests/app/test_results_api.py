@@ -60,6 +60,15 @@ def test_a_diagnosis_sigma_is_taken_where_diagnose_pm_takes_it(api, project, sig
     assert api.patch("/projects/p", json={"sigma": 0.5}).status_code == 422
 
 
+@pytest.mark.parametrize("field,value", [("episodes", 0), ("execute", "8"), ("seed", -1)])
+def test_a_bad_simulator_field_is_named_where_it_is_given(api, project, field, value):
+    # "params.episodes" sent a user to a param that evaluate with a simulator refuses
+    r = api.post("/projects/p/jobs", json={"kind": "evaluate", "params": {
+        "run_id": 1, "simulator": {"task": "insert", field: value}}})
+    assert r.status_code == 422 and r.json()["detail"].startswith(f"params.simulator.{field} must be an integer"), r.text
+    assert _jobs(api) == []
+
+
 @pytest.mark.parametrize("kind,params,unknown", [
     ("train", {"admission": "native", "pi": {"pt": 0.5, "pm": 0.5}}, "['pi']"),  # source_weights, misspelt
     ("train", {"admission": "native", "windows": {"pt": [0, 1], "pm": [0.5, 1]}}, "['windows']"),  # admission's
