@@ -69,7 +69,7 @@ def first_within(t: np.ndarray, dev: np.ndarray, sigma: float) -> float | None:
 
 
 # what an undertrained probe's curves call for
-TRAIN_LONGER = "Train it longer (diagnose_tm's train_steps, or probe a run trained longer)"
+TRAIN_LONGER = "Train it longer (diagnose_tm's train_steps, or probe a pt-only run trained longer)"
 
 
 def last_nonnegative(t: np.ndarray, diff: np.ndarray) -> tuple[float, str | None]:
