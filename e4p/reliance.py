@@ -27,7 +27,7 @@ from .data import Chunks
 from .data.chunks import whole_chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
-from .stats import TRAIN_LONGER, cluster_bootstrap_counts, last_nonnegative, percentile_band
+from .stats import NO_CONTEXT_TO_SWAP, TRAIN_LONGER, cluster_bootstrap_counts, last_nonnegative, percentile_band
 from .stats import t_tm_from_curves  # noqa: F401  (re-exported)
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -76,10 +76,7 @@ def require_varying_context(chunks: Chunks) -> None:
     if len(c) and (c == c[:1]).all():
         what = ("is empty (the project reads no context columns)" if c.shape[1] == 0
                 else f"is the same in every frame (all {c.shape[1]} of its values)")
-        raise ValueError(f"t_tm cannot be read from these chunks: their context {what}, so no policy can rely on "
-                         "it and d_ctx is 0 at every flow time. The reliance probe needs context that tells one "
-                         "episode from another: give the project context_keys that vary across episodes "
-                         "(e.g. observation.state)")
+        raise ValueError(f"t_tm cannot be read from these chunks: their context {what}, {NO_CONTEXT_TO_SWAP}")
 
 
 def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_both: np.ndarray, *,

@@ -68,6 +68,11 @@ def first_within(t: np.ndarray, dev: np.ndarray, sigma: float) -> float | None:
     return float(t[k - 1] + (d0 - sigma) / (d0 - d1) * (t[k] - t[k - 1]))
 
 
+# why t_tm cannot be read off a context that never changes, and what to do (here, torch-free, for
+# the service to say it too)
+NO_CONTEXT_TO_SWAP = ("so no policy can rely on it and d_ctx is 0 at every flow time. The reliance probe needs context "
+                      "that tells one episode from another: give the project context_keys that vary across episodes "
+                      "(e.g. observation.state)")
 # what an undertrained probe's curves call for
 TRAIN_LONGER = "Train it longer (diagnose_tm's train_steps, or probe a pt-only run trained longer)"
 

@@ -130,6 +130,28 @@ def _pt_only(run) -> None:
                          "diagnose_tm trains one")
 
 
+def _context_varies(session, project, pt_ids: list[int]) -> None:
+    """Refuse a probe of pt whose context is the same in every frame, read off the datasets'
+    statistics: d_ctx would be 0 at every t and t_tm 1 after minutes of training, with advice to
+    train longer that could not help (e4p.reliance.require_varying_context, at the data itself).
+    Refused here, auto_diagnose does not queue it either."""
+    from app.models import Dataset
+    from e4p.stats import NO_CONTEXT_TO_SWAP
+
+    seen = set()
+    for ds in session.scalars(select(Dataset).where(Dataset.id.in_(pt_ids))):
+        stats = (ds.stats or {}).get("context_stats") or {}
+        if stats.get("min") is None or stats["min"] != stats.get("max"):
+            return  # varies (or is not known to be constant)
+        seen.add(tuple(stats["min"]))
+    if len(seen) == 1:
+        (values,) = seen
+        what = ("is empty: the project reads no context columns" if not values else
+                f"is the same in every frame ({', '.join(f'{v:g}' for v in values)})")
+        raise ParamError(f"t_tm cannot be read from the pt data of project {project.name!r}: its context {what}, "
+                         + NO_CONTEXT_TO_SWAP)
+
+
 def validate_diagnose_tm(session, project, params: dict) -> dict:
     _only(params, {"run_id", "pt_dataset_ids", "n_chunks", "n_partner_maps", "n_flow_times", "n_bootstrap",
                    "train_steps", "batch_size", "seed", "auto"}, "diagnose_tm")
@@ -145,7 +167,7 @@ def validate_diagnose_tm(session, project, params: dict) -> dict:
     if run_id is not None:
         _pt_only(_run_with_checkpoint(session, project, run_id))
     pt = params.get("pt_dataset_ids")
-    _dataset_ids(session, project, "pt", pt)
+    _context_varies(session, project, _dataset_ids(session, project, "pt", pt))
     return {"run_id": run_id, "pt_dataset_ids": pt, **plain}
 
 

@@ -421,3 +421,24 @@ def test_diagnose_tm_probes_only_a_run_trained_on_pt_alone_over_all_of_the_axis(
     assert r.status_code == 422 and "trained pt on the window [0.0, 0.5] only" in r.json()["detail"], r.text
     assert _jobs(api) == []
     assert probe("pm weighed 0").status_code == probe("pt only").status_code == 202
+
+
+@pytest.mark.parametrize("context", ["none", "constant"])
+def test_diagnose_tm_of_pt_whose_context_never_changes_is_refused_and_not_auto_queued(api, tmp_path, context):
+    """With nothing to swap, d_ctx is 0 at every t: the job trained a probe for minutes and read
+    t_tm = 1, with advice to train it longer that could not help."""
+    frames = gaussian_frames(6, 20, 2, 1.0, seed=0)
+    if context == "constant":
+        frames.context[:] = [0.5, -2.0]
+    assert api.post("/projects", json={"name": "p", "action_horizon": 2,
+                                       "context_keys": [] if context == "none" else ["observation.state"]}
+                    ).status_code == 201
+    body = write_parquet(frames, tmp_path / "pt.parquet").read_bytes()
+    assert api.post("/projects/p/datasets", params={"source": "pt"}, content=body).status_code == 201
+    assert [j["kind"] for j in _jobs(api)] == []  # auto_diagnose: nothing t_tm could be read from
+    r = api.post("/projects/p/jobs", json={"kind": "diagnose_tm", "params": {}})
+    said = "is empty: the project reads no context columns" if context == "none" else \
+        "is the same in every frame (0.5, -2)"
+    assert r.status_code == 422 and r.json()["detail"].startswith(
+        f"t_tm cannot be read from the pt data of project 'p': its context {said}, so no policy can rely on it"), r.text
+    assert _jobs(api) == []

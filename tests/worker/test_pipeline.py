@@ -122,22 +122,6 @@ def test_a_job_whose_dataset_was_deleted_while_it_was_queued_fails_once_saying_s
                                   "(its datasets are chosen when it is queued)")
 
 
-def test_diagnose_tm_of_a_project_reading_no_context_fails_at_once_before_training_a_probe(service, tmp_path):
-    # it trained a probe for minutes and then read t_tm = 1, with advice to train longer
-    service.start_server(workers=1)
-    with service.client() as c:
-        assert c.post("/projects", json={"name": "p", "action_horizon": 2, "context_keys": [],
-                                         "auto_diagnose": False}).status_code == 201
-        _upload(c, tmp_path, "pt", 1.0, seed=1, n_episodes=20)
-        jid = c.post("/projects/p/jobs", json={"kind": "diagnose_tm", "params": {}}).json()["id"]
-        job = wait_job(c, jid, timeout=60)
-        assert (job["status"], job["attempts"]) == ("failed", 1), job
-        assert job["error"].startswith("ValueError: t_tm cannot be read from these chunks: their context is empty "
-                                       "(the project reads no context columns)"), job["error"]
-        assert c.get("/runs", params={"project": "p"}).json() == []
-        assert c.get("/projects/p/boundaries").json()["t_tm"] is None
-
-
 def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp_path):
     service.start_server(workers=0)
     with service.client() as c:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from app.models import Run
 from e4p.policy import FlowPolicy
-from e4p.reliance import diagnose_tm, require_varying_context
+from e4p.reliance import diagnose_tm
 
 from ..runner import JobFailed
 from .common import already_read, load_chunks, load_project, progress_hook, resolve_ids, store_diagnosis, stored
@@ -40,8 +40,6 @@ def run(ctx) -> dict:
         # short: a job's message is a cell of the jobs table
         ctx.progress(1.0, f"t_tm = {b.value:.4f} [{b.ci_low:.4f}, {b.ci_high:.4f}], up to date (boundary {b.id})")
         return _result(b.value, [b.ci_low, b.ci_high], b.id, b.curve_id, b.run_id, curve, pt_ids)
-    pt = load_chunks(ctx, project, pt_ids)
-    require_varying_context(pt)  # before a probe trains for minutes to read nothing
     if p.get("run_id") is not None:
         with ctx.db.read() as s:
             run_row = s.get(Run, p["run_id"])
@@ -56,6 +54,7 @@ def run(ctx) -> dict:
         policy, _ = train_run(ctx, project, run_id, probe_params(p, pt_ids), 0.0, 0.7)
         lo = 0.7
     ctx.check()
+    pt = load_chunks(ctx, project, pt_ids)
     # the probe works in the policy's own (pt-normalised) action space
     chunks = pt.with_frames(policy.normalizer.normalize(pt.frames))
     res = diagnose_tm(policy.velocity, chunks, n_chunks=p["n_chunks"], n_partner_maps=p["n_partner_maps"],
