@@ -76,24 +76,33 @@ def check_layout(db: Database, project: Project, desc, label: str) -> None:
         return
     have = (other.stats.get("action_dim"), other.stats.get("context_dim"), bool(other.stats.get("has_task_index")))
     got = (desc.action_dim, desc.context_dim, bool(desc.has_task_index))
-    if have != got:
-        def say(a, c, t):
-            return f"{a} action values and {c} context values per frame ({'with' if t else 'without'} task_index)"
-        # say what differs: a 3-D action beside 2-D ones was told to give task_index, which fixes nothing
-        fixes = []
-        if got[0] != have[0]:
-            fixes.append(f"its action ({project.action_key!r}) must hold their {have[0]} values per frame: one robot's "
-                         "action space, in one order")
-        if got[1] - got[2] != have[1] - have[2]:  # task_index, where there is one, is the context's last value
-            fixes.append(f"its context ({', '.join(map(repr, project.context_keys)) or 'no columns'}) must hold "
-                         f"their {have[1] - have[2]} values besides task_index: check the project's context_keys")
-        if have[2] and not got[2]:
-            fixes.append("upload it with task_index=N, the task its demos show (the query parameter, tus metadata "
-                         "'task_index', or e4p upload --task-index)")
-        elif got[2] and not have[2]:
-            fixes.append("drop its task_index column, which the project's datasets lack")
-        raise DatasetError(f"this dataset has {say(*got)} but the datasets of project {project.name!r} have {say(*have)}; "
-                           f"every source of a project must share one layout: {'; '.join(fixes)}", file=label)
+    if have == got:
+        return
+    # say what differs: a 4-D action beside 3-D ones was told to give task_index, which fixes nothing
+    fixes = []
+    if got[0] != have[0]:
+        fixes.append(f"its action ({project.action_key!r}) must hold their {_values(have[0])} per frame: one "
+                     "robot's action space, in one order")
+    if got[1] - got[2] != have[1] - have[2]:  # task_index, where there is one, is the context's last value
+        fixes.append(f"its context ({', '.join(map(repr, project.context_keys)) or 'no columns'}) must hold "
+                     f"their {_values(have[1] - have[2])} besides task_index: check the project's context_keys")
+    if have[2] and not got[2]:
+        fixes.append("upload it with task_index=N, the task its demos show (the query parameter, tus metadata "
+                     "'task_index', or e4p upload --task-index)")
+    elif got[2] and not have[2]:
+        fixes.append("drop its task_index column, which the project's datasets lack")
+    raise DatasetError(f"this dataset has {_layout(*got)} but the datasets of project {project.name!r} have "
+                       f"{_layout(*have)}; every source of a project must share one layout: {'; '.join(fixes)}",
+                       file=label)
+
+
+def _values(n: int, what: str = "") -> str:
+    return f"{n} {what}value{'' if n == 1 else 's'}"
+
+
+def _layout(action_dim: int, context_dim: int, has_task: bool) -> str:
+    return (f"{_values(action_dim, 'action ')} and {_values(context_dim, 'context ')} per frame "
+            f"({'with' if has_task else 'without'} task_index)")
 
 
 def task_set(stats: dict) -> set[int] | None:

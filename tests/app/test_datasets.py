@@ -128,6 +128,8 @@ def test_a_dataset_of_another_layout_is_told_what_differs_and_only_that(api, pro
         r = upload(api, parquet_bytes(tmp_path, frames, f"{what}.parquet"), source="pm", name=what)
         msg = r.json()["detail"]["msg"]
         assert r.status_code == 422 and said in msg and "task_index=N" not in msg and msg.count(";") == 1, msg
+    r = upload(api, parquet_bytes(tmp_path, make_frames(d=1, k=1, seed=4), "one.parquet"), source="pm", name="one")
+    assert r.json()["detail"]["msg"].startswith("this dataset has 1 action value and 1 context value per frame"), r.text
     task = write_lerobot(make_frames(seed=3), tmp_path / "tasked", task_id=0)
     r = upload(api, zip_folder(task, tmp_path / "tasked.zip").read_bytes(), source="pm", name="tasked")
     msg = r.json()["detail"]["msg"]
