@@ -145,7 +145,11 @@ def _column_values(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: 
         raise DatasetError(f"column has type {t}; expected numbers or lists of numbers", file=file, column=name)
     _refuse_nulls(values, name, file, row0, "missing value inside a vector", per_row=max(width, 1))
     if not (pa.types.is_integer(values.type) or pa.types.is_floating(values.type) or pa.types.is_boolean(values.type)):
-        raise DatasetError(f"vector elements have type {values.type}; expected numbers", file=file, column=name)
+        nested = " (a list of lists a frame: flatten each frame's value to one list of numbers before uploading)" \
+            if pa.types.is_list(values.type) or pa.types.is_fixed_size_list(values.type) or \
+            pa.types.is_large_list(values.type) else ""
+        raise DatasetError(f"vector elements have type {values.type}; expected numbers{nested}", file=file,
+                           column=name)
     return values, width
 
 

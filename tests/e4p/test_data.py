@@ -309,6 +309,7 @@ def test_keys_that_would_leak_the_action_or_bookkeeping_into_the_context_are_ref
     ("interleaved", ("continues after other episodes", "episode_index", 15)),
     ("ragged", ("vector of length 2", "action", 4)),
     ("half_episode", ("0.5 is not a whole number: episode_index numbers the recording", "episode_index", 10)),
+    ("nested", ("(a list of lists a frame: flatten each frame's value to one list of numbers", "action", None)),
 ])
 def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
     n = 20
@@ -338,6 +339,8 @@ def test_invalid_parquet_names_column_and_row(tmp_path, case, expect):
         cols["episode_index"] = np.r_[np.zeros(10), np.full(10, 0.5)]
     if case == "no_action":
         cols.pop("action")
+    if case == "nested":  # a [3, 1] value a frame
+        cols["action"] = [[[float(x)] for x in a] for a in act]
     _write_table(tmp_path / "bad.parquet", **cols)
     with pytest.raises(DatasetError) as e:
         scan(tmp_path / "bad.parquet", horizon=horizon)
