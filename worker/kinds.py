@@ -130,7 +130,7 @@ def _pt_only(run) -> None:
                          "diagnose_tm trains one")
 
 
-def _context_varies(session, project, pt_ids: list[int]) -> None:
+def _refuse_constant_context(session, project, pt_ids: list[int]) -> None:
     """Refuse a probe of pt whose context is the same in every frame, read off the datasets'
     statistics: d_ctx would be 0 at every t and t_tm 1 after minutes of training, with advice to
     train longer that could not help (e4p.reliance.require_varying_context, at the data itself).
@@ -167,7 +167,7 @@ def validate_diagnose_tm(session, project, params: dict) -> dict:
     if run_id is not None:
         _pt_only(_run_with_checkpoint(session, project, run_id))
     pt = params.get("pt_dataset_ids")
-    _context_varies(session, project, _dataset_ids(session, project, "pt", pt))
+    _refuse_constant_context(session, project, _dataset_ids(session, project, "pt", pt))
     return {"run_id": run_id, "pt_dataset_ids": pt, **plain}
 
 
