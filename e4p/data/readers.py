@@ -121,6 +121,14 @@ def _refuse_nulls(values: pa.Array, name: str, file: str, row0: int, what: str =
         raise DatasetError(what, file=file, column=name, row=row0 + bad)
 
 
+def _is_number(t: pa.DataType) -> bool:
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t)
+
+
+def _is_list(t: pa.DataType) -> bool:
+    return pa.types.is_fixed_size_list(t) or pa.types.is_list(t) or pa.types.is_large_list(t)
+
+
 def _column_values(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: int) -> tuple[pa.Array, int]:
     """A Parquet column's numbers, flat, and how many a row: list columns are vectors, scalars one.
     Refuses nulls, ragged vectors and what is not a number, naming the row."""
@@ -139,15 +147,14 @@ def _column_values(col: pa.ChunkedArray | pa.Array, name: str, file: str, row0: 
                                file=file, column=name, row=row0 + bad)
         width = int(lengths[0]) if len(lengths) else 0
         values = col.flatten()
-    elif pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_boolean(t):
+    elif _is_number(t):
         width, values = 1, col
     else:
         raise DatasetError(f"column has type {t}; expected numbers or lists of numbers", file=file, column=name)
     _refuse_nulls(values, name, file, row0, "missing value inside a vector", per_row=max(width, 1))
-    if not (pa.types.is_integer(values.type) or pa.types.is_floating(values.type) or pa.types.is_boolean(values.type)):
-        nested = " (a list of lists a frame: flatten each frame's value to one list of numbers before uploading)" \
-            if pa.types.is_list(values.type) or pa.types.is_fixed_size_list(values.type) or \
-            pa.types.is_large_list(values.type) else ""
+    if not _is_number(values.type):
+        nested = (" (a list of lists a frame: flatten each frame's value to one list of numbers before uploading)"
+                  if _is_list(values.type) else "")
         raise DatasetError(f"vector elements have type {values.type}; expected numbers{nested}", file=file,
                            column=name)
     return values, width
