@@ -557,17 +557,20 @@ def datasets_delete(dataset_id: int, yes: YesOpt = False, url: UrlOpt = None, ke
 
 
 @cli.command()
-def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet file, an archive or a dataset folder")],
-           project: Annotated[str, typer.Option()],
+def upload(where: Annotated[list[str], typer.Argument(
+               metavar="[PROJECT] PATH", show_default=False,
+               help="the project (or give it as --project), then a Parquet file, an archive or a dataset folder")],
            source: Annotated[Literal["pt", "pm", "tm"], typer.Option(
                help="pt precise target-task teleop, pm precision-mismatched same task, tm precise other task")],
+           project_opt: ProjectOpt = None,
            name: Optional[str] = None,
            task_index: Annotated[Optional[int], typer.Option(
                min=0, help="the task these demos show: for a file without a task_index column (a UMI zarr "
                            "beside LeRobot data; pt and pm default to the project's pt task), or to renumber a "
                            "file's tasks from it (its lowest becomes this one)")] = None,
            resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """Upload a dataset file or folder (a folder is packed on the fly), resumably."""
+    """Upload a dataset file or folder (a folder is packed on the fly), resumably: e4p upload atx pt/ --source pt."""
+    project, path = _upload_target(where, project_opt)
     with _client(url, key) as c:
         try:
             ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
@@ -579,6 +582,26 @@ def upload(path: Annotated[Path, typer.Argument(exists=True, help="a Parquet fil
                f"dataset {d['id']} of {d['project']}")
         _notes(d)
     _print(ds, as_json, show)
+
+
+def _upload_target(where: list[str], project_opt: str | None) -> tuple[str, Path]:
+    """`e4p upload PROJECT PATH`, as every other station command takes its project, or `e4p upload PATH
+    --project PROJECT`: with the project only as an option, `e4p upload atx pt.parquet` read atx as the
+    file, and said that "path 'atx' does not exist"."""
+    if len(where) > 2:
+        raise typer.BadParameter(f"got {len(where)} ({' '.join(where)}): give the project and one file or "
+                                 "folder; upload several one by one", param_hint="[PROJECT] PATH")
+    *given, path = where
+    project = _one_project(given[0] if given else None, project_opt)
+    if project is None:
+        raise typer.BadParameter(f"no project to upload {path} to: e4p upload PROJECT {path} --source …",
+                                 param_hint="[PROJECT] PATH")
+    if not os.path.lexists(path):
+        turned = bool(given) and os.path.lexists(given[0])
+        raise typer.BadParameter(f"path {path!r} does not exist"
+                                 + (f" (the project comes first: e4p upload {path} {given[0]})" if turned else ""),
+                                 param_hint="PATH")
+    return project, Path(path)
 
 
 JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attempts"]

@@ -33,7 +33,7 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the dataset fil
 
 FORM_DATA = "application/x-www-form-urlencoded"
 FORM_DATA_HINT = ("; the body came as form data without one newline byte: curl -d @FILE drops a file's newline "
-                  "bytes, so send it unchanged with curl --data-binary @FILE (or e4p upload FILE)")
+                  "bytes, so send it unchanged with curl --data-binary @FILE (or e4p upload PROJECT FILE)")
 
 
 def _no_newline(path) -> bool:
@@ -52,7 +52,7 @@ def _check_not_multipart(content_type: str | None) -> None:
     unchanged, labels it form data too, just as curl -d @FILE (which strips its newlines) does."""
     if media_type(content_type) == "multipart/form-data":
         raise HTTPException(415, "the body is a multipart form (curl -F); send the file itself as the body: "
-                                 "curl --data-binary @FILE (or e4p upload FILE)")
+                                 "curl --data-binary @FILE (or e4p upload PROJECT FILE)")
 
 
 def _dataset_gone(s, answer: dict) -> bool:

@@ -679,8 +679,9 @@ def test_station_cli(live, tmp_path):
     r = _cli(svc, "workers", "--json")
     assert r.returncode == 0 and [w["alive"] for w in json.loads(r.stdout)] == [True], r.stdout
     path = write_parquet(gaussian_frames(20, 30, 2, 1.0, 1), tmp_path / "pt.parquet")
-    r = _cli(svc, "upload", str(path), "--project", "p", "--source", "pt", env_extra={"E4P_PROGRESS": "1",
-                                                                                       "E4P_STATE_DIR": str(tmp_path)})
+    # the project first, as every other station command takes it (or as --project, below)
+    r = _cli(svc, "upload", "p", str(path), "--source", "pt", env_extra={"E4P_PROGRESS": "1",
+                                                                          "E4P_STATE_DIR": str(tmp_path)})
     assert r.returncode == 0, r.stderr
     assert "100%" in r.stderr and "upload pt.parquet" in r.stderr  # the progress bar
     assert r.stderr.index("hash pt.parquet") < r.stderr.index("upload pt.parquet")  # the digest's first
@@ -693,6 +694,10 @@ def test_station_cli(live, tmp_path):
     for args, says in ((["upload", str(tmp_path / "nope.parquet"), "--project", "p", "--source", "pt"],
                         "does not exist"),
                        (["upload", str(path), "--project", "p", "--source", "teleop"], "'teleop' is not one of"),
+                       (["upload", str(path), "p", "--source", "pt"],  # the two turned round
+                        f"path 'p' does not exist (the project comes first: e4p upload p {path})"),
+                       (["upload", str(path), "--source", "pt"], "no project to upload"),
+                       (["upload", "p", str(path), "--project", "q", "--source", "pt"], "two projects given"),
                        (["diagnose", "p", "pt"], "'pt' is not one of")):
         r = _cli(svc, *args)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
