@@ -271,34 +271,15 @@ def validate_train(session, project, params: dict) -> dict:
         if isinstance(e, ParamError):
             raise
         raise ParamError(f"admission windows: {e}") from None
-    stale = _stale(session, project, {k: bounds[k] for k in used})
+    from app.boundaries import stale_reasons
+
+    stale = stale_reasons(session, project, {k: bounds[k] for k in used},
+                          "queue the run once that has run to train with the new one")
     return {"datasets": datasets, "admission": admission if isinstance(admission, str) else "explicit",
             "windows": windows.to_dict(), "boundary_ids": used, **({"left_out": left_out} if left_out else {}),
             **({"stale": stale} if stale else {}),
             "source_weights": _weights(params, "source_weights", sources),
             "loss_weights": _weights(params, "loss_weights", sources), **plain}
-
-
-def _stale(session, project, bounds: dict) -> dict[str, str]:
-    """Why each boundary a run's windows are read from is stale (computed before the project's data
-    or σ changed): the windows are fixed when the run is queued, so a run queued right after an
-    upload trains with the old boundary even where the diagnosis replacing it runs first."""
-    from app.models import Job
-
-    out = {}
-    for kind, b in bounds.items():
-        if not b.stale:
-            continue
-        diag = f"diagnose_{kind[2:]}"
-        # the newest: a diagnosis running since before the change would read the old data
-        job = session.execute(select(Job.id, Job.status).where(
-            Job.project_id == project.id, Job.kind == diag, Job.status.in_(("queued", "running")))
-            .order_by(Job.id.desc())).first()
-        after = (f"{diag} job {job.id}, {job.status}, reads it again: queue the run once that has run to train with "
-                 "the new one" if job is not None else f"queue {diag} to read it again")
-        out[kind] = (f"{kind} = {b.value:g} (boundary {b.id}) is stale, computed before the project's data or σ "
-                     f"changed; {after}")
-    return out
 
 
 def _simulator(params: dict) -> dict:

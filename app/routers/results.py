@@ -12,7 +12,7 @@ from sqlalchemy import select
 
 from e4p.stats import t_tm_from_curves
 
-from ..boundaries import boundary_out, current, windows
+from ..boundaries import boundary_out, current, pending_diagnosis, stale_reasons, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import Boundary, Curve, iso
@@ -129,12 +129,28 @@ losses = model(observation, actions, time=time)
 }
 
 
+def _provenance(session, project, source: str, window: list[float], b: Boundary) -> list[str]:
+    """The comment lines above a snippet for a source admitted by a boundary: where the window comes
+    from, and what the dashboard would say of it. A snippet pasted into a training config went
+    without them, and so a stale t_tm, or one whose curves never crossed (tm admitted everywhere,
+    native co-training), was trained with as a finding."""
+    kind = f"t_{source}"
+    ci = f" [{b.ci_low:.3g}, {b.ci_high:.3g}]" if b.ci_low is not None and b.ci_high is not None else ""
+    lines = [f"# {source} on [{window[0]:.4g}, {window[1]:.4g}]: {kind} = {b.value:.4g}{ci}, boundary {b.id}"
+             + (f" (job {b.job_id})" if b.job_id is not None else "")]
+    lines += [f"# {why}" for why in stale_reasons(session, project, {kind: b},
+                                                   "fetch this snippet again once that has run").values()]
+    lines += [f"# warning ({kind}): {w}" for w in b.warnings or []]
+    return lines
+
+
 @router.get("/admission", responses={200: {"content": {"text/plain": {}}}})
 def admission(project: str, key: CurrentKey, session: ReadSession,
               format: Annotated[Literal["json", "lerobot", "openpi"], Query()] = "json"):
     """The windows to train with: pt [0,1], pm [t_pm,1], tm [0,t_tm] (null without a boundary)."""
     require(key, "read", project)
-    bounds = current(session, get_project(session, project))
+    proj = get_project(session, project)
+    bounds = current(session, proj)
     w = windows(bounds)
     if format == "json":
         return w
@@ -145,12 +161,17 @@ def admission(project: str, key: CurrentKey, session: ReadSession,
     for source, window in w.items():
         b = bounds.get(f"t_{source}")
         if window is None:
-            notes.append(f"# {source} left out: the project has no t_{source} yet (queue diagnose_{source})")
+            job = pending_diagnosis(session, proj, f"t_{source}")
+            notes.append(f"# {source} left out: the project has no t_{source} yet ("
+                         + (f"diagnose_{source} job {job.id} is {job.status}: fetch this snippet again once it has "
+                            "run)" if job else f"queue diagnose_{source})"))
             continue
         if not window[1] > window[0]:  # training's own rule (worker/kinds.py)
             notes.append(f"# {source} left out: t_{source} = {b.value:g} (boundary {b.id}) admits it nowhere; "
                          f"train without its data")
             continue
         known[source] = window
+        if b is not None:  # pt's window is [0, 1] by definition
+            notes.extend(_provenance(session, proj, source, window, b))
     return PlainTextResponse("".join(n + "\n" for n in notes)
                              + SNIPPET[format].format(windows=known, sources=list(known)))

@@ -163,6 +163,30 @@ def test_a_run_queued_on_a_stale_boundary_says_so_and_names_the_diagnosis_replac
     # a native run reads no boundary: nothing to say
     native = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native"}}).json()
     assert "stale" not in native["params"]
+    # nor did a snippet pasted into a training config: it carries where each window came from
+    code = api.get("/projects/p/admission", params={"format": "lerobot"}).text
+    assert "# pm on [0.7, 1]: t_pm = 0.7 [0.6, 0.8], boundary 1\n" in code
+    assert ("# t_pm = 0.7 (boundary 1) is stale, computed before the project's data or σ changed; diagnose_pm "
+            f"job {diag['id']}, queued, reads it again: fetch this snippet again once that has run\n") in code
+
+
+def test_admission_snippets_carry_a_boundarys_warnings_and_the_diagnosis_on_its_way(api, project):
+    """Curves that never cross read t_tm = 1, tm admitted everywhere (native co-training), with a
+    warning on the boundary that the snippet left out; a source without its boundary was told to
+    queue the diagnosis that auto_diagnose had queued already."""
+    body = {"t": [0.0, 0.5, 1.0], "d_act": [1.0, 0.9, 0.8], "d_ctx": [0.0, 0.1, 0.2]}
+    b = api.post("/projects/p/curves", json=body).json()["t_tm"]
+    assert b["value"] == 1.0 and b["warnings"]
+    diag = api.post("/projects/p/jobs", json={"kind": "diagnose_pm"}).json()
+    for fmt in ("openpi", "lerobot"):
+        code = api.get("/projects/p/admission", params={"format": fmt}).text
+        assert f"# tm on [0, 1]: t_tm = 1, boundary {b['id']}\n" in code  # external curves: no job, no interval
+        assert f"# warning (t_tm): {b['warnings'][0]}\n" in code and "the curves never cross" in code
+        assert (f"# pm left out: the project has no t_pm yet (diagnose_pm job {diag['id']} is queued: fetch "
+                "this snippet again once it has run)") in code
+        assert "stale" not in code
+        drawn = _run_snippet(code, source_index=[0, 1, 1])
+        assert drawn and all(len(t) == 3 for t in drawn)
 
 
 def test_external_reliance_curves_give_t_tm_and_windows(api, project):
