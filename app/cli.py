@@ -649,7 +649,7 @@ def job(job_id: int, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = 
     """One job, with its result."""
     with _client(url, key) as c:
         j = _run(lambda: c.job(job_id))
-    _print(j, as_json, lambda x: _job_record(x, f"job {job_id}"))
+    _show_job(j, as_json, f"job {job_id}")
 
 
 @cli.command()
@@ -702,10 +702,9 @@ def _params(pairs: list[str] | None) -> dict:
     return out
 
 
-def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> None:
-    j = _run(submit)
-    if wait:
-        j = _run(lambda: c.wait(j))
+def _show_job(j: dict, as_json: bool, title: str) -> None:
+    """A job's record, then what it warns of: `e4p job N` showed a diagnosis's t_tm = 1 without the
+    warning that its curves never crossed, which only `--wait` at submission printed."""
     _print(j, as_json, lambda x: _job_record(x, title))
     if not as_json:  # a diagnosis's warnings (a classifier that never beat chance, pm on another scale)
         for w in ((j.get("result") or {}).get("curve") or {}).get("warnings", []):
@@ -714,6 +713,13 @@ def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> 
             print(f"note: {source} left out of the run: {why}")  # a run trained without it
         for why in ((j.get("params") or {}).get("stale") or {}).values():
             print(f"warning: {why}")
+
+
+def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> None:
+    j = _run(submit)
+    if wait:
+        j = _run(lambda: c.wait(j))
+    _show_job(j, as_json, title)
     if wait and j["status"] != "succeeded":
         raise typer.Exit(1)
 

@@ -639,6 +639,9 @@ def test_a_pm_recorded_in_millimetres_is_named_as_such_by_e4p_diagnose(live, tmp
     t_pm = c.boundaries("mm")["t_pm"]["value"]  # and the boundary it found; the curve is left to --json
     assert re.search(rf"result\.t_pm +{t_pm:.4g}\b", r.stdout), r.stdout
     assert re.search(r"result\.curve +\(\d+ entries: e4p job \d+ --json\)", r.stdout), r.stdout
+    job_id = c.boundaries("mm")["t_pm"]["job_id"]
+    r = _cli(svc, "job", str(job_id))  # looked up later, as a station polls: the warning with it
+    assert "warning: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
     r = _cli(svc, "boundaries", "mm")
     assert "warning: t_pm: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
 
