@@ -558,50 +558,64 @@ def datasets_delete(dataset_id: int, yes: YesOpt = False, url: UrlOpt = None, ke
 
 @cli.command()
 def upload(where: Annotated[list[str], typer.Argument(
-               metavar="[PROJECT] PATH", show_default=False,
-               help="the project (or give it as --project), then a Parquet file, an archive or a dataset folder")],
+               metavar="[PROJECT] PATH...", show_default=False,
+               help="the project (or give it as --project), then Parquet files, archives or dataset folders")],
            source: Annotated[Literal["pt", "pm", "tm"], typer.Option(
                help="pt precise target-task teleop, pm precision-mismatched same task, tm precise other task")],
            project_opt: ProjectOpt = None,
-           name: Optional[str] = None,
+           name: Annotated[Optional[str], typer.Option(help="the dataset's name (one path only; default: "
+                                                            "the file or folder name)")] = None,
            task_index: Annotated[Optional[int], typer.Option(
                min=0, help="the task these demos show: for a file without a task_index column (a UMI zarr "
                            "beside LeRobot data; pt and pm default to the project's pt task), or to renumber a "
                            "file's tasks from it (its lowest becomes this one)")] = None,
            resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """Upload a dataset file or folder (a folder is packed on the fly), resumably: e4p upload atx pt/ --source pt."""
-    project, path = _upload_target(where, project_opt)
-    with _client(url, key) as c:
-        try:
-            ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
-        except ValueError as e:  # a folder that is not a dataset, refused before anything is sent
-            print(f"e4p: {e}", file=sys.stderr)
-            raise typer.Exit(2) from None
+    """Upload dataset files or folders (a folder is packed on the fly), resumably, one after another:
+    e4p upload atx day1/ day2/ --source pt. Each is checked to exist before any is sent, and the first
+    refused stops the rest; the same bytes sent again return the dataset they made, so the same command
+    run again after the fix makes no second copy of what went up."""
+    project, paths = _upload_targets(where, project_opt)
+    if name is not None and len(paths) > 1:
+        raise typer.BadParameter(f"one name for {len(paths)} datasets: leave --name out (each is named for its "
+                                 "file or folder) or upload them one by one", param_hint="--name")
+
     def show(d):
         record(d, ["id", "source", "name", "n_episodes", "n_frames", "fps", "size_bytes", "tasks", "sha256"],
                f"dataset {d['id']} of {d['project']}")
         _notes(d)
-    _print(ds, as_json, show)
+
+    done = []
+    with _client(url, key) as c:
+        for path in paths:
+            try:
+                ds = _run(lambda: c.upload(path, project, source, name, task_index=task_index, resumable=resumable))
+            except ValueError as e:  # a folder that is not a dataset, refused before anything is sent
+                print(f"e4p: {e}", file=sys.stderr)
+                raise typer.Exit(2) from None
+            done.append(ds)
+            if not as_json:
+                show(ds)
+    if as_json:
+        _print(done if len(paths) > 1 else done[0], True, show)
 
 
-def _upload_target(where: list[str], project_opt: str | None) -> tuple[str, Path]:
-    """`e4p upload PROJECT PATH`, as every other station command takes its project, or `e4p upload PATH
-    --project PROJECT`: with the project only as an option, `e4p upload atx pt.parquet` read atx as the
-    file, and said that "path 'atx' does not exist"."""
-    if len(where) > 2:
-        raise typer.BadParameter(f"got {len(where)} ({' '.join(where)}): give the project and one file or "
-                                 "folder; upload several one by one", param_hint="[PROJECT] PATH")
-    *given, path = where
-    project = _one_project(given[0] if given else None, project_opt)
-    if project is None:
-        raise typer.BadParameter(f"no project to upload {path} to: e4p upload PROJECT {path} --source …",
-                                 param_hint="[PROJECT] PATH")
-    if not os.path.lexists(path):
-        turned = bool(given) and os.path.lexists(given[0])
-        raise typer.BadParameter(f"path {path!r} does not exist"
-                                 + (f" (the project comes first: e4p upload {path} {given[0]})" if turned else ""),
-                                 param_hint="PATH")
-    return project, Path(path)
+def _upload_targets(where: list[str], project_opt: str | None) -> tuple[str, list[Path]]:
+    """`e4p upload PROJECT PATH...`, as every other station command takes its project, or `e4p upload
+    PATH... --project PROJECT`: with the project only as an option, `e4p upload atx pt.parquet` read atx
+    as the file, and said that "path 'atx' does not exist". Every path is checked before any is sent."""
+    given, paths = (None, where) if project_opt is not None else (where[0], where[1:])
+    if not paths:
+        raise typer.BadParameter(f"no project to upload {where[0]} to: e4p upload PROJECT {where[0]} --source …",
+                                 param_hint="[PROJECT] PATH...")
+    project = project_opt if project_opt is not None else given
+    for path in paths:
+        if not os.path.lexists(path):
+            turned = given is not None and os.path.lexists(given)
+            raise typer.BadParameter(f"path {path!r} does not exist" + (
+                f" (the project comes first: e4p upload {path} {given})" if turned else
+                " (with --project, every argument is a path)" if project_opt is not None and path == paths[0] else ""),
+                param_hint="PATH")
+    return project, [Path(p) for p in paths]
 
 
 JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attempts"]

@@ -700,7 +700,8 @@ def test_station_cli(live, tmp_path):
                        (["upload", str(path), "p", "--source", "pt"],  # the two turned round
                         f"path 'p' does not exist (the project comes first: e4p upload p {path})"),
                        (["upload", str(path), "--source", "pt"], "no project to upload"),
-                       (["upload", "p", str(path), "--project", "q", "--source", "pt"], "two projects given"),
+                       (["upload", "p", str(path), "--project", "q", "--source", "pt"],
+                        "path 'p' does not exist (with --project, every argument is a path)"),
                        (["diagnose", "p", "pt"], "'pt' is not one of")):
         r = _cli(svc, *args)
         assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
@@ -811,6 +812,29 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 1 and "no job with id 999" in r.stderr
     r = _cli(svc, "job", str(job["id"]))  # the table shows what the run made, as --json does
     assert r.returncode == 0 and re.search(rf"result\.run_id +{run_id}\b", r.stdout), r.stdout
+
+
+def test_e4p_upload_sends_several_paths_in_turn_and_again_makes_no_copies(live, tmp_path):
+    """`e4p upload atx day1 day3/ day2`: one dataset each, in order, up to the first refused; run
+    again once mended, what went up comes back as it was rather than as a second copy."""
+    svc, c = live
+    c.create_project("multi", action_horizon=2, auto_diagnose=False)
+    day1, day2 = (write_parquet(gaussian_frames(4, 30, 2, 1.0, s), tmp_path / f"day{s}.parquet") for s in (1, 2))
+    day3 = write_lerobot(gaussian_frames(4, 30, 2, 1.0, 3), tmp_path / "day3")  # LeRobot's task_index: refused
+    r = _cli(svc, "upload", "multi", str(day1), str(day3), str(day2), "--source", "pt")
+    assert r.returncode == 1 and "drop its task_index column" in r.stderr, r.stderr
+    [first] = c.datasets("multi")
+    assert first["name"] == "day1.parquet" and f"dataset {first['id']} of multi" in r.stdout  # day2 never sent
+    r = _cli(svc, "upload", str(day1), str(day2), "--project", "multi", "--source", "pt", "--json")
+    assert r.returncode == 0, r.stderr
+    again = json.loads(r.stdout)
+    assert [d["name"] for d in again] == ["day1.parquet", "day2.parquet"] and again[0]["id"] == first["id"]
+    assert [d["id"] for d in c.datasets("multi")] == [d["id"] for d in again]
+    r = _cli(svc, "upload", "multi", str(day1), str(tmp_path / "day9.parquet"), "--source", "pt")
+    assert r.returncode == 2 and "day9.parquet' does not exist" in r.stderr, r.stderr  # checked before any is sent
+    r = _cli(svc, "upload", "multi", str(day1), str(day2), "--source", "pt", "--name", "d")
+    assert r.returncode == 2 and "one name for 2 datasets" in r.stderr, r.stderr
+    assert len(c.datasets("multi")) == 2
 
 
 def test_a_folder_with_no_room_to_pack_it_says_where_to_make_room(live, tmp_path):
