@@ -19,13 +19,8 @@ from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
 
-from .boundaries import current
+from .boundaries import current, pending_diagnosis
 from .models import Dataset, Job, Project
-
-
-def _queued(session, project: Project, kind: str, statuses: tuple[str, ...] = ("queued",)) -> bool:
-    return session.scalars(select(Job.id).where(Job.project_id == project.id, Job.kind == kind,
-                                                Job.status.in_(statuses)).limit(1)).first() is not None
 
 
 def same_diagnosis(a: dict, b: dict) -> bool:
@@ -58,8 +53,7 @@ def on_dataset_created(session, project: Project, ds: Dataset) -> None:
         return
     if ds.source in ("pm", "pt"):
         _enqueue(session, project, "diagnose_pm")
-    if ds.source == "pt" or (bounds["t_tm"] is None and not _queued(session, project, "diagnose_tm",
-                                                                     ("queued", "running"))):
+    if ds.source == "pt" or (bounds["t_tm"] is None and pending_diagnosis(session, project, "t_tm") is None):
         _enqueue(session, project, "diagnose_tm")  # a tm upload: t_tm is what admits it
 
 
