@@ -107,6 +107,12 @@ class TimeSampler:
                 bad = [self.sources[i] for i in torch.flatnonzero(empty).tolist()]
                 raise ValueError(f"the Beta time law puts no mass on the window of {bad}")
 
+    def __repr__(self) -> str:
+        # the source order is what a trainer's source_index must follow: say it
+        return ("TimeSampler(" + ", ".join(f"{i}: {s} [{lo:g}, {hi:g}]" for i, (s, lo, hi) in
+                                           enumerate(zip(self.sources, self.lo.tolist(), self.hi.tolist())))
+                + f", law={self.law!r})")
+
     def sample(self, source_index, generator: torch.Generator | None = None) -> torch.Tensor:
         """One flow time per element of `source_index` (positions in `sources`: a tensor on any
         device, an array or a list), returned on the index's device.

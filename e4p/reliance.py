@@ -27,7 +27,8 @@ from .data import Chunks
 from .data.chunks import whole_chunks
 from .flow import action_readout, interpolate
 from .nn import Progress
-from .stats import NO_CONTEXT_TO_SWAP, TRAIN_LONGER, cluster_bootstrap_counts, last_nonnegative, percentile_band
+from .stats import (NO_CONTEXT_TO_SWAP, TRAIN_LONGER, cluster_bootstrap_counts, last_nonnegative, percentile_band,
+                    warning_lines)
 from .stats import t_tm_from_curves  # noqa: F401  (re-exported)
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -48,6 +49,11 @@ class RelianceResult:
     n_chunks: int
     n_partner_maps: int
     warnings: list[str] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        lo, hi = self.t_tm_ci
+        return (f"RelianceResult(t_tm={self.t_tm:.3f} [{lo:.3f}, {hi:.3f}], {len(self.t)} flow times, "
+                f"{self.n_chunks} chunks, {self.n_partner_maps} partner maps)" + warning_lines(self.warnings))
 
     def to_dict(self) -> dict:
         return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(self).items()}

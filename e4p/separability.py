@@ -29,7 +29,7 @@ from .data.chunks import whole_chunks
 from .flow import interpolate
 from .nn import Diverged, Progress, SinusoidalTime, default_device, mlp
 from .stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
-                    isotonic_nonincreasing, percentile_band)
+                    isotonic_nonincreasing, percentile_band, warning_lines)
 
 
 @dataclass
@@ -49,6 +49,13 @@ class SeparabilityResult:
     t_pm_monotone: float = float("nan")  # ... and off the monotone fit
     n_chunks: dict = field(default_factory=dict)  # of each source, those read: inside their episodes
     warnings: list[str] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        lo, hi = self.t_pm_ci
+        return (f"SeparabilityResult(t_pm={self.t_pm:.3f} [{lo:.3f}, {hi:.3f}], sigma={self.sigma}, {len(self.t)} flow "
+                f"times, AUC {self.auc[0]:.3f} at t={self.t[0]:.3f} to {self.auc[-1]:.3f} at t={self.t[-1]:.3f}, "
+                f"held-out episodes pt {self.n_episodes.get('pt_test')} / pm {self.n_episodes.get('pm_test')})"
+                + warning_lines(self.warnings))
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -115,6 +115,11 @@ def _crossed_back(t: np.ndarray, diff: np.ndarray, t_tm: float) -> str | None:
             f"cancel the noise. {TRAIN_LONGER}")
 
 
+def warning_lines(warnings: list[str]) -> str:
+    """A result's warnings as indented lines for its repr: what a notebook shows must not hide them."""
+    return "".join(f"\n  warning: {w}" for w in warnings)
+
+
 def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
     """Least-squares non-increasing fit (pool adjacent violators)."""
     y = np.asarray(y, np.float64)

@@ -72,6 +72,14 @@ class TrainResult:
     stopped: bool = False
     config: dict = field(default_factory=dict)
 
+    def __repr__(self) -> str:
+        # the generated repr prints the whole module and every logged loss
+        last = f", last loss {self.losses[-1][1]:.4g}" if self.losses else ""
+        windows = ", ".join(f"{s} [{lo:g}, {hi:g}]" for s, (lo, hi) in self.windows.items())
+        pi = ", ".join(f"{s} {p:.3g}" for s, p in self.pi.items())
+        return (f"TrainResult(step {self.step}{' (stopped early)' if self.stopped else ''}{last}, windows {windows}, "
+                f"pi {pi})")
+
 
 def _rank_world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():

@@ -45,6 +45,11 @@ class Frames:
     def n_frames(self) -> int:
         return len(self.actions)
 
+    def __repr__(self) -> str:
+        # the generated repr prints every array: pages of numbers in a notebook for one dataset
+        return (f"Frames({self.n_frames} frames in {len(self.episode_ids())} episodes, action_dim "
+                f"{self.actions.shape[1]}, context_dim {self.context.shape[1]})")
+
     @staticmethod
     def concat(parts: list["Frames"]) -> "Frames":
         """Concatenate datasets' frames; episode ids are offset so that they stay distinct
@@ -134,6 +139,12 @@ class Chunks:
 
     def __len__(self) -> int:
         return len(self.start)
+
+    def __repr__(self) -> str:
+        padded = int((self.length < self.horizon).sum())
+        return (f"Chunks({len(self)} chunks of horizon {self.horizon} from {len(np.unique(self.episode))} episodes, "
+                f"action_dim {self.action_dim}, context_dim {self.context_dim}, {padded} run past their "
+                "episode's end)")
 
     @property
     def action_dim(self) -> int:

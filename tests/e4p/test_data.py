@@ -509,6 +509,15 @@ def test_chunks_pad_with_last_action_and_mask(frames):
     assert c.mask[:17].all()
 
 
+def test_frames_and_chunks_print_what_they_hold_not_their_arrays(frames):
+    # the generated reprs printed every array: pages of numbers in a notebook for one dataset
+    assert repr(frames) == "Frames(75 frames in 3 episodes, action_dim 3, context_dim 2)"
+    c = make_chunks(frames, horizon=4)
+    # 3 chunks of each episode start within 3 frames of its end
+    assert repr(c) == ("Chunks(75 chunks of horizon 4 from 3 episodes, action_dim 3, context_dim 2, 9 run past "
+                       "their episode's end)")
+
+
 def written_out(frames, horizon, stride=1):
     """Chunks as the definition writes them: chunk i is actions i..i+H-1 of its episode, the
     final action repeated past its end (masked), one chunk every `stride` frames."""

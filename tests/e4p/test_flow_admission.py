@@ -118,6 +118,8 @@ def test_sample_takes_a_trainers_index_as_it_comes_and_names_a_bad_one():
                      ([-1], r"holds \[-1\]"), ([0.5], "whole numbers"), (torch.tensor([True]), "integer")):
         with pytest.raises(ValueError, match=msg):
             sampler.sample(bad)
+    # printed, it says the order a trainer's index follows (it printed its address)
+    assert repr(sampler) == "TimeSampler(0: pt [0, 1], 1: pm [0.7, 1], 2: tm [0, 0.3], law='uniform')"
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

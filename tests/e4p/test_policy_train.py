@@ -102,6 +102,9 @@ def test_windows_and_loss_weights_are_honoured():
     total = sum(v.sum() for v in h.values())
     assert abs(h["pt"].sum() / total - 0.5) < 0.03  # π as given
     assert res.pi == {"pt": 0.5, "pm": 0.25, "tm": 0.25} and res.loss_weights["pm"] == 0.5
+    # what a notebook shows of it: not the module and every logged loss
+    assert repr(res) == (f"TrainResult(step 200, last loss {res.losses[-1][1]:.4g}, windows pt [0, 1], pm [0.6, 1], "
+                         "tm [0, 0.3], pi pt 0.5, pm 0.25, tm 0.25)")
 
 
 def test_another_tasks_index_does_not_blow_up_training():

@@ -92,6 +92,8 @@ def test_never_crossing_is_reported():
     res = curves_from_deltas(t, 2 * ones, ones, 3 * ones)
     # at t = 1 a trained probe ignores the noised action: reliance on it everywhere says to train longer
     assert res.t_tm == 1.0 and "action reliance dominates" in res.warnings[0] and "train_steps" in res.warnings[0]
+    assert repr(res) == ("RelianceResult(t_tm=1.000 [1.000, 1.000], 5 flow times, 10 chunks, 1 partner maps)"
+                         f"\n  warning: {res.warnings[0]}")
     res = curves_from_deltas(t, ones, 2 * ones, 3 * ones)
     assert res.t_tm == 0.0 and "context reliance dominates" in res.warnings[0]
 

@@ -183,6 +183,11 @@ def test_a_t_pm_that_its_held_out_episodes_cannot_place_says_so():
     assert hi - lo >= 0.5
     assert any(f"interval [{lo:.2f}, {hi:.2f}]" in w and f"{res.n_episodes['pm_test']} held-out pm episodes" in w
                for w in res.warnings), res.warnings
+    # what a notebook shows of the result: the boundary, its interval and every warning, not the arrays
+    shown = repr(res)
+    assert shown.startswith(f"SeparabilityResult(t_pm={res.t_pm:.3f} [{lo:.3f}, {hi:.3f}], sigma=0.05, 24 flow "
+                            f"times, AUC {res.auc[0]:.3f} at t=0.000"), shown
+    assert shown.count("\n  warning: ") == len(res.warnings) and all(w in shown for w in res.warnings)
 
 
 def test_the_classifier_validation_draw_is_capped_as_the_held_out_set(monkeypatch):
