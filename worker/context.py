@@ -30,17 +30,25 @@ class JobContext:
     shutdown: threading.Event = field(default_factory=threading.Event)
     lost: threading.Event = field(default_factory=threading.Event)  # lease taken by another worker
     _progress: tuple[float, str] | None = None
+    _last_message: str | None = None  # the latest, written or not: the finished job's message
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def progress(self, fraction: float, message: str) -> None:
         """Record progress; the heartbeat thread writes the latest value every few seconds."""
         with self._lock:
             self._progress = (fraction, message)
+            self._last_message = message
 
     def take_progress(self) -> tuple[float, str] | None:
         with self._lock:
             p, self._progress = self._progress, None
             return p
+
+    def final_message(self) -> str:
+        """What a finished job says: its last progress message ("t_tm = 0.27 [...]", "step 500/500, loss
+        0.17"), whether or not a heartbeat wrote it already, else "done"."""
+        with self._lock:
+            return self._last_message or "done"
 
     @property
     def stopping(self) -> bool:

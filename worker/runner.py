@@ -70,9 +70,9 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         result = handler(ctx)
         hb.done.set()
         hb.join()
-        p = ctx.take_progress()
-        _settle(queue.finish, claimed.id, worker_id, "succeeded", result=result or {},
-                message=p[1] if p else "done")
+        # the last progress message, even one a heartbeat wrote already: else a job whose last report
+        # happened to be written before it returned said "done" where its twin said its final loss
+        _settle(queue.finish, claimed.id, worker_id, "succeeded", result=result or {}, message=ctx.final_message())
         outcome = "succeeded"
     except Stop:
         hb.done.set()

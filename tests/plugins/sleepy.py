@@ -1,4 +1,5 @@
-"""Test plugin job kinds: `sleep` runs for params.seconds, honouring cancel, and
+"""Test plugin job kinds: `sleep` runs for params.seconds (then params.quiet
+without reporting), honouring cancel, and
 records each attempt so the tests can count executions; `threads` reports the
 thread budget of the job process it runs in; `not_finite` returns NaN and infinities."""
 
@@ -13,7 +14,10 @@ def _validate(session, project, params):
     s = params.get("seconds", 1)
     if not isinstance(s, (int, float)) or not 0 <= s <= 600:
         raise ParamError("sleep needs params.seconds between 0 and 600")
-    return {"seconds": float(s)}
+    q = params.get("quiet", 0)
+    if not isinstance(q, (int, float)) or not 0 <= q <= 60:
+        raise ParamError("sleep's params.quiet is between 0 and 60")
+    return {"seconds": float(s), "quiet": float(q)}
 
 
 def run(ctx) -> dict:
@@ -22,6 +26,12 @@ def run(ctx) -> dict:
         ctx.check()
         ctx.progress(elapsed / ctx.params["seconds"], f"slept {elapsed:.1f}/{ctx.params['seconds']:.1f}s")
         time.sleep(0.05)
+    if quiet := ctx.params.get("quiet"):  # a last report, then work that reports nothing (a final save)
+        ctx.progress(1.0, f"slept {ctx.params['seconds']:.1f}s")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < quiet:
+            ctx.check()
+            time.sleep(0.05)
     return {"slept": ctx.params["seconds"], "attempt": ctx.attempt}
 
 

@@ -101,6 +101,18 @@ def test_a_result_holding_nan_or_infinity_is_recorded_and_served_as_null(service
             assert c.get("/jobs", params={"project": "p"}).json()[0]["result"]["loss"] is None
 
 
+def test_a_finished_job_keeps_its_last_progress_message_once_a_heartbeat_has_written_it(service):
+    # the heartbeat (every 0.5 s here) writes the last report during the quiet second that follows it;
+    # the job's message then read "done", where a twin that returned sooner said its final loss
+    service.start_server(workers=0)
+    with service.client() as c:
+        _project(c)
+        service.start_worker()
+        r = c.post("/projects/p/jobs", json={"kind": "sleep", "params": {"seconds": 0.2, "quiet": 1.5}})
+        job = wait_job(c, r.json()["id"], timeout=30)
+        assert (job["status"], job["message"]) == ("succeeded", "slept 0.2s"), job
+
+
 def test_sigkilled_worker_job_is_reclaimed_with_one_result(service):
     service.start_server(workers=0)
     with service.client() as c:
