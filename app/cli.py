@@ -754,14 +754,32 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
     """The current t_pm and t_tm with their intervals."""
     with _client(url, key) as c:
         b = _run(lambda: c.boundaries(project))
-    rows = [{"boundary": k, **(v or {"value": None})} for k, v in b.items()]
+        # a missing boundary's table row was blank: say what is on its way, what went wrong, or what to run
+        missing = {k: _missing_boundary(c, project, k) for k, v in b.items() if v is None and not as_json}
+    rows = [{"boundary": k, **(v or {"value": "none"})} for k, v in b.items()]
 
     def show(_):
         table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id", "computed_at"], project)
         for r in rows:
             for w in r.get("warnings") or []:
                 print(f"warning: {r['boundary']}: {w}")
+        for k, why in missing.items():
+            print(f"{k}: none yet: {why}")
     _print(b, as_json, show)
+
+
+def _missing_boundary(c, project: str, boundary: str) -> str:
+    """Why a project has no t_pm (t_tm): its latest diagnosis is on its way, or failed and why, or never ran."""
+    source = boundary.removeprefix("t_")
+    latest = _run(lambda: c.jobs(project, kind=f"diagnose_{source}", limit=1))
+    if latest and latest[0]["status"] in ("queued", "running"):
+        return f"diagnose_{source} job {latest[0]['id']} is {latest[0]['status']} (e4p job {latest[0]['id']})"
+    if latest and latest[0]["status"] == "failed":
+        why = (latest[0].get("error") or latest[0].get("message") or "").strip().splitlines()
+        return (f"diagnose_{source} job {latest[0]['id']} failed" + (f": {why[0]}" if why else "")
+                + f" (e4p job {latest[0]['id']})")
+    needs = "pt and pm datasets" if source == "pm" else "a pt dataset"
+    return f"queue its diagnosis with `e4p diagnose {project} {source}` (it needs {needs})"
 
 
 @cli.command()

@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 import zipfile
+from dataclasses import replace
 
 import httpx
 import numpy as np
@@ -644,6 +645,32 @@ def test_a_pm_recorded_in_millimetres_is_named_as_such_by_e4p_diagnose(live, tmp
     assert "warning: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
     r = _cli(svc, "boundaries", "mm")
     assert "warning: t_pm: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
+
+
+def test_e4p_boundaries_says_why_a_boundary_is_missing(service, tmp_path):
+    # its row in the table was blank: nothing said whether a diagnosis was on its way, had failed, or never ran
+    service.start_server(workers=0)
+    with Client(service.url, ADMIN) as c:
+        c.create_project("mm", action_horizon=2, auto_diagnose=False)
+        c.upload(write_parquet(gaussian_frames(12, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "mm", "pt")
+        r = _cli(service, "boundaries", "mm")
+        assert r.returncode == 0, r.stderr
+        assert "t_pm: none yet: queue its diagnosis with `e4p diagnose mm pm` (it needs pt and pm datasets)" in r.stdout
+        assert "t_tm: none yet: queue its diagnosis with `e4p diagnose mm tm` (it needs a pt dataset)" in r.stdout
+        huge = gaussian_frames(12, 30, 2, 1.0, 2)  # pm at 1e20 pt's scale: the classifier overflows
+        c.upload(write_parquet(replace(huge, actions=huge.actions * 1e20), tmp_path / "pm.parquet"), "mm", "pm")
+        job = c.diagnose("mm", "pm", steps=50, n_bootstrap=10)
+        r = _cli(service, "boundaries", "mm")
+        assert f"t_pm: none yet: diagnose_pm job {job['id']} is queued (e4p job {job['id']})" in r.stdout, r.stdout
+        service.start_worker()
+        assert c.wait(job, timeout=120)["status"] == "failed"
+        r = _cli(service, "boundaries", "mm")
+        [line] = [ln for ln in r.stdout.splitlines() if ln.startswith("t_pm: ")]
+        assert line.startswith(f"t_pm: none yet: diagnose_pm job {job['id']} failed: Diverged: the source "
+                               "classifier's validation loss is nan at step 0 of 50: pm's actions") and \
+            line.endswith(f"(e4p job {job['id']})"), r.stdout
+        r = _cli(service, "boundaries", "mm", "--json")  # the contract's answer, as it was
+        assert json.loads(r.stdout) == {"t_pm": None, "t_tm": None}
 
 
 def test_a_new_sigma_marks_t_pm_stale_and_diagnoses_it_again(live, tmp_path):
