@@ -26,9 +26,11 @@ async function api(path, opts = {}) {
 
 function showError(e) { const el = $("error"); el.hidden = !e; el.textContent = e ? String(e.message || e) : ""; }
 
-function table(el, columns, rows) {
+// `empty` (HTML): what a table with no rows says instead, where a new project showed bare headers
+function table(el, columns, rows, empty = "") {
   el.innerHTML = "<tr>" + columns.map(([h]) => `<th>${esc(h)}</th>`).join("") + "</tr>" +
-    rows.map((r) => "<tr>" + columns.map(([, f]) => `<td>${f(r)}</td>`).join("") + "</tr>").join("");
+    rows.map((r) => "<tr>" + columns.map(([, f]) => `<td>${f(r)}</td>`).join("") + "</tr>").join("") +
+    (rows.length || !empty ? "" : `<tr><td class="empty" colspan="${columns.length}">${empty}</td></tr>`);
 }
 
 function lineChart(id, datasets, yLabel) {
@@ -94,12 +96,24 @@ async function optional(path) {
 // a boundary's warnings, a dataset's notes: one line each
 const warnings = (lines) => (lines || []).map((w) => `<div class="warning">⚠ ${esc(w)}</div>`).join("");
 
-function boundaryCard(kind, b) {
+function boundaryCard(kind, b, jobs) {
   $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
   $(kind + "-meta").innerHTML = b
     ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ' · <span class="stale">stale</span>' : "")
       + warnings(b.warnings)
-    : "not diagnosed yet";
+    : missingBoundary(kind.slice(2), jobs);
+}
+
+// a card without its boundary: the diagnosis on its way, why the last one failed, or what to run
+// (as `e4p boundaries` says it), where it said "not diagnosed yet" whatever had happened
+function missingBoundary(source, jobs) {
+  const last = jobs.find((j) => j.kind === `diagnose_${source}`); // newest first
+  if (last && (last.status === "queued" || last.status === "running")) {
+    return `not diagnosed yet: diagnose_${source} job ${last.id} is ${last.status}`;
+  }
+  if (last && last.status === "failed") return `diagnose_${source} job ${last.id} failed` + warnings([last.message]);
+  const needs = source === "pm" ? "pt and pm datasets" : "a pt dataset";
+  return `not diagnosed yet: <code>e4p diagnose ${esc(state.project)} ${source}</code> (it needs ${needs})`;
 }
 
 async function refresh() {
@@ -111,14 +125,15 @@ async function refresh() {
     api(`/jobs?project=${p}&limit=50`), api(`/projects/${p}/boundaries/history`), api(`/runs?project=${p}`),
     optional(`/projects/${p}/curves?kind=auc`), optional(`/projects/${p}/curves?kind=reliance`), api("/healthz")]);
   if (state.project !== name) return; // another project was chosen while these were on their way
-  boundaryCard("t_pm", b.t_pm); boundaryCard("t_tm", b.t_tm);
+  boundaryCard("t_pm", b.t_pm, jobs); boundaryCard("t_tm", b.t_tm, jobs);
   $("windows").innerHTML = Object.entries(win).map(([s, w]) => `${s}: ${w ? `[${fmt(w[0])}, ${fmt(w[1])}]` : "–"}`).join("<br>");
   drawAuc(auc, b.t_pm); drawReliance(rel, b.t_tm);
   table($("datasets"), [["id", (d) => d.id], ["source", (d) => d.source], ["name", (d) => esc(d.name)],
     ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["fps", (d) => d.fps ?? "–"], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
     ["uploaded", (d) => esc(when(d.created_at))], ["key", (d) => esc(d.created_by ?? "")],
     ["notes", (d) => warnings(d.stats.notes)]],
-    [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id));
+    [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id),
+    `no datasets yet: a station uploads one with <code>e4p upload ${esc(name)} FILE --source pt</code>`);
   const admin = state.me && state.me.scopes.includes("admin");
   const waiting = jobs.some((j) => j.status === "queued");
   $("workers").innerHTML = health.workers === 0
@@ -127,10 +142,11 @@ async function refresh() {
   table($("jobs"), [["id", (j) => j.id], ["kind", (j) => j.kind], ["status", (j) => j.status],
     ["progress", (j) => `<progress max="1" value="${j.progress}"></progress> ${Math.round(100 * j.progress)}%`],
     ["message", (j) => esc(j.message)], ["attempts", (j) => j.attempts],
-    ["", (j) => admin && (j.status === "queued" || j.status === "running") ? `<button class="cancel" data-job="${j.id}">cancel</button>` : ""]], jobs);
+    ["", (j) => admin && (j.status === "queued" || j.status === "running") ? `<button class="cancel" data-job="${j.id}">cancel</button>` : ""]], jobs,
+    "no jobs yet");
   table($("history"), [["kind", (h) => h.kind], ["value", (h) => fmt(h.value)], ["interval", (h) => `[${fmt(h.ci_low)}, ${fmt(h.ci_high)}]`],
     ["job", (h) => esc(h.job_id ?? "external")], ["datasets", (h) => esc(JSON.stringify(h.dataset_ids))], ["stale", (h) => (h.stale ? "yes" : "")],
-    ["computed", (h) => esc(when(h.computed_at))]], history);
+    ["computed", (h) => esc(when(h.computed_at))]], history, "no boundary computed yet");
   let compare = { runs: [] };
   if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
   if (state.project !== name) return;
@@ -139,7 +155,8 @@ async function refresh() {
   table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
     ["admission", (r) => esc(r.admission) + (probes.has(r.run_id) ? " (t_tm probe)" : "")], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
-    ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluations.simulator.ci_low, 2)}, ${fmt(r.evaluations.simulator.ci_high, 2)}]`)]], compare.runs);
+    ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluations.simulator.ci_low, 2)}, ${fmt(r.evaluations.simulator.ci_high, 2)}]`)]], compare.runs,
+    `no runs yet: <code>e4p train ${esc(name)}</code> queues one`);
   // the run chosen, while it is still listed (a deleted run's curve would be a 404 on every refresh)
   const runId = runs.some((r) => r.id === state.runId) ? state.runId : runs[0] && runs[0].id;
   let data = [];

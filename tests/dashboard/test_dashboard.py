@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -201,6 +202,38 @@ def test_queued_jobs_with_no_worker_a_boundarys_warnings_and_a_datasets_notes_sa
     service.start_server(workers=0)
     page.wait_for_selector("#error", state="hidden", timeout=15000)
     assert page.text_content("#jobs").count("sleep") == 1
+
+
+def test_a_missing_boundary_and_an_empty_project_say_what_is_on_its_way_or_what_to_do(service, page, tmp_path):
+    # a card said "not diagnosed yet" whether its diagnosis was queued, had failed or never ran, and a
+    # new project's tables were bare headers
+    service.start_server(workers=0)
+    with Client(service.url, ADMIN, state_dir=tmp_path / "state") as c:
+        c.create_project("mm", action_horizon=2, auto_diagnose=False)
+        c.create_project("new", action_horizon=2)
+        c.upload(write_parquet(gaussian_frames(12, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "mm", "pt")
+        _login(page, service.url, ADMIN)
+        page.click("#projects >> text=mm")
+        page.wait_for_selector("#t_pm-meta >> text=e4p diagnose mm pm", timeout=15000)
+        assert page.text_content("#t_pm-meta") == "not diagnosed yet: e4p diagnose mm pm (it needs pt and pm datasets)"
+        assert page.text_content("#t_tm-meta") == "not diagnosed yet: e4p diagnose mm tm (it needs a pt dataset)"
+        huge = gaussian_frames(12, 30, 2, 1.0, 2)  # pm at 1e20 pt's scale: the classifier overflows
+        c.upload(write_parquet(replace(huge, actions=huge.actions * 1e20), tmp_path / "pm.parquet"), "mm", "pm")
+        job = c.diagnose("mm", "pm", steps=50, n_bootstrap=10)
+        page.wait_for_selector(f"#t_pm-meta >> text=diagnose_pm job {job['id']} is queued", timeout=15000)
+        service.start_worker()
+        failed = c.wait(job, timeout=120)
+        assert failed["status"] == "failed"
+        page.wait_for_selector("#t_pm-meta .warning", timeout=15000)
+        assert page.text_content("#t_pm-meta") == f"diagnose_pm job {job['id']} failed⚠ {failed['message']}"
+        assert "overflow" in failed["message"]
+        assert "no runs yet: e4p train mm queues one" in page.text_content("#runs")
+        page.click("#projects >> text=new")
+        page.wait_for_selector("#datasets >> text=no datasets yet", timeout=15000)
+        assert page.text_content("#datasets td.empty") == ("no datasets yet: a station uploads one with "
+                                                           "e4p upload new FILE --source pt")
+        assert page.text_content("#jobs td.empty") == "no jobs yet"
+        assert page.text_content("#history td.empty") == "no boundary computed yet"
 
 
 def test_the_api_docs_render_without_the_internet(service, page):
