@@ -868,14 +868,24 @@ def runs_delete(run_id: int, yes: YesOpt = False, url: UrlOpt = None, key: KeyOp
             lambda c: c.delete_run(run_id), f"run {run_id}")
 
 
+def _success(ev: dict | None) -> str | None:
+    """A closed-loop evaluation as `successes/episodes [95% interval]`."""
+    if not ev:
+        return None
+    return f"{ev['successes']}/{ev['episodes']} [{ev['ci_low']:.3f}, {ev['ci_high']:.3f}]"
+
+
 @runs_cli.command("compare")
 def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyOpt = None,
                  as_json: JsonOpt = False) -> None:
     """Runs side by side: windows, π, final losses, evaluation."""
     with _client(url, key) as c:
         compared = _run(lambda: c.compare(project, run_ids))
-    _print(compared, as_json, lambda t: table(t["runs"], ["run_id", "admission", "windows", "pi", "final_val_loss",
-                                                          "action_mse", "success_rate"], f"{project}: runs compared"))
+    # a closed-loop success rate with its 95% interval and episodes: "0" beside "0.005" claimed a difference
+    # that 200 episodes cannot resolve, which the interval shows
+    rows = [{**r, "success": _success(r["evaluations"].get("simulator"))} for r in compared["runs"]]
+    _print(compared, as_json, lambda _: table(rows, ["run_id", "admission", "windows", "pi", "final_val_loss",
+                                                     "action_mse", "success"], f"{project}: runs compared"))
     if not as_json:
         for w in compared.get("warnings", []):
             print(f"e4p: warning: {w}", file=sys.stderr)

@@ -21,13 +21,18 @@ def table(rows: list[dict], columns: list[str], title: str | None = None) -> Non
     widths = [max([len(HEADERS.get(c, c))] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
     excess = sum(widths) + 2 * (len(columns) - 1) - console.width  # a blank rule and a space between
     # What gives way when the row is too wide: first a time, between its date and its hour, then a
-    # name, folding (to 8 at least); every other column is wanted whole, and rich narrows the widest
-    # of what is left (a job's message). Set here as maximum widths: rich narrows the widest column
-    # first, whatever it is, and a minimum width then pushed the row past the terminal's edge.
-    for give, least in ((lambda c: c.endswith("_at"), 10), (lambda c: c == "name", 8)):
+    # name, folding (to 8 at least), then a run's windows and π, one source a line; every other column
+    # is wanted whole, and rich narrows the widest of what is left (a job's message). Set here as
+    # maximum widths: rich narrows the widest column first, whatever it is (a success count and its
+    # interval, beside windows it had left wider than their sources), and a minimum width then pushed
+    # the row past the terminal's edge.
+    def longest_word(i):
+        return max([len(HEADERS.get(columns[i], columns[i]))] + [len(w) for row in cells for w in row[i].split()])
+    for give, least in ((lambda c: c.endswith("_at"), lambda i: 10), (lambda c: c == "name", lambda i: 8),
+                        (lambda c: c in ("windows", "pi"), longest_word)):
         for i, c in enumerate(columns):
-            if excess > 0 and give(c) and widths[i] > least:
-                cut = min(excess, widths[i] - least)
+            if excess > 0 and give(c) and widths[i] > least(i):
+                cut = min(excess, widths[i] - least(i))
                 widths[i] -= cut
                 excess -= cut
     for c, w in zip(columns, widths):
@@ -52,7 +57,8 @@ def record(row: dict, columns: list[str], title: str) -> None:
 # misread it: a dataset's `tasks` are its task numbers, and "tasks  1" read as a count of one
 HEADERS = {"n_episodes": "episodes", "n_frames": "frames", "size_bytes": "size", "task_index": "task",
            "tasks": "task", "action_horizon": "horizon", "n_flow_times": "flow times", "auto_diagnose": "auto",
-           "created_at": "created", "started_at": "started", "seen_at": "seen", "computed_at": "computed"}
+           "created_at": "created", "started_at": "started", "seen_at": "seen", "computed_at": "computed",
+           "run_id": "run", "final_val_loss": "val loss", "action_mse": "action MSE"}
 
 
 def cell(v, column: str = "") -> str:
@@ -62,6 +68,12 @@ def cell(v, column: str = "") -> str:
         return f"{v:.0%}"
     if column == "tasks" and isinstance(v, list):  # a dataset's: the numbers, named in `datasets show`
         return ",".join(str(t["task_index"]) for t in v)
+    if column in ("windows", "pi") and isinstance(v, dict):
+        # source=value with no space inside one: a narrow column wraps between sources, where the JSON
+        # broke "[0.0," from "1.0]" over lines
+        def g(x):
+            return "[" + ",".join(f"{y:.4g}" for y in x) + "]" if isinstance(x, list) else f"{x:.4g}"
+        return " ".join(f"{k}={g(x)}" for k, x in v.items())
     if column.endswith("_at") and isinstance(v, str):
         return v[:16].replace("T", " ")  # to the minute, UTC as the API gives it
     if isinstance(v, float):

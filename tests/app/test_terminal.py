@@ -8,7 +8,9 @@ def test_cells_read_as_a_person_reads_them():
     assert cell("2026-12-15T17:41:59.249310Z", "created_at") == "2026-12-15 17:41"
     assert cell(0.3, "progress") == "30%" and cell(1, "progress") == "100%"
     assert cell(0.91580744, "value") == "0.9158" and cell(None, "task_index") == ""
-    assert cell({"pm": [0.8417183943580591, 1.0]}, "windows") == '{"pm": [0.8417, 1.0]}'
+    assert cell({"pt": [0.0, 1.0], "pm": [0.8417183943580591, 1.0]}, "windows") == "pt=[0,1] pm=[0.8417,1]"
+    assert cell({"pt": 0.5604619565217391, "pm": 0.4395380434782609}, "pi") == "pt=0.5605 pm=0.4395"
+    assert cell({"pt": 1.0, "pm": 0.25}, "loss_weights") == '{"pt": 1.0, "pm": 0.25}'
     tasks = [{"task_index": 0, "task": "insert the peg", "episodes": 2}, {"task_index": 3, "task": None, "episodes": 1}]
     assert cell(tasks, "tasks") == "0,3" and cell([], "tasks") == ""  # the names are `datasets show`'s
 
@@ -50,3 +52,24 @@ def test_a_row_wider_than_the_terminal_breaks_its_time_then_folds_its_name_and_l
     assert "0,12" in out and "2026-12-15" in out and "17:56" in out, out
     assert "task" in lines[1].split() and "tasks" not in out, out  # task numbers, not a count
     assert "".join(line[12:30] for line in lines[3:]).replace(" ", "") == "umi-session-00.zarr.zip", out
+
+
+def test_runs_compared_on_80_columns_fold_their_windows_by_source_and_keep_each_success_whole(capsys, monkeypatch):
+    # rich narrowed the widest columns alike: "1/200 [0.001," above "0.028]", beside windows wider than
+    # any one source's, and JSON windows broke "[0.0," from "1.0]"
+    from app.cli import _success
+
+    monkeypatch.setenv("COLUMNS", "80")
+    ev = {"successes": 1, "episodes": 200, "ci_low": 0.0008831687156009814, "ci_high": 0.02777370439789293}
+    rows = [{"run_id": i, "admission": a, "windows": {"pt": [0.0, 1.0], "pm": [pm, 1.0], "tm": [0.0, tm]},
+             "pi": {"pt": 0.5604619565217391, "pm": 0.21263586956521738, "tm": 0.2269021739130435},
+             "success": _success(ev)} for i, a, pm, tm in ((2, "native", 0.0, 1.0), (3, "e4p", 0.8576729382100265,
+                                                                                  0.27325378448040916))]
+    table(rows, ["run_id", "admission", "windows", "pi", "final_val_loss", "success"], "demo: runs compared")
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert max(len(line) for line in lines) <= 80, out
+    assert sum("1/200 [0.001, 0.028]" in line for line in lines) == 2, out
+    words = [w for line in lines for w in line.split()]
+    assert {"pm=[0.8577,1]", "tm=[0,0.2733]", "pt=0.5605"} <= set(words), out  # each source's whole
+    assert _success(None) is None

@@ -795,7 +795,7 @@ def test_station_cli(live, tmp_path):
     r = _cli(svc, "runs", "compare", "p", str(run_id), "--json")
     assert json.loads(r.stdout)["runs"][0]["admission"] == "native"
     r = _cli(svc, "runs", "list", "p")  # the project as every station command takes it, or as --project
-    assert r.returncode == 0 and '{"pt": [0.0, 1.0]}' in r.stdout
+    assert r.returncode == 0 and "pt=[0,1]" in r.stdout
     assert _cli(svc, "runs", "list", "--project", "p").stdout == r.stdout
     r = _cli(svc, "runs", "list", "p", "--project", "q")
     assert r.returncode == 2 and "two projects given ('p' and --project 'q')" in r.stderr
