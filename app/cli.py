@@ -627,7 +627,7 @@ def _job_record(j: dict, title: str) -> None:
     result = j.get("result") or {}
     shown = {}
     for k, v in (result.items() if isinstance(result, dict) else [("value", result)]):  # a plugin's own
-        text = cell(v)
+        text = cell(v, k)
         shown[f"result.{k}"] = text if len(text) <= 120 else f"({len(v)} entries: e4p job {j['id']} --json)"
     record({**j, **shown}, JOB_COLUMNS + ["error"] + list(shown), title)
 

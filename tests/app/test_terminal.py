@@ -10,7 +10,9 @@ def test_cells_read_as_a_person_reads_them():
     assert cell(0.91580744, "value") == "0.9158" and cell(None, "task_index") == ""
     assert cell({"pt": [0.0, 1.0], "pm": [0.8417183943580591, 1.0]}, "windows") == "pt=[0,1] pm=[0.8417,1]"
     assert cell({"pt": 0.5604619565217391, "pm": 0.4395380434782609}, "pi") == "pt=0.5605 pm=0.4395"
-    assert cell({"pt": 1.0, "pm": 0.25}, "loss_weights") == '{"pt": 1.0, "pm": 0.25}'
+    assert cell({"tm": [1.886e-05, 0.27321]}, "t_ranges") == "tm=[1.886e-05,0.2732]"
+    assert cell({"pt": 1.0, "pm": 0.25}, "loss_weights") == "pt=1 pm=0.25"
+    assert cell({"pt": 1.0, "pm": 0.25}, "params") == '{"pt": 1.0, "pm": 0.25}'
     tasks = [{"task_index": 0, "task": "insert the peg", "episodes": 2}, {"task_index": 3, "task": None, "episodes": 1}]
     assert cell(tasks, "tasks") == "0,3" and cell([], "tasks") == ""  # the names are `datasets show`'s
 
