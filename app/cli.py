@@ -40,6 +40,8 @@ cli.add_typer(datasets_cli, name="datasets")
 cli.add_typer(runs_cli, name="runs")
 cli.add_typer(sim_cli, name="sim")
 
+JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
+
 
 # ---------------------------------------------------------------- running the service
 
@@ -325,7 +327,8 @@ def _not_set_up(db_url: str) -> str | None:
 @keys_cli.command("create")
 def keys_create(name: Annotated[str, typer.Option()],
                 scopes: Annotated[str, typer.Option(help="comma-separated: read, upload, admin")] = "read,upload",
-                projects: Annotated[Optional[str], typer.Option(help="comma-separated project names")] = None) -> None:
+                projects: Annotated[Optional[str], typer.Option(help="comma-separated project names")] = None,
+                as_json: JsonOpt = False) -> None:
     """Create a key (a station's: --scopes upload,read --projects atx); its secret is printed once."""
     from .auth import create_key
 
@@ -337,21 +340,34 @@ def keys_create(name: Annotated[str, typer.Option()],
         except ValueError as e:  # a misspelt scope or project: nothing created
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(2) from None
-        print(json.dumps({"id": row.id, "name": row.name, "scopes": row.scopes, "projects": row.projects,
-                          "key": key}))
+        made = {"id": row.id, "name": row.name, "scopes": row.scopes, "projects": row.projects, "key": key}
+    if as_json:
+        print(json.dumps(made))
+        return
+    record(_key_row(made), ["id", "name", "scopes", "projects"], f"key {row.id}")
+    print(f"key: {key}")
+    print("e4p: shown once (the server keeps only its hash): give it to the station as E4P_API_KEY, or as api_key "
+          "in ~/.config/e4p/config.json", file=sys.stderr)
 
 
 @keys_cli.command("list")
-def keys_list() -> None:
-    """Every key, as JSON lines: id, name, prefix, scopes, projects, revoked (never the secret)."""
+def keys_list(as_json: JsonOpt = False) -> None:
+    """Every key: id, name, prefix, scopes, projects, revoked (never the secret)."""
     from sqlalchemy import select
 
     from .models import ApiKey
 
     with _db().read() as s:
-        for k in s.scalars(select(ApiKey).order_by(ApiKey.id)):
-            print(json.dumps({"id": k.id, "name": k.name, "prefix": k.prefix, "scopes": k.scopes,
-                              "projects": k.projects, "revoked": k.revoked_at is not None}))
+        rows = [{"id": k.id, "name": k.name, "prefix": k.prefix, "scopes": k.scopes, "projects": k.projects,
+                 "revoked": k.revoked_at is not None} for k in s.scalars(select(ApiKey).order_by(ApiKey.id))]
+    # a table, as every other listing prints one (these were JSON lines)
+    _print(rows, as_json, lambda r: table([_key_row(k) for k in r], ["id", "name", "prefix", "scopes", "projects",
+                                                                     "revoked"], "API keys"))
+
+
+def _key_row(k: dict) -> dict:
+    """A key as a person reads it: its scopes and projects as words, and a key on no list is on every project."""
+    return {**k, "scopes": ",".join(k["scopes"]), "projects": ",".join(k["projects"]) if k["projects"] else "all"}
 
 
 @keys_cli.command("revoke")
@@ -371,7 +387,6 @@ def keys_revoke(key_id: int) -> None:
 
 UrlOpt = Annotated[Optional[str], typer.Option("--url", help="server address (else E4P_URL or the config file)")]
 KeyOpt = Annotated[Optional[str], typer.Option("--key", help="API key (else E4P_API_KEY or the config file)")]
-JsonOpt = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
 
 
 YesOpt = Annotated[bool, typer.Option("--yes", help="do not ask")]

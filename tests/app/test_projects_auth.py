@@ -136,6 +136,7 @@ def test_the_api_process_does_not_load_torch():
 def test_keys_on_the_command_line(api, tmp_path):
     import json
     import os
+    import re
     import subprocess
     import sys
 
@@ -165,12 +166,23 @@ def test_keys_on_the_command_line(api, tmp_path):
     r = api.post("/keys", json={"name": "s", "scopes": ["read"], "projects": ["atx"]})  # and over HTTP
     assert r.status_code == 422 and "no project named 'atx'" in r.json()["detail"]
     assert api.post("/projects", json={"name": "atx"}).status_code == 201
-    made = json.loads(e4p("create", "--name", "station-1", "--scopes", "upload,read", "--projects", "atx").stdout)
+    made = json.loads(e4p("create", "--name", "station-1", "--scopes", "upload,read", "--projects", "atx",
+                          "--json").stdout)
     assert made["key"].startswith("e4p_") and made["scopes"] == ["upload", "read"] and made["projects"] == ["atx"]
-    listed = [json.loads(line) for line in e4p("list").stdout.splitlines()]
+    listed = json.loads(e4p("list", "--json").stdout)
     assert [k["name"] for k in listed] == ["admin (E4P_ADMIN_KEY)", "station-1"] and "key" not in listed[1]
+    # at a terminal, as every other command: a record and the secret on a line of its own, which the
+    # server never shows again; the keys as a table, every project where a key names none
+    shown = e4p("create", "--name", "station-2", "--scopes", "read")
+    assert shown.returncode == 0 and re.search(r"^ *scopes +read *$", shown.stdout, re.M), shown.stdout
+    [secret] = [line.removeprefix("key: ") for line in shown.stdout.splitlines() if line.startswith("key: e4p_")]
+    assert "shown once" in shown.stderr
+    assert api.get("/whoami", headers={"Authorization": f"Bearer {secret}"}).json()["name"] == "station-2"
+    table = e4p("list").stdout
+    assert re.search(r"^1 +admin \(E4P_ADMIN_KEY\) +\S+ +admin +all +False *$", table, re.M), table
+    assert re.search(rf"^{made['id']} +station-1 +{made['key'][:10]} +upload,read +atx +False *$", table, re.M), table
     assert e4p("revoke", str(made["id"])).returncode == 0
-    assert json.loads(e4p("list").stdout.splitlines()[1])["revoked"] is True
+    assert json.loads(e4p("list", "--json").stdout)[1]["revoked"] is True
     again = e4p("revoke", str(made["id"]))
     assert again.returncode != 0 and "no active key" in again.stderr
 
