@@ -610,6 +610,8 @@ def upload(where: Annotated[list[str], typer.Argument(
             done.append(ds)
             if not as_json:
                 show(ds)
+        if not as_json:
+            _say_diagnoses_under_way(c, project)
     if as_json:
         _print(done if len(paths) > 1 else done[0], True, show)
 
@@ -783,18 +785,38 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
     _print(b, as_json, show)
 
 
+def _latest_diagnosis(c, project: str, source: str) -> dict | None:
+    """The project's newest diagnose_pm (diagnose_tm) job, if it has one."""
+    latest = c.jobs(project, kind=f"diagnose_{source}", limit=1)
+    return latest[0] if latest else None
+
+
 def _missing_boundary(c, project: str, boundary: str) -> str:
     """Why a project has no t_pm (t_tm): its latest diagnosis is on its way, or failed and why, or never ran."""
     source = boundary.removeprefix("t_")
-    latest = _run(lambda: c.jobs(project, kind=f"diagnose_{source}", limit=1))
-    if latest and latest[0]["status"] in ("queued", "running"):
-        return f"diagnose_{source} job {latest[0]['id']} is {latest[0]['status']} (e4p job {latest[0]['id']})"
-    if latest and latest[0]["status"] == "failed":
-        why = (latest[0].get("error") or latest[0].get("message") or "").strip().splitlines()
-        return (f"diagnose_{source} job {latest[0]['id']} failed" + (f": {why[0]}" if why else "")
-                + f" (e4p job {latest[0]['id']})")
+    last = _run(lambda: _latest_diagnosis(c, project, source))
+    if last and last["status"] in ("queued", "running"):
+        return f"diagnose_{source} job {last['id']} is {last['status']} (e4p job {last['id']})"
+    if last and last["status"] == "failed":
+        why = (last.get("error") or last.get("message") or "").strip().splitlines()
+        return f"diagnose_{source} job {last['id']} failed" + (f": {why[0]}" if why else "") + f" (e4p job {last['id']})"
     needs = "pt and pm datasets" if source == "pm" else "a pt dataset"
     return f"queue its diagnosis with `e4p diagnose {project} {source}` (it needs {needs})"
+
+
+def _say_diagnoses_under_way(c, project: str) -> None:
+    """After an upload: the diagnoses on their way (auto_diagnose queues them), which a station otherwise
+    learnt of only by listing jobs. A key that may not read jobs (upload alone) is told nothing."""
+    from e4p.client import E4PError
+
+    try:
+        pending = [j for j in (_latest_diagnosis(c, project, s) for s in ("pm", "tm"))
+                   if j and j["status"] in ("queued", "running")]
+    except E4PError:
+        return
+    if pending:
+        print("e4p: on their way: " + ", ".join(f"{j['kind']} job {j['id']} ({j['status']})" for j in pending)
+              + f"; e4p jobs {project} --watch follows them", file=sys.stderr)
 
 
 @cli.command()

@@ -647,6 +647,27 @@ def test_a_pm_recorded_in_millimetres_is_named_as_such_by_e4p_diagnose(live, tmp
     assert "warning: t_pm: pm's raw action dimension(s) 0 (spread ×" in r.stdout, r.stdout
 
 
+def test_e4p_upload_names_the_diagnoses_it_set_on_their_way(service, tmp_path):
+    # auto_diagnose queued them unseen: a station learnt of them only by listing the project's jobs
+    service.start_server(workers=0)
+    with Client(service.url, ADMIN) as c:
+        c.create_project("atx", action_horizon=2)
+        key = c.create_key("station", ["upload"], ["atx"])["key"]
+    pt = write_parquet(gaussian_frames(12, 30, 2, 1.0, 1), tmp_path / "pt.parquet")
+    r = _cli(service, "upload", "atx", str(pt), "--source", "pt", env_extra={"E4P_STATE_DIR": str(tmp_path)})
+    assert r.returncode == 0, r.stderr
+    assert "e4p: on their way: diagnose_tm job 1 (queued); e4p jobs atx --watch follows them" in r.stderr, r.stderr
+    pm = write_parquet(gaussian_frames(12, 30, 2, 1.5, 2), tmp_path / "pm.parquet")
+    # a key that may only upload cannot list jobs: the upload goes up, and nothing is said of them
+    r = _cli(service, "upload", "atx", str(pm), "--source", "pm",
+             env_extra={"E4P_STATE_DIR": str(tmp_path), "E4P_API_KEY": key})
+    assert r.returncode == 0 and "on their way" not in r.stderr and "403" not in r.stderr, r.stderr
+    r = _cli(service, "upload", "atx", str(pm), "--source", "pm", env_extra={"E4P_STATE_DIR": str(tmp_path)})
+    assert "on their way: diagnose_pm job 2 (queued), diagnose_tm job 1 (queued)" in r.stderr, r.stderr
+    r = _cli(service, "upload", "atx", str(pm), "--source", "pm", "--json", env_extra={"E4P_STATE_DIR": str(tmp_path)})
+    assert "on their way" not in r.stderr and json.loads(r.stdout)["source"] == "pm"
+
+
 def test_e4p_boundaries_says_why_a_boundary_is_missing(service, tmp_path):
     # its row in the table was blank: nothing said whether a diagnosis was on its way, had failed, or never ran
     service.start_server(workers=0)
