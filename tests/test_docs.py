@@ -63,3 +63,12 @@ def test_the_readme_curl_tour_creates_a_project_and_uploads_its_datasets(tmp_pat
         assert (pm["source"], pm["n_episodes"], pm["n_frames"]) == ("pm", 20, 20 * 120)
     finally:
         svc.close()
+
+
+def test_every_call_in_the_api_docs_says_what_it_does(api):
+    # /docs is where a lab reads the contract: GET /jobs/{id} (what a station polls), the tus calls and
+    # ten more had a bare path there
+    ops = api.get("http://testserver/openapi.json").json()["paths"]
+    bare = [f"{method.upper()} {path}" for path, by_method in ops.items() for method, op in by_method.items()
+            if not (op.get("description") or "").strip()]
+    assert not bare, bare

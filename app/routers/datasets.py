@@ -129,6 +129,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
 @router.get("/projects/{project}/datasets")
 def list_datasets(project: str, key: CurrentKey, session: ReadSession,
                   source: Annotated[str | None, Query()] = None) -> list[dict]:
+    """The project's datasets in upload order, of one source where `source` is given."""
     require(key, "read", project)
     proj = get_project(session, project)
     q = select(Dataset).where(Dataset.project_id == proj.id).order_by(Dataset.id)
@@ -146,6 +147,7 @@ def _dataset_and_project(session, dataset_id: int) -> tuple[Dataset, Project]:
 
 @router.get("/datasets/{dataset_id}")
 def read_dataset(dataset_id: RowId, key: CurrentKey, session: ReadSession) -> dict:
+    """One dataset: episodes, frames, features, tasks, per-dimension statistics and notes."""
     ds, proj = _dataset_and_project(session, dataset_id)
     require(key, "read", proj.name)
     return dataset_out(ds, proj.name)

@@ -127,6 +127,7 @@ def poll_job(db: Database, job_id: int) -> dict | None:
 
 @router.get("/jobs/{job_id}", response_model=JobOut)
 async def read_job(job_id: RowId, key: CurrentKey, db: DbDep) -> JSONResponse:
+    """A job's status, progress and message, attempts, times, and its result or error: what a station polls."""
     # async with the read inline: a poll never waits for a threadpool thread.
     # app/fastpoll.py answers most polls before they get here; this is the route of record.
     out = poll_job(db, job_id)

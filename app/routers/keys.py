@@ -40,12 +40,14 @@ def new_key(body: KeyCreate, key: CurrentKey, db: DbDep, idempotency_key: Idempo
 
 @router.get("", response_model=list[KeyOut])
 def list_keys(key: CurrentKey, session: ReadSession) -> list[ApiKey]:
+    """The keys this admin key manages (never their secrets)."""
     require(key, "admin")
     return [k for k in session.scalars(select(ApiKey).order_by(ApiKey.id)) if key.manages(k.projects)]
 
 
 @router.post("/{key_id}/revoke", response_model=KeyOut)
 def revoke(key_id: RowId, request: Request, key: CurrentKey, db: DbDep) -> ApiKey:
+    """Revoke a key: it is refused (401) from then on, within the servers' 5 s key cache."""
     require(key, "admin")
     with db.write() as s:
         row = s.get(ApiKey, key_id)

@@ -31,4 +31,5 @@ router.add_api_route("/healthz", healthz, methods=["HEAD"], include_in_schema=Fa
 
 @router.get("/metrics")
 def metrics() -> Response:
+    """Prometheus metrics: requests and latencies by route, jobs by status, upload bytes, workers alive."""
     return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)

@@ -52,6 +52,7 @@ def list_projects(key: CurrentKey, session: ReadSession) -> list[Project]:
 
 @router.get("/{project}", response_model=ProjectOut)
 def read_project(project: str, key: CurrentKey, session: ReadSession) -> Project:
+    """A project's settings: its action and context columns, the chunk horizon, σ, the flow-time grid."""
     require(key, "read", project)
     return get_project(session, project)
 

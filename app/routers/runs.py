@@ -39,6 +39,7 @@ def _run(session, run_id: int, key) -> tuple[Run, str]:
 @router.get("/runs")
 def list_runs(key: CurrentKey, session: ReadSession, project: Annotated[str | None, Query()] = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict]:
+    """Training runs newest first (the t_tm probes among them, purpose `probe`)."""
     require(key, "read", project)
     q = select(Run, Project.name).join(Project, Project.id == Run.project_id).order_by(Run.id.desc()).limit(limit)
     q = visible(q, session, key, project, Run.project_id)
@@ -47,6 +48,7 @@ def list_runs(key: CurrentKey, session: ReadSession, project: Annotated[str | No
 
 @router.get("/runs/{run_id}")
 def read_run(run_id: RowId, key: CurrentKey, session: ReadSession) -> dict:
+    """A run: its windows, π and loss weights, the boundaries it used, its step, losses and evaluations."""
     return run_out(*_run(session, run_id, key))
 
 

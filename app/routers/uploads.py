@@ -189,6 +189,7 @@ def _load_open(db, settings, upload_id: str, key) -> tuple[Upload, Project]:
 
 @router.options("", status_code=204)
 def tus_options(settings: SettingsDep) -> Response:
+    """tus discovery: the version, the extensions, the largest upload and the checksum algorithms taken."""
     return Response(status_code=204, headers=_tus_headers(Tus_Resumable=TUS_VERSION, Tus_Version=TUS_VERSION,
                                                           Tus_Extension=EXTENSIONS,
                                                           Tus_Max_Size=settings.max_upload_bytes,
@@ -241,6 +242,7 @@ def create_upload(request: Request, key: CurrentKey, db: DbDep, settings: Settin
 
 @router.head("/{upload_id}", name="head_upload")
 def head_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep) -> Response:
+    """tus: how many bytes the server holds (Upload-Offset), where a client resumes, and when it expires."""
     up, proj = _load_open(db, settings, upload_id, key)
     expires = _expires_at(settings, up)
     return Response(status_code=200, headers=_tus_headers(
@@ -286,6 +288,8 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
                        upload_checksum: Annotated[str | None, Header()] = None,
                        content_type: Annotated[str | None, Header()] = None,
                        content_encoding: Annotated[str | None, Header(include_in_schema=False)] = None) -> Response:
+    """tus: the next bytes from Upload-Offset, checked against Upload-Checksum where sent; the last of them
+    is answered once the file is validated and recorded as a dataset (422 naming what is wrong if not)."""
     _check_resumable(tus_resumable)
     up, proj = _load_open(db, settings, upload_id, key)
     if content_type != "application/offset+octet-stream":
@@ -373,6 +377,7 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
 @router.delete("/{upload_id}", status_code=204)
 def terminate_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: SettingsDep,
                      tus_resumable: Annotated[str | None, Header()] = None) -> Response:
+    """tus termination: abandon an open upload, removing its bytes."""
     _check_resumable(tus_resumable)
     up, proj = _load(db, upload_id)
     require(key, "upload", proj.name)
