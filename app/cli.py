@@ -516,7 +516,8 @@ def projects_list(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = Fal
     """The projects this key may see."""
     with _client(url, key) as c:
         rows = _run(c.projects)
-    _print(rows, as_json, lambda r: table(r, PROJECT_COLUMNS, "projects"))
+    _print(rows, as_json, lambda r: table(r, PROJECT_COLUMNS, "projects", empty="no projects this key may see: an "
+                                          "admin key makes one with e4p projects create NAME"))
 
 
 @projects_cli.command("delete")
@@ -539,7 +540,9 @@ def datasets_list(project: str, source: Annotated[Optional[Literal["pt", "pm", "
     """A project's datasets, oldest first."""
     with _client(url, key) as c:
         rows = _run(lambda: c.datasets(project, source))
-    _print(rows, as_json, lambda r: table(r, DATASET_COLUMNS, f"{project}: datasets"))
+    _print(rows, as_json, lambda r: table(r, DATASET_COLUMNS, f"{project}: datasets", empty=(
+        f"no {source + ' ' if source else ''}datasets in {project} yet: e4p upload {project} FILE "
+        f"--source {source or 'pt'}")))
 
 
 @datasets_cli.command("show")
@@ -666,7 +669,8 @@ def jobs(project: ProjectArg = None, project_opt: ProjectOpt = None,
             rows = _run(lambda: c.jobs(project, status, kind))
             if watch and not as_json:
                 print("\x1b[2J\x1b[H", end="")
-            _print(rows, as_json, lambda r: table(r, JOB_COLUMNS, "jobs"))
+            _print(rows, as_json, lambda r: table(r, JOB_COLUMNS, "jobs", empty="no jobs" + "".join(
+                f" {w} {v}" for w, v in (("in", project), ("of kind", kind), ("with status", status)) if v)))
             queued = sum(j["status"] == "queued" for j in rows)
             if queued and not as_json and _run(c.healthz).get("workers") == 0:
                 _say_no_worker(f"the {queued} queued job(s)")
@@ -881,7 +885,9 @@ def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: U
     project = _one_project(project, project_opt)
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
-    _print(rows, as_json, lambda r: table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"]))
+    _print(rows, as_json, lambda r: table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"],
+                                          empty=f"no runs in {project} yet: e4p train {project}" if project
+                                          else "no runs yet"))
 
 
 @runs_cli.command("checkpoint")

@@ -11,8 +11,12 @@ from rich.console import Console
 from rich.table import Table
 
 
-def table(rows: list[dict], columns: list[str], title: str | None = None) -> None:
+def table(rows: list[dict], columns: list[str], title: str | None = None, empty: str | None = None) -> None:
+    """`empty`: the line to print for no rows, where a bare header said nothing of why or what to do."""
     console = Console()
+    if not rows and empty is not None:
+        console.print(empty, markup=False, highlight=False)
+        return
     # no edges, and between columns one space of padding beside the blank rule: room for the cells
     t = Table(title=title, box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, padding=(0, 1, 0, 0))
     if rows:  # a column no row fills (no tasks, no fps known) only takes room

@@ -75,3 +75,10 @@ def test_runs_compared_on_80_columns_fold_their_windows_by_source_and_keep_each_
     words = [w for line in lines for w in line.split()]
     assert {"pm=[0.8577,1]", "tm=[0,0.2733]", "pt=0.5605"} <= set(words), out  # each source's whole
     assert _success(None) is None
+
+
+def test_a_table_of_no_rows_prints_what_it_was_given_to_say_instead(capsys):
+    table([], ["id", "source"], "atx: datasets", empty="no datasets in atx yet: e4p upload atx FILE --source pt")
+    assert capsys.readouterr().out == "no datasets in atx yet: e4p upload atx FILE --source pt\n"
+    table([], ["id", "source"], "atx: datasets")  # nothing to say: the header, as before
+    assert "id" in capsys.readouterr().out

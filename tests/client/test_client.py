@@ -668,11 +668,20 @@ def test_e4p_upload_names_the_diagnoses_it_set_on_their_way(service, tmp_path):
     assert "on their way" not in r.stderr and json.loads(r.stdout)["source"] == "pm"
 
 
-def test_e4p_boundaries_says_why_a_boundary_is_missing(service, tmp_path):
+def test_e4p_boundaries_says_why_a_boundary_is_missing_and_empty_listings_what_fills_them(service, tmp_path):
     # its row in the table was blank: nothing said whether a diagnosis was on its way, had failed, or never ran
     service.start_server(workers=0)
     with Client(service.url, ADMIN) as c:
         c.create_project("mm", action_horizon=2, auto_diagnose=False)
+        # a new project's listings say what fills them, where each printed a bare header
+        for args, says in ((["datasets", "list", "mm"], "no datasets in mm yet: e4p upload mm FILE --source pt"),
+                           (["datasets", "list", "mm", "--source", "pm"],
+                            "no pm datasets in mm yet: e4p upload mm FILE --source pm"),
+                           (["jobs", "mm", "--status", "failed"], "no jobs in mm with status failed"),
+                           (["runs", "list", "mm"], "no runs in mm yet: e4p train mm")):
+            r = _cli(service, *args)
+            assert (r.returncode, r.stdout) == (0, says + "\n"), r.stdout + r.stderr
+        assert json.loads(_cli(service, "jobs", "mm", "--json").stdout) == []
         c.upload(write_parquet(gaussian_frames(12, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "mm", "pt")
         r = _cli(service, "boundaries", "mm")
         assert r.returncode == 0, r.stderr
