@@ -26,8 +26,10 @@ import typer
 from .settings import get_settings
 from .terminal import cell, record, table
 
+# markdown: a docstring's paragraph reflows to the terminal, where rich's mode kept the source's line breaks
+# (help paragraphs broken mid-line at 80 columns)
 cli = typer.Typer(name="e4p", help="ε4P as a service", no_args_is_help=True, add_completion=False,
-                  pretty_exceptions_enable=False)
+                  rich_markup_mode="markdown", pretty_exceptions_enable=False)
 keys_cli = typer.Typer(help="Manage API keys in the database (run on the server machine).", no_args_is_help=True)
 projects_cli = typer.Typer(help="Projects: the action and context columns and the chunk horizon their data shares.",
                            no_args_is_help=True)
@@ -588,7 +590,8 @@ def upload(where: Annotated[list[str], typer.Argument(
                            "beside LeRobot data; pt and pm default to the project's pt task), or to renumber a "
                            "file's tasks from it (its lowest becomes this one)")] = None,
            resumable: bool = True, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
-    """Upload dataset files or folders (a folder is packed on the fly), resumably, one after another:
+    """Upload dataset files or folders (a folder is packed on the fly), resumably, one after another.
+
     e4p upload atx day1/ day2/ --source pt. Each is checked to exist before any is sent, and the first
     refused stops the rest; the same bytes sent again return the dataset they made, so the same command
     run again after the fix makes no second copy of what went up."""
@@ -851,8 +854,9 @@ def evaluate(project: str, run_id: int,
                       "the pt episodes the run's training held out)")] = None,
              param: EvaluateParamOpt = None, wait: bool = False, url: UrlOpt = None, key: KeyOpt = None,
              as_json: JsonOpt = False) -> None:
-    """Queue an evaluation of a run: offline action error on the pt episodes it held out (or on pt datasets
-    named), or closed-loop success in the simulator."""
+    """Queue an evaluation of a run: offline action error, or closed-loop success in the simulator.
+
+    Offline, on the pt episodes the run held out (or on the pt datasets named)."""
     if simulator is None and episodes is not None:
         print("e4p: --episodes needs --simulator", file=sys.stderr)
         raise typer.Exit(2)
@@ -892,7 +896,7 @@ def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: U
 
 @runs_cli.command("checkpoint")
 def runs_checkpoint(run_id: int, out: Annotated[Optional[str], typer.Option(
-                        "--out", help="the file to write, or a folder for run-<id>.safetensors (default: here)")] = None,
+                        "--out", help="the file to write, or a folder for run-ID.safetensors (default: here)")] = None,
                     url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Download a run's policy (safetensors), checked against the server's SHA-256."""
     dest = out or f"run-{run_id}.safetensors"  # a str: its trailing slash says a folder

@@ -82,3 +82,19 @@ def test_a_table_of_no_rows_prints_what_it_was_given_to_say_instead(capsys):
     assert capsys.readouterr().out == "no datasets in atx yet: e4p upload atx FILE --source pt\n"
     table([], ["id", "source"], "atx: datasets")  # nothing to say: the header, as before
     assert "id" in capsys.readouterr().out
+
+
+def test_a_commands_help_reflows_its_paragraphs_to_the_terminal(monkeypatch):
+    # the docstring's own line breaks were kept: "… and the first" ended a short line at 80 columns
+    from typer.testing import CliRunner
+
+    from app.cli import cli
+
+    monkeypatch.setenv("COLUMNS", "80")
+    out = CliRunner().invoke(cli, ["upload", "--help"]).output
+    lines = [line.strip() for line in out.splitlines()]
+    first = next(i for i, line in enumerate(lines) if line.startswith("e4p upload atx day1/"))
+    paragraph = lines[first:lines.index("", first)]
+    assert all(len(line) >= 60 for line in paragraph[:-1]), paragraph  # full lines but the last
+    assert " ".join(paragraph).startswith("e4p upload atx day1/ day2/ --source pt. Each is checked to exist before "
+                                          "any is sent, and the first refused stops the rest")
