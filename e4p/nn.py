@@ -11,6 +11,32 @@ from torch import nn
 Progress = Callable[[float, str], None]
 
 
+class ProgressBar:
+    """A `Progress` drawn as a tqdm bar (in a terminal, or a notebook's widget): what `progress=True` gives
+    the diagnoses and `train_policy`, which otherwise run for minutes without a word."""
+
+    def __init__(self, desc: str):
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=1000, desc=desc, bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} {postfix}")
+
+    def __call__(self, fraction: float, message: str) -> None:
+        if self.bar.disable:  # closed
+            return
+        self.bar.n = min(1000, round(1000 * fraction))
+        self.bar.set_postfix_str(message, refresh=False)
+        self.bar.refresh()
+        if fraction >= 1:
+            self.bar.close()
+
+
+def as_progress(progress: Progress | bool | None, desc: str) -> Progress:
+    """A `progress` argument as a callable: the one given, a bar for True, else one that does nothing."""
+    if progress is True:
+        return ProgressBar(desc)
+    return progress or (lambda f, m: None)
+
+
 class Diverged(ValueError):
     """A loss became NaN or infinite: from there on the weights are too, so training stops.
     A ValueError: the input cannot be trained on as it is (the worker fails it without retrying)."""

@@ -26,7 +26,7 @@ from .checks import count
 from .data import Chunks
 from .data.chunks import whole_chunks
 from .flow import action_readout, interpolate
-from .nn import Progress
+from .nn import Progress, as_progress
 from .stats import (NO_CONTEXT_TO_SWAP, TRAIN_LONGER, cluster_bootstrap_counts, last_nonnegative, percentile_band,
                     warning_lines)
 from .stats import t_tm_from_curves  # noqa: F401  (re-exported)
@@ -176,20 +176,21 @@ def curves_from_deltas(t: np.ndarray, d_act: np.ndarray, d_ctx: np.ndarray, d_bo
 
 def diagnose_tm(velocity: VelocityFn, chunks: Chunks, *, n_chunks: int = 256, n_partner_maps: int = 5,
                 n_flow_times: int = 24, seed: int = 0, n_bootstrap: int = 200, batch_size: int = 8192,
-                device=None, progress: Progress | None = None) -> RelianceResult:
+                device=None, progress: Progress | bool | None = None) -> RelianceResult:
     """Reliance curves d_act(t), d_ctx(t) of `velocity` on `chunks`, and t_tm.
 
     `velocity(x_t [B,H,d], context [B,k], t [B]) -> [B,H,d]`; x_t is built from
     `chunks.actions` exactly as given, so pass them in the space the callable
     works in (the built-in policy's `normalizer`). Partners are drawn among all
     of `chunks` from other episodes. The four readouts per (chunk, partner map,
-    t) go through `velocity` in batches of up to `batch_size`.
+    t) go through `velocity` in batches of up to `batch_size`. `progress`: a callable
+    `(fraction, message)`, or True for a progress bar.
     """
     count("n_flow_times", n_flow_times, 2)  # 0 or 1: a crossing read off a grid of no interval
     for name, value in (("n_chunks", n_chunks), ("n_partner_maps", n_partner_maps), ("n_bootstrap", n_bootstrap),
                         ("batch_size", batch_size)):
         count(name, value)
-    report = progress or (lambda f, m: None)
+    report = as_progress(progress, "diagnose_tm")
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     if len(chunks) == 0:

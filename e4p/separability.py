@@ -27,7 +27,7 @@ from .checks import count, within
 from .data import Chunks, Normalizer
 from .data.chunks import whole_chunks
 from .flow import interpolate
-from .nn import Diverged, Progress, SinusoidalTime, default_device, mlp
+from .nn import Diverged, Progress, SinusoidalTime, as_progress, default_device, mlp
 from .stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
                     isotonic_nonincreasing, percentile_band, warning_lines)
 
@@ -149,7 +149,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                 seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
                 n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
                 lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
-                progress: Progress | None = None) -> SeparabilityResult:
+                progress: Progress | bool | None = None) -> SeparabilityResult:
     """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.
 
     `fit="monotone"` (the default) reads t_pm from the least-squares
@@ -160,6 +160,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     so monotone is the default; `fit="raw"` reads the raw curve instead. Both
     values are reported (`t_pm_monotone`, `t_pm_raw`). `max_eval_chunks` caps, half
     from each source, both the held-out evaluation and the classifier's validation draw.
+    `progress`: a callable `(fraction, message)`, or True for a progress bar.
     """
     if fit not in ("monotone", "raw"):
         raise ValueError("fit must be 'monotone' or 'raw'")
@@ -181,7 +182,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     count("max_eval_chunks", max_eval_chunks, 2)
     within("test_fraction", test_fraction, 0, 1, open_lo=True, open_hi=True)
     within("lr", lr, 0, math.inf, open_lo=True, open_hi=True)
-    report = progress or (lambda f, m: None)
+    report = as_progress(progress, "diagnose_pm")
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
@@ -239,7 +240,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         auc[k] = auc_from_pairs(pairs, sizes, positive)
         boot[:, k] = auc_from_pairs(pairs, sizes, positive, boot_c)
         perm_dev[:, k] = np.abs(auc_from_pairs(pairs, sizes, perm_pos) - 0.5)
-        report(0.8 + 0.2 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
+        report(0.8 + 0.19 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
 
@@ -272,6 +273,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
                         f"{n_test['pm']} held-out pm episodes against {n_test['pt']} pt ones do not place it; "
                         "more episodes of both narrow it")
+    report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),

@@ -27,7 +27,7 @@ from .batches import DeviceChunks
 from .checks import count, within
 from .data import Chunks, Normalizer
 from .flow import interpolate, target_velocity
-from .nn import Diverged, default_device
+from .nn import Diverged, Progress, as_progress, default_device
 from .policy import FlowPolicy, PolicyConfig
 
 
@@ -117,14 +117,16 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
                  policy_config: PolicyConfig | None = None, source_weights: Mapping[str, float] | None = None,
                  loss_weights: Mapping[str, float] | None = None, val: Chunks | None = None,
                  checkpoint: str | Path | None = None, callback: Callable[[dict], None] | None = None,
-                 should_stop: Callable[[], bool] | None = None, device=None) -> TrainResult:
+                 should_stop: Callable[[], bool] | None = None, device=None,
+                 progress: Progress | bool | None = None) -> TrainResult:
     """Train the built-in policy on `sources` (name → chunks, 'pt' required).
 
     Every source is normalised with pt's statistics. `checkpoint`, when given,
     is written every `checkpoint_every` steps and at the end; if it exists at
     start, training resumes from it (same loss curve, same sampler state).
     `callback` gets {step, loss, lr, val_loss?} every `log_every` steps;
-    `should_stop()` is polled every step and stops after saving a checkpoint.
+    `should_stop()` is polled every step and stops after saving a checkpoint. `progress`: a
+    callable `(fraction, message)` called with each logged step, or True for a progress bar.
     """
     if "pt" not in sources:
         raise ValueError("training needs the pt source")
@@ -219,6 +221,7 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
 
     stopped = False
     policy.train()
+    report = as_progress(progress if rank == 0 else None, "train_policy")  # one bar, not one a rank
     while step < config.steps:
         if should_stop is not None:
             stop = bool(should_stop())
@@ -270,6 +273,8 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
                 event["val_loss"] = vl
             if callback is not None and rank == 0:
                 callback(event)
+            report(step / config.steps, f"step {step}/{config.steps}, loss {lv:.4g}"
+                   + (f", val {event['val_loss']:.4g}" if "val_loss" in event else ""))
         if step % config.checkpoint_every == 0:
             save()
     save()

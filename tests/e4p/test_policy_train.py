@@ -92,9 +92,13 @@ def test_training_learns_and_is_deterministic():
 
 
 def test_windows_and_loss_weights_are_honoured():
+    said = []
     res = train_policy({"pt": task(0), "pm": task(1), "tm": task(2)}, AdmissionWindows.e4p(0.6, 0.3),
                        config=small_config(hist_bins=10), source_weights={"pt": 2, "pm": 1, "tm": 1},
-                       loss_weights={"pm": 0.5})
+                       loss_weights={"pm": 0.5}, progress=lambda f, m: said.append((f, m)))
+    # each logged step (every 20 of 200), as a bar (progress=True) draws it
+    assert [f for f, _ in said] == [k / 10 for k in range(1, 11)]
+    assert said[-1][1] == f"step 200/200, loss {res.losses[-1][1]:.4g}"
     h = {s: np.array(v) for s, v in res.t_histograms.items()}
     assert h["pm"][:6].sum() == 0 and h["pm"][6:].min() > 0  # pm only in [0.6, 1]
     assert h["tm"][3:].sum() == 0 and h["tm"][:3].min() > 0  # tm only in [0, 0.3]

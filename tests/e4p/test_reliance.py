@@ -196,7 +196,7 @@ def test_a_resample_that_forms_no_pair_is_not_read_as_t_tm_1():
     assert res.t_tm == 0.0 and res.t_tm_ci == (0.0, 0.0)
 
 
-def test_chunks_that_run_past_their_episodes_end_are_not_probed():
+def test_chunks_that_run_past_their_episodes_end_are_not_probed(capsys):
     """Eight of each episode's ten chunks start on its last frame: their one action repeated is not
     the law the policy models (nor what one trained with the padding masked was taught to output).
     Probed, they moved t_tm to 0.380 [0.372, 0.388], off the exact 0.395; the whole chunks alone
@@ -208,7 +208,9 @@ def test_chunks_that_run_past_their_episodes_end_are_not_probed():
     mask = np.ones((len(chunks), H), bool)
     mask[padded, 1:] = False
     res = diagnose_tm(optimal_velocity(W), Chunks.from_arrays(a, chunks.context, chunks.episode, mask=mask),
-                      n_chunks=2000, seed=0)
+                      n_chunks=2000, seed=0, progress=True)
+    bar = capsys.readouterr().err  # progress=True: a bar that ends on the answer
+    assert "diagnose_tm: 100%" in bar and f"t_tm = {res.t_tm:.4f}" in bar, bar
     fine = np.linspace(0, 1, 200001)
     d_act, d_ctx = exact_curves(fine, W)
     t_exact = fine[np.flatnonzero(d_act >= d_ctx)[-1]]

@@ -172,15 +172,17 @@ def test_pm_on_another_scale_is_named_as_a_units_or_frame_mistake():
     assert res.t_pm > 0.9
 
 
-def test_a_t_pm_that_its_held_out_episodes_cannot_place_says_so():
+def test_a_t_pm_that_its_held_out_episodes_cannot_place_says_so(capsys):
     # each episode its own offset, small spread within: the evidence is a handful of held-out
     # episodes, and the bootstrap over them leaves t_pm anywhere on the axis (as 10 sim pm
     # episodes in `e4p demo` gave [0, 1] with no word of it)
     pt = gaussian_chunks(30, 10, 2, 2, 0.1, seed=1, offset_scale=1.0)
     pm = gaussian_chunks(10, 10, 2, 2, 0.1, seed=2, offset_scale=1.5)
-    res = diagnose_pm(pt, pm, seed=0, n_bootstrap=50, steps=200)
+    res = diagnose_pm(pt, pm, seed=0, n_bootstrap=50, steps=200, progress=True)
     lo, hi = res.t_pm_ci
     assert hi - lo >= 0.5
+    bar = capsys.readouterr().err  # progress=True: a bar that ends on the answer
+    assert "diagnose_pm: 100%" in bar and f"t_pm = {res.t_pm:.4f} [{lo:.4f}, {hi:.4f}]" in bar, bar
     assert any(f"interval [{lo:.2f}, {hi:.2f}]" in w and f"{res.n_episodes['pm_test']} held-out pm episodes" in w
                for w in res.warnings), res.warnings
     # what a notebook shows of the result: the boundary, its interval and every warning, not the arrays
