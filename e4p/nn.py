@@ -18,7 +18,7 @@ class ProgressBar:
     def __init__(self, desc: str):
         from tqdm.auto import tqdm
 
-        self.bar = tqdm(total=1000, desc=desc, bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} {postfix}")
+        self.bar = tqdm(total=1000, desc=desc, bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}{postfix}")
 
     def __call__(self, fraction: float, message: str) -> None:
         if self.bar.disable:  # closed
