@@ -806,7 +806,8 @@ def _missing_boundary(c, project: str, boundary: str) -> str:
         return f"diagnose_{source} job {last['id']} is {last['status']} (e4p job {last['id']})"
     if last and last["status"] == "failed":
         why = (last.get("error") or last.get("message") or "").strip().splitlines()
-        return f"diagnose_{source} job {last['id']} failed" + (f": {why[0]}" if why else "") + f" (e4p job {last['id']})"
+        return (f"diagnose_{source} job {last['id']} failed" + (f": {why[0]}" if why else "")
+                + f" (e4p job {last['id']})")
     needs = "pt and pm datasets" if source == "pm" else "a pt dataset"
     return f"queue its diagnosis with `e4p diagnose {project} {source}` (it needs {needs})"
 

@@ -92,7 +92,8 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     runs = {}
     jobs = {a: c.train(project, a, steps=steps, seed=seed, **SIM_TRAIN) for a in ("native", "e4p")}
     for a, j in jobs.items():
-        say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {json.dumps(short(j['params']['windows']))})")
+        windows = json.dumps(short(j["params"]["windows"]))  # to 4 digits, as the tables give them
+        say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {windows})")
     for a, j in jobs.items():
         runs[a] = c.wait(j, check=True)["result"]["run_id"]
     evals = {a: c.evaluate(project, r, simulator={"task": "insert", "episodes": eval_episodes, "seed": seed})
