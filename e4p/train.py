@@ -231,6 +231,8 @@ def train_policy(sources: Mapping[str, Chunks], windows: AdmissionWindows, *, co
                 stop = flag.item() > 0
             if stop:
                 stopped = True
+                # said, so a bar or a job's message does not read as the last logged step's
+                report(step / config.steps, f"stopped at step {step}/{config.steps}")
                 break
         src = torch.multinomial(pi_t, per_rank, replacement=True, generator=gen)
         idx = offsets[src] + (torch.rand(per_rank, generator=gen) * sizes[src]).long()

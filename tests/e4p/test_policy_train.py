@@ -151,8 +151,11 @@ def test_resume_from_checkpoint_continues_the_same_curve(tmp_path):
         return calls["n"] > 120
 
     ck = tmp_path / "train.ckpt"
-    part = train_policy(srcs, w, config=cfg, checkpoint=ck, should_stop=stop_after_120)
+    said = []
+    part = train_policy(srcs, w, config=cfg, checkpoint=ck, should_stop=stop_after_120,
+                        progress=lambda f, m: said.append((f, m)))
     assert part.stopped and part.step == 120 and ck.exists()
+    assert said[-1] == (0.6, "stopped at step 120/200")  # not the last logged step's "step 100/200"
     rest = train_policy(srcs, w, config=cfg, checkpoint=ck)
     assert rest.step == 200 and not rest.stopped
     assert [s for s, _ in rest.losses] == [s for s, _ in full.losses]
