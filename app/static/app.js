@@ -150,12 +150,15 @@ async function refresh() {
   let compare = { runs: [] };
   if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
   if (state.project !== name) return;
+  // successes out of episodes with the 95% interval, as `e4p runs compare`: a rate alone, "0" beside
+  // "0.005", claims a difference that 200 episodes cannot resolve
+  const success = (ev) => (ev ? `${ev.successes}/${ev.episodes} [${fmt(ev.ci_low, 3)}, ${fmt(ev.ci_high, 3)}]` : "");
   // the pt-only policy diagnose_tm trained to read t_tm off is a run too: say so, or it reads as a native baseline
   const probes = new Set(runs.filter((r) => r.purpose === "probe").map((r) => r.id));
   table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
     ["admission", (r) => esc(r.admission) + (probes.has(r.run_id) ? " (t_tm probe)" : "")], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
-    ["success", (r) => (r.success_rate == null ? "" : `${fmt(r.success_rate, 2)} [${fmt(r.evaluations.simulator.ci_low, 2)}, ${fmt(r.evaluations.simulator.ci_high, 2)}]`)]], compare.runs,
+    ["success", (r) => success(r.evaluations.simulator)]], compare.runs,
     `no runs yet: <code>e4p train ${esc(name)}</code> queues one`);
   // the run chosen, while it is still listed (a deleted run's curve would be a 404 on every refresh)
   const runId = runs.some((r) => r.id === state.runId) ? state.runId : runs[0] && runs[0].id;
