@@ -774,9 +774,17 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         notes.append(f"{padded:.0%} of this dataset's action chunks run past their episode's end (padded with its "
                      f"last action): its episodes average {lengths.mean():.0f} frames against chunks of {horizon}, "
                      f"and t_pm and t_tm are read from the {1 - padded:.0%} inside them")
+    ctx_summary = ctx_stats.summary()
+    if ctx_summary["min"] == ctx_summary["max"]:
+        # said at upload: a pt dataset like it gave no word until diagnose_tm was asked for, and
+        # auto_diagnose never queued it (worker.kinds refuses such a probe)
+        what = (f"its context ({', '.join(keys.context)}) is the same in every frame: a policy trained on it cannot "
+                "tell one episode from another by it" if v.dims[1] else "it has no context (no context columns are read)")
+        notes.append(f"{what}, and t_tm cannot be read from pt data like it (the reliance probe swaps contexts "
+                     "between episodes)")
     desc = Description(
         format=fmt, n_episodes=len(v.lengths), n_frames=v.n_frames, action_dim=v.dims[0], context_dim=v.dims[1],
-        features=feats, action_stats=act_stats.summary(), context_stats=ctx_stats.summary(),
+        features=feats, action_stats=act_stats.summary(), context_stats=ctx_summary,
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
         has_task_index=numbered, task_index=applied, fps=fps, notes=notes,
         tasks=[{"task_index": t, "task": opened.task_names.get(t), "episodes": len(task_episodes[t])}

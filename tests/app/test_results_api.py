@@ -458,8 +458,13 @@ def test_diagnose_tm_of_pt_whose_context_never_changes_is_refused_and_not_auto_q
                                        "context_keys": [] if context == "none" else ["observation.state"]}
                     ).status_code == 201
     body = write_parquet(frames, tmp_path / "pt.parquet").read_bytes()
-    assert api.post("/projects/p/datasets", params={"source": "pt"}, content=body).status_code == 201
+    up = api.post("/projects/p/datasets", params={"source": "pt"}, content=body)
+    assert up.status_code == 201
     assert [j["kind"] for j in _jobs(api)] == []  # auto_diagnose: nothing t_tm could be read from
+    # and the upload says so, where a station learnt it only by asking for diagnose_tm by name
+    (note,) = up.json()["stats"]["notes"]
+    assert note.startswith("it has no context" if context == "none" else "its context (observation.state) is the "
+                           "same in every frame") and "t_tm cannot be read from pt data like it" in note, note
     r = api.post("/projects/p/jobs", json={"kind": "diagnose_tm", "params": {}})
     said = "is empty: the project reads no context columns" if context == "none" else \
         "is the same in every frame (0.5, -2)"

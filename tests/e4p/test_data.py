@@ -6,6 +6,7 @@ import subprocess
 import sys
 import tarfile
 import zipfile
+from dataclasses import replace
 
 import numpy as np
 import pyarrow as pa
@@ -250,6 +251,19 @@ def test_a_dataset_whose_episodes_are_short_for_the_horizon_says_so(tmp_path):
         "82% of this dataset's action chunks run past their episode's end (padded with its last action): its "
         "episodes average 11 frames against chunks of 10, and t_pm and t_tm are read from the 18% inside them"]  # 3 × 9 of 33
     assert scan(path, horizon=6)[0].notes == []  # 15 of 33
+
+
+def test_a_dataset_whose_context_never_changes_says_so(tmp_path):
+    # a pt dataset like it gave no word at upload; auto_diagnose then never queued diagnose_tm (it
+    # refuses such a probe), and a station learnt why only by asking for it by name
+    frames = make_frames()
+    still = replace(frames, context=np.tile(np.float32([0.5, -1.0]), (len(frames.context), 1)))
+    (note,) = scan(write_parquet(still, tmp_path / "a.parquet"), horizon=5)[0].notes
+    assert note.startswith("its context (observation.state) is the same in every frame: ") and "t_tm cannot" in note
+    # one dimension that moves is context enough
+    moving = still.context.copy()
+    moving[:, 1] = frames.context[:, 1]
+    assert scan(write_parquet(replace(still, context=moving), tmp_path / "b.parquet"), horizon=5)[0].notes == []
 
 
 def test_a_given_task_fills_a_file_without_task_index_and_renumbers_a_file_of_one_task(tmp_path, frames):
