@@ -1011,10 +1011,9 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(1) from None
         base = c.base_url
+    # as `runs compare` gives it: "0" beside "0.005", and "[0.0, 0.019]" beside "[0.001, 0.028]", read unevenly
     rows = [{"run": r["run_id"], "admission": r["admission"], "windows": r["windows"],
-             "success": r["success_rate"], "95% interval": [round(r["evaluations"]["simulator"]["ci_low"], 3),
-                                                            round(r["evaluations"]["simulator"]["ci_high"], 3)]}
-            for r in res["compare"]["runs"]]
+             "success": _success(r["evaluations"]["simulator"])} for r in res["compare"]["runs"]]
     res["dashboard"] = f"{base}/#project={project}"
     _print(res, as_json, lambda _: (table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
                                                                f"({eval_episodes} episodes each)"),

@@ -44,6 +44,8 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "dashboard:" in again.stdout and "#project=demo" in again.stdout
     assert "native" in again.stdout.splitlines()[-2]  # the verdict, above the dashboard's address
+    # each run's success as `runs compare` gives it: successes of episodes, the interval to 3 digits
+    assert len(re.findall(r" \d+/20 \[\d\.\d{3}, \d\.\d{3}\]", again.stdout)) == 2, again.stdout
     with service.client() as c:
         assert len(c.get("/projects/demo/datasets").json()) == 3
         probes = [j["params"]["train_steps"] for j in c.get("/jobs", params={"kind": "diagnose_tm"}).json()]
