@@ -50,6 +50,10 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
         assert len(c.get("/projects/demo/datasets").json()) == 3
         probes = [j["params"]["train_steps"] for j in c.get("/jobs", params={"kind": "diagnose_tm"}).json()]
         assert probes == [60]  # the boundary stood
+        # each evaluate job's message names its run and gives the figure as runs compare does
+        said = [j["message"] for j in c.get("/jobs", params={"kind": "evaluate"}).json()]
+        assert len(said) == 4 and all(re.fullmatch(r"run \d+: success \d+/20 \[\d\.\d{3}, \d\.\d{3}\] on 'insert'", m)
+                                      for m in said), said
     # another budget: t_tm is read again off a probe trained as long as the runs it is compared with
     other = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--steps", "40", "--eval-episodes", "5",
                             "--episodes", "20,12,6", "--json"], cwd=ROOT, env=env, capture_output=True, text=True,

@@ -84,6 +84,8 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         # by default, the pt episodes the run held out (10 of 100, its val_fraction): the figure recomputed
         # here from the uploaded file, the downloaded policy and the training's own split
         assert ev["result"]["held_out"] is True and ev["result"]["n_episodes"] == 10
+        # what every job list shows of it: which run, the figure, and on what
+        assert ev["message"] == f"run {run['id']}: action MSE {ev['result']['action_mse']:.4f} on 10 held-out pt episodes"
         (tmp_path / "run.safetensors").write_bytes(ck.content)
         pt = read_chunks([tmp_path / "pt.parquet"], Keys(), 2)
         trained, held = split_validation(pt, run["config"]["val_fraction"], run["config"]["seed"])
@@ -96,6 +98,7 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         everything = wait_job(c, c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {
             "run_id": run["id"], "dataset_ids": [1]}}).json()["id"])
         assert everything["result"]["held_out"] is False and everything["result"]["n_episodes"] == 100
+        assert everything["message"].endswith(" on pt datasets [1] (100 episodes)"), everything["message"]
 
         # the queued diagnose_tm trained a pt-only probe policy and found t_tm
         t_tm = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")

@@ -26,12 +26,15 @@ def _offline(ctx, policy: FlowPolicy, p: dict, run: Run) -> dict:
     ctx.check()
     ctx.progress(0.4, f"sampling {min(p['n_chunks'], len(chunks))} chunks with {p['steps']} Euler steps")
     figures = action_error(policy, chunks, steps=p["steps"], seed=p["seed"], n=p["n_chunks"])
-    ctx.progress(1.0, f"action MSE {figures['action_mse']:.4f}")
-    return {**figures, "dataset_ids": p["dataset_ids"], "held_out": held_out,
-            "n_episodes": int(len(set(chunks.episode.tolist()))), "kind": "offline"}
+    n_episodes = int(len(set(chunks.episode.tolist())))
+    # the run and the episodes in the message every job list shows: two evaluate jobs' "action MSE" read alike
+    on = f"{n_episodes} held-out pt episodes" if held_out else f"pt datasets {p['dataset_ids']} ({n_episodes} episodes)"
+    ctx.progress(1.0, f"run {run.id}: action MSE {figures['action_mse']:.4f} on {on}")
+    return {**figures, "dataset_ids": p["dataset_ids"], "held_out": held_out, "n_episodes": n_episodes,
+            "kind": "offline"}
 
 
-def _simulated(ctx, policy: FlowPolicy, sim: dict) -> dict:
+def _simulated(ctx, policy: FlowPolicy, sim: dict, run: Run) -> dict:
     from e4p.sim import CONTEXT_NAMES, FULL, NARROW, evaluate, get_task, policy_sampler
 
     c, k = policy.config, len(CONTEXT_NAMES)
@@ -43,7 +46,9 @@ def _simulated(ctx, policy: FlowPolicy, sim: dict) -> dict:
     res = evaluate(policy_sampler(policy, steps=sim["steps"], seed=sim["seed"]), get_task(sim["task"]),
                    episodes=sim["episodes"], execute=min(sim["execute"], c.horizon), seed=sim["seed"],
                    conditions=FULL if sim["conditions"] == "full" else NARROW, context_dim=c.context_dim)
-    ctx.progress(1.0, f"success {res.successes}/{res.episodes} [{res.ci_low:.2f}, {res.ci_high:.2f}]")
+    # to 3 digits, as runs compare gives it: 1 of 200 read [0.00, 0.03]
+    ctx.progress(1.0, f"run {run.id}: success {res.successes}/{res.episodes} [{res.ci_low:.3f}, {res.ci_high:.3f}] "
+                      f"on {sim['task']!r}")
     return {**res.to_dict(), "conditions": sim["conditions"], "kind": "simulator"}
 
 
@@ -54,7 +59,7 @@ def run(ctx) -> dict:
     if row is None or row.checkpoint_sha256 is None:
         raise JobFailed(f"run {p['run_id']} has no checkpoint to evaluate")
     policy = FlowPolicy.load(stored(ctx, row.checkpoint_sha256, f"run {row.id}'s checkpoint"))
-    figures = _simulated(ctx, policy, p["simulator"]) if "simulator" in p else _offline(ctx, policy, p, row)
+    figures = _simulated(ctx, policy, p["simulator"], row) if "simulator" in p else _offline(ctx, policy, p, row)
     figures["evaluated_at"] = iso(utcnow())
     with ctx.db.write() as s:
         r = s.get(Run, p["run_id"])
