@@ -9,7 +9,12 @@ window.e4pCharts = charts; // the browser tests read the charts' points from her
 
 const $ = (id) => document.getElementById(id);
 const fmt = (v, d = 3) => (v === null || v === undefined ? "–" : typeof v === "number" ? v.toFixed(d) : String(v));
-const short = (o) => JSON.stringify(o, (k, v) => (typeof v === "number" ? +v.toFixed(3) : v));
+// a map by source as `source=value`, as the CLI's tables give it: as JSON, {"pt":[0,1],"pm":[0.858,1]}
+// read as punctuation, and a narrow cell broke it anywhere
+const bySource = (o) => Object.entries(o || {})
+  .map(([s, v]) => `${s}=${JSON.stringify(v, (k, x) => (typeof x === "number" ? +x.toFixed(3) : x))}`).join(" ");
+// pt, pm, tm: the order the method and the CLI name them in (alphabetical put pm first)
+const SOURCES = ["pt", "pm", "tm"];
 // the API's times are UTC ISO 8601 with microseconds: to the second, labelled UTC
 const when = (iso) => (iso ? `${iso.slice(0, 19).replace("T", " ")} UTC` : "");
 const esc = (s) => String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
@@ -132,7 +137,7 @@ async function refresh() {
     ["task", taskOf], ["episodes", (d) => d.n_episodes], ["frames", (d) => d.n_frames], ["fps", (d) => d.fps ?? "–"], ["size", (d) => (d.size_bytes < 1048576 ? (d.size_bytes / 1024).toFixed(1) + " KiB" : (d.size_bytes / 1048576).toFixed(1) + " MiB")],
     ["uploaded", (d) => esc(when(d.created_at))], ["key", (d) => esc(d.created_by ?? "")],
     ["notes", (d) => warnings(d.stats.notes)]],
-    [...datasets].sort((a, b2) => a.source.localeCompare(b2.source) || a.id - b2.id),
+    [...datasets].sort((a, b2) => SOURCES.indexOf(a.source) - SOURCES.indexOf(b2.source) || a.id - b2.id),
     `no datasets yet: a station uploads one with <code>e4p upload ${esc(name)} FILE --source pt</code>`);
   const admin = state.me && state.me.scopes.includes("admin");
   const waiting = jobs.some((j) => j.status === "queued");
@@ -145,7 +150,7 @@ async function refresh() {
     ["", (j) => admin && (j.status === "queued" || j.status === "running") ? `<button class="cancel" data-job="${j.id}">cancel</button>` : ""]], jobs,
     "no jobs yet");
   table($("history"), [["kind", (h) => h.kind], ["value", (h) => fmt(h.value)], ["interval", (h) => `[${fmt(h.ci_low)}, ${fmt(h.ci_high)}]`],
-    ["job", (h) => esc(h.job_id ?? "external")], ["datasets", (h) => esc(JSON.stringify(h.dataset_ids))], ["stale", (h) => (h.stale ? "yes" : "")],
+    ["job", (h) => esc(h.job_id ?? "external")], ["datasets", (h) => esc(bySource(h.dataset_ids))], ["stale", (h) => (h.stale ? "yes" : "")],
     ["computed", (h) => esc(when(h.computed_at))]], history, "no boundary computed yet");
   let compare = { runs: [] };
   if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
@@ -156,7 +161,7 @@ async function refresh() {
   // the pt-only policy diagnose_tm trained to read t_tm off is a run too: say so, or it reads as a native baseline
   const probes = new Set(runs.filter((r) => r.purpose === "probe").map((r) => r.id));
   table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
-    ["admission", (r) => esc(r.admission) + (probes.has(r.run_id) ? " (t_tm probe)" : "")], ["windows", (r) => esc(short(r.windows))], ["π", (r) => esc(short(r.pi))],
+    ["admission", (r) => esc(r.admission) + (probes.has(r.run_id) ? " (t_tm probe)" : "")], ["windows", (r) => esc(bySource(r.windows))], ["π", (r) => esc(bySource(r.pi))],
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
     ["success", (r) => success(r.evaluations.simulator)]], compare.runs,
     `no runs yet: <code>e4p train ${esc(name)}</code> queues one`);

@@ -236,7 +236,7 @@ def test_a_missing_boundary_and_an_empty_project_say_what_is_on_its_way_or_what_
         assert page.text_content("#history td.empty") == "no boundary computed yet"
 
 
-def test_a_runs_success_reads_as_successes_out_of_episodes_with_its_interval(service, page, tmp_path):
+def test_a_runs_success_windows_and_pi_read_as_in_the_cli_and_datasets_go_pt_pm_tm(service, page, tmp_path):
     # a bare rate, "0.00" beside "0.01", claimed a difference that 200 episodes cannot resolve; the
     # CLI's `runs compare` gives successes/episodes and the interval, and so does the dashboard
     from app.db import get_database
@@ -246,18 +246,24 @@ def test_a_runs_success_reads_as_successes_out_of_episodes_with_its_interval(ser
     with Client(service.url, ADMIN, state_dir=tmp_path / "state") as c:
         c.create_project("mm", action_horizon=2, auto_diagnose=False)
         pt = c.upload(write_parquet(gaussian_frames(12, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "mm", "pt")
+        c.upload(write_parquet(gaussian_frames(12, 30, 2, 1.0, 2), tmp_path / "pm.parquet"), "mm", "pm")
     ev = {"kind": "simulator", "task": "insert", "conditions": "full", "episodes": 200, "successes": 1,
           "success_rate": 0.005, "ci_low": 0.000884, "ci_high": 0.02779}
     with get_database(f"sqlite:///{service.data_dir / 'e4p.sqlite3'}").write() as s:
         pid = s.query(Project).filter_by(name="mm").one().id
-        s.add(Run(project_id=pid, admission="native", windows={"pt": [0, 1]}, dataset_ids={"pt": [pt["id"]]},
-                  config={}, evaluation={"3": ev}))
+        s.add(Run(project_id=pid, admission="e4p", windows={"pt": [0, 1], "pm": [0.857673, 1]}, pi={"pt": 0.5, "pm": 0.5},
+                  dataset_ids={"pt": [pt["id"]]}, config={}, evaluation={"3": ev}))
     _login(page, service.url, ADMIN)
     page.click("#projects >> text=mm")
-    page.wait_for_selector("#runs td >> text=native", timeout=15000)
-    cells = page.eval_on_selector_all("#runs tr", "rows => rows.map(r => [...r.children].map(c => c.textContent))")
-    success = dict(zip(cells[0], cells[1]))["success"]
-    assert success == "1/200 [0.001, 0.028]", cells
+    page.wait_for_selector("#runs td >> text=e4p", timeout=15000)
+    rows = lambda t: page.eval_on_selector_all(f"#{t} tr", "rs => rs.map(r => [...r.children].map(c => c.textContent))")  # noqa: E731
+    cells = rows("runs")
+    run = dict(zip(cells[0], cells[1]))
+    assert run["success"] == "1/200 [0.001, 0.028]", cells
+    # windows and π as the CLI's tables give them, not as JSON
+    assert (run["windows"], run["π"]) == ("pt=[0,1] pm=[0.858,1]", "pt=0.5 pm=0.5"), cells
+    # the datasets in the order the method names the sources, pt first (alphabetical put pm there)
+    assert [r[1] for r in rows("datasets")[1:]] == ["pt", "pm"]
 
 
 def test_the_api_docs_render_without_the_internet(service, page):
