@@ -830,7 +830,8 @@ def _say_diagnoses_under_way(c, project: str) -> None:
 @cli.command()
 def train(project: str,
           admission: Annotated[str, typer.Option(
-              help="e4p, native, opposite, or each source's window as JSON: '{\"pt\": [0, 1], \"pm\": [0.6, 1]}'")
+              help="e4p, native, opposite, or each source's window as JSON: '{\"pt\": [0, 1], \"pm\": [0.6, 1]}' "
+                   "(trains the sources it names)")
           ] = "e4p",
           steps: int = 2000, seed: int = 0,
           sources: Annotated[Optional[str], typer.Option(help="comma-separated, e.g. pt,pm")] = None,

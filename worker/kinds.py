@@ -171,6 +171,20 @@ def validate_diagnose_tm(session, project, params: dict) -> dict:
     return {"run_id": run_id, "pt_dataset_ids": pt, **plain}
 
 
+def _check_sources(sources) -> None:
+    """params.sources: pt, pm and tm, each at most once, pt among them; the first thing wrong named."""
+    if not isinstance(sources, list) or not sources:
+        raise ParamError(f"params.sources must be a non-empty list of sources (pt, pm, tm), got {sources!r}")
+    for i, s in enumerate(sources):
+        if s not in SOURCES:
+            raise ParamError(f"params.sources names {s!r}, which is not a source: pt, pm or tm")
+        if s in sources[:i]:
+            raise ParamError(f"params.sources names {s!r} twice; π is set by params.source_weights")
+    if "pt" not in sources:
+        raise ParamError(f"params.sources must include 'pt' (its data sets the normalisation and the validation "
+                         f"loss), got {sources!r}")
+
+
 def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
     w = params.get(name)
     if w is None:
@@ -206,11 +220,15 @@ def validate_train(session, project, params: dict) -> dict:
              "checkpoint_every": _int(params, "checkpoint_every", 500, 1, 10_000_000),
              "log_every": _int(params, "log_every", 50, 1, 100_000)}
     datasets = params.get("datasets")
+    admission = params.get("admission", "e4p")
     if datasets is None:
         explicit = "sources" in params
         sources = params["sources"] if explicit else list(SOURCES)
-        if not isinstance(sources, list) or not sources or not set(sources) <= set(SOURCES) or "pt" not in sources:
-            raise ParamError(f"params.sources must be a list of sources including 'pt', got {sources!r}")
+        if not explicit and isinstance(admission, dict) and all(s in SOURCES for s in admission) and "pt" in admission:
+            # windows given for some sources train those: a window names what is admitted (they were
+            # refused unless params.sources repeated them)
+            sources, explicit = [s for s in SOURCES if s in admission], True
+        _check_sources(sources)
         datasets = {s: _dataset_ids(session, project, s, None, required=(s == "pt")) for s in sources}
         if not explicit:  # the default: every source that has data
             datasets = {s: ids for s, ids in datasets.items() if ids}
@@ -222,7 +240,6 @@ def validate_train(session, project, params: dict) -> dict:
     if empty:
         raise ParamError(f"project {project.name!r} has no {', '.join(empty)} dataset to train on")
     sources = list(datasets)
-    admission = params.get("admission", "e4p")
     bounds = current(session, project)
     used: dict[str, int] = {}
     left_out: dict[str, str] = {}  # source → why the run does without it
@@ -261,9 +278,13 @@ def validate_train(session, project, params: dict) -> dict:
             make = AdmissionWindows.e4p if admission == "e4p" else AdmissionWindows.opposite
             windows = make(t_pm, t_tm, sources)
         elif isinstance(admission, dict):
+            unknown = [s for s in admission if s not in SOURCES]
+            if unknown:
+                raise ParamError(f"admission windows name {unknown[0]!r}, which is not a source: pt, pm or tm")
             if set(admission) != set(sources):
                 raise ParamError(f"explicit admission windows must be given for exactly the trained sources "
-                                 f"{sources}, got {sorted(admission)}")
+                                 f"{sources}, got {sorted(admission)} (leave params.sources and params.datasets "
+                                 "out to train the sources the windows name)")
             windows = AdmissionWindows(admission)
         else:
             raise ParamError("params.admission must be 'e4p', 'native', 'opposite' or {source: [lo, hi]}")

@@ -31,7 +31,14 @@ def _jobs(api):
     ({"admission": "native", "datasets": {"pt": "PM"}}, 422, "non-empty list"),
     ({"admission": {"pt": [0, 1], "pm": [0.5, 1.5]}}, 422, "must lie inside [0, 1]"),
     ({"admission": {"pt": [0, 1], "pm": [0.6, 0.6]}}, 422, "empty"),
-    ({"admission": {"pt": [0, 1]}}, 422, "exactly the trained sources"),
+    ({"admission": {"pt": [0, 1]}, "sources": ["pt", "pm"]}, 422, "exactly the trained sources ['pt', 'pm'], got "
+     "['pt'] (leave params.sources and params.datasets out to train the sources the windows name)"),
+    ({"admission": {"pt": [0, 1], "tm": [0, 0.3]}}, 422, "project 'p' has no tm dataset to train on"),
+    ({"admission": {"pt": [0, 1], "xm": [0.9, 1]}}, 422, "admission windows name 'xm', which is not a source"),
+    ({"sources": ["pt", "pq"]}, 422, "params.sources names 'pq', which is not a source: pt, pm or tm"),
+    ({"sources": ["pt", "pt"]}, 422, "params.sources names 'pt' twice"),  # was queued
+    ({"sources": ["pm"]}, 422, "params.sources must include 'pt'"),
+    ({"sources": "pt"}, 422, "params.sources must be a non-empty list of sources (pt, pm, tm), got 'pt'"),
     ({"admission": "e4p"}, 409, "has no t_pm yet"),
     ({"admission": "sideways"}, 422, "must be 'e4p', 'native', 'opposite'"),
     ({"admission": "native", "source_weights": {"tm": 1}}, 422, "source_weights must map trained sources"),
@@ -46,6 +53,15 @@ def test_bad_train_requests_queue_nothing(api, project, params, status, message)
     assert r.status_code == status, r.text
     assert message in r.json()["detail"]
     assert _jobs(api) == []
+
+
+def test_explicit_windows_for_some_sources_train_those(api, project):
+    # windows for pt alone, in a project with pm data too, were a 422 unless params.sources said pt again
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": {"pt": [0, 1]}}})
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["datasets"] == {"pt": [project["pt"]]}
+    r = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": {"pm": [0.6, 1], "pt": [0, 1]}}})
+    assert r.status_code == 202 and r.json()["params"]["datasets"] == {"pt": [project["pt"]], "pm": [project["pm"]]}
 
 
 @pytest.mark.parametrize("sigma,status", [(0.5, 422), (0.0, 422), (0.49, 202)])
