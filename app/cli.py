@@ -785,6 +785,8 @@ def boundaries(project: str, url: UrlOpt = None, key: KeyOpt = None, as_json: Js
     def show(_):
         table(rows, ["boundary", "value", "ci_low", "ci_high", "stale", "job_id", "computed_at"], project)
         for r in rows:
+            if r.get("stale_reason"):
+                print(f"{r['boundary']}: stale: {r['stale_reason']}")
             for w in r.get("warnings") or []:
                 print(f"warning: {r['boundary']}: {w}")
         for k, why in missing.items():

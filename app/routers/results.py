@@ -12,7 +12,7 @@ from sqlalchemy import select
 
 from e4p.stats import t_tm_from_curves
 
-from ..boundaries import boundary_out, current, pending_diagnosis, stale_reasons, windows
+from ..boundaries import boundary_out, current, pending_diagnosis, stale_reason, stale_reasons, windows
 from ..deps import CurrentKey, DbDep, ReadSession, get_project, require
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import Boundary, Curve, iso
@@ -23,10 +23,14 @@ router = APIRouter(prefix="/projects/{project}", tags=["boundaries"])
 
 @router.get("/boundaries")
 def read_boundaries(project: str, key: CurrentKey, session: ReadSession) -> dict:
-    """The current t_pm and t_tm (null until diagnosed), with intervals and provenance."""
+    """The current t_pm and t_tm (null until diagnosed), with intervals and provenance; a stale one
+    (`stale`: computed before the project's data or σ changed) says what changed and which diagnosis
+    reads it again (`stale_reason`)."""
     require(key, "read", project)
-    b = current(session, get_project(session, project))
-    return {k: boundary_out(v) for k, v in b.items()}
+    proj = get_project(session, project)
+    # a stale one says what changed since it was read and which diagnosis reads it again
+    return {k: v and {**boundary_out(v), "stale_reason": stale_reason(session, proj, v)}
+            for k, v in current(session, proj).items()}
 
 
 @router.get("/boundaries/history")

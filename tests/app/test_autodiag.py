@@ -117,10 +117,17 @@ def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_agai
     b = api.get("/projects/p/boundaries").json()
     assert (b["t_pm"]["stale"], b["t_tm"]["stale"]) == (True, False)
     assert _queued(api) == ["diagnose_pm"]
+    (diag,) = api.get("/jobs", params={"project": "p", "status": "queued"}).json()
+    # what changed and what reads it again, where "stale" alone left a station to work both out
+    assert b["t_pm"]["stale_reason"] == f"computed before pt dataset {pt2} was deleted; diagnose_pm job {diag['id']}, " \
+                                        "queued, reads it again"
+    assert b["t_tm"]["stale_reason"] is None
     assert api.delete(f"/datasets/{pt1}").status_code == 204  # both read it; no pt is left to diagnose with
     b = api.get("/projects/p/boundaries").json()
     assert (b["t_pm"]["stale"], b["t_tm"]["stale"]) == (True, True)
     assert _queued(api) == ["diagnose_pm"]  # the one already waiting; none for t_tm without pt data
+    assert b["t_pm"]["stale_reason"].startswith(f"computed before pt datasets {pt1}, {pt2} were deleted; ")
+    assert b["t_tm"]["stale_reason"] == f"computed before pt dataset {pt1} was deleted; queue diagnose_tm to read it again"
 
 
 def _recorded(api, **dataset_ids):
@@ -150,9 +157,27 @@ def test_an_upload_marks_stale_only_the_boundaries_read_from_its_source(api, tmp
     assert _stale(api) == (False, False) and _queued(api) == []
     _upload(api, tmp_path, "pm", 4)
     assert _stale(api) == (True, False) and _queued(api) == (["diagnose_pm"] if auto else [])
+    assert api.get("/projects/p/boundaries").json()["t_pm"]["stale_reason"].startswith(
+        "computed before pm dataset 4 was uploaded; " + ("diagnose_pm job" if auto else "queue diagnose_pm"))
     _recorded(api, pt=[1], pm=[2, 4])
     _upload(api, tmp_path, "pt", 5)
     assert _stale(api) == (True, True) and _queued(api) == (["diagnose_pm", "diagnose_tm"] if auto else [])
+    _upload(api, tmp_path, "pm", 6)
+    b = api.get("/projects/p/boundaries").json()  # the tm upload (3) is not what either is read from
+    assert b["t_pm"]["stale_reason"].startswith("computed before pt dataset 5 was uploaded and pm dataset 6 was "
+                                                "uploaded; ")
+    assert b["t_tm"]["stale_reason"].startswith("computed before pt dataset 5 was uploaded; ")
+
+
+def test_a_boundary_read_with_another_sigma_says_so(api, tmp_path):
+    api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
+    _upload(api, tmp_path, "pt", 1)
+    _upload(api, tmp_path, "pm", 2)
+    with get_database(api.app_settings.db_url).write() as s:
+        s.add(Boundary(project_id=1, kind="t_pm", value=0.7, sigma=0.05, settings={}, dataset_ids={"pt": [1], "pm": [2]}))
+    assert api.patch("/projects/p", json={"sigma": 0.1}).status_code == 200
+    assert api.get("/projects/p/boundaries").json()["t_pm"]["stale_reason"] == (
+        "computed before σ changed from 0.05 to 0.1; queue diagnose_pm to read it again")
 
 
 def test_a_tm_upload_queues_diagnose_tm_while_the_project_has_no_t_tm(api, tmp_path):

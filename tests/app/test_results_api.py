@@ -172,7 +172,7 @@ def test_a_run_queued_on_a_stale_boundary_says_so_and_names_the_diagnosis_replac
     assert api.post("/projects/p/datasets", params={"source": "pm"}, content=body).status_code == 201
     [diag] = [j for j in api.get("/jobs", params={"kind": "diagnose_pm"}).json() if j["status"] == "queued"]
     job = api.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "e4p"}}).json()
-    why = (f"t_pm = 0.7 (boundary 1) is stale, computed before the project's data or σ changed; diagnose_pm job "
+    why = (f"t_pm = 0.7 (boundary 1) is stale, computed before pm dataset 3 was uploaded; diagnose_pm job "
            f"{diag['id']}, queued, reads it again: queue the run once that has run to train with the new one")
     assert job["params"]["windows"]["pm"] == [0.7, 1.0] and job["params"]["stale"] == {"t_pm": why}
     assert job["message"] == f"queued ({why})"
@@ -182,7 +182,7 @@ def test_a_run_queued_on_a_stale_boundary_says_so_and_names_the_diagnosis_replac
     # nor did a snippet pasted into a training config: it carries where each window came from
     code = api.get("/projects/p/admission", params={"format": "lerobot"}).text
     assert "# pm on [0.7, 1]: t_pm = 0.7 [0.6, 0.8], boundary 1\n" in code
-    assert ("# t_pm = 0.7 (boundary 1) is stale, computed before the project's data or σ changed; diagnose_pm "
+    assert ("# t_pm = 0.7 (boundary 1) is stale, computed before pm dataset 3 was uploaded; diagnose_pm "
             f"job {diag['id']}, queued, reads it again: fetch this snippet again once that has run\n") in code
 
 

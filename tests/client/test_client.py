@@ -715,6 +715,9 @@ def test_a_new_sigma_marks_t_pm_stale_and_diagnoses_it_again(live, tmp_path):
     assert c.boundaries("s")["t_pm"]["stale"]  # read with the old σ
     [job] = [j for j in c.jobs("s", kind="diagnose_pm") if j["status"] in ("queued", "running")]
     assert job["params"]["sigma"] == 0.1
+    r = _cli(svc, "boundaries", "s")  # a bare "True" in its stale column, before: why, and what reads it again
+    assert f"t_pm: stale: computed before σ changed from 0.05 to 0.1; diagnose_pm job {job['id']}, " in r.stdout, \
+        r.stdout
     again = c.wait(job, timeout=240)
     assert again["status"] == "succeeded"
     now = c.boundaries("s")["t_pm"]

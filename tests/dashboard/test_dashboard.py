@@ -236,11 +236,11 @@ def test_a_missing_boundary_and_an_empty_project_say_what_is_on_its_way_or_what_
         assert page.text_content("#history td.empty") == "no boundary computed yet"
 
 
-def test_a_runs_success_windows_and_pi_read_as_in_the_cli_and_datasets_go_pt_pm_tm(service, page, tmp_path):
+def test_runs_datasets_and_a_stale_boundary_read_as_the_cli_gives_them(service, page, tmp_path):
     # a bare rate, "0.00" beside "0.01", claimed a difference that 200 episodes cannot resolve; the
     # CLI's `runs compare` gives successes/episodes and the interval, and so does the dashboard
     from app.db import get_database
-    from app.models import Project, Run
+    from app.models import Boundary, Project, Run
 
     service.start_server(workers=0)
     with Client(service.url, ADMIN, state_dir=tmp_path / "state") as c:
@@ -251,6 +251,9 @@ def test_a_runs_success_windows_and_pi_read_as_in_the_cli_and_datasets_go_pt_pm_
           "success_rate": 0.005, "ci_low": 0.000884, "ci_high": 0.02779}
     with get_database(f"sqlite:///{service.data_dir / 'e4p.sqlite3'}").write() as s:
         pid = s.query(Project).filter_by(name="mm").one().id
+        # and a stale boundary says what changed since, and what reads it again
+        s.add(Boundary(project_id=pid, kind="t_pm", value=0.857673, ci_low=0.8, ci_high=0.9, settings={}, stale=True,
+                       dataset_ids={"pt": [pt["id"]], "pm": [999]}))
         s.add(Run(project_id=pid, admission="e4p", windows={"pt": [0, 1], "pm": [0.857673, 1]}, pi={"pt": 0.5, "pm": 0.5},
                   dataset_ids={"pt": [pt["id"]]}, config={}, evaluation={"3": ev}))
     _login(page, service.url, ADMIN)
@@ -264,6 +267,8 @@ def test_a_runs_success_windows_and_pi_read_as_in_the_cli_and_datasets_go_pt_pm_
     assert (run["windows"], run["π"]) == ("pt=[0,1] pm=[0.858,1]", "pt=0.5 pm=0.5"), cells
     # the datasets in the order the method names the sources, pt first (alphabetical put pm there)
     assert [r[1] for r in rows("datasets")[1:]] == ["pt", "pm"]
+    assert page.text_content("#t_pm-meta div.stale") == ("computed before pm dataset 999 was deleted; queue "
+                                                         "diagnose_pm to read it again")
 
 
 def test_the_api_docs_render_without_the_internet(service, page):
