@@ -97,8 +97,9 @@ def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: floa
                     s.add(RunMetric(run_id=run_id, step=e["step"], loss=e["loss"], val_loss=e.get("val_loss"),
                                     lr=e.get("lr")))
                 s.get(Run, run_id).step = e["step"]
+            # the run named: a list of train jobs read alike, each "step 500/500, loss 0.17"
             ctx.progress(lo + (hi - lo) * e["step"] / e["steps"],
-                         f"step {e['step']}/{e['steps']}, loss {e['loss']:.4f}"
+                         f"run {run_id}: step {e['step']}/{e['steps']}, loss {e['loss']:.4f}"
                          + (f", val {e['val_loss']:.4f}" if e.get("val_loss") is not None else ""))
 
         # an earlier attempt's torchrun trained on after its job process died, up to the checkpoint
@@ -107,7 +108,7 @@ def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: floa
             if e["step"] <= resumed:
                 on_event(e)
         if resumed:
-            ctx.progress(lo + (hi - lo) * resumed / params["steps"], f"resuming from step {resumed}")
+            ctx.progress(lo + (hi - lo) * resumed / params["steps"], f"run {run_id}: resuming from step {resumed}")
         if params.get("nproc", 1) > 1:
             policy, result = _torchrun(ctx, spec, params["nproc"], on_event, lock)
         else:
