@@ -253,15 +253,29 @@ def serve(host: str = "127.0.0.1", port: Annotated[int, typer.Option(min=1, max=
 
 
 @cli.command()
-def worker(concurrency: Annotated[int, typer.Option(min=1, help="job processes")] = 1) -> None:
-    """Run job workers alone (any number, on any host sharing the database and data folder)."""
+def worker(concurrency: Annotated[int, typer.Option(min=1, help="job processes")] = 1,
+           kinds: Annotated[Optional[str], typer.Option(
+               help="comma-separated job kinds to take, e.g. train,evaluate on a GPU host (default: every kind)")
+           ] = None) -> None:
+    """Run job workers alone (any number, on any host sharing the database and data folder).
+
+    Another host reaches them with the server's E4P_DATABASE_URL and E4P_DATA_DIR (a shared folder)."""
+    from worker.registry import KINDS, load_plugins
     from worker.runner import run_workers
 
     settings = get_settings()
+    taken = None
+    if kinds is not None:
+        load_plugins(settings.plugins)  # a plugin's kinds are kinds too
+        taken = sorted({k.strip() for k in kinds.split(",") if k.strip()})
+        unknown = [k for k in taken if k not in KINDS]
+        if not taken or unknown:
+            raise typer.BadParameter(f"{', '.join(map(repr, unknown)) or 'none given'}: the job kinds are "
+                                     f"{', '.join(sorted(KINDS))}", param_hint="--kinds")
     _wait_for_setup(settings)
     _upgrade(settings)
     _check_data_folder(settings, "worker")
-    run_workers(concurrency)
+    run_workers(concurrency, taken)
 
 
 def _wait_for_setup(settings, every: float = 1.0) -> None:
@@ -695,8 +709,8 @@ def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) ->
     """The worker processes the server has seen, alive or when last seen (an admin key on every project)."""
     with _client(url, key) as c:
         rows = _run(c.workers)
-    _print(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "job_id", "started_at", "seen_at"],
-                                          "workers"))
+    _print(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "kinds", "job_id", "started_at",
+                                              "seen_at"], "workers"))
     if not as_json and not any(w["alive"] for w in rows):
         _say_no_worker("queued jobs")
 

@@ -104,8 +104,9 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
 
 
 def work(settings: Settings | None = None, *, worker_id: str | None = None, stop: threading.Event | None = None,
-         max_jobs: int | None = None) -> int:
-    """Claim and run jobs until `stop` is set (or `max_jobs` have run). Returns jobs run."""
+         max_jobs: int | None = None, kinds: list[str] | None = None) -> int:
+    """Claim and run jobs of `kinds` (default: every registered kind) until `stop` is set (or
+    `max_jobs` have run). Returns jobs run."""
     settings = settings or get_settings()
     load_plugins(settings.plugins)
     db = get_database(settings.db_url)
@@ -113,7 +114,7 @@ def work(settings: Settings | None = None, *, worker_id: str | None = None, stop
     worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
     stop = stop or threading.Event()
     clean_scratch(settings.scratch_dir)
-    kinds = sorted(KINDS)
+    kinds = sorted(kinds or KINDS)
     done = 0
     last_reap = 0.0
     try:
@@ -247,7 +248,8 @@ def gpu_share(index: int, concurrency: int, gpus: list[str]) -> list[str] | None
     return [gpus[index % len(gpus)]]
 
 
-def _child(index: int, worker_id: str, threads: int, supervisor: int, gpus: list[str] | None = None) -> None:
+def _child(index: int, worker_id: str, threads: int, supervisor: int, gpus: list[str] | None = None,
+           kinds: list[str] | None = None) -> None:
     # before anything imports torch (handlers load on first use): OpenMP sizes its pool once
     for var in THREAD_VARS:
         os.environ[var] = str(threads)
@@ -260,7 +262,7 @@ def _child(index: int, worker_id: str, threads: int, supervisor: int, gpus: list
     stop = threading.Event()
     stop_on_signals(stop)
     die_with_parent(supervisor)  # after the handler: a supervisor gone stops this one as a shutdown does
-    work(worker_id=worker_id, stop=stop)
+    work(worker_id=worker_id, stop=stop, kinds=kinds)
 
 
 def describe_exit(code: int | None) -> str:
@@ -281,8 +283,8 @@ class _Slot:
     # a process that dies this soon after starting is crash-looping: back off
     QUICK_S, MAX_BACKOFF_S = 10.0, 60.0
 
-    def __init__(self, ctx, index: int, threads: int, gpus: list[str] | None = None):
-        self.ctx, self.index, self.threads, self.gpus = ctx, index, threads, gpus
+    def __init__(self, ctx, index: int, threads: int, gpus: list[str] | None = None, kinds: list[str] | None = None):
+        self.ctx, self.index, self.threads, self.gpus, self.kinds = ctx, index, threads, gpus, kinds
         self.quick_deaths = 0
         self.restart_at: float | None = None
         self.start()
@@ -290,7 +292,7 @@ class _Slot:
     def start(self) -> None:
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}.{self.index}:{uuid.uuid4().hex[:6]}"
         self.proc = self.ctx.Process(target=_child, args=(self.index, self.worker_id, self.threads, os.getpid(),
-                                                          self.gpus), name=f"e4p-worker-{self.index}")
+                                                          self.gpus, self.kinds), name=f"e4p-worker-{self.index}")
         self.proc.start()
         self.started, self.restart_at = time.monotonic(), None
 
@@ -312,8 +314,9 @@ class _Slot:
         self.restart_at = time.monotonic() + min(self.MAX_BACKOFF_S, 2.0 ** self.quick_deaths - 1)
 
 
-def run_workers(concurrency: int = 1) -> None:
-    """Run `concurrency` worker processes until SIGINT/SIGTERM, then stop them all.
+def run_workers(concurrency: int = 1, kinds: list[str] | None = None) -> None:
+    """Run `concurrency` worker processes, taking jobs of `kinds` (default: every kind), until
+    SIGINT/SIGTERM, then stop them all.
 
     A process that dies meanwhile (a handler's crash, the out-of-memory killer)
     is replaced, and the job it held goes back to the queue at once instead of
@@ -330,8 +333,8 @@ def run_workers(concurrency: int = 1) -> None:
     threads = job_threads(settings.job_threads, concurrency)
     gpus = visible_gpus()
     shares = [gpu_share(i, concurrency, gpus) for i in range(concurrency)]
-    slots = [_Slot(ctx, i, threads, shares[i]) for i in range(concurrency)]
-    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency,
+    slots = [_Slot(ctx, i, threads, shares[i], kinds) for i in range(concurrency)]
+    log.info(json.dumps({"event": "workers_started", "concurrency": concurrency, "kinds": kinds or "all",
                          "pids": [s.proc.pid for s in slots], "threads_per_job": threads, "nice": settings.worker_nice,
                          "session_autogroup_nice": autogroup, **({"gpus_per_job": shares} if gpus else {})}))
     while not stopping.wait(0.5):

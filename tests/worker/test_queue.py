@@ -407,8 +407,9 @@ def test_a_job_no_live_worker_takes_says_so_when_queued(service, tmp_path):
             r = c.post("/projects/p/jobs", json={"kind": "sleep", "params": {"seconds": 0.1}})
             assert r.status_code == 202
             assert r.json()["message"] == ("queued: none of the 1 live worker processes takes 'sleep' jobs (they "
-                                           "load other plugins, or are an older e4p): give them the server's "
-                                           "E4P_PLUGINS")
+                                           "take describe, diagnose_pm, diagnose_tm, evaluate, train): start one "
+                                           "that does (e4p worker --kinds sleep, or without --kinds), or, for a "
+                                           "plugin's kind, give them the server's E4P_PLUGINS")
             time.sleep(1.0)
             assert c.get(f"/jobs/{r.json()['id']}").json()["status"] == "queued"
             # a kind the worker takes is queued as before, and runs
@@ -417,6 +418,33 @@ def test_a_job_no_live_worker_takes_says_so_when_queued(service, tmp_path):
             described = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": ds["id"]}})
             assert described.status_code == 202 and described.json()["message"] == "queued"
             assert wait_job(c, described.json()["id"], timeout=60)["status"] == "succeeded"
+    finally:
+        w.stop(10)
+
+
+def test_a_worker_started_with_kinds_takes_only_those(service, tmp_path):
+    """A GPU host trains while the CPU hosts diagnose: a worker takes the kinds it is given (it took
+    every kind, so a diagnosis could hold the GPU host's only slot)."""
+    bad = subprocess.run([sys.executable, "-m", "worker", "--kinds", "describe,trian"], env=service.env,
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert bad.returncode == 2 and "'trian': the job kinds are describe, diagnose_pm" in bad.stderr, bad.stderr
+    service.start_server(workers=0)
+    w = Proc(["worker", "--kinds", "describe"], service.env, tmp_path / "describe-worker.log").start()
+    try:
+        with service.client() as c:
+            _project(c)
+            wait_until(lambda: c.get("/healthz").json()["workers"] == 1, 30, "the worker to be seen")
+            (seen,) = c.get("/workers").json()
+            assert seen["kinds"] == ["describe"]
+            body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
+            ds = c.post("/projects/p/datasets", params={"source": "pt"}, content=body).json()
+            train = c.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 5}})
+            assert train.status_code == 202 and train.json()["message"].startswith(
+                "queued: none of the 1 live worker processes takes 'train' jobs (they take describe): start one "
+                "that does (e4p worker --kinds train"), train.json()["message"]
+            described = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": ds["id"]}})
+            assert wait_job(c, described.json()["id"], timeout=60)["status"] == "succeeded"
+            assert c.get(f"/jobs/{train.json()['id']}").json()["status"] == "queued"  # queued after it, not taken
     finally:
         w.stop(10)
 
