@@ -28,7 +28,6 @@ def read_boundaries(project: str, key: CurrentKey, session: ReadSession) -> dict
     reads it again (`stale_reason`)."""
     require(key, "read", project)
     proj = get_project(session, project)
-    # a stale one says what changed since it was read and which diagnosis reads it again
     return {k: v and {**boundary_out(v), "stale_reason": stale_reason(session, proj, v)}
             for k, v in current(session, proj).items()}
 

@@ -104,7 +104,7 @@ const warnings = (lines) => (lines || []).map((w) => `<div class="warning">⚠ $
 function boundaryCard(kind, b, jobs) {
   $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
   $(kind + "-meta").innerHTML = b
-    ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ` · <span class="stale" title="${esc(b.stale_reason ?? "")}">stale</span>` : "")
+    ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ' · <span class="stale">stale</span>' : "")
       + (b.stale_reason ? `<div class="stale">${esc(b.stale_reason)}</div>` : "")
       + warnings(b.warnings)
     : missingBoundary(kind.slice(2), jobs);

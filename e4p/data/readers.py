@@ -779,7 +779,8 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         # said at upload: a pt dataset like it gave no word until diagnose_tm was asked for, and
         # auto_diagnose never queued it (worker.kinds refuses such a probe)
         what = (f"its context ({', '.join(keys.context)}) is the same in every frame: a policy trained on it cannot "
-                "tell one episode from another by it" if v.dims[1] else "it has no context (no context columns are read)")
+                "tell one episode from another by it" if v.dims[1]
+                else "it has no context (no context columns are read)")
         notes.append(f"{what}, and t_tm cannot be read from pt data like it (the reliance probe swaps contexts "
                      "between episodes)")
     desc = Description(

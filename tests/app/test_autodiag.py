@@ -119,15 +119,16 @@ def test_deleting_a_dataset_marks_the_boundaries_it_fed_stale_and_diagnoses_agai
     assert _queued(api) == ["diagnose_pm"]
     (diag,) = api.get("/jobs", params={"project": "p", "status": "queued"}).json()
     # what changed and what reads it again, where "stale" alone left a station to work both out
-    assert b["t_pm"]["stale_reason"] == f"computed before pt dataset {pt2} was deleted; diagnose_pm job {diag['id']}, " \
-                                        "queued, reads it again"
+    assert b["t_pm"]["stale_reason"] == (f"computed before pt dataset {pt2} was deleted; diagnose_pm job "
+                                         f"{diag['id']}, queued, reads it again")
     assert b["t_tm"]["stale_reason"] is None
     assert api.delete(f"/datasets/{pt1}").status_code == 204  # both read it; no pt is left to diagnose with
     b = api.get("/projects/p/boundaries").json()
     assert (b["t_pm"]["stale"], b["t_tm"]["stale"]) == (True, True)
     assert _queued(api) == ["diagnose_pm"]  # the one already waiting; none for t_tm without pt data
     assert b["t_pm"]["stale_reason"].startswith(f"computed before pt datasets {pt1}, {pt2} were deleted; ")
-    assert b["t_tm"]["stale_reason"] == f"computed before pt dataset {pt1} was deleted; queue diagnose_tm to read it again"
+    assert b["t_tm"]["stale_reason"] == (f"computed before pt dataset {pt1} was deleted; queue diagnose_tm to read "
+                                         "it again")
 
 
 def _recorded(api, **dataset_ids):
@@ -174,7 +175,8 @@ def test_a_boundary_read_with_another_sigma_says_so(api, tmp_path):
     _upload(api, tmp_path, "pt", 1)
     _upload(api, tmp_path, "pm", 2)
     with get_database(api.app_settings.db_url).write() as s:
-        s.add(Boundary(project_id=1, kind="t_pm", value=0.7, sigma=0.05, settings={}, dataset_ids={"pt": [1], "pm": [2]}))
+        s.add(Boundary(project_id=1, kind="t_pm", value=0.7, sigma=0.05, settings={},
+                       dataset_ids={"pt": [1], "pm": [2]}))
     assert api.patch("/projects/p", json={"sigma": 0.1}).status_code == 200
     assert api.get("/projects/p/boundaries").json()["t_pm"]["stale_reason"] == (
         "computed before σ changed from 0.05 to 0.1; queue diagnose_pm to read it again")

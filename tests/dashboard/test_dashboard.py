@@ -254,12 +254,15 @@ def test_runs_datasets_and_a_stale_boundary_read_as_the_cli_gives_them(service, 
         # and a stale boundary says what changed since, and what reads it again
         s.add(Boundary(project_id=pid, kind="t_pm", value=0.857673, ci_low=0.8, ci_high=0.9, settings={}, stale=True,
                        dataset_ids={"pt": [pt["id"]], "pm": [999]}))
-        s.add(Run(project_id=pid, admission="e4p", windows={"pt": [0, 1], "pm": [0.857673, 1]}, pi={"pt": 0.5, "pm": 0.5},
-                  dataset_ids={"pt": [pt["id"]]}, config={}, evaluation={"3": ev}))
+        s.add(Run(project_id=pid, admission="e4p", windows={"pt": [0, 1], "pm": [0.857673, 1]},
+                  pi={"pt": 0.5, "pm": 0.5}, dataset_ids={"pt": [pt["id"]]}, config={}, evaluation={"3": ev}))
     _login(page, service.url, ADMIN)
     page.click("#projects >> text=mm")
     page.wait_for_selector("#runs td >> text=e4p", timeout=15000)
-    rows = lambda t: page.eval_on_selector_all(f"#{t} tr", "rs => rs.map(r => [...r.children].map(c => c.textContent))")  # noqa: E731
+
+    def rows(table):
+        return page.eval_on_selector_all(f"#{table} tr", "rs => rs.map(r => [...r.children].map(c => c.textContent))")
+
     cells = rows("runs")
     run = dict(zip(cells[0], cells[1]))
     assert run["success"] == "1/200 [0.001, 0.028]", cells

@@ -86,7 +86,8 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         assert ev["result"]["held_out"] is True and ev["result"]["n_episodes"] == 10
         # what every job list shows of it: which run, the figure, and on what (and of the train job, its run)
         assert job["message"].startswith(f"run {run['id']}: step 300/300, loss "), job["message"]
-        assert ev["message"] == f"run {run['id']}: action MSE {ev['result']['action_mse']:.4f} on 10 held-out pt episodes"
+        assert ev["message"] == (f"run {run['id']}: action MSE {ev['result']['action_mse']:.4f} on 10 held-out pt "
+                                 "episodes")
         (tmp_path / "run.safetensors").write_bytes(ck.content)
         pt = read_chunks([tmp_path / "pt.parquet"], Keys(), 2)
         trained, held = split_validation(pt, run["config"]["val_fraction"], run["config"]["seed"])
