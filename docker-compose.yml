@@ -29,6 +29,7 @@ services:
     depends_on: [api]
     # on a GPU host (NVIDIA Container Toolkit; build with a CUDA torch: TORCH_SPEC in the Dockerfile):
     # deploy: {resources: {reservations: {devices: [{driver: nvidia, count: all, capabilities: [gpu]}]}}}
+    # and, to keep it for training while CPU hosts diagnose: e4p worker --kinds train,evaluate
   postgres:
     profiles: ["postgres"]
     image: postgres:15
