@@ -78,6 +78,8 @@ def cell(v, column: str = "") -> str:
         def g(x):
             return "[" + ",".join(f"{y:.4g}" for y in x) + "]" if isinstance(x, list) else f"{x:.4g}"
         return " ".join(f"{k}={g(x)}" for k, x in v.items())
+    if column in ("kinds", "context_keys") and isinstance(v, list) and v and all(isinstance(x, str) for x in v):
+        return ", ".join(v)  # as --kinds and --context-keys take them: ["describe", "train"] read as code
     if column.endswith("_at") and isinstance(v, str):
         return v[:16].replace("T", " ")  # to the minute, UTC as the API gives it
     if isinstance(v, float):

@@ -15,6 +15,9 @@ def test_cells_read_as_a_person_reads_them():
     assert cell({"pt": 1.0, "pm": 0.25}, "params") == '{"pt": 1.0, "pm": 0.25}'
     tasks = [{"task_index": 0, "task": "insert the peg", "episodes": 2}, {"task_index": 3, "task": None, "episodes": 1}]
     assert cell(tasks, "tasks") == "0,3" and cell([], "tasks") == ""  # the names are `datasets show`'s
+    # a worker's kinds and a project's context keys as their options take them, not JSON; none as JSON's []
+    assert cell(["describe", "train"], "kinds") == "describe, train"
+    assert cell(["observation.state"], "context_keys") == "observation.state" and cell([], "context_keys") == "[]"
 
 
 def _datasets(capsys, monkeypatch, width: int) -> str:
