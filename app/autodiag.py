@@ -19,7 +19,7 @@ from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
 
-from .boundaries import current, pending_diagnosis
+from .boundaries import READ_FROM, current, pending_diagnosis
 from .models import Dataset, Job, Project
 
 
@@ -45,15 +45,15 @@ def _enqueue(session, project: Project, kind: str) -> None:
 
 def on_dataset_created(session, project: Project, ds: Dataset) -> None:
     bounds = current(session, project)
-    stale = {"pt": ("t_pm", "t_tm"), "pm": ("t_pm",), "tm": ()}[ds.source]
-    for kind in stale:
+    read_by = [kind for kind, sources in READ_FROM.items() if ds.source in sources]
+    for kind in read_by:
         if bounds[kind] is not None:
             bounds[kind].stale = True  # computed without this dataset
     if not project.auto_diagnose:
         return
-    if ds.source in ("pm", "pt"):
+    if "t_pm" in read_by:
         _enqueue(session, project, "diagnose_pm")
-    if ds.source == "pt" or (bounds["t_tm"] is None and pending_diagnosis(session, project, "t_tm") is None):
+    if "t_tm" in read_by or (bounds["t_tm"] is None and pending_diagnosis(session, project, "t_tm") is None):
         _enqueue(session, project, "diagnose_tm")  # a tm upload: t_tm is what admits it
 
 

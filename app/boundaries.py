@@ -42,7 +42,8 @@ def pending_diagnosis(session: Session, project: Project, kind: str):
         .order_by(Job.id.desc())).first()
 
 
-# the sources each boundary is read from: a tm upload leaves t_tm be (its probe is trained on pt alone)
+# the sources each boundary is read from (an upload of one marks it stale): a tm upload leaves t_tm be, its
+# probe is trained on pt alone
 READ_FROM = {"t_pm": ("pt", "pm"), "t_tm": ("pt",)}
 
 
@@ -61,7 +62,7 @@ def what_changed(session: Session, project: Project, b: Boundary) -> str:
     for source, ds_id, created in session.execute(select(Dataset.source, Dataset.id, Dataset.created_at).where(
             Dataset.project_id == project.id, Dataset.source.in_(READ_FROM[b.kind])).order_by(Dataset.id)):
         now[source].add(ds_id)
-        if ds_id not in used.get(source, ()) and since is not None and created >= since:
+        if ds_id not in used.get(source, ()) and created >= since:
             new.setdefault(source, []).append(ds_id)
     gone = {s: sorted(used.get(s, set()) - now[s]) for s in READ_FROM[b.kind]}
     said = [f"{s} {_ids(ids)} {what}" for what, by in (("uploaded", new), ("deleted", gone))

@@ -13,6 +13,9 @@ const fmt = (v, d = 3) => (v === null || v === undefined ? "–" : typeof v === 
 // read as punctuation, and a narrow cell broke it anywhere
 const bySource = (o) => Object.entries(o || {})
   .map(([s, v]) => `${s}=${JSON.stringify(v, (k, x) => (typeof x === "number" ? +x.toFixed(3) : x))}`).join(" ");
+// a closed-loop evaluation as successes out of episodes with the 95% interval, as `e4p runs compare`: a
+// rate alone, "0" beside "0.005", claims a difference that 200 episodes cannot resolve
+const success = (ev) => (ev ? `${ev.successes}/${ev.episodes} [${fmt(ev.ci_low, 3)}, ${fmt(ev.ci_high, 3)}]` : "");
 // pt, pm, tm: the order the method and the CLI name them in (alphabetical put pm first)
 const SOURCES = ["pt", "pm", "tm"];
 // the API's times are UTC ISO 8601 with microseconds: to the second, labelled UTC
@@ -156,9 +159,6 @@ async function refresh() {
   let compare = { runs: [] };
   if (runs.length) compare = await api(`/projects/${p}/runs/compare?ids=${runs.map((r) => r.id).join(",")}`);
   if (state.project !== name) return;
-  // successes out of episodes with the 95% interval, as `e4p runs compare`: a rate alone, "0" beside
-  // "0.005", claims a difference that 200 episodes cannot resolve
-  const success = (ev) => (ev ? `${ev.successes}/${ev.episodes} [${fmt(ev.ci_low, 3)}, ${fmt(ev.ci_high, 3)}]` : "");
   // the pt-only policy diagnose_tm trained to read t_tm off is a run too: say so, or it reads as a native baseline
   const probes = new Set(runs.filter((r) => r.purpose === "probe").map((r) => r.id));
   table($("runs"), [["run", (r) => `<a href="#" data-run="${r.run_id}">${r.run_id}</a>`], ["status", (r) => r.status],
