@@ -24,6 +24,9 @@ def test_wilson_interval_matches_published_values():
     np.testing.assert_allclose(wilson_interval(1, 10), (0.0179, 0.4042), atol=1e-4)
     np.testing.assert_allclose(wilson_interval(5, 10), (0.2366, 0.7634), atol=1e-4)
     np.testing.assert_allclose(wilson_interval(81, 263), (0.2553, 0.3662), atol=1e-4)
+    # the closed-form ends: none or all of n successes bound the rate by exactly 0 or 1
+    for n in (1, 7, 50, 200, 263):
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
     with pytest.raises(ValueError):
         wilson_interval(3, 2)
 
