@@ -193,7 +193,7 @@ def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
                                           and v >= 0 for k, v in w.items()):
         raise ParamError(f"params.{name} must map trained sources {sources} to non-negative numbers, got {w!r}")
     if name == "source_weights":  # every trained source named, not all zero: the trainer's own rule for π
-        from e4p.admission import source_weights
+        from e4p.windows import source_weights
 
         try:
             source_weights(dict.fromkeys(sources, 1), w)
@@ -204,7 +204,7 @@ def _weights(params: dict, name: str, sources: list[str]) -> dict | None:
 
 def validate_train(session, project, params: dict) -> dict:
     from app.boundaries import current
-    from e4p.admission import TIME_LAWS, AdmissionWindows
+    from e4p.windows import TIME_LAWS, AdmissionWindows
 
     _only(params, {"datasets", "sources", "admission", "source_weights", "loss_weights", "steps", "batch_size", "lr",
                    "seed", "nproc", "time_law", "val_fraction", "checkpoint_every", "log_every"}, "train")

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import socket
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 from sqlalchemy import and_, delete, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
@@ -60,10 +60,10 @@ class Queue:
     def reap(self) -> int:
         """Settle expired leases that may not be retried: cancelled if cancel
         was asked, failed once attempts are used up. Returns rows changed."""
-        now = self.db.now()
-        expired = and_(Job.status == "running", Job.lease_expires_at < now,
-                       or_(Job.cancel_requested.is_(True), Job.attempts >= Job.max_attempts))
         with self.db.write() as s:
+            now = self._now_in(s)
+            expired = and_(Job.status == "running", Job.lease_expires_at < now,
+                           or_(Job.cancel_requested.is_(True), Job.attempts >= Job.max_attempts))
             jobs = s.scalars(select(Job).where(expired)).all()
             for job in jobs:
                 job.finished_at, job.worker_id, job.lease_expires_at = now, None, None
@@ -81,11 +81,11 @@ class Queue:
 
     def seen(self, worker_id: str, kinds: list[str]) -> None:
         """Say that this worker process is alive and idle (its presence row, written or renewed)."""
-        now = self.db.now()
         insert = sqlite.insert if self.db.sqlite else postgresql.insert
-        stmt = insert(Worker).values(id=worker_id, host=socket.gethostname()[:255], pid=os.getpid(), kinds=kinds,
-                                     job_id=None, started_at=now, seen_at=now)
         with self.db.write() as s:
+            now = self._now_in(s)
+            stmt = insert(Worker).values(id=worker_id, host=socket.gethostname()[:255], pid=os.getpid(),
+                                         kinds=kinds, job_id=None, started_at=now, seen_at=now)
             s.execute(stmt.on_conflict_do_update(index_elements=[Worker.id], set_={"seen_at": now, "job_id": None}))
 
     def gone(self, worker_id: str) -> None:
@@ -94,7 +94,19 @@ class Queue:
             s.execute(delete(Worker).where(Worker.id == worker_id))
 
     def claim(self, worker_id: str, kinds: list[str] | None = None) -> Claimed | None:
-        now = self.db.now()
+        with self.db.write() as s:
+            now = self._now_in(s)
+            row = s.execute(self._claim(worker_id, kinds, now)).first()
+        return Claimed(*row) if row else None
+
+    def _now_in(self, session) -> datetime:
+        """The clock once `session`'s write transaction holds the database: SQLite's BEGIN IMMEDIATE
+        waits there for the writer before it, and a time read before the wait was written as the
+        moment after it (a job whose queuing held the lock 2 s was started 2 s before it was created)."""
+        session.connection()  # begins it: on SQLite, BEGIN IMMEDIATE (PostgreSQL's claim skips locked rows)
+        return self.db.now()
+
+    def _claim(self, worker_id: str, kinds: list[str] | None, now: datetime):
         ready = or_(and_(Job.status == "queued", Job.cancel_requested.is_(False)),
                     and_(Job.status == "running", Job.lease_expires_at < now, Job.attempts < Job.max_attempts,
                          Job.cancel_requested.is_(False)))
@@ -107,9 +119,7 @@ class Queue:
                         lease_expires_at=now + self.lease, heartbeat_at=now,
                         started_at=func.coalesce(Job.started_at, now), message="claimed")
                 .returning(Job.id, Job.kind, Job.params, Job.project_id, Job.attempts, Job.max_attempts))
-        with self.db.write() as s:
-            row = s.execute(stmt).first()
-        return Claimed(*row) if row else None
+        return stmt
 
     def _mine(self, job_id: int, worker_id: str):
         return and_(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
@@ -117,13 +127,14 @@ class Queue:
     def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None,
                   message: str | None = None) -> tuple[bool, bool]:
         """Renew the lease (and store progress). Returns (still ours, cancel requested)."""
-        now = self.db.now()
-        values: dict = {"lease_expires_at": now + self.lease, "heartbeat_at": now}
+        values: dict = {}
         if progress is not None:
             values["progress"] = max(0.0, min(1.0, float(progress)))
         if message is not None:
             values["message"] = message[:2000]
         with self.db.write() as s:
+            now = self._now_in(s)  # a lease renewed from before a wait for the lock would be short by it
+            values.update(lease_expires_at=now + self.lease, heartbeat_at=now)
             row = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)
                             .returning(Job.cancel_requested)).first()
             s.execute(update(Worker).where(Worker.id == worker_id).values(seen_at=now, job_id=job_id))
@@ -131,7 +142,7 @@ class Queue:
 
     def finish(self, job_id: int, worker_id: str, status: str, *, result: dict | None = None,
                error: str | None = None, message: str | None = None) -> bool:
-        values: dict = {"status": status, "finished_at": self.db.now(), "lease_expires_at": None}
+        values: dict = {"status": status, "lease_expires_at": None}
         if status == "succeeded":
             values["progress"] = 1.0
         if result is not None:
@@ -143,6 +154,7 @@ class Queue:
         elif status == "failed" and error is not None:
             values["message"] = failed_message(error)
         with self.db.write() as s:
+            values["finished_at"] = self._now_in(s)
             mine = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)).rowcount == 1
             if mine and status in ("failed", "cancelled"):
                 end_runs(s, [job_id], status)

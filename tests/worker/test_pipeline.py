@@ -4,6 +4,7 @@ import hashlib
 import os
 import signal
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -109,6 +110,20 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         assert probe["purpose"] == "probe" and probe["windows"] == {"pt": [0.0, 1.0]}
         rel = c.get("/projects/p/curves", params={"kind": "reliance"}).json()
         assert len(rel["d_act"]) == 24 and rel["d_act"][0] == pytest.approx(1.0, abs=1e-6)
+
+        # everything above, and a closed-loop evaluation and the snippets, queued and served without torch
+        # in the API's process: a train job's windows were checked with e4p.admission, which imports it, so
+        # the first one took 2.5 s to queue, holding SQLite's write lock, and grew the API from 176 to 412 MB
+        sim = c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": run["id"],
+                                                                             "simulator": "insert"}})
+        assert sim.status_code == 202, sim.text
+        sim = wait_job(c, sim.json()["id"])  # p's policy maps 2 context values to 2-D actions: not the task's
+        assert sim["status"] == "failed" and "the simulator needs a policy trained on simulator data" in sim["error"]
+        for fmt in ("json", "lerobot", "openpi"):
+            assert c.get("/projects/p/admission", params={"format": fmt}).status_code == 200
+        maps = Path(f"/proc/{service.server.p.pid}/maps")
+        if maps.exists():
+            assert "libtorch" not in maps.read_text(), "the API process loaded torch"
 
 
 def test_a_job_whose_dataset_was_deleted_while_it_was_queued_fails_once_saying_so(service, tmp_path):

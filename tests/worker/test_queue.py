@@ -635,3 +635,51 @@ def test_a_run_ends_with_its_job_however_the_job_ends(api):
     assert queue.retry(again, "w1", "RuntimeError: boom") and run_status(again_run) == ("running", False)
     assert api.post(f"/jobs/{again}/cancel").json()["status"] == "cancelled"
     assert run_status(again_run) == ("stopped", True)
+
+
+def test_a_claim_that_waited_for_sqlites_write_lock_is_timed_when_it_took_the_job(api):
+    """The claim read its clock, then waited at BEGIN IMMEDIATE for the writer before it: a job
+    whose queuing held the lock 2 s (the API importing torch) read as started 2 s before it was
+    created. The finish and the heartbeat's lease were as early."""
+    import sqlite3
+    import threading
+    from datetime import timedelta
+
+    from app.db import get_database
+    from app.models import Job, Project, utcnow
+    from app.routers.jobs import enqueue
+    from worker.queue import Queue
+
+    assert api.post("/projects", json={"name": "p", "action_horizon": 5}).status_code == 201
+    db = get_database(api.app_settings.db_url)
+    queue = Queue(db, lease_seconds=30)
+    with db.write() as s:
+        job_id = enqueue(s, s.query(Project).filter_by(name="p").one(), "sleep", {"seconds": 1}).id
+    holder = sqlite3.connect(api.app_settings.data_dir / "e4p.sqlite3", isolation_level=None)
+
+    def under_the_lock(call):
+        """`call` run while another writer holds the database for 1 s; the time it let go."""
+        holder.execute("BEGIN IMMEDIATE")
+        t = threading.Thread(target=call)
+        t.start()
+        time.sleep(1.0)
+        released = utcnow()
+        holder.execute("COMMIT")
+        t.join(30)
+        return released
+
+    claimed = []
+    released = under_the_lock(lambda: claimed.append(queue.claim("w1")))
+    assert claimed[0].id == job_id
+    with db.read() as s:
+        job = s.get(Job, job_id)
+        assert job.started_at >= released and job.heartbeat_at >= released
+        assert job.lease_expires_at >= released + timedelta(seconds=30)
+    released = under_the_lock(lambda: queue.heartbeat(job_id, "w1", 0.5))
+    with db.read() as s:
+        assert s.get(Job, job_id).lease_expires_at >= released + timedelta(seconds=30)
+    released = under_the_lock(lambda: queue.finish(job_id, "w1", "succeeded", result={}))
+    with db.read() as s:
+        job = s.get(Job, job_id)
+        assert job.status == "succeeded" and job.finished_at >= released >= job.started_at >= job.created_at
+    holder.close()
