@@ -27,7 +27,7 @@ from app.settings import Settings, get_settings
 
 from .context import Heartbeat, JobContext, Stop
 from .processes import clean_scratch, die_with_parent
-from .queue import Queue
+from .queue import Queue, failed_message
 from .registry import KINDS, load_plugins
 
 log = logging.getLogger("e4p.worker")
@@ -64,7 +64,7 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
                      settings, queue.db, shutdown=shutdown)
     hb = Heartbeat(queue, ctx, worker_id, settings.heartbeat_seconds)
     hb.start()
-    outcome = "failed"
+    outcome, error, started = "failed", None, time.monotonic()
     try:
         handler = KINDS[claimed.kind].load()
         result = handler(ctx)
@@ -95,11 +95,15 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
     except Exception as e:
         hb.done.set()
         hb.join()
-        _settle(queue.retry, claimed.id, worker_id, f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}")
+        error = f"{type(e).__name__}: {e}"
+        _settle(queue.retry, claimed.id, worker_id, f"{error}\n{traceback.format_exc(limit=8)}")
+        outcome = "retried" if claimed.attempts < claimed.max_attempts else "failed"
     finally:
         hb.done.set()
+    # how long it ran and, where it failed, why: what an operator reading the logs asks first
     log.info(json.dumps({"event": "job", "job_id": claimed.id, "kind": claimed.kind, "attempt": claimed.attempts,
-                         "outcome": outcome, "worker": worker_id}))
+                         "outcome": outcome, "seconds": round(time.monotonic() - started, 3), "worker": worker_id,
+                         **({"error": failed_message(error)} if error else {})}))
     return outcome
 
 

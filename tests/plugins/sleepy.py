@@ -1,7 +1,7 @@
 """Test plugin job kinds: `sleep` runs for params.seconds (then params.quiet
 without reporting), honouring cancel, and
 records each attempt so the tests can count executions; `threads` reports the
-thread budget of the job process it runs in; `not_finite` returns NaN and infinities."""
+thread budget of the job process it runs in; `not_finite` returns NaN and infinities; `flaky` raises."""
 
 from __future__ import annotations
 
@@ -70,3 +70,11 @@ def not_finite(ctx) -> dict:
 
 
 register(JobKind("not_finite", "tests.plugins.sleepy:not_finite", lambda session, project, params: {}))
+
+
+def flaky(ctx) -> dict:
+    """Raise on every attempt: an unexpected error, which the queue retries up to max_attempts."""
+    raise RuntimeError(f"flaky on attempt {ctx.attempt}")
+
+
+register(JobKind("flaky", "tests.plugins.sleepy:flaky", lambda session, project, params: {}))

@@ -119,6 +119,9 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         assert sim.status_code == 202, sim.text
         sim = wait_job(c, sim.json()["id"])  # p's policy maps 2 context values to 2-D actions: not the task's
         assert sim["status"] == "failed" and "the simulator needs a policy trained on simulator data" in sim["error"]
+        logged = wait_until(lambda: [e for e in service.server.events("job") if e["job_id"] == sim["id"]], 10,
+                            "the failed job's log line")  # which says why, as its message does
+        assert logged[0]["outcome"] == "failed" and logged[0]["error"] == sim["message"] and logged[0]["seconds"] > 0
         for fmt in ("json", "lerobot", "openpi"):
             assert c.get("/projects/p/admission", params={"format": fmt}).status_code == 200
         maps = Path(f"/proc/{service.server.p.pid}/maps")

@@ -46,6 +46,10 @@ def test_upload_then_describe_end_to_end(service, tmp_path):
         assert job["status"] == "succeeded" and job["attempts"] == 1 and job["progress"] == 1.0
         assert job["result"]["description"]["n_frames"] == 120
         assert job["message"] == "4 episodes, 120 frames"
+        # the worker's log line of it: the outcome and how long it ran
+        ended = wait_until(lambda: [e for e in service.server.events("job") if e["job_id"] == job["id"]], 10,
+                           "the job's log line")
+        assert ended[0]["outcome"] == "succeeded" and 0 < ended[0]["seconds"] < 60 and "error" not in ended[0]
         r = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": 999}})
         assert r.status_code == 422 and "does not exist" in r.json()["detail"]
         r = c.post("/projects/p/jobs", json={"kind": "fly", "params": {}})
@@ -683,3 +687,17 @@ def test_a_claim_that_waited_for_sqlites_write_lock_is_timed_when_it_took_the_jo
         job = s.get(Job, job_id)
         assert job.status == "succeeded" and job.finished_at >= released >= job.started_at >= job.created_at
     holder.close()
+
+
+def test_each_attempt_of_a_job_is_logged_with_its_outcome_and_why(service):
+    service.start_server(workers=1)
+    with service.client() as c:
+        _project(c)
+        r = c.post("/projects/p/jobs", json={"kind": "flaky", "params": {}, "max_attempts": 2})
+        job = wait_job(c, r.json()["id"])
+        assert job["status"] == "failed" and job["attempts"] == 2
+        logged = wait_until(lambda: (lambda e: e if len(e) == 2 else None)(
+            [e for e in service.server.events("job") if e["job_id"] == job["id"]]), 10, "both attempts' lines")
+        # the first attempt went back to the queue: it said "failed", as the last one did
+        assert [(e["attempt"], e["outcome"], e["error"]) for e in logged] == [
+            (1, "retried", "RuntimeError: flaky on attempt 1"), (2, "failed", "RuntimeError: flaky on attempt 2")]
