@@ -660,6 +660,16 @@ class Client:
         body = {"t": list(map(float, t)), "d_act": list(map(float, d_act)), "d_ctx": list(map(float, d_ctx)), **extra}
         return self._json("POST", f"/projects/{project}/curves", json=body)
 
+    def post_reliance(self, project: str, result, source: str = "external") -> dict:
+        """Make a `diagnose_tm` run here (a lab's own policy probed on its own GPUs) the project's t_tm:
+        its curves and bands, from which the server reads t_tm by the same rule, with the interval and
+        warnings the curves alone cannot give again. Returns {"curve", "t_tm"}."""
+        bands = {k: [float(x) for x in getattr(result, k)] for k in ("d_act_low", "d_act_high", "d_ctx_low",
+                                                                     "d_ctx_high")}
+        return self.post_reliance_curves(project, result.t, result.d_act, result.d_ctx, **bands, source=source,
+                                         t_tm_ci=[float(x) for x in result.t_tm_ci],
+                                         warnings=list(result.warnings))
+
     def admission(self, project: str, format: str = "json"):
         r = self.request("GET", f"/projects/{project}/admission", params={"format": format})
         return r.json() if format == "json" else r.text

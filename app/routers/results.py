@@ -73,6 +73,11 @@ class RelianceCurves(BaseModel):
     d_ctx_low: list[float] | None = None
     d_ctx_high: list[float] | None = None
     source: str = Field("external", max_length=200, description="where the curves were measured, e.g. 'pi05 probe'")
+    # what e4p.reliance.diagnose_tm measured beside the curves, which the curves alone cannot give again:
+    # its episode-bootstrap interval, and its warnings (a probe whose reliance returns at high noise)
+    t_tm_ci: list[float] | None = Field(None, min_length=2, max_length=2,
+                                        description="t_tm's 95% interval as measured, e.g. RelianceResult.t_tm_ci")
+    warnings: list[Annotated[str, Field(max_length=2000)]] = Field([], max_length=20)
 
     @model_validator(mode="after")
     def _bands_follow_t(self) -> "RelianceCurves":
@@ -81,6 +86,8 @@ class RelianceCurves(BaseModel):
             band = getattr(self, name)
             if band is not None and (len(band) != len(self.t) or not all(math.isfinite(x) for x in band)):
                 raise ValueError(f"{name} must hold one finite number per t ({len(self.t)})")
+        if self.t_tm_ci is not None and not 0 <= self.t_tm_ci[0] <= self.t_tm_ci[1] <= 1:
+            raise ValueError(f"t_tm_ci must be [low, high] with 0 <= low <= high <= 1, got {self.t_tm_ci}")
         return self
 
 
@@ -98,12 +105,13 @@ def post_curves(project: str, body: RelianceCurves, key: CurrentKey, db: DbDep,
         raise HTTPException(422, str(e)) from None
     with db.write() as s:
         proj = get_project(s, project)
-        c = Curve(project_id=proj.id, kind="reliance", data=body.model_dump(exclude={"kind"}))
+        c = Curve(project_id=proj.id, kind="reliance", data=body.model_dump(exclude={"kind", "t_tm_ci", "warnings"}))
         s.add(c)
         s.flush()
-        b = Boundary(project_id=proj.id, kind="t_tm", value=t_tm, curve_id=c.id, dataset_ids={},
-                     settings={"source": body.source, "n_flow_times": len(body.t)},
-                     warnings=[warning] if warning else [])
+        lo, hi = body.t_tm_ci or (None, None)
+        b = Boundary(project_id=proj.id, kind="t_tm", value=t_tm, ci_low=lo, ci_high=hi, curve_id=c.id,
+                     dataset_ids={}, settings={"source": body.source, "n_flow_times": len(body.t)},
+                     warnings=([warning] if warning else []) + [w for w in body.warnings if w != warning])
         s.add(b)
         s.flush()
         out = {"curve": _curve_out(c), "t_tm": boundary_out(b)}

@@ -999,3 +999,31 @@ def test_a_broken_config_file_is_named_not_a_traceback(tmp_path):
                            cwd=ROOT, timeout=60, env={**env, "E4P_CONFIG": str(cfg), "PYTHONPATH": str(ROOT)})
         assert r.returncode == 2 and f"config file {cfg}" in r.stderr and says in r.stderr, r.stderr
         assert "Traceback" not in r.stderr
+
+
+def test_a_lab_probing_its_own_policy_makes_its_t_tm_the_projects(live, tmp_path):
+    """diagnose_tm on a lab's own policy (here any velocity callable), posted: the server's t_tm read
+    off the posted curves is the library's, and the interval and warnings the curves alone cannot give
+    again come with it (post_reliance_curves sent the curves only: t_tm without an interval)."""
+    from e4p.data import Keys, read_chunks
+    from e4p.policy import callable_velocity
+    from e4p.reliance import diagnose_tm
+
+    service, c = live
+    c.create_project("lab", action_horizon=4, auto_diagnose=False)
+    chunks = read_chunks([write_parquet(gaussian_frames(12, 30, 2, 1.0, 1), tmp_path / "pt.parquet")], Keys(), 4)
+    # reliance on the noised action at low noise, on the context at high noise: the curves cross once
+    velocity = callable_velocity(lambda x, ctx, t: x * (1 - t)[:, None, None] + (ctx.sum(-1) * t)[:, None, None])
+    rel = diagnose_tm(velocity, chunks, n_chunks=64, n_bootstrap=50)
+    rel.warnings.append("the lab's own note on its probe")
+    posted = c.post_reliance("lab", rel, source="pi05 probe, 30k steps")
+    b = c.boundaries("lab")["t_tm"]
+    assert b["id"] == posted["t_tm"]["id"] and b["value"] == pytest.approx(rel.t_tm, abs=1e-12)
+    assert (b["ci_low"], b["ci_high"]) == rel.t_tm_ci and b["warnings"] == ["the lab's own note on its probe"]
+    assert b["settings"]["source"] == "pi05 probe, 30k steps"
+    curve = c.curves("lab", "reliance")
+    assert curve["d_ctx_high"] == pytest.approx(rel.d_ctx_high.tolist()) and curve["t"] == pytest.approx(rel.t.tolist())
+    assert c.admission("lab")["tm"] == [0.0, b["value"]]
+    with pytest.raises(E4PError, match=r"t_tm_ci must be \[low, high\] with 0 <= low <= high <= 1"):
+        c.post_reliance_curves("lab", rel.t, rel.d_act, rel.d_ctx, t_tm_ci=[0.7, 0.5])
+    assert len(c.boundary_history("lab")) == 1
