@@ -770,7 +770,12 @@ def _show_job(j: dict, as_json: bool, title: str) -> None:
 def _submit_and_maybe_wait(c, submit, wait: bool, as_json: bool, title: str) -> None:
     j = _run(submit)
     if wait:
-        j = _run(lambda: c.wait(j))
+        try:
+            j = _run(lambda: c.wait(j))
+        except KeyboardInterrupt:  # Ctrl-C stops the waiting, not the job: which one it was, and how to reach it
+            print(f"\ne4p: stopped waiting; {j['kind']} job {j['id']} goes on without it (e4p job {j['id']} shows "
+                  f"it, e4p cancel {j['id']} stops it)", file=sys.stderr)
+            raise typer.Exit(130) from None
     _show_job(j, as_json, title)
     if wait and j["status"] != "succeeded":
         raise typer.Exit(1)

@@ -5,6 +5,7 @@ import json
 import multiprocessing
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -1027,3 +1028,21 @@ def test_a_lab_probing_its_own_policy_makes_its_t_tm_the_projects(live, tmp_path
     with pytest.raises(E4PError, match=r"t_tm_ci must be \[low, high\] with 0 <= low <= high <= 1"):
         c.post_reliance_curves("lab", rel.t, rel.d_act, rel.d_ctx, t_tm_ci=[0.7, 0.5])
     assert len(c.boundary_history("lab")) == 1
+
+
+def test_ctrl_c_while_waiting_on_a_job_names_the_job_that_goes_on(live, tmp_path):
+    """`e4p train --wait` stopped with Ctrl-C exited 130 and said nothing: not which job it had queued."""
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    c.upload(write_parquet(gaussian_frames(20, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "p", "pt")
+    env = {**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "train", "p", "--admission", "native", "--steps", "100000",
+                          "--wait"], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    [job] = wait_until(lambda: [j for j in c.jobs("p") if j["status"] == "running"], 60, "the job to run")
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130 and "Traceback" not in err, err
+    assert (f"e4p: stopped waiting; train job {job['id']} goes on without it (e4p job {job['id']} shows it, e4p cancel "
+            f"{job['id']} stops it)") in err
+    assert c.job(job["id"])["status"] == "running"
+    c.cancel(job["id"])
