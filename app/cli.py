@@ -627,6 +627,13 @@ def upload(where: Annotated[list[str], typer.Argument(
             except ValueError as e:  # a folder that is not a dataset, refused before anything is sent
                 print(f"e4p: {e}", file=sys.stderr)
                 raise typer.Exit(2) from None
+            except KeyboardInterrupt:  # Ctrl-C exited 130 saying nothing of what became of the file
+                kept = ("the same e4p upload again goes on from the bytes the server holds" if resumable else
+                        "nothing of it is kept (--no-resumable): e4p upload again sends it whole")
+                left = [p.name for p in paths[len(done) + 1:]]
+                print(f"\ne4p: stopped uploading {path.name}; {kept}"
+                      + (f" (not sent: {', '.join(left)})" if left else ""), file=sys.stderr)
+                raise typer.Exit(130) from None
             done.append(ds)
             if not as_json:
                 show(ds)

@@ -1046,3 +1046,30 @@ def test_ctrl_c_while_waiting_on_a_job_names_the_job_that_goes_on(live, tmp_path
             f"{job['id']} stops it)") in err
     assert c.job(job["id"])["status"] == "running"
     c.cancel(job["id"])
+
+
+def test_ctrl_c_during_an_upload_says_what_became_of_the_file(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    big, small = tmp_path / "big.parquet", tmp_path / "small.parquet"
+    big.write_bytes(os.urandom(200 << 20))  # long enough to be stopped on its way
+    write_parquet(gaussian_frames(4, 30, 2, 1.0, 1), small)
+    env = {**os.environ, "E4P_URL": svc.url, "E4P_API_KEY": ADMIN, "PYTHONPATH": str(ROOT), "E4P_PROGRESS": "1",
+           "E4P_STATE_DIR": str(tmp_path / "state")}
+    for extra, says in (([], "the same e4p upload again goes on from the bytes the server holds (not sent: "
+                             "small.parquet)"),
+                        (["--no-resumable"], "nothing of it is kept (--no-resumable): e4p upload again sends it "
+                                             "whole (not sent: small.parquet)")):
+        p = subprocess.Popen([sys.executable, "-m", "app.cli", "upload", "p", str(big), str(small), "--source", "pt",
+                              *extra], env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        seen = b""
+        while b"upload big.parquet" not in seen:  # the bytes are on their way
+            chunk = p.stderr.read1(4096)
+            assert chunk, seen.decode(errors="replace")
+            seen += chunk
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+        err = (seen + err).decode(errors="replace")
+        assert p.returncode == 130 and "Traceback" not in err, err
+        assert f"e4p: stopped uploading big.parquet; {says}" in err, err
+    assert c.datasets("p") == []
