@@ -1039,6 +1039,10 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
         except DemoRefused as e:
             print(f"e4p: {e}", file=sys.stderr)
             raise typer.Exit(1) from None
+        except KeyboardInterrupt:  # it exited 130 saying nothing, its jobs going on
+            print(f"\ne4p: stopped the demo; the jobs it queued go on (e4p jobs {project} lists them, e4p cancel ID "
+                  f"stops one), and e4p demo again reuses its data and boundaries", file=sys.stderr)
+            raise typer.Exit(130) from None
         base = c.base_url
     # as `runs compare` gives it: "0" beside "0.005", and "[0.0, 0.019]" beside "[0.001, 0.028]", read unevenly
     rows = [{"run": r["run_id"], "admission": r["admission"], "windows": r["windows"],

@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 
@@ -91,6 +92,23 @@ def test_demo_refuses_a_project_holding_a_labs_own_data_and_a_key_that_cannot_qu
     with service.client() as c:
         assert [d["name"] for d in c.get("/projects/atx/datasets").json()] == ["teleop-day1"]
         assert c.get("/jobs").json() == []
+
+
+def test_ctrl_c_stops_the_demo_saying_its_jobs_go_on(service):
+    from ..helpers import wait_until
+
+    service.start_server(workers=0)  # its diagnoses stay queued: the demo waits on them
+    env = {**service.env, "E4P_URL": service.url, "E4P_API_KEY": ADMIN}
+    p = subprocess.Popen([sys.executable, "-m", "app.cli", "demo", "--project", "d"], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with service.client() as c:
+        wait_until(lambda: len(c.get("/jobs", params={"project": "d"}).json()) == 2, 120, "the demo's diagnoses")
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 130 and "Traceback" not in err, err
+        assert ("e4p: stopped the demo; the jobs it queued go on (e4p jobs d lists them, e4p cancel ID stops one), "
+                "and e4p demo again reuses its data and boundaries") in err
+        assert {j["status"] for j in c.get("/jobs", params={"project": "d"}).json()} == {"queued"}
 
 
 def test_demo_episode_counts_are_three_and_whole():
