@@ -68,10 +68,13 @@ class AdmissionWindows:
                 continue
             if t is None:
                 raise ValueError(f"{name} admission of {source} needs t_{source}")
+            # named as given: its window's ends, "[1.2, 1.0]", were what the error quoted
+            if not isinstance(t, Real) or not 0 <= t <= 1:
+                raise ValueError(f"t_{source} = {t!r} is not a flow time: a boundary lies in [0, 1]")
             w[source] = lo, hi = span[source](t)
             # a boundary at an end of the axis is a finding (t_pm = 1: pm is told from pt at every
             # flow time), not a mistake: say which, and what to do, rather than "the window is empty"
-            if isinstance(t, Real) and 0 <= t <= 1 and not hi > lo:
+            if not hi > lo:
                 raise ValueError(f"t_{source} = {t:g} admits {source} nowhere under {name} admission (its window "
                                  f"[{lo:g}, {hi:g}] is empty): train without {source}, e.g. sources "
                                  f"{[s for s in sources if s != source]}")

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -132,3 +134,15 @@ def test_sample_on_a_gpu_batch_returns_there_with_the_cpu_draw(law):
     assert on_gpu.device.type == "cuda" and torch.equal(on_gpu.cpu(), on_cpu)
     draw = sampler.sample_time(index.cuda(), torch.Generator().manual_seed(5))
     assert torch.equal(draw(len(index), "cuda").cpu(), on_cpu)
+
+
+@pytest.mark.parametrize("t_pm,t_tm,says", [
+    (1.2, 0.4, "t_pm = 1.2 is not a flow time"),  # was "window for 'pm' is [1.2, 1.0]"
+    (0.7, float("nan"), "t_tm = nan is not a flow time"),
+    (0.7, -0.1, "t_tm = -0.1 is not a flow time"),
+    ("0.7", 0.4, "t_pm = '0.7' is not a flow time"),
+])
+def test_a_boundary_off_the_axis_is_named_as_given(t_pm, t_tm, says):
+    for make in (AdmissionWindows.e4p, AdmissionWindows.opposite):
+        with pytest.raises(ValueError, match=re.escape(says + ": a boundary lies in [0, 1]")):
+            make(t_pm=t_pm, t_tm=t_tm)
