@@ -666,13 +666,18 @@ JOB_COLUMNS = ["id", "project", "kind", "status", "progress", "message", "attemp
 
 
 def _job_record(j: dict, title: str) -> None:
-    """A job's fields, then its result's, one line each (the boundary or run it made, its figures): a
-    part too long for a line (a diagnosis's curve, a run's time histograms) says it is in --json."""
-    result = j.get("result") or {}
+    """A job's fields, then the params it ran with and its result's, one line each (the boundary or run
+    it made, its figures): a part too long for a line (a diagnosis's curve, a run's time histograms) says
+    it is in --json. Without its params, what a job had been asked to do (steps, admission, seed) was in
+    --json alone."""
     shown = {}
-    for k, v in (result.items() if isinstance(result, dict) else [("value", result)]):  # a plugin's own
-        text = cell(v, k)
-        shown[f"result.{k}"] = text if len(text) <= 120 else f"({len(v)} entries: e4p job {j['id']} --json)"
+    for part in ("params", "result"):
+        got = j.get(part) or {}
+        for k, v in (got.items() if isinstance(got, dict) else [("value", got)]):  # a plugin's own
+            if part == "params" and v in (None, {}, []):
+                continue  # a default left to the run (source_weights: by dataset size), no boundaries used
+            text = cell(v, k)
+            shown[f"{part}.{k}"] = text if len(text) <= 120 else f"({len(v)} entries: e4p job {j['id']} --json)"
     record({**j, **shown}, JOB_COLUMNS + ["error"] + list(shown), title)
 
 

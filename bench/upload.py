@@ -4,7 +4,7 @@ For each size: write a valid LeRobot-layout Parquet file, time `cp` of it to the
 data folder's disk (and cp + fsync, since the server fsyncs), then time an
 upload through the real server (streamed to disk, hashed, fsynced, validated by
 a full streaming read beside the hash, renamed into the blob store) and read the server's peak
-RSS. Prints the ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
+RSS (its idle RSS read after it has queued a train job, as a server in use has). Prints the ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
 (goal < 300 MB whatever the size), and, as the ceiling of that ratio, cp_time
 over the time the same client takes to POST the file to a bare uvicorn app that
 drops it (`discard_app.py`).
@@ -148,6 +148,14 @@ def run(size_mib: int, work: Path, clients: list[str], discard_url: str) -> list
         svc.start_server(workers=0)
         with svc.client() as c:
             c.post("/projects", json={"name": "bench", "action_horizon": 50})
+            # the server as a deployed one is, having queued a training run: checking a train job's params
+            # loaded torch into the API until session 27, 412 MB where a fresh server holds 176
+            write_frames(work / "seed.parquet", 1)
+            r = c.post("/projects/bench/datasets", params={"source": "pt", "name": "seed"},
+                       content=(work / "seed.parquet").read_bytes())
+            assert r.status_code == 201, r.text
+            r = c.post("/projects/bench/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 10}})
+            assert r.status_code == 202, r.text
         rss_before = peak_rss_mb(server_pid(svc))
         cp_plain, cp_sync = time_cp(data, svc.data_dir)
         headers = {"Authorization": f"Bearer {ADMIN}", "Content-Type": "application/octet-stream",

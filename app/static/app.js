@@ -106,8 +106,11 @@ const warnings = (lines) => (lines || []).map((w) => `<div class="warning">⚠ $
 
 function boundaryCard(kind, b, jobs) {
   $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
+  // curves posted from elsewhere have no job, and an interval only where it was sent: say where they came from
+  const ci = b && b.ci_low != null && b.ci_high != null ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · ` : "";
+  const from = b && (b.job_id != null ? `job ${esc(b.job_id)}` : esc((b.settings && b.settings.source) || "posted curves"));
   $(kind + "-meta").innerHTML = b
-    ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · job ${esc(b.job_id ?? "external")}` + (b.stale ? ' · <span class="stale">stale</span>' : "")
+    ? ci + from + (b.stale ? ' · <span class="stale">stale</span>' : "")
       + (b.stale_reason ? `<div class="stale">${esc(b.stale_reason)}</div>` : "")
       + warnings(b.warnings)
     : missingBoundary(kind.slice(2), jobs);

@@ -873,6 +873,10 @@ def test_station_cli(live, tmp_path):
     assert r.returncode == 1 and "no job with id 999" in r.stderr
     r = _cli(svc, "job", str(job["id"]))  # the table shows what the run made, as --json does
     assert r.returncode == 0 and re.search(rf"result\.run_id +{run_id}\b", r.stdout), r.stdout
+    # and what it was asked to do, as it ran: the params with their defaults filled in
+    assert re.search(r"params\.admission +native\b", r.stdout) and re.search(r"params\.steps +20\b", r.stdout)
+    assert re.search(r"params\.datasets +pt=\[1\]\s", r.stdout), r.stdout
+    assert "params.source_weights" not in r.stdout and "params.boundary_ids" not in r.stdout  # none, {}
 
 
 def test_e4p_upload_sends_several_paths_in_turn_and_again_makes_no_copies(live, tmp_path):

@@ -183,13 +183,15 @@ def test_queued_jobs_with_no_worker_a_boundarys_warnings_and_a_datasets_notes_sa
         [note] = short["stats"]["notes"]  # 5-frame episodes, chunks of 4: 3 of each 5 chunks padded
         assert note.startswith("60% of this dataset's action chunks run past their episode's end")
         # reliance curves measured elsewhere that never cross: t_tm = 0, with the reason
-        t_tm = c.post_reliance_curves("atx", [0, 0.5, 1], [0.1, 0.1, 0.1], [1, 1, 1])["t_tm"]
+        t_tm = c.post_reliance_curves("atx", [0, 0.5, 1], [0.1, 0.1, 0.1], [1, 1, 1], source="pi05 probe")["t_tm"]
         [warning] = t_tm["warnings"]
         _login(page, service.url, ADMIN)
         page.wait_for_selector("#jobs >> text=sleep", timeout=15000)
         assert page.text_content("#workers") == ("no worker is running: the queued jobs wait until one starts "
                                                  "(e4p worker)")
         assert page.text_content("#t_tm-meta .warning") == f"⚠ {warning}"
+        # where it came from, with no interval it was not sent (it read "[–, –] · job external")
+        assert page.text_content("#t_tm-meta") == f"pi05 probe⚠ {warning}"
         assert page.text_content("#datasets .warning") == f"⚠ {note}"
         r = subprocess.run([sys.executable, "-m", "app.cli", "boundaries", "atx"], capture_output=True, text=True,
                            cwd=ROOT, env={**os.environ, "E4P_URL": service.url, "E4P_API_KEY": ADMIN})
