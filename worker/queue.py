@@ -39,7 +39,14 @@ def failed_message(error: str) -> str:
     failed). The message is what every list shows (the dashboard's jobs, `e4p jobs`); it kept the
     job's last progress ("claimed", "step 40/2000") or said only "failed", and the reason was in
     `error`, which no list shows."""
-    return error.strip().splitlines()[0][:300] if error.strip() else "no reason given"
+    if not error.strip():
+        return "no reason given"
+    first = error.strip().splitlines()[0]
+    # cut at a word, and marked as cut: "… (E4P_DATA_DIR pointing at it; sharing the" read as the whole reason
+    return first if len(first) <= MESSAGE_CHARS else first[:MESSAGE_CHARS - 1].rsplit(" ", 1)[0] + "…"
+
+
+MESSAGE_CHARS = 300  # of a failed job's reason in its message; the whole of it is in `error`
 
 
 @dataclass

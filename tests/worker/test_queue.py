@@ -701,3 +701,14 @@ def test_each_attempt_of_a_job_is_logged_with_its_outcome_and_why(service):
         # the first attempt went back to the queue: it said "failed", as the last one did
         assert [(e["attempt"], e["outcome"], e["error"]) for e in logged] == [
             (1, "retried", "RuntimeError: flaky on attempt 1"), (2, "failed", "RuntimeError: flaky on attempt 2")]
+
+
+def test_a_long_reason_is_cut_at_a_word_in_the_message_and_says_so():
+    from worker.queue import MESSAGE_CHARS, failed_message
+
+    reason = "dataset 1's file is not in this worker's data folder " + "and more words " * 40
+    message = failed_message(reason + "\nTraceback (most recent call last): ...")
+    assert message.endswith("…") and len(message) <= MESSAGE_CHARS and reason.startswith(message[:-1])
+    assert message[-2] != " " and reason[len(message) - 1] == " "  # cut between words
+    assert failed_message("RuntimeError: boom\nTraceback ...") == "RuntimeError: boom"
+    assert failed_message("  \n") == "no reason given"
