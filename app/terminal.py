@@ -72,7 +72,8 @@ def cell(v, column: str = "") -> str:
         return f"{v:.0%}"
     if column == "tasks" and isinstance(v, list):  # a dataset's: the numbers, named in `datasets show`
         return ",".join(str(t["task_index"]) for t in v)
-    if column in ("windows", "pi", "loss_weights", "t_ranges", "datasets", "boundary_ids", "source_weights") \
+    if column in ("windows", "pi", "loss_weights", "t_ranges", "datasets", "dataset_ids", "boundary_ids",
+                  "source_weights") \
             and isinstance(v, dict) and all(isinstance(x, (int, float, list)) for x in v.values()):
         # source=value with no space inside one: a narrow column wraps between sources, where the JSON
         # broke "[0.0," from "1.0]" over lines

@@ -13,6 +13,11 @@ def test_cells_read_as_a_person_reads_them():
     assert cell({"tm": [1.886e-05, 0.27321]}, "t_ranges") == "tm=[1.886e-05,0.2732]"
     assert cell({"pt": 1.0, "pm": 0.25}, "loss_weights") == "pt=1 pm=0.25"
     assert cell({"pt": 1.0, "pm": 0.25}, "params") == '{"pt": 1.0, "pm": 0.25}'
+    # the datasets a run or diagnosis read, the boundaries it used, as `e4p job` lists its params and result
+    assert cell({"pt": [1, 4], "pm": [2]}, "dataset_ids") == cell({"pt": [1, 4], "pm": [2]}, "datasets") == \
+        "pt=[1,4] pm=[2]"
+    assert cell({"t_pm": 2, "t_tm": 1}, "boundary_ids") == "t_pm=2 t_tm=1"
+    assert cell({"pm": "t_pm = 1: admits pm nowhere"}, "datasets") == '{"pm": "t_pm = 1: admits pm nowhere"}'
     tasks = [{"task_index": 0, "task": "insert the peg", "episodes": 2}, {"task_index": 3, "task": None, "episodes": 1}]
     assert cell(tasks, "tasks") == "0,3" and cell([], "tasks") == ""  # the names are `datasets show`'s
     # a worker's kinds and a project's context keys as their options take them, not JSON; none as JSON's []
