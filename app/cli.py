@@ -920,11 +920,20 @@ def _ids(text: str, option: str, example: str = "3,4") -> list[int]:
 @runs_cli.command("list")
 def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: UrlOpt = None, key: KeyOpt = None,
               as_json: JsonOpt = False) -> None:
-    """Training runs (and t_tm probes), newest first: windows, status, step."""
+    """Training runs (and t_tm probes), newest first: windows, status, step; in a project, with their
+    validation loss and latest evaluations (as `runs compare` gives them), to find the one to compare."""
     project = _one_project(project, project_opt)
+    columns = ["id", "project", "purpose", "status", "admission", "windows", "step"]
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
-    _print(rows, as_json, lambda r: table(r, ["id", "project", "purpose", "status", "admission", "windows", "step"],
+        if project and rows and not as_json:
+            figures = {r["run_id"]: r for r in _run(lambda: c.compare(project, [x["id"] for x in rows]))["runs"]}
+            # a probe's purpose beside its admission, the project as the title: room on 80 columns for the figures
+            rows = [{**r, "admission": r["admission"] + (" (probe)" if r["purpose"] == "probe" else ""),
+                     "final_val_loss": figures[r["id"]]["final_val_loss"], "action_mse": figures[r["id"]]["action_mse"],
+                     "success": _success(figures[r["id"]]["evaluations"].get("simulator"))} for r in rows]
+            columns = ["id", "status", "admission", "windows", "step", "final_val_loss", "action_mse", "success"]
+    _print(rows, as_json, lambda r: table(r, columns, project or "runs",
                                           empty=f"no runs in {project} yet: e4p train {project}" if project
                                           else "no runs yet"))
 

@@ -25,15 +25,21 @@ def table(rows: list[dict], columns: list[str], title: str | None = None, empty:
     widths = [max([len(HEADERS.get(c, c))] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
     excess = sum(widths) + 2 * (len(columns) - 1) - console.width  # a blank rule and a space between
     # What gives way when the row is too wide: first a time, between its date and its hour, then a
-    # name, folding (to 8 at least), then a run's windows and π, one source a line; every other column
+    # name, folding (to 8 at least), then a run's windows and π, one source a line, then its admission and
+    # figures' headers, a word a line; every other column
     # is wanted whole, and rich narrows the widest of what is left (a job's message). Set here as
     # maximum widths: rich narrows the widest column first, whatever it is (a success count and its
     # interval, beside windows it had left wider than their sources), and a minimum width then pushed
     # the row past the terminal's edge.
-    def longest_word(i):
-        return max([len(HEADERS.get(columns[i], columns[i]))] + [len(w) for row in cells for w in row[i].split()])
+    def longest_word(i):  # of its cells and of its header (a two-word header takes two lines)
+        return max(len(w) for text in [HEADERS.get(columns[i], columns[i])] + [row[i] for row in cells]
+                   for w in text.split() or [""])
     for give, least in ((lambda c: c.endswith("_at"), lambda i: 10), (lambda c: c == "name", lambda i: 8),
-                        (lambda c: c in ("windows", "pi"), longest_word)):
+                        (lambda c: c in ("windows", "pi"), longest_word),
+                        # then a probe's "native (probe)" and the figures' two-word headers, a word a line
+                        (lambda c: c in ("admission", "final_val_loss", "action_mse"), longest_word),
+                        # and last a success count, its interval on a line of its own
+                        (lambda c: c == "success", lambda i: max(len(r[i].split(", ")[0]) + 1 for r in cells))):
         for i, c in enumerate(columns):
             if excess > 0 and give(c) and widths[i] > least(i):
                 cut = min(excess, widths[i] - least(i))

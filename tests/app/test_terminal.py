@@ -85,6 +85,29 @@ def test_runs_compared_on_80_columns_fold_their_windows_by_source_and_keep_each_
     assert _success(None) is None
 
 
+def test_runs_listed_with_their_figures_on_80_columns_keep_each_windows_source_whole(capsys, monkeypatch):
+    # e4p runs list PROJECT, with a probe, a validation loss, an action MSE and a success: rich narrowed the
+    # windows to "pm=[0.8533," above "1]" to make room for the figures
+    from app.cli import _success
+
+    monkeypatch.setenv("COLUMNS", "80")
+    ev = {"successes": 0, "episodes": 200, "ci_low": 0.0, "ci_high": 0.018845}
+    w = {"pt": [0.0, 1.0], "pm": [0.8532855269723024, 1.0], "tm": [0.0, 0.13050646538839533]}
+    rows = [{"id": 2, "status": "succeeded", "admission": "e4p", "windows": w, "step": 3000, "final_val_loss": 1.0047,
+             "action_mse": None, "success": _success(ev)},
+            {"id": 3, "status": "succeeded", "admission": "native", "windows": {s: [0.0, 1.0] for s in w}, "step": 300,
+             "final_val_loss": 1.0695, "action_mse": 0.034989, "success": None},
+            {"id": 1, "status": "succeeded", "admission": "native (probe)", "windows": {"pt": [0.0, 1.0]},
+             "step": 2000, "final_val_loss": 0.1997, "action_mse": None, "success": None}]
+    table(rows, ["id", "status", "admission", "windows", "step", "final_val_loss", "action_mse", "success"], "cell")
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert max(len(line) for line in lines) <= 80, out
+    words = [w for line in lines for w in line.split()]
+    assert {"pm=[0.8533,1]", "tm=[0,0.1305]", "succeeded", "1.005", "0.03499", "(probe)"} <= set(words), out
+    assert any(line.rstrip().endswith("0/200 [0.000,") for line in lines), out  # the interval folds at its comma
+
+
 def test_a_table_of_no_rows_prints_what_it_was_given_to_say_instead(capsys):
     table([], ["id", "source"], "atx: datasets", empty="no datasets in atx yet: e4p upload atx FILE --source pt")
     assert capsys.readouterr().out == "no datasets in atx yet: e4p upload atx FILE --source pt\n"

@@ -830,6 +830,9 @@ def test_station_cli(live, tmp_path):
     assert json.loads(r.stdout)["runs"][0]["admission"] == "native"
     r = _cli(svc, "runs", "list", "p")  # the project as every station command takes it, or as --project
     assert r.returncode == 0 and "pt=[0,1]" in r.stdout
+    # with each run's validation loss, as runs compare gives it: which run to compare was a run id away
+    val = c.compare("p", [run_id])["runs"][0]["final_val_loss"]
+    assert "val loss" in r.stdout and re.search(rf"\n{run_id} .* {val:.4g}\s", r.stdout), r.stdout
     assert _cli(svc, "runs", "list", "--project", "p").stdout == r.stdout
     r = _cli(svc, "runs", "list", "p", "--project", "q")
     assert r.returncode == 2 and "two projects given ('p' and --project 'q')" in r.stderr
