@@ -21,6 +21,7 @@ from worker.registry import ParamError, get_kind
 
 from .boundaries import READ_FROM, current, pending_diagnosis
 from .models import Dataset, Job, Project
+from .workers import live_kinds, untaken
 
 
 def same_diagnosis(a: dict, b: dict) -> bool:
@@ -28,7 +29,7 @@ def same_diagnosis(a: dict, b: dict) -> bool:
     return {k: v for k, v in a.items() if k != "auto"} == {k: v for k, v in b.items() if k != "auto"}
 
 
-def _enqueue(session, project: Project, kind: str) -> None:
+def _enqueue(session, project: Project, kind: str, live: list[list[str]] | None) -> None:
     try:
         params = get_kind(kind).validate(session, project, {"auto": True})
     except ParamError:
@@ -40,10 +41,13 @@ def _enqueue(session, project: Project, kind: str) -> None:
                                                        Job.status == "queued"))
     if any(same_diagnosis(w, params) for w in waiting):
         return
-    session.add(Job(project_id=project.id, kind=kind, params=params, message="queued by auto_diagnose"))
+    # `live`: the kinds the live workers take, where the caller read them; a diagnosis none takes says so
+    why = untaken(live or [], kind)
+    session.add(Job(project_id=project.id, kind=kind, params=params,
+                    message="queued by auto_diagnose" + (f": {why}" if why else "")))
 
 
-def on_dataset_created(session, project: Project, ds: Dataset) -> None:
+def on_dataset_created(session, project: Project, ds: Dataset, live: list[list[str]] | None = None) -> None:
     bounds = current(session, project)
     read_by = [kind for kind, sources in READ_FROM.items() if ds.source in sources]
     for kind in read_by:
@@ -52,12 +56,21 @@ def on_dataset_created(session, project: Project, ds: Dataset) -> None:
     if not project.auto_diagnose:
         return
     if "t_pm" in read_by:
-        _enqueue(session, project, "diagnose_pm")
+        _enqueue(session, project, "diagnose_pm", live)
     if "t_tm" in read_by or (bounds["t_tm"] is None and pending_diagnosis(session, project, "t_tm") is None):
-        _enqueue(session, project, "diagnose_tm")  # a tm upload: t_tm is what admits it
+        _enqueue(session, project, "diagnose_tm", live)  # a tm upload: t_tm is what admits it
 
 
-def on_sigma_changed(session, project: Project) -> None:
+def on_upload(db, lease_seconds: float):
+    """`on_dataset_created` as ingest calls it, in the upload's transaction, told which job kinds the
+    live workers take: a diagnosis none of them takes says so, where it said "queued by auto_diagnose"
+    for good (GPU hosts started with --kinds train,evaluate, and no worker left to diagnose)."""
+    def on_created(session, project: Project, ds: Dataset) -> None:
+        on_dataset_created(session, project, ds, live_kinds(session, db, lease_seconds))
+    return on_created
+
+
+def on_sigma_changed(session, project: Project, live: list[list[str]] | None = None) -> None:
     """The project's σ changed (already set on `project`): t_pm read with another σ is stale, and
     is diagnosed again with auto_diagnose. A queued auto-diagnosis takes the new σ."""
     b = current(session, project)["t_pm"]
@@ -68,13 +81,13 @@ def on_sigma_changed(session, project: Project) -> None:
         if job.params.get("auto"):
             job.params = {**job.params, "sigma": project.sigma}
     if project.auto_diagnose and b is not None and b.stale:
-        _enqueue(session, project, "diagnose_pm")
+        _enqueue(session, project, "diagnose_pm", live)
 
 
-def on_dataset_deleted(session, project: Project, dataset_id: int) -> None:
+def on_dataset_deleted(session, project: Project, dataset_id: int, live: list[list[str]] | None = None) -> None:
     """Call after the dataset's row is deleted, in the same transaction."""
     for kind, b in current(session, project).items():
         if b is not None and any(dataset_id in ids for ids in (b.dataset_ids or {}).values()):
             b.stale = True
             if project.auto_diagnose:
-                _enqueue(session, project, "diagnose_pm" if kind == "t_pm" else "diagnose_tm")
+                _enqueue(session, project, "diagnose_pm" if kind == "t_pm" else "diagnose_tm", live)

@@ -26,6 +26,22 @@ def alive_since(db, lease_seconds: float):
     return Worker.seen_at >= _cutoff(db, lease_seconds)
 
 
+def live_kinds(session, db, lease_seconds: float) -> list[list[str]]:
+    """The job kinds each live worker process takes."""
+    return [kinds or [] for kinds in session.scalars(select(Worker.kinds).where(alive_since(db, lease_seconds)))]
+
+
+def untaken(live: list[list[str]], kind: str) -> str | None:
+    """Why a job of `kind` queued now waits for good: workers are alive, but none takes its kind (workers
+    started with --kinds, a plugin in the API's E4P_PLUGINS only, or workers of an older e4p). None where
+    one takes it, or where none is alive (the dashboard, /healthz and the CLI say that)."""
+    if not live or any(kind in kinds for kinds in live):
+        return None
+    return (f"none of the {len(live)} live worker processes takes {kind!r} jobs (they take "
+            f"{', '.join(sorted({k for ks in live for k in ks}))}): start one that does (e4p worker --kinds {kind}, "
+            "or without --kinds), or, for a plugin's kind, give them the server's E4P_PLUGINS")
+
+
 def count_alive(conn, db, lease_seconds: float) -> int:
     """Alive workers; `conn` is a Connection or a Session of `db`."""
     return conn.execute(_COUNT_ALIVE, {"since": _cutoff(db, lease_seconds)}).scalar_one()

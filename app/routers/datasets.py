@@ -12,7 +12,7 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from starlette.requests import ClientDisconnect
 
-from ..autodiag import on_dataset_created, on_dataset_deleted
+from ..autodiag import on_dataset_deleted, on_upload
 from ..deps import CurrentKey, RowId, DbDep, ReadSession, SettingsDep, get_project, require
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..ingest import DatasetError, DigestMismatch, dataset_out, ingest, release_blob
@@ -20,6 +20,7 @@ from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project
 from ..responses import JSONResponse
 from ..storage import BlobStore, BodyTooLarge
+from ..workers import live_kinds
 from .common import (TASK_INDEX, check_identity, check_name, check_source, dataset_error, expected_sha256, media_type,
                      whole_number)
 
@@ -108,7 +109,7 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
     stripped = media_type(content_type) == FORM_DATA and await run_in_threadpool(_no_newline, got.path)
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, source, name, got.path, got.digest, got.size,
-                                      key.key_id, expected_sha256=want, on_created=on_dataset_created,
+                                      key.key_id, expected_sha256=want, on_created=on_upload(db, settings.lease_seconds),
                                       task_index=task_index)
     except DigestMismatch as e:
         raise HTTPException(400, e.message) from None
@@ -167,5 +168,5 @@ def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: Sett
         sha = ds.sha256
         s.delete(ds)
         s.flush()
-        on_dataset_deleted(s, s.get(Project, ds.project_id), dataset_id)
+        on_dataset_deleted(s, s.get(Project, ds.project_id), dataset_id, live_kinds(s, db, settings.lease_seconds))
     release_blob(db, settings, sha)

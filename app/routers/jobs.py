@@ -18,7 +18,7 @@ from ..idempotency import IdempotencyKey, fingerprint, remember, replay
 from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
 from ..responses import JSONResponse
 from ..schemas import JobCreate, JobOut
-from ..workers import alive_since
+from ..workers import alive_since, live_kinds, untaken
 
 router = APIRouter(tags=["jobs"])
 
@@ -90,14 +90,9 @@ def create_job(project: str, body: JobCreate, key: CurrentKey, db: DbDep, settin
         else:
             job = enqueue(s, proj, body.kind, params, priority=body.priority,
                           max_attempts=body.max_attempts or settings.max_attempts)
-            # a kind the API knows but no live worker claims (workers started with --kinds, a plugin in the
-            # API's E4P_PLUGINS only, or workers of an older e4p) waits for good, and said only "queued"
-            live = s.scalars(select(Worker.kinds).where(alive_since(db, settings.lease_seconds))).all()
-            if live and not any(body.kind in (kinds or []) for kinds in live):
-                job.message = (f"queued: none of the {len(live)} live worker processes takes {body.kind!r} jobs "
-                               f"(they take {', '.join(sorted({k for ks in live for k in ks or []}))}): start one "
-                               f"that does (e4p worker --kinds {body.kind}, or without --kinds), or, for a plugin's "
-                               "kind, give them the server's E4P_PLUGINS")
+            # a kind the API knows but no live worker claims waits for good, and said only "queued"
+            if why := untaken(live_kinds(s, db, settings.lease_seconds), body.kind):
+                job.message = f"queued: {why}"
             out, status = job_out(job, project), 202
     remember(db, key.key_id, idempotency_key, route, status, out, request=asked)
     return JSONResponse(out, status_code=status)

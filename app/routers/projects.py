@@ -18,6 +18,7 @@ from ..models import ApiKey, Dataset, Job, Project, Run, Upload
 from ..responses import JSONResponse
 from ..schemas import ProjectCreate, ProjectOut, ProjectUpdate
 from ..storage import run_folder, upload_part
+from ..workers import live_kinds
 
 router = APIRouter(prefix="/projects", tags=["projects"])
 
@@ -63,7 +64,7 @@ LAYOUT = ("action_key", "context_keys", "action_horizon")
 
 
 @router.patch("/{project}", response_model=ProjectOut)
-def update_project(project: str, body: ProjectUpdate, key: CurrentKey, db: DbDep):
+def update_project(project: str, body: ProjectUpdate, key: CurrentKey, db: DbDep, settings: SettingsDep):
     """Change a project's settings (admin). σ and the flow-time grid apply to the diagnoses to come
     (a new σ marks t_pm stale, and re-diagnoses it with auto_diagnose); the action and context
     columns and the horizon only while the project has no dataset, which was validated with them."""
@@ -85,7 +86,7 @@ def update_project(project: str, body: ProjectUpdate, key: CurrentKey, db: DbDep
         for k, v in changes.items():
             setattr(proj, k, v)
         if sigma_changed:
-            on_sigma_changed(s, proj)
+            on_sigma_changed(s, proj, live_kinds(s, db, settings.lease_seconds))
         s.flush()
         out = ProjectOut.model_validate(proj).model_dump(mode="json")
     return JSONResponse(out)  # as dumped: through response_model again its times would gain "+00:00"

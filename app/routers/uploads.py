@@ -26,7 +26,7 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import delete, select
 from starlette.requests import ClientDisconnect
 
-from ..autodiag import on_dataset_created
+from ..autodiag import on_upload
 from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
@@ -359,7 +359,7 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
         try:
             # its SHA-256 computed beside the validating read (Hashing), not before it
             res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, Hashing(temp),
-                                          up.length, key_id, on_created=on_dataset_created, label=up.filename,
+                                          up.length, key_id, on_created=on_upload(db, settings.lease_seconds), label=up.filename,
                                           task_index=up.task_index)
         except DatasetError as e:
             with db.write() as s:

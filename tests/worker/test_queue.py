@@ -449,6 +449,14 @@ def test_a_worker_started_with_kinds_takes_only_those(service, tmp_path):
             described = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": ds["id"]}})
             assert wait_job(c, described.json()["id"], timeout=60)["status"] == "succeeded"
             assert c.get(f"/jobs/{train.json()['id']}").json()["status"] == "queued"  # queued after it, not taken
+            # the diagnoses an upload queues say so too: they said "queued by auto_diagnose", for good
+            assert c.post("/projects", json={"name": "auto", "action_horizon": 5}).status_code == 201
+            assert c.post("/projects/auto/datasets", params={"source": "pt"}, content=body).status_code == 201
+            queued = {j["kind"]: j["message"] for j in c.get("/jobs", params={"project": "auto"}).json()}
+            assert queued == {"diagnose_tm": "queued by auto_diagnose: none of the 1 live worker processes takes "
+                                             "'diagnose_tm' jobs (they take describe): start one that does (e4p "
+                                             "worker --kinds diagnose_tm, or without --kinds), or, for a plugin's "
+                                             "kind, give them the server's E4P_PLUGINS"}, queued  # no pm: no t_pm
     finally:
         w.stop(10)
 
