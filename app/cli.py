@@ -858,6 +858,9 @@ def _say_diagnoses_under_way(c, project: str) -> None:
     if pending:
         print("e4p: on their way: " + ", ".join(f"{j['kind']} job {j['id']} ({j['status']})" for j in pending)
               + f"; e4p jobs {project} --watch follows them", file=sys.stderr)
+    for j in pending:  # what a queued one's message says beyond that it is queued: no live worker takes it
+        if j["status"] == "queued" and j["message"] not in ("queued", "queued by auto_diagnose"):
+            print(f"e4p: {j['kind']} job {j['id']} is {j['message']}", file=sys.stderr)
 
 
 @cli.command()

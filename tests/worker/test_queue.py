@@ -15,7 +15,7 @@ import pytest
 
 from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
 
-from ..helpers import ROOT, Proc, Service, make_frames, postgres_service, running, wait_job, wait_until
+from ..helpers import ADMIN, ROOT, Proc, Service, make_frames, postgres_service, running, wait_job, wait_until
 
 
 def _project(c, name="p"):
@@ -457,6 +457,12 @@ def test_a_worker_started_with_kinds_takes_only_those(service, tmp_path):
                                              "'diagnose_tm' jobs (they take describe): start one that does (e4p "
                                              "worker --kinds diagnose_tm, or without --kinds), or, for a plugin's "
                                              "kind, give them the server's E4P_PLUGINS"}, queued  # no pm: no t_pm
+            more = write_parquet(make_frames(seed=1), tmp_path / "b.parquet")
+            r = subprocess.run([sys.executable, "-m", "app.cli", "upload", "auto", str(more), "--source", "pt"],
+                               env={**service.env, "E4P_URL": service.url, "E4P_API_KEY": ADMIN}, cwd=ROOT,
+                               capture_output=True, text=True, timeout=60)
+            (tm,) = c.get("/jobs", params={"project": "auto"}).json()  # the upload's, which covers this one
+            assert r.returncode == 0 and f"e4p: diagnose_tm job {tm['id']} is {tm['message']}\n" in r.stderr, r.stderr
     finally:
         w.stop(10)
 
