@@ -25,9 +25,9 @@ def table(rows: list[dict], columns: list[str], title: str | None = None, empty:
     widths = [max([len(HEADERS.get(c, c))] + [len(row[i]) for row in cells]) for i, c in enumerate(columns)]
     excess = sum(widths) + 2 * (len(columns) - 1) - console.width  # a blank rule and a space between
     # What gives way when the row is too wide: first a time, between its date and its hour, then a
-    # name, folding (to 8 at least), then a run's windows and π, one source a line, then its admission and
-    # figures' headers, a word a line; every other column
-    # is wanted whole, and rich narrows the widest of what is left (a job's message). Set here as
+    # name, folding (to 8 at least), then a run's windows and π, one source a line, then its admission
+    # and its figures' headers, a word a line, and a success's interval; every other column is wanted
+    # whole, and rich narrows the widest of what is left (a job's message). Set here as
     # maximum widths: rich narrows the widest column first, whatever it is (a success count and its
     # interval, beside windows it had left wider than their sources), and a minimum width then pushed
     # the row past the terminal's edge.

@@ -4,7 +4,8 @@ For each size: write a valid LeRobot-layout Parquet file, time `cp` of it to the
 data folder's disk (and cp + fsync, since the server fsyncs), then time an
 upload through the real server (streamed to disk, hashed, fsynced, validated by
 a full streaming read beside the hash, renamed into the blob store) and read the server's peak
-RSS (its idle RSS read after it has queued a train job, as a server in use has). Prints the ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
+RSS (its idle RSS read after it has queued a train job, as a server in use has). Prints the
+ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
 (goal < 300 MB whatever the size), and, as the ceiling of that ratio, cp_time
 over the time the same client takes to POST the file to a bare uvicorn app that
 drops it (`discard_app.py`).

@@ -109,8 +109,8 @@ async def upload_dataset(project: str, request: Request, key: CurrentKey, db: Db
     stripped = media_type(content_type) == FORM_DATA and await run_in_threadpool(_no_newline, got.path)
     try:
         res = await run_in_threadpool(ingest, db, settings, proj, source, name, got.path, got.digest, got.size,
-                                      key.key_id, expected_sha256=want, on_created=on_upload(db, settings.lease_seconds),
-                                      task_index=task_index)
+                                      key.key_id, expected_sha256=want,
+                                      on_created=on_upload(db, settings.lease_seconds), task_index=task_index)
     except DigestMismatch as e:
         raise HTTPException(400, e.message) from None
     except DatasetError as e:

@@ -359,8 +359,8 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
         try:
             # its SHA-256 computed beside the validating read (Hashing), not before it
             res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, Hashing(temp),
-                                          up.length, key_id, on_created=on_upload(db, settings.lease_seconds), label=up.filename,
-                                          task_index=up.task_index)
+                                          up.length, key_id, on_created=on_upload(db, settings.lease_seconds),
+                                          label=up.filename, task_index=up.task_index)
         except DatasetError as e:
             with db.write() as s:
                 if (row := s.get(Upload, up.id)) is not None:  # gone with its project, if that was deleted

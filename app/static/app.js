@@ -108,7 +108,8 @@ function boundaryCard(kind, b, jobs) {
   $(kind + "-value").textContent = b ? b.value.toFixed(3) : "–";
   // curves posted from elsewhere have no job, and an interval only where it was sent: say where they came from
   const ci = b && b.ci_low != null && b.ci_high != null ? `[${fmt(b.ci_low)}, ${fmt(b.ci_high)}] · ` : "";
-  const from = b && (b.job_id != null ? `job ${esc(b.job_id)}` : esc((b.settings && b.settings.source) || "posted curves"));
+  const from = b && (b.job_id != null ? `job ${esc(b.job_id)}`
+    : esc((b.settings && b.settings.source) || "posted curves"));
   $(kind + "-meta").innerHTML = b
     ? ci + from + (b.stale ? ' · <span class="stale">stale</span>' : "")
       + (b.stale_reason ? `<div class="stale">${esc(b.stale_reason)}</div>` : "")
