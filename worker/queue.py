@@ -167,12 +167,13 @@ class Queue:
                 end_runs(s, [job_id], status)
             return mine
 
-    def retry(self, job_id: int, worker_id: str, error: str) -> bool:
-        """Put a failed attempt back in the queue (or fail it when attempts are used up)."""
+    def retry(self, job_id: int, worker_id: str, error: str) -> str | None:
+        """Put a failed attempt back in the queue (or fail it when attempts are used up). Returns the
+        job's status then, "queued" or "failed"; None where the job is not this worker's."""
         with self.db.write() as s:
             job = s.get(Job, job_id)
             if job is None or job.worker_id != worker_id or job.status != "running":
-                return False
+                return None
             job.error = error[:10000]
             if job.attempts >= job.max_attempts:
                 job.status, job.finished_at = "failed", self.db.now()
@@ -181,7 +182,7 @@ class Queue:
             else:
                 job.status, job.worker_id, job.lease_expires_at = "queued", None, None
                 job.message = f"attempt {job.attempts} failed; queued again"
-            return True
+            return job.status
 
     def abandon(self, worker_id: str, why: str) -> int:
         """Expire the leases a dead worker process held, so its jobs are claimed

@@ -96,8 +96,9 @@ def execute(queue: Queue, claimed, worker_id: str, settings: Settings, shutdown:
         hb.done.set()
         hb.join()
         error = f"{type(e).__name__}: {e}"
-        _settle(queue.retry, claimed.id, worker_id, f"{error}\n{traceback.format_exc(limit=8)}")
-        outcome = "retried" if claimed.attempts < claimed.max_attempts else "failed"
+        # the queue decides whether the attempt goes back (attempts left) or the job fails: say which it did
+        settled = _settle(queue.retry, claimed.id, worker_id, f"{error}\n{traceback.format_exc(limit=8)}")
+        outcome = "retried" if settled == "queued" else "failed"
     finally:
         hb.done.set()
     # how long it ran and, where it failed, why: what an operator reading the logs asks first
