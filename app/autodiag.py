@@ -15,6 +15,9 @@ because the job before it started after the upload, ends at once).
 
 from __future__ import annotations
 
+from functools import partial
+from typing import Callable
+
 from sqlalchemy import select
 
 from worker.registry import ParamError, get_kind
@@ -24,12 +27,17 @@ from .models import Dataset, Job, Project
 from .workers import live_kinds, untaken
 
 
+# what the callers pass for the job kinds the live workers take (app.workers.live_kinds, bound to their
+# session): read only where a diagnosis is queued, not on every upload
+Live = Callable[[], list[list[str]]]
+
+
 def same_diagnosis(a: dict, b: dict) -> bool:
     """Whether two diagnoses' params read the same (asked for by name or by auto_diagnose alike)."""
     return {k: v for k, v in a.items() if k != "auto"} == {k: v for k, v in b.items() if k != "auto"}
 
 
-def _enqueue(session, project: Project, kind: str, live: list[list[str]] | None) -> None:
+def _enqueue(session, project: Project, kind: str, live: Live | None) -> None:
     try:
         params = get_kind(kind).validate(session, project, {"auto": True})
     except ParamError:
@@ -41,13 +49,13 @@ def _enqueue(session, project: Project, kind: str, live: list[list[str]] | None)
                                                        Job.status == "queued"))
     if any(same_diagnosis(w, params) for w in waiting):
         return
-    # `live`: the kinds the live workers take, where the caller read them; a diagnosis none takes says so
-    why = untaken(live or [], kind)
+    # `live`: reads the kinds the live workers take, only for a job that is queued; one none takes says so
+    why = untaken(live(), kind) if live is not None else None
     session.add(Job(project_id=project.id, kind=kind, params=params,
                     message="queued by auto_diagnose" + (f": {why}" if why else "")))
 
 
-def on_dataset_created(session, project: Project, ds: Dataset, live: list[list[str]] | None = None) -> None:
+def on_dataset_created(session, project: Project, ds: Dataset, live: Live | None = None) -> None:
     bounds = current(session, project)
     read_by = [kind for kind, sources in READ_FROM.items() if ds.source in sources]
     for kind in read_by:
@@ -66,11 +74,11 @@ def on_upload(db, lease_seconds: float):
     live workers take: a diagnosis none of them takes says so, where it said "queued by auto_diagnose"
     for good (GPU hosts started with --kinds train,evaluate, and no worker left to diagnose)."""
     def on_created(session, project: Project, ds: Dataset) -> None:
-        on_dataset_created(session, project, ds, live_kinds(session, db, lease_seconds))
+        on_dataset_created(session, project, ds, partial(live_kinds, session, db, lease_seconds))
     return on_created
 
 
-def on_sigma_changed(session, project: Project, live: list[list[str]] | None = None) -> None:
+def on_sigma_changed(session, project: Project, live: Live | None = None) -> None:
     """The project's σ changed (already set on `project`): t_pm read with another σ is stale, and
     is diagnosed again with auto_diagnose. A queued auto-diagnosis takes the new σ."""
     b = current(session, project)["t_pm"]
@@ -84,7 +92,7 @@ def on_sigma_changed(session, project: Project, live: list[list[str]] | None = N
         _enqueue(session, project, "diagnose_pm", live)
 
 
-def on_dataset_deleted(session, project: Project, dataset_id: int, live: list[list[str]] | None = None) -> None:
+def on_dataset_deleted(session, project: Project, dataset_id: int, live: Live | None = None) -> None:
     """Call after the dataset's row is deleted, in the same transaction."""
     for kind, b in current(session, project).items():
         if b is not None and any(dataset_id in ids for ids in (b.dataset_ids or {}).values()):

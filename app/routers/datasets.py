@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from functools import partial
 from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Query, Request
@@ -168,5 +169,6 @@ def delete_dataset(dataset_id: RowId, key: CurrentKey, db: DbDep, settings: Sett
         sha = ds.sha256
         s.delete(ds)
         s.flush()
-        on_dataset_deleted(s, s.get(Project, ds.project_id), dataset_id, live_kinds(s, db, settings.lease_seconds))
+        on_dataset_deleted(s, s.get(Project, ds.project_id), dataset_id,
+                           partial(live_kinds, s, db, settings.lease_seconds))
     release_blob(db, settings, sha)

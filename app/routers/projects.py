@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from functools import partial
 
 from fastapi import APIRouter, HTTPException, Request
 from sqlalchemy import func, select
@@ -86,7 +87,7 @@ def update_project(project: str, body: ProjectUpdate, key: CurrentKey, db: DbDep
         for k, v in changes.items():
             setattr(proj, k, v)
         if sigma_changed:
-            on_sigma_changed(s, proj, live_kinds(s, db, settings.lease_seconds))
+            on_sigma_changed(s, proj, partial(live_kinds, s, db, settings.lease_seconds))
         s.flush()
         out = ProjectOut.model_validate(proj).model_dump(mode="json")
     return JSONResponse(out)  # as dumped: through response_model again its times would gain "+00:00"
