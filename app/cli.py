@@ -930,11 +930,11 @@ def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: U
     with _client(url, key) as c:
         rows = _run(lambda: c.runs(project))
         if project and rows and not as_json:
-            figures = {r["run_id"]: r for r in _run(lambda: c.compare(project, [x["id"] for x in rows]))["runs"]}
+            compared = _run(lambda: c.compare(project, [x["id"] for x in rows]))["runs"]  # in the order asked
             # a probe's purpose beside its admission, the project as the title: room on 80 columns for the figures
             rows = [{**r, "admission": r["admission"] + (" (probe)" if r["purpose"] == "probe" else ""),
-                     "final_val_loss": figures[r["id"]]["final_val_loss"], "action_mse": figures[r["id"]]["action_mse"],
-                     "success": _success(figures[r["id"]]["evaluations"].get("simulator"))} for r in rows]
+                     "final_val_loss": f["final_val_loss"], "action_mse": f["action_mse"],
+                     "success": _success(f["evaluations"].get("simulator"))} for r, f in zip(rows, compared)]
             columns = ["id", "status", "admission", "windows", "step", "final_val_loss", "action_mse", "success"]
     _print(rows, as_json, lambda r: table(r, columns, project or "runs",
                                           empty=f"no runs in {project} yet: e4p train {project}" if project
