@@ -113,3 +113,10 @@ def short(v):
     if isinstance(v, list):
         return [short(x) for x in v]
     return v
+
+
+def success(ev: dict | None) -> str | None:
+    """A closed-loop evaluation as `successes/episodes [95% interval]`."""
+    if not ev:
+        return None
+    return f"{ev['successes']}/{ev['episodes']} [{ev['ci_low']:.3f}, {ev['ci_high']:.3f}]"

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.cli import _StopOnSignal
+from app.cli.service import _StopOnSignal
 from app.db import upgrade
 from app.settings import Settings
 

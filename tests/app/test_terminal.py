@@ -67,13 +67,13 @@ def test_a_row_wider_than_the_terminal_breaks_its_time_then_folds_its_name_and_l
 def test_runs_compared_on_80_columns_fold_their_windows_by_source_and_keep_each_success_whole(capsys, monkeypatch):
     # rich narrowed the widest columns alike: "1/200 [0.001," above "0.028]", beside windows wider than
     # any one source's, and JSON windows broke "[0.0," from "1.0]"
-    from app.cli import _success
+    from app.terminal import success
 
     monkeypatch.setenv("COLUMNS", "80")
     ev = {"successes": 1, "episodes": 200, "ci_low": 0.0008831687156009814, "ci_high": 0.02777370439789293}
     rows = [{"run_id": i, "admission": a, "windows": {"pt": [0.0, 1.0], "pm": [pm, 1.0], "tm": [0.0, tm]},
              "pi": {"pt": 0.5604619565217391, "pm": 0.21263586956521738, "tm": 0.2269021739130435},
-             "success": _success(ev)} for i, a, pm, tm in ((2, "native", 0.0, 1.0), (3, "e4p", 0.8576729382100265,
+             "success": success(ev)} for i, a, pm, tm in ((2, "native", 0.0, 1.0), (3, "e4p", 0.8576729382100265,
                                                                                   0.27325378448040916))]
     table(rows, ["run_id", "admission", "windows", "pi", "final_val_loss", "success"], "demo: runs compared")
     out = capsys.readouterr().out
@@ -82,19 +82,19 @@ def test_runs_compared_on_80_columns_fold_their_windows_by_source_and_keep_each_
     assert sum("1/200 [0.001, 0.028]" in line for line in lines) == 2, out
     words = [w for line in lines for w in line.split()]
     assert {"pm=[0.8577,1]", "tm=[0,0.2733]", "pt=0.5605"} <= set(words), out  # each source's whole
-    assert _success(None) is None
+    assert success(None) is None
 
 
 def test_runs_listed_with_their_figures_on_80_columns_keep_each_windows_source_whole(capsys, monkeypatch):
     # e4p runs list PROJECT, with a probe, a validation loss, an action MSE and a success: rich narrowed the
     # windows to "pm=[0.8533," above "1]" to make room for the figures
-    from app.cli import _success
+    from app.terminal import success
 
     monkeypatch.setenv("COLUMNS", "80")
     ev = {"successes": 0, "episodes": 200, "ci_low": 0.0, "ci_high": 0.018845}
     w = {"pt": [0.0, 1.0], "pm": [0.8532855269723024, 1.0], "tm": [0.0, 0.13050646538839533]}
     rows = [{"id": 2, "status": "succeeded", "admission": "e4p", "windows": w, "step": 3000, "final_val_loss": 1.0047,
-             "action_mse": None, "success": _success(ev)},
+             "action_mse": None, "success": success(ev)},
             {"id": 3, "status": "succeeded", "admission": "native", "windows": {s: [0.0, 1.0] for s in w}, "step": 300,
              "final_val_loss": 1.0695, "action_mse": 0.034989, "success": None},
             {"id": 1, "status": "succeeded", "admission": "native (probe)", "windows": {"pt": [0.0, 1.0]},
