@@ -74,15 +74,15 @@ def projects_list(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = Fal
     with connect(url, key) as c:
         rows = call(c.projects)
     emit(rows, as_json, lambda r: table(r, PROJECT_COLUMNS, "projects", empty="no projects this key may see: an "
-                                          "admin key makes one with e4p projects create NAME"))
+                                        "admin key makes one with e4p projects create NAME"))
 
 
 @projects_cli.command("delete")
 def projects_delete(name: str, yes: YesOpt = False, url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Delete a project with its datasets, jobs, boundaries and runs (admin key); cancel its jobs first."""
     delete_asking(url, key, yes, lambda c: {**c.project(name), "datasets": len(c.datasets(name))},
-            lambda p: f"delete project {name!r} with its {p['datasets']} dataset(s), jobs, boundaries and runs?",
-            lambda c: c.delete_project(name), f"project {name!r}")
+                  lambda p: f"delete project {name!r} with its {p['datasets']} dataset(s), jobs, boundaries and runs?",
+                  lambda c: c.delete_project(name), f"project {name!r}")
 
 
 def _notes(dataset: dict) -> None:
@@ -126,9 +126,9 @@ def datasets_delete(dataset_id: int, yes: YesOpt = False, url: UrlOpt = None, ke
     """Delete a dataset (admin key); the boundaries computed from it turn stale (and are diagnosed again
     where the project auto-diagnoses)."""
     delete_asking(url, key, yes, lambda c: c.dataset(dataset_id),
-            lambda d: f"delete {d['source']} dataset {dataset_id} ({d['name']!r}, {d['n_episodes']} episodes) "
-                      f"of project {d['project']!r}?",
-            lambda c: c.delete_dataset(dataset_id), f"dataset {dataset_id}")
+                  lambda d: f"delete {d['source']} dataset {dataset_id} ({d['name']!r}, {d['n_episodes']} episodes) "
+                            f"of project {d['project']!r}?",
+                  lambda c: c.delete_dataset(dataset_id), f"dataset {dataset_id}")
 
 
 @cli.command()

@@ -76,7 +76,7 @@ def workers(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) ->
     with connect(url, key) as c:
         rows = call(c.workers)
     emit(rows, as_json, lambda r: table(r, ["id", "host", "pid", "alive", "kinds", "job_id", "started_at",
-                                              "seen_at"], "workers"))
+                                            "seen_at"], "workers"))
     if not as_json and not any(w["alive"] for w in rows):
         _say_no_worker("queued jobs")
 

@@ -22,18 +22,21 @@ def runs_list(project: ProjectArg = None, project_opt: ProjectOpt = None, url: U
     validation loss and latest evaluations (as `runs compare` gives them), to find the one to compare."""
     project = one_project(project, project_opt)
     columns = ["id", "project", "purpose", "status", "admission", "windows", "step"]
+    warnings = []
     with connect(url, key) as c:
         rows = call(lambda: c.runs(project))
         if project and rows and not as_json:
-            compared = call(lambda: c.compare(project, [x["id"] for x in rows]))["runs"]  # in the order asked
+            both = call(lambda: c.compare(project, [x["id"] for x in rows]))
+            compared, warnings = both["runs"], both.get("warnings", [])  # the runs in the order asked
             # a probe's purpose beside its admission, the project as the title: room on 80 columns for the figures
             rows = [{**r, "admission": r["admission"] + (" (probe)" if r["purpose"] == "probe" else ""),
                      "final_val_loss": f["final_val_loss"], "action_mse": f["action_mse"],
                      "success": success(f["evaluations"].get("simulator"))} for r, f in zip(rows, compared)]
             columns = ["id", "status", "admission", "windows", "step", "final_val_loss", "action_mse", "success"]
     emit(rows, as_json, lambda r: table(r, columns, project or "runs",
-                                          empty=f"no runs in {project} yet: e4p train {project}" if project
-                                          else "no runs yet"))
+                                        empty=f"no runs in {project} yet: e4p train {project}" if project
+                                        else "no runs yet"))
+    _warn(warnings)  # figures side by side that do not compare, as `runs compare` says of them
 
 
 @runs_cli.command("checkpoint")
@@ -52,9 +55,9 @@ def runs_checkpoint(run_id: int, out: Annotated[Optional[str], typer.Option(
 def runs_delete(run_id: int, yes: YesOpt = False, url: UrlOpt = None, key: KeyOpt = None) -> None:
     """Delete a run, its loss curve, evaluations and checkpoint (admin key); refused while a job uses it."""
     delete_asking(url, key, yes, lambda c: c.run(run_id),
-            lambda r: f"delete {r['admission']} {r['purpose']} run {run_id} ({r['status']}, step {r['step']}) "
-                      f"of project {r['project']!r}, with its checkpoint?",
-            lambda c: c.delete_run(run_id), f"run {run_id}")
+                  lambda r: f"delete {r['admission']} {r['purpose']} run {run_id} ({r['status']}, step {r['step']}) "
+                            f"of project {r['project']!r}, with its checkpoint?",
+                  lambda c: c.delete_run(run_id), f"run {run_id}")
 
 
 @runs_cli.command("compare")
@@ -67,10 +70,14 @@ def runs_compare(project: str, run_ids: list[int], url: UrlOpt = None, key: KeyO
     # that 200 episodes cannot resolve, which the interval shows
     rows = [{**r, "success": success(r["evaluations"].get("simulator"))} for r in compared["runs"]]
     emit(compared, as_json, lambda _: table(rows, ["run_id", "admission", "windows", "pi", "final_val_loss",
-                                                     "action_mse", "success"], f"{project}: runs compared"))
+                                                   "action_mse", "success"], f"{project}: runs compared"))
     if not as_json:
-        for w in compared.get("warnings", []):
-            print(f"e4p: warning: {w}", file=sys.stderr)
+        _warn(compared.get("warnings", []))
+
+
+def _warn(warnings: list[str]) -> None:
+    for w in warnings:
+        print(f"e4p: warning: {w}", file=sys.stderr)
 
 
 @cli.command("admission")

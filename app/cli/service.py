@@ -352,7 +352,7 @@ def keys_list(as_json: JsonOpt = False) -> None:
                  "revoked": k.revoked_at is not None} for k in s.scalars(select(ApiKey).order_by(ApiKey.id))]
     # a table, as every other listing prints one (these were JSON lines)
     emit(rows, as_json, lambda r: table([_key_row(k) for k in r], ["id", "name", "prefix", "scopes", "projects",
-                                                                     "revoked"], "API keys"))
+                                                                   "revoked"], "API keys"))
 
 
 def _key_row(k: dict) -> dict:

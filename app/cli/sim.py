@@ -82,6 +82,6 @@ def demo(project: str = "demo", steps: Annotated[int, typer.Option(help="trainin
              "success": success(r["evaluations"]["simulator"])} for r in res["compare"]["runs"]]
     res["dashboard"] = f"{base}/#project={project}"
     emit(res, as_json, lambda _: (table(rows, list(rows[0]), f"{project}: pt+pm+tm, native vs ε4P "
-                                                               f"({eval_episodes} episodes each)"),
-                                    print(res["verdict"]),
-                                    print(f"done in {res['elapsed_s']:.0f} s; dashboard: {res['dashboard']}")))
+                                                             f"({eval_episodes} episodes each)"),
+                                  print(res["verdict"]),
+                                  print(f"done in {res['elapsed_s']:.0f} s; dashboard: {res['dashboard']}")))

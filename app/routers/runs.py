@@ -128,7 +128,7 @@ def compare_runs(project: str, key: CurrentKey, session: ReadSession,
         raise HTTPException(422, "ids must be comma-separated integers, e.g. ids=3,4,7") from None
     if not run_ids or len(run_ids) > 100 or any(not 0 < i < 2**63 for i in run_ids):
         raise HTTPException(422, "ids must name 1 to 100 runs")
-    rows = []
+    rows, scopes = [], {}
     for i in run_ids:
         r = session.get(Run, i)
         if r is None or r.project_id != proj.id:
@@ -145,9 +145,11 @@ def compare_runs(project: str, key: CurrentKey, session: ReadSession,
                      "action_mse": offline.get("action_mse"), "first_action_l2": offline.get("first_action_l2"),
                      "success_rate": sim.get("success_rate"), "evaluation": latest,
                      "evaluations": by_kind})
+        if offline:
+            scopes[i] = _offline_scope(r, offline)
     return {"project": project,
             "columns": ["run_id", "admission", "windows", "pi", "final_val_loss", "action_mse", "success_rate"],
-            "runs": rows, "warnings": _scored_apart(rows)}
+            "runs": rows, "warnings": _scored_apart(rows) + _errors_apart(scopes)}
 
 
 def _scored_apart(rows: list[dict]) -> list[str]:
@@ -161,3 +163,39 @@ def _scored_apart(rows: list[dict]) -> list[str]:
     said = ", ".join(f"run {i} on {task!r} ({conditions} conditions)" for i, (task, conditions) in scored.items())
     return [f"the success rates were scored on different simulator tasks or conditions ({said}): they do not "
             "compare; evaluate the runs on one (e4p evaluate PROJECT RUN --simulator TASK)"]
+
+
+def _offline_scope(run: Run, offline: dict) -> dict:
+    """The pt episodes a run's newest offline evaluation scored, as `_errors_apart` tells them apart:
+    held-out episodes are the ones its split drew (its pt datasets, val_fraction and seed), named
+    datasets are every episode of them, and those it trained on are its own."""
+    ids = sorted(offline.get("dataset_ids") or [])
+    if offline.get("held_out"):
+        vf, seed = run.config.get("val_fraction"), run.config.get("seed")
+        return {"episodes": ("held out", tuple(ids), vf, seed), "steps": offline.get("steps"), "trained_on": [],
+                "said": f"the episodes it held out of pt datasets {ids} (val_fraction {vf}, seed {seed})"}
+    # from the run's own datasets, not the result's `trained_on`, which evaluations before it lack
+    trained_on = sorted(set(ids) & set(run.dataset_ids.get("pt") or []))
+    return {"episodes": ("named", tuple(ids)), "steps": offline.get("steps"), "trained_on": trained_on,
+            "said": f"pt datasets {ids}"}
+
+
+def _errors_apart(scopes: dict[int, dict]) -> list[str]:
+    """What makes the runs' action errors no comparison: each run's is its newest offline evaluation,
+    and one scored on its held-out episodes stood beside one scored on other datasets, or on the
+    episodes it trained on, as if it had done better."""
+    out = []
+    if len({s["episodes"] for s in scopes.values()}) > 1:
+        said = ", ".join(f"run {i} on {s['said']}" for i, s in scopes.items())
+        out.append(f"the action errors were scored on different pt episodes ({said}): they do not compare; "
+                   "evaluate the runs on the same pt datasets (e4p evaluate PROJECT RUN --datasets IDS)")
+    steps = {i: s["steps"] for i, s in scopes.items() if s["steps"] is not None}
+    if len(set(steps.values())) > 1:
+        said = ", ".join(f"run {i} with {n}" for i, n in steps.items())
+        out.append(f"the action errors were sampled with different Euler steps ({said}): they do not compare; "
+                   "evaluate the runs with the same -p steps=N")
+    for i, s in scopes.items():
+        if s["trained_on"]:
+            out.append(f"run {i}'s action error was scored on pt datasets it trained on ({s['trained_on']}): it "
+                       "measures the fit to its own episodes, not the precision on new ones")
+    return out

@@ -170,6 +170,8 @@ async function refresh() {
     ["step", (r) => r.step], ["val loss", (r) => fmt(r.final_val_loss, 4)], ["action MSE", (r) => fmt(r.action_mse, 4)],
     ["success", (r) => success(r.evaluations.simulator)]], compare.runs,
     `no runs yet: <code>e4p train ${esc(name)}</code> queues one`);
+  // figures in one column that do not compare (scored on other episodes or tasks), as `e4p runs compare` says
+  $("runs-warnings").innerHTML = warnings(compare.warnings);
   // the run chosen, while it is still listed (a deleted run's curve would be a 404 on every refresh)
   const runId = runs.some((r) => r.id === state.runId) ? state.runId : runs[0] && runs[0].id;
   let data = [];

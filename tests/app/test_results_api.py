@@ -348,6 +348,51 @@ def test_compare_says_when_the_success_rates_come_from_different_simulator_tasks
     assert compare(ids[2])["warnings"] == []
 
 
+def test_compare_says_when_the_action_errors_were_scored_on_different_episodes_or_the_training_ones(api, project):
+    """One run's action error on its held-out pt episodes, another's on a pt dataset it never saw, a
+    third's on the dataset it trained on: side by side in `runs compare` and the dashboard, the third
+    read as the most precise. The comparison says which do not compare, and why."""
+    from app.db import get_database
+    from app.models import Project, Run
+
+    pt = project["pt"]
+
+    def offline(ids, held_out=False, steps=10):
+        return {"kind": "offline", "action_mse": 0.01, "dataset_ids": ids, "held_out": held_out, "steps": steps}
+
+    ids = []
+    with get_database(api.app_settings.db_url).write() as s:
+        pid = s.query(Project).filter_by(name="p").one().id
+        for evaluation, seed in (({"3": offline([pt], held_out=True)}, 0), ({"4": offline([pt], held_out=True)}, 0),
+                                 ({"5": offline([pt], held_out=True)}, 1), ({"6": offline([77])}, 0),
+                                 ({"7": offline([pt])}, 0), ({"8": offline([77], steps=20)}, 0),
+                                 ({"9": {k: v for k, v in offline([pt]).items() if k != "steps"}}, 0)):
+            run = Run(project_id=pid, admission="native", windows={"pt": [0, 1]}, dataset_ids={"pt": [pt]},
+                      config={"val_fraction": 0.1, "seed": seed}, evaluation=evaluation)
+            s.add(run)
+            s.flush()
+            ids.append(run.id)
+    compare = lambda *runs: api.get("/projects/p/runs/compare", params={"ids": ",".join(map(str, runs))}).json()  # noqa: E731
+    # the same split (datasets, val_fraction, seed): the same held-out episodes
+    assert compare(ids[0], ids[1])["warnings"] == []
+    (said,) = compare(ids[0], ids[2])["warnings"]  # another seed drew other episodes
+    assert said.startswith("the action errors were scored on different pt episodes (run "
+                           f"{ids[0]} on the episodes it held out of pt datasets [{pt}] (val_fraction 0.1, seed 0), "
+                           f"run {ids[2]} on the episodes it held out of pt datasets [{pt}] (val_fraction 0.1, "
+                           "seed 1)): they do not compare"), said
+    (said,) = compare(ids[0], ids[3])["warnings"]
+    assert f"run {ids[3]} on pt datasets [77]" in said
+    apart, fit = compare(ids[0], ids[4])["warnings"]
+    assert fit == (f"run {ids[4]}'s action error was scored on pt datasets it trained on ([{pt}]): it measures "
+                   "the fit to its own episodes, not the precision on new ones")
+    (said,) = compare(ids[3], ids[5])["warnings"]  # the same episodes, sampled with 10 and 20 Euler steps
+    assert said.startswith(f"the action errors were sampled with different Euler steps (run {ids[3]} with 10, "
+                           f"run {ids[5]} with 20)"), said
+    # an evaluation from before its result named its Euler steps or what the run trained on: read off the run
+    (fit,) = compare(ids[6])["warnings"]
+    assert fit.startswith(f"run {ids[6]}'s action error was scored on pt datasets it trained on"), fit
+
+
 def test_compare_keeps_each_kind_of_evaluation(api, project):
     """A run scored offline and in the simulator shows both figures, each its newest (by job id)."""
     from app.db import get_database

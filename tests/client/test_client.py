@@ -860,6 +860,10 @@ def test_station_cli(live, tmp_path):
     assert (ev["params"]["n_chunks"], ev["params"]["seed"]) == (64, 3)  # -p: evaluate's other params
     assert ev["status"] == "succeeded" and ev["result"]["dataset_ids"] == [pt_id] and ev["result"]["action_mse"] > 0
     assert c.run(run_id)["evaluation"][str(ev["id"])]["action_mse"] == ev["result"]["action_mse"]
+    # the dataset the run trained on: its fit, said beside the figure it read as a precision on new data
+    assert ev["result"]["trained_on"] == [pt_id] and "which it trained on" in ev["message"], ev
+    r = _cli(svc, "runs", "list", "p")
+    assert f"e4p: warning: run {run_id}'s action error was scored on pt datasets it trained on" in r.stderr, r.stderr
     for args, says in ((["--episodes", "5"], "--episodes needs --simulator"),
                        (["--datasets", "a,b"], "comma-separated whole numbers"),
                        (["--simulator", "insert", "--datasets", "1"], "not both")):

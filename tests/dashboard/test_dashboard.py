@@ -251,13 +251,16 @@ def test_runs_datasets_and_a_stale_boundary_read_as_the_cli_gives_them(service, 
         c.upload(write_parquet(gaussian_frames(12, 30, 2, 1.0, 2), tmp_path / "pm.parquet"), "mm", "pm")
     ev = {"kind": "simulator", "task": "insert", "conditions": "full", "episodes": 200, "successes": 1,
           "success_rate": 0.005, "ci_low": 0.000884, "ci_high": 0.02779}
+    # and an action error on the pt dataset the run trained on, which the comparison warns of
+    offline = {"kind": "offline", "action_mse": 0.0123, "dataset_ids": [pt["id"]], "held_out": False, "steps": 10}
     with get_database(f"sqlite:///{service.data_dir / 'e4p.sqlite3'}").write() as s:
         pid = s.query(Project).filter_by(name="mm").one().id
         # and a stale boundary says what changed since, and what reads it again
         s.add(Boundary(project_id=pid, kind="t_pm", value=0.857673, ci_low=0.8, ci_high=0.9, settings={}, stale=True,
                        dataset_ids={"pt": [pt["id"]], "pm": [999]}))
         s.add(Run(project_id=pid, admission="e4p", windows={"pt": [0, 1], "pm": [0.857673, 1]},
-                  pi={"pt": 0.5, "pm": 0.5}, dataset_ids={"pt": [pt["id"]]}, config={}, evaluation={"3": ev}))
+                  pi={"pt": 0.5, "pm": 0.5}, dataset_ids={"pt": [pt["id"]]}, config={},
+                  evaluation={"3": ev, "4": offline}))
     _login(page, service.url, ADMIN)
     page.click("#projects >> text=mm")
     page.wait_for_selector("#runs td >> text=e4p", timeout=15000)
@@ -268,6 +271,9 @@ def test_runs_datasets_and_a_stale_boundary_read_as_the_cli_gives_them(service, 
     cells = rows("runs")
     run = dict(zip(cells[0], cells[1]))
     assert run["success"] == "1/200 [0.001, 0.028]", cells
+    assert run["action MSE"] == "0.0123", cells
+    assert page.text_content("#runs-warnings").startswith(
+        f"⚠ run {run['run']}'s action error was scored on pt datasets it trained on ([{pt['id']}])")
     # windows and π as the CLI's tables give them, not as JSON
     assert (run["windows"], run["π"]) == ("pt=[0,1] pm=[0.858,1]", "pt=0.5 pm=0.5"), cells
     # the datasets in the order the method names the sources, pt first (alphabetical put pm there)

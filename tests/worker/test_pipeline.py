@@ -101,7 +101,12 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         everything = wait_job(c, c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {
             "run_id": run["id"], "dataset_ids": [1]}}).json()["id"])
         assert everything["result"]["held_out"] is False and everything["result"]["n_episodes"] == 100
-        assert everything["message"].endswith(" on pt datasets [1] (100 episodes)"), everything["message"]
+        # dataset 1 is the one the run trained on (90 of its episodes): said, where it read as a score on new data
+        assert everything["result"]["trained_on"] == [1] and everything["result"]["steps"] == 10
+        assert everything["message"].endswith(" on pt datasets [1] (100 episodes, which it trained on)"), \
+            everything["message"]
+        (said,) = c.get("/projects/p/runs/compare", params={"ids": str(run["id"])}).json()["warnings"]
+        assert said.startswith(f"run {run['id']}'s action error was scored on pt datasets it trained on ([1])"), said
 
         # the queued diagnose_tm trained a pt-only probe policy and found t_tm
         t_tm = wait_until(lambda: c.get("/projects/p/boundaries").json()["t_tm"], 300, "t_tm")

@@ -27,11 +27,15 @@ def _offline(ctx, policy: FlowPolicy, p: dict, run: Run) -> dict:
     ctx.progress(0.4, f"sampling {min(p['n_chunks'], len(chunks))} chunks with {p['steps']} Euler steps")
     figures = action_error(policy, chunks, steps=p["steps"], seed=p["seed"], n=p["n_chunks"])
     n_episodes = int(len(set(chunks.episode.tolist())))
+    trained_on = p.get("trained_on") or []
     # the run and the episodes in the message every job list shows: two evaluate jobs' "action MSE" read alike
-    on = f"{n_episodes} held-out pt episodes" if held_out else f"pt datasets {p['dataset_ids']} ({n_episodes} episodes)"
+    seen = ("" if not trained_on else ", which it trained on" if trained_on == p["dataset_ids"]
+            else f"; it trained on {trained_on}")
+    on = (f"{n_episodes} held-out pt episodes" if held_out else
+          f"pt datasets {p['dataset_ids']} ({n_episodes} episodes{seen})")
     ctx.progress(1.0, f"run {run.id}: action MSE {figures['action_mse']:.4f} on {on}")
-    return {**figures, "dataset_ids": p["dataset_ids"], "held_out": held_out, "n_episodes": n_episodes,
-            "kind": "offline"}
+    return {**figures, "dataset_ids": p["dataset_ids"], "held_out": held_out, "trained_on": trained_on,
+            "n_episodes": n_episodes, "steps": p["steps"], "kind": "offline"}
 
 
 def _simulated(ctx, policy: FlowPolicy, sim: dict, run: Run) -> dict:
