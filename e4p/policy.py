@@ -140,11 +140,44 @@ def export_velocity(policy: FlowPolicy, path: str | Path, batch: int = 4) -> Pat
 
 
 def load_exported_velocity(path: str | Path) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
-    """A velocity callable from a `torch.export` program with signature (x_t, context, t) -> v."""
-    module = torch.export.load(str(path)).module()
+    """A velocity callable from a `torch.export` program with signature (x_t, context, t) -> v.
+
+    A program exported without a dynamic batch dimension (torch.export's default) takes batches
+    of exactly its example's size: the probe's batches are cut to that size, the last one padded
+    with copies of its final row, and the outputs put back together. Inputs go in the dtypes the
+    program was exported with (a bf16 policy's), and come back as x_t's."""
+    program = torch.export.load(str(path))
+    names = set(program.graph_signature.user_inputs)
+    specs = [n.meta["val"] for n in program.graph.nodes if n.op == "placeholder" and n.name in names]
+    if len(specs) != 3:
+        raise ValueError(f"{path} takes {len(specs)} inputs; a probe velocity takes three: (x_t [B,H,d], "
+                         "context [B,k], t [B])")
+    static = [[d if isinstance(d, int) else None for d in s.shape] for s in specs]  # None: a dynamic dim
+    batch = static[0][0] if static[0] and all(s and s[0] == static[0][0] for s in static) else None
+    module = program.module()
+
+    def check(args):
+        for name, a, want in zip(("x_t", "context", "t"), args, static):
+            if len(a.shape) != len(want) or any(w is not None and w != g for w, g in zip(want[1:], a.shape[1:])):
+                shown = lambda shape: "[" + ", ".join("B" if d is None else str(d) for d in shape) + "]"  # noqa: E731
+                raise ValueError(f"{path} takes {name} of shape {shown([None] + want[1:])}, got "
+                                 f"{list(a.shape)}: probe it with chunks of its horizon, action and context sizes")
 
     def velocity(x, ctx, t):
-        return module(x.float(), ctx.float(), t.float())
+        args = [a.to(s.dtype) for a, s in zip((x, ctx, t), specs)]
+        check(args)
+        if batch is None or len(x) == batch:
+            return module(*args).to(x.dtype)
+        if len(x) == 0:
+            return torch.empty_like(x)
+        out = []
+        for start in range(0, len(x), batch):
+            part = [a[start:start + batch] for a in args]
+            n = len(part[0])
+            if n < batch:  # the last slice, padded to the program's batch with its final row
+                part = [torch.cat([a, a[-1:].expand(batch - n, *a.shape[1:])]) for a in part]
+            out.append(module(*part)[:n])
+        return torch.cat(out).to(x.dtype)
 
     return velocity
 

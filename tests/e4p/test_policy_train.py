@@ -66,6 +66,39 @@ def test_sample_takes_one_context_or_a_batch_and_names_the_width_it_needs():
     assert p.sample(np.zeros((0, 3))).shape == (0, 4, 2)  # an empty batch: none, not a reshape error
 
 
+def test_a_program_exported_with_a_fixed_batch_probes_as_a_dynamic_one(tmp_path):
+    """torch.export's default fixes the batch at the example's size: a lab's π0.5 exported so
+    failed in diagnose_tm with "Guard failed: x.size()[0] == 8". Its batches are cut to that size
+    now, and the inputs cast to the program's dtypes (a bf16 export took float32 as an error)."""
+    torch.manual_seed(0)
+    p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
+
+    class Bf16(torch.nn.Module):  # a policy served in bfloat16: its inputs and output in bf16
+        def __init__(self, policy):
+            super().__init__()
+            self.p = policy
+
+        def forward(self, x, c, t):
+            return self.p.velocity(x.float(), c.float(), t.float()).to(torch.bfloat16)
+
+    fixed = tmp_path / "fixed.pt2"
+    torch.export.save(torch.export.export(Bf16(p).eval(), (torch.zeros(8, 4, 2, dtype=torch.bfloat16),
+                                                           torch.zeros(8, 3, dtype=torch.bfloat16),
+                                                           torch.zeros(8, dtype=torch.bfloat16))), str(fixed))
+    ex, dyn = load_exported_velocity(fixed), load_exported_velocity(export_velocity(p, tmp_path / "dyn.pt2"))
+    for n in (0, 5, 8, 19):  # fewer than the program's batch, as many, and more with a remainder
+        x, c, t = torch.randn(n, 4, 2), torch.randn(n, 3), torch.rand(n)
+        want = Bf16(p)(x.bfloat16(), c.bfloat16(), t.bfloat16()).float()
+        got = ex(x, c, t)
+        assert got.dtype == torch.float32 and got.shape == (n, 4, 2)
+        torch.testing.assert_close(got, want)
+    chunks = task()
+    r = [diagnose_tm(v, chunks, n_chunks=64, n_partner_maps=2, n_flow_times=6, n_bootstrap=20) for v in (ex, dyn)]
+    np.testing.assert_allclose(r[0].d_act, r[1].d_act, rtol=0.05)  # bf16 against float32
+    with pytest.raises(ValueError, match=r"takes x_t of shape \[B, 4, 2\], got \[3, 5, 2\]"):
+        ex(torch.randn(3, 5, 2), torch.randn(3, 3), torch.rand(3))
+
+
 def test_probe_runs_on_every_adapter_alike(tmp_path):
     torch.manual_seed(0)
     p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
