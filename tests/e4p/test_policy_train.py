@@ -99,6 +99,26 @@ def test_a_program_exported_with_a_fixed_batch_probes_as_a_dynamic_one(tmp_path)
         ex(torch.randn(3, 5, 2), torch.randn(3, 3), torch.rand(3))
 
 
+def test_a_policy_whose_context_is_no_vector_is_probed_through_row_numbers():
+    """A VLA's context is images, a prompt and the robot's state, not the [B, k] vector diagnose_tm
+    swaps between episodes. Each chunk's row number as its context, and the callable looking the
+    observation up, give the curves the observation itself gives: to the last digit."""
+    torch.manual_seed(0)
+    p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
+    chunks = task()
+    observations = torch.from_numpy(chunks.context)  # stands for the lab's own records, looked up by row
+    rows = Chunks.from_arrays(chunks.actions, np.arange(len(chunks)), chunks.episode)
+
+    def looked_up(x, row, t):
+        return p.velocity(x, observations[row[:, 0].long()], t)
+
+    kw = dict(n_chunks=64, n_partner_maps=2, n_flow_times=6, n_bootstrap=20)
+    direct, by_row = diagnose_tm(p.velocity, chunks, **kw), diagnose_tm(callable_velocity(looked_up), rows, **kw)
+    np.testing.assert_array_equal(by_row.d_act, direct.d_act)
+    np.testing.assert_array_equal(by_row.d_ctx, direct.d_ctx)
+    assert by_row.t_tm == direct.t_tm
+
+
 def test_probe_runs_on_every_adapter_alike(tmp_path):
     torch.manual_seed(0)
     p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
