@@ -60,11 +60,17 @@ class FlowPolicy(nn.Module):
         self.register_buffer("ctx_scale", torch.tensor(scale, dtype=torch.float32))
 
     def velocity(self, x_t: torch.Tensor, context: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """v̂(x_t, c, t): x_t [B,H,d] normalised, context [B,k] raw, t [B]."""
+        """v̂(x_t, c, t): x_t [B,H,d] normalised, context [B,k] raw, t [B]. Inputs on another device
+        than the policy's go to its device, and the answer comes back on x_t's: diagnose_tm's batches
+        are on the CPU, and a policy trained on a GPU (as train_policy leaves it) refused them."""
+        home, dev = x_t.device, self.ctx_shift.device
+        if home != dev:
+            x_t, context, t = x_t.to(dev), context.to(dev), t.to(dev)
         b = x_t.shape[0]
-        ctx = (context - self.ctx_shift) / self.ctx_scale if self.config.context_dim else torch.zeros(b, 1, device=x_t.device)
+        ctx = (context - self.ctx_shift) / self.ctx_scale if self.config.context_dim else torch.zeros(b, 1, device=dev)
         h = torch.cat([x_t.flatten(1), self.context_encoder(ctx), self.time(t)], dim=-1)  # B = 0 too
-        return self.denoiser(h).reshape(x_t.shape)
+        v = self.denoiser(h).reshape(x_t.shape)
+        return v if home == dev else v.to(home)
 
     forward = velocity
 

@@ -119,6 +119,20 @@ def test_a_policy_whose_context_is_no_vector_is_probed_through_row_numbers():
     assert by_row.t_tm == direct.t_tm
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_policy_trained_on_a_gpu_is_probed_from_the_cpu_chunks_diagnose_tm_reads(tmp_path):
+    # train_policy leaves its policy on the GPU, and diagnose_tm's batches are on the CPU (device=None):
+    # the README's library tour, and every diagnose_tm job of a GPU worker, stopped at "Expected all
+    # tensors to be on the same device"
+    res = train_policy({"pt": task()}, AdmissionWindows.native(["pt"]), config=small_config(steps=50))
+    assert next(res.policy.parameters()).device.type == "cuda"
+    kw = dict(n_chunks=64, n_partner_maps=2, n_flow_times=6, n_bootstrap=20)
+    on_gpu = diagnose_tm(res.policy.velocity, task(), **kw)
+    on_cpu = diagnose_tm(FlowPolicy.load(res.policy.save(tmp_path / "p.safetensors")).velocity, task(), **kw)
+    np.testing.assert_allclose(on_gpu.d_act, on_cpu.d_act, rtol=1e-4)
+    np.testing.assert_allclose(on_gpu.d_ctx, on_cpu.d_ctx, rtol=1e-4)
+
+
 def test_probe_runs_on_every_adapter_alike(tmp_path):
     torch.manual_seed(0)
     p = FlowPolicy(PolicyConfig(horizon=4, action_dim=2, context_dim=3, hidden=32, depth=2)).eval()
