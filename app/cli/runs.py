@@ -81,9 +81,10 @@ def _warn(warnings: list[str]) -> None:
 
 
 @cli.command("admission")
-def admission_cmd(project: str, format: Annotated[str, typer.Option("--format", help="json, lerobot or openpi")] = "json",
+def admission_cmd(project: str,
+                  format: Annotated[str, typer.Option("--format", help="json, lerobot, openpi or openpi-jax")] = "json",
                   url: UrlOpt = None, key: KeyOpt = None) -> None:
-    """The windows to train with, or a snippet for a LeRobot or openpi training config."""
+    """The windows to train with, or a snippet for a LeRobot or openpi (PyTorch or JAX) training config."""
     with connect(url, key) as c:
         out = call(lambda: c.admission(project, format))
     print(json.dumps(out, indent=2) if format == "json" else out)

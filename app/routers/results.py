@@ -137,6 +137,29 @@ sampler = TimeSampler(AdmissionWindows({windows}), {sources}, law="beta")
 time = sampler.sample(source_index).to(actions.device)  # replaces sample_time()
 losses = model(observation, actions, time=time)
 ''',
+    # openpi's JAX models draw t inside compute_loss, under jit, where e4p's torch sampler cannot
+    # run: the same law (TimeSampler's law="beta"), written in jax.numpy with the windows in it
+    "openpi-jax": '''# openpi (JAX): Pi0.compute_loss draws
+#     time = jax.random.beta(time_rng, 1.5, 1, batch_shape) * 0.999 + 0.001
+# replace that line with the draw below, source_index [B] giving each example's position in
+# SOURCES: the same law truncated to each source's window, as e4p.admission.TimeSampler(law="beta")
+import jax
+import jax.numpy as jnp
+
+SOURCES = {sources}
+WINDOW_LO = jnp.array({lo})
+WINDOW_HI = jnp.array({hi})
+
+
+def admitted_time(rng, source_index):
+    cdf = lambda t: jnp.clip((t - 0.001) / 0.999, 0.0, 1.0) ** 1.5  # of Beta(1.5, 1)·0.999 + 0.001
+    lo, hi = WINDOW_LO[source_index], WINDOW_HI[source_index]
+    u = jax.random.uniform(rng, jnp.shape(source_index), minval=cdf(lo), maxval=cdf(hi))
+    return jnp.clip(0.001 + 0.999 * u ** (1 / 1.5), lo, hi)
+
+
+time = admitted_time(time_rng, source_index)
+''',
 }
 
 
@@ -157,7 +180,7 @@ def _provenance(session, project, source: str, window: list[float], b: Boundary)
 
 @router.get("/admission", responses={200: {"content": {"text/plain": {}}}})
 def admission(project: str, key: CurrentKey, session: ReadSession,
-              format: Annotated[Literal["json", "lerobot", "openpi"], Query()] = "json"):
+              format: Annotated[Literal["json", "lerobot", "openpi", "openpi-jax"], Query()] = "json"):
     """The windows to train with: pt [0,1], pm [t_pm,1], tm [0,t_tm] (null without a boundary)."""
     require(key, "read", project)
     proj = get_project(session, project)
@@ -185,4 +208,6 @@ def admission(project: str, key: CurrentKey, session: ReadSession,
         if b is not None:  # pt's window is [0, 1] by definition
             notes.extend(_provenance(session, proj, source, window, b))
     return PlainTextResponse("".join(n + "\n" for n in notes)
-                             + SNIPPET[format].format(windows=known, sources=list(known)))
+                             + SNIPPET[format].format(windows=known, sources=list(known),
+                                                      lo=[w[0] for w in known.values()],
+                                                      hi=[w[1] for w in known.values()]))

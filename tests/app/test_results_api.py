@@ -235,6 +235,47 @@ def test_external_reliance_curves_give_t_tm_and_windows(api, project):
     assert len(api.get("/projects/p/boundaries/history").json()) == 1
 
 
+def test_the_openpi_jax_snippet_draws_openpis_time_law_truncated_to_each_window(api, project):
+    """openpi's JAX Pi0 draws t in compute_loss, under jit, where TimeSampler (torch) cannot run.
+    The snippet's draw, run as pasted with real jax, follows Beta(1.5, 1)·0.999 + 0.001 truncated
+    to each source's window: its empirical CDF against the exact one, source by source."""
+    jax = pytest.importorskip("jax")
+    import numpy as np
+
+    from app.db import get_database
+    from app.models import Boundary, Project
+
+    body = {"t": [0.0, 0.25, 0.5, 0.75, 1.0], "d_act": [1.0, 0.8, 0.5, 0.2, 0.1], "d_ctx": [0.0, 0.2, 0.6, 0.8, 0.9]}
+    assert api.post("/projects/p/curves", json=body).status_code == 201
+    with get_database(api.app_settings.db_url).write() as s:
+        pid = s.query(Project).filter_by(name="p").one().id
+        s.add(Boundary(project_id=pid, kind="t_pm", value=0.62, ci_low=0.5, ci_high=0.7, settings={},
+                       dataset_ids={"pt": [project["pt"]], "pm": [project["pm"]]}))
+    windows = api.get("/projects/p/admission").json()
+    r = api.get("/projects/p/admission", params={"format": "openpi-jax"})
+    assert r.status_code == 200 and "time = jax.random.beta(time_rng, 1.5, 1, batch_shape)" in r.text
+    n = 20_000
+    index = np.repeat(np.arange(3), n)
+    ns = {"time_rng": jax.random.PRNGKey(0), "source_index": jax.numpy.asarray(index)}
+    exec(r.text, ns)
+    t = np.asarray(ns["time"], np.float64)
+    assert ns["SOURCES"] == ["pt", "pm", "tm"] and t.shape == (3 * n,)
+
+    def cdf(v):  # openpi's law: 0.999·X + 0.001, X ~ Beta(1.5, 1), whose CDF is x^1.5
+        return np.clip((v - 0.001) / 0.999, 0, 1) ** 1.5
+
+    for i, source in enumerate(ns["SOURCES"]):
+        lo, hi = windows[source]
+        x = np.sort(t[index == i])
+        assert lo <= x[0] and x[-1] <= hi, (source, x[0], x[-1])
+        truncated = (cdf(x) - cdf(lo)) / (cdf(hi) - cdf(lo))
+        ks = np.abs(truncated - np.arange(1, n + 1) / n).max()
+        assert ks < 0.015, (source, ks)  # 1.95/√n: the 0.1 % critical value
+    # and under jit, where compute_loss runs
+    jitted = jax.jit(ns["admitted_time"])(jax.random.PRNGKey(0), ns["source_index"])
+    np.testing.assert_allclose(np.asarray(jitted), t, atol=1e-6)
+
+
 def test_one_idempotency_key_sent_with_different_requests_is_refused_not_replayed(api, project):
     """A station that sent one fixed Idempotency-Key with every POST got its first job back for
     each later one, and nothing else was queued: another body under a used key is now a 422 (the
