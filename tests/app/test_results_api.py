@@ -194,7 +194,7 @@ def test_admission_snippets_carry_a_boundarys_warnings_and_the_diagnosis_on_its_
     b = api.post("/projects/p/curves", json=body).json()["t_tm"]
     assert b["value"] == 1.0 and b["warnings"]
     diag = api.post("/projects/p/jobs", json={"kind": "diagnose_pm"}).json()
-    for fmt in ("openpi", "lerobot"):
+    for fmt in ("openpi", "lerobot", "openpi-jax"):
         code = api.get("/projects/p/admission", params={"format": fmt}).text
         assert f"# tm on [0, 1]: t_tm = 1, boundary {b['id']}\n" in code  # external curves: no job, no interval
         assert f"# warning (t_tm): {b['warnings'][0]}\n" in code and "the curves never cross" in code
@@ -341,11 +341,11 @@ def test_admission_snippets_leave_out_a_source_admitted_nowhere_and_still_run(ap
     b = api.post("/projects/p/curves", json=body).json()["t_tm"]
     assert b["value"] == 0.0
     assert api.get("/projects/p/admission").json() == {"pt": [0.0, 1.0], "pm": None, "tm": [0.0, 0.0]}
-    for fmt in ("openpi", "lerobot"):
+    for fmt in ("openpi", "lerobot", "openpi-jax"):
         code = api.get("/projects/p/admission", params={"format": fmt}).text
         assert f"# tm left out: t_tm = 0 (boundary {b['id']}) admits it nowhere" in code
         assert "# pm left out: the project has no t_pm yet (queue diagnose_pm)" in code
-        assert "['pt'], law=" in code
+        assert "['pt'], law=" in code or "SOURCES = ['pt']\n" in code
         drawn = _run_snippet(code, source_index=[0, 0, 0])
         assert drawn and all(len(t) == 3 and all(0 < x <= 1 for x in t) for t in drawn)
 
@@ -458,7 +458,13 @@ def test_compare_keeps_each_kind_of_evaluation(api, project):
 
 def _run_snippet(code: str, source_index: list[int]) -> list[list[float]]:
     """Run an admission snippet as a training step would, with a policy that does what LeRobot's
-    and openpi's do with t: take it as `time=`, or draw it from `self.model.sample_time`."""
+    and openpi's do with t: take it as `time=`, or draw it from `self.model.sample_time` (or, for
+    openpi's JAX models, with the names compute_loss has where it draws t)."""
+    if "import jax" in code:  # openpi's JAX compute_loss: its time_rng, and the batch's source_index
+        jax = pytest.importorskip("jax")
+        ns = {"time_rng": jax.random.PRNGKey(0), "source_index": jax.numpy.asarray(source_index)}
+        exec(code, ns)
+        return [[float(x) for x in ns["time"]]]
     import torch
 
     drawn = []
