@@ -165,9 +165,9 @@ def load_exported_velocity(path: str | Path) -> Callable[[torch.Tensor, torch.Te
     def check(args):
         for name, a, want in zip(("x_t", "context", "t"), args, static):
             if len(a.shape) != len(want) or any(w is not None and w != g for w, g in zip(want[1:], a.shape[1:])):
-                shown = lambda shape: "[" + ", ".join("B" if d is None else str(d) for d in shape) + "]"  # noqa: E731
-                raise ValueError(f"{path} takes {name} of shape {shown([None] + want[1:])}, got "
-                                 f"{list(a.shape)}: probe it with chunks of its horizon, action and context sizes")
+                shape = ", ".join(["B"] + ["B" if d is None else str(d) for d in want[1:]])
+                raise ValueError(f"{path} takes {name} of shape [{shape}], got {list(a.shape)}: probe it with "
+                                 "chunks of its horizon, action and context sizes")
 
     def velocity(x, ctx, t):
         args = [a.to(s.dtype) for a, s in zip((x, ctx, t), specs)]

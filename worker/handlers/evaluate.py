@@ -29,7 +29,7 @@ def _offline(ctx, policy: FlowPolicy, p: dict, run: Run) -> dict:
     n_episodes = int(len(set(chunks.episode.tolist())))
     trained_on = p.get("trained_on") or []
     # the run and the episodes in the message every job list shows: two evaluate jobs' "action MSE" read alike
-    seen = ("" if not trained_on else ", which it trained on" if trained_on == p["dataset_ids"]
+    seen = ("" if not trained_on else ", which it trained on" if set(trained_on) == set(p["dataset_ids"])
             else f"; it trained on {trained_on}")
     on = (f"{n_episodes} held-out pt episodes" if held_out else
           f"pt datasets {p['dataset_ids']} ({n_episodes} episodes{seen})")
