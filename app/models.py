@@ -217,6 +217,11 @@ class Run(Base):
             return f"run {self.id} failed before it had a checkpoint (job {self.job_id}'s error says why)"
         return f"run {self.id} has no checkpoint yet (status {self.status})"
 
+    def trained_on(self, dataset_ids) -> list[int]:
+        """Which of these pt datasets the run trained on: an action error scored on them is its fit
+        to its own episodes (said by `evaluate` and warned of by `runs compare`)."""
+        return sorted(set(dataset_ids) & set((self.dataset_ids or {}).get("pt") or []))
+
 
 class RunMetric(Base):
     __tablename__ = "run_metrics"

@@ -342,7 +342,7 @@ def validate_evaluate(session, project, params: dict) -> dict:
     ids = _held_out_of(session, run) if held_out else _dataset_ids(session, project, "pt", params["dataset_ids"])
     # named pt datasets the run trained on score its fit to its own episodes: said in the result and in
     # `runs compare`, where such an action error stood beside another run's on unseen episodes
-    trained_on = [] if held_out else sorted(set(ids) & set(run.dataset_ids.get("pt") or []))
+    trained_on = [] if held_out else run.trained_on(ids)
     return {"run_id": run.id, "dataset_ids": ids, "held_out": held_out, "trained_on": trained_on, **plain}
 
 

@@ -175,8 +175,7 @@ def _offline_scope(run: Run, offline: dict) -> dict:
         return {"episodes": ("held out", tuple(ids), vf, seed), "steps": offline.get("steps"), "trained_on": [],
                 "said": f"the episodes it held out of pt datasets {ids} (val_fraction {vf}, seed {seed})"}
     # from the run's own datasets, not the result's `trained_on`, which evaluations before it lack
-    trained_on = sorted(set(ids) & set(run.dataset_ids.get("pt") or []))
-    return {"episodes": ("named", tuple(ids)), "steps": offline.get("steps"), "trained_on": trained_on,
+    return {"episodes": ("named", tuple(ids)), "steps": offline.get("steps"), "trained_on": run.trained_on(ids),
             "said": f"pt datasets {ids}"}
 
 
