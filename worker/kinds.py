@@ -337,6 +337,7 @@ def validate_evaluate(session, project, params: dict) -> dict:
               "steps": _int(params, "steps", 10, 1, 1000), "seed": _int(params, "seed", 0, 0, 2**31 - 1)})
     run = _run_with_checkpoint(session, project, params.get("run_id"))
     if sim:
+        _acts_in_simulator(session, run)
         return {"run_id": run.id, **plain}
     held_out = params.get("dataset_ids") is None
     ids = _held_out_of(session, run) if held_out else _dataset_ids(session, project, "pt", params["dataset_ids"])
@@ -344,6 +345,21 @@ def validate_evaluate(session, project, params: dict) -> dict:
     # `runs compare`, where such an action error stood beside another run's on unseen episodes
     trained_on = [] if held_out else run.trained_on(ids)
     return {"run_id": run.id, "dataset_ids": ids, "held_out": held_out, "trained_on": trained_on, **plain}
+
+
+def _acts_in_simulator(session, run) -> None:
+    """Refuse a closed-loop evaluation of a policy that cannot act in the simulator, read off the
+    layout of the datasets it trained on (every dataset of a project shares one), before a worker
+    loads its checkpoint to find out. Its datasets all deleted, the job checks the policy itself."""
+    from app.models import Dataset
+    from e4p.sim import policy_mismatch
+
+    ids = [i for of_source in (run.dataset_ids or {}).values() for i in of_source]
+    ds = session.scalars(select(Dataset).where(Dataset.id.in_(ids)).limit(1)).first() if ids else None
+    stats = ds.stats if ds is not None and ds.stats else {}
+    dims = stats.get("action_dim"), stats.get("context_dim")
+    if None not in dims and (why := policy_mismatch(*dims)):
+        raise ParamError(f"run {run.id}'s policy {why}")
 
 
 def _held_out_of(session, run) -> list[int]:

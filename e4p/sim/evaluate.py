@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..stats import wilson_interval
-from .tasks import FULL, Conditions, Envs, Task
+from .tasks import CONTEXT_NAMES, FULL, Conditions, Envs, Task
 
 # raw contexts [B, k] -> raw action chunks [B, H, d]
 ChunkPolicy = Callable[[np.ndarray], np.ndarray]
@@ -41,6 +41,16 @@ def policy_sampler(policy, *, steps: int = 10, seed: int = 0) -> ChunkPolicy:
         return policy.sample(context, steps=steps, seed=seed * 100_003 + next(calls))
 
     return act
+
+
+def policy_mismatch(action_dim: int, context_dim: int) -> str | None:
+    """Why a policy mapping `context_dim` context values to `action_dim`-D actions cannot act on
+    these tasks (None where it can): checked when an evaluation is queued and again when it runs."""
+    k = len(CONTEXT_NAMES)
+    if action_dim == 2 and context_dim in (k, k + 1):
+        return None
+    return (f"maps {context_dim} context values to {action_dim}-D actions; the simulator needs a policy trained "
+            f"on simulator data ({k} context values, or {k + 1} with the task index, and 2-D actions)")
 
 
 def evaluate(act: ChunkPolicy, task: Task, *, episodes: int = 200, execute: int = 8, seed: int = 0,

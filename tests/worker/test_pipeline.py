@@ -116,17 +116,13 @@ def test_auto_diagnosed_t_pm_matches_closed_form_and_e4p_training_honours_it(ser
         rel = c.get("/projects/p/curves", params={"kind": "reliance"}).json()
         assert len(rel["d_act"]) == 24 and rel["d_act"][0] == pytest.approx(1.0, abs=1e-6)
 
-        # everything above, and a closed-loop evaluation and the snippets, queued and served without torch
+        # everything above, and a closed-loop evaluation and the snippets, checked and served without torch
         # in the API's process: a train job's windows were checked with e4p.admission, which imports it, so
         # the first one took 2.5 s to queue, holding SQLite's write lock, and grew the API from 176 to 412 MB
         sim = c.post("/projects/p/jobs", json={"kind": "evaluate", "params": {"run_id": run["id"],
                                                                              "simulator": "insert"}})
-        assert sim.status_code == 202, sim.text
-        sim = wait_job(c, sim.json()["id"])  # p's policy maps 2 context values to 2-D actions: not the task's
-        assert sim["status"] == "failed" and "the simulator needs a policy trained on simulator data" in sim["error"]
-        logged = wait_until(lambda: [e for e in service.server.events("job") if e["job_id"] == sim["id"]], 10,
-                            "the failed job's log line")  # which says why, as its message does
-        assert logged[0]["outcome"] == "failed" and logged[0]["error"] == sim["message"] and logged[0]["seconds"] > 0
+        # p's policy maps 2 context values to 2-D actions: not the task's
+        assert sim.status_code == 422 and "the simulator needs a policy trained on simulator data" in sim.text
         for fmt in ("json", "lerobot", "openpi"):
             assert c.get("/projects/p/admission", params={"format": fmt}).status_code == 200
         maps = Path(f"/proc/{service.server.p.pid}/maps")
@@ -143,11 +139,14 @@ def test_a_job_whose_dataset_was_deleted_while_it_was_queued_fails_once_saying_s
         extra = _upload(c, tmp_path, "pt", 1.0, seed=2, n_episodes=20)
         jid = c.post("/projects/p/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 10}}).json()["id"]
         assert c.delete(f"/datasets/{extra}").status_code == 204
-        service.start_worker()
+        worker = service.start_worker()
         job = wait_job(c, jid, timeout=60)
         assert (job["status"], job["attempts"]) == ("failed", 1), job
         assert job["message"] == (f"dataset(s) [{extra}] were deleted after the job was queued: queue it again "
                                   "(its datasets are chosen when it is queued)")
+        logged = wait_until(lambda: [e for e in worker.events("job") if e["job_id"] == jid], 10,
+                            "the failed job's log line")  # which says why, as its message does
+        assert logged[0]["outcome"] == "failed" and logged[0]["error"] == job["message"] and logged[0]["seconds"] > 0
 
 
 def test_killed_training_resumes_from_its_checkpoint_with_one_curve(service, tmp_path):

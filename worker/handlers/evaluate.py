@@ -39,13 +39,11 @@ def _offline(ctx, policy: FlowPolicy, p: dict, run: Run) -> dict:
 
 
 def _simulated(ctx, policy: FlowPolicy, sim: dict, run: Run) -> dict:
-    from e4p.sim import CONTEXT_NAMES, FULL, NARROW, evaluate, get_task, policy_sampler
+    from e4p.sim import FULL, NARROW, evaluate, get_task, policy_mismatch, policy_sampler
 
-    c, k = policy.config, len(CONTEXT_NAMES)
-    if c.action_dim != 2 or c.context_dim not in (k, k + 1):
-        raise JobFailed(f"this run's policy maps {c.context_dim} context values to {c.action_dim}-D actions; the "
-                        f"simulator needs a policy trained on simulator data ({k} context values, or {k + 1} with "
-                        "the task index, and 2-D actions)")
+    c = policy.config
+    if why := policy_mismatch(c.action_dim, c.context_dim):  # queued when the run's datasets were gone
+        raise JobFailed(f"this run's policy {why}")
     ctx.progress(0.1, f"{sim['episodes']} closed-loop episodes of {sim['task']!r}")
     res = evaluate(policy_sampler(policy, steps=sim["steps"], seed=sim["seed"]), get_task(sim["task"]),
                    episodes=sim["episodes"], execute=min(sim["execute"], c.horizon), seed=sim["seed"],
