@@ -16,6 +16,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from sqlalchemy.exc import OperationalError
 
+from e4p import __version__
 from e4p.data.errors import disk_full
 from worker.registry import load_plugins
 
@@ -117,7 +118,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         db.dispose()
 
     # FastAPI's /docs would load Swagger UI from a CDN, blank on a lab network without internet
-    app = FastAPIOffline(title="e4p", version="0.1.0", lifespan=lifespan, default_response_class=JSONResponse,
+    app = FastAPIOffline(title="e4p", version=__version__, lifespan=lifespan, default_response_class=JSONResponse,
                          description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
                                      "boundaries, train admission-controlled policies.")
     app.state.settings, app.state.db, app.state.key_cache = settings, db, KeyCache()

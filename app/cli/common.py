@@ -22,6 +22,23 @@ projects_cli = typer.Typer(help="Projects: the action and context columns and th
 datasets_cli = typer.Typer(help="A project's uploaded datasets.", no_args_is_help=True)
 runs_cli = typer.Typer(help="Training runs: list, compare, download, delete.", no_args_is_help=True)
 sim_cli = typer.Typer(help="The simulated precision benchmark (e4p.sim).", no_args_is_help=True)
+
+
+def _version(shown: bool) -> None:
+    if shown:
+        from e4p import __version__
+
+        print(f"e4p {__version__}")
+        raise typer.Exit()
+
+
+@cli.callback()
+def _options(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                   help="print this e4p's version and exit (the server's: GET "
+                                                        "/healthz)")] = False) -> None:
+    pass
+
+
 cli.add_typer(keys_cli, name="keys")
 cli.add_typer(projects_cli, name="projects")
 cli.add_typer(datasets_cli, name="datasets")

@@ -1,5 +1,7 @@
 import pytest
 
+import e4p
+
 
 def make_key(api, scopes, projects=None):
     r = api.post("/keys", json={"name": f"station-{'-'.join(scopes)}", "scopes": scopes, "projects": projects})
@@ -115,7 +117,7 @@ def test_a_projects_admin_key_manages_only_that_projects_keys(api):
 
 
 def test_health_and_metrics(api):
-    assert api.get("/healthz").json() == {"status": "ok", "workers": 0}
+    assert api.get("/healthz").json() == {"status": "ok", "workers": 0, "version": e4p.__version__}
     api.get("/projects")
     text = api.get("/metrics").text
     assert 'e4p_http_requests_total{method="GET",route="/api/v1/projects",status="200"}' in text
@@ -270,3 +272,18 @@ def test_a_body_too_large_for_any_call_is_refused_before_it_is_read(api, tmp_pat
                   headers={"Tus-Resumable": "1.0.0", "Upload-Offset": "0",
                            "Content-Type": "application/offset+octet-stream"})
     assert r.status_code == 204, r.text
+
+
+def test_e4p_version_is_the_installed_distributions_and_the_servers(api):
+    # one number: the distribution's metadata is read from e4p.__version__, which the API reports too
+    from importlib.metadata import version
+
+    from typer.testing import CliRunner
+
+    from app.cli import cli
+
+    out = CliRunner().invoke(cli, ["--version"])
+    assert (out.exit_code, out.output) == (0, f"e4p {version('e4p')}\n")
+    assert version("e4p") == e4p.__version__
+    assert api.get("/healthz").json()["version"] == e4p.__version__
+    assert api.get("http://testserver/openapi.json").json()["info"]["version"] == e4p.__version__, "the API docs name it too"
