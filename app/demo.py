@@ -9,14 +9,13 @@ given key, so what it shows is what any client sees.
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from pathlib import Path
 
 from e4p.client import Client
 
-from .terminal import short
+from .terminal import cell
 
 SIM_TRAIN = {"lr": 3e-3, "batch_size": 256, "val_fraction": 0.0}  # the benchmark's converged setting
 
@@ -92,8 +91,8 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     runs = {}
     jobs = {a: c.train(project, a, steps=steps, seed=seed, **SIM_TRAIN) for a in ("native", "e4p")}
     for a, j in jobs.items():
-        windows = json.dumps(short(j["params"]["windows"]))  # to 4 digits, as the tables give them
-        say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {windows})")
+        # as the table below gives them (JSON with Python's 17 digits read apart from it)
+        say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {cell(j['params']['windows'], 'windows')})")
     for a, j in jobs.items():
         runs[a] = c.wait(j, check=True)["result"]["run_id"]
     evals = {a: c.evaluate(project, r, simulator={"task": "insert", "episodes": eval_episodes, "seed": seed})

@@ -34,9 +34,8 @@ def test_demo_reaches_both_boundaries_and_compares_native_with_e4p(service):
     assert out["verdict"].startswith("no difference") != apart, out["verdict"]
     assert f"ε4P {runs['e4p']['success_rate']:.3f}" in out["verdict"]
     assert "uploaded pm: 12 episodes" in r.stderr and "uploaded tm: 6 episodes" in r.stderr and "t_pm =" in r.stderr
-    # the windows to 4 digits, as the tables give them (they were Python's 17)
-    windows = json.dumps({"pt": [0.0, 1.0], "pm": [float(f"{b['t_pm']['value']:.4g}"), 1.0],
-                          "tm": [0.0, float(f"{b['t_tm']['value']:.4g}")]})
+    # the windows as the table gives them, to 4 digits (they were JSON, with Python's 17)
+    windows = f"pt=[0,1] pm=[{b['t_pm']['value']:.4g},1] tm=[0,{b['t_tm']['value']:.4g}]"
     assert re.search(rf"training e4p on pt\+pm\+tm \(60 steps, job \d+, windows {re.escape(windows)}\)", r.stderr), \
         r.stderr
     # run again: the same data deduplicates, the boundaries stand, two more runs are trained
