@@ -253,7 +253,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # never within σ on the grid reads as t_pm = 1: pm admitted nowhere
     by_fit = {how: read_t_pm(auc, how) for how in ("raw", "monotone")}
     warnings: list[str] = []
-    if best_val >= np.log(2) - 0.002:
+    learned = best_val < np.log(2) - 0.002
+    if not learned:
         # early stopping kept (nearly) the untrained classifier: "chance everywhere" is then a
         # statement about the classifier, not about the data, and t_pm = 0 would admit pm everywhere
         warnings.append(f"the classifier never beat chance on held-out training episodes (validation loss "
@@ -269,10 +270,19 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     boot_t = [read_t_pm(b, fit) for b in boot]
     lo, hi = percentile_band(np.asarray([1.0 if v is None else v for v in boot_t]))
     n_test = {"pt": len(np.unique(pt.episode[te_pt])), "pm": len(np.unique(pm.episode[te_pm]))}
+    held_out = (f"{n_test['pm']} held-out pm episode{'s' if n_test['pm'] != 1 else ''} against {n_test['pt']} pt "
+                f"one{'s' if n_test['pt'] != 1 else ''}")
+    smallest_p = float(p_value.min())
+    # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
+    # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
+    # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.065
+    if learned and t_pm > grid[0] and smallest_p > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
+        warnings.append(f"the held-out AUC is not significantly off chance at any flow time (smallest permutation "
+                        f"p-value {smallest_p:.2g}, over {held_out}): they do not show pm to differ from pt, so "
+                        f"t_pm = {t_pm:.2f} may be noise; more episodes of both tell")
     if hi - lo >= WIDE_INTERVAL:
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
-                        f"{n_test['pm']} held-out pm episodes against {n_test['pt']} pt ones do not place it; "
-                        "more episodes of both narrow it")
+                        f"{held_out} do not place it; more episodes of both narrow it")
     report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
@@ -285,6 +295,10 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
 
 # a t_pm interval this wide (of the [0, 1] axis) says the held-out episodes cannot place t_pm
 WIDE_INTERVAL = 0.5
+
+# the permutation test's level: a held-out AUC whose p-value is above it at every flow time does not
+# show pm to differ from pt at all
+SIGNIFICANCE = 0.05
 
 # a pm dimension whose spread is this many times pt's (either way), or whose mean lies this many
 # pt standard deviations from pt's, is not imprecision but another unit or frame

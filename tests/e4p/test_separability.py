@@ -157,6 +157,25 @@ def test_a_classifier_that_never_beat_chance_says_so():
     assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=20).warnings
 
 
+def test_a_held_out_auc_off_chance_at_no_flow_time_says_t_pm_may_be_noise():
+    # pm far noisier than pt, but 1 held-out pm episode beside 2 pt ones: the permutation test cannot tell
+    # that labelling from the other two, and the bootstrap over that one episode gave a narrow interval
+    pt = gaussian_chunks(8, 10, 2, 2, 1.0, seed=7)
+    pm = gaussian_chunks(4, 10, 2, 2, 3.0, seed=8)
+    res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300)
+    assert res.t_pm > 0.5 and res.p_value.min() > 0.05 and res.t_pm_ci[1] - res.t_pm_ci[0] < 0.5
+    assert res.warnings == [f"the held-out AUC is not significantly off chance at any flow time (smallest permutation "
+                            f"p-value {res.p_value.min():.2g}, over 1 held-out pm episode against 2 pt ones): they do "
+                            f"not show pm to differ from pt, so t_pm = {res.t_pm:.2f} may be noise; more episodes of "
+                            "both tell"]
+    # with 10 permutations no p-value can come under 0.05, so none is held against it
+    assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=10, steps=300).warnings
+    # the same law with 6 held-out episodes of each: significant, no warning
+    pt, pm = gaussian_chunks(20, 10, 2, 2, 1.0, seed=7), gaussian_chunks(20, 10, 2, 2, 2.0, seed=8)
+    res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300)
+    assert res.p_value.min() < 0.05 and not res.warnings
+
+
 def test_pm_on_another_scale_is_named_as_a_units_or_frame_mistake():
     pt = gaussian_chunks(30, 10, 2, 3, 1.0, seed=9)
     imprecise = gaussian_chunks(30, 10, 2, 3, 1.5, seed=10)  # noisier: what pm is
