@@ -135,6 +135,17 @@ class TimeConditionedClassifier(nn.Module):
         return best
 
 
+def fitted(auc: np.ndarray, how: str) -> np.ndarray:
+    """The AUC(t) curve t_pm is read from: raw, or its monotone fit. The Bayes-optimal AUC neither rises
+    with t nor falls below chance (a classifier that ignores x_t scores 0.5), so the fit is the
+    least-squares curve with both properties. Without the floor, held-out episodes the classifier ranked
+    the wrong way round (AUC 0.17 at t = 0, rising to chance) were pooled into a flat 0.38, farther than σ
+    from chance everywhere, and read t_pm = 1: half the bootstrap resamples of `e4p demo`'s 3 held-out pm
+    episodes, so its interval [0.79, 1] hid that they may not separate pm at all. A fit that fell from
+    above chance + σ to below chance − σ between grid points read no crossing either."""
+    return isotonic_nonincreasing(auc, floor=0.5) if how == "monotone" else auc
+
+
 def _split_episodes(episodes: np.ndarray, frac: float, rng: np.random.Generator, name: str):
     uniq = np.unique(episodes)
     if len(uniq) < 2:
@@ -246,10 +257,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
 
     def read_t_pm(raw_curve: np.ndarray, how: str) -> float | None:
         """The paper's rule on the raw curve or its monotone fit; None if never within σ."""
-        c = isotonic_nonincreasing(raw_curve) if how == "monotone" else raw_curve
-        return first_within(grid, np.abs(c - 0.5), sigma)
+        return first_within(grid, np.abs(fitted(raw_curve, how) - 0.5), sigma)
 
-    curve = isotonic_nonincreasing(auc) if fit == "monotone" else auc
+    curve = fitted(auc, fit)
     # never within σ on the grid reads as t_pm = 1: pm admitted nowhere
     by_fit = {how: read_t_pm(auc, how) for how in ("raw", "monotone")}
     warnings: list[str] = []

@@ -120,8 +120,10 @@ def warning_lines(warnings: list[str]) -> str:
     return "".join(f"\n  warning: {w}" for w in warnings)
 
 
-def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares non-increasing fit (pool adjacent violators)."""
+def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None, *, floor: float | None = None) -> np.ndarray:
+    """Least-squares non-increasing fit (pool adjacent violators); with `floor`, the fit among the
+    non-increasing curves that never go below it, which is the unbounded fit clipped to it (for a
+    bound the same at every point, clipping the pooled solution is the bounded least-squares one)."""
     y = np.asarray(y, np.float64)
     w = np.ones_like(y) if w is None else np.asarray(w, np.float64)
     vals, wts, sizes = [], [], []
@@ -131,7 +133,8 @@ def isotonic_nonincreasing(y: np.ndarray, w: np.ndarray | None = None) -> np.nda
             v2, w2, n2 = vals.pop(), wts.pop(), sizes.pop()
             v1, w1, n1 = vals.pop(), wts.pop(), sizes.pop()
             vals.append((v1 * w1 + v2 * w2) / (w1 + w2)), wts.append(w1 + w2), sizes.append(n1 + n2)
-    return np.repeat(vals, sizes)
+    fit = np.repeat(vals, sizes)
+    return fit if floor is None else np.maximum(fit, floor)
 
 
 def t_tm_from_curves(t, d_act, d_ctx) -> tuple[float, str | None]:

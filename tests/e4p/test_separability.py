@@ -9,7 +9,8 @@ from scipy import stats
 from e4p.data import Chunks, Frames
 from e4p.data.chunks import make_chunks
 from e4p.nn import Diverged
-from e4p.separability import TimeConditionedClassifier, diagnose_pm
+from e4p.separability import TimeConditionedClassifier, diagnose_pm, fitted
+from e4p.stats import first_within
 
 from ..helpers import gaussian_chunks
 
@@ -155,6 +156,23 @@ def test_a_classifier_that_never_beat_chance_says_so():
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=20, steps=1)
     assert any("never beat chance" in w for w in res.warnings)
     assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=20).warnings
+
+
+def test_the_monotone_fit_never_reads_a_curve_below_chance_as_separable():
+    t = np.linspace(0.0, 1.0, 6)
+    # held-out episodes ranked the wrong way round, rising to chance: pooled flat at 0.38, which is farther
+    # than σ from chance everywhere, it read t_pm = 1 (pm admitted nowhere); below chance is chance
+    wrong_way = np.array([0.17, 0.3, 0.45, 0.5, 0.5, 0.5])
+    assert fitted(wrong_way, "monotone").tolist() == [0.5] * 6
+    assert first_within(t, np.abs(fitted(wrong_way, "monotone") - 0.5), 0.05) == 0.0
+    # a fit that falls from 0.6 to 0.4 between grid points crosses chance there, where no grid point was
+    # within σ of it
+    jump = np.array([0.9, 0.75, 0.6, 0.4, 0.4, 0.4])
+    assert first_within(t, np.abs(fitted(jump, "monotone") - 0.5), 0.05) == pytest.approx(0.4 + 0.5 * 0.2)
+    assert first_within(t, np.abs(jump - 0.5), 0.05) is None  # the raw curve, read as it is
+    # a curve at or above chance is fitted as before
+    np.testing.assert_allclose(fitted(np.array([0.9, 0.7, 0.8, 0.6, 0.5, 0.52]), "monotone"),
+                               [0.9, 0.75, 0.75, 0.6, 0.51, 0.51])
 
 
 def test_a_held_out_auc_off_chance_at_no_flow_time_says_t_pm_may_be_noise():

@@ -32,6 +32,22 @@ def test_crossings_and_monotone_fit():
     np.testing.assert_allclose(isotonic_nonincreasing(np.array([3, 1, 2, 0.0])), [3, 1.5, 1.5, 0])
 
 
+def test_the_floored_monotone_fit_is_the_bounded_least_squares_curve():
+    # f = floor + (ones above the diagonal) @ u with u ≥ 0 spans exactly the non-increasing curves never
+    # below the floor: lsq_linear solves that problem outright, against which the clipped pooling is held
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(0)
+    L = np.triu(np.ones((12, 12)))
+    for _ in range(50):
+        y = 0.5 + rng.normal(0.0, 0.2, 12) + np.linspace(0.3, -0.3, 12) * rng.uniform()
+        w = rng.uniform(0.5, 2.0, 12)
+        sw = np.sqrt(w)
+        u = lsq_linear(sw[:, None] * L, sw * (y - 0.5), bounds=(0, np.inf), tol=1e-12, method="bvls").x
+        np.testing.assert_allclose(isotonic_nonincreasing(y, w, floor=0.5), 0.5 + L @ u, atol=1e-9)
+    assert isotonic_nonincreasing(np.array([0.17, 0.3, 0.45, 0.5]), floor=0.5).tolist() == [0.5] * 4
+
+
 def test_curves_that_cross_back_at_high_noise_keep_the_papers_t_tm_and_say_so():
     t = np.linspace(0.0, 1.0, 11)  # grid step 0.1
     # down through 0 between 0.3 and 0.4 (at 0.35), back up between 0.7 and 0.8 (at 0.75), down at 0.95
