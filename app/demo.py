@@ -91,8 +91,8 @@ def run_demo(c: Client, *, project: str = "demo", steps: int = 3000, episodes: t
     runs = {}
     jobs = {a: c.train(project, a, steps=steps, seed=seed, **SIM_TRAIN) for a in ("native", "e4p")}
     for a, j in jobs.items():
-        # as the table below gives them (JSON with Python's 17 digits read apart from it)
-        say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {cell(j['params']['windows'], 'windows')})")
+        windows = cell(j["params"]["windows"], "windows")  # as the table below gives them, where it was JSON
+        say(f"training {a} on pt+pm+tm ({steps} steps, job {j['id']}, windows {windows})")
     for a, j in jobs.items():
         runs[a] = c.wait(j, check=True)["result"]["run_id"]
     evals = {a: c.evaluate(project, r, simulator={"task": "insert", "episodes": eval_episodes, "seed": seed})

@@ -139,10 +139,11 @@ def fitted(auc: np.ndarray, how: str) -> np.ndarray:
     """The AUC(t) curve t_pm is read from: raw, or its monotone fit. The Bayes-optimal AUC neither rises
     with t nor falls below chance (a classifier that ignores x_t scores 0.5), so the fit is the
     least-squares curve with both properties. Without the floor, held-out episodes the classifier ranked
-    the wrong way round (AUC 0.17 at t = 0, rising to chance) were pooled into a flat 0.38, farther than σ
-    from chance everywhere, and read t_pm = 1: half the bootstrap resamples of `e4p demo`'s 3 held-out pm
-    episodes, so its interval [0.79, 1] hid that they may not separate pm at all. A fit that fell from
-    above chance + σ to below chance − σ between grid points read no crossing either."""
+    the wrong way round (AUC 0.17 at t = 0, rising to chance) were pooled into a flat curve below chance,
+    farther than σ from it everywhere, and read t_pm = 1: 11 of the 200 bootstrap resamples of `e4p demo`'s
+    3 held-out pm episodes, whose interval read [0.79, 1] (now [0, 0.92]) where they may not separate pm
+    at all. A fit that fell from above chance + σ to below chance − σ between grid points read no
+    crossing either."""
     return isotonic_nonincreasing(auc, floor=0.5) if how == "monotone" else auc
 
 
@@ -285,7 +286,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     smallest_p = float(p_value.min())
     # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
-    # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.065
+    # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.055
     if learned and t_pm > grid[0] and smallest_p > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
         warnings.append(f"the held-out AUC is not significantly off chance at any flow time (smallest permutation "
                         f"p-value {smallest_p:.2g}, over {held_out}): they do not show pm to differ from pt, so "

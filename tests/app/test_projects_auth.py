@@ -286,4 +286,5 @@ def test_e4p_version_is_the_installed_distributions_and_the_servers(api):
     assert (out.exit_code, out.output) == (0, f"e4p {version('e4p')}\n")
     assert version("e4p") == e4p.__version__
     assert api.get("/healthz").json()["version"] == e4p.__version__
-    assert api.get("http://testserver/openapi.json").json()["info"]["version"] == e4p.__version__, "the API docs name it too"
+    docs = api.get("http://testserver/openapi.json").json()
+    assert docs["info"]["version"] == e4p.__version__, "the API docs name it too"

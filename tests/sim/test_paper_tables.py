@@ -65,18 +65,19 @@ def test_tiny_paper_tables_through_the_service(service, tmp_path):
         tr = c.post("/projects/other/jobs", json={"kind": "train", "params": {"admission": "native", "steps": 5}})
         run_id = wait_job(c, tr.json()["id"], timeout=120)["result"]["run_id"]
         before = c.get("/jobs", params={"project": "other"}).json()
-        e = c.post("/projects/other/jobs", json={"kind": "evaluate", "params": {"run_id": run_id, "simulator": "insert"}})
+        sim = {"kind": "evaluate", "params": {"run_id": run_id, "simulator": "insert"}}
+        e = c.post("/projects/other/jobs", json=sim)
         # read off the layout of the run's datasets: such a job was queued and failed once a worker loaded the policy
         assert e.status_code == 422, e.text
         k = len(CONTEXT_NAMES)
-        assert e.json()["detail"] == (f"run {run_id}'s policy maps 2 context values to 2-D actions; the simulator needs "
-                                      f"a policy trained on simulator data ({k} context values, or {k + 1} with the "
-                                      "task index, and 2-D actions)")
+        assert e.json()["detail"] == (f"run {run_id}'s policy maps 2 context values to 2-D actions; the simulator "
+                                      f"needs a policy trained on simulator data ({k} context values, or {k + 1} with "
+                                      "the task index, and 2-D actions)")
         assert c.get("/jobs", params={"project": "other"}).json() == before
         # its datasets deleted, the job finds it out from the policy itself, and says it as the 422 did
         for ds in c.get("/projects/other/datasets").json():
             assert c.delete(f"/datasets/{ds['id']}").status_code == 204
-        e = c.post("/projects/other/jobs", json={"kind": "evaluate", "params": {"run_id": run_id, "simulator": "insert"}})
+        e = c.post("/projects/other/jobs", json=sim)
         job = wait_job(c, e.json()["id"], timeout=120)
         assert job["status"] == "failed" and job["error"].startswith("this run's policy maps 2 context values to 2-D")
         assert job["message"].startswith("this run's policy maps")  # the reason in the message every list shows
