@@ -51,7 +51,7 @@ def test_a_folder_goes_up_without_its_camera_streams(tmp_path):
 
 def test_every_call_of_the_contract(live, tmp_path):
     svc, c = live
-    assert c.healthz() == {"status": "ok", "workers": 1}
+    assert c.healthz() == {"status": "ok", "workers": 1, "version": e4p.__version__}
     [w] = c.workers()
     assert w["alive"] and w["job_id"] is None and "describe" in w["kinds"]
     c.create_project("p", action_horizon=2, auto_diagnose=False)
