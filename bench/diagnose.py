@@ -8,10 +8,12 @@ boundary at the paper's 5 candidates, for each of the two boundaries.
 
 With --fit-accuracy it instead measures, on the exact Gaussian cases, how far
 t_pm read off the raw AUC curve and off its monotone fit land from the closed
-form (the choice of `diagnose_pm`'s default).
+form (the choice of `diagnose_pm`'s default); with --few-episodes, how one held-out split and
+cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
-    .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5]
+    .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
+    .venv/bin/python bench/diagnose.py --few-episodes [--seeds 5]
 """
 
 from __future__ import annotations
@@ -41,16 +43,16 @@ def chunks(n: int, scale: float, seed: int, per_episode: int = 100) -> Chunks:
     return Chunks.from_arrays(a, c, np.arange(n) // per_episode)
 
 
-def cost(sizes: list[int], train_steps: int) -> None:
+def cost(sizes: list[int], train_steps: int, folds: int) -> None:
     torch.manual_seed(0)
     policy = FlowPolicy(PolicyConfig(horizon=H, action_dim=D, context_dim=8)).eval()
-    print(f"chunks H={H}, d={D}; {torch.get_num_threads()} torch threads")
+    print(f"chunks H={H}, d={D}; {torch.get_num_threads()} torch threads; diagnose_pm folds={folds}")
     print(f"{'chunks/source':>13} {'t_pm s':>8} {'probe s':>8}")
     rows = []
     for n in sizes:
         pt, pm = chunks(n, 1.0, 1), chunks(n, 1.3, 2)
         t0 = time.perf_counter()
-        diagnose_pm(pt, pm, n_flow_times=24, n_bootstrap=200)
+        diagnose_pm(pt, pm, n_flow_times=24, n_bootstrap=200, folds=folds)
         t_pm = time.perf_counter() - t0
         t0 = time.perf_counter()
         diagnose_tm(policy.velocity, pt, n_chunks=256, n_partner_maps=5, n_flow_times=24)
@@ -74,10 +76,11 @@ def cost(sizes: list[int], train_steps: int) -> None:
           "GPU-hours each, so the real ratio is far smaller still.)")
 
 
-def fit_accuracy(seeds: int) -> None:
+def fit_accuracy(seeds: int, folds: int) -> None:
     grid = np.linspace(0, 1, 200001)
     cases = [(1.0, 1.5, 4, 2), (0.5, 1.0, 2, 2), (2.0, 2.6, 8, 2), (1.0, 1.2, 8, 2)]
     err = {"raw": [], "monotone": []}
+    print(f"diagnose_pm folds={folds}")
     print(f"{'case (s1, s2, H, d)':>20} {'exact':>7} {'raw':>14} {'monotone':>14}")
     for s1, s2, h, d in cases:
         v1 = grid**2 + (1 - grid) ** 2
@@ -88,7 +91,7 @@ def fit_accuracy(seeds: int) -> None:
             rng = np.random.default_rng(100 + seed)
             pt = Chunks.from_arrays(rng.normal(0, s1, (4000, h, d)), episode=np.repeat(np.arange(200), 20))
             pm = Chunks.from_arrays(rng.normal(0, s2, (4000, h, d)), episode=np.repeat(np.arange(200), 20))
-            r = diagnose_pm(pt, pm, seed=seed, n_bootstrap=20)
+            r = diagnose_pm(pt, pm, seed=seed, n_bootstrap=20, folds=folds)
             raw.append(abs(r.t_pm_raw - exact))
             mono.append(abs(r.t_pm_monotone - exact))
         err["raw"] += raw
@@ -100,18 +103,51 @@ def fit_accuracy(seeds: int) -> None:
           f"monotone {np.max(err['monotone']):.4f}")
 
 
+def few_episodes(seeds: int, folds: list[int]) -> None:
+    """The exact Gaussian case (1.0, 1.5, 4, 2) from as few episodes as `e4p demo` has: 30 pt, 10 pm,
+    20 chunks each. How far t_pm lands from the closed form, how often its interval holds it, how
+    wide the interval is, and how often the permutation test finds pm off chance at some t."""
+    grid = np.linspace(0, 1, 200001)
+    v1, v2 = grid**2 + (1 - grid) ** 2, grid**2 + (1 - grid) ** 2 * 1.5**2
+    exact = grid[np.argmax(np.abs(stats.f.sf(v1 / v2, 8, 8) - 0.5) <= 0.05)]
+    print(f"pt 30 episodes, pm 10, 20 chunks each, N(0, 1) against N(0, 1.5²), H=4, d=2; exact t_pm {exact:.3f}; "
+          f"{seeds} seeds")
+    print(f"{'folds':>5} {'|t_pm - exact|':>16} {'max':>6} {'interval holds it':>18} {'width':>6} "
+          f"{'p < 0.05 somewhere':>19} {'s/run':>6}")
+    for k in folds:
+        err, held, width, found, took = [], [], [], [], []
+        for seed in range(seeds):
+            rng = np.random.default_rng(300 + seed)
+            pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
+            pm = Chunks.from_arrays(rng.normal(0, 1.5, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+            t0 = time.perf_counter()
+            r = diagnose_pm(pt, pm, seed=seed, folds=k)
+            took.append(time.perf_counter() - t0)
+            lo, hi = r.t_pm_ci
+            err.append(abs(r.t_pm - exact))
+            held.append(lo <= exact <= hi)
+            width.append(hi - lo)
+            found.append(r.p_value.min() < 0.05)
+        print(f"{k:>5} {np.mean(err):>9.3f}±{np.std(err):.3f} {np.max(err):>6.3f} {np.mean(held):>18.0%} "
+              f"{np.mean(width):>6.3f} {np.mean(found):>19.0%} {np.mean(took):>6.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--train-steps", type=int, default=10000)
     ap.add_argument("--fit-accuracy", action="store_true")
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--folds", type=int, default=1, help="diagnose_pm's folds (1: one held-out split)")
+    ap.add_argument("--few-episodes", action="store_true", help="t_pm from 30 pt and 10 pm episodes, by folds")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if args.fit_accuracy:
-        fit_accuracy(2 if args.quick else args.seeds)
+    if args.few_episodes:
+        few_episodes(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))
+    elif args.fit_accuracy:
+        fit_accuracy(2 if args.quick else args.seeds, args.folds)
     else:
-        cost([1000] if args.quick else args.sizes, args.train_steps)
+        cost([1000] if args.quick else args.sizes, args.train_steps, args.folds)
 
 
 if __name__ == "__main__":

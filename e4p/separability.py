@@ -48,6 +48,7 @@ class SeparabilityResult:
     t_pm_raw: float = float("nan")  # the rule read off the raw curve
     t_pm_monotone: float = float("nan")  # ... and off the monotone fit
     n_chunks: dict = field(default_factory=dict)  # of each source, those read: inside their episodes
+    folds: int = 1  # 1: one held-out split; k > 1: cross-fitted, every episode held out once
     warnings: list[str] = field(default_factory=list)
 
     def __repr__(self) -> str:
@@ -157,8 +158,31 @@ def _split_episodes(episodes: np.ndarray, frac: float, rng: np.random.Generator,
     return np.flatnonzero(~test), np.flatnonzero(test)
 
 
+def _fold_episodes(episodes: np.ndarray, folds: int, rng: np.random.Generator, name: str):
+    """(training, held-out) chunk indices of each of `folds` folds of whole episodes, as even as they go."""
+    uniq = np.unique(episodes)
+    # every fold holds out one episode or more, and the others train on 2 or more (early stopping splits them)
+    if len(uniq) < folds or len(uniq) - -(-len(uniq) // folds) < 2:
+        need = next(n for n in range(folds, 4 * folds + 3) if n - -(-n // folds) >= 2)
+        raise ValueError(f"{name} has {len(uniq)} episode(s); {folds} folds need at least {need}, so that each "
+                         "fold holds one out and trains on 2 or more (fewer folds, or folds=1)")
+    fold = np.empty(len(uniq), np.int64)
+    fold[rng.permutation(len(uniq))] = np.arange(len(uniq)) % folds
+    of = fold[np.searchsorted(uniq, episodes)]
+    return [(np.flatnonzero(of != f), np.flatnonzero(of == f)) for f in range(folds)]
+
+
+def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """`labels` shuffled among the episodes of each fold (with one fold, `rng.permutation(labels)`)."""
+    out = labels.copy()
+    for f in np.unique(fold):
+        at = np.flatnonzero(fold == f)
+        out[at] = rng.permutation(labels[at])
+    return out
+
+
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
-                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
+                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3, folds: int = 5,
                 n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
                 lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
                 progress: Progress | bool | None = None) -> SeparabilityResult:
@@ -172,6 +196,11 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     so monotone is the default; `fit="raw"` reads the raw curve instead. Both
     values are reported (`t_pm_monotone`, `t_pm_raw`). `max_eval_chunks` caps, half
     from each source, both the held-out evaluation and the classifier's validation draw.
+    `folds=1` (the default) holds `test_fraction` of each source's episodes out once; `folds=k > 1`
+    cross-fits: each source's episodes fall into k folds, k classifiers each train on all folds but
+    one and score that one, so every episode is held out once (k times the training) and AUC(t)
+    compares episodes scored by the same classifier (`test_fraction` is then unused). A source of
+    fewer than k episodes makes it as many folds, one episode held out in each (`folds` in the result).
     `progress`: a callable `(fraction, message)`, or True for a progress bar.
     """
     if fit not in ("monotone", "raw"):
@@ -192,6 +221,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                         ("batch_size", batch_size), ("hidden", hidden)):
         count(name, value)
     count("max_eval_chunks", max_eval_chunks, 2)
+    count("folds", folds)
+    if folds > 1:  # never more folds than the scarcer source has episodes: each then holds one out
+        folds = min(folds, len(np.unique(pt.episode)), len(np.unique(pm.episode)))
     within("test_fraction", test_fraction, 0, 1, open_lo=True, open_hi=True)
     within("lr", lr, 0, math.inf, open_lo=True, open_hi=True)
     report = as_progress(progress, "diagnose_pm")
@@ -204,54 +236,75 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     if normalize:
         norm = Normalizer.fit(pt.frames, weights=pt.step_counts())
         f_pt, f_pm = norm.normalize(f_pt), norm.normalize(f_pm)
-    tr_pt, te_pt = _split_episodes(pt.episode, test_fraction, rng, "pt")
-    tr_pm, te_pm = _split_episodes(pm.episode, test_fraction, rng, "pm")
-
     X_pt, X_pm = DeviceChunks(pt, f_pt, dev), DeviceChunks(pm, f_pm, dev)
-    # early stopping on a validation split of the *training* episodes: at low t the
-    # classifier can memorise individual chunks, which lowers its held-out AUC
-    fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
-    fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
-    # the validation draw is noised once and kept, so it is capped as the held-out set is: at
-    # 15 % of the training chunks it was the one set a job held at H times its frames' size
-    val_pt, val_pm = _cap(tr_pt[val_pt], max_eval_chunks // 2, rng), _cap(tr_pm[val_pm], max_eval_chunks // 2, rng)
-    model = TimeConditionedClassifier(pt.action_dim, hidden).to(dev)
-    best_val = model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], val_pt, val_pm, steps=steps,
-                              batch_size=batch_size, lr=lr, gen=gen, report=lambda f, m: report(0.6 * f, m))
-
-    # held-out evaluation: a fixed subsample (for cost), several noise draws per grid point
-    te_pt = _cap(te_pt, max_eval_chunks // 2, rng)
-    te_pm = _cap(te_pm, max_eval_chunks // 2, rng)
-    A = torch.cat([X_pt[torch.from_numpy(te_pt)], X_pm[torch.from_numpy(te_pm)]])
-    y = np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])
+    if folds == 1:
+        splits = [(*_split_episodes(pt.episode, test_fraction, rng, "pt"),
+                   *_split_episodes(pm.episode, test_fraction, rng, "pm"))]
+    else:
+        splits = [(*a, *b) for a, b in zip(_fold_episodes(pt.episode, folds, rng, "pt"),
+                                            _fold_episodes(pm.episode, folds, rng, "pm"))]
+    grid = np.linspace(0.0, 1.0, n_flow_times)
     # pm's ids moved past pt's: a lab's own ids may be negative, and pm's -200..-1 shifted by pt's
     # max + 1 alone landed on pt's held-out episodes, which then counted as pm (AUC 0.87 read 0.79)
-    groups = np.concatenate([pt.episode[te_pt], pm.episode[te_pm] - pm.episode.min() + pt.episode.max() + 1])
-    grid = np.linspace(0.0, 1.0, n_flow_times)
-    scores = np.zeros((n_flow_times, n_noise_draws, len(A)), np.float32)
+    pm_ids = pm.episode - pm.episode.min() + pt.episode.max() + 1
+    scored, best_vals = [], []  # per fold: (scores [n_flow_times, n_noise_draws, n], episode of each, label)
+    for f, (tr_pt, te_pt, tr_pm, te_pm) in enumerate(splits):
+        def part(lo, hi, frac, msg, f=f):  # this fold's share of the first 80 % of the progress
+            report(0.8 * (f + lo + (hi - lo) * frac) / folds, (f"fold {f + 1}/{folds}: " if folds > 1 else "") + msg)
 
-    with torch.no_grad():
-        for k, tk in enumerate(grid):
-            for r in range(n_noise_draws):
-                t = torch.full((len(A),), float(tk), device=dev)
-                x = interpolate(A, torch.randn(A.shape, generator=gen).to(dev), t)
-                scores[k, r] = torch.cat([model(xb, tb) for xb, tb in zip(x.split(8192), t.split(8192))]).cpu().numpy()
-            report(0.6 + 0.2 * (k + 1) / n_flow_times, f"held-out AUC at t={tk:.3f} ({k + 1}/{n_flow_times})")
+        # early stopping on a validation split of the *training* episodes: at low t the
+        # classifier can memorise individual chunks, which lowers its held-out AUC
+        fit_pt, val_pt = _split_episodes(pt.episode[tr_pt], 0.15, rng, "pt (training part)")
+        fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
+        # the validation draw is noised once and kept, so it is capped as the held-out set is: at
+        # 15 % of the training chunks it was the one set a job held at H times its frames' size
+        val_pt = _cap(tr_pt[val_pt], max_eval_chunks // 2, rng)
+        val_pm = _cap(tr_pm[val_pm], max_eval_chunks // 2, rng)
+        model = TimeConditionedClassifier(pt.action_dim, hidden).to(dev)
+        best_vals.append(model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], val_pt, val_pm, steps=steps,
+                                        batch_size=batch_size, lr=lr, gen=gen,
+                                        report=lambda fr, m: part(0, 0.75, fr, m)))
+        # held-out evaluation: a fixed subsample (for cost; the folds share the cap), several noise
+        # draws per grid point
+        te_pt = _cap(te_pt, max(1, max_eval_chunks // (2 * folds)), rng)
+        te_pm = _cap(te_pm, max(1, max_eval_chunks // (2 * folds)), rng)
+        A = torch.cat([X_pt[torch.from_numpy(te_pt)], X_pm[torch.from_numpy(te_pm)]])
+        scores = np.zeros((n_flow_times, n_noise_draws, len(A)), np.float32)
+        with torch.no_grad():
+            for k, tk in enumerate(grid):
+                for r in range(n_noise_draws):
+                    t = torch.full((len(A),), float(tk), device=dev)
+                    x = interpolate(A, torch.randn(A.shape, generator=gen).to(dev), t)
+                    scores[k, r] = torch.cat([model(xb, tb) for xb, tb in zip(x.split(8192), t.split(8192))]
+                                             ).cpu().numpy()
+                part(0.75, 1, (k + 1) / n_flow_times, f"held-out AUC at t={tk:.3f} ({k + 1}/{n_flow_times})")
+        scored.append((scores, np.concatenate([pt.episode[te_pt], pm_ids[te_pm]]),
+                       np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])))
+        del A, model
 
     # every resample and permutation acts on whole episodes, so one episode-pair count
     # matrix per grid point makes each of them an exact O(E²) sum instead of a re-sort
-    ep_ids = np.unique(groups)
+    groups, y = np.concatenate([g for _, g, _ in scored]), np.concatenate([lab for _, _, lab in scored])
+    ep_ids, first = np.unique(groups, return_index=True)
     positive = np.isin(ep_ids, np.unique(groups[y == 1]))
-    boot_c = cluster_bootstrap_counts(positive, n_bootstrap, rng)
-    perm_pos = np.stack([rng.permutation(positive) for _ in range(n_bootstrap)])
+    ep_fold = np.concatenate([np.full(len(g), f) for f, (_, g, _) in enumerate(scored)])[first]
+    # under cross-fitting, only episodes one classifier scored compare; resamples and permutations
+    # keep each fold's episodes of each source in that fold
+    comparable = None if folds == 1 else ep_fold[:, None] == ep_fold[None, :]
+    boot_c = cluster_bootstrap_counts(2 * ep_fold + positive, n_bootstrap, rng)
+    perm_pos = np.stack([_permuted_within(positive, ep_fold, rng) for _ in range(n_bootstrap)])
     auc = np.zeros(n_flow_times)
     boot = np.zeros((n_bootstrap, n_flow_times))
     perm_dev = np.zeros((n_bootstrap, n_flow_times))
     for k in range(n_flow_times):
-        _, sizes, pairs = episode_pair_counts(scores[k].reshape(-1), np.tile(groups, n_noise_draws))
-        auc[k] = auc_from_pairs(pairs, sizes, positive)
-        boot[:, k] = auc_from_pairs(pairs, sizes, positive, boot_c)
-        perm_dev[:, k] = np.abs(auc_from_pairs(pairs, sizes, perm_pos) - 0.5)
+        pairs, sizes = np.zeros((len(ep_ids), len(ep_ids))), np.zeros(len(ep_ids))
+        for scores, g, _ in scored:
+            ids, n, A = episode_pair_counts(scores[k].reshape(-1), np.tile(g, n_noise_draws))
+            at = np.searchsorted(ep_ids, ids)
+            pairs[np.ix_(at, at)], sizes[at] = A, n
+        auc[k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable)
+        boot[:, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable)
+        perm_dev[:, k] = np.abs(auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable) - 0.5)
         report(0.8 + 0.19 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
@@ -264,6 +317,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # never within σ on the grid reads as t_pm = 1: pm admitted nowhere
     by_fit = {how: read_t_pm(auc, how) for how in ("raw", "monotone")}
     warnings: list[str] = []
+    best_val = float(np.mean(best_vals))  # each fold's on its own training episodes' validation part
     learned = best_val < np.log(2) - 0.002
     if not learned:
         # early stopping kept (nearly) the untrained classifier: "chance everywhere" is then a
@@ -280,9 +334,10 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     t_pm = by_fit[fit]
     boot_t = [read_t_pm(b, fit) for b in boot]
     lo, hi = percentile_band(np.asarray([1.0 if v is None else v for v in boot_t]))
-    n_test = {"pt": len(np.unique(pt.episode[te_pt])), "pm": len(np.unique(pm.episode[te_pm]))}
-    held_out = (f"{n_test['pm']} held-out pm episode{'s' if n_test['pm'] != 1 else ''} against {n_test['pt']} pt "
-                f"one{'s' if n_test['pt'] != 1 else ''}")
+    n_test = {"pt": int((~positive).sum()), "pm": int(positive.sum())}
+    held_out = (f"{n_test['pm']} {'held-out ' if folds == 1 else ''}pm episode{'s' if n_test['pm'] != 1 else ''} "
+                f"against {n_test['pt']} pt one{'s' if n_test['pt'] != 1 else ''}"
+                + ("" if folds == 1 else f", each held out once in {folds} folds,"))
     smallest_p = float(p_value.min())
     # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
@@ -293,13 +348,16 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                         f"t_pm = {t_pm:.2f} may be noise; more episodes of both tell")
     if hi - lo >= WIDE_INTERVAL:
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
-                        f"{held_out} do not place it; more episodes of both narrow it")
+                        f"{held_out} do not place it; more episodes of both narrow it"
+                        + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
     report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
-        n_episodes={"pt_train": len(np.unique(pt.episode[tr_pt])), "pt_test": n_test["pt"],
-                    "pm_train": len(np.unique(pm.episode[tr_pm])), "pm_test": n_test["pm"]},
+        # under cross-fitting, "_train" is the fewest one fold's classifier trained on
+        n_episodes={"pt_train": min(len(np.unique(pt.episode[s[0]])) for s in splits), "pt_test": n_test["pt"],
+                    "pm_train": min(len(np.unique(pm.episode[s[2]])) for s in splits), "pm_test": n_test["pm"]},
+        folds=folds,
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"],
         n_chunks={"pt": len(pt), "pm": len(pm)})
 

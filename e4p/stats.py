@@ -29,14 +29,24 @@ def episode_pair_counts(scores: np.ndarray, groups: np.ndarray) -> tuple[np.ndar
     return ids, sizes, A
 
 
-def auc_from_pairs(A: np.ndarray, sizes: np.ndarray, positive: np.ndarray, weights: np.ndarray | None = None
-                   ) -> np.ndarray:
-    """AUC for episode labels `positive` ([E] or [B, E] bool) and episode weights ([E] or [B, E])."""
+def auc_from_pairs(A: np.ndarray, sizes: np.ndarray, positive: np.ndarray, weights: np.ndarray | None = None,
+                   comparable: np.ndarray | None = None) -> np.ndarray:
+    """AUC for episode labels `positive` ([E] or [B, E] bool) and episode weights ([E] or [B, E]).
+
+    `comparable` ([E, E] bool) limits the pairs to those it marks: under cross-fitting an episode's
+    scores come from the classifier that did not see it, so only episodes scored by the same
+    classifier compare, and the AUC is Σ_k wins_k / Σ_k pairs_k over the folds k."""
     pos = np.atleast_2d(np.asarray(positive, bool)).astype(np.float64)
     c = np.ones_like(pos) if weights is None else np.atleast_2d(np.asarray(weights, np.float64))
     cp, cn = c * pos, c * (1 - pos)
-    num = np.einsum("be,ef,bf->b", cp, A, cn)
-    den = (cp @ sizes) * (cn @ sizes)
+    # (c A) · c as a matrix product: a three-operand einsum loops in C without BLAS, seconds per call
+    # at the 2 000 episodes cross-fitting holds out
+    if comparable is None:
+        num = ((cp @ A) * cn).sum(1)
+        den = (cp @ sizes) * (cn @ sizes)
+    else:
+        num = ((cp @ (A * comparable)) * cn).sum(1)
+        den = (((cp * sizes) @ comparable.astype(np.float64)) * (cn * sizes)).sum(1)
     out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.5)
     return out if (np.ndim(positive) == 2 or (weights is not None and np.ndim(weights) == 2)) else out[0]
 

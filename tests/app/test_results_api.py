@@ -1,12 +1,14 @@
 """Diagnosis and training job requests, boundaries from external curves, admission snippets."""
 
 import ast
+import inspect
 import json
 import re
 
 import pytest
 
 from e4p.data import write_parquet
+from e4p.separability import diagnose_pm
 
 from ..helpers import ROOT, gaussian_frames
 
@@ -74,6 +76,18 @@ def test_a_diagnosis_sigma_is_taken_where_diagnose_pm_takes_it(api, project, sig
         assert r.json()["detail"] == f"params.sigma must be a number in (0, 0.5), got {sigma!r}"
         assert _jobs(api) == []
     assert api.patch("/projects/p", json={"sigma": 0.5}).status_code == 422
+
+
+@pytest.mark.parametrize("folds,status", [(0, 422), (21, 422), (2.5, 422), (None, 202), (5, 202)])
+def test_a_diagnosis_folds_are_taken_from_one_to_twenty(api, project, folds, status):
+    params = {} if folds is None else {"folds": folds}
+    r = api.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": params})
+    assert r.status_code == status, r.text
+    if status == 422:
+        assert r.json()["detail"] == f"params.folds must be an integer in [1, 20], got {folds!r}"
+        assert _jobs(api) == []
+    else:  # left out: the library's own default
+        assert r.json()["params"]["folds"] == (folds or inspect.signature(diagnose_pm).parameters["folds"].default)
 
 
 @pytest.mark.parametrize("field,value", [("episodes", 0), ("execute", "8"), ("seed", -1)])

@@ -86,8 +86,13 @@ def test_every_call_of_the_contract(live, tmp_path):
     assert c.curves("p", "reliance")["source"] == "lab probe"
     assert len(c.boundary_history("p", "t_tm")) == 1
     assert c.admission("p")["tm"] == [0.0, r["t_tm"]["value"]] and "TimeSampler" in c.admission("p", "lerobot")
-    pm_job = c.wait(c.diagnose("p", "pm", n_bootstrap=20, steps=100), timeout=120)
+    pm_job = c.wait(c.diagnose("p", "pm", n_bootstrap=20, steps=100, folds=3), timeout=120)
     assert pm_job["status"] == "succeeded" and c.curves("p", "auc", job_id=pm_job["id"])["job_id"] == pm_job["id"]
+    # cross-fitted: each of the 3 classifiers scored the episodes it did not train on, so all are held out
+    assert c.curves("p", "auc", job_id=pm_job["id"])["folds"] == 3
+    assert c.boundaries("p")["t_pm"]["settings"]["folds"] == 3
+    held_out = c.curves("p", "auc", job_id=pm_job["id"])["n_episodes"]
+    assert (held_out["pt_test"], held_out["pm_test"]) == (c.dataset(pt["id"])["n_episodes"], pm["n_episodes"])
 
     run_job = c.wait(c.train("p", "e4p", sources=["pt", "pm"], steps=40, log_every=10), timeout=120)
     assert run_job["status"] == "succeeded", run_job

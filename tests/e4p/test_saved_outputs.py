@@ -35,12 +35,15 @@ def check(name: str, got: dict, rtol: float) -> None:
 def test_classifier_curve_is_unchanged():
     torch.set_num_threads(1)  # thread count changes float summation order
     try:
-        res = diagnose_pm(gaussian_chunks(40, 10, 2, 2, 1.0, seed=1), gaussian_chunks(40, 10, 2, 2, 1.6, seed=2),
-                          seed=3, n_flow_times=8, n_bootstrap=30, steps=200)
+        pt, pm = gaussian_chunks(40, 10, 2, 2, 1.0, seed=1), gaussian_chunks(40, 10, 2, 2, 1.6, seed=2)
+        # one held-out split (saved before cross-fitting existed), and the default 5 folds
+        one = diagnose_pm(pt, pm, seed=3, n_flow_times=8, n_bootstrap=30, steps=200, folds=1)
+        folds = diagnose_pm(pt, pm, seed=3, n_flow_times=8, n_bootstrap=30, steps=200)
     finally:
         torch.set_num_threads(os.cpu_count() or 1)
-    check("separability", {"auc": res.auc.tolist(), "ci_low": res.ci_low.tolist(), "ci_high": res.ci_high.tolist(),
-                           "p_value": res.p_value.tolist(), "t_pm": [res.t_pm]}, rtol=2e-3)
+    for name, res in (("separability", one), ("separability_5_folds", folds)):
+        check(name, {"auc": res.auc.tolist(), "ci_low": res.ci_low.tolist(), "ci_high": res.ci_high.tolist(),
+                     "p_value": res.p_value.tolist(), "t_pm": [res.t_pm]}, rtol=2e-3)
 
 
 def test_probe_curves_are_unchanged():

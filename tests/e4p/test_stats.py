@@ -24,6 +24,39 @@ def test_episode_pair_auc_equals_weighted_mann_whitney(ties):
     assert (c[:, pos].sum(1) == pos.sum()).all() and (c[:, ~pos].sum(1) == (~pos).sum()).all()
 
 
+def test_cross_fitted_auc_compares_only_episodes_one_classifier_scored():
+    # two folds whose classifiers score on different scales: fold 1's scores are fold 0's + 10, so
+    # pooling them ranks every fold-1 episode above every fold-0 one whatever its label
+    rng = np.random.default_rng(1)
+    g = np.repeat(np.arange(24), 30)
+    fold = (np.arange(24) >= 12).astype(int)
+    pos = np.arange(24) % 3 == 0
+    s = rng.normal(size=len(g)) + 0.8 * pos[g] + 10.0 * fold[g]
+    ids, sizes, A = episode_pair_counts(s, g)
+    same = fold[:, None] == fold[None, :]
+    wins = pairs = 0.0
+    for f in (0, 1):  # Σ_k wins_k / Σ_k pairs_k, each fold's Mann-Whitney count from scratch
+        at = fold[g] == f
+        p, n = s[at & pos[g]], s[at & ~pos[g]]
+        wins += (p[:, None] > n[None, :]).sum()
+        pairs += len(p) * len(n)
+    assert auc_from_pairs(A, sizes, pos, comparable=same) == pytest.approx(wins / pairs)
+    assert auc_from_pairs(A, sizes, pos) == pytest.approx(roc_auc_score(pos[g], s))  # pooled: another number
+    assert abs(wins / pairs - roc_auc_score(pos[g], s)) > 0.01
+    c = cluster_bootstrap_counts(2 * fold + pos, 4, rng)  # resampled within each fold's class
+    want = []
+    for cb in c:
+        w = cb[g]
+        num = den = 0.0
+        for f in (0, 1):
+            at = fold[g] == f
+            P, N = at & pos[g], at & ~pos[g]
+            num += (w[P][:, None] * w[N][None, :] * (s[P][:, None] > s[N][None, :])).sum()
+            den += w[P].sum() * w[N].sum()
+        want.append(num / den)
+    np.testing.assert_allclose(auc_from_pairs(A, sizes, pos, c, same), want)
+
+
 def test_crossings_and_monotone_fit():
     t = np.array([0.0, 0.5, 1.0])
     assert first_within(t, np.array([0.3, 0.1, 0.0]), 0.05) == pytest.approx(0.5 + 0.05 / 0.1 * 0.5)
