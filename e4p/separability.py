@@ -3,9 +3,11 @@ longer tell pm's noised actions from pt's.
 
 A classifier f(x_t, t) is trained on random t to separate x_t built from pm
 chunks (label 1) from x_t built from pt chunks (label 0), with episodes split
-into train and held-out sets so that no episode is seen on both sides. Its
-held-out AUC on a grid of flow times gives AUC(t); t_pm is the earliest t with
-|AUC(t) − 0.5| ≤ σ on the piecewise-linear curve through the grid.
+into train and held-out sets so that no episode is seen on both sides: by
+default cross-fitted, one classifier per fold of episodes, so that every
+episode is held out once. Its held-out AUC on a grid of flow times gives
+AUC(t); t_pm is the earliest t with |AUC(t) − 0.5| ≤ σ on the piecewise-linear
+curve through the grid.
 
 Uncertainty is over held-out *episodes* (chunks of one episode are not
 independent): bands are a cluster bootstrap, p-values an episode-level
@@ -196,11 +198,15 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     so monotone is the default; `fit="raw"` reads the raw curve instead. Both
     values are reported (`t_pm_monotone`, `t_pm_raw`). `max_eval_chunks` caps, half
     from each source, both the held-out evaluation and the classifier's validation draw.
-    `folds=1` (the default) holds `test_fraction` of each source's episodes out once; `folds=k > 1`
-    cross-fits: each source's episodes fall into k folds, k classifiers each train on all folds but
-    one and score that one, so every episode is held out once (k times the training) and AUC(t)
-    compares episodes scored by the same classifier (`test_fraction` is then unused). A source of
-    fewer than k episodes makes it as many folds, one episode held out in each (`folds` in the result).
+    `folds=k > 1` (5 by default) cross-fits: each source's episodes fall into k folds, k classifiers
+    each train on all folds but one and score that one, so every episode is held out once (k times
+    the training) and AUC(t) compares episodes scored by the same classifier. A source of fewer than
+    k episodes makes it as many folds, one episode held out in each (`folds` in the result).
+    `folds=1` holds `test_fraction` of each source's episodes out once instead. On `e4p demo`'s data
+    (10 pm episodes, 3 of them held out by one split) 5 folds read t_pm 0.78–0.87 for 5 of 6 data
+    seeds where one split read 0.03 for 2 of them; the price is an interval that resamples the
+    held-out episodes but not the classifiers' training, narrower than one split's and, on
+    independent chunks, narrower than it should be (`bench/diagnose.py --few-episodes`).
     `progress`: a callable `(fraction, message)`, or True for a progress bar.
     """
     if fit not in ("monotone", "raw"):
