@@ -343,7 +343,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     n_test = {"pt": int((~positive).sum()), "pm": int(positive.sum())}
     held_out = (f"{n_test['pm']} {'held-out ' if folds == 1 else ''}pm episode{'s' if n_test['pm'] != 1 else ''} "
                 f"against {n_test['pt']} pt one{'s' if n_test['pt'] != 1 else ''}"
-                + ("" if folds == 1 else f", each held out once in {folds} folds,"))
+                + ("" if folds == 1 else f", each held out once in {folds} folds"))
     smallest_p = float(p_value.min())
     # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
@@ -354,7 +354,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                         f"t_pm = {t_pm:.2f} may be noise; more episodes of both tell")
     if hi - lo >= WIDE_INTERVAL:
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
-                        f"{held_out} do not place it; more episodes of both narrow it"
+                        f"{held_out}{',' if folds > 1 else ''} do not place it; more episodes of both narrow it"
                         + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
     report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
     return SeparabilityResult(

@@ -208,6 +208,12 @@ def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_cou
     # the exact answer (pt N(0, 1), pm N(0, 9), chunks of 2 steps × 2 dims)
     t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, 3.0, 4))
     assert abs(res.t_pm - t_exact) < 0.1, (res.t_pm, t_exact)
+    # pm barely noisier, and 4 episodes of it: off chance nowhere, which the warning says of all 14 episodes
+    res = diagnose_pm(gaussian_chunks(10, 10, 2, 2, 1.0, seed=7), gaussian_chunks(4, 10, 2, 2, 1.15, seed=8), seed=0,
+                      n_bootstrap=200, steps=300)
+    assert res.p_value.min() > 0.05 and res.t_pm > 0
+    assert (f"(smallest permutation p-value {res.p_value.min():.2g}, over 4 pm episodes against 10 pt ones, each held "
+            f"out once in 4 folds): they do not show pm to differ from pt") in res.warnings[0], res.warnings
     with pytest.raises(ValueError, match=r"pm has 3 episode\(s\); 2 folds need at least 4, so that each fold holds "
                                          r"one out and trains on 2 or more \(fewer folds, or folds=1\)"):
         diagnose_pm(pt, gaussian_chunks(3, 10, 2, 2, 3.0, seed=8), folds=2, steps=10, n_bootstrap=10)
