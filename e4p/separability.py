@@ -184,8 +184,8 @@ def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Genera
 
 
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
-                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3, folds: int = 5,
-                n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
+                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
+                folds: int = 5, n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
                 lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
                 progress: Progress | bool | None = None) -> SeparabilityResult:
     """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.

@@ -25,7 +25,8 @@ def run(ctx) -> dict:
     pt, pm = load_chunks(ctx, project, pt_ids), load_chunks(ctx, project, pm_ids)
     ctx.check()
     res = diagnose_pm(pt, pm, n_flow_times=p["n_flow_times"], sigma=p["sigma"], n_bootstrap=p["n_bootstrap"],
-                      seed=p["seed"], steps=p["steps"], folds=settings["folds"], progress=progress_hook(ctx, 0.05, 0.98))
+                      seed=p["seed"], steps=p["steps"], folds=settings["folds"],
+                      progress=progress_hook(ctx, 0.05, 0.98))
     curve = res.to_dict()
     settings.update(fit=res.fit, n_chunks=res.n_chunks, n_episodes=res.n_episodes)
     curve_id, boundary_id = store_diagnosis(ctx, project, "auc", curve, {
