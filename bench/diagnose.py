@@ -9,11 +9,13 @@ boundary at the paper's 5 candidates, for each of the two boundaries.
 With --fit-accuracy it instead measures, on the exact Gaussian cases, how far
 t_pm read off the raw AUC curve and off its monotone fit land from the closed
 form (the choice of `diagnose_pm`'s default); with --few-episodes, how one held-out split and
-cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has.
+cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has; with --demo-data, the
+same on the demo's own simulated data.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
     .venv/bin/python bench/diagnose.py --few-episodes [--seeds 5]
+    .venv/bin/python bench/diagnose.py --demo-data [--seeds 6]
 """
 
 from __future__ import annotations
@@ -132,6 +134,30 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
               f"{np.mean(width):>6.3f} {np.mean(found):>19.0%} {np.mean(took):>6.1f}")
 
 
+def demo_data(seeds: int, folds: list[int]) -> None:
+    """t_pm from `e4p demo`'s own data (30 pt episodes of the narrow conditions, 10 pm of the full;
+    the demo's `--seed s` generates them with seed s + 1, and its diagnosis runs with seed 0)."""
+    from e4p.data import make_chunks
+    from e4p.sim import get_task
+    from e4p.sim.experts import demonstrations
+    from e4p.sim.generate import DEFAULT_TASK, conditions_named
+
+    print(f"e4p demo's data: 30 pt, 10 pm episodes, chunks of 16; demo --seed 0..{seeds - 1}")
+    rows = {k: [] for k in folds}
+    for seed in range(seeds):
+        ch = {s: make_chunks(demonstrations(get_task(DEFAULT_TASK[s]), s, n, conditions_named(c, s), seed + 1), 16)
+              for s, n, c in (("pt", 30, "narrow"), ("pm", 10, "full"))}
+        for k in folds:
+            r = diagnose_pm(ch["pt"], ch["pm"], seed=0, folds=k)
+            rows[k].append((r.t_pm, *r.t_pm_ci, r.p_value.min()))
+            print(f"  --seed {seed}, folds {k}: t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], "
+                  f"smallest p {r.p_value.min():.3f}", flush=True)
+    for k, v in rows.items():
+        v = np.array(v)
+        print(f"folds {k}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f}; mean interval width "
+              f"{np.mean(v[:, 2] - v[:, 1]):.3f}; p < 0.05 somewhere in {np.mean(v[:, 3] < 0.05):.0%}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
@@ -140,9 +166,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--folds", type=int, default=1, help="diagnose_pm's folds (1: one held-out split)")
     ap.add_argument("--few-episodes", action="store_true", help="t_pm from 30 pt and 10 pm episodes, by folds")
+    ap.add_argument("--demo-data", action="store_true", help="t_pm from e4p demo's data, by folds")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if args.few_episodes:
+    if args.demo_data:
+        demo_data(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))
+    elif args.few_episodes:
         few_episodes(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))
     elif args.fit_accuracy:
         fit_accuracy(2 if args.quick else args.seeds, args.folds)
