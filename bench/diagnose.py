@@ -78,16 +78,21 @@ def cost(sizes: list[int], train_steps: int, folds: int) -> None:
           "GPU-hours each, so the real ratio is far smaller still.)")
 
 
-def fit_accuracy(seeds: int, folds: int) -> None:
+def exact_t_pm(s1: float, s2: float, dof: int, sigma: float = 0.05) -> float:
+    """t_pm of pt ~ N(0, s1²) against pm ~ N(0, s2²) in `dof` dimensions: AUC(t) = P(F(dof, dof) > v1/v2)."""
     grid = np.linspace(0, 1, 200001)
+    v1 = grid**2 + (1 - grid) ** 2
+    v2 = grid**2 + (1 - grid) ** 2 * (s2 / s1) ** 2
+    return float(grid[np.argmax(np.abs(stats.f.sf(v1 / v2, dof, dof) - 0.5) <= sigma)])
+
+
+def fit_accuracy(seeds: int, folds: int) -> None:
     cases = [(1.0, 1.5, 4, 2), (0.5, 1.0, 2, 2), (2.0, 2.6, 8, 2), (1.0, 1.2, 8, 2)]
     err = {"raw": [], "monotone": []}
     print(f"diagnose_pm folds={folds}")
     print(f"{'case (s1, s2, H, d)':>20} {'exact':>7} {'raw':>14} {'monotone':>14}")
     for s1, s2, h, d in cases:
-        v1 = grid**2 + (1 - grid) ** 2
-        v2 = grid**2 + (1 - grid) ** 2 * (s2 / s1) ** 2
-        exact = grid[np.argmax(np.abs(stats.f.sf(v1 / v2, h * d, h * d) - 0.5) <= 0.05)]
+        exact = exact_t_pm(s1, s2, h * d)
         raw, mono = [], []
         for seed in range(seeds):
             rng = np.random.default_rng(100 + seed)
@@ -109,9 +114,7 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
     """The exact Gaussian case (1.0, 1.5, 4, 2) from as few episodes as `e4p demo` has: 30 pt, 10 pm,
     20 chunks each. How far t_pm lands from the closed form, how often its interval holds it, how
     wide the interval is, and how often the permutation test finds pm off chance at some t."""
-    grid = np.linspace(0, 1, 200001)
-    v1, v2 = grid**2 + (1 - grid) ** 2, grid**2 + (1 - grid) ** 2 * 1.5**2
-    exact = grid[np.argmax(np.abs(stats.f.sf(v1 / v2, 8, 8) - 0.5) <= 0.05)]
+    exact = exact_t_pm(1.0, 1.5, 8)
     print(f"pt 30 episodes, pm 10, 20 chunks each, N(0, 1) against N(0, 1.5²), H=4, d=2; exact t_pm {exact:.3f}; "
           f"{seeds} seeds")
     print(f"{'folds':>5} {'|t_pm - exact|':>16} {'max':>6} {'interval holds it':>18} {'width':>6} "

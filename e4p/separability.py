@@ -163,9 +163,10 @@ def _split_episodes(episodes: np.ndarray, frac: float, rng: np.random.Generator,
 def _fold_episodes(episodes: np.ndarray, folds: int, rng: np.random.Generator, name: str):
     """(training, held-out) chunk indices of each of `folds` folds of whole episodes, as even as they go."""
     uniq = np.unique(episodes)
-    # every fold holds out one episode or more, and the others train on 2 or more (early stopping splits them)
+    # every fold holds out one episode or more, and the others train on 2 or more (early stopping splits
+    # them): k ≥ 3 folds of k episodes train on k − 1, but 2 folds of 3 leave one fold 1 to train on
     if len(uniq) < folds or len(uniq) - -(-len(uniq) // folds) < 2:
-        need = next(n for n in range(folds, 4 * folds + 3) if n - -(-n // folds) >= 2)
+        need = 4 if folds == 2 else folds
         raise ValueError(f"{name} has {len(uniq)} episode(s); {folds} folds need at least {need}, so that each "
                          "fold holds one out and trains on 2 or more (fewer folds, or folds=1)")
     fold = np.empty(len(uniq), np.int64)

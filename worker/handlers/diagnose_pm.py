@@ -14,8 +14,8 @@ def run(ctx) -> dict:
     pm_ids = resolve_ids(ctx, project, "pm", p.get("pm_dataset_ids"))
     ids = {"pt": pt_ids, "pm": pm_ids}
     # a job queued before `folds` existed held the single split
-    settings = {k: p.get(k, 1) if k == "folds" else p[k]
-                for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed", "folds")}
+    settings = {**{k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")},
+                "folds": p.get("folds", 1)}
     if (same := already_read(ctx, project, "t_pm", ids, settings)) is not None:
         b, curve = same
         # short: a job's message is a cell of the jobs table
