@@ -10,12 +10,14 @@ With --fit-accuracy it instead measures, on the exact Gaussian cases, how far
 t_pm read off the raw AUC curve and off its monotone fit land from the closed
 form (the choice of `diagnose_pm`'s default); with --few-episodes, how one held-out split and
 cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has; with --demo-data, the
-same on the demo's own simulated data.
+same on the demo's own simulated data; with --imprecision, how t_pm of the paper study's pm varies
+with its imprecision and with diagnose_pm's seed.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
     .venv/bin/python bench/diagnose.py --few-episodes [--seeds 5]
     .venv/bin/python bench/diagnose.py --demo-data [--seeds 6]
+    .venv/bin/python bench/diagnose.py --imprecision [--seeds 5]
 """
 
 from __future__ import annotations
@@ -161,6 +163,33 @@ def demo_data(seeds: int, folds: list[int]) -> None:
               f"{np.mean(v[:, 2] - v[:, 1]):.3f}; p < 0.05 somewhere in {np.mean(v[:, 3] < 0.05):.0%}")
 
 
+def imprecision(seeds: int) -> None:
+    """t_pm of the paper study's pm at each imprecision s, and of its control (s = 2 on pt's own
+    conditions), over diagnose_pm's seeds: the same data as bench/paper_tables.py's projects (pt 30
+    episodes of the narrow conditions with data seed 1, pm 10 with data seed 2), whose run used seed 0."""
+    from paper_tables import H as CHUNK, knobs
+    from e4p.data import make_chunks
+    from e4p.sim import FULL, NARROW, get_task
+    from e4p.sim.experts import demonstrations
+
+    task = get_task("insert")
+    pt = make_chunks(demonstrations(task, "pt", 30, NARROW, 1), CHUNK)
+    cases = [("control (s = 2, pt's conditions)", 2.0, NARROW)] + [(f"s = {s:g}", s, FULL) for s in (0.5, 1, 2, 4)]
+    print(f"the paper study's pt (30 episodes) against its pm (10), chunks of {CHUNK}, 5 folds; "
+          f"diagnose_pm seeds 0..{seeds - 1}")
+    for name, scale, cond in cases:
+        pm = make_chunks(demonstrations(task, "pm", 10, cond, 2, knobs("insert", scale)), CHUNK)
+        v = []
+        for seed in range(seeds):
+            r = diagnose_pm(pt, pm, seed=seed)
+            v.append((r.t_pm, r.p_value.min()))
+            print(f"  {name}, seed {seed}: t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], "
+                  f"smallest p {r.p_value.min():.3f}", flush=True)
+        v = np.array(v)
+        print(f"{name}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f} (min {v[:, 0].min():.3f}, "
+              f"max {v[:, 0].max():.3f}); p < 0.05 somewhere in {np.mean(v[:, 1] < 0.05):.0%} of seeds", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
@@ -170,9 +199,13 @@ def main() -> None:
     ap.add_argument("--folds", type=int, default=1, help="diagnose_pm's folds (1: one held-out split)")
     ap.add_argument("--few-episodes", action="store_true", help="t_pm from 30 pt and 10 pm episodes, by folds")
     ap.add_argument("--demo-data", action="store_true", help="t_pm from e4p demo's data, by folds")
+    ap.add_argument("--imprecision", action="store_true",
+                    help="t_pm of the paper study's pm at each imprecision, over diagnose_pm's seeds")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if args.demo_data:
+    if args.imprecision:
+        imprecision(2 if args.quick else args.seeds)
+    elif args.demo_data:
         demo_data(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))
     elif args.few_episodes:
         few_episodes(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))
