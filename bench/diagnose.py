@@ -139,6 +139,11 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
               f"{np.mean(width):>6.3f} {np.mean(found):>19.0%} {np.mean(took):>6.1f}")
 
 
+def reading(r) -> str:
+    """One diagnose_pm result as --demo-data and --imprecision print it."""
+    return f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}"
+
+
 def demo_data(seeds: int, folds: list[int]) -> None:
     """t_pm from `e4p demo`'s own data (30 pt episodes of the narrow conditions, 10 pm of the full;
     the demo's `--seed s` generates them with seed s + 1, and its diagnosis runs with seed 0)."""
@@ -155,8 +160,7 @@ def demo_data(seeds: int, folds: list[int]) -> None:
         for k in folds:
             r = diagnose_pm(ch["pt"], ch["pm"], seed=0, folds=k)
             rows[k].append((r.t_pm, *r.t_pm_ci, r.p_value.min()))
-            print(f"  --seed {seed}, folds {k}: t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], "
-                  f"smallest p {r.p_value.min():.3f}", flush=True)
+            print(f"  --seed {seed}, folds {k}: {reading(r)}", flush=True)
     for k, v in rows.items():
         v = np.array(v)
         print(f"folds {k}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f}; mean interval width "
@@ -183,8 +187,7 @@ def imprecision(seeds: int) -> None:
         for seed in range(seeds):
             r = diagnose_pm(pt, pm, seed=seed)
             v.append((r.t_pm, r.p_value.min()))
-            print(f"  {name}, seed {seed}: t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], "
-                  f"smallest p {r.p_value.min():.3f}", flush=True)
+            print(f"  {name}, seed {seed}: {reading(r)}", flush=True)
         v = np.array(v)
         print(f"{name}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f} (min {v[:, 0].min():.3f}, "
               f"max {v[:, 0].max():.3f}); p < 0.05 somewhere in {np.mean(v[:, 1] < 0.05):.0%} of seeds", flush=True)
