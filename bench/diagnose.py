@@ -17,7 +17,7 @@ with its imprecision and with diagnose_pm's seed.
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
     .venv/bin/python bench/diagnose.py --few-episodes [--seeds 5]
     .venv/bin/python bench/diagnose.py --demo-data [--seeds 6]
-    .venv/bin/python bench/diagnose.py --imprecision [--seeds 5]
+    .venv/bin/python bench/diagnose.py --imprecision [--seeds 5] [--repeats 1] [--cases control 0.5 1 2 4]
 """
 
 from __future__ import annotations
@@ -141,7 +141,8 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
 
 def reading(r) -> str:
     """One diagnose_pm result as --demo-data and --imprecision print it."""
-    return f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}"
+    each = "" if r.repeats == 1 else f", repeats read {' '.join(f'{v:.3f}' for v in r.t_pm_repeats)}"
+    return f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}{each}"
 
 
 def demo_data(seeds: int, folds: list[int]) -> None:
@@ -167,10 +168,11 @@ def demo_data(seeds: int, folds: list[int]) -> None:
               f"{np.mean(v[:, 2] - v[:, 1]):.3f}; p < 0.05 somewhere in {np.mean(v[:, 3] < 0.05):.0%}")
 
 
-def imprecision(seeds: int) -> None:
+def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
     """t_pm of the paper study's pm at each imprecision s, and of its control (s = 2 on pt's own
     conditions), over diagnose_pm's seeds: the same data as bench/paper_tables.py's projects (pt 30
-    episodes of the narrow conditions with data seed 1, pm 10 with data seed 2), whose run used seed 0."""
+    episodes of the narrow conditions with data seed 1, pm 10 with data seed 2), whose run used seed 0
+    and one repeat. `cases`: "control" and the imprecisions s to read."""
     from paper_tables import H as CHUNK, knobs
     from e4p.data import make_chunks
     from e4p.sim import FULL, NARROW, get_task
@@ -178,14 +180,15 @@ def imprecision(seeds: int) -> None:
 
     task = get_task("insert")
     pt = make_chunks(demonstrations(task, "pt", 30, NARROW, 1), CHUNK)
-    cases = [("control (s = 2, pt's conditions)", 2.0, NARROW)] + [(f"s = {s:g}", s, FULL) for s in (0.5, 1, 2, 4)]
-    print(f"the paper study's pt (30 episodes) against its pm (10), chunks of {CHUNK}, 5 folds; "
-          f"diagnose_pm seeds 0..{seeds - 1}")
-    for name, scale, cond in cases:
+    rows = [("control (s = 2, pt's conditions)", 2.0, NARROW)] * ("control" in cases) + [
+        (f"s = {float(s):g}", float(s), FULL) for s in cases if s != "control"]
+    print(f"the paper study's pt (30 episodes) against its pm (10), chunks of {CHUNK}, 5 folds, "
+          f"{repeats} repeat{'s' if repeats > 1 else ''}; diagnose_pm seeds 0..{seeds - 1}")
+    for name, scale, cond in rows:
         pm = make_chunks(demonstrations(task, "pm", 10, cond, 2, knobs("insert", scale)), CHUNK)
         v = []
         for seed in range(seeds):
-            r = diagnose_pm(pt, pm, seed=seed)
+            r = diagnose_pm(pt, pm, seed=seed, repeats=repeats)
             v.append((r.t_pm, r.p_value.min()))
             print(f"  {name}, seed {seed}: {reading(r)}", flush=True)
         v = np.array(v)
@@ -204,10 +207,13 @@ def main() -> None:
     ap.add_argument("--demo-data", action="store_true", help="t_pm from e4p demo's data, by folds")
     ap.add_argument("--imprecision", action="store_true",
                     help="t_pm of the paper study's pm at each imprecision, over diagnose_pm's seeds")
+    ap.add_argument("--repeats", type=int, default=1, help="--imprecision: diagnose_pm's repeats")
+    ap.add_argument("--cases", nargs="+", default=["control", "0.5", "1", "2", "4"],
+                    help="--imprecision: 'control' and the imprecisions s to read")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.imprecision:
-        imprecision(2 if args.quick else args.seeds)
+        imprecision(2 if args.quick else args.seeds, args.repeats, args.cases)
     elif args.demo_data:
         demo_data(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))
     elif args.few_episodes:

@@ -51,6 +51,9 @@ class SeparabilityResult:
     t_pm_monotone: float = float("nan")  # ... and off the monotone fit
     n_chunks: dict = field(default_factory=dict)  # of each source, those read: inside their episodes
     folds: int = 1  # 1: one held-out split; k > 1: cross-fitted, every episode held out once
+    repeats: int = 1  # fold draws and classifier initialisations whose AUC(t) is averaged
+    auc_repeats: np.ndarray | None = None  # [repeats, flow times]: each repeat's raw curve; `auc` is their mean
+    t_pm_repeats: list[float] = field(default_factory=list)  # ... and the rule read off each of them
     warnings: list[str] = field(default_factory=list)
 
     def __repr__(self) -> str:
@@ -175,89 +178,17 @@ def _fold_episodes(episodes: np.ndarray, folds: int, rng: np.random.Generator, n
     return [(np.flatnonzero(of != f), np.flatnonzero(of == f)) for f in range(folds)]
 
 
-def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """`labels` shuffled among the episodes of each fold (with one fold, `rng.permutation(labels)`)."""
-    out = labels.copy()
-    for f in np.unique(fold):
-        at = np.flatnonzero(fold == f)
-        out[at] = rng.permutation(labels[at])
-    return out
-
-
-def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
-                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
-                folds: int = 5, n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512, hidden: int = 128,
-                lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
-                progress: Progress | bool | None = None) -> SeparabilityResult:
-    """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.
-
-    `fit="monotone"` (the default) reads t_pm from the least-squares
-    non-increasing fit of AUC(t): the Bayes-optimal AUC cannot rise with t, so
-    pooling adjacent violators removes held-out noise without bias. Measured on
-    four exact Gaussian cases × 3 seeds (`bench/diagnose.py --fit-accuracy`):
-    mean |t_pm − exact| 0.0054 monotone vs 0.0055 raw, never worse in any case,
-    so monotone is the default; `fit="raw"` reads the raw curve instead. Both
-    values are reported (`t_pm_monotone`, `t_pm_raw`). `max_eval_chunks` caps, half
-    from each source, both the held-out evaluation and the classifier's validation draw.
-    `folds=k > 1` (5 by default) cross-fits: each source's episodes fall into k folds, k classifiers
-    each train on all folds but one and score that one, so every episode is held out once (k times
-    the training) and AUC(t) compares episodes scored by the same classifier. A source of fewer than
-    k episodes makes it as many folds, one episode held out in each (`folds` in the result).
-    `folds=1` holds `test_fraction` of each source's episodes out once instead. On `e4p demo`'s data
-    (10 pm episodes, 3 of them held out by one split) 5 folds read t_pm 0.78–0.87 for 5 of 6 data
-    seeds where one split read 0.03 for 2 of them; the price is an interval that resamples the
-    held-out episodes but not the classifiers' training, narrower than one split's and, on
-    independent chunks, narrower than it should be (`bench/diagnose.py --few-episodes`).
-    `progress`: a callable `(fraction, message)`, or True for a progress bar.
-    """
-    if fit not in ("monotone", "raw"):
-        raise ValueError("fit must be 'monotone' or 'raw'")
-    if pt.shape[1:] != pm.shape[1:]:
-        raise ValueError(f"pt chunks are {pt.shape[1:]} but pm chunks are {pm.shape[1:]}; "
-                         "both need the same horizon and action dimension")
-    # only chunks inside their episodes: one past its end repeats the final action, and a source of
-    # shorter episodes (a handheld device's quicker demos) holds more of them, so the classifier told
-    # the sources apart by episode length, not precision (pm of pt's very action law, in episodes of
-    # 20 frames against 100, read t_pm = 0.76 where the exact answer is 0)
-    pt, pm = whole_chunks(pt, "pt"), whole_chunks(pm, "pm")
-    if not 0 < sigma < 0.5:
-        raise ValueError("sigma must be in (0, 0.5)")
-    # n_flow_times=0 or 1 read t_pm = 1 off a grid of no interval; steps=0 failed in torch's scheduler
-    count("n_flow_times", n_flow_times, 2)
-    for name, value in (("steps", steps), ("n_bootstrap", n_bootstrap), ("n_noise_draws", n_noise_draws),
-                        ("batch_size", batch_size), ("hidden", hidden)):
-        count(name, value)
-    count("max_eval_chunks", max_eval_chunks, 2)
-    count("folds", folds)
-    if folds > 1:  # never more folds than the scarcer source has episodes: each then holds one out
-        folds = min(folds, len(np.unique(pt.episode)), len(np.unique(pm.episode)))
-    within("test_fraction", test_fraction, 0, 1, open_lo=True, open_hi=True)
-    within("lr", lr, 0, math.inf, open_lo=True, open_hi=True)
-    report = as_progress(progress, "diagnose_pm")
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
-    dev = default_device(device)
-
-    f_pt, f_pm = pt.frames, pm.frames
-    if normalize:
-        norm = Normalizer.fit(pt.frames, weights=pt.step_counts())
-        f_pt, f_pm = norm.normalize(f_pt), norm.normalize(f_pm)
-    X_pt, X_pm = DeviceChunks(pt, f_pt, dev), DeviceChunks(pm, f_pm, dev)
-    if folds == 1:
-        splits = [(*_split_episodes(pt.episode, test_fraction, rng, "pt"),
-                   *_split_episodes(pm.episode, test_fraction, rng, "pm"))]
-    else:
-        splits = [(*a, *b) for a, b in zip(_fold_episodes(pt.episode, folds, rng, "pt"),
-                                            _fold_episodes(pm.episode, folds, rng, "pm"))]
-    grid = np.linspace(0.0, 1.0, n_flow_times)
-    # pm's ids moved past pt's: a lab's own ids may be negative, and pm's -200..-1 shifted by pt's
-    # max + 1 alone landed on pt's held-out episodes, which then counted as pm (AUC 0.87 read 0.79)
-    pm_ids = pm.episode - pm.episode.min() + pt.episode.max() + 1
-    scored, best_vals = [], []  # per fold: (scores [n_flow_times, n_noise_draws, n], episode of each, label)
+def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, best_vals, report, *,
+                    n_noise_draws, steps, batch_size, hidden, lr, max_eval_chunks, dev):
+    """Repeat `rep`: per split, a classifier trained on its training episodes scores its held-out
+    ones at every flow time of `grid`. Appends each classifier's best validation loss to `best_vals`."""
+    folds, n_flow_times = len(splits), len(grid)
+    scored = []
     for f, (tr_pt, te_pt, tr_pm, te_pm) in enumerate(splits):
-        def part(lo, hi, frac, msg, f=f):  # this fold's share of the first 80 % of the progress
-            report(0.8 * (f + lo + (hi - lo) * frac) / folds, (f"fold {f + 1}/{folds}: " if folds > 1 else "") + msg)
+        where = ", ".join([f"repeat {rep + 1}/{repeats}"] * (repeats > 1) + [f"fold {f + 1}/{folds}"] * (folds > 1))
+
+        def part(lo, hi, frac, msg, at=rep * folds + f, where=where):  # this classifier's share of 80 % of the progress
+            report(0.8 * (at + lo + (hi - lo) * frac) / (folds * repeats), (f"{where}: " if where else "") + msg)
 
         # early stopping on a validation split of the *training* episodes: at low t the
         # classifier can memorise individual chunks, which lowers its held-out AUC
@@ -288,31 +219,142 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         scored.append((scores, np.concatenate([pt.episode[te_pt], pm_ids[te_pm]]),
                        np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])))
         del A, model
+    return scored
+
+
+def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """`labels` shuffled among the episodes of each fold (with one fold, `rng.permutation(labels)`)."""
+    out = labels.copy()
+    for f in np.unique(fold):
+        at = np.flatnonzero(fold == f)
+        out[at] = rng.permutation(labels[at])
+    return out
+
+
+def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
+                seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
+                folds: int = 5, repeats: int = 1, n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512,
+                hidden: int = 128, lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
+                progress: Progress | bool | None = None) -> SeparabilityResult:
+    """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.
+
+    `fit="monotone"` (the default) reads t_pm from the least-squares
+    non-increasing fit of AUC(t): the Bayes-optimal AUC cannot rise with t, so
+    pooling adjacent violators removes held-out noise without bias. Measured on
+    four exact Gaussian cases × 3 seeds (`bench/diagnose.py --fit-accuracy`):
+    mean |t_pm − exact| 0.0054 monotone vs 0.0055 raw, never worse in any case,
+    so monotone is the default; `fit="raw"` reads the raw curve instead. Both
+    values are reported (`t_pm_monotone`, `t_pm_raw`). `max_eval_chunks` caps, half
+    from each source, both the held-out evaluation and the classifier's validation draw.
+    `folds=k > 1` (5 by default) cross-fits: each source's episodes fall into k folds, k classifiers
+    each train on all folds but one and score that one, so every episode is held out once (k times
+    the training) and AUC(t) compares episodes scored by the same classifier. A source of fewer than
+    k episodes makes it as many folds, one episode held out in each (`folds` in the result).
+    `folds=1` holds `test_fraction` of each source's episodes out once instead. On `e4p demo`'s data
+    (10 pm episodes, 3 of them held out by one split) 5 folds read t_pm 0.78–0.87 for 5 of 6 data
+    seeds where one split read 0.03 for 2 of them; the price is an interval that resamples the
+    held-out episodes but not the classifiers' training, narrower than one split's and, on
+    independent chunks, narrower than it should be (`bench/diagnose.py --few-episodes`).
+    `repeats=r > 1` runs the whole held-out procedure r times, each with its own draw of the folds (or
+    the split) and its own classifier initialisations, and reads t_pm off the mean of the r AUC(t)
+    curves (`auc_repeats`; the first is the one-repeat run's own): the seed alone moved one draw's
+    t_pm from 0 to 0.66 on the paper study's 10 pm episodes (`bench/diagnose.py --imprecision`). The
+    interval then resamples the r repeats as well as the episodes, so it holds the classifiers'
+    training variance of the average; `t_pm_repeats` holds each repeat's own reading, and a spread of
+    them of REPEAT_SPREAD or more is a warning. r times the cost.
+    `progress`: a callable `(fraction, message)`, or True for a progress bar.
+    """
+    if fit not in ("monotone", "raw"):
+        raise ValueError("fit must be 'monotone' or 'raw'")
+    if pt.shape[1:] != pm.shape[1:]:
+        raise ValueError(f"pt chunks are {pt.shape[1:]} but pm chunks are {pm.shape[1:]}; "
+                         "both need the same horizon and action dimension")
+    # only chunks inside their episodes: one past its end repeats the final action, and a source of
+    # shorter episodes (a handheld device's quicker demos) holds more of them, so the classifier told
+    # the sources apart by episode length, not precision (pm of pt's very action law, in episodes of
+    # 20 frames against 100, read t_pm = 0.76 where the exact answer is 0)
+    pt, pm = whole_chunks(pt, "pt"), whole_chunks(pm, "pm")
+    if not 0 < sigma < 0.5:
+        raise ValueError("sigma must be in (0, 0.5)")
+    # n_flow_times=0 or 1 read t_pm = 1 off a grid of no interval; steps=0 failed in torch's scheduler
+    count("n_flow_times", n_flow_times, 2)
+    for name, value in (("steps", steps), ("n_bootstrap", n_bootstrap), ("n_noise_draws", n_noise_draws),
+                        ("batch_size", batch_size), ("hidden", hidden)):
+        count(name, value)
+    count("max_eval_chunks", max_eval_chunks, 2)
+    count("folds", folds)
+    count("repeats", repeats)
+    if folds > 1:  # never more folds than the scarcer source has episodes: each then holds one out
+        folds = min(folds, len(np.unique(pt.episode)), len(np.unique(pm.episode)))
+    within("test_fraction", test_fraction, 0, 1, open_lo=True, open_hi=True)
+    within("lr", lr, 0, math.inf, open_lo=True, open_hi=True)
+    report = as_progress(progress, "diagnose_pm")
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    dev = default_device(device)
+
+    f_pt, f_pm = pt.frames, pm.frames
+    if normalize:
+        norm = Normalizer.fit(pt.frames, weights=pt.step_counts())
+        f_pt, f_pm = norm.normalize(f_pt), norm.normalize(f_pm)
+    X_pt, X_pm = DeviceChunks(pt, f_pt, dev), DeviceChunks(pm, f_pm, dev)
+    grid = np.linspace(0.0, 1.0, n_flow_times)
+    # pm's ids moved past pt's: a lab's own ids may be negative, and pm's -200..-1 shifted by pt's
+    # max + 1 alone landed on pt's held-out episodes, which then counted as pm (AUC 0.87 read 0.79)
+    pm_ids = pm.episode - pm.episode.min() + pt.episode.max() + 1
+    # per repeat, per fold: (scores [n_flow_times, n_noise_draws, n], episode of each, label)
+    runs, all_splits, best_vals = [], [], []
+    for rep in range(repeats):
+        if folds == 1:
+            splits = [(*_split_episodes(pt.episode, test_fraction, rng, "pt"),
+                       *_split_episodes(pm.episode, test_fraction, rng, "pm"))]
+        else:
+            splits = [(*a, *b) for a, b in zip(_fold_episodes(pt.episode, folds, rng, "pt"),
+                                                _fold_episodes(pm.episode, folds, rng, "pm"))]
+        all_splits += splits
+        runs.append(_score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, best_vals,
+                                    report, n_noise_draws=n_noise_draws, steps=steps, batch_size=batch_size,
+                                    hidden=hidden, lr=lr, max_eval_chunks=max_eval_chunks, dev=dev))
 
     # every resample and permutation acts on whole episodes, so one episode-pair count
     # matrix per grid point makes each of them an exact O(E²) sum instead of a re-sort
-    groups, y = np.concatenate([g for _, g, _ in scored]), np.concatenate([lab for _, _, lab in scored])
-    ep_ids, first = np.unique(groups, return_index=True)
+    groups = np.concatenate([g for scored in runs for _, g, _ in scored])
+    y = np.concatenate([lab for scored in runs for _, _, lab in scored])
+    ep_ids = np.unique(groups)
     positive = np.isin(ep_ids, np.unique(groups[y == 1]))
-    ep_fold = np.concatenate([np.full(len(g), f) for f, (_, g, _) in enumerate(scored)])[first]
+    # each episode's fold in each repeat (-1: not held out in that repeat's one split)
+    ep_fold = np.full((repeats, len(ep_ids)), -1)
+    for rep, scored in enumerate(runs):
+        for f, (_, g, _) in enumerate(scored):
+            ep_fold[rep, np.searchsorted(ep_ids, g)] = f
     # under cross-fitting, only episodes one classifier scored compare; resamples and permutations
-    # keep each fold's episodes of each source in that fold
-    comparable = None if folds == 1 else ep_fold[:, None] == ep_fold[None, :]
-    boot_c = cluster_bootstrap_counts(2 * ep_fold + positive, n_bootstrap, rng)
-    perm_pos = np.stack([_permuted_within(positive, ep_fold, rng) for _ in range(n_bootstrap)])
-    auc = np.zeros(n_flow_times)
-    boot = np.zeros((n_bootstrap, n_flow_times))
-    perm_dev = np.zeros((n_bootstrap, n_flow_times))
+    # keep each fold's episodes of each source in that fold. Repeats draw their folds apart, so over
+    # several the resamples keep each source's episodes and the permutations shuffle them all; each
+    # resample also draws the repeats it averages, for the classifiers' training variance
+    comparable = [None if folds == 1 else e[:, None] == e[None, :] for e in ep_fold]
+    one = repeats == 1
+    boot_c = cluster_bootstrap_counts(2 * ep_fold[0] + positive if one else positive, n_bootstrap, rng)
+    perm_pos = np.stack([_permuted_within(positive, ep_fold[0] if one else 0 * positive, rng)
+                         for _ in range(n_bootstrap)])
+    boot_rep = None if one else rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=n_bootstrap) / repeats
+    auc_rep = np.zeros((repeats, n_flow_times))
+    boot = np.zeros((repeats, n_bootstrap, n_flow_times))
+    perm = np.zeros((repeats, n_bootstrap, n_flow_times))
     for k in range(n_flow_times):
-        pairs, sizes = np.zeros((len(ep_ids), len(ep_ids))), np.zeros(len(ep_ids))
-        for scores, g, _ in scored:
-            ids, n, A = episode_pair_counts(scores[k].reshape(-1), np.tile(g, n_noise_draws))
-            at = np.searchsorted(ep_ids, ids)
-            pairs[np.ix_(at, at)], sizes[at] = A, n
-        auc[k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable)
-        boot[:, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable)
-        perm_dev[:, k] = np.abs(auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable) - 0.5)
+        for rep, scored in enumerate(runs):
+            pairs, sizes = np.zeros((len(ep_ids), len(ep_ids))), np.zeros(len(ep_ids))
+            for scores, g, _ in scored:
+                ids, n, A = episode_pair_counts(scores[k].reshape(-1), np.tile(g, n_noise_draws))
+                at = np.searchsorted(ep_ids, ids)
+                pairs[np.ix_(at, at)], sizes[at] = A, n
+            auc_rep[rep, k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable[rep])
+            boot[rep, :, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable[rep])
+            perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
         report(0.8 + 0.19 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
+    auc = auc_rep.mean(0)
+    boot = boot[0] if one else np.einsum("br,rbk->bk", boot_rep, boot)
+    perm_dev = np.abs(perm.mean(0) - 0.5)
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
 
@@ -344,7 +386,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     n_test = {"pt": int((~positive).sum()), "pm": int(positive.sum())}
     held_out = (f"{n_test['pm']} {'held-out ' if folds == 1 else ''}pm episode{'s' if n_test['pm'] != 1 else ''} "
                 f"against {n_test['pt']} pt one{'s' if n_test['pt'] != 1 else ''}"
-                + ("" if folds == 1 else f", each held out once in {folds} folds"))
+                + ("" if folds == 1 else f", each held out once in {folds} folds")
+                + ("" if one else f", over {repeats} repeats"))
     smallest_p = float(p_value.min())
     # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
@@ -357,14 +400,20 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
                         f"{held_out}{',' if folds > 1 else ''} do not place it; more episodes of both narrow it"
                         + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
+    t_pm_repeats = [t_pm] if one else [1.0 if (v := read_t_pm(a, fit)) is None else v for a in auc_rep]
+    if max(t_pm_repeats) - min(t_pm_repeats) >= REPEAT_SPREAD:
+        warnings.append(f"the {repeats} repeats' own curves read t_pm from {min(t_pm_repeats):.2f} to "
+                        f"{max(t_pm_repeats):.2f}: at this much data the boundary depends on how the classifiers "
+                        f"trained, and t_pm = {t_pm:.2f} is read off their mean curve; more episodes of both "
+                        "steady it, more repeats average it")
     report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,
         t_pm=float(t_pm), t_pm_ci=(float(lo), float(hi)),
         # under cross-fitting, "_train" is the fewest one fold's classifier trained on
-        n_episodes={"pt_train": min(len(np.unique(pt.episode[s[0]])) for s in splits), "pt_test": n_test["pt"],
-                    "pm_train": min(len(np.unique(pm.episode[s[2]])) for s in splits), "pm_test": n_test["pm"]},
-        folds=folds,
+        n_episodes={"pt_train": min(len(np.unique(pt.episode[s[0]])) for s in all_splits), "pt_test": n_test["pt"],
+                    "pm_train": min(len(np.unique(pm.episode[s[2]])) for s in all_splits), "pm_test": n_test["pm"]},
+        folds=folds, repeats=repeats, auc_repeats=auc_rep, t_pm_repeats=[float(v) for v in t_pm_repeats],
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"],
         n_chunks={"pt": len(pt), "pm": len(pm)})
 
@@ -375,6 +424,10 @@ WIDE_INTERVAL = 0.5
 # the permutation test's level: a held-out AUC whose p-value is above it at every flow time does not
 # show pm to differ from pt at all
 SIGNIFICANCE = 0.05
+
+# each repeat's own t_pm this far apart (of the [0, 1] axis) is training noise as large as the gaps
+# between the boundaries the paper's tasks read (0.3 to 0.9): one repeat's t_pm would not be trusted
+REPEAT_SPREAD = 0.25
 
 # a pm dimension whose spread is this many times pt's (either way), or whose mean lies this many
 # pt standard deviations from pt's, is not imprecision but another unit or frame

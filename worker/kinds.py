@@ -15,8 +15,10 @@ from sqlalchemy import select
 from .registry import JobKind, ParamError, register
 
 SOURCES = ("pt", "pm", "tm")
-# diagnose_pm's folds by default, as e4p.separability's (which imports torch, as this module must not)
+# diagnose_pm's folds and repeats by default, as e4p.separability's (which imports torch, as this
+# module must not)
 FOLDS = 5
+REPEATS = 1
 
 
 def _only(params: dict, allowed: set[str], kind: str) -> None:
@@ -89,7 +91,7 @@ def validate_diagnose_pm(session, project, params: dict) -> dict:
     # dataset ids left as None mean "all of the project's when the job starts", so a queued
     # auto-diagnosis covers data that arrives while it waits; the boundary records the ids used
     _only(params, {"pt_dataset_ids", "pm_dataset_ids", "n_flow_times", "sigma", "n_bootstrap", "steps", "seed",
-                   "folds", "auto"}, "diagnose_pm")
+                   "folds", "repeats", "auto"}, "diagnose_pm")
     pt = params.get("pt_dataset_ids")
     pm = params.get("pm_dataset_ids")
     _dataset_ids(session, project, "pt", pt)
@@ -102,6 +104,7 @@ def validate_diagnose_pm(session, project, params: dict) -> dict:
             "n_bootstrap": _int(params, "n_bootstrap", 200, 10, 5000),
             "steps": _int(params, "steps", 800, 50, 100_000),
             "folds": _int(params, "folds", FOLDS, 1, 20),
+            "repeats": _int(params, "repeats", REPEATS, 1, 20),
             "seed": _int(params, "seed", 0, 0, 2**31 - 1), "auto": bool(params.get("auto", False))}
 
 

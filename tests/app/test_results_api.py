@@ -78,16 +78,17 @@ def test_a_diagnosis_sigma_is_taken_where_diagnose_pm_takes_it(api, project, sig
     assert api.patch("/projects/p", json={"sigma": 0.5}).status_code == 422
 
 
-@pytest.mark.parametrize("folds,status", [(0, 422), (21, 422), (2.5, 422), (None, 202), (5, 202)])
-def test_a_diagnosis_folds_are_taken_from_one_to_twenty(api, project, folds, status):
-    params = {} if folds is None else {"folds": folds}
+@pytest.mark.parametrize("name", ["folds", "repeats"])
+@pytest.mark.parametrize("value,status", [(0, 422), (21, 422), (2.5, 422), (None, 202), (5, 202)])
+def test_a_diagnosis_folds_and_repeats_are_taken_from_one_to_twenty(api, project, name, value, status):
+    params = {} if value is None else {name: value}
     r = api.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": params})
     assert r.status_code == status, r.text
     if status == 422:
-        assert r.json()["detail"] == f"params.folds must be an integer in [1, 20], got {folds!r}"
+        assert r.json()["detail"] == f"params.{name} must be an integer in [1, 20], got {value!r}"
         assert _jobs(api) == []
     else:  # left out: the library's own default
-        assert r.json()["params"]["folds"] == (folds or inspect.signature(diagnose_pm).parameters["folds"].default)
+        assert r.json()["params"][name] == (value or inspect.signature(diagnose_pm).parameters[name].default)
 
 
 @pytest.mark.parametrize("field,value", [("episodes", 0), ("execute", "8"), ("seed", -1)])

@@ -86,11 +86,14 @@ def test_every_call_of_the_contract(live, tmp_path):
     assert c.curves("p", "reliance")["source"] == "lab probe"
     assert len(c.boundary_history("p", "t_tm")) == 1
     assert c.admission("p")["tm"] == [0.0, r["t_tm"]["value"]] and "TimeSampler" in c.admission("p", "lerobot")
-    pm_job = c.wait(c.diagnose("p", "pm", n_bootstrap=20, steps=100, folds=3), timeout=120)
+    pm_job = c.wait(c.diagnose("p", "pm", n_bootstrap=20, steps=100, folds=3, repeats=2), timeout=120)
     assert pm_job["status"] == "succeeded" and c.curves("p", "auc", job_id=pm_job["id"])["job_id"] == pm_job["id"]
-    # cross-fitted: each of the 3 classifiers scored the episodes it did not train on, so all are held out
-    assert c.curves("p", "auc", job_id=pm_job["id"])["folds"] == 3
-    assert c.boundaries("p")["t_pm"]["settings"]["folds"] == 3
+    # cross-fitted: each of the 3 classifiers scored the episodes it did not train on, so all are held out;
+    # twice, and t_pm is read off the mean of the two repeats' curves
+    auc = c.curves("p", "auc", job_id=pm_job["id"])
+    assert auc["folds"] == 3 and auc["repeats"] == 2 and len(auc["t_pm_repeats"]) == 2
+    assert auc["auc"] == pytest.approx(np.mean(auc["auc_repeats"], axis=0), abs=1e-12)
+    assert {k: c.boundaries("p")["t_pm"]["settings"][k] for k in ("folds", "repeats")} == {"folds": 3, "repeats": 2}
     held_out = c.curves("p", "auc", job_id=pm_job["id"])["n_episodes"]
     assert (held_out["pt_test"], held_out["pm_test"]) == (c.dataset(pt["id"])["n_episodes"], pm["n_episodes"])
 

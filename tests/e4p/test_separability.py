@@ -287,3 +287,48 @@ def test_the_classifier_validation_draw_is_capped_as_the_held_out_set(monkeypatc
     diagnose_pm(pt, pm, max_eval_chunks=100, steps=20, n_bootstrap=5, n_flow_times=4)
     assert seen["val"] == (50, 50)
     assert not seen["val_idx"][0] & seen["fit"][0] and not seen["val_idx"][1] & seen["fit"][1]
+
+
+def test_repeats_average_the_curves_of_fresh_folds_and_classifiers():
+    # the data above, whose 5 folds could not place t_pm: there the classifiers' training moves it most
+    pt = gaussian_chunks(30, 10, 2, 2, 0.1, seed=1, offset_scale=1.0)
+    pm = gaussian_chunks(10, 10, 2, 2, 0.1, seed=2, offset_scale=1.5)
+    one = diagnose_pm(pt, pm, seed=1, n_bootstrap=50, steps=200)
+    said = []
+    three = diagnose_pm(pt, pm, seed=1, n_bootstrap=50, steps=200, repeats=3,
+                        progress=lambda f, m: said.append((f, m)))
+    # the first repeat is the one-repeat run itself (its folds, classifiers and noise), then two fresh draws
+    assert one.repeats == 1 and one.t_pm_repeats == [one.t_pm] and np.array_equal(one.auc_repeats, [one.auc])
+    assert np.array_equal(three.auc_repeats[0], one.auc) and three.t_pm_repeats[0] == one.t_pm
+    assert three.repeats == 3 and three.auc_repeats.shape == (3, 24) and len({*map(tuple, three.auc_repeats)}) == 3
+    # t_pm and its p-values are the mean curve's; each repeat's reading is its own curve's
+    np.testing.assert_allclose(three.auc, three.auc_repeats.mean(0), rtol=0, atol=1e-15)
+    assert three.t_pm == first_within(three.t, np.abs(fitted(three.auc, "monotone") - 0.5), 0.05)
+    for curve, t in zip(three.auc_repeats, three.t_pm_repeats):
+        assert t == first_within(three.t, np.abs(fitted(curve, "monotone") - 0.5), 0.05)
+    lo, hi = min(three.t_pm_repeats), max(three.t_pm_repeats)
+    assert hi - lo >= 0.25 and (f"the 3 repeats' own curves read t_pm from {lo:.2f} to {hi:.2f}: at this much data "
+                                f"the boundary depends on how the classifiers trained, and t_pm = {three.t_pm:.2f} "
+                                "is read off their mean curve") in three.warnings[-1], three.warnings
+    assert not any("repeats' own curves" in w for w in one.warnings)
+    assert any("10 pm episodes against 30 pt ones, each held out once in 5 folds, over 3 repeats" in w
+               for w in three.warnings), three.warnings
+    # progress names the repeat and fold of each classifier and rises through all 15 of them
+    [last] = [f for f, m in said if m.startswith("repeat 3/3, fold 5/5: classifier step 200/200, validation loss")]
+    assert last == pytest.approx(0.8 * 14.75 / 15) and said[-1][0] == 1.0
+    assert all(b >= a for (a, _), (b, _) in zip(said, said[1:]))
+    with pytest.raises(ValueError, match="repeats must be a whole number, at least 1, got 0"):
+        diagnose_pm(pt, pm, repeats=0)
+
+
+def test_repeated_cross_fitting_matches_the_closed_form():
+    # the exact case of test_cross_fitted_auc_matches_the_closed_form, fewer episodes: the mean of two
+    # repeats' curves is still the held-out AUC, and the interval over both holds the exact t_pm
+    pt = gaussian_chunks(40, 20, 4, 2, 1.0, seed=1)
+    pm = gaussian_chunks(40, 20, 4, 2, 1.5, seed=2)
+    res = diagnose_pm(pt, pm, seed=0, folds=3, repeats=2, n_flow_times=12, n_bootstrap=100, steps=400)
+    exact = exact_auc_variance(res.t, 1.5, 8)
+    assert np.abs(res.auc - exact).max() < 0.05, list(zip(res.t.round(2), res.auc.round(3), exact.round(3)))
+    t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, 1.5, 8))
+    assert abs(res.t_pm - t_exact) < 0.05 and res.t_pm_ci[0] <= t_exact <= res.t_pm_ci[1], (res.t_pm, res.t_pm_ci)
+    assert res.n_episodes["pm_test"] == 40 and res.p_value[0] < 0.01

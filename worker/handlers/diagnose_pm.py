@@ -13,9 +13,9 @@ def run(ctx) -> dict:
     pt_ids = resolve_ids(ctx, project, "pt", p.get("pt_dataset_ids"))
     pm_ids = resolve_ids(ctx, project, "pm", p.get("pm_dataset_ids"))
     ids = {"pt": pt_ids, "pm": pm_ids}
-    # a job queued before `folds` existed held the single split
+    # a job queued before `folds` existed held the single split, and one before `repeats` one repeat
     settings = {**{k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")},
-                "folds": p.get("folds", 1)}
+                "folds": p.get("folds", 1), "repeats": p.get("repeats", 1)}
     if (same := already_read(ctx, project, "t_pm", ids, settings)) is not None:
         b, curve = same
         # short: a job's message is a cell of the jobs table
@@ -25,7 +25,7 @@ def run(ctx) -> dict:
     pt, pm = load_chunks(ctx, project, pt_ids), load_chunks(ctx, project, pm_ids)
     ctx.check()
     res = diagnose_pm(pt, pm, n_flow_times=p["n_flow_times"], sigma=p["sigma"], n_bootstrap=p["n_bootstrap"],
-                      seed=p["seed"], steps=p["steps"], folds=settings["folds"],
+                      seed=p["seed"], steps=p["steps"], folds=settings["folds"], repeats=settings["repeats"],
                       progress=progress_hook(ctx, 0.05, 0.98))
     curve = res.to_dict()
     settings.update(fit=res.fit, n_chunks=res.n_chunks, n_episodes=res.n_episodes)
