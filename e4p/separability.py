@@ -5,12 +5,13 @@ A classifier f(x_t, t) is trained on random t to separate x_t built from pm
 chunks (label 1) from x_t built from pt chunks (label 0), with episodes split
 into train and held-out sets so that no episode is seen on both sides: by
 default cross-fitted, one classifier per fold of episodes, so that every
-episode is held out once. Its held-out AUC on a grid of flow times gives
+episode is held out once, and optionally repeated over fresh fold draws and
+classifiers, their curves averaged. Its held-out AUC on a grid of flow times gives
 AUC(t); t_pm is the earliest t with |AUC(t) − 0.5| ≤ σ on the piecewise-linear
 curve through the grid.
 
 Uncertainty is over held-out *episodes* (chunks of one episode are not
-independent): bands are a cluster bootstrap, p-values an episode-level
+independent) and, when repeated, over the repeats: bands are a cluster bootstrap, p-values an episode-level
 permutation test in the manner of classifier two-sample tests (Lopez-Paz &
 Oquab, 2017).
 """
@@ -187,7 +188,8 @@ def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng,
     for f, (tr_pt, te_pt, tr_pm, te_pm) in enumerate(splits):
         where = ", ".join([f"repeat {rep + 1}/{repeats}"] * (repeats > 1) + [f"fold {f + 1}/{folds}"] * (folds > 1))
 
-        def part(lo, hi, frac, msg, at=rep * folds + f, where=where):  # this classifier's share of 80 % of the progress
+        # this classifier's share of the first 80 % of the progress
+        def part(lo, hi, frac, msg, at=rep * folds + f, where=where):
             report(0.8 * (at + lo + (hi - lo) * frac) / (folds * repeats), (f"{where}: " if where else "") + msg)
 
         # early stopping on a validation split of the *training* episodes: at low t the
@@ -335,7 +337,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     comparable = [None if folds == 1 else e[:, None] == e[None, :] for e in ep_fold]
     one = repeats == 1
     boot_c = cluster_bootstrap_counts(2 * ep_fold[0] + positive if one else positive, n_bootstrap, rng)
-    perm_pos = np.stack([_permuted_within(positive, ep_fold[0] if one else 0 * positive, rng)
+    perm_pos = np.stack([_permuted_within(positive, ep_fold[0] if one else np.zeros(len(ep_ids)), rng)
                          for _ in range(n_bootstrap)])
     boot_rep = None if one else rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=n_bootstrap) / repeats
     auc_rep = np.zeros((repeats, n_flow_times))

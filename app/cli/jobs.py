@@ -96,7 +96,7 @@ def _param_opt(example: str):
                               f"it parses: {example}")]
 
 
-DiagnoseParamOpt = _param_opt("-p seed=1 -p n_bootstrap=1000 (pm: -p steps=2000 -p folds=1; tm: -p train_steps=4000)")
+DiagnoseParamOpt = _param_opt("-p seed=1 -p n_bootstrap=1000 (pm: -p steps=2000 -p repeats=4; tm: -p train_steps=4000)")
 TrainParamOpt = _param_opt("-p batch_size=128 -p 'source_weights={\"pt\": 0.7, \"pm\": 0.3}'")
 EvaluateParamOpt = _param_opt("-p n_chunks=4096 -p steps=20")
 
