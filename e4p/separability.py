@@ -404,10 +404,12 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                         + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
     t_pm_repeats = [t_pm] if one else [1.0 if (v := read_t_pm(a, fit)) is None else v for a in auc_rep]
     if max(t_pm_repeats) - min(t_pm_repeats) >= REPEAT_SPREAD:
+        # a statement about one repeat, not about the mean: at the benchmark's s = 4 single repeats
+        # read 0-0.77 and four repeats' mean 0.23-0.28 over four seeds
         warnings.append(f"the {repeats} repeats' own curves read t_pm from {min(t_pm_repeats):.2f} to "
-                        f"{max(t_pm_repeats):.2f}: at this much data the boundary depends on how the classifiers "
-                        f"trained, and t_pm = {t_pm:.2f} is read off their mean curve; more episodes of both "
-                        "steady it, more repeats average it")
+                        f"{max(t_pm_repeats):.2f}: one repeat alone would not place the boundary, and t_pm = "
+                        f"{t_pm:.2f} is read off their mean curve; if that moves with the seed too, more repeats "
+                        "or more episodes of both steady it")
     report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
     return SeparabilityResult(
         t=grid, auc=auc, auc_fit=curve, ci_low=ci_low, ci_high=ci_high, p_value=p_value, sigma=sigma, fit=fit,

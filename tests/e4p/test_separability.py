@@ -307,9 +307,9 @@ def test_repeats_average_the_curves_of_fresh_folds_and_classifiers():
     for curve, t in zip(three.auc_repeats, three.t_pm_repeats):
         assert t == first_within(three.t, np.abs(fitted(curve, "monotone") - 0.5), 0.05)
     lo, hi = min(three.t_pm_repeats), max(three.t_pm_repeats)
-    assert hi - lo >= 0.25 and (f"the 3 repeats' own curves read t_pm from {lo:.2f} to {hi:.2f}: at this much data "
-                                f"the boundary depends on how the classifiers trained, and t_pm = {three.t_pm:.2f} "
-                                "is read off their mean curve") in three.warnings[-1], three.warnings
+    assert hi - lo >= 0.25 and (f"the 3 repeats' own curves read t_pm from {lo:.2f} to {hi:.2f}: one repeat alone "
+                                f"would not place the boundary, and t_pm = {three.t_pm:.2f} is read off their mean "
+                                "curve") in three.warnings[-1], three.warnings
     assert not any("repeats' own curves" in w for w in one.warnings)
     assert any("10 pm episodes against 30 pt ones, each held out once in 5 folds, over 3 repeats" in w
                for w in three.warnings), three.warnings
