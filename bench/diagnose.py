@@ -11,7 +11,7 @@ t_pm read off the raw AUC curve and off its monotone fit land from the closed
 form (the choice of `diagnose_pm`'s default); with --few-episodes, how one held-out split and
 cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has; with --demo-data, the
 same on the demo's own simulated data; with --imprecision, how t_pm of the paper study's pm varies
-with its imprecision and with diagnose_pm's seed.
+with its imprecision and with diagnose_pm's seed, at one repeat or (--repeats) several averaged.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
