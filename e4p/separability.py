@@ -179,12 +179,13 @@ def _fold_episodes(episodes: np.ndarray, folds: int, rng: np.random.Generator, n
     return [(np.flatnonzero(of != f), np.flatnonzero(of == f)) for f in range(folds)]
 
 
-def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, best_vals, report, *,
+def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, report, *,
                     n_noise_draws, steps, batch_size, hidden, lr, max_eval_chunks, dev):
     """Repeat `rep`: per split, a classifier trained on its training episodes scores its held-out
-    ones at every flow time of `grid`. Appends each classifier's best validation loss to `best_vals`."""
+    ones at every flow time of `grid`. Returns (scores [n_flow_times, n_noise_draws, n], episode of
+    each, label) per split, and each classifier's best validation loss."""
     folds, n_flow_times = len(splits), len(grid)
-    scored = []
+    scored, best_vals = [], []
     for f, (tr_pt, te_pt, tr_pm, te_pm) in enumerate(splits):
         where = ", ".join([f"repeat {rep + 1}/{repeats}"] * (repeats > 1) + [f"fold {f + 1}/{folds}"] * (folds > 1))
 
@@ -221,7 +222,7 @@ def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng,
         scored.append((scores, np.concatenate([pt.episode[te_pt], pm_ids[te_pm]]),
                        np.concatenate([np.zeros(len(te_pt)), np.ones(len(te_pm))])))
         del A, model
-    return scored
+    return scored, best_vals
 
 
 def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -305,8 +306,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # pm's ids moved past pt's: a lab's own ids may be negative, and pm's -200..-1 shifted by pt's
     # max + 1 alone landed on pt's held-out episodes, which then counted as pm (AUC 0.87 read 0.79)
     pm_ids = pm.episode - pm.episode.min() + pt.episode.max() + 1
-    # per repeat, per fold: (scores [n_flow_times, n_noise_draws, n], episode of each, label)
-    runs, all_splits, best_vals = [], [], []
+    runs, all_splits, best_vals = [], [], []  # per repeat, per fold: what _score_held_out returns
     for rep in range(repeats):
         if folds == 1:
             splits = [(*_split_episodes(pt.episode, test_fraction, rng, "pt"),
@@ -315,9 +315,11 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
             splits = [(*a, *b) for a, b in zip(_fold_episodes(pt.episode, folds, rng, "pt"),
                                                 _fold_episodes(pm.episode, folds, rng, "pm"))]
         all_splits += splits
-        runs.append(_score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, best_vals,
-                                    report, n_noise_draws=n_noise_draws, steps=steps, batch_size=batch_size,
-                                    hidden=hidden, lr=lr, max_eval_chunks=max_eval_chunks, dev=dev))
+        scored, vals = _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, report,
+                                       n_noise_draws=n_noise_draws, steps=steps, batch_size=batch_size,
+                                       hidden=hidden, lr=lr, max_eval_chunks=max_eval_chunks, dev=dev)
+        runs.append(scored)
+        best_vals += vals
 
     # every resample and permutation acts on whole episodes, so one episode-pair count
     # matrix per grid point makes each of them an exact O(E²) sum instead of a re-sort
@@ -339,7 +341,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     boot_c = cluster_bootstrap_counts(2 * ep_fold[0] + positive if one else positive, n_bootstrap, rng)
     perm_pos = np.stack([_permuted_within(positive, ep_fold[0] if one else np.zeros(len(ep_ids)), rng)
                          for _ in range(n_bootstrap)])
-    boot_rep = None if one else rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=n_bootstrap) / repeats
+    boot_rep = rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=n_bootstrap) / repeats
     auc_rep = np.zeros((repeats, n_flow_times))
     boot = np.zeros((repeats, n_bootstrap, n_flow_times))
     perm = np.zeros((repeats, n_bootstrap, n_flow_times))
@@ -355,7 +357,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
             perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
         report(0.8 + 0.19 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
     auc = auc_rep.mean(0)
-    boot = boot[0] if one else np.einsum("br,rbk->bk", boot_rep, boot)
+    boot = np.einsum("br,rbk->bk", boot_rep, boot)
     perm_dev = np.abs(perm.mean(0) - 0.5)
     ci_low, ci_high = percentile_band(boot)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
@@ -363,6 +365,11 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     def read_t_pm(raw_curve: np.ndarray, how: str) -> float | None:
         """The paper's rule on the raw curve or its monotone fit; None if never within σ."""
         return first_within(grid, np.abs(fitted(raw_curve, how) - 0.5), sigma)
+
+    def t_pm_of(raw_curve: np.ndarray) -> float:
+        """`read_t_pm` with `fit`, never within σ read as t_pm = 1."""
+        v = read_t_pm(raw_curve, fit)
+        return 1.0 if v is None else v
 
     curve = fitted(auc, fit)
     # never within σ on the grid reads as t_pm = 1: pm admitted nowhere
@@ -383,8 +390,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(units)
     by_fit = {how: 1.0 if v is None else v for how, v in by_fit.items()}
     t_pm = by_fit[fit]
-    boot_t = [read_t_pm(b, fit) for b in boot]
-    lo, hi = percentile_band(np.asarray([1.0 if v is None else v for v in boot_t]))
+    lo, hi = percentile_band(np.asarray([t_pm_of(b) for b in boot]))
     n_test = {"pt": int((~positive).sum()), "pm": int(positive.sum())}
     held_out = (f"{n_test['pm']} {'held-out ' if folds == 1 else ''}pm episode{'s' if n_test['pm'] != 1 else ''} "
                 f"against {n_test['pt']} pt one{'s' if n_test['pt'] != 1 else ''}"
@@ -402,7 +408,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
                         f"{held_out}{',' if folds > 1 else ''} do not place it; more episodes of both narrow it"
                         + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
-    t_pm_repeats = [t_pm] if one else [1.0 if (v := read_t_pm(a, fit)) is None else v for a in auc_rep]
+    t_pm_repeats = [t_pm_of(a) for a in auc_rep]  # with one repeat, [t_pm]: its curve is `auc`
     if max(t_pm_repeats) - min(t_pm_repeats) >= REPEAT_SPREAD:
         # a statement about one repeat, not about the mean: at the benchmark's s = 4 single repeats
         # read 0-0.77 and four repeats' mean 0.23-0.28 over four seeds
