@@ -11,13 +11,16 @@ t_pm read off the raw AUC curve and off its monotone fit land from the closed
 form (the choice of `diagnose_pm`'s default); with --few-episodes, how one held-out split and
 cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has; with --demo-data, the
 same on the demo's own simulated data; with --imprecision, how t_pm of the paper study's pm varies
-with its imprecision and with diagnose_pm's seed, at one repeat or (--repeats) several averaged.
+with its imprecision and with diagnose_pm's seed, at one repeat or (--repeats) several averaged;
+with --left-out, what leaving out the classifiers that never beat chance does to t_pm on exact
+Gaussian cases from 10 pm episodes, each seed read with the rule and without it.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
     .venv/bin/python bench/diagnose.py --few-episodes [--seeds 5]
     .venv/bin/python bench/diagnose.py --demo-data [--seeds 6]
     .venv/bin/python bench/diagnose.py --imprecision [--seeds 5] [--repeats 1] [--cases control 0.5 1 2 4]
+    .venv/bin/python bench/diagnose.py --left-out [--seeds 6]
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from e4p.admission import AdmissionWindows
 from e4p.data import Chunks
 from e4p.policy import FlowPolicy, PolicyConfig
 from e4p.reliance import diagnose_tm
+from e4p import separability
 from e4p.separability import diagnose_pm
 from e4p.train import TrainConfig, train_policy
 
@@ -139,10 +143,44 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
               f"{np.mean(width):>6.3f} {np.mean(found):>19.0%} {np.mean(took):>6.1f}")
 
 
+def left_out(seeds: int) -> None:
+    """`few_episodes`' data (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
+    N(0, 1) at σ = 1 (identical: exact t_pm 0), 1.2 and 1.5: t_pm with the classifiers that never beat
+    chance left out (diagnose_pm's rule since session 33) and with every classifier counted (as
+    before it: no classifier's loss is below a threshold of -inf, so all count)."""
+    rule = separability.CHANCE_LOSS
+    print(f"pt 30 episodes, pm 10, 20 chunks each, H=4, d=2, 5 folds, one repeat; {seeds} seeds")
+    print(f"{'pm σ':>5} {'exact':>6} {'classifiers':>12} {'|t_pm - exact|':>15} {'sd':>6} "
+          f"{'interval holds it':>18} {'p < 0.05 somewhere':>19} {'left out of 5':>14}")
+    for sd in (1.0, 1.2, 1.5):
+        exact = 0.0 if sd == 1.0 else exact_t_pm(1.0, sd, 8)
+        for name, threshold in (("all", -np.inf), ("learned only", rule)):
+            separability.CHANCE_LOSS = threshold
+            v = []
+            try:
+                for seed in range(seeds):
+                    rng = np.random.default_rng(300 + seed)
+                    pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
+                    pm = Chunks.from_arrays(rng.normal(0, sd, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+                    r = diagnose_pm(pt, pm, seed=seed)
+                    lo, hi = r.t_pm_ci
+                    left = 0 if threshold == -np.inf else sum(not x for row in r.learned for x in row)
+                    v.append((r.t_pm, lo <= exact <= hi, r.p_value.min() < 0.05, left))
+                    print(f"  σ {sd:g}, {name}, seed {seed}: {reading(r)}", flush=True)
+            finally:
+                separability.CHANCE_LOSS = rule
+            v = np.array(v, float)
+            print(f"{sd:>5g} {exact:>6.3f} {name:>12} {np.mean(np.abs(v[:, 0] - exact)):>15.3f} {v[:, 0].std():>6.3f} "
+                  f"{v[:, 1].mean():>18.0%} {v[:, 2].mean():>19.0%} {v[:, 3].mean():>14.1f}", flush=True)
+
+
 def reading(r) -> str:
     """One diagnose_pm result as --demo-data and --imprecision print it."""
     each = "" if r.repeats == 1 else f", repeats read {' '.join(f'{v:.3f}' for v in r.t_pm_repeats)}"
-    return f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}{each}"
+    left = sum(not v for row in r.learned for v in row)
+    out = f", {left} of {r.repeats * r.folds} classifiers never beat chance" if left else ""
+    return (f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}"
+            f"{each}{out}")
 
 
 def demo_data(seeds: int, folds: list[int]) -> None:
@@ -210,9 +248,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1, help="--imprecision: diagnose_pm's repeats")
     ap.add_argument("--cases", nargs="+", default=["control", "0.5", "1", "2", "4"],
                     help="--imprecision: 'control' and the imprecisions s to read")
+    ap.add_argument("--left-out", action="store_true",
+                    help="t_pm on exact cases from 10 pm episodes, with and without the classifiers that never "
+                         "beat chance")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if args.imprecision:
+    if args.left_out:
+        left_out(2 if args.quick else args.seeds)
+    elif args.imprecision:
         imprecision(2 if args.quick else args.seeds, args.repeats, args.cases)
     elif args.demo_data:
         demo_data(2 if args.quick else args.seeds, sorted({1, 5, args.folds}))

@@ -6,7 +6,8 @@ chunks (label 1) from x_t built from pt chunks (label 0), with episodes split
 into train and held-out sets so that no episode is seen on both sides: by
 default cross-fitted, one classifier per fold of episodes, so that every
 episode is held out once, and optionally repeated over fresh fold draws and
-classifiers, their curves averaged. Its held-out AUC on a grid of flow times gives
+classifiers, their curves averaged; a classifier that never beat chance on its
+validation episodes does not count. Its held-out AUC on a grid of flow times gives
 AUC(t); t_pm is the earliest t with |AUC(t) − 0.5| ≤ σ on the piecewise-linear
 curve through the grid.
 
@@ -53,8 +54,13 @@ class SeparabilityResult:
     n_chunks: dict = field(default_factory=dict)  # of each source, those read: inside their episodes
     folds: int = 1  # 1: one held-out split; k > 1: cross-fitted, every episode held out once
     repeats: int = 1  # fold draws and classifier initialisations whose AUC(t) is averaged
-    auc_repeats: np.ndarray | None = None  # [repeats, flow times]: each repeat's raw curve; `auc` is their mean
+    # [repeats, flow times]: each repeat's raw curve; `auc` is their mean, over the repeats with a classifier
+    # that beat chance (`learned`)
+    auc_repeats: np.ndarray | None = None
     t_pm_repeats: list[float] = field(default_factory=list)  # ... and the rule read off each of them
+    # [repeats][folds]: whether each classifier beat chance on its validation episodes; AUC(t) leaves out
+    # the held-out episodes of one that did not, and the mean a repeat none of whose did
+    learned: list[list[bool]] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     def __repr__(self) -> str:
@@ -179,19 +185,27 @@ def _fold_episodes(episodes: np.ndarray, folds: int, rng: np.random.Generator, n
     return [(np.flatnonzero(of != f), np.flatnonzero(of == f)) for f in range(folds)]
 
 
-def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, report, *,
-                    n_noise_draws, steps, batch_size, hidden, lr, max_eval_chunks, dev):
-    """Repeat `rep`: per split, a classifier trained on its training episodes scores its held-out
-    ones at every flow time of `grid`. Returns (scores [n_flow_times, n_noise_draws, n], episode of
-    each, label) per split, and each classifier's best validation loss."""
-    folds, n_flow_times = len(splits), len(grid)
+@dataclass(frozen=True)
+class _Training:
+    """How each classifier of one diagnosis trains and scores its held-out episodes."""
+    steps: int
+    batch_size: int
+    hidden: int
+    lr: float
+    n_noise_draws: int
+    max_eval_chunks: int
+    device: torch.device
+
+
+def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rng, gen, how: _Training, progress_of):
+    """Per split, a classifier trained on its training episodes scores its held-out ones at every
+    flow time of `grid`. Returns (scores [n_flow_times, n_noise_draws, n], episode of each, label) per
+    split, and each classifier's best validation loss. `progress_of(f)`: split f's progress, a callable
+    (lo, hi, fraction, message) over its share [lo, hi] of [0, 1]."""
+    folds, n_flow_times, dev = len(splits), len(grid), how.device
     scored, best_vals = [], []
     for f, (tr_pt, te_pt, tr_pm, te_pm) in enumerate(splits):
-        where = ", ".join([f"repeat {rep + 1}/{repeats}"] * (repeats > 1) + [f"fold {f + 1}/{folds}"] * (folds > 1))
-
-        # this classifier's share of the first 80 % of the progress
-        def part(lo, hi, frac, msg, at=rep * folds + f, where=where):
-            report(0.8 * (at + lo + (hi - lo) * frac) / (folds * repeats), (f"{where}: " if where else "") + msg)
+        part = progress_of(f)
 
         # early stopping on a validation split of the *training* episodes: at low t the
         # classifier can memorise individual chunks, which lowers its held-out AUC
@@ -199,21 +213,21 @@ def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng,
         fit_pm, val_pm = _split_episodes(pm.episode[tr_pm], 0.15, rng, "pm (training part)")
         # the validation draw is noised once and kept, so it is capped as the held-out set is: at
         # 15 % of the training chunks it was the one set a job held at H times its frames' size
-        val_pt = _cap(tr_pt[val_pt], max_eval_chunks // 2, rng)
-        val_pm = _cap(tr_pm[val_pm], max_eval_chunks // 2, rng)
-        model = TimeConditionedClassifier(pt.action_dim, hidden).to(dev)
-        best_vals.append(model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], val_pt, val_pm, steps=steps,
-                                        batch_size=batch_size, lr=lr, gen=gen,
+        val_pt = _cap(tr_pt[val_pt], how.max_eval_chunks // 2, rng)
+        val_pm = _cap(tr_pm[val_pm], how.max_eval_chunks // 2, rng)
+        model = TimeConditionedClassifier(pt.action_dim, how.hidden).to(dev)
+        best_vals.append(model.train_on(X_pt, X_pm, tr_pt[fit_pt], tr_pm[fit_pm], val_pt, val_pm, steps=how.steps,
+                                        batch_size=how.batch_size, lr=how.lr, gen=gen,
                                         report=lambda fr, m: part(0, 0.75, fr, m)))
         # held-out evaluation: a fixed subsample (for cost; the folds share the cap), several noise
         # draws per grid point
-        te_pt = _cap(te_pt, max(1, max_eval_chunks // (2 * folds)), rng)
-        te_pm = _cap(te_pm, max(1, max_eval_chunks // (2 * folds)), rng)
+        te_pt = _cap(te_pt, max(1, how.max_eval_chunks // (2 * folds)), rng)
+        te_pm = _cap(te_pm, max(1, how.max_eval_chunks // (2 * folds)), rng)
         A = torch.cat([X_pt[torch.from_numpy(te_pt)], X_pm[torch.from_numpy(te_pm)]])
-        scores = np.zeros((n_flow_times, n_noise_draws, len(A)), np.float32)
+        scores = np.zeros((n_flow_times, how.n_noise_draws, len(A)), np.float32)
         with torch.no_grad():
             for k, tk in enumerate(grid):
-                for r in range(n_noise_draws):
+                for r in range(how.n_noise_draws):
                     t = torch.full((len(A),), float(tk), device=dev)
                     x = interpolate(A, torch.randn(A.shape, generator=gen).to(dev), t)
                     scores[k, r] = torch.cat([model(xb, tb) for xb, tb in zip(x.split(8192), t.split(8192))]
@@ -225,6 +239,15 @@ def _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng,
     return scored, best_vals
 
 
+def _fold_progress(report: Progress, rep: int, repeats: int, f: int, folds: int):
+    """Classifier f of repeat rep's progress (lo, hi, fraction, message) over its share [lo, hi] of its
+    own part of the first 80 % of the diagnosis, named by its repeat and fold where there are several."""
+    where = ", ".join([f"repeat {rep + 1}/{repeats}"] * (repeats > 1) + [f"fold {f + 1}/{folds}"] * (folds > 1))
+    at = rep * folds + f
+    return lambda lo, hi, frac, msg: report(0.8 * (at + lo + (hi - lo) * frac) / (folds * repeats),
+                                            (f"{where}: " if where else "") + msg)
+
+
 def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """`labels` shuffled among the episodes of each fold (with one fold, `rng.permutation(labels)`)."""
     out = labels.copy()
@@ -232,6 +255,79 @@ def _permuted_within(labels: np.ndarray, fold: np.ndarray, rng: np.random.Genera
         at = np.flatnonzero(fold == f)
         out[at] = rng.permutation(labels[at])
     return out
+
+
+@dataclass
+class _Pooled:
+    """The held-out scores of every repeat's classifiers, pooled into AUC(t) with its bootstrap and
+    permutations (`_pool_held_out`)."""
+    auc: np.ndarray  # [flow times]: the counted repeats' mean curve
+    auc_repeats: np.ndarray  # [repeats, flow times]: each repeat's own, over the folds it keeps
+    boot: np.ndarray  # [resamples, flow times]: the mean curve of each resample of episodes and repeats
+    p_value: np.ndarray  # [flow times]: of |AUC − 0.5| under permutations of the episodes' labels
+    learned: np.ndarray  # [repeats, folds] bool: the classifiers that beat chance on their validation episodes
+    counted: np.ndarray  # [repeats] bool: the repeats the mean curve averages
+    positive: np.ndarray  # [episodes] bool: pm's
+    used: np.ndarray  # [episodes] bool: those the mean curve reads, held out in a kept fold of a counted repeat
+
+
+def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.Generator,
+                   report: Progress) -> _Pooled:
+    """`runs[rep][f]` = (scores [flow times, noise draws, n], episode of each, label) of repeat rep's
+    classifier f, which beat chance on its validation episodes where `learned[rep, f]`.
+
+    A classifier that never beat chance (early stopping kept it untrained) ranks its held-out episodes
+    by its random initialisation: no signal, yet with 2 pm episodes a fold far from 0.5 either way, and
+    averaged with the classifiers that learned it pulled AUC(t) toward chance. Its held-out episodes are
+    left out; a repeat with no classifier that learned is read (its own curve, over all its folds) but
+    left out of the mean; where none learned at all, all count (and diagnose_pm warns)."""
+    repeats, folds = learned.shape
+    n_flow_times, n_noise_draws = runs[0][0][0].shape[:2]
+    # every resample and permutation acts on whole episodes, so one episode-pair count
+    # matrix per grid point makes each of them an exact O(E²) sum instead of a re-sort
+    groups = np.concatenate([g for scored in runs for _, g, _ in scored])
+    y = np.concatenate([lab for scored in runs for _, _, lab in scored])
+    ep_ids = np.unique(groups)
+    positive = np.isin(ep_ids, np.unique(groups[y == 1]))
+    # each episode's fold in each repeat (-1: not held out in that repeat's one split)
+    ep_fold = np.full((repeats, len(ep_ids)), -1)
+    for rep, scored in enumerate(runs):
+        for f, (_, g, _) in enumerate(scored):
+            ep_fold[rep, np.searchsorted(ep_ids, g)] = f
+    counted = learned.any(1) if learned.any() else np.ones(repeats, bool)
+    kept = learned | ~learned.any(1, keepdims=True)
+    in_kept = (ep_fold >= 0) & np.take_along_axis(kept, np.maximum(ep_fold, 0), 1)
+    # under cross-fitting, only episodes one classifier scored compare; resamples and permutations
+    # keep each fold's episodes of each source in that fold. Repeats draw their folds apart, so over
+    # several the resamples keep each source's episodes and the permutations shuffle them all; each
+    # resample also draws the repeats it averages, for the classifiers' training variance
+    comparable = [None if folds == 1 else (e[:, None] == e[None, :]) & keep[:, None]
+                  for e, keep in zip(ep_fold, in_kept)]
+    one = repeats == 1
+    boot_c = cluster_bootstrap_counts(2 * ep_fold[0] + positive if one else positive, n_bootstrap, rng)
+    perm_pos = np.stack([_permuted_within(positive, ep_fold[0] if one else np.zeros(len(ep_ids)), rng)
+                         for _ in range(n_bootstrap)])
+    weight = counted / counted.sum()  # each repeat's in the mean curve
+    boot_rep = rng.multinomial(counted.sum(), weight, size=n_bootstrap) / counted.sum()
+    auc_rep = np.zeros((repeats, n_flow_times))
+    boot = np.zeros((repeats, n_bootstrap, n_flow_times))
+    perm = np.zeros((repeats, n_bootstrap, n_flow_times))
+    for k in range(n_flow_times):
+        for rep, scored in enumerate(runs):
+            pairs, sizes = np.zeros((len(ep_ids), len(ep_ids))), np.zeros(len(ep_ids))
+            for scores, g, _ in scored:
+                ids, n, A = episode_pair_counts(scores[k].reshape(-1), np.tile(g, n_noise_draws))
+                at = np.searchsorted(ep_ids, ids)
+                pairs[np.ix_(at, at)], sizes[at] = A, n
+            auc_rep[rep, k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable[rep])
+            boot[rep, :, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable[rep])
+            perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
+        report((k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
+    auc = np.average(auc_rep, axis=0, weights=weight)
+    perm_dev = np.abs(np.average(perm, axis=0, weights=weight) - 0.5)
+    p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
+    return _Pooled(auc=auc, auc_repeats=auc_rep, boot=np.einsum("br,rbk->bk", boot_rep, boot), p_value=p_value,
+                   learned=learned, counted=counted, positive=positive, used=in_kept[counted].any(0))
 
 
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
@@ -265,6 +361,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     interval then resamples the r repeats as well as the episodes, so it holds the classifiers'
     training variance of the average; `t_pm_repeats` holds each repeat's own reading, and a spread of
     them of REPEAT_SPREAD or more is a warning. r times the cost.
+    A classifier whose best validation loss never beat chance (CHANCE_LOSS; `learned` in the result)
+    does not count: AUC(t) leaves out the episodes it held out, and the mean any repeat none of whose
+    classifiers did (`_pool_held_out`); where none did at all, all count and a warning says so.
     `progress`: a callable `(fraction, message)`, or True for a progress bar.
     """
     if fit not in ("monotone", "raw"):
@@ -302,6 +401,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         norm = Normalizer.fit(pt.frames, weights=pt.step_counts())
         f_pt, f_pm = norm.normalize(f_pt), norm.normalize(f_pm)
     X_pt, X_pm = DeviceChunks(pt, f_pt, dev), DeviceChunks(pm, f_pm, dev)
+    how = _Training(steps=steps, batch_size=batch_size, hidden=hidden, lr=lr, n_noise_draws=n_noise_draws,
+                    max_eval_chunks=max_eval_chunks, device=dev)
     grid = np.linspace(0.0, 1.0, n_flow_times)
     # pm's ids moved past pt's: a lab's own ids may be negative, and pm's -200..-1 shifted by pt's
     # max + 1 alone landed on pt's held-out episodes, which then counted as pm (AUC 0.87 read 0.79)
@@ -315,52 +416,15 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
             splits = [(*a, *b) for a, b in zip(_fold_episodes(pt.episode, folds, rng, "pt"),
                                                 _fold_episodes(pm.episode, folds, rng, "pm"))]
         all_splits += splits
-        scored, vals = _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rep, repeats, rng, gen, report,
-                                       n_noise_draws=n_noise_draws, steps=steps, batch_size=batch_size,
-                                       hidden=hidden, lr=lr, max_eval_chunks=max_eval_chunks, dev=dev)
+        scored, vals = _score_held_out(X_pt, X_pm, pt, pm, pm_ids, splits, grid, rng, gen, how,
+                                       lambda f, rep=rep: _fold_progress(report, rep, repeats, f, folds))
         runs.append(scored)
         best_vals += vals
 
-    # every resample and permutation acts on whole episodes, so one episode-pair count
-    # matrix per grid point makes each of them an exact O(E²) sum instead of a re-sort
-    groups = np.concatenate([g for scored in runs for _, g, _ in scored])
-    y = np.concatenate([lab for scored in runs for _, _, lab in scored])
-    ep_ids = np.unique(groups)
-    positive = np.isin(ep_ids, np.unique(groups[y == 1]))
-    # each episode's fold in each repeat (-1: not held out in that repeat's one split)
-    ep_fold = np.full((repeats, len(ep_ids)), -1)
-    for rep, scored in enumerate(runs):
-        for f, (_, g, _) in enumerate(scored):
-            ep_fold[rep, np.searchsorted(ep_ids, g)] = f
-    # under cross-fitting, only episodes one classifier scored compare; resamples and permutations
-    # keep each fold's episodes of each source in that fold. Repeats draw their folds apart, so over
-    # several the resamples keep each source's episodes and the permutations shuffle them all; each
-    # resample also draws the repeats it averages, for the classifiers' training variance
-    comparable = [None if folds == 1 else e[:, None] == e[None, :] for e in ep_fold]
-    one = repeats == 1
-    boot_c = cluster_bootstrap_counts(2 * ep_fold[0] + positive if one else positive, n_bootstrap, rng)
-    perm_pos = np.stack([_permuted_within(positive, ep_fold[0] if one else np.zeros(len(ep_ids)), rng)
-                         for _ in range(n_bootstrap)])
-    boot_rep = rng.multinomial(repeats, np.full(repeats, 1 / repeats), size=n_bootstrap) / repeats
-    auc_rep = np.zeros((repeats, n_flow_times))
-    boot = np.zeros((repeats, n_bootstrap, n_flow_times))
-    perm = np.zeros((repeats, n_bootstrap, n_flow_times))
-    for k in range(n_flow_times):
-        for rep, scored in enumerate(runs):
-            pairs, sizes = np.zeros((len(ep_ids), len(ep_ids))), np.zeros(len(ep_ids))
-            for scores, g, _ in scored:
-                ids, n, A = episode_pair_counts(scores[k].reshape(-1), np.tile(g, n_noise_draws))
-                at = np.searchsorted(ep_ids, ids)
-                pairs[np.ix_(at, at)], sizes[at] = A, n
-            auc_rep[rep, k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable[rep])
-            boot[rep, :, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable[rep])
-            perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
-        report(0.8 + 0.19 * (k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
-    auc = auc_rep.mean(0)
-    boot = np.einsum("br,rbk->bk", boot_rep, boot)
-    perm_dev = np.abs(perm.mean(0) - 0.5)
-    ci_low, ci_high = percentile_band(boot)
-    p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
+    pooled = _pool_held_out(runs, np.asarray(best_vals).reshape(repeats, folds) < CHANCE_LOSS, n_bootstrap, rng,
+                            lambda fr, m: report(0.8 + 0.19 * fr, m))
+    auc, learned, counted, p_value = pooled.auc, pooled.learned, pooled.counted, pooled.p_value
+    ci_low, ci_high = percentile_band(pooled.boot)
 
     def read_t_pm(raw_curve: np.ndarray, how: str) -> float | None:
         """The paper's rule on the raw curve or its monotone fit; None if never within σ."""
@@ -375,14 +439,12 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # never within σ on the grid reads as t_pm = 1: pm admitted nowhere
     by_fit = {how: read_t_pm(auc, how) for how in ("raw", "monotone")}
     warnings: list[str] = []
-    best_val = float(np.mean(best_vals))  # each fold's on its own training episodes' validation part
-    learned = best_val < np.log(2) - 0.002
-    if not learned:
+    if not learned.any():
         # early stopping kept (nearly) the untrained classifier: "chance everywhere" is then a
         # statement about the classifier, not about the data, and t_pm = 0 would admit pm everywhere
         warnings.append(f"the classifier never beat chance on held-out training episodes (validation loss "
-                        f"{best_val:.3f} ≥ ln 2): with this little data a low t_pm is not evidence that pm "
-                        "matches pt")
+                        f"{np.mean(best_vals):.3f} ≥ ln 2): with this little data a low t_pm is not evidence "
+                        "that pm matches pt")
     if by_fit[fit] is None:
         warnings.append(f"AUC never comes within {sigma} of chance on the grid: pm is separable at every "
                         "flow time, so t_pm = 1 admits it nowhere")
@@ -390,17 +452,32 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(units)
     by_fit = {how: 1.0 if v is None else v for how, v in by_fit.items()}
     t_pm = by_fit[fit]
-    lo, hi = percentile_band(np.asarray([t_pm_of(b) for b in boot]))
-    n_test = {"pt": int((~positive).sum()), "pm": int(positive.sum())}
-    held_out = (f"{n_test['pm']} {'held-out ' if folds == 1 else ''}pm episode{'s' if n_test['pm'] != 1 else ''} "
-                f"against {n_test['pt']} pt one{'s' if n_test['pt'] != 1 else ''}"
+    lo, hi = percentile_band(np.asarray([t_pm_of(b) for b in pooled.boot]))
+    n_test = {"pt": int((~pooled.positive).sum()), "pm": int(pooled.positive.sum())}
+    # the episodes AUC(t) reads, where classifiers that never beat chance left theirs out
+    n_read = {"pt": int((~pooled.positive & pooled.used).sum()), "pm": int((pooled.positive & pooled.used).sum())}
+    held_out = (f"{n_read['pm']} {'held-out ' if folds == 1 else ''}pm episode{'s' if n_read['pm'] != 1 else ''} "
+                f"against {n_read['pt']} pt one{'s' if n_read['pt'] != 1 else ''}"
                 + ("" if folds == 1 else f", each held out once in {folds} folds")
-                + ("" if one else f", over {repeats} repeats"))
+                + ("" if repeats == 1 else f", over {repeats} repeats")
+                + (f" (those of the {learned.sum()} classifier{'s' if learned.sum() != 1 else ''} of "
+                   f"{learned.size} that beat chance)"
+                   if learned.any() and not learned.all() else ""))
+    # one classifier in five left out is common at a few episodes a fold (its validation part is 2 or
+    # 3 episodes, whose loss is noisy) and costs a fifth of the held-out evidence; half is worth a word
+    if learned.any() and (~learned).mean() >= 0.5:
+        of = (f"the {learned.size} classifiers ({repeats} repeats × {folds} {'folds' if folds > 1 else 'split'})"
+              if repeats > 1 else f"the {folds} folds' classifiers")
+        warnings.append(f"{(~learned).sum()} of {of} never beat chance on their validation episodes (loss ≥ ln 2): "
+                        f"AUC(t) reads only the {n_read['pm']} pm and {n_read['pt']} pt episodes the other "
+                        f"{learned.sum()} held out"
+                        + (f", and its mean leaves out the {(~counted).sum()} repeat(s) none of whose did"
+                           if not counted.all() else ""))
     smallest_p = float(p_value.min())
     # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
     # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.055
-    if learned and t_pm > grid[0] and smallest_p > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
+    if learned.any() and t_pm > grid[0] and smallest_p > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
         warnings.append(f"the held-out AUC is not significantly off chance at any flow time (smallest permutation "
                         f"p-value {smallest_p:.2g}, over {held_out}): they do not show pm to differ from pt, so "
                         f"t_pm = {t_pm:.2f} may be noise; more episodes of both tell")
@@ -408,12 +485,13 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
                         f"{held_out}{',' if folds > 1 else ''} do not place it; more episodes of both narrow it"
                         + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
-    t_pm_repeats = [t_pm_of(a) for a in auc_rep]  # with one repeat, [t_pm]: its curve is `auc`
-    if max(t_pm_repeats) - min(t_pm_repeats) >= REPEAT_SPREAD:
+    t_pm_repeats = [t_pm_of(a) for a in pooled.auc_repeats]  # with one repeat, [t_pm]: its curve is `auc`
+    read = [v for v, c in zip(t_pm_repeats, counted) if c]  # the repeats the mean curve averages
+    if max(read) - min(read) >= REPEAT_SPREAD:
         # a statement about one repeat, not about the mean: at the benchmark's s = 4 single repeats
         # read 0-0.77 and four repeats' mean 0.23-0.28 over four seeds
-        warnings.append(f"the {repeats} repeats' own curves read t_pm from {min(t_pm_repeats):.2f} to "
-                        f"{max(t_pm_repeats):.2f}: one repeat alone would not place the boundary, and t_pm = "
+        warnings.append(f"the {len(read)} repeats' own curves read t_pm from {min(read):.2f} to "
+                        f"{max(read):.2f}: one repeat alone would not place the boundary, and t_pm = "
                         f"{t_pm:.2f} is read off their mean curve; if that moves with the seed too, more repeats "
                         "or more episodes of both steady it")
     report(1.0, f"t_pm = {t_pm:.4f} [{lo:.4f}, {hi:.4f}]")
@@ -423,10 +501,15 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         # under cross-fitting, "_train" is the fewest one fold's classifier trained on
         n_episodes={"pt_train": min(len(np.unique(pt.episode[s[0]])) for s in all_splits), "pt_test": n_test["pt"],
                     "pm_train": min(len(np.unique(pm.episode[s[2]])) for s in all_splits), "pm_test": n_test["pm"]},
-        folds=folds, repeats=repeats, auc_repeats=auc_rep, t_pm_repeats=[float(v) for v in t_pm_repeats],
+        folds=folds, repeats=repeats, auc_repeats=pooled.auc_repeats, t_pm_repeats=[float(v) for v in t_pm_repeats],
+        learned=learned.tolist(),
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"],
         n_chunks={"pt": len(pt), "pm": len(pm)})
 
+
+# a classifier whose best validation loss is not this far below ln 2 (the loss of scoring 0.5 everywhere)
+# never beat chance
+CHANCE_LOSS = math.log(2) - 0.002
 
 # a t_pm interval this wide (of the [0, 1] axis) says the held-out episodes cannot place t_pm
 WIDE_INTERVAL = 0.5

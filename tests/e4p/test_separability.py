@@ -9,7 +9,7 @@ from scipy import stats
 from e4p.data import Chunks, Frames
 from e4p.data.chunks import make_chunks
 from e4p.nn import Diverged
-from e4p.separability import TimeConditionedClassifier, diagnose_pm, fitted
+from e4p.separability import TimeConditionedClassifier, _pool_held_out, diagnose_pm, fitted
 from e4p.stats import first_within
 
 from ..helpers import gaussian_chunks
@@ -99,8 +99,16 @@ def test_sources_of_one_action_law_in_episodes_of_other_lengths_are_at_chance():
 
     pt, pm = chunks(40, 100, 1), chunks(60, 20, 2)
     res = diagnose_pm(pt, pm, seed=0, n_flow_times=12, n_bootstrap=50)
-    # within the noise of 60 pm episodes of 5 overlapping chunks each (0.24 off chance with the padding)
-    assert res.t_pm == 0.0 and np.abs(res.auc - 0.5).max() < 0.12, (res.auc, res.ci_low, res.ci_high)
+    # never above chance by more than the noise of 60 pm episodes of 5 overlapping chunks each (0.24
+    # above it with the padding). Below chance is cross-fitting's own bias under the null (pt's held-out
+    # episodes are the complement of its training ones, about pt's mean): 0.41 at t = 0 over all 5
+    # folds, 0.27 over the one whose classifier beat chance on its validation episodes, the others'
+    # left out. The monotone fit reads it as chance.
+    assert res.t_pm == 0.0 and res.auc.max() - 0.5 < 0.12, (res.auc, res.ci_low, res.ci_high)
+    assert res.learned == [[False, False, False, True, False]]
+    assert res.warnings == ["4 of the 5 folds' classifiers never beat chance on their validation episodes (loss ≥ "
+                            "ln 2): AUC(t) reads only the 12 pm and 8 pt episodes the other 1 held out"]
+    assert res.n_episodes["pm_test"] == 60 and res.n_episodes["pt_test"] == 40  # held out, if not all read
     assert res.n_chunks == {"pt": 40 * 85, "pm": 60 * 5}  # each episode's chunks of 16 steps inside it
     with pytest.raises(ValueError, match="no pm chunk of 16 steps lies inside one episode: its episodes are shorter"):
         diagnose_pm(pt, chunks(10, 12, 3))
@@ -198,22 +206,27 @@ def test_a_held_out_auc_off_chance_at_no_flow_time_says_t_pm_may_be_noise():
 
 def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_could_not(capsys):
     # the data above, whose one split held out 1 pm and 2 pt episodes: in 4 folds (pm has 4 episodes)
-    # all 12 are held out, once each, and the permutation test over them finds pm off chance
+    # all 12 are held out, once each, and the permutation test over them finds pm off chance. One
+    # fold's classifier never beat chance on its validation part (1 pm episode of its 3): AUC(t)
+    # reads the other folds' 9
     pt = gaussian_chunks(8, 10, 2, 2, 1.0, seed=7)
     pm = gaussian_chunks(4, 10, 2, 2, 3.0, seed=8)
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=5, progress=True)
     assert res.folds == 4 and res.n_episodes == {"pt_train": 6, "pt_test": 8, "pm_train": 3, "pm_test": 4}
+    assert sorted(res.learned[0]) == [False, True, True, True]
     assert res.p_value.min() < 0.05 and res.auc[0] > 0.8 and not res.warnings, (res.p_value, res.warnings)
     assert "fold 1/4: classifier step 0/300" in capsys.readouterr().err
     # the exact answer (pt N(0, 1), pm N(0, 9), chunks of 2 steps × 2 dims)
     t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, 3.0, 4))
     assert abs(res.t_pm - t_exact) < 0.1, (res.t_pm, t_exact)
-    # pm barely noisier, and 4 episodes of it: off chance nowhere, which the warning says of all 14 episodes
+    # pm barely noisier, and 4 episodes of it: off chance nowhere, which the warning says of the 10
+    # episodes the 3 classifiers that beat chance held out
     res = diagnose_pm(gaussian_chunks(10, 10, 2, 2, 1.0, seed=7), gaussian_chunks(4, 10, 2, 2, 1.15, seed=8), seed=0,
                       n_bootstrap=200, steps=300)
-    assert res.p_value.min() > 0.05 and res.t_pm > 0
-    assert (f"(smallest permutation p-value {res.p_value.min():.2g}, over 4 pm episodes against 10 pt ones, each held "
-            f"out once in 4 folds): they do not show pm to differ from pt") in res.warnings[0], res.warnings
+    assert res.p_value.min() > 0.05 and res.t_pm > 0 and res.learned == [[True, False, True, True]]
+    assert (f"(smallest permutation p-value {res.p_value.min():.2g}, over 3 pm episodes against 7 pt ones, each held "
+            f"out once in 4 folds (those of the 3 classifiers of 4 that beat chance)): they do not show pm to differ "
+            "from pt") in res.warnings[0], res.warnings
     with pytest.raises(ValueError, match=r"pm has 3 episode\(s\); 2 folds need at least 4, so that each fold holds "
                                          r"one out and trains on 2 or more \(fewer folds, or folds=1\)"):
         diagnose_pm(pt, gaussian_chunks(3, 10, 2, 2, 3.0, seed=8), folds=2, steps=10, n_bootstrap=10)
@@ -258,8 +271,11 @@ def test_a_t_pm_that_its_held_out_episodes_cannot_place_says_so(capsys):
     bar = capsys.readouterr().err  # progress=True: a bar that ends on the answer
     assert "diagnose_pm: 100%" in bar and f"t_pm = {res.t_pm:.4f} [{lo:.4f}, {hi:.4f}]" in bar, bar
     assert res.n_episodes["pm_test"] == 10 and res.n_episodes["pt_test"] == 30  # all, in 5 folds
-    assert any(f"interval [{lo:.2f}, {hi:.2f}]" in w and "10 pm episodes against 30 pt ones, each held out once in "
-               "5 folds, do not place it; more episodes of both narrow it" in w for w in res.warnings), res.warnings
+    # of which AUC(t) reads those whose fold's classifier beat chance on its validation episodes
+    assert res.learned == [[False, True, True, False, False]]
+    assert any(f"interval [{lo:.2f}, {hi:.2f}]" in w and "4 pm episodes against 12 pt ones, each held out once in "
+               "5 folds (those of the 2 classifiers of 5 that beat chance), do not place it; more episodes of both "
+               "narrow it" in w for w in res.warnings), res.warnings
     # one held-out split says which episodes it held out, and what would use them all
     one = diagnose_pm(pt, pm, seed=0, n_bootstrap=50, steps=200, folds=1)
     assert any("3 held-out pm episodes against 9 pt ones do not place it; more episodes of both narrow it, as does "
@@ -311,14 +327,43 @@ def test_repeats_average_the_curves_of_fresh_folds_and_classifiers():
                                 f"would not place the boundary, and t_pm = {three.t_pm:.2f} is read off their mean "
                                 "curve") in three.warnings[-1], three.warnings
     assert not any("repeats' own curves" in w for w in one.warnings)
-    assert any("10 pm episodes against 30 pt ones, each held out once in 5 folds, over 3 repeats" in w
-               for w in three.warnings), three.warnings
+    # 9 of the 15 classifiers never beat chance: AUC(t) reads the episodes the other 6 held out
+    assert sum(map(sum, three.learned)) == 6 and three.learned[0] == one.learned[0]
+    assert any("8 pm episodes against 22 pt ones, each held out once in 5 folds, over 3 repeats (those of the 6 "
+               "classifiers of 15 that beat chance)" in w for w in three.warnings), three.warnings
     # progress names the repeat and fold of each classifier and rises through all 15 of them
     [last] = [f for f, m in said if m.startswith("repeat 3/3, fold 5/5: classifier step 200/200, validation loss")]
     assert last == pytest.approx(0.8 * 14.75 / 15) and said[-1][0] == 1.0
     assert all(b >= a for (a, _), (b, _) in zip(said, said[1:]))
     with pytest.raises(ValueError, match="repeats must be a whole number, at least 1, got 0"):
         diagnose_pm(pt, pm, repeats=0)
+
+
+def test_pooling_leaves_out_the_classifiers_that_never_beat_chance():
+    """Two folds of one repeat: fold 0's classifier ranks every pm chunk above every pt one (AUC 1),
+    fold 1's the other way round (AUC 0), 2 pt and 2 pm episodes of 3 chunks each."""
+    def fold(pt_ids, pm_ids, pm_high):
+        g = np.repeat(np.r_[pt_ids, pm_ids], 3)
+        label = np.repeat([0.0] * len(pt_ids) + [1.0] * len(pm_ids), 3)
+        score = (label if pm_high else 1 - label) + 0.01 * np.arange(len(g))  # ties broken, order kept
+        return np.broadcast_to(score, (4, 2, len(g))).astype(np.float32), g, label
+
+    run = [fold([0, 1], [10, 11], True), fold([2, 3], [12, 13], False)]
+
+    def pooled(learned, runs=(run,)):
+        return _pool_held_out(list(runs), np.array(learned), 20, np.random.default_rng(0), lambda f, m: None)
+
+    both = pooled([[True, True]])
+    assert both.auc.tolist() == [0.5] * 4 and both.used.all()
+    one = pooled([[True, False]])  # fold 1's classifier never learned: its episodes are left out
+    assert one.auc.tolist() == [1.0] * 4 and one.boot.min() == 1.0  # resamples keep each fold's sources
+    assert one.used.tolist() == [True, True, False, False, True, True, False, False]
+    # none learned: everything counts, as before the rule
+    assert pooled([[False, False]]).auc.tolist() == [0.5] * 4
+    # a repeat none of whose classifiers learned is read over all its folds but left out of the mean
+    two = pooled([[True, False], [False, False]], runs=(run, run))
+    assert two.counted.tolist() == [True, False] and two.auc.tolist() == [1.0] * 4
+    assert two.auc_repeats.tolist() == [[1.0] * 4, [0.5] * 4]
 
 
 def test_repeated_cross_fitting_matches_the_closed_form():
