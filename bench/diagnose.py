@@ -166,7 +166,8 @@ def left_out(seeds: int) -> None:
                     lo, hi = r.t_pm_ci
                     left = 0 if threshold == -np.inf else sum(not x for row in r.learned for x in row)
                     v.append((r.t_pm, lo <= exact <= hi, r.p_value.min() < 0.05, left))
-                    print(f"  σ {sd:g}, {name}, seed {seed}: {reading(r)}", flush=True)
+                    print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], smallest p "
+                          f"{r.p_value.min():.3f}, {left} of 5 classifiers left out", flush=True)
             finally:
                 separability.CHANCE_LOSS = rule
             v = np.array(v, float)

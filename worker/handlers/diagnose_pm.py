@@ -13,9 +13,11 @@ def run(ctx) -> dict:
     pt_ids = resolve_ids(ctx, project, "pt", p.get("pt_dataset_ids"))
     pm_ids = resolve_ids(ctx, project, "pm", p.get("pm_dataset_ids"))
     ids = {"pt": pt_ids, "pm": pm_ids}
-    # a job queued before `folds` existed held the single split, and one before `repeats` one repeat
+    # a job queued before `folds` existed held the single split, and one before `repeats` one repeat.
+    # `left_out_unlearned`: diagnose_pm leaves out the classifiers that never beat chance (2026-12-21),
+    # so a boundary read before, which lacks it, is not what an auto-diagnosis would read now
     settings = {**{k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")},
-                "folds": p.get("folds", 1), "repeats": p.get("repeats", 1)}
+                "folds": p.get("folds", 1), "repeats": p.get("repeats", 1), "left_out_unlearned": True}
     if (same := already_read(ctx, project, "t_pm", ids, settings)) is not None:
         b, curve = same
         # short: a job's message is a cell of the jobs table
