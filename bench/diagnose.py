@@ -164,7 +164,7 @@ def left_out(seeds: int) -> None:
                     pm = Chunks.from_arrays(rng.normal(0, sd, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
                     r = diagnose_pm(pt, pm, seed=seed)
                     lo, hi = r.t_pm_ci
-                    left = 0 if threshold == -np.inf else sum(not x for row in r.learned for x in row)
+                    left = 0 if threshold == -np.inf else never_learned(r)
                     v.append((r.t_pm, lo <= exact <= hi, r.p_value.min() < 0.05, left))
                     print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], smallest p "
                           f"{r.p_value.min():.3f}, {left} of 5 classifiers left out", flush=True)
@@ -175,10 +175,15 @@ def left_out(seeds: int) -> None:
                   f"{v[:, 1].mean():>18.0%} {v[:, 2].mean():>19.0%} {v[:, 3].mean():>14.1f}", flush=True)
 
 
+def never_learned(r) -> int:
+    """How many of a diagnose_pm result's classifiers never beat chance (and so did not count)."""
+    return sum(not x for row in r.learned for x in row)
+
+
 def reading(r) -> str:
     """One diagnose_pm result as --demo-data and --imprecision print it."""
     each = "" if r.repeats == 1 else f", repeats read {' '.join(f'{v:.3f}' for v in r.t_pm_repeats)}"
-    left = sum(not v for row in r.learned for v in row)
+    left = never_learned(r)
     out = f", {left} of {r.repeats * r.folds} classifiers never beat chance" if left else ""
     return (f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}"
             f"{each}{out}")

@@ -265,7 +265,6 @@ class _Pooled:
     auc_repeats: np.ndarray  # [repeats, flow times]: each repeat's own, over the folds it keeps
     boot: np.ndarray  # [resamples, flow times]: the mean curve of each resample of episodes and repeats
     p_value: np.ndarray  # [flow times]: of |AUC − 0.5| under permutations of the episodes' labels
-    learned: np.ndarray  # [repeats, folds] bool: the classifiers that beat chance on their validation episodes
     counted: np.ndarray  # [repeats] bool: the repeats the mean curve averages
     positive: np.ndarray  # [episodes] bool: pm's
     used: np.ndarray  # [episodes] bool: those the mean curve reads, held out in a kept fold of a counted repeat
@@ -327,7 +326,7 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
     perm_dev = np.abs(np.average(perm, axis=0, weights=weight) - 0.5)
     p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
     return _Pooled(auc=auc, auc_repeats=auc_rep, boot=np.einsum("br,rbk->bk", boot_rep, boot), p_value=p_value,
-                   learned=learned, counted=counted, positive=positive, used=in_kept[counted].any(0))
+                   counted=counted, positive=positive, used=in_kept[counted].any(0))
 
 
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
@@ -421,9 +420,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         runs.append(scored)
         best_vals += vals
 
-    pooled = _pool_held_out(runs, np.asarray(best_vals).reshape(repeats, folds) < CHANCE_LOSS, n_bootstrap, rng,
-                            lambda fr, m: report(0.8 + 0.19 * fr, m))
-    auc, learned, counted, p_value = pooled.auc, pooled.learned, pooled.counted, pooled.p_value
+    learned = np.asarray(best_vals).reshape(repeats, folds) < CHANCE_LOSS
+    pooled = _pool_held_out(runs, learned, n_bootstrap, rng, lambda fr, m: report(0.8 + 0.19 * fr, m))
+    auc, counted, p_value = pooled.auc, pooled.counted, pooled.p_value
     ci_low, ci_high = percentile_band(pooled.boot)
 
     def read_t_pm(raw_curve: np.ndarray, how: str) -> float | None:
