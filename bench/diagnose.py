@@ -13,7 +13,8 @@ cross-fitting (`folds`) place t_pm from as few episodes as `e4p demo` has; with 
 same on the demo's own simulated data; with --imprecision, how t_pm of the paper study's pm varies
 with its imprecision and with diagnose_pm's seed, at one repeat or (--repeats) several averaged;
 with --left-out, what leaving out the classifiers that never beat chance does to t_pm on exact
-Gaussian cases from 10 pm episodes, each seed read with the rule and without it.
+Gaussian cases from 10 pm episodes, each seed read with the rule and without it; with --p-values,
+how often the permutation test finds pm above chance, where pm and pt share one law and where not.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
@@ -21,6 +22,7 @@ Gaussian cases from 10 pm episodes, each seed read with the rule and without it.
     .venv/bin/python bench/diagnose.py --demo-data [--seeds 6]
     .venv/bin/python bench/diagnose.py --imprecision [--seeds 5] [--repeats 1] [--cases control 0.5 1 2 4]
     .venv/bin/python bench/diagnose.py --left-out [--seeds 6]
+    .venv/bin/python bench/diagnose.py --p-values [--seeds 20] [--sigmas 1 1.2 1.5]
 """
 
 from __future__ import annotations
@@ -124,7 +126,7 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
     print(f"pt 30 episodes, pm 10, 20 chunks each, N(0, 1) against N(0, 1.5²), H=4, d=2; exact t_pm {exact:.3f}; "
           f"{seeds} seeds")
     print(f"{'folds':>5} {'|t_pm - exact|':>16} {'max':>6} {'interval holds it':>18} {'width':>6} "
-          f"{'p < 0.05 somewhere':>19} {'s/run':>6}")
+          f"{'p < 0.05 (adjusted)':>19} {'s/run':>6}")
     for k in folds:
         err, held, width, found, took = [], [], [], [], []
         for seed in range(seeds):
@@ -138,7 +140,7 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
             err.append(abs(r.t_pm - exact))
             held.append(lo <= exact <= hi)
             width.append(hi - lo)
-            found.append(r.p_value.min() < 0.05)
+            found.append(r.p_global < 0.05)
         print(f"{k:>5} {np.mean(err):>9.3f}±{np.std(err):.3f} {np.max(err):>6.3f} {np.mean(held):>18.0%} "
               f"{np.mean(width):>6.3f} {np.mean(found):>19.0%} {np.mean(took):>6.1f}")
 
@@ -151,7 +153,7 @@ def left_out(seeds: int) -> None:
     rule = separability.CHANCE_LOSS
     print(f"pt 30 episodes, pm 10, 20 chunks each, H=4, d=2, 5 folds, one repeat; {seeds} seeds")
     print(f"{'pm σ':>5} {'exact':>6} {'classifiers':>12} {'|t_pm - exact|':>15} {'sd':>6} "
-          f"{'interval holds it':>18} {'p < 0.05 somewhere':>19} {'left out of 5':>14}")
+          f"{'interval holds it':>18} {'p < 0.05 (adjusted)':>19} {'left out of 5':>14}")
     for sd in (1.0, 1.2, 1.5):
         exact = 0.0 if sd == 1.0 else exact_t_pm(1.0, sd, 8)
         for name, threshold in (("all", -np.inf), ("learned only", rule)):
@@ -165,14 +167,44 @@ def left_out(seeds: int) -> None:
                     r = diagnose_pm(pt, pm, seed=seed)
                     lo, hi = r.t_pm_ci
                     left = 0 if threshold == -np.inf else never_learned(r)
-                    v.append((r.t_pm, lo <= exact <= hi, r.p_value.min() < 0.05, left))
-                    print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], smallest p "
-                          f"{r.p_value.min():.3f}, {left} of 5 classifiers left out", flush=True)
+                    v.append((r.t_pm, lo <= exact <= hi, r.p_global < 0.05, left))
+                    print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], p {r.p_global:.3f} "
+                          f"(adjusted for the grid), {left} of 5 classifiers left out", flush=True)
             finally:
                 separability.CHANCE_LOSS = rule
             v = np.array(v, float)
             print(f"{sd:>5g} {exact:>6.3f} {name:>12} {np.mean(np.abs(v[:, 0] - exact)):>15.3f} {v[:, 0].std():>6.3f} "
                   f"{v[:, 1].mean():>18.0%} {v[:, 2].mean():>19.0%} {v[:, 3].mean():>14.1f}", flush=True)
+
+
+def p_values(seeds: int, sigmas: list[float]) -> None:
+    """`left_out`'s data (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
+    N(0, 1): how often the permutation test finds pm above chance at a given flow time, at some flow
+    time (the smallest p-value), and at some flow time adjusted for the grid (what decides diagnose_pm's
+    "not significantly above chance" warning since session 34). At σ = 1 pm is drawn from pt's own law,
+    AUC(t) is 0.5 everywhere and every finding is a false alarm; at σ > 1 every miss is one."""
+    print(f"pt 30 episodes, pm 10, 20 chunks each, H=4, d=2; 5 folds, one repeat; {seeds} seeds")
+    for sd in sigmas:
+        v = []
+        for seed in range(seeds):
+            rng = np.random.default_rng(300 + seed)
+            pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
+            pm = Chunks.from_arrays(rng.normal(0, sd, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+            r = diagnose_pm(pt, pm, seed=seed)
+            adjusted = getattr(r, "p_global", float("nan"))  # before session 34 there was none
+            v.append(((r.p_value < 0.05).mean(), r.p_value.min() < 0.05, adjusted < 0.05, r.auc.min(), r.auc.max(),
+                      r.t_pm, any("not significantly" in w for w in r.warnings)))
+            print(f"  σ {sd:g}, seed {seed}: smallest p {r.p_value.min():.3f} (at t = {r.t[np.argmin(r.p_value)]:.2f}, "
+                  f"AUC {r.auc[np.argmin(r.p_value)]:.3f}), {adjusted:.3f} adjusted for the grid; AUC "
+                  f"{r.auc.min():.3f} to {r.auc.max():.3f}, t_pm {r.t_pm:.3f}, {never_learned(r)} of 5 classifiers "
+                  "left out", flush=True)
+        v = np.array(v, float)
+        exact = 0.0 if sd == 1.0 else exact_t_pm(1.0, sd, 8)
+        print(f"σ {sd:g} ({'false alarms' if sd == 1.0 else 'detections'}; level 5%): p < 0.05 at a given flow time "
+              f"in {v[:, 0].mean():.1%}, somewhere in {v[:, 1].mean():.0%} of seeds, adjusted for the grid in "
+              f"{v[:, 2].mean():.0%}; the warning of none in {v[:, 6].mean():.0%}; held-out AUC from "
+              f"{v[:, 3].mean():.3f} to {v[:, 4].mean():.3f} on average; t_pm mean {v[:, 5].mean():.3f} (exact "
+              f"{exact:.3f})", flush=True)
 
 
 def never_learned(r) -> int:
@@ -185,7 +217,8 @@ def reading(r) -> str:
     each = "" if r.repeats == 1 else f", repeats read {' '.join(f'{v:.3f}' for v in r.t_pm_repeats)}"
     left = never_learned(r)
     out = f", {left} of {r.repeats * r.folds} classifiers never beat chance" if left else ""
-    return (f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f}"
+    return (f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f} "
+            f"({r.p_global:.3f} adjusted for the grid)"
             f"{each}{out}")
 
 
@@ -204,12 +237,13 @@ def demo_data(seeds: int, folds: list[int]) -> None:
               for s, n, c in (("pt", 30, "narrow"), ("pm", 10, "full"))}
         for k in folds:
             r = diagnose_pm(ch["pt"], ch["pm"], seed=0, folds=k)
-            rows[k].append((r.t_pm, *r.t_pm_ci, r.p_value.min()))
+            rows[k].append((r.t_pm, *r.t_pm_ci, r.p_global))
             print(f"  --seed {seed}, folds {k}: {reading(r)}", flush=True)
     for k, v in rows.items():
         v = np.array(v)
         print(f"folds {k}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f}; mean interval width "
-              f"{np.mean(v[:, 2] - v[:, 1]):.3f}; p < 0.05 somewhere in {np.mean(v[:, 3] < 0.05):.0%}")
+              f"{np.mean(v[:, 2] - v[:, 1]):.3f}; above chance (p < 0.05 adjusted for the grid) in "
+              f"{np.mean(v[:, 3] < 0.05):.0%}")
 
 
 def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
@@ -233,11 +267,12 @@ def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
         v = []
         for seed in range(seeds):
             r = diagnose_pm(pt, pm, seed=seed, repeats=repeats)
-            v.append((r.t_pm, r.p_value.min()))
+            v.append((r.t_pm, r.p_global))
             print(f"  {name}, seed {seed}: {reading(r)}", flush=True)
         v = np.array(v)
         print(f"{name}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f} (min {v[:, 0].min():.3f}, "
-              f"max {v[:, 0].max():.3f}); p < 0.05 somewhere in {np.mean(v[:, 1] < 0.05):.0%} of seeds", flush=True)
+              f"max {v[:, 0].max():.3f}); above chance (p < 0.05 adjusted for the grid) in "
+              f"{np.mean(v[:, 1] < 0.05):.0%} of seeds", flush=True)
 
 
 def main() -> None:
@@ -257,9 +292,15 @@ def main() -> None:
     ap.add_argument("--left-out", action="store_true",
                     help="t_pm on exact cases from 10 pm episodes, with and without the classifiers that never "
                          "beat chance")
+    ap.add_argument("--p-values", action="store_true",
+                    help="how often the permutation test finds pm above chance, pm drawn from pt's law and not")
+    ap.add_argument("--sigmas", type=float, nargs="+", default=[1.0, 1.2, 1.5],
+                    help="--p-values: pm's standard deviations (pt's is 1)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if args.left_out:
+    if args.p_values:
+        p_values(2 if args.quick else args.seeds, args.sigmas)
+    elif args.left_out:
         left_out(2 if args.quick else args.seeds)
     elif args.imprecision:
         imprecision(2 if args.quick else args.seeds, args.repeats, args.cases)

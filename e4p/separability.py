@@ -14,7 +14,8 @@ curve through the grid.
 Uncertainty is over held-out *episodes* (chunks of one episode are not
 independent) and, when repeated, over the repeats: bands are a cluster bootstrap, p-values an episode-level
 permutation test in the manner of classifier two-sample tests (Lopez-Paz &
-Oquab, 2017).
+Oquab, 2017), one-sided as theirs is: only a held-out AUC above chance is
+evidence that pm differs from pt.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from .data.chunks import whole_chunks
 from .flow import interpolate
 from .nn import Diverged, Progress, SinusoidalTime, as_progress, default_device, mlp
 from .stats import (auc_from_pairs, cluster_bootstrap_counts, episode_pair_counts, first_within,
-                    isotonic_nonincreasing, percentile_band, warning_lines)
+                    isotonic_nonincreasing, percentile_band, permutation_p_values, warning_lines)
 
 
 @dataclass
@@ -43,7 +44,7 @@ class SeparabilityResult:
     auc_fit: np.ndarray  # the curve t_pm is read from (monotone fit by default)
     ci_low: np.ndarray
     ci_high: np.ndarray
-    p_value: np.ndarray
+    p_value: np.ndarray  # [flow times]: one-sided, of AUC above chance
     sigma: float
     fit: str
     t_pm: float
@@ -61,6 +62,8 @@ class SeparabilityResult:
     # [repeats][folds]: whether each classifier beat chance on its validation episodes; AUC(t) leaves out
     # the held-out episodes of one that did not, and the mean a repeat none of whose did
     learned: list[list[bool]] = field(default_factory=list)
+    # the smallest p-value, adjusted for the flow times read: whether pm differs from pt anywhere at all
+    p_global: float = float("nan")
     warnings: list[str] = field(default_factory=list)
 
     def __repr__(self) -> str:
@@ -264,7 +267,8 @@ class _Pooled:
     auc: np.ndarray  # [flow times]: the counted repeats' mean curve
     auc_repeats: np.ndarray  # [repeats, flow times]: each repeat's own, over the folds it keeps
     boot: np.ndarray  # [resamples, flow times]: the mean curve of each resample of episodes and repeats
-    p_value: np.ndarray  # [flow times]: of |AUC − 0.5| under permutations of the episodes' labels
+    p_value: np.ndarray  # [flow times]: of AUC above chance, under permutations of the episodes' labels
+    p_global: float  # the smallest of them, adjusted for the flow times read (`permutation_p_values`)
     counted: np.ndarray  # [repeats] bool: the repeats the mean curve averages
     positive: np.ndarray  # [episodes] bool: pm's
     used: np.ndarray  # [episodes] bool: those the mean curve reads, held out in a kept fold of a counted repeat
@@ -323,9 +327,13 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
             perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
         report((k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
     auc = np.average(auc_rep, axis=0, weights=weight)
-    perm_dev = np.abs(np.average(perm, axis=0, weights=weight) - 0.5)
-    p_value = (1 + (perm_dev >= np.abs(auc - 0.5)[None, :] - 1e-12).sum(0)) / (1 + n_bootstrap)
+    # one-sided: a classifier that tells pm from pt ranks held-out pm above held-out pt. A held-out AUC
+    # below chance is no such evidence, only a chance fit to training episodes that the held-out ones
+    # happen to oppose; a two-sided test read it as pm differing from pt (bench/diagnose.py --null, pm
+    # drawn from pt's own law: of 20 seeds, 7 had some p < 0.05, 2 of them where AUC was below chance)
+    p_value, p_global = permutation_p_values(auc, np.average(perm, axis=0, weights=weight))
     return _Pooled(auc=auc, auc_repeats=auc_rep, boot=np.einsum("br,rbk->bk", boot_rep, boot), p_value=p_value,
+                   p_global=p_global,
                    counted=counted, positive=positive, used=in_kept[counted].any(0))
 
 
@@ -472,14 +480,16 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                         f"{learned.sum()} held out"
                         + (f", and its mean leaves out the {(~counted).sum()} repeat(s) none of whose did"
                            if not counted.all() else ""))
-    smallest_p = float(p_value.min())
-    # the classifier learned (else the warning above), yet its held-out AUC is off chance at no flow time
+    # the classifier learned (else the warning above), yet its held-out AUC is above chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
-    # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.055
-    if learned.any() and t_pm > grid[0] and smallest_p > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
-        warnings.append(f"the held-out AUC is not significantly off chance at any flow time (smallest permutation "
-                        f"p-value {smallest_p:.2g}, over {held_out}): they do not show pm to differ from pt, so "
-                        f"t_pm = {t_pm:.2f} may be noise; more episodes of both tell")
+    # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.055.
+    # "At no flow time" is one test of all of them, so it reads the smallest p-value adjusted for the
+    # grid: pm drawn from pt's own law showed some p < 0.05 in most seeds (bench/diagnose.py --null)
+    if learned.any() and t_pm > grid[0] and pooled.p_global > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
+        warnings.append(f"the held-out AUC is not significantly above chance at any flow time (smallest permutation "
+                        f"p-value {p_value.min():.2g}, {pooled.p_global:.2g} adjusted for the {len(grid)} flow "
+                        f"times read, over {held_out}): they do not show pm to differ from pt, so t_pm = {t_pm:.2f} "
+                        "may be noise; more episodes of both tell")
     if hi - lo >= WIDE_INTERVAL:
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
                         f"{held_out}{',' if folds > 1 else ''} do not place it; more episodes of both narrow it"
@@ -501,7 +511,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         n_episodes={"pt_train": min(len(np.unique(pt.episode[s[0]])) for s in all_splits), "pt_test": n_test["pt"],
                     "pm_train": min(len(np.unique(pm.episode[s[2]])) for s in all_splits), "pm_test": n_test["pm"]},
         folds=folds, repeats=repeats, auc_repeats=pooled.auc_repeats, t_pm_repeats=[float(v) for v in t_pm_repeats],
-        learned=learned.tolist(),
+        learned=learned.tolist(), p_global=pooled.p_global,
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"],
         n_chunks={"pt": len(pt), "pm": len(pm)})
 

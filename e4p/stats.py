@@ -61,6 +61,29 @@ def cluster_bootstrap_counts(strata: np.ndarray, n_boot: int, rng: np.random.Gen
     return out
 
 
+def permutation_p_values(observed: np.ndarray, null: np.ndarray) -> tuple[np.ndarray, float]:
+    """One-sided permutation p-values of `observed` [points] against `null` [permutations, points]
+    (large is extreme), at each point and for the most extreme point of all.
+
+    Each point's p-value is (1 + #{b: null[b] ≥ observed}) / (1 + B). Reading the smallest of many
+    such p-values as one is reading the best of many tests: at 24 flow times some p < 0.05 turns up
+    by chance far more often than 5 % of the time. The second value is adjusted for every point
+    looked at, by the max-T method (Westfall & Young, 1993): each point is standardised by its
+    spread over the permutations and the observation, and the p-value is how often a permutation's
+    largest standardised value is as large as the observation's. It holds for any correlation between
+    the points (neighbouring flow times are close to copies), and, unlike the min-P method, which
+    compares ranks alone, an observation beyond every permutation at one point gets the smallest
+    p-value there is, 1 / (1 + B): with 200 permutations min-P cannot go below the number of
+    permutations that top some one of the 24 points, 7-11 of them here, so p 0.035-0.055.
+    """
+    z = np.vstack([observed[None, :], null]).astype(np.float64)  # row 0 the observation: all exchangeable
+    p = (1 + (null >= observed[None, :] - 1e-12).sum(0)) / len(z)
+    # standardised over all B + 1 rows, a function of the set of rows, so exchangeability is kept
+    spread = z.std(0)
+    t = np.where(spread > 0, (z - z.mean(0)) / np.where(spread > 0, spread, 1), 0.0).max(1)
+    return p, float((t >= t[0] - 1e-9).mean())
+
+
 def percentile_band(samples: np.ndarray, level: float = 0.95, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
     a = (1 - level) / 2
     return np.quantile(samples, a, axis=axis), np.quantile(samples, 1 - a, axis=axis)

@@ -43,7 +43,7 @@ def test_classifier_curve_is_unchanged():
         torch.set_num_threads(os.cpu_count() or 1)
     for name, res in (("separability", one), ("separability_5_folds", folds)):
         check(name, {"auc": res.auc.tolist(), "ci_low": res.ci_low.tolist(), "ci_high": res.ci_high.tolist(),
-                     "p_value": res.p_value.tolist(), "t_pm": [res.t_pm]}, rtol=2e-3)
+                     "p_value": res.p_value.tolist(), "p_global": [res.p_global], "t_pm": [res.t_pm]}, rtol=2e-3)
 
 
 def test_probe_curves_are_unchanged():

@@ -191,17 +191,17 @@ def test_a_held_out_auc_off_chance_at_no_flow_time_says_t_pm_may_be_noise():
     pt = gaussian_chunks(8, 10, 2, 2, 1.0, seed=7)
     pm = gaussian_chunks(4, 10, 2, 2, 3.0, seed=8)
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=1)
-    assert res.t_pm > 0.5 and res.p_value.min() > 0.05 and res.t_pm_ci[1] - res.t_pm_ci[0] < 0.5
-    assert res.warnings == [f"the held-out AUC is not significantly off chance at any flow time (smallest permutation "
-                            f"p-value {res.p_value.min():.2g}, over 1 held-out pm episode against 2 pt ones): they do "
-                            f"not show pm to differ from pt, so t_pm = {res.t_pm:.2f} may be noise; more episodes of "
-                            "both tell"]
+    assert res.t_pm > 0.5 and res.p_global > 0.05 and res.t_pm_ci[1] - res.t_pm_ci[0] < 0.5
+    assert res.warnings == [f"the held-out AUC is not significantly above chance at any flow time (smallest permutation "
+                            f"p-value {res.p_value.min():.2g}, {res.p_global:.2g} adjusted for the 24 flow times "
+                            "read, over 1 held-out pm episode against 2 pt ones): they do not show pm to differ from "
+                            f"pt, so t_pm = {res.t_pm:.2f} may be noise; more episodes of both tell"]
     # with 10 permutations no p-value can come under 0.05, so none is held against it
     assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=10, steps=300, folds=1).warnings
     # the same law with 6 held-out episodes of each: significant, no warning
     pt, pm = gaussian_chunks(20, 10, 2, 2, 1.0, seed=7), gaussian_chunks(20, 10, 2, 2, 2.0, seed=8)
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=1)
-    assert res.p_value.min() < 0.05 and not res.warnings
+    assert res.p_global < 0.05 and not res.warnings
 
 
 def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_could_not(capsys):
@@ -214,7 +214,7 @@ def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_cou
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=5, progress=True)
     assert res.folds == 4 and res.n_episodes == {"pt_train": 6, "pt_test": 8, "pm_train": 3, "pm_test": 4}
     assert sorted(res.learned[0]) == [False, True, True, True]
-    assert res.p_value.min() < 0.05 and res.auc[0] > 0.8 and not res.warnings, (res.p_value, res.warnings)
+    assert res.p_global < 0.05 and res.auc[0] > 0.8 and not res.warnings, (res.p_value, res.warnings)
     assert "fold 1/4: classifier step 0/300" in capsys.readouterr().err
     # the exact answer (pt N(0, 1), pm N(0, 9), chunks of 2 steps × 2 dims)
     t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, 3.0, 4))
@@ -223,8 +223,9 @@ def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_cou
     # episodes the 3 classifiers that beat chance held out
     res = diagnose_pm(gaussian_chunks(10, 10, 2, 2, 1.0, seed=7), gaussian_chunks(4, 10, 2, 2, 1.15, seed=8), seed=0,
                       n_bootstrap=200, steps=300)
-    assert res.p_value.min() > 0.05 and res.t_pm > 0 and res.learned == [[True, False, True, True]]
-    assert (f"(smallest permutation p-value {res.p_value.min():.2g}, over 3 pm episodes against 7 pt ones, each held "
+    assert res.p_global > 0.05 and res.t_pm > 0 and res.learned == [[True, False, True, True]]
+    assert (f"(smallest permutation p-value {res.p_value.min():.2g}, {res.p_global:.2g} adjusted for the 24 flow "
+            "times read, over 3 pm episodes against 7 pt ones, each held "
             f"out once in 4 folds (those of the 3 classifiers of 4 that beat chance)): they do not show pm to differ "
             "from pt") in res.warnings[0], res.warnings
     with pytest.raises(ValueError, match=r"pm has 3 episode\(s\); 2 folds need at least 4, so that each fold holds "
@@ -364,6 +365,29 @@ def test_pooling_leaves_out_the_classifiers_that_never_beat_chance():
     two = pooled([[True, False], [False, False]], runs=(run, run))
     assert two.counted.tolist() == [True, False] and two.auc.tolist() == [1.0] * 4
     assert two.auc_repeats.tolist() == [[1.0] * 4, [0.5] * 4]
+
+
+def test_the_permutation_test_counts_only_auc_above_chance():
+    """One split of 2 pt and 2 pm episodes: of the 6 equally likely ways to label 2 of 4 episodes pm,
+    only the true one ranks both pm episodes first, so a classifier that does (AUC 1) has p-value 1/6
+    exactly, in the limit of many permutations. One that ranks them last (AUC 0) has learned nothing
+    that tells pm from pt, and every labelling's AUC is at least its own: p = 1 (a two-sided test gave
+    it 1/3, as likely as AUC 1 under the null)."""
+    g = np.repeat([0, 1, 10, 11], 3)
+    label = np.repeat([0.0, 0.0, 1.0, 1.0], 3)
+
+    def p_value(score):
+        scores = np.broadcast_to(score + 0.01 * np.arange(len(g)), (2, 2, len(g))).astype(np.float32)
+        n = 3000
+        res = _pool_held_out([[(scores, g, label)]], np.array([[True]]), n, np.random.default_rng(0),
+                             lambda f, m: None)
+        return res.auc, res.p_value, n
+
+    auc, p, n = p_value(label)
+    assert auc.tolist() == [1.0, 1.0]
+    assert np.abs(p - 1 / 6).max() < 4 * np.sqrt(1 / 6 * 5 / 6 / n), p
+    auc, p, n = p_value(1 - label)
+    assert auc.tolist() == [0.0, 0.0] and p.tolist() == [1.0, 1.0]
 
 
 def test_repeated_cross_fitting_matches_the_closed_form():

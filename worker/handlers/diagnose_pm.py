@@ -15,9 +15,12 @@ def run(ctx) -> dict:
     ids = {"pt": pt_ids, "pm": pm_ids}
     # a job queued before `folds` existed held the single split, and one before `repeats` one repeat.
     # `left_out_unlearned`: diagnose_pm leaves out the classifiers that never beat chance (2026-12-21),
-    # so a boundary read before, which lacks it, is not what an auto-diagnosis would read now
+    # and `p_value`: its permutation test counts only AUC above chance, and its warning of none reads
+    # the smallest p-value adjusted for the grid (2026-12-21, session 34). A boundary read before
+    # either, which lacks the key, is not what an auto-diagnosis would read now
     settings = {**{k: p[k] for k in ("n_flow_times", "sigma", "n_bootstrap", "steps", "seed")},
-                "folds": p.get("folds", 1), "repeats": p.get("repeats", 1), "left_out_unlearned": True}
+                "folds": p.get("folds", 1), "repeats": p.get("repeats", 1), "left_out_unlearned": True,
+                "p_value": "one-sided, adjusted for the grid"}
     if (same := already_read(ctx, project, "t_pm", ids, settings)) is not None:
         b, curve = same
         # short: a job's message is a cell of the jobs table
