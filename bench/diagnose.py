@@ -168,8 +168,8 @@ def left_out(seeds: int) -> None:
                     lo, hi = r.t_pm_ci
                     left = 0 if threshold == -np.inf else never_learned(r)
                     v.append((r.t_pm, lo <= exact <= hi, r.p_global < 0.05, left))
-                    print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], p {r.p_global:.3f} "
-                          f"(adjusted for the grid), {left} of 5 classifiers left out", flush=True)
+                    print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], p "
+                          f"{r.p_global:.3f} (adjusted for the grid), {left} of 5 classifiers left out", flush=True)
             finally:
                 separability.CHANCE_LOSS = rule
             v = np.array(v, float)

@@ -62,7 +62,8 @@ class SeparabilityResult:
     # [repeats][folds]: whether each classifier beat chance on its validation episodes; AUC(t) leaves out
     # the held-out episodes of one that did not, and the mean a repeat none of whose did
     learned: list[list[bool]] = field(default_factory=list)
-    # the smallest p-value, adjusted for the flow times read: whether pm differs from pt anywhere at all
+    # whether the held-out AUC is above chance anywhere on the grid: the p-value of its flow time furthest
+    # above chance, adjusted for all of them (max-T, `e4p.stats.permutation_p_values`)
     p_global: float = float("nan")
     warnings: list[str] = field(default_factory=list)
 
@@ -268,7 +269,7 @@ class _Pooled:
     auc_repeats: np.ndarray  # [repeats, flow times]: each repeat's own, over the folds it keeps
     boot: np.ndarray  # [resamples, flow times]: the mean curve of each resample of episodes and repeats
     p_value: np.ndarray  # [flow times]: of AUC above chance, under permutations of the episodes' labels
-    p_global: float  # the smallest of them, adjusted for the flow times read (`permutation_p_values`)
+    p_global: float  # of the flow time furthest above chance, adjusted for them all (`permutation_p_values`)
     counted: np.ndarray  # [repeats] bool: the repeats the mean curve averages
     positive: np.ndarray  # [episodes] bool: pm's
     used: np.ndarray  # [episodes] bool: those the mean curve reads, held out in a kept fold of a counted repeat
@@ -329,8 +330,8 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
     auc = np.average(auc_rep, axis=0, weights=weight)
     # one-sided: a classifier that tells pm from pt ranks held-out pm above held-out pt. A held-out AUC
     # below chance is no such evidence, only a chance fit to training episodes that the held-out ones
-    # happen to oppose; a two-sided test read it as pm differing from pt (bench/diagnose.py --null, pm
-    # drawn from pt's own law: of 20 seeds, 7 had some p < 0.05, 2 of them where AUC was below chance)
+    # happen to oppose; a two-sided test read it as pm differing from pt (bench/diagnose.py --p-values,
+    # pm drawn from pt's own law: of 20 seeds, 7 had some p < 0.05, 2 of them where AUC was below chance)
     p_value, p_global = permutation_p_values(auc, np.average(perm, axis=0, weights=weight))
     return _Pooled(auc=auc, auc_repeats=auc_rep, boot=np.einsum("br,rbk->bk", boot_rep, boot), p_value=p_value,
                    p_global=p_global,
@@ -484,7 +485,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
     # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.055.
     # "At no flow time" is one test of all of them, so it reads the smallest p-value adjusted for the
-    # grid: pm drawn from pt's own law showed some p < 0.05 in most seeds (bench/diagnose.py --null)
+    # grid: pm drawn from pt's own law showed some one-sided p < 0.05 in half the seeds, 2 in 20 once
+    # adjusted (bench/diagnose.py --p-values)
     if learned.any() and t_pm > grid[0] and pooled.p_global > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:
         warnings.append(f"the held-out AUC is not significantly above chance at any flow time (smallest permutation "
                         f"p-value {p_value.min():.2g}, {pooled.p_global:.2g} adjusted for the {len(grid)} flow "

@@ -73,8 +73,9 @@ def permutation_p_values(observed: np.ndarray, null: np.ndarray) -> tuple[np.nda
     largest standardised value is as large as the observation's. It holds for any correlation between
     the points (neighbouring flow times are close to copies), and, unlike the min-P method, which
     compares ranks alone, an observation beyond every permutation at one point gets the smallest
-    p-value there is, 1 / (1 + B): with 200 permutations min-P cannot go below the number of
-    permutations that top some one of the 24 points, 7-11 of them here, so p 0.035-0.055.
+    p-value there is, 1 / (1 + B). Min-P cannot go below the share of permutations that top some one
+    of the points: pm N(0, 1.2²) against pt N(0, 1) (bench/diagnose.py --p-values), whose AUC at t = 0
+    lay beyond all 200 permutations, read min-P 0.035-0.055, max-T 1/201.
     """
     z = np.vstack([observed[None, :], null]).astype(np.float64)  # row 0 the observation: all exchangeable
     p = (1 + (null >= observed[None, :] - 1e-12).sum(0)) / len(z)

@@ -192,10 +192,10 @@ def test_a_held_out_auc_off_chance_at_no_flow_time_says_t_pm_may_be_noise():
     pm = gaussian_chunks(4, 10, 2, 2, 3.0, seed=8)
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=1)
     assert res.t_pm > 0.5 and res.p_global > 0.05 and res.t_pm_ci[1] - res.t_pm_ci[0] < 0.5
-    assert res.warnings == [f"the held-out AUC is not significantly above chance at any flow time (smallest permutation "
-                            f"p-value {res.p_value.min():.2g}, {res.p_global:.2g} adjusted for the 24 flow times "
-                            "read, over 1 held-out pm episode against 2 pt ones): they do not show pm to differ from "
-                            f"pt, so t_pm = {res.t_pm:.2f} may be noise; more episodes of both tell"]
+    assert res.warnings == [f"the held-out AUC is not significantly above chance at any flow time (smallest "
+                            f"permutation p-value {res.p_value.min():.2g}, {res.p_global:.2g} adjusted for the 24 "
+                            "flow times read, over 1 held-out pm episode against 2 pt ones): they do not show pm to "
+                            f"differ from pt, so t_pm = {res.t_pm:.2f} may be noise; more episodes of both tell"]
     # with 10 permutations no p-value can come under 0.05, so none is held against it
     assert not diagnose_pm(pt, pm, seed=0, n_bootstrap=10, steps=300, folds=1).warnings
     # the same law with 6 held-out episodes of each: significant, no warning
