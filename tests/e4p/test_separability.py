@@ -185,7 +185,7 @@ def test_the_monotone_fit_never_reads_a_curve_below_chance_as_separable():
                                [0.9, 0.75, 0.75, 0.6, 0.51, 0.51])
 
 
-def test_a_held_out_auc_off_chance_at_no_flow_time_says_t_pm_may_be_noise():
+def test_a_held_out_auc_above_chance_at_no_flow_time_says_t_pm_may_be_noise():
     # pm far noisier than pt, but 1 held-out pm episode beside 2 pt ones: the permutation test cannot tell
     # that labelling from the other two, and the bootstrap over that one episode gave a narrow interval
     pt = gaussian_chunks(8, 10, 2, 2, 1.0, seed=7)
