@@ -118,6 +118,15 @@ def fit_accuracy(seeds: int, folds: int) -> None:
           f"monotone {np.max(err['monotone']):.4f}")
 
 
+def few_episodes_data(sd: float, seed: int) -> tuple[Chunks, Chunks]:
+    """As few episodes as `e4p demo` has, of independent Gaussian chunks (H=4, d=2): pt 30 episodes of
+    N(0, 1), pm 10 of N(0, sd²), 20 chunks each; `seed` draws them."""
+    rng = np.random.default_rng(300 + seed)
+    pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
+    pm = Chunks.from_arrays(rng.normal(0, sd, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+    return pt, pm
+
+
 def few_episodes(seeds: int, folds: list[int]) -> None:
     """The exact Gaussian case (1.0, 1.5, 4, 2) from as few episodes as `e4p demo` has: 30 pt, 10 pm,
     20 chunks each. How far t_pm lands from the closed form, how often its interval holds it, how
@@ -130,9 +139,7 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
     for k in folds:
         err, held, width, found, took = [], [], [], [], []
         for seed in range(seeds):
-            rng = np.random.default_rng(300 + seed)
-            pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
-            pm = Chunks.from_arrays(rng.normal(0, 1.5, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+            pt, pm = few_episodes_data(1.5, seed)
             t0 = time.perf_counter()
             r = diagnose_pm(pt, pm, seed=seed, folds=k)
             took.append(time.perf_counter() - t0)
@@ -146,7 +153,7 @@ def few_episodes(seeds: int, folds: list[int]) -> None:
 
 
 def left_out(seeds: int) -> None:
-    """`few_episodes`' data (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
+    """`few_episodes_data` (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
     N(0, 1) at σ = 1 (identical: exact t_pm 0), 1.2 and 1.5: t_pm with the classifiers that never beat
     chance left out (diagnose_pm's rule since session 33) and with every classifier counted (as
     before it: no classifier's loss is below a threshold of -inf, so all count)."""
@@ -161,9 +168,7 @@ def left_out(seeds: int) -> None:
             v = []
             try:
                 for seed in range(seeds):
-                    rng = np.random.default_rng(300 + seed)
-                    pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
-                    pm = Chunks.from_arrays(rng.normal(0, sd, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+                    pt, pm = few_episodes_data(sd, seed)
                     r = diagnose_pm(pt, pm, seed=seed)
                     lo, hi = r.t_pm_ci
                     left = 0 if threshold == -np.inf else never_learned(r)
@@ -178,7 +183,7 @@ def left_out(seeds: int) -> None:
 
 
 def p_values(seeds: int, sigmas: list[float]) -> None:
-    """`left_out`'s data (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
+    """`few_episodes_data` (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
     N(0, 1): how often the permutation test finds pm above chance at a given flow time, at some flow
     time (the smallest p-value), and at some flow time adjusted for the grid (what decides diagnose_pm's
     "not significantly above chance" warning since session 34). At σ = 1 pm is drawn from pt's own law,
@@ -187,15 +192,12 @@ def p_values(seeds: int, sigmas: list[float]) -> None:
     for sd in sigmas:
         v = []
         for seed in range(seeds):
-            rng = np.random.default_rng(300 + seed)
-            pt = Chunks.from_arrays(rng.normal(0, 1.0, (600, 4, 2)), episode=np.repeat(np.arange(30), 20))
-            pm = Chunks.from_arrays(rng.normal(0, sd, (200, 4, 2)), episode=np.repeat(np.arange(10), 20))
+            pt, pm = few_episodes_data(sd, seed)
             r = diagnose_pm(pt, pm, seed=seed)
-            adjusted = getattr(r, "p_global", float("nan"))  # before session 34 there was none
-            v.append(((r.p_value < 0.05).mean(), r.p_value.min() < 0.05, adjusted < 0.05, r.auc.min(), r.auc.max(),
+            v.append(((r.p_value < 0.05).mean(), r.p_value.min() < 0.05, r.p_global < 0.05, r.auc.min(), r.auc.max(),
                       r.t_pm, any("not significantly" in w for w in r.warnings)))
             print(f"  σ {sd:g}, seed {seed}: smallest p {r.p_value.min():.3f} (at t = {r.t[np.argmin(r.p_value)]:.2f}, "
-                  f"AUC {r.auc[np.argmin(r.p_value)]:.3f}), {adjusted:.3f} adjusted for the grid; AUC "
+                  f"AUC {r.auc[np.argmin(r.p_value)]:.3f}), {r.p_global:.3f} adjusted for the grid; AUC "
                   f"{r.auc.min():.3f} to {r.auc.max():.3f}, t_pm {r.t_pm:.3f}, {never_learned(r)} of 5 classifiers "
                   "left out", flush=True)
         v = np.array(v, float)

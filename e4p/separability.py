@@ -484,7 +484,7 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     # the classifier learned (else the warning above), yet its held-out AUC is above chance at no flow time
     # by the permutation test, where n_bootstrap permutations can resolve the level: 3 held-out pm
     # episodes in `e4p demo` read t_pm = 0.86 [0.79, 1] with no word, their smallest p-value 0.055.
-    # "At no flow time" is one test of all of them, so it reads the smallest p-value adjusted for the
+    # "At no flow time" is one test of all of them, so it reads p_global, the p-value adjusted for the
     # grid: pm drawn from pt's own law showed some one-sided p < 0.05 in half the seeds, 2 in 20 once
     # adjusted (bench/diagnose.py --p-values)
     if learned.any() and t_pm > grid[0] and pooled.p_global > SIGNIFICANCE and 1 / (1 + n_bootstrap) <= SIGNIFICANCE:

@@ -103,20 +103,20 @@ def test_permutation_p_values_adjust_for_every_point_read():
     n = 20000
     null = rng.standard_normal((n, 5))
     cut = np.quantile(null, 0.99, axis=0)  # each point's observation beaten by 1 % of the null
-    p, p_min = permutation_p_values(cut, null)
+    p, p_global = permutation_p_values(cut, null)
     np.testing.assert_allclose(p, (1 + (null >= cut).sum(0)) / (1 + n))
     assert np.abs(p - 0.01).max() < 1e-3
     # 5 independent points alike: the most extreme of 5 observations each beaten by 1 % of its null is
     # beaten by chance with probability 1 - 0.99⁵ (Šidák), to sampling error
     exact = 1 - 0.99**5
-    assert abs(p_min - exact) < 4 * np.sqrt(exact * (1 - exact) / n), p_min
+    assert abs(p_global - exact) < 4 * np.sqrt(exact * (1 - exact) / n), p_global
     # 5 copies of one point: one test, nothing to adjust
-    p, p_min = permutation_p_values(np.repeat(cut[:1], 5), np.repeat(null[:, :1], 5, 1))
-    assert p_min == pytest.approx(p[0]) and p[0] == pytest.approx(0.01, abs=1e-3)
+    p, p_global = permutation_p_values(np.repeat(cut[:1], 5), np.repeat(null[:, :1], 5, 1))
+    assert p_global == pytest.approx(p[0]) and p[0] == pytest.approx(0.01, abs=1e-3)
     # beyond every permutation at one point: the smallest p-value 200 permutations allow, however many
     # other points there are (ranks alone, min-P, would give the number of rows topping some point)
-    p, p_min = permutation_p_values(np.r_[10.0, np.zeros(23)], rng.standard_normal((200, 24)))
-    assert p[0] == p_min == 1 / 201
+    p, p_global = permutation_p_values(np.r_[10.0, np.zeros(23)], rng.standard_normal((200, 24)))
+    assert p[0] == p_global == 1 / 201
     # one-sided: an observation below the whole null is not extreme at all
-    p, p_min = permutation_p_values(np.full(5, -10.0), null)
-    assert p.tolist() == [1.0] * 5 and p_min == 1.0
+    p, p_global = permutation_p_values(np.full(5, -10.0), null)
+    assert p.tolist() == [1.0] * 5 and p_global == 1.0
