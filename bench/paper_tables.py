@@ -6,7 +6,7 @@ jobs, and prints every table with ≥ 3 training seeds per cell. The boundaries
 come from the offline diagnostics only: no cell is tuned on success.
 
     .venv/bin/python bench/paper_tables.py            # the whole study (about an hour on 2 cores)
-    .venv/bin/python bench/paper_tables.py --quick    # one seed, tables 1-6, a few minutes
+    .venv/bin/python bench/paper_tables.py --quick    # one seed, tables 1-6, about 13 minutes
     .venv/bin/python bench/paper_tables.py --url http://host:8000 --key KEY   # against a running service
 
 Writes bench/results/paper_tables.{md,json} and PNGs (AUC curve, reliance
