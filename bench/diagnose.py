@@ -14,7 +14,10 @@ same on the demo's own simulated data; with --imprecision, how t_pm of the paper
 with its imprecision and with diagnose_pm's seed, at one repeat or (--repeats) several averaged;
 with --left-out, what leaving out the classifiers that never beat chance does to t_pm on exact
 Gaussian cases from 10 pm episodes, each seed read with the rule and without it; with --p-values,
-how often the permutation test finds pm above chance, where pm and pt share one law and where not.
+how often the permutation test finds pm above chance, where pm and pt share one law and where not;
+with --disagreement, each classifier's own held-out AUC(t) on the paper study's pm, where its held-out
+pm episodes lie, and how often diagnose_pm warns that its classifiers disagree, there and on exact
+Gaussian cases whose episodes share one law.
 
     .venv/bin/python bench/diagnose.py [--sizes 1000 10000 100000] [--train-steps 10000] [--quick]
     .venv/bin/python bench/diagnose.py --fit-accuracy [--seeds 5] [--folds 5]
@@ -23,6 +26,7 @@ how often the permutation test finds pm above chance, where pm and pt share one 
     .venv/bin/python bench/diagnose.py --imprecision [--seeds 5] [--repeats 1] [--cases control 0.5 1 2 4]
     .venv/bin/python bench/diagnose.py --left-out [--seeds 6]
     .venv/bin/python bench/diagnose.py --p-values [--seeds 20] [--sigmas 1 1.2 1.5]
+    .venv/bin/python bench/diagnose.py --disagreement [--seeds 4] [--cases control 0.5 1 2 4]
 """
 
 from __future__ import annotations
@@ -221,7 +225,12 @@ def reading(r) -> str:
     out = f", {left} of {r.repeats * r.folds} classifiers never beat chance" if left else ""
     return (f"t_pm {r.t_pm:.3f} [{r.t_pm_ci[0]:.3f}, {r.t_pm_ci[1]:.3f}], smallest p {r.p_value.min():.3f} "
             f"({r.p_global:.3f} adjusted for the grid)"
-            f"{each}{out}")
+            f"{each}{out}" + (", the classifiers disagree" if disagree(r) else ""))
+
+
+def disagree(r) -> bool:
+    """Whether a diagnose_pm result warns that its classifiers disagree."""
+    return any(w.startswith("the classifiers disagree") for w in r.warnings)
 
 
 def demo_data(seeds: int, folds: list[int]) -> None:
@@ -248,11 +257,10 @@ def demo_data(seeds: int, folds: list[int]) -> None:
               f"{np.mean(v[:, 3] < 0.05):.0%}")
 
 
-def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
-    """t_pm of the paper study's pm at each imprecision s, and of its control (s = 2 on pt's own
-    conditions), over diagnose_pm's seeds: the same data as bench/paper_tables.py's projects (pt 30
-    episodes of the narrow conditions with data seed 1, pm 10 with data seed 2), whose run used seed 0
-    and one repeat. `cases`: "control" and the imprecisions s to read."""
+def study_data(cases: list[str]):
+    """The paper study's pt (30 episodes of the narrow conditions, data seed 1) and, for each of `cases`
+    ("control": s = 2 on pt's own conditions, or an imprecision s), its name, s and pm (10 episodes,
+    data seed 2), as bench/paper_tables.py's projects hold them."""
     from paper_tables import H as CHUNK, knobs
     from e4p.data import make_chunks
     from e4p.sim import FULL, NARROW, get_task
@@ -262,10 +270,19 @@ def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
     pt = make_chunks(demonstrations(task, "pt", 30, NARROW, 1), CHUNK)
     rows = [("control (s = 2, pt's conditions)", 2.0, NARROW)] * ("control" in cases) + [
         (f"s = {float(s):g}", float(s), FULL) for s in cases if s != "control"]
-    print(f"the paper study's pt (30 episodes) against its pm (10), chunks of {CHUNK}, 5 folds, "
+    return pt, [(name, scale, make_chunks(demonstrations(task, "pm", 10, cond, 2, knobs("insert", scale)), CHUNK))
+                for name, scale, cond in rows]
+
+
+def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
+    """t_pm of the paper study's pm at each imprecision s, and of its control (s = 2 on pt's own
+    conditions), over diagnose_pm's seeds: the same data as bench/paper_tables.py's projects (pt 30
+    episodes of the narrow conditions with data seed 1, pm 10 with data seed 2), whose run used seed 0
+    and one repeat. `cases`: "control" and the imprecisions s to read."""
+    pt, rows = study_data(cases)
+    print(f"the paper study's pt (30 episodes) against its pm (10), chunks of {pt.horizon}, 5 folds, "
           f"{repeats} repeat{'s' if repeats > 1 else ''}; diagnose_pm seeds 0..{seeds - 1}")
-    for name, scale, cond in rows:
-        pm = make_chunks(demonstrations(task, "pm", 10, cond, 2, knobs("insert", scale)), CHUNK)
+    for name, _, pm in rows:
         v = []
         for seed in range(seeds):
             r = diagnose_pm(pt, pm, seed=seed, repeats=repeats)
@@ -275,6 +292,45 @@ def imprecision(seeds: int, repeats: int, cases: list[str]) -> None:
         print(f"{name}: t_pm mean {v[:, 0].mean():.3f} sd {v[:, 0].std():.3f} (min {v[:, 0].min():.3f}, "
               f"max {v[:, 0].max():.3f}); above chance (p < 0.05 adjusted for the grid) in "
               f"{np.mean(v[:, 1] < 0.05):.0%} of seeds", flush=True)
+
+
+def episode_places(pt: Chunks, pm: Chunks) -> dict[int, str]:
+    """Where each pm episode lies against pt's: the mean of its chunks' first actions, in standard
+    deviations of pt's episodes' means, per action dimension."""
+    def means(c: Chunks) -> dict[int, np.ndarray]:
+        a = c.first_actions()
+        return {int(e): a[c.episode == e].mean(0) for e in np.unique(c.episode)}
+
+    ref = np.stack(list(means(pt).values()))
+    return {e: "(" + ", ".join(f"{z:+.1f}" for z in (m - ref.mean(0)) / ref.std(0)) + ")"
+            for e, m in means(pm).items()}
+
+
+def disagreement(seeds: int, cases: list[str]) -> None:
+    """Each classifier's own held-out AUC(t) (`auc_folds`) on the paper study's pm, the pm episodes it
+    held out and where they lie, and whether diagnose_pm warns that its classifiers disagree; then how
+    often it warns so on `few_episodes_data` (pm N(0, σ²) against pt N(0, 1), every episode of a source
+    drawn from one law), where no fold's held-out episodes differ from the others'."""
+    pt, rows = study_data(cases)
+    at = [0, 3, 7, 12]  # flow times 0, 0.13, 0.30 and 0.52 of the default grid of 24
+    print(f"the paper study's pt (30 episodes) against its pm (10), 5 folds, one repeat; diagnose_pm seeds "
+          f"0..{seeds - 1}. Per classifier: beat chance or not, the pm episodes it held out (where they lie: "
+          "their first actions' mean in sd of pt's episodes' means, per dimension), its held-out AUC at t = "
+          + ", ".join(f"{t:.2f}" for t in np.linspace(0, 1, 24)[at]))
+    for name, _, pm in rows:
+        places, fired = episode_places(pt, pm), 0
+        for seed in range(seeds):
+            r = diagnose_pm(pt, pm, seed=seed)
+            fired += disagree(r)
+            print(f"  {name}, seed {seed}: {reading(r)}", flush=True)
+            for learned, eps, curve in zip(r.learned[0], r.held_out_pm[0], r.auc_folds[0]):
+                print(f"    {'learned' if learned else 'left out':>8}  pm " + " ".join(f"{e} {places[e]}" for e in eps)
+                      + "  AUC " + " ".join(f"{a:.2f}" for a in curve[at]), flush=True)
+        print(f"{name}: the classifiers disagree at {fired} of {seeds} seeds", flush=True)
+    print(f"pt 30 episodes, pm 10, 20 chunks each, H=4, d=2 (--left-out's data); 5 folds, one repeat; {seeds} seeds")
+    for sd in (1.0, 1.2, 1.5):
+        fired = [disagree(diagnose_pm(*few_episodes_data(sd, seed), seed=seed)) for seed in range(seeds)]
+        print(f"  σ {sd:g}: the classifiers disagree at {sum(fired)} of {seeds} seeds", flush=True)
 
 
 def main() -> None:
@@ -290,7 +346,7 @@ def main() -> None:
                     help="t_pm of the paper study's pm at each imprecision, over diagnose_pm's seeds")
     ap.add_argument("--repeats", type=int, default=1, help="--imprecision: diagnose_pm's repeats")
     ap.add_argument("--cases", nargs="+", default=["control", "0.5", "1", "2", "4"],
-                    help="--imprecision: 'control' and the imprecisions s to read")
+                    help="--imprecision, --disagreement: 'control' and the imprecisions s to read")
     ap.add_argument("--left-out", action="store_true",
                     help="t_pm on exact cases from 10 pm episodes, with and without the classifiers that never "
                          "beat chance")
@@ -298,9 +354,13 @@ def main() -> None:
                     help="how often the permutation test finds pm above chance, pm drawn from pt's law and not")
     ap.add_argument("--sigmas", type=float, nargs="+", default=[1.0, 1.2, 1.5],
                     help="--p-values: pm's standard deviations (pt's is 1)")
+    ap.add_argument("--disagreement", action="store_true",
+                    help="each classifier's held-out AUC(t) on the paper study's pm, and the disagreement warning")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if args.p_values:
+    if args.disagreement:
+        disagreement(2 if args.quick else args.seeds, args.cases)
+    elif args.p_values:
         p_values(2 if args.quick else args.seeds, args.sigmas)
     elif args.left_out:
         left_out(2 if args.quick else args.seeds)

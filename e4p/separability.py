@@ -62,6 +62,11 @@ class SeparabilityResult:
     # [repeats][folds]: whether each classifier beat chance on its validation episodes; AUC(t) leaves out
     # the held-out episodes of one that did not, and the mean a repeat none of whose did
     learned: list[list[bool]] = field(default_factory=list)
+    # [repeats, folds, flow times]: each classifier's own held-out AUC(t), over the episodes it held out
+    # (with one split, the repeat's curve); `auc` pools those of the classifiers that beat chance
+    auc_folds: np.ndarray | None = None
+    # [repeats][folds]: the pm episodes (their ids in the pm chunks given) each classifier held out
+    held_out_pm: list[list[list[int]]] = field(default_factory=list)
     # whether the held-out AUC is above chance anywhere on the grid: the p-value of its flow time furthest
     # above chance, adjusted for all of them (max-T, `e4p.stats.permutation_p_values`)
     p_global: float = float("nan")
@@ -271,6 +276,9 @@ class _Pooled:
     p_value: np.ndarray  # [flow times]: of AUC above chance, under permutations of the episodes' labels
     p_global: float  # of the flow time furthest above chance, adjusted for them all (`permutation_p_values`)
     counted: np.ndarray  # [repeats] bool: the repeats the mean curve averages
+    kept: np.ndarray  # [repeats, folds] bool: the classifiers whose held-out episodes their repeat's curve reads
+    auc_folds: np.ndarray  # [repeats, folds, flow times]: each classifier's own, over the episodes it held out
+    fold_pairs: np.ndarray  # [repeats, folds]: the (pm, pt) pairs of scores each of those compares
     positive: np.ndarray  # [episodes] bool: pm's
     used: np.ndarray  # [episodes] bool: those the mean curve reads, held out in a kept fold of a counted repeat
 
@@ -314,6 +322,7 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
     weight = counted / counted.sum()  # each repeat's in the mean curve
     boot_rep = rng.multinomial(counted.sum(), weight, size=n_bootstrap) / counted.sum()
     auc_rep = np.zeros((repeats, n_flow_times))
+    auc_folds, fold_pairs = np.zeros((repeats, folds, n_flow_times)), np.zeros((repeats, folds))
     boot = np.zeros((repeats, n_bootstrap, n_flow_times))
     perm = np.zeros((repeats, n_bootstrap, n_flow_times))
     for k in range(n_flow_times):
@@ -324,6 +333,10 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
                 at = np.searchsorted(ep_ids, ids)
                 pairs[np.ix_(at, at)], sizes[at] = A, n
             auc_rep[rep, k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable[rep])
+            for f in range(folds):  # each classifier alone: the pairs of the episodes it held out
+                mine = ep_fold[rep] == f
+                auc_folds[rep, f, k] = auc_from_pairs(pairs, sizes, positive, comparable=mine[:, None] & mine)
+                fold_pairs[rep, f] = sizes[mine & positive].sum() * sizes[mine & ~positive].sum()  # alike at every k
             boot[rep, :, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable[rep])
             perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
         report((k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
@@ -335,7 +348,33 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
     p_value, p_global = permutation_p_values(auc, np.average(perm, axis=0, weights=weight))
     return _Pooled(auc=auc, auc_repeats=auc_rep, boot=np.einsum("br,rbk->bk", boot_rep, boot), p_value=p_value,
                    p_global=p_global,
-                   counted=counted, positive=positive, used=in_kept[counted].any(0))
+                   counted=counted, kept=kept, auc_folds=auc_folds, fold_pairs=fold_pairs, positive=positive,
+                   used=in_kept[counted].any(0))
+
+
+def _disagreeing_fold(pooled: _Pooled, margin: float) -> tuple[int, int, int, float, float] | None:
+    """(repeat, fold, flow time index, its AUC, the others'): the counted classifier whose held-out AUC lies
+    more than `margin` below chance where the other classifiers of its repeat that count, pooled by their
+    score pairs, lie more than `margin` above it, at the widest such gap; None if there is none.
+
+    Such a classifier has learned, from its training episodes, something that tells pm from pt there and
+    that its held-out pm episodes lack, or hold the other way round: what separates the sources differs
+    from one pm episode to another. On the paper study's pm at s = 4 (`bench/diagnose.py --disagreement`) it is
+    where the episodes lie: 7 of the 10 lie on one side of pt's workspace, and the fold holding out two
+    of the other side read AUC 0.01 from t = 0.13 on, where the others read 0.8-0.97."""
+    worst, widest = None, 0.0
+    for rep in np.flatnonzero(pooled.counted):
+        kept = np.flatnonzero(pooled.kept[rep] & (pooled.fold_pairs[rep] > 0))
+        for f in kept if len(kept) > 1 else []:
+            rest = kept[kept != f]
+            w = pooled.fold_pairs[rep, rest]
+            others = w @ pooled.auc_folds[rep, rest] / w.sum()
+            own = pooled.auc_folds[rep, f]
+            gap = np.where((own < 0.5 - margin) & (others > 0.5 + margin), others - own, 0.0)
+            k = int(np.argmax(gap))
+            if gap[k] > widest:
+                worst, widest = (int(rep), int(f), k, float(own[k]), float(others[k])), gap[k]
+    return worst
 
 
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
@@ -496,6 +535,20 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         warnings.append(f"t_pm's 95% interval [{lo:.2f}, {hi:.2f}] spans {hi - lo:.0%} of the flow-time axis: "
                         f"{held_out}{',' if folds > 1 else ''} do not place it; more episodes of both narrow it"
                         + (", as does holding out every episode once (folds=5)" if folds == 1 else ""))
+    # only where the held-out AUC is above chance at all: without a signal the folds' curves scatter
+    # either side of chance (the paper study's control, pm on pt's own conditions), and the warning
+    # above says so; and only beyond DISAGREEMENT σ either side, where a fold holds 1 or 2 pm episodes
+    # (one of 4 pm episodes read 0.44 at t = 1 where the others read 0.56, pure noise at any t_pm)
+    if (folds > 1 and pooled.p_global < SIGNIFICANCE
+            and (odd := _disagreeing_fold(pooled, DISAGREEMENT * sigma)) is not None):
+        rep, f, k, own, others = odd
+        where = f"repeat {rep + 1}'s fold {f + 1}" if repeats > 1 else f"fold {f + 1}"
+        warnings.append(f"the classifiers disagree: {where}'s ranks its held-out pm episodes below pt at t = "
+                        f"{grid[k]:.2f} (AUC {own:.2f}) where the other classifiers that count read {others:.2f}. What "
+                        "tells these pm from pt differs from one pm episode to another (where in the workspace "
+                        "they are, say, more than how precise), so a fold that holds out episodes unlike the "
+                        f"others' is scored the wrong way round, and t_pm = {t_pm:.2f} pools it; `auc_folds` has "
+                        "each classifier's curve, and more pm episodes tell")
     t_pm_repeats = [t_pm_of(a) for a in pooled.auc_repeats]  # with one repeat, [t_pm]: its curve is `auc`
     read = [v for v, c in zip(t_pm_repeats, counted) if c]  # the repeats the mean curve averages
     if max(read) - min(read) >= REPEAT_SPREAD:
@@ -513,7 +566,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         n_episodes={"pt_train": min(len(np.unique(pt.episode[s[0]])) for s in all_splits), "pt_test": n_test["pt"],
                     "pm_train": min(len(np.unique(pm.episode[s[2]])) for s in all_splits), "pm_test": n_test["pm"]},
         folds=folds, repeats=repeats, auc_repeats=pooled.auc_repeats, t_pm_repeats=[float(v) for v in t_pm_repeats],
-        learned=learned.tolist(), p_global=pooled.p_global,
+        learned=learned.tolist(), auc_folds=pooled.auc_folds, p_global=pooled.p_global,
+        held_out_pm=[[np.unique(pm.episode[s[3]]).tolist() for s in all_splits[rep * folds:(rep + 1) * folds]]
+                     for rep in range(repeats)],
         warnings=warnings, t_pm_raw=by_fit["raw"], t_pm_monotone=by_fit["monotone"],
         n_chunks={"pt": len(pt), "pm": len(pm)})
 
@@ -528,6 +583,10 @@ WIDE_INTERVAL = 0.5
 # the permutation test's level: a held-out AUC whose p-value is above it at every flow time does not
 # show pm to differ from pt at all
 SIGNIFICANCE = 0.05
+
+# a classifier whose held-out AUC lies this many σ below chance where the others', pooled, lie as far above
+# it is scored the wrong way round from them (see `_disagreeing_fold`)
+DISAGREEMENT = 2.0
 
 # each repeat's own t_pm this far apart (of the [0, 1] axis) is training noise as large as the gaps
 # between the boundaries the paper's tasks read (0.3 to 0.9): one repeat's t_pm would not be trusted

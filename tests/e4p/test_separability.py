@@ -9,7 +9,8 @@ from scipy import stats
 from e4p.data import Chunks, Frames
 from e4p.data.chunks import make_chunks
 from e4p.nn import Diverged
-from e4p.separability import TimeConditionedClassifier, _pool_held_out, diagnose_pm, fitted
+from e4p.separability import (TimeConditionedClassifier, _disagreeing_fold, _pool_held_out, _Pooled, diagnose_pm,
+                             fitted)
 from e4p.stats import first_within
 
 from ..helpers import gaussian_chunks
@@ -214,6 +215,10 @@ def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_cou
     res = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=5, progress=True)
     assert res.folds == 4 and res.n_episodes == {"pt_train": 6, "pt_test": 8, "pm_train": 3, "pm_test": 4}
     assert sorted(res.learned[0]) == [False, True, True, True]
+    # each classifier's own curve is kept, over the 1 pm and 2 pt episodes it held out; every fold holds
+    # as many scores of each source, so AUC(t) is the mean of the three that beat chance
+    assert sorted(e for eps in res.held_out_pm[0] for e in eps) == [0, 1, 2, 3] and res.auc_folds.shape == (1, 4, 24)
+    np.testing.assert_allclose(res.auc, res.auc_folds[0][res.learned[0]].mean(0), rtol=0, atol=1e-12)
     assert res.p_global < 0.05 and res.auc[0] > 0.8 and not res.warnings, (res.p_value, res.warnings)
     assert "fold 1/4: classifier step 0/300" in capsys.readouterr().err
     # the exact answer (pt N(0, 1), pm N(0, 9), chunks of 2 steps × 2 dims)
@@ -365,6 +370,33 @@ def test_pooling_leaves_out_the_classifiers_that_never_beat_chance():
     two = pooled([[True, False], [False, False]], runs=(run, run))
     assert two.counted.tolist() == [True, False] and two.auc.tolist() == [1.0] * 4
     assert two.auc_repeats.tolist() == [[1.0] * 4, [0.5] * 4]
+    # each classifier's own curve, whether it counts or not, and the (pm, pt) score pairs it compares:
+    # 2 × 3 chunks × 2 noise draws of each source
+    assert two.auc_folds.tolist() == [[[1.0] * 4, [0.0] * 4]] * 2 and two.fold_pairs.tolist() == [[144, 144]] * 2
+
+
+def test_a_classifier_that_ranks_its_held_out_pm_the_other_way_round_from_the_rest_is_named():
+    """Three folds of one repeat whose held-out AUC(t) is given: the classifier of fold 2 ranks pm below pt
+    at flow times where the other two, pooled by their score pairs, rank it above."""
+    def pooled(auc_folds, learned, pairs=(100, 100, 100)):
+        auc_folds = np.asarray(auc_folds, float)[None]
+        return _Pooled(auc=auc_folds[0].mean(0), auc_repeats=auc_folds.mean(1), boot=auc_folds[0], p_value=None,
+                       p_global=0.01, counted=np.array([True]), kept=np.array([learned]), auc_folds=auc_folds,
+                       fold_pairs=np.array([pairs], float), positive=None, used=None)
+
+    curves = [[0.9, 0.8, 0.6, 0.5], [0.9, 0.1, 0.2, 0.5], [0.9, 0.6, 0.95, 0.5]]
+    # fold 2 at flow time 1: its 0.1 against the others' 0.7, the widest gap (at flow time 2, 0.2 against 0.775)
+    assert _disagreeing_fold(pooled(curves, [True] * 3), 0.05) == (0, 1, 1, pytest.approx(0.1), pytest.approx(0.7))
+    # the others pooled by their pairs: fold 3's 400 against fold 1's 100 read 0.64 at flow time 1 and
+    # 0.88 at 2, now the widest
+    assert _disagreeing_fold(pooled(curves, [True] * 3, (100, 100, 400)), 0.05) == (
+        0, 1, 2, pytest.approx(0.2), pytest.approx(0.88))
+    # a fold left out (it never beat chance) neither disagrees nor counts among the others
+    assert _disagreeing_fold(pooled(curves, [True, False, True]), 0.05) is None
+    assert _disagreeing_fold(pooled(curves, [False, True, False]), 0.05) is None  # no others
+    # within σ of chance is not the other way round, nor against others within σ of it
+    assert _disagreeing_fold(pooled([[0.9, 0.46], [0.9, 0.9], [0.9, 0.9]], [True] * 3), 0.05) is None
+    assert _disagreeing_fold(pooled([[0.5, 0.1], [0.5, 0.54], [0.5, 0.54]], [True] * 3), 0.05) is None
 
 
 def test_the_permutation_test_counts_only_auc_above_chance():
@@ -401,3 +433,6 @@ def test_repeated_cross_fitting_matches_the_closed_form():
     t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, 1.5, 8))
     assert abs(res.t_pm - t_exact) < 0.05 and res.t_pm_ci[0] <= t_exact <= res.t_pm_ci[1], (res.t_pm, res.t_pm_ci)
     assert res.n_episodes["pm_test"] == 40 and res.p_value[0] < 0.01
+    # every episode of a source drawn from one law: each of the 6 classifiers' own curve, over its 13 or
+    # 14 held-out episodes of each source, is the closed form too, and none disagrees with the others
+    assert np.abs(res.auc_folds - exact).max() < 0.1 and not res.warnings, res.warnings
