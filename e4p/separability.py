@@ -360,8 +360,9 @@ def _disagreeing_fold(pooled: _Pooled, margin: float) -> tuple[int, int, int, fl
     Such a classifier has learned, from its training episodes, something that tells pm from pt there and
     that its held-out pm episodes lack, or hold the other way round: what separates the sources differs
     from one pm episode to another. On the paper study's pm at s = 4 (`bench/diagnose.py --disagreement`) it is
-    where the episodes lie: 7 of the 10 lie on one side of pt's workspace, and the fold holding out two
-    of the other side read AUC 0.01 from t = 0.13 on, where the others read 0.8-0.97."""
+    where the episodes lie: two of the 10 lie toward +x of pt's workspace (their actions' mean 1.3 and 2.4
+    sd of pt's episodes' from pt's), the other eight between -1.8 and +0.6, and the fold that held out
+    both read AUC 0.00-0.04 at t = 0.13-0.52 where the other classifiers that counted read 0.57-0.86."""
     worst, widest = None, 0.0
     for rep in np.flatnonzero(pooled.counted):
         kept = np.flatnonzero(pooled.kept[rep] & (pooled.fold_pairs[rep] > 0))
