@@ -399,6 +399,30 @@ def test_a_classifier_that_ranks_its_held_out_pm_the_other_way_round_from_the_re
     assert _disagreeing_fold(pooled([[0.5, 0.1], [0.5, 0.54], [0.5, 0.54]], [True] * 3), 0.05) is None
 
 
+
+def test_a_fold_holding_out_the_pm_episode_unlike_the_rest_warns_that_the_classifiers_disagree():
+    """pm is pt's N(0, 1) shifted by 1.5 along the first action dimension in 4 of its 5 episodes and by
+    -1.5 in the fifth; 5 folds hold one pm episode out each. The classifier that held out the fifth
+    learned "shifted up is pm" from the other four and scores it below pt."""
+    rng = np.random.default_rng(5)
+    pt = Chunks.from_arrays(rng.normal(0, 1, (200, 2, 2)), episode=np.repeat(np.arange(20), 10))
+    a = rng.normal(0, 1, (50, 2, 2))
+    a[:, :, 0] += np.repeat([1.5, 1.5, 1.5, 1.5, -1.5], 10)[:, None]
+    res = diagnose_pm(pt, Chunks.from_arrays(a, episode=np.repeat(np.arange(5), 10)), seed=0, steps=300)
+    [f] = [f for f, eps in enumerate(res.held_out_pm[0]) if eps == [4]]
+    [said] = [w for w in res.warnings if w.startswith("the classifiers disagree")]
+    k = int(np.argmin(np.abs(res.t - float(re.search(r"below pt at t = ([\d.]+)", said).group(1)))))
+    others = [c for g, c in enumerate(res.auc_folds[0]) if g != f and res.learned[0][g]]
+    assert res.learned[0][f] and res.auc_folds[0][f][k] < 0.4 and min(c[k] for c in others) > 0.6, said
+    assert said.startswith(f"the classifiers disagree: fold {f + 1}'s ranks its held-out pm episodes below pt at "
+                           f"t = {res.t[k]:.2f} (AUC {res.auc_folds[0][f][k]:.2f}) where the other classifiers that "
+                           "count read "), said
+    assert res.p_global < 0.05 and f"t_pm = {res.t_pm:.2f} pools it" in said
+    # the same shift in all five: every fold scores its pm episode above pt, and none disagrees
+    a[40:, :, 0] += 3.0
+    res = diagnose_pm(pt, Chunks.from_arrays(a, episode=np.repeat(np.arange(5), 10)), seed=0, steps=300)
+    assert not any(w.startswith("the classifiers disagree") for w in res.warnings), res.warnings
+
 def test_the_permutation_test_counts_only_auc_above_chance():
     """One split of 2 pt and 2 pm episodes: of the 6 equally likely ways to label 2 of 4 episodes pm,
     only the true one ranks both pm episodes first, so a classifier that does (AUC 1) has p-value 1/6
