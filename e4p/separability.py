@@ -412,6 +412,9 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     A classifier whose best validation loss never beat chance (CHANCE_LOSS; `learned` in the result)
     does not count: AUC(t) leaves out the episodes it held out, and the mean any repeat none of whose
     classifiers did (`_pool_held_out`); where none did at all, all count and a warning says so.
+    Each classifier's own held-out curve is kept (`auc_folds`, with the pm episodes it held out in
+    `held_out_pm`); one that counts yet lies DISAGREEMENT σ below chance where the others lie as far
+    above is a warning: pm's episodes then differ from pt in different ways (`_disagreeing_fold`).
     `progress`: a callable `(fraction, message)`, or True for a progress bar.
     """
     if fit not in ("monotone", "raw"):
