@@ -323,6 +323,8 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
     boot_rep = rng.multinomial(counted.sum(), weight, size=n_bootstrap) / counted.sum()
     auc_rep = np.zeros((repeats, n_flow_times))
     auc_folds, fold_pairs = np.zeros((repeats, folds, n_flow_times)), np.zeros((repeats, folds))
+    # each classifier alone: the pairs of the episodes it held out
+    alone = [[(e == f)[:, None] & (e == f) for f in range(folds)] for e in ep_fold]
     boot = np.zeros((repeats, n_bootstrap, n_flow_times))
     perm = np.zeros((repeats, n_bootstrap, n_flow_times))
     for k in range(n_flow_times):
@@ -333,10 +335,11 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
                 at = np.searchsorted(ep_ids, ids)
                 pairs[np.ix_(at, at)], sizes[at] = A, n
             auc_rep[rep, k] = auc_from_pairs(pairs, sizes, positive, comparable=comparable[rep])
-            for f in range(folds):  # each classifier alone: the pairs of the episodes it held out
-                mine = ep_fold[rep] == f
-                auc_folds[rep, f, k] = auc_from_pairs(pairs, sizes, positive, comparable=mine[:, None] & mine)
-                fold_pairs[rep, f] = sizes[mine & positive].sum() * sizes[mine & ~positive].sum()  # alike at every k
+            for f, mine in enumerate(alone[rep]):
+                auc_folds[rep, f, k] = auc_from_pairs(pairs, sizes, positive, comparable=mine)
+            if k == 0:  # the scores each episode holds are alike at every flow time
+                held = ep_fold[rep][:, None] == np.arange(folds)  # [episodes, folds]
+                fold_pairs[rep] = (sizes * positive) @ held * ((sizes * ~positive) @ held)
             boot[rep, :, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable[rep])
             perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
         report((k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")

@@ -399,7 +399,6 @@ def test_a_classifier_that_ranks_its_held_out_pm_the_other_way_round_from_the_re
     assert _disagreeing_fold(pooled([[0.5, 0.1], [0.5, 0.54], [0.5, 0.54]], [True] * 3), 0.05) is None
 
 
-
 def test_a_fold_holding_out_the_pm_episode_unlike_the_rest_warns_that_the_classifiers_disagree():
     """pm is pt's N(0, 1) shifted by 1.5 along the first action dimension in 4 of its 5 episodes and by
     -1.5 in the fifth; 5 folds hold one pm episode out each. The classifier that held out the fifth
@@ -422,6 +421,7 @@ def test_a_fold_holding_out_the_pm_episode_unlike_the_rest_warns_that_the_classi
     a[40:, :, 0] += 3.0
     res = diagnose_pm(pt, Chunks.from_arrays(a, episode=np.repeat(np.arange(5), 10)), seed=0, steps=300)
     assert not any(w.startswith("the classifiers disagree") for w in res.warnings), res.warnings
+
 
 def test_the_permutation_test_counts_only_auc_above_chance():
     """One split of 2 pt and 2 pm episodes: of the 6 equally likely ways to label 2 of 4 episodes pm,
