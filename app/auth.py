@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from .models import ApiKey, Project, utcnow
+from .db import db_now
+from .models import ApiKey, Project
 
 SCOPES = ("read", "upload", "admin")
 
@@ -51,7 +52,7 @@ def revoke_key(session: Session, key_id: int) -> bool:
     row = session.get(ApiKey, key_id)
     if row is None or row.revoked_at is not None:
         return False
-    row.revoked_at = utcnow()
+    row.revoked_at = db_now(session)
     return True
 
 
@@ -103,7 +104,7 @@ def bootstrap_admin(session: Session, settings) -> tuple[str | None, list[int]]:
         before = session.scalars(select(ApiKey).where(ApiKey.name == ENV_ADMIN, ApiKey.key_hash != digest,
                                                       ApiKey.revoked_at.is_(None))).all()
         for k in before:
-            k.revoked_at = utcnow()
+            k.revoked_at = db_now(session)
         return None, [k.id for k in before]
     if session.scalars(select(ApiKey).where(ApiKey.revoked_at.is_(None))).first() is not None:
         return None, []

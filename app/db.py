@@ -29,6 +29,10 @@ from .settings import Settings, get_settings
 # NTP steps it: a minute bounds how long a jump goes unnoticed)
 CLOCK_REREAD_SECONDS = 60.0
 
+# the times a new row is stamped with as it is written, where its code gave none (the models' defaults
+# are this host's clock: what a row written outside a Database's sessions, by a migration say, gets)
+STAMPED = ("created_at", "computed_at")
+
 
 def is_sqlite(url: str) -> bool:
     return url.startswith("sqlite")
@@ -67,8 +71,10 @@ class Database:
         self.sqlite = is_sqlite(url)
         self.read_engine = make_engine(url)
         self.write_engine = make_engine(url, immediate=True) if self.sqlite else self.read_engine
-        self._read = sessionmaker(self.read_engine, expire_on_commit=False)
-        self._write = sessionmaker(self.write_engine, expire_on_commit=False)
+        self._read = sessionmaker(self.read_engine, expire_on_commit=False, info={"clock": self.now})
+        self._write = sessionmaker(self.write_engine, expire_on_commit=False, info={"clock": self.now})
+        for factory in (self._read, self._write):
+            event.listen(factory, "before_flush", _stamp_new_rows)
         self._prepared: dict = {}
         self._clock_offset = timedelta(0)
         self._clock_read_at: float | None = None  # monotonic time of the last reading; None: never read
@@ -132,6 +138,27 @@ class Database:
         self.read_engine.dispose()
         if self.write_engine is not self.read_engine:
             self.write_engine.dispose()
+
+
+def db_now(session: Session) -> datetime:
+    """The clock of `session`'s database (Database.now), as naive UTC; this host's for a session of no
+    Database. Every time the service writes is read from it: a job queued by an API host whose clock
+    ran a minute ahead was created a minute after its worker had started it, and a dataset uploaded on
+    one a minute behind, after a diagnosis had started, read as uploaded before it (app.boundaries)."""
+    clock = session.info.get("clock")
+    return clock() if clock is not None else utcnow()
+
+
+def _stamp_new_rows(session: Session, _flush_context, _instances) -> None:
+    new = [row for row in session.new if any(hasattr(type(row), c) for c in STAMPED)]
+    if not new:
+        return
+    session.connection()  # begins it first: SQLite's BEGIN IMMEDIATE waits for the writer before it
+    now = db_now(session)
+    for row in new:
+        for column in STAMPED:
+            if hasattr(type(row), column) and getattr(row, column) is None:
+                setattr(row, column, now)
 
 
 class PreparedRead:

@@ -13,7 +13,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .db import Database
-from .models import IdempotencyRecord, utcnow
+from .models import IdempotencyRecord
 from .responses import JSONResponse
 
 # How long a key's first answer is kept for its retries: a client retries within minutes (e4p.client
@@ -84,5 +84,5 @@ def remember(db: Database, key_id: int, key: str | None, route: str, status: int
 def forget_old(db: Database) -> int:
     """The periodic sweep: drop the answers kept longer than KEEP_HOURS. Returns how many."""
     with db.write() as s:
-        cutoff = utcnow() - timedelta(hours=KEEP_HOURS)
+        cutoff = db.now() - timedelta(hours=KEEP_HOURS)
         return s.execute(delete(IdempotencyRecord).where(IdempotencyRecord.created_at < cutoff)).rowcount

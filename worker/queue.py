@@ -18,8 +18,8 @@ from datetime import datetime, timedelta
 from sqlalchemy import and_, delete, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 
-from app.db import Database
-from app.models import Job, Run, Worker, utcnow
+from app.db import Database, db_now
+from app.models import Job, Run, Worker
 
 # a worker not seen for this long is forgotten (one seen within a lease is alive; app.workers)
 FORGET_WORKERS_AFTER = timedelta(days=1)
@@ -31,7 +31,7 @@ def end_runs(s, job_ids: list[int], status: str) -> None:
     handler marks the runs it finishes itself) is failed or stopped with it, not running forever."""
     if job_ids:
         s.execute(update(Run).where(Run.job_id.in_(job_ids), Run.status == "running")
-                  .values(status="stopped" if status == "cancelled" else "failed", finished_at=utcnow()))
+                  .values(status="stopped" if status == "cancelled" else "failed", finished_at=db_now(s)))
 
 
 def failed_message(error: str) -> str:

@@ -11,11 +11,11 @@ from worker.queue import end_runs
 from worker.registry import KINDS, ParamError, get_kind
 
 from ..autodiag import same_diagnosis
-from ..db import Database
+from ..db import Database, db_now
 from ..deps import (CurrentKey, DbDep, ReadSession, RowId, SettingsDep, get_project, require,
                     require_every_project, visible)
 from ..idempotency import IdempotencyKey, fingerprint, remember, replay
-from ..models import JOB_STATUSES, Job, Project, Worker, iso, utcnow
+from ..models import JOB_STATUSES, Job, Project, Worker, iso
 from ..responses import JSONResponse
 from ..schemas import JobCreate, JobOut
 from ..workers import alive_since, live_kinds, untaken
@@ -178,7 +178,7 @@ def cancel_job(job_id: RowId, key: CurrentKey, db: DbDep) -> dict:
             raise HTTPException(409, f"job {job_id} already {job.status}; there is nothing to cancel")
         job.cancel_requested = True
         if job.status == "queued":
-            job.status, job.finished_at, job.message = "cancelled", utcnow(), "cancelled before it started"
+            job.status, job.finished_at, job.message = "cancelled", db_now(s), "cancelled before it started"
             end_runs(s, [job.id], "cancelled")  # the run an earlier, failed attempt of it began
         else:
             job.message = "cancel requested"

@@ -281,6 +281,85 @@ def test_hosts_whose_clocks_disagree_keep_each_others_jobs_and_see_each_other_al
         drop()
 
 
+def _rows_an_api_writes(db) -> tuple[int, int, int]:
+    """A project, a job queued in it and an API key revoked, written through `db`: their ids."""
+    from app.auth import create_key, revoke_key
+    from app.models import Project
+    from app.routers.jobs import enqueue
+
+    with db.write() as s:
+        project = Project(name="p", context_keys=[], action_horizon=5, auto_diagnose=False)
+        s.add(project)
+        s.flush()
+        job_id = enqueue(s, project, "sleep", {"seconds": 1}).id
+        _, key = create_key(s, "station", ["read"])
+    with db.write() as s:
+        assert revoke_key(s, key.id)
+    return project.id, job_id, key.id
+
+
+def test_the_times_a_database_writes_are_its_clocks(tmp_path):
+    """Rows were stamped by the models' default, this host's clock, whatever Database wrote them:
+    `Database.now` only reached the queue's own times. With every host's clock given as one instant,
+    each time written reads as that instant."""
+    from datetime import datetime
+
+    from app.db import Database, upgrade
+    from app.models import ApiKey, Job, Project
+    from app.settings import Settings
+
+    settings = Settings(data_dir=tmp_path / "var")
+    upgrade(settings)
+    then = datetime(2031, 5, 4, 3, 2, 1, 123456)
+    db = Database(settings.db_url, clock=lambda: then)
+    try:
+        project_id, job_id, key_id = _rows_an_api_writes(db)
+        with db.read() as s:
+            stamped = (s.get(Project, project_id).created_at, s.get(Job, job_id).created_at,
+                       s.get(ApiKey, key_id).created_at, s.get(ApiKey, key_id).revoked_at)
+        assert stamped == (then,) * 4
+    finally:
+        db.dispose()
+
+
+@pytest.mark.parametrize("skew_s", [60, -60])
+def test_a_job_queued_on_a_host_whose_clock_is_off_was_created_before_it_started_postgres(tmp_path, skew_s):
+    """Its created_at was the API host's clock and its started_at the database's: a job queued on a
+    host a minute ahead was created a minute after its worker had started it. The API's Database is
+    given a clock a minute off, as its host's would be; what it writes reads the database's clock."""
+    from datetime import timedelta
+
+    from app.db import Database, upgrade
+    from app.models import ApiKey, Job, Project, utcnow
+    from app.settings import Settings
+    from worker.queue import Queue
+
+    from ..helpers import pg_database_or_skip
+
+    url, drop = pg_database_or_skip()
+    hosts = []
+    try:
+        settings = Settings(data_dir=tmp_path / "var", database_url=url)
+        upgrade(settings)
+        api = Database(settings.db_url, clock=lambda: utcnow() + timedelta(seconds=skew_s))
+        on_time = Database(settings.db_url)
+        hosts = [api, on_time]
+        project_id, job_id, key_id = _rows_an_api_writes(api)
+        queue = Queue(on_time, 30)
+        assert queue.claim("w1").id == job_id
+        queue.finish(job_id, "w1", "succeeded", result={})
+        now = on_time.now()
+        with on_time.read() as s:
+            job = s.get(Job, job_id)
+            assert job.created_at <= job.started_at <= job.finished_at <= now
+            for written in (s.get(Project, project_id).created_at, job.created_at, s.get(ApiKey, key_id).revoked_at):
+                assert abs((written - now).total_seconds()) < 10  # the database's clock, not 60 s off it
+    finally:
+        for db in hosts:
+            db.dispose()
+        drop()
+
+
 def test_lease_expiry_past_max_attempts_fails_with_the_reason(service):
     service.start_server(workers=0)
     with service.client() as c:

@@ -4,7 +4,7 @@ simulated task (success rate)."""
 
 from __future__ import annotations
 
-from app.models import Run, iso, utcnow
+from app.models import Run, iso
 from e4p.policy import FlowPolicy
 from e4p.train import action_error
 
@@ -62,7 +62,7 @@ def run(ctx) -> dict:
         raise JobFailed(f"run {p['run_id']} has no checkpoint to evaluate")
     policy = FlowPolicy.load(stored(ctx, row.checkpoint_sha256, f"run {row.id}'s checkpoint"))
     figures = _simulated(ctx, policy, p["simulator"], row) if "simulator" in p else _offline(ctx, policy, p, row)
-    figures["evaluated_at"] = iso(utcnow())
+    figures["evaluated_at"] = iso(ctx.db.now())
     with ctx.db.write() as s:
         r = s.get(Run, p["run_id"])
         r.evaluation = {**(r.evaluation or {}), str(ctx.job_id): figures}  # keyed by job: a re-run replaces it

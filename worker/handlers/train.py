@@ -19,7 +19,8 @@ from pathlib import Path
 
 from sqlalchemy import delete, select
 
-from app.models import Run, RunMetric, utcnow
+from app.db import db_now
+from app.models import Run, RunMetric
 from app.storage import BlobStore, run_folder
 from e4p.hashing import sha256_file as file_sha256
 from e4p.policy import FlowPolicy
@@ -124,7 +125,7 @@ def train_run(ctx, project, run_id: int, params: dict, lo: float = 0.0, hi: floa
             run.t_histograms, run.t_ranges, run.step = result["t_histograms"], result["t_ranges"], result["step"]
             run.checkpoint_sha256, run.checkpoint_size = sha, size  # a stopped run keeps its last weights
             run.status = "stopped" if result["stopped"] else "succeeded"
-            run.finished_at = utcnow()
+            run.finished_at = db_now(s)
         if result["stopped"]:
             raise Stop()
         return policy, {**result, "run_id": run_id, "checkpoint_sha256": sha}
