@@ -6,6 +6,7 @@ import re
 import shutil
 import subprocess
 
+import pyarrow.parquet as pq
 import pytest
 import yaml
 
@@ -54,13 +55,14 @@ def test_the_readme_curl_tour_creates_a_project_and_uploads_its_datasets(tmp_pat
         r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, capture_output=True, text=True,
                            timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert r.returncode == 0, r.stdout + r.stderr
-        lines = r.stdout.split()
+        lines = [line for line in r.stdout.splitlines() if line and not line.startswith("e4p: wrote")]
         bodies, codes = lines[0::2], lines[1::2]
         assert codes == ["201", "201", "201"], r.stdout
         project, pt, pm = (json.loads(b) for b in bodies)
-        assert project["name"] == "atx" and project["action_horizon"] == 50
-        assert (pt["source"], pt["n_episodes"], pt["n_frames"]) == ("pt", 40, 40 * 120)
-        assert (pm["source"], pm["n_episodes"], pm["n_frames"]) == ("pm", 20, 20 * 120)
+        assert project["name"] == "atx" and project["action_horizon"] == 16
+        for ds, source, episodes in ((pt, "pt", 30), (pm, "pm", 10)):
+            frames = pq.read_metadata(tmp_path / f"{source}.parquet").num_rows
+            assert (ds["source"], ds["n_episodes"], ds["n_frames"]) == (source, episodes, frames)
     finally:
         svc.close()
 
