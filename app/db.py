@@ -150,6 +150,7 @@ def db_now(session: Session) -> datetime:
 
 
 def _stamp_new_rows(session: Session, _flush_context, _instances) -> None:
+    """Before a flush: each new row's STAMPED times its code left unset, from `db_now`."""
     new = [row for row in session.new if any(hasattr(type(row), c) for c in STAMPED)]
     if not new:
         return
