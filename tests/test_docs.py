@@ -1,7 +1,6 @@
 """The README and the deployment files name the settings the code reads, and only those."""
 
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -53,7 +52,7 @@ def test_the_readme_curl_tour_creates_a_project_and_uploads_its_datasets(tmp_pat
                   .replace("--data-binary @$SRC.parquet", "--data-binary @$SRC.parquet -w '\\n%{http_code}\\n'"))
         (tmp_path / ".venv").symlink_to(ROOT / ".venv")
         r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, capture_output=True, text=True,
-                           timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                           timeout=120)
         assert r.returncode == 0, r.stdout + r.stderr
         lines = [line for line in r.stdout.splitlines() if line and not line.startswith("e4p: wrote")]
         bodies, codes = lines[0::2], lines[1::2]
