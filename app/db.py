@@ -141,25 +141,28 @@ class Database:
 
 
 def db_now(session: Session) -> datetime:
-    """The clock of `session`'s database (Database.now), as naive UTC; this host's for a session of no
-    Database. Every time the service writes is read from it: a job queued by an API host whose clock
-    ran a minute ahead was created a minute after its worker had started it, and a dataset uploaded on
-    one a minute behind, after a diagnosis had started, read as uploaded before it (app.boundaries)."""
+    """The clock of `session`'s database (Database.now), as naive UTC, once `session`'s transaction
+    holds the database; this host's for a session of no Database.
+
+    Every time the service writes is read from it: a job queued by an API host whose clock ran a
+    minute ahead was created a minute after its worker had started it, and a dataset uploaded on one a
+    minute behind, after a diagnosis had started, read as uploaded before it (app.boundaries). It is
+    read after the transaction begins: SQLite's BEGIN IMMEDIATE waits there for the writer before it,
+    and a time read before the wait was written as the moment after it (a job whose queuing held the
+    lock 2 s was started 2 s before it was created)."""
+    session.connection()  # begins it: on SQLite, BEGIN IMMEDIATE (PostgreSQL's claim skips locked rows)
     clock = session.info.get("clock")
     return clock() if clock is not None else utcnow()
 
 
 def _stamp_new_rows(session: Session, _flush_context, _instances) -> None:
     """Before a flush: each new row's STAMPED times its code left unset, from `db_now`."""
-    new = [row for row in session.new if any(hasattr(type(row), c) for c in STAMPED)]
-    if not new:
-        return
-    session.connection()  # begins it first: SQLite's BEGIN IMMEDIATE waits for the writer before it
-    now = db_now(session)
-    for row in new:
-        for column in STAMPED:
-            if hasattr(type(row), column) and getattr(row, column) is None:
-                setattr(row, column, now)
+    unset = [(row, column) for row in session.new for column in STAMPED
+             if hasattr(type(row), column) and getattr(row, column) is None]
+    if unset:
+        now = db_now(session)
+        for row, column in unset:
+            setattr(row, column, now)
 
 
 class PreparedRead:

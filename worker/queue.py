@@ -68,7 +68,7 @@ class Queue:
         """Settle expired leases that may not be retried: cancelled if cancel
         was asked, failed once attempts are used up. Returns rows changed."""
         with self.db.write() as s:
-            now = self._now_in(s)
+            now = db_now(s)
             expired = and_(Job.status == "running", Job.lease_expires_at < now,
                            or_(Job.cancel_requested.is_(True), Job.attempts >= Job.max_attempts))
             jobs = s.scalars(select(Job).where(expired)).all()
@@ -90,7 +90,7 @@ class Queue:
         """Say that this worker process is alive and idle (its presence row, written or renewed)."""
         insert = sqlite.insert if self.db.sqlite else postgresql.insert
         with self.db.write() as s:
-            now = self._now_in(s)
+            now = db_now(s)
             stmt = insert(Worker).values(id=worker_id, host=socket.gethostname()[:255], pid=os.getpid(),
                                          kinds=kinds, job_id=None, started_at=now, seen_at=now)
             s.execute(stmt.on_conflict_do_update(index_elements=[Worker.id], set_={"seen_at": now, "job_id": None}))
@@ -102,16 +102,9 @@ class Queue:
 
     def claim(self, worker_id: str, kinds: list[str] | None = None) -> Claimed | None:
         with self.db.write() as s:
-            now = self._now_in(s)
+            now = db_now(s)
             row = s.execute(self._claim(worker_id, kinds, now)).first()
         return Claimed(*row) if row else None
-
-    def _now_in(self, session) -> datetime:
-        """The clock once `session`'s write transaction holds the database: SQLite's BEGIN IMMEDIATE
-        waits there for the writer before it, and a time read before the wait was written as the
-        moment after it (a job whose queuing held the lock 2 s was started 2 s before it was created)."""
-        session.connection()  # begins it: on SQLite, BEGIN IMMEDIATE (PostgreSQL's claim skips locked rows)
-        return self.db.now()
 
     def _claim(self, worker_id: str, kinds: list[str] | None, now: datetime):
         ready = or_(and_(Job.status == "queued", Job.cancel_requested.is_(False)),
@@ -140,7 +133,7 @@ class Queue:
         if message is not None:
             values["message"] = message[:2000]
         with self.db.write() as s:
-            now = self._now_in(s)  # a lease renewed from before a wait for the lock would be short by it
+            now = db_now(s)  # a lease renewed from before a wait for the lock would be short by it
             values.update(lease_expires_at=now + self.lease, heartbeat_at=now)
             row = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)
                             .returning(Job.cancel_requested)).first()
@@ -161,7 +154,7 @@ class Queue:
         elif status == "failed" and error is not None:
             values["message"] = failed_message(error)
         with self.db.write() as s:
-            values["finished_at"] = self._now_in(s)
+            values["finished_at"] = db_now(s)
             mine = s.execute(update(Job).where(self._mine(job_id, worker_id)).values(**values)).rowcount == 1
             if mine and status in ("failed", "cancelled"):
                 end_runs(s, [job_id], status)
