@@ -323,8 +323,9 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
     boot_rep = rng.multinomial(counted.sum(), weight, size=n_bootstrap) / counted.sum()
     auc_rep = np.zeros((repeats, n_flow_times))
     auc_folds, fold_pairs = np.zeros((repeats, folds, n_flow_times)), np.zeros((repeats, folds))
+    held = ep_fold[:, :, None] == np.arange(folds)  # [repeats, episodes, folds]: who held each out
     # each classifier alone: the pairs of the episodes it held out
-    alone = [[(e == f)[:, None] & (e == f) for f in range(folds)] for e in ep_fold]
+    alone = [[h[:, None] & h for h in held_rep.T] for held_rep in held]
     boot = np.zeros((repeats, n_bootstrap, n_flow_times))
     perm = np.zeros((repeats, n_bootstrap, n_flow_times))
     for k in range(n_flow_times):
@@ -338,8 +339,7 @@ def _pool_held_out(runs, learned: np.ndarray, n_bootstrap: int, rng: np.random.G
             for f, mine in enumerate(alone[rep]):
                 auc_folds[rep, f, k] = auc_from_pairs(pairs, sizes, positive, comparable=mine)
             if k == 0:  # the scores each episode holds are alike at every flow time
-                held = ep_fold[rep][:, None] == np.arange(folds)  # [episodes, folds]
-                fold_pairs[rep] = (sizes * positive) @ held * ((sizes * ~positive) @ held)
+                fold_pairs[rep] = (sizes * positive) @ held[rep] * ((sizes * ~positive) @ held[rep])
             boot[rep, :, k] = auc_from_pairs(pairs, sizes, positive, boot_c, comparable[rep])
             perm[rep, :, k] = auc_from_pairs(pairs, sizes, perm_pos, comparable=comparable[rep])
         report((k + 1) / n_flow_times, f"bootstrap and permutations {k + 1}/{n_flow_times}")
