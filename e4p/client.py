@@ -41,7 +41,7 @@ import httpx
 from httpx import USE_CLIENT_DEFAULT
 
 from .data.archive import never_read
-from .data.readers import not_a_dataset
+from .data.lerobot import not_a_dataset
 from .data.writers import zip_folder
 from .hashing import sha256_file
 

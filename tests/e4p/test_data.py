@@ -59,8 +59,9 @@ def test_a_half_read_scan_collected_as_garbage_inside_threadings_lock_does_not_d
     script = f"""
 import gc, threading
 from pathlib import Path
-from e4p.data.readers import Keys, _parquet_batches
-_, _, batches = _parquet_batches(Path({str(tmp_path / "a.parquet")!r}), Keys(), "a.parquet")
+from e4p.data import Keys
+from e4p.data.parquet import parquet_batches
+_, _, batches = parquet_batches(Path({str(tmp_path / "a.parquet")!r}), Keys(), "a.parquet")
 next(batches)  # suspended with the next row group being read ahead
 cycle = [batches]
 cycle.append(cycle)  # only the collector frees it, as a traceback's frames do
@@ -390,9 +391,10 @@ def test_truncated_and_garbage_files(tmp_path, frames):
 def test_a_row_group_that_would_decode_past_the_limit_is_refused_from_its_footer(tmp_path, monkeypatch):
     # constant values compress to nothing: 11 MB of Parquet held 10M frames in one row group, 0.64 GB
     # decoded, and the reader took 2.4 GB to refuse it (an upload of a few hundred MB, the API's memory)
-    import e4p.data.readers as readers
+    import e4p.data.batch as batch
+    import e4p.data.parquet as parquet
 
-    monkeypatch.setattr(readers, "MAX_ROW_GROUP_BYTES", 2**20)  # the same rule at a test's scale
+    monkeypatch.setattr(parquet, "MAX_ROW_GROUP_BYTES", 2**20)  # the same rule at a test's scale
     n = 20_000
     table = pa.table({"action": pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(n * 14, np.float32)), 14),
                       "observation.state": pa.array([[0.0, 0.0]] * n, pa.list_(pa.float32())),
@@ -405,8 +407,8 @@ def test_a_row_group_that_would_decode_past_the_limit_is_refused_from_its_footer
     desc, _ = scan(tmp_path / "groups.parquet", horizon=5)
     assert desc.n_frames == n
     # in row groups of any size, a file may not decode to 200 times its bytes (as an archive's entries)
-    monkeypatch.setattr(readers, "MAX_ROW_GROUP_BYTES", 2**29)
-    monkeypatch.setattr(readers, "BOMB_FLOOR", 2**20)
+    monkeypatch.setattr(parquet, "MAX_ROW_GROUP_BYTES", 2**29)
+    monkeypatch.setattr(batch, "BOMB_FLOOR", 2**20)
     zeros = table.set_column(3, "frame_index", pa.array(np.zeros(n, np.int64)))
     pq.write_table(pa.concat_tables([zeros] * 10), tmp_path / "bomb.parquet", row_group_size=50_000,
                    compression="zstd")
@@ -448,9 +450,9 @@ def test_a_replay_buffer_declaring_far_more_than_it_holds_is_refused_before_it_i
 
 
 def test_a_replay_buffers_episodes_and_frames_are_read_batch_by_batch(tmp_path, monkeypatch):
-    import e4p.data.readers as readers
+    import e4p.data.replay_buffer as replay_buffer
 
-    monkeypatch.setattr(readers, "BATCH_ROWS", 7)  # batches that cut episodes anywhere
+    monkeypatch.setattr(replay_buffer, "BATCH_ROWS", 7)  # batches that cut episodes anywhere
     frames = make_frames()
     desc, got = scan(write_zarr(frames, tmp_path / "b.zarr.zip"), Keys("action", ("observation.state",)),
                      horizon=5, collect=True, workdir=tmp_path)
