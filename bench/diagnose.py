@@ -43,7 +43,6 @@ from e4p.admission import AdmissionWindows
 from e4p.data import Chunks
 from e4p.policy import FlowPolicy, PolicyConfig
 from e4p.reliance import diagnose_tm
-from e4p import separability
 from e4p.separability import diagnose_pm
 from e4p.train import TrainConfig, train_policy
 
@@ -160,27 +159,22 @@ def left_out(seeds: int) -> None:
     """`few_episodes_data` (30 pt, 10 pm episodes of 20 chunks, H=4, d=2) with pm N(0, σ²) against pt
     N(0, 1) at σ = 1 (identical: exact t_pm 0), 1.2 and 1.5: t_pm with the classifiers that never beat
     chance left out (diagnose_pm's rule since session 33) and with every classifier counted (as
-    before it: no classifier's loss is below a threshold of -inf, so all count)."""
-    rule = separability.CHANCE_LOSS
+    before it: `leave_out_unlearned=False`)."""
     print(f"pt 30 episodes, pm 10, 20 chunks each, H=4, d=2, 5 folds, one repeat; {seeds} seeds")
     print(f"{'pm σ':>5} {'exact':>6} {'classifiers':>12} {'|t_pm - exact|':>15} {'sd':>6} "
           f"{'interval holds it':>18} {'p < 0.05 (adjusted)':>19} {'left out of 5':>14}")
     for sd in (1.0, 1.2, 1.5):
         exact = 0.0 if sd == 1.0 else exact_t_pm(1.0, sd, 8)
-        for name, threshold in (("all", -np.inf), ("learned only", rule)):
-            separability.CHANCE_LOSS = threshold
+        for name, leave_out in (("all", False), ("learned only", True)):
             v = []
-            try:
-                for seed in range(seeds):
-                    pt, pm = few_episodes_data(sd, seed)
-                    r = diagnose_pm(pt, pm, seed=seed)
-                    lo, hi = r.t_pm_ci
-                    left = 0 if threshold == -np.inf else never_learned(r)
-                    v.append((r.t_pm, lo <= exact <= hi, r.p_global < 0.05, left))
-                    print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], p "
-                          f"{r.p_global:.3f} (adjusted for the grid), {left} of 5 classifiers left out", flush=True)
-            finally:
-                separability.CHANCE_LOSS = rule
+            for seed in range(seeds):
+                pt, pm = few_episodes_data(sd, seed)
+                r = diagnose_pm(pt, pm, seed=seed, leave_out_unlearned=leave_out)
+                lo, hi = r.t_pm_ci
+                left = never_learned(r) if leave_out else 0
+                v.append((r.t_pm, lo <= exact <= hi, r.p_global < 0.05, left))
+                print(f"  σ {sd:g}, {name}, seed {seed}: t_pm {r.t_pm:.3f} [{lo:.3f}, {hi:.3f}], p "
+                      f"{r.p_global:.3f} (adjusted for the grid), {left} of 5 classifiers left out", flush=True)
             v = np.array(v, float)
             print(f"{sd:>5g} {exact:>6.3f} {name:>12} {np.mean(np.abs(v[:, 0] - exact)):>15.3f} {v[:, 0].std():>6.3f} "
                   f"{v[:, 1].mean():>18.0%} {v[:, 2].mean():>19.0%} {v[:, 3].mean():>14.1f}", flush=True)

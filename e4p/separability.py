@@ -384,8 +384,8 @@ def _disagreeing_fold(pooled: _Pooled, margin: float) -> tuple[int, int, int, fl
 def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float = 0.05, n_bootstrap: int = 200,
                 seed: int = 0, normalize: bool = True, fit: str = "monotone", test_fraction: float = 0.3,
                 folds: int = 5, repeats: int = 1, n_noise_draws: int = 4, steps: int = 800, batch_size: int = 512,
-                hidden: int = 128, lr: float = 1e-3, max_eval_chunks: int = 10000, device=None,
-                progress: Progress | bool | None = None) -> SeparabilityResult:
+                hidden: int = 128, lr: float = 1e-3, max_eval_chunks: int = 10000, leave_out_unlearned: bool = True,
+                device=None, progress: Progress | bool | None = None) -> SeparabilityResult:
     """Held-out AUC(t) of a pm-vs-pt classifier and the boundary t_pm.
 
     `fit="monotone"` (the default) reads t_pm from the least-squares
@@ -415,6 +415,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
     A classifier whose best validation loss never beat chance (CHANCE_LOSS; `learned` in the result)
     does not count: AUC(t) leaves out the episodes it held out, and the mean any repeat none of whose
     classifiers did (`_pool_held_out`); where none did at all, all count and a warning says so.
+    `leave_out_unlearned=False` counts every classifier, as diagnose_pm did before 2026-12-21, for
+    comparison (`bench/diagnose.py --left-out`); `learned` still says which beat chance.
     Each classifier's own held-out curve is kept (`auc_folds`, with the pm episodes it held out in
     `held_out_pm`); one that counts yet lies DISAGREEMENT σ below chance where the others lie as far
     above is a warning: pm's episodes then differ from pt in different ways (`_disagreeing_fold`).
@@ -476,7 +478,8 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
         best_vals += vals
 
     learned = np.asarray(best_vals).reshape(repeats, folds) < CHANCE_LOSS
-    pooled = _pool_held_out(runs, learned, n_bootstrap, rng, lambda fr, m: report(0.8 + 0.19 * fr, m))
+    reads = learned if leave_out_unlearned else np.ones_like(learned)  # the classifiers AUC(t) reads
+    pooled = _pool_held_out(runs, reads, n_bootstrap, rng, lambda fr, m: report(0.8 + 0.19 * fr, m))
     auc, counted, p_value = pooled.auc, pooled.counted, pooled.p_value
     ci_low, ci_high = percentile_band(pooled.boot)
 
@@ -514,17 +517,17 @@ def diagnose_pm(pt: Chunks, pm: Chunks, *, n_flow_times: int = 24, sigma: float 
                 f"against {n_read['pt']} pt one{'s' if n_read['pt'] != 1 else ''}"
                 + ("" if folds == 1 else f", each held out once in {folds} folds")
                 + ("" if repeats == 1 else f", over {repeats} repeats")
-                + (f" (those of the {learned.sum()} classifier{'s' if learned.sum() != 1 else ''} of "
-                   f"{learned.size} that beat chance)"
-                   if learned.any() and not learned.all() else ""))
+                + (f" (those of the {reads.sum()} classifier{'s' if reads.sum() != 1 else ''} of "
+                   f"{reads.size} that beat chance)"
+                   if reads.any() and not reads.all() else ""))
     # one classifier in five left out is common at a few episodes a fold (its validation part is 2 or
     # 3 episodes, whose loss is noisy) and costs a fifth of the held-out evidence; half is worth a word
-    if learned.any() and (~learned).mean() >= 0.5:
-        of = (f"the {learned.size} classifiers ({repeats} repeats × {folds} {'folds' if folds > 1 else 'split'})"
+    if reads.any() and (~reads).mean() >= 0.5:
+        of = (f"the {reads.size} classifiers ({repeats} repeats × {folds} {'folds' if folds > 1 else 'split'})"
               if repeats > 1 else f"the {folds} folds' classifiers")
-        warnings.append(f"{(~learned).sum()} of {of} never beat chance on their validation episodes (loss ≥ ln 2): "
+        warnings.append(f"{(~reads).sum()} of {of} never beat chance on their validation episodes (loss ≥ ln 2): "
                         f"AUC(t) reads only the {n_read['pm']} pm and {n_read['pt']} pt episodes the other "
-                        f"{learned.sum()} held out"
+                        f"{reads.sum()} held out"
                         + (f", and its mean leaves out the {(~counted).sum()} repeat(s) none of whose did"
                            if not counted.all() else ""))
     # the classifier learned (else the warning above), yet its held-out AUC is above chance at no flow time

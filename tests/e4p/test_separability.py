@@ -221,6 +221,11 @@ def test_cross_fitting_holds_every_episode_out_once_and_finds_what_one_split_cou
     np.testing.assert_allclose(res.auc, res.auc_folds[0][res.learned[0]].mean(0), rtol=0, atol=1e-12)
     assert res.p_global < 0.05 and res.auc[0] > 0.8 and not res.warnings, (res.p_value, res.warnings)
     assert "fold 1/4: classifier step 0/300" in capsys.readouterr().err
+    # the same classifiers, every one counted (as before the rule): AUC(t) is the mean of all four
+    every = diagnose_pm(pt, pm, seed=0, n_bootstrap=200, steps=300, folds=5, leave_out_unlearned=False)
+    assert every.learned == res.learned
+    np.testing.assert_allclose(every.auc_folds, res.auc_folds, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(every.auc, res.auc_folds[0].mean(0), rtol=0, atol=1e-12)
     # the exact answer (pt N(0, 1), pm N(0, 9), chunks of 2 steps × 2 dims)
     t_exact = exact_t_pm(exact_auc_variance(GRID_FINE, 3.0, 4))
     assert abs(res.t_pm - t_exact) < 0.1, (res.t_pm, t_exact)
