@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import platform
 import sys
+import time
 from datetime import datetime
 from pathlib import Path
 
@@ -12,7 +14,7 @@ sys.path.insert(0, str(ROOT))
 
 from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "peak_rss_mb", "rss_tree_mb", "ts"]
+__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "machine_line", "peak_rss_mb", "rss_tree_mb", "ts"]
 
 
 def ts(s: str) -> float:
@@ -59,3 +61,22 @@ def server_pid(service: Service) -> int:
 def fmt_bytes(n: float) -> str:
     return f"{n / 2**20:.0f} MiB" if n < 2**30 else f"{n / 2**30:.1f} GiB"
 
+
+def _python_loop_s(n: int = 10**6) -> float:
+    t0, total = time.perf_counter(), 0
+    for i in range(n):
+        total += i
+    return time.perf_counter() - t0
+
+
+def machine_line() -> str:
+    """The VM of the day, for comparing figures across days: the project's VMs of one kind differ
+    2-3x in how fast they run Python (what the API's event loop spends its time in) and some lend
+    part of their CPU to other guests (steal), and the service's figures follow both."""
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor() or "unknown CPU")
+    ticks = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    stolen = ticks[7] / sum(ticks[:8]) if len(ticks) > 7 else float("nan")  # user … softirq, steal
+    loop_ms = 1000 * min(_python_loop_s() for _ in range(7))  # the best of 7: a single loop wanders 2x
+    return (f"machine: {model}, {os.cpu_count()} cores; a Python loop of 10^6 additions in {loop_ms:.1f} ms "
+            f"(best of 7); {stolen:.1%} of the CPU stolen by the host since boot")

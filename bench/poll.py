@@ -19,7 +19,7 @@ import time
 import aiohttp
 import numpy as np
 
-from common import ADMIN, Service, cpu_seconds_tree
+from common import ADMIN, Service, cpu_seconds_tree, machine_line
 
 
 async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np.ndarray, int]:
@@ -61,6 +61,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     seconds = 5 if args.quick else args.seconds
+    print(machine_line())  # before the busy job starts
     import tempfile
     from pathlib import Path
 

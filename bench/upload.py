@@ -31,9 +31,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from common import ADMIN, ROOT, Proc, Service, cpu_seconds_tree, fmt_bytes, free_port, peak_rss_mb, server_pid
+from common import (ADMIN, ROOT, Proc, Service, cpu_seconds_tree, fmt_bytes, free_port, machine_line, peak_rss_mb,
+                    server_pid)
 
 from e4p.hashing import sha256_file
+
 
 def write_frames(path: Path, target_bytes: int, d: int = 14, episode_len: int = 300) -> None:
     """A Parquet file of about `target_bytes`, written in row groups (never all in memory)."""
@@ -199,6 +201,7 @@ def main() -> None:
     sizes = [100] if args.quick else args.sizes_mib
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-upload-", dir=Path.cwd()))
     try:
+        print(machine_line())
         print(f"{'file':>9} {'client':>6} {'cp s':>6} {'cp+sync s':>9} {'upload s':>8} {'(receive':>8} "
               f"{'ingest)':>7} {'MB/s':>5} {'cp/upload':>9} {'(cp+sync)/upload':>16} {'discard s':>9} "
               f"{'cp/discard':>10} {'sha256 s':>8} {'CPU s':>6} {'RSS idle→peak MB':>17}")
