@@ -6,6 +6,7 @@ import os
 import platform
 import sys
 import time
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
@@ -14,7 +15,7 @@ sys.path.insert(0, str(ROOT))
 
 from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "machine_line", "peak_rss_mb", "rss_tree_mb", "ts"]
+__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "discard_server", "machine_line", "peak_rss_mb", "rss_tree_mb", "ts"]
 
 
 def ts(s: str) -> float:
@@ -80,3 +81,17 @@ def machine_line() -> str:
     loop_ms = 1000 * min(_python_loop_s() for _ in range(7))  # the best of 7: a single loop wanders 2x
     return (f"machine: {model}, {os.cpu_count()} cores; a Python loop of 10^6 additions in {loop_ms:.1f} ms "
             f"(best of 7); {stolen:.1%} of the CPU stolen by the host since boot")
+
+
+@contextmanager
+def discard_server(work: Path):
+    """uvicorn serving bench/discard_app.py (read the body, drop it); yields its URL."""
+    port = free_port()
+    proc = Proc(["uvicorn", "--app-dir", str(ROOT / "bench"), "discard_app:app", "--port", str(port),
+                 "--log-level", "warning"], dict(os.environ), work / "discard.log").start()
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        proc.wait_serving(url, timeout=30)
+        yield url
+    finally:
+        proc.stop(10)

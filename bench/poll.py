@@ -6,6 +6,8 @@ closed-loop pollers (each sends its next request as soon as the last returns:
 the server's capacity, where latency ≈ pollers / throughput) and paced pollers
 (each polls every 100 ms, or every 1 s as a station's poll loop does: the latency a
 station sees). On 2 cores the client, the server and the busy worker share the machine.
+The closed loop is also run against a bare uvicorn app that answers at once
+(`discard_app.py`): what any app on this uvicorn gets on this machine that day.
 
     .venv/bin/python bench/poll.py [--seconds 20] [--pollers 64] [--quick]
 """
@@ -14,12 +16,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import shutil
 import time
 
 import aiohttp
 import numpy as np
 
-from common import ADMIN, Service, cpu_seconds_tree, machine_line
+from common import ADMIN, Service, cpu_seconds_tree, discard_server, machine_line
 
 
 async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np.ndarray, int]:
@@ -65,32 +68,40 @@ def main() -> None:
     import tempfile
     from pathlib import Path
 
-    svc = Service(Path(tempfile.mkdtemp(prefix="e4p-bench-poll-")) / "var", E4P_PLUGINS="bench.plugins.burn")
+    work = Path(tempfile.mkdtemp(prefix="e4p-bench-poll-"))
+    svc = Service(work / "var", E4P_PLUGINS="bench.plugins.burn")
     try:
         svc.start_server(workers=0)
         with svc.client() as c:
             c.post("/projects", json={"name": "bench", "action_horizon": 5})
-            job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 7 * seconds + 60}}).json()
+            job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 8 * seconds + 60}}).json()
             worker = svc.start_worker()
             while c.get(f"/jobs/{job['id']}").json()["status"] != "running":
                 time.sleep(0.1)
         print(f"{args.pollers} pollers, {seconds:.0f} s each, worker busy with a CPU-heavy job (2-core machine):")
         res = {}
         modes = ((None, "closed-loop"), (0.1, "paced 100 ms"), (1.0, "paced 1 s"))
-        for pace, label in modes:
-            for path, name in ((f"/api/v1/jobs/{job['id']}", "GET /jobs/{id}"), ("/healthz", "GET /healthz")):
-                cpu0, t0 = cpu_seconds_tree(worker.p.pid), time.perf_counter()
-                lat, err = asyncio.run(poll(svc.url + path, args.pollers, seconds, pace))
-                worker_cores = (cpu_seconds_tree(worker.p.pid) - cpu0) / (time.perf_counter() - t0)
-                res[(label, name)] = report(f"{label}: {name}", lat, seconds, err, worker_cores)
+        routes = ((svc.url + f"/api/v1/jobs/{job['id']}", "GET /jobs/{id}"), (svc.url + "/healthz", "GET /healthz"))
+        with discard_server(work) as bare_url:
+            for pace, label in modes:
+                # the bare app only in the closed loop: the floor of any app on this uvicorn and machine
+                for url, name in routes + (((bare_url, "bare uvicorn app"),) if pace is None else ()):
+                    cpu0, t0 = cpu_seconds_tree(worker.p.pid), time.perf_counter()
+                    lat, err = asyncio.run(poll(url, args.pollers, seconds, pace))
+                    worker_cores = (cpu_seconds_tree(worker.p.pid) - cpu0) / (time.perf_counter() - t0)
+                    res[(label, name)] = report(f"{label}: {name}", lat, seconds, err, worker_cores)
         for _, label in modes:
             j, h = res[(label, "GET /jobs/{id}")], res[(label, "GET /healthz")]
             print(f"  {label}: jobs/healthz throughput ratio {j['rps'] / h['rps']:.2f}, "
                   f"p99 ratio {j['p99'] / h['p99']:.2f}")
+        j, b = res[("closed-loop", "GET /jobs/{id}")], res[("closed-loop", "bare uvicorn app")]
+        print(f"  closed-loop: jobs/bare throughput ratio {j['rps'] / b['rps']:.2f}, p99 ratio {j['p99'] / b['p99']:.2f}")
         print("goal: p99 < 50 ms for GET /jobs/{id}. 'worker' is the CPU the busy job got meanwhile: it runs\n"
-              "at E4P_WORKER_NICE (10) in its own session's autogroup, so polling comes first")
+              "at E4P_WORKER_NICE (10) in its own session's autogroup, so polling comes first. The bare uvicorn\n"
+              "app (bench/discard_app.py, a fixed answer) is what the same pollers get from uvicorn alone here")
     finally:
         svc.close()
+        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

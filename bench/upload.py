@@ -23,7 +23,6 @@ import shutil
 import subprocess
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -31,7 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from common import (ADMIN, ROOT, Proc, Service, cpu_seconds_tree, fmt_bytes, free_port, machine_line, peak_rss_mb,
+from common import (ADMIN, Service, cpu_seconds_tree, discard_server, fmt_bytes, machine_line, peak_rss_mb,
                     server_pid)
 
 from e4p.hashing import sha256_file
@@ -117,20 +116,6 @@ def _post(client: str, url: str, headers: dict, data: Path) -> tuple[int, dict]:
                          check=True, capture_output=True, text=True).stdout
     body, _, status = out.rpartition("\n")
     return int(status), json.loads(body)
-
-
-@contextmanager
-def discard_server(work: Path):
-    """uvicorn serving bench/discard_app.py (read the body, drop it); yields its URL."""
-    port = free_port()
-    proc = Proc(["uvicorn", "--app-dir", str(ROOT / "bench"), "discard_app:app", "--port", str(port),
-                 "--log-level", "warning"], dict(os.environ), work / "discard.log").start()
-    url = f"http://127.0.0.1:{port}/"
-    try:
-        proc.wait_serving(url, timeout=30)
-        yield url
-    finally:
-        proc.stop(10)
 
 
 def _own_cpu() -> float:
