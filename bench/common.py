@@ -15,7 +15,8 @@ sys.path.insert(0, str(ROOT))
 
 from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "discard_server", "machine_line", "peak_rss_mb", "rss_tree_mb", "ts"]
+__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "discard_server", "machine_line",
+           "peak_rss_mb", "rss_tree_mb", "ts"]
 
 
 def ts(s: str) -> float:
@@ -85,7 +86,7 @@ def machine_line() -> str:
 
 @contextmanager
 def discard_server(work: Path):
-    """uvicorn serving bench/discard_app.py (read the body, drop it); yields its URL."""
+    """uvicorn serving bench/discard_app.py (reads a body and drops it, answers a GET at once); yields its URL."""
     port = free_port()
     proc = Proc(["uvicorn", "--app-dir", str(ROOT / "bench"), "discard_app:app", "--port", str(port),
                  "--log-level", "warning"], dict(os.environ), work / "discard.log").start()
