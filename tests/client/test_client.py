@@ -814,8 +814,10 @@ def test_station_cli(live, tmp_path):
     job = json.loads(r.stdout)
     assert job["status"] == "succeeded"
     run_id = job["result"]["run_id"]
-    # any other param, its value as JSON (or a bare word): the reweighting baseline from the command line
-    r = _cli(svc, "train", "p", "--admission", "native", "--steps", "10", "-p", "batch_size=32",
+    # any other param, its value as JSON (or a bare word): the reweighting baseline from the command line.
+    # These jobs are only looked at, then cancelled: steps enough that the worker cannot finish one first
+    # (10 steps could, and the cancel was a 409)
+    r = _cli(svc, "train", "p", "--admission", "native", "--steps", "100000", "-p", "batch_size=32",
              "-p", 'loss_weights={"pt": 0.5}', "-p", "time_law=beta", "--json")
     assert r.returncode == 0, r.stderr
     queued = json.loads(r.stdout)["params"]
@@ -823,7 +825,7 @@ def test_station_cli(live, tmp_path):
     c.cancel(json.loads(r.stdout)["id"])
     # explicit windows, as JSON to --admission or to -p (which overrides an option of its name)
     for args in (["--admission", '{"pt": [0, 1]}'], ["--admission", "e4p", "-p", 'admission={"pt": [0, 1]}']):
-        r = _cli(svc, "train", "p", "--steps", "10", *args, "--json")
+        r = _cli(svc, "train", "p", "--steps", "100000", *args, "--json")
         assert r.returncode == 0, r.stderr
         assert json.loads(r.stdout)["params"]["windows"] == {"pt": [0.0, 1.0]}
         c.cancel(json.loads(r.stdout)["id"])
