@@ -9,7 +9,9 @@ jobs. Reads use a second engine with ordinary deferred transactions.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
+import threading
 import time
 from contextlib import contextmanager
 from datetime import datetime, timedelta
@@ -76,6 +78,7 @@ class Database:
         for factory in (self._read, self._write):
             event.listen(factory, "before_flush", _stamp_new_rows)
         self._prepared: dict = {}
+        self.loop_connections = LoopConnections(self.read_engine)
         self._clock_offset = timedelta(0)
         self._clock_read_at: float | None = None  # monotonic time of the last reading; None: never read
 
@@ -131,10 +134,11 @@ class Database:
     def prepared_read(self, statement) -> "PreparedRead":
         """`statement` compiled once for the read engine (see PreparedRead)."""
         if (prepared := self._prepared.get(statement)) is None:
-            prepared = self._prepared[statement] = PreparedRead(self.read_engine, statement)
+            prepared = self._prepared[statement] = PreparedRead(self.read_engine, statement, self.loop_connections)
         return prepared
 
     def dispose(self) -> None:
+        self.loop_connections.close_all()
         self.read_engine.dispose()
         if self.write_engine is not self.read_engine:
             self.write_engine.dispose()
@@ -165,22 +169,92 @@ def _stamp_new_rows(session: Session, _flush_context, _instances) -> None:
             setattr(row, column, now)
 
 
+def _on_event_loop() -> bool:
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return True
+
+
+class LoopConnections:
+    """A DBAPI connection kept by each thread that runs an event loop, for its prepared reads.
+
+    The job poll and the liveness probe read on the API's event loop, one statement at a time;
+    taking a connection from SQLAlchemy's pool and giving it back (its queue's lock and condition,
+    the checkin's reset) cost more than the SQLite read itself: 0.37 of a poll's 0.70 in `poll_job`
+    under cProfile. The driver's connection is detached from the pool, so it holds none of the
+    pool's places, and is closed by `close_all` (the app's shutdown) or when a read on it fails
+    (by the driver: the pool's reset of a lost connection would log a traceback). Other threads
+    (the threadpool's) read on pooled connections as before: only a loop's is kept, one a process
+    for the server, however many threads the pool serves."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self._local = threading.local()
+        self._kept: list = []  # every thread's, for close_all
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._kept)
+
+    def get(self):
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            pooled = self.engine.raw_connection()  # through the pool: its connect events (SQLite's PRAGMAs) ran
+            conn = pooled.dbapi_connection
+            pooled.detach()  # the driver's connection is this thread's now, closed by its close, not reset
+            with self._lock:
+                self._kept.append(conn)
+            self._local.conn = conn
+        return conn
+
+    def drop(self) -> bool:
+        """Close this thread's connection, if it kept one (True)."""
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            return False
+        self._local.conn = None
+        with self._lock:
+            self._kept.remove(conn)
+        _close_quietly(conn)
+        return True
+
+    def close_all(self) -> None:
+        with self._lock:
+            kept, self._kept = self._kept, []
+        for conn in kept:
+            _close_quietly(conn)
+        self._local = threading.local()
+
+
+def _close_quietly(conn) -> None:
+    try:
+        conn.close()
+    except Exception:  # a connection already broken (the reason it is dropped) may fail to close
+        pass
+
+
 class PreparedRead:
-    """One SELECT, compiled once for its engine's dialect and run on a pooled DBAPI connection.
+    """One SELECT, compiled once for its engine's dialect and run on a DBAPI connection.
 
     For the job poll, most of the service's requests: SQLAlchemy's execution of an already
     compiled statement (the connection's begin, the execution context, the result object) took
     126 µs of a poll's 187 µs of CPU, and the query itself 27 µs. The columns are converted by
     their own types' result processors (JSON text to dicts, SQLite's date strings to datetimes),
-    so a row reads as the same dict a Core `.mappings()` row gives. A SQLite read here is one
-    autocommit statement; on PostgreSQL the driver's implicit transaction is rolled back as the
-    connection goes back to the pool.
+    so a row reads as the same dict a Core `.mappings()` row gives. On an event loop the read
+    runs on the loop's kept connection (`LoopConnections`), elsewhere on a pooled one. A SQLite
+    read is one autocommit statement; on PostgreSQL the driver's implicit transaction is rolled
+    back after it, as the pool does when a connection comes back. A kept connection that fails
+    is closed and the read is run once more on a new one, as the pool's pre-ping would have
+    found a PostgreSQL restarted under it: a database that is away still fails the read.
     """
 
-    def __init__(self, engine: Engine, statement):
+    def __init__(self, engine: Engine, statement, loop_connections: LoopConnections):
         dialect = engine.dialect
         compiled = statement.compile(dialect=dialect)
-        self.engine, self.sql = engine, str(compiled)
+        self.engine, self.sql, self.loop_connections = engine, str(compiled), loop_connections
+        self.rollback = not is_sqlite(str(engine.url))
         self.driver_error = dialect.loaded_dbapi.Error
         self.order = list(compiled.positiontup) if compiled.positional else None
         # each parameter as its type binds it (a datetime as SQLite's stored text, say)
@@ -193,9 +267,26 @@ class PreparedRead:
         """The first row as {column key: value}, or None; `params` by the statement's bind names."""
         params = {k: (f(v) if (f := self.bind.get(k)) is not None else v) for k, v in params.items()}
         args = tuple(params[name] for name in self.order) if self.order is not None else params
+        kept = _on_event_loop()
+        tries = 2 if kept else 1  # a kept connection may have failed alone: once more, on a new one
+        for attempt in range(tries):
+            try:
+                row = self._fetch(args, kept)
+                break
+            except self.driver_error as e:
+                if kept:
+                    self.loop_connections.drop()  # a connection that failed is not used again
+                if attempt == tries - 1:  # as SQLAlchemy raises it (a database away: OperationalError, a 503)
+                    raise DBAPIError.instance(self.sql, args, e, self.driver_error) from e
+        if row is None:
+            return None
+        return {k: (f(v) if f is not None else v) for k, f, v in zip(self.keys, self.convert, row)}
+
+    def _fetch(self, args, kept: bool):
         conn = None
         try:
-            conn = self.engine.raw_connection()  # a connection the pool cannot make raises the driver's error
+            # a connection that cannot be made raises the driver's error
+            conn = self.loop_connections.get() if kept else self.engine.raw_connection()
             cursor = conn.cursor()
             cursor.execute(self.sql, args)
             row = cursor.fetchone()
@@ -204,14 +295,12 @@ class PreparedRead:
                 self.convert = [c.type.dialect_impl(dialect).result_processor(dialect, d[1])
                                 for c, d in zip(self.columns, cursor.description)]
             cursor.close()
-        except self.driver_error as e:  # as SQLAlchemy raises it (a database away: OperationalError, a 503)
-            raise DBAPIError.instance(self.sql, args, e, self.driver_error) from e
+            if kept and self.rollback:
+                conn.rollback()
+            return row
         finally:
-            if conn is not None:
-                conn.close()  # back to the pool
-        if row is None:
-            return None
-        return {k: (f(v) if f is not None else v) for k, f, v in zip(self.keys, self.convert, row)}
+            if conn is not None and not kept:
+                conn.close()  # back to the pool, which rolls it back
 
 
 @lru_cache

@@ -17,7 +17,7 @@ from worker.registry import load_plugins
 from .bodylimit import JsonBodyLimit
 from .db import Database
 from .errors import add_error_handlers
-from .fastpoll import JobPollFastPath
+from .fastpoll import JobPollFastPath, answer_polls_first
 from .keycache import KeyCache
 from .metrics import REGISTRY, MetricsMiddleware, QueueCollector
 from .responses import JSONResponse
@@ -52,6 +52,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                          description="ε4P as a service: upload pt/pm/tm datasets, diagnose flow-time admission "
                                      "boundaries, train admission-controlled policies.")
     app.state.settings, app.state.db, app.state.key_cache = settings, db, KeyCache()
+    answer_polls_first(app, JobPollFastPath(app.state, settings.root_path, settings.access_log))
     collector = QueueCollector(db, settings.lease_seconds)
     app.state.collector = collector
     for old in list(getattr(REGISTRY, "_e4p_collectors", [])):
@@ -60,7 +61,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     REGISTRY._e4p_collectors = [collector]
     if settings.root_path:
         app.add_middleware(UnderItsPath, prefix=settings.root_path)  # innermost: routes see the path
-    app.add_middleware(JobPollFastPath)  # inside the metrics: fast-path polls are counted too
     app.add_middleware(uploads.TusResumableOnEveryAnswer)
     app.add_middleware(MetricsMiddleware, access_log=settings.access_log)
     app.add_middleware(JsonBodyLimit)  # a body too large is refused before anything reads it

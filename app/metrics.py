@@ -46,16 +46,38 @@ access_log = logging.getLogger("e4p.http")
 SLOW_READ_SECONDS = 1.0
 
 
+class RequestRecorder:
+    """Counts and times a request; writes the access log as `access_log` says ("changes": all but
+    successful GET/HEAD requests faster than a second)."""
+
+    def __init__(self, access_log: str = "changes"):
+        self.log_all, self.log_none = access_log == "all", access_log == "off"
+        # each series found once: prometheus_client's labels() checks and joins them on every call, a
+        # 6 % of a fast poll's CPU under cProfile; there are as many as routes × methods × statuses
+        self._series: dict = {}
+
+    def record(self, method: str, path: str, route: str, status: int, elapsed: float) -> None:
+        if (series := self._series.get((method, route, status))) is None:
+            series = self._series[method, route, status] = (REQUESTS.labels(method, route, str(status)),
+                                                            LATENCY.labels(method, route))
+        series[0].inc()
+        series[1].observe(elapsed)
+        quiet_read = method in ("GET", "HEAD") and status < 400 and elapsed < SLOW_READ_SECONDS
+        if not self.log_none and (self.log_all or not quiet_read) and access_log.isEnabledFor(logging.INFO):
+            access_log.info(json.dumps({"event": "request", "method": method, "path": path, "route": route,
+                                        "status": status, "ms": round(elapsed * 1000, 2)}))
+
+
 class MetricsMiddleware:
     """Pure ASGI (no BaseHTTPMiddleware): it must not buffer streamed upload bodies.
 
-    Counts and times every request; writes the access log as `access_log` says
-    ("changes": all but successful GET/HEAD requests faster than a second).
+    Records every request the app's layers answer (app/fastpoll.py records the polls it answers
+    before them).
     """
 
     def __init__(self, app, access_log: str = "changes"):
         self.app = app
-        self.log_all, self.log_none = access_log == "all", access_log == "off"
+        self.recorder = RequestRecorder(access_log)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -75,12 +97,4 @@ class MetricsMiddleware:
             # FastAPI may report an included router's route without its prefix
             if scope["path"].startswith(API_PREFIX) and not route.startswith(API_PREFIX) and route != "unmatched":
                 route = API_PREFIX + route
-            elapsed = time.perf_counter() - start
-            REQUESTS.labels(scope["method"], route, str(status["code"])).inc()
-            LATENCY.labels(scope["method"], route).observe(elapsed)
-            quiet_read = (scope["method"] in ("GET", "HEAD") and status["code"] < 400
-                          and elapsed < SLOW_READ_SECONDS)
-            if not self.log_none and (self.log_all or not quiet_read) and access_log.isEnabledFor(logging.INFO):
-                access_log.info(json.dumps({"event": "request", "method": scope["method"], "path": scope["path"],
-                                            "route": route, "status": status["code"],
-                                            "ms": round(elapsed * 1000, 2)}))
+            self.recorder.record(scope["method"], scope["path"], route, status["code"], time.perf_counter() - start)

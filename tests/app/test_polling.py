@@ -235,3 +235,84 @@ def test_the_prepared_poll_reads_a_job_as_the_orm_does(tmp_path, engine):
         db.dispose()
     finally:
         drop()
+
+
+@pytest.mark.parametrize("engine", ["sqlite", "postgres"])
+def test_reads_on_an_event_loop_keep_one_connection_that_sees_every_commit_and_holds_no_lock(tmp_path, engine):
+    # the poll and the liveness probe read on a connection the event loop keeps (app.db.LoopConnections):
+    # each read must see what was committed since, leave no transaction open (a PostgreSQL connection
+    # idle in one blocks every ALTER TABLE), survive the server closing it, and go at shutdown
+    import asyncio
+    import threading
+
+    from sqlalchemy import text
+
+    from app.routers.jobs import poll_job
+
+    db, drop = _database(tmp_path, engine)
+    try:
+        with db.write() as s:
+            project = Project(name="p", action_key="action", context_keys=["observation.state"], action_horizon=5)
+            s.add(project)
+            s.flush()
+            job_id = enqueue(s, project, "describe", {"dataset_id": 1}).id
+
+        def set_status(status):
+            with db.write() as s:
+                s.get(Job, job_id).status = status
+
+        async def on_the_loop():
+            for status in ("running", "succeeded", "failed"):
+                set_status(status)
+                assert poll_job(db, job_id)["status"] == status
+            assert len(db.loop_connections) == 1
+            with db.write() as s:  # waits on a lock a kept transaction would hold; fails fast instead
+                if engine == "postgres":
+                    s.execute(text("SET LOCAL lock_timeout = '5s'"))
+                s.execute(text("ALTER TABLE jobs ADD COLUMN probe INTEGER"))
+            if engine == "postgres":  # the server ends every other session: a restart, as the poll sees it
+                with db.write() as s:
+                    assert s.scalar(text("SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
+                                         "AND state LIKE 'idle in transaction%'")) == 0
+                    s.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                                   "WHERE datname = current_database() AND pid <> pg_backend_pid()"))
+                assert poll_job(db, job_id)["status"] == "failed"  # on a new connection, no error
+                assert len(db.loop_connections) == 1
+
+        asyncio.run(on_the_loop())
+        elsewhere = []  # a thread without a loop (the threadpool's) reads on the pool's connections
+        thread = threading.Thread(target=lambda: elsewhere.append(poll_job(db, job_id)["status"]))
+        thread.start()
+        thread.join()
+        assert elsewhere == ["failed"] and len(db.loop_connections) == 1
+        db.dispose()
+        assert len(db.loop_connections) == 0
+    finally:
+        drop()
+
+
+@pytest.mark.parametrize("settings", [{"root_path": "/e4p"}], indirect=True)
+def test_under_a_proxys_path_the_fast_path_answers_either_path_a_proxy_sends(api, fast_calls):
+    ids = _queue_jobs(api)
+    station = {"Authorization": f"Bearer {make_key(api, ['read'], ['a'])}"}
+    paths = [f"http://testserver{under}/api/v1/jobs/{ids['a']}" for under in ("/e4p", "")]  # passed on, stripped
+    first = api.get(paths[0], headers=station)  # caches the key, by the route
+    assert first.status_code == 200 and fast_calls == []
+    for path in paths:
+        r = api.get(path, headers=station)
+        assert r.status_code == 200 and r.content == first.content
+    assert fast_calls == [ids["a"], ids["a"]]
+    assert api.get(f"http://testserver/e4pp/api/v1/jobs/{ids['a']}", headers=station).status_code == 404
+    assert fast_calls == [ids["a"], ids["a"]]
+
+
+def test_a_poll_with_a_body_is_left_to_the_app(api, fast_calls):
+    # a GET's body is never read, but a declared one is the JSON body cap's to judge, as for any call
+    ids = _queue_jobs(api)
+    assert api.get(f"/jobs/{ids['a']}").status_code == 200 and fast_calls == [ids["a"]]  # its key cached
+    fast_calls.clear()
+    assert api.request("GET", f"/jobs/{ids['a']}", content=b"{}").status_code == 200
+    too_large = api.request("GET", f"/jobs/{ids['a']}", content=b"x" * (2 << 20))
+    assert too_large.status_code == 413 and "over 1048576 bytes" in too_large.json()["detail"]
+    assert fast_calls == []
+    assert api.get(f"/jobs/{ids['a']}").status_code == 200 and fast_calls == [ids["a"]]
