@@ -73,13 +73,13 @@ def free_port() -> int:
 class Proc:
     """A real `e4p` process (server or workers) in its own process group."""
 
-    def __init__(self, args: list[str], env: dict, log: Path):
-        self.args, self.env, self.log = args, env, log
+    def __init__(self, args: list[str], env: dict, log: Path, root: Path = ROOT):
+        self.args, self.env, self.log, self.root = args, env, log, root
         self.p: subprocess.Popen | None = None
 
     def start(self) -> "Proc":
         self._fh = open(self.log, "ab")
-        self.p = subprocess.Popen([sys.executable, "-m", *self.args], cwd=ROOT, env=self.env, stdout=self._fh,
+        self.p = subprocess.Popen([sys.executable, "-m", *self.args], cwd=self.root, env=self.env, stdout=self._fh,
                                   stderr=subprocess.STDOUT, start_new_session=True)
         return self
 
@@ -138,26 +138,27 @@ class Proc:
 
 
 class Service:
-    """The real server (uvicorn) and worker processes on one temporary data folder."""
+    """The real server (uvicorn) and worker processes on one temporary data folder, run from the
+    source tree at `root` (another commit's checkout, for a benchmark comparing the two)."""
 
-    def __init__(self, data_dir: Path, **env):
-        self.data_dir = data_dir
+    def __init__(self, data_dir: Path, root: Path = ROOT, **env):
+        self.data_dir, self.root = data_dir, root
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, "E4P_DATA_DIR": str(data_dir), "E4P_ADMIN_KEY": ADMIN,
-                    "PYTHONPATH": str(ROOT), **{k: str(v) for k, v in env.items()}}
+                    "PYTHONPATH": str(root), **{k: str(v) for k, v in env.items()}}
         self.server: Proc | None = None
         self.workers: list[Proc] = []
 
     def start_server(self, workers: int = 0) -> "Service":
         self.server = Proc(["app.cli", "serve", "--port", str(self.port), "--workers", str(workers)], self.env,
-                           self.data_dir.parent / f"server-{self.port}.log").start()
+                           self.data_dir.parent / f"server-{self.port}.log", self.root).start()
         self.server.wait_serving(self.url + "/healthz")
         return self
 
     def start_worker(self, concurrency: int = 1) -> Proc:
         w = Proc(["worker", "--concurrency", str(concurrency)], self.env,
-                 self.data_dir.parent / f"worker-{len(self.workers)}.log").start()
+                 self.data_dir.parent / f"worker-{len(self.workers)}.log", self.root).start()
         self.workers.append(w)
         return w
 
