@@ -171,6 +171,13 @@ def _database(tmp_path, engine):
     return Database(settings.db_url), drop
 
 
+def _project(session) -> Project:
+    project = Project(name="p", action_key="action", context_keys=["observation.state"], action_horizon=5)
+    session.add(project)
+    session.flush()
+    return project
+
+
 @pytest.mark.parametrize("engine", ["sqlite", "postgres"])
 def test_the_prepared_liveness_count_binds_its_cutoff_as_the_orm_does(tmp_path, engine, monkeypatch):
     # /healthz counts the workers seen since a cutoff datetime, run past SQLAlchemy's execution
@@ -210,9 +217,7 @@ def test_the_prepared_poll_reads_a_job_as_the_orm_does(tmp_path, engine):
     db, drop = _database(tmp_path, engine)
     try:
         with db.write() as s:
-            project = Project(name="p", action_key="action", context_keys=["observation.state"], action_horizon=5)
-            s.add(project)
-            s.flush()
+            project = _project(s)
             done = enqueue(s, project, "describe", {"dataset_id": 1, "nested": {"x": [1.5, None, "é"]}})
             done.status, done.progress, done.attempts, done.worker_id = "succeeded", 1.0, 2, "host:1:abc"
             done.started_at, done.finished_at = datetime(2026, 12, 16, 1, 2, 3, 456789), datetime(2026, 12, 16, 1, 3)
@@ -252,9 +257,7 @@ def test_reads_on_an_event_loop_keep_one_connection_that_sees_every_commit_and_h
     db, drop = _database(tmp_path, engine)
     try:
         with db.write() as s:
-            project = Project(name="p", action_key="action", context_keys=["observation.state"], action_horizon=5)
-            s.add(project)
-            s.flush()
+            project = _project(s)
             job_id = enqueue(s, project, "describe", {"dataset_id": 1}).id
 
         def set_status(status):
