@@ -52,8 +52,8 @@ class RequestRecorder:
 
     def __init__(self, access_log: str = "changes"):
         self.log_all, self.log_none = access_log == "all", access_log == "off"
-        # each series found once: prometheus_client's labels() checks and joins them on every call, a
-        # 6 % of a fast poll's CPU under cProfile; there are as many as routes × methods × statuses
+        # each series found once: prometheus_client's labels() checks and joins the labels on every call
+        # (6 % of a fast poll's CPU under cProfile); there are as many as routes × methods × statuses
         self._series: dict = {}
 
     def record(self, method: str, path: str, route: str, status: int, elapsed: float) -> None:
