@@ -22,7 +22,7 @@ import time
 import aiohttp
 import numpy as np
 
-from common import ADMIN, Service, cpu_seconds_tree, discard_server, machine_line
+from common import ADMIN, Proc, Service, cpu_seconds_tree, discard_server, machine_line
 
 
 async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np.ndarray, int]:
@@ -49,6 +49,25 @@ async def poll(url: str, n: int, seconds: float, pace: float | None) -> tuple[np
     return np.asarray(lat), errors
 
 
+def queued_job(svc: Service, seconds: float) -> int:
+    """A project and a `burn` job of `seconds` on `svc`, queued: what the pollers poll."""
+    with svc.client() as c:
+        c.post("/projects", json={"name": "bench", "action_horizon": 5}).raise_for_status()
+        r = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": seconds}})
+        r.raise_for_status()
+        return r.json()["id"]
+
+
+def run_busy_job(svc: Service, seconds: float) -> tuple[int, Proc]:
+    """`queued_job`, run by a worker started for it: the CPU-heavy job the pollers poll beside."""
+    job_id = queued_job(svc, seconds)
+    worker = svc.start_worker()
+    with svc.client() as c:
+        while c.get(f"/jobs/{job_id}").json()["status"] != "running":
+            time.sleep(0.1)
+    return job_id, worker
+
+
 def report(name: str, lat: np.ndarray, seconds: float, errors: int, worker_cores: float) -> dict:
     p50, p99 = np.percentile(lat, [50, 99]) * 1000
     rps = len(lat) / seconds
@@ -72,16 +91,11 @@ def main() -> None:
     svc = Service(work / "var", E4P_PLUGINS="bench.plugins.burn")
     try:
         svc.start_server(workers=0)
-        with svc.client() as c:
-            c.post("/projects", json={"name": "bench", "action_horizon": 5})
-            job = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": 8 * seconds + 60}}).json()
-            worker = svc.start_worker()
-            while c.get(f"/jobs/{job['id']}").json()["status"] != "running":
-                time.sleep(0.1)
+        job_id, worker = run_busy_job(svc, 8 * seconds + 60)
         print(f"{args.pollers} pollers, {seconds:.0f} s each, worker busy with a CPU-heavy job (2-core machine):")
         res = {}
         modes = ((None, "closed-loop"), (0.1, "paced 100 ms"), (1.0, "paced 1 s"))
-        routes = ((svc.url + f"/api/v1/jobs/{job['id']}", "GET /jobs/{id}"), (svc.url + "/healthz", "GET /healthz"))
+        routes = ((svc.url + f"/api/v1/jobs/{job_id}", "GET /jobs/{id}"), (svc.url + "/healthz", "GET /healthz"))
         with discard_server(work) as bare_url:
             for pace, label in modes:
                 # the bare app only in the closed loop: the floor of any app on this uvicorn and machine

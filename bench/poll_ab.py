@@ -20,22 +20,12 @@ import asyncio
 import shutil
 import subprocess
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from common import ROOT, Service, machine_line
-from poll import poll
-
-
-def queued_job(svc: Service, seconds: float | None = None) -> int:
-    """A project and a `burn` job on `svc`: what its pollers poll (and, given seconds, what a worker runs)."""
-    with svc.client() as c:
-        c.post("/projects", json={"name": "bench", "action_horizon": 5}).raise_for_status()
-        r = c.post("/projects/bench/jobs", json={"kind": "burn", "params": {"seconds": seconds or 1}})
-        r.raise_for_status()
-        return r.json()["id"]
+from poll import poll, queued_job, run_busy_job
 
 
 def main() -> None:
@@ -55,16 +45,11 @@ def main() -> None:
     services = {name: Service(work / f"var-{i}", root=tree, E4P_PLUGINS="bench.plugins.burn")
                 for i, (name, tree) in enumerate(trees.items())}
     try:
-        jobs = {}
-        for name, svc in services.items():
+        for svc in services.values():
             svc.start_server(workers=0)
-            busy = name == "working tree"  # one busy job beside both, run by this tree's worker
-            jobs[name] = queued_job(svc, 2 * args.rounds * (args.seconds + 2) + 60 if busy else None)
-        mine = services["working tree"]
-        mine.start_worker()
-        with mine.client() as c:
-            while c.get(f"/jobs/{jobs['working tree']}").json()["status"] != "running":
-                time.sleep(0.1)
+        # one busy job beside both, run by this tree's worker; the other's job stays queued
+        jobs = {label: queued_job(services[label], 1),
+                "working tree": run_busy_job(services["working tree"], 2 * args.rounds * (args.seconds + 2) + 60)[0]}
         print(f"{args.pollers} closed-loop pollers, {args.seconds:.0f} s a turn, beside a CPU-heavy job:")
         results: dict[str, list[tuple[float, float]]] = {name: [] for name in services}
         for r in range(args.rounds):
