@@ -254,7 +254,7 @@ class PreparedRead:
         dialect = engine.dialect
         compiled = statement.compile(dialect=dialect)
         self.engine, self.sql, self.loop_connections = engine, str(compiled), loop_connections
-        self.rollback = not is_sqlite(str(engine.url))
+        self.rollback = dialect.name != "sqlite"  # SQLite reads autocommit (make_engine)
         self.driver_error = dialect.loaded_dbapi.Error
         self.order = list(compiled.positiontup) if compiled.positional else None
         # each parameter as its type binds it (a datetime as SQLite's stored text, say)
