@@ -28,6 +28,7 @@ import sys
 import tempfile
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import urljoin, urlsplit
@@ -466,19 +467,30 @@ class Client:
         the last chunk (which names it) was lost."""
         last: httpx.Response | None = None
         stuck = 0  # PATCHes in a row that moved the offset nowhere
-        with open(path, "rb") as f:
+
+        def load(at: int) -> tuple[int, bytes, str]:
+            # no further than the length the upload was created with: a file a recorder still
+            # appends to sent its new bytes too, and the server refused that chunk (413) for good
+            chunk = os.pread(fd, min(chunk_size, size - at), at)
+            return at, chunk, base64.b64encode(hashlib.sha1(chunk).digest()).decode()
+
+        # the next chunk is read and hashed while this one is on its way: done in turn, they were
+        # a tenth of a resumable upload's time on loopback (SHA-1 at ~2 GB/s), the server idle meanwhile
+        with open(path, "rb") as f, ThreadPoolExecutor(1, thread_name_prefix="e4p-upload-ahead") as ahead:
+            fd = f.fileno()
+            next_chunk = ahead.submit(load, offset)
             # at the end already: the server holds every byte but has not taken the upload for
             # validation (it was stopped while it fsynced the last chunk). An empty last chunk makes it
             # do so; without it the client asked the upload's state, "open", in a loop for good.
             while offset < size or (offset == size and last is None):
-                f.seek(offset)
-                # no further than the length the upload was created with: a file a recorder still
-                # appends to sent its new bytes too, and the server refused that chunk (413) for good
-                chunk = f.read(min(chunk_size, size - offset))
+                at, chunk, check = next_chunk.result()
+                if at != offset:  # the server's offset moved elsewhere (a retry): what was read ahead is not it
+                    at, chunk, check = load(offset)
                 final = offset + len(chunk) == size
                 if final:  # its answer waits for the server's validating read
                     bar.set_postfix_str(VALIDATING)
-                check = base64.b64encode(hashlib.sha1(chunk).digest()).decode()
+                else:
+                    next_chunk = ahead.submit(load, offset + len(chunk))
                 try:
                     last = self.http.patch(url, content=chunk, headers={
                         **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
