@@ -39,11 +39,15 @@ class Hashing:
 
     _BLOCK = 1 << 20
 
-    def __init__(self, path: Path, *, following: bool = False):
+    def __init__(self, path: Path, *, following: bool = False, known: str | None = None):
+        """`known`: the digest, computed already (`FollowedDigests`): nothing is read."""
         self._path, self._h = path, hashlib.sha256()
         self._lock = threading.Condition()
         self._written, self._finished, self._cancelled = 0, not following, False
         self._future: Future[str] = Future()
+        if known is not None:
+            self._future.set_result(known)
+            return
         if not following:
             self._written = os.stat(path).st_size
         threading.Thread(target=self._run, name="upload-hash", daemon=True).start()
@@ -97,6 +101,72 @@ class Hashing:
             self._future.set_exception(e)
 
 
+class FollowedDigests:
+    """The SHA-256 of each open tus upload's bytes so far, extended by every chunk as it is
+    written, so that the last PATCH need not read the whole file back to hash it before its
+    answer (~0.7 s a GiB on one core with SHA instructions, ~5 s without).
+
+    A digest is only ever that of the part file as this process last left it: a chunk is
+    hashed into a copy of the digest at its start, kept once the chunk is accepted, and the
+    file's inode, size and mtime are noted then. A part file another writer has touched
+    since (another server process took a chunk), one a cut-off chunk left bytes in, or a
+    digest this process never had (a restart, one evicted past `most`), gives None: the
+    caller hashes the file as before.
+    """
+
+    def __init__(self, most: int = 4096):
+        self._most = most
+        self._kept: dict[str, tuple[tuple, object]] = {}  # upload id → (the file's stat, its digest)
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _stat(fd: int) -> tuple:
+        st = os.fstat(fd)
+        return st.st_ino, st.st_size, st.st_mtime_ns
+
+    def extend(self, upload_id: str, fd: int):
+        """The hash a chunk appended to the open part file `fd` updates: a fresh one for an empty
+        file, a copy of its digest for one this process left as it is; None otherwise."""
+        stat = self._stat(fd)
+        if stat[1] == 0:
+            return hashlib.sha256()
+        with self._lock:
+            kept = self._kept.get(upload_id)
+        return kept[1].copy() if kept is not None and kept[0] == stat else None
+
+    def keep(self, upload_id: str, fd: int, h) -> None:
+        """`h` is the digest of the part file `fd` now (its chunk accepted and fsynced)."""
+        with self._lock:
+            self._kept.pop(upload_id, None)
+            self._kept[upload_id] = (self._stat(fd), h)  # last in the dict's order: evicted last
+            while len(self._kept) > self._most:
+                del self._kept[next(iter(self._kept))]
+
+    def restore(self, upload_id: str, fd: int) -> None:
+        """The part file `fd` is cut back to the size its digest was kept at (a chunk dropped
+        whole): its bytes are those the digest took in, so it is noted as it is now."""
+        with self._lock:
+            kept = self._kept.get(upload_id)
+            if kept is not None and kept[0][:2] == self._stat(fd)[:2]:
+                self._kept[upload_id] = (self._stat(fd), kept[1])
+
+    def drop(self, upload_id: str) -> None:
+        with self._lock:
+            self._kept.pop(upload_id, None)
+
+    def take(self, upload_id: str, path: Path) -> str | None:
+        """The hex digest of the complete part file at `path`, if kept for it as it is; forgotten."""
+        with self._lock:
+            kept = self._kept.pop(upload_id, None)
+        if kept is None:
+            return None
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            return kept[1].hexdigest() if self._stat(fd) == kept[0] else None
+        finally:
+            os.close(fd)
+
+
 @dataclass
 class Received:
     path: Path
@@ -114,7 +184,7 @@ def fsync_file(path: Path) -> None:
 
 
 # Threads for the blocking file work of uploads (writing, hashing, fsync): a few
-# uploads at a time get two each, apart from the request threadpool.
+# uploads at a time get two or three each, apart from the request threadpool.
 _IO = ThreadPoolExecutor(8, thread_name_prefix="upload-io")
 _BATCH_BYTES = 4 << 20
 
@@ -131,23 +201,23 @@ def _write(f, parts: list[bytes], wrote: Callable[[int], None] | None) -> None:
         wrote(sum(map(len, parts)))
 
 
-async def write_stream(f, chunks: AsyncIterator[bytes], limit: int, h=None,
+async def write_stream(f, chunks: AsyncIterator[bytes], limit: int, hashes: tuple = (),
                        wrote: Callable[[int], None] | None = None) -> int:
-    """Write `chunks` to the open file `f` at its position, updating the hash `h`
+    """Write `chunks` to the open file `f` at its position, updating each of `hashes`
     and reporting each batch written to `wrote`; returns the bytes written.
     Raises BodyTooLarge past `limit` bytes, before writing the chunk that crosses
     it; on any error what was handed to the threads is written before it
     propagates, so the file ends on a chunk boundary.
 
-    The event loop only gathers the body: each 4 MiB of it is written (and hashed,
-    with `h`) in threads while the loop gathers the next (both release the GIL),
+    The event loop only gathers the body: each 4 MiB of it is written (and hashed
+    by each of `hashes`) in threads while the loop gathers the next (both release the GIL),
     so receiving, hashing and the copy into the page cache overlap. A write on the
     loop blocked it for ~1 ms per MiB and halved the ingest rate.
     """
     size, batch, batch_bytes, in_flight = 0, [], 0, []
 
     def hand_off(parts: list[bytes]) -> list[Future]:
-        return [_IO.submit(_write, f, parts, wrote)] + ([_IO.submit(_update_all, h, parts)] if h is not None else [])
+        return [_IO.submit(_write, f, parts, wrote)] + [_IO.submit(_update_all, h, parts) for h in hashes]
 
     async def settle() -> None:
         # one batch in flight at a time: writes stay in order, memory stays ~2 batches

@@ -14,7 +14,10 @@ import base64
 import binascii
 import fcntl
 import hashlib
+import json
+import logging
 import os
+import time
 import uuid
 from datetime import datetime, timedelta, timezone
 from email.utils import format_datetime
@@ -31,10 +34,14 @@ from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, dataset_out, ingest
 from ..metrics import UPLOAD_BYTES
 from ..models import Dataset, Project, Upload, utcnow
-from ..storage import BodyTooLarge, Hashing, upload_part, write_stream
+from ..storage import BodyTooLarge, FollowedDigests, Hashing, upload_part, write_stream
 from .common import check_identity, check_name, check_source, check_task_index, dataset_error, whole_number
 
 router = APIRouter(prefix="/uploads", tags=["uploads (tus)"])
+
+log = logging.getLogger("e4p.upload")
+# the SHA-256 of each open upload this process has taken the chunks of, so far
+FOLLOWED = FollowedDigests()
 
 TUS_VERSION = "1.0.0"
 EXTENSIONS = "creation,checksum,termination,expiration"
@@ -324,19 +331,26 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
                                      "HEAD the upload and resume from there", headers=_tus_headers(Upload_Offset=start))
         f.seek(start)
         complete_chunk = True
-        try:
-            await write_stream(f, request.stream(), up.length - start, checksum[0] if checksum else None)
-        except BodyTooLarge:
+        followed = FOLLOWED.extend(upload_id, f.fileno())
+
+        def drop_chunk() -> None:
             f.truncate(start)
+            FOLLOWED.restore(upload_id, f.fileno())  # the file as its digest was kept, bar its mtime
+
+        try:
+            hashes = ((checksum[0],) if checksum else ()) + ((followed,) if followed is not None else ())
+            await write_stream(f, request.stream(), up.length - start, hashes)
+        except BodyTooLarge:
+            drop_chunk()
             raise HTTPException(413, f"chunk runs past the declared Upload-Length {up.length}") from None
         except ClientDisconnect:
             complete_chunk = False  # what reached the file stays (all but the last batch): offset = its size
         except OSError:
-            f.truncate(start)  # the disk full (507): the chunk goes whole, and the space it had taken with it
+            drop_chunk()  # the disk full (507): the chunk goes whole, and the space it had taken with it
             raise
         f.flush()
         if checksum and (not complete_chunk or checksum[0].digest() != checksum[1]):
-            f.truncate(start)  # an unverifiable or corrupt chunk is dropped whole
+            drop_chunk()  # an unverifiable or corrupt chunk is dropped whole
             if complete_chunk:
                 raise HTTPException(460, "Upload-Checksum does not match the chunk; it was discarded, resend it",
                                     headers=_tus_headers(Upload_Offset=start))
@@ -344,6 +358,10 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         await run_in_threadpool(os.fsync, f.fileno())
         offset = os.fstat(f.fileno()).st_size
         UPLOAD_BYTES.inc(offset - start)
+        if followed is not None and complete_chunk:
+            FOLLOWED.keep(upload_id, f.fileno(), followed)
+        else:  # cut off, what reached the file is not known to be what the digest took in
+            FOLLOWED.drop(upload_id)
     if offset < up.length:
         return Response(status_code=204, headers=_tus_headers(Upload_Offset=offset,
                                                               Upload_Expires=_http_date(_expires_at(settings, up))))
@@ -355,10 +373,13 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
     temp = _finishing(settings, up.id)
     _FINISHING.add(up.id)
     try:
+        followed = FOLLOWED.take(up.id, part)
         os.replace(part, temp)
+        # the SHA-256 that followed the chunks; else computed beside the validating read, not before it
+        digest = Hashing(temp, known=followed)
+        t0 = time.perf_counter()
         try:
-            # its SHA-256 computed beside the validating read (Hashing), not before it
-            res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, Hashing(temp),
+            res = await run_in_threadpool(ingest, db, settings, proj, up.source, up.name, temp, digest,
                                           up.length, key_id, on_created=on_upload(db, settings.lease_seconds),
                                           label=up.filename, task_index=up.task_index)
         except DatasetError as e:
@@ -369,6 +390,10 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
         with db.write() as s:
             if (row := s.get(Upload, up.id)) is not None:
                 row.status, row.dataset_id = "finished", res.dataset.id
+        log.info(json.dumps({"event": "dataset_upload", "via": "tus", "upload": up.id, "project": proj.name,
+                             "dataset": res.dataset.id, "created": res.created, "bytes": up.length,
+                             "ingest_s": round(time.perf_counter() - t0, 3),
+                             "sha256": "followed the chunks" if followed else "read back"}))
         return Response(status_code=204, headers=_tus_headers(Upload_Offset=up.length, E4P_Dataset_Id=res.dataset.id))
     finally:
         _FINISHING.discard(up.id)  # the row says what became of it by now
@@ -386,4 +411,5 @@ def terminate_upload(upload_id: str, key: CurrentKey, db: DbDep, settings: Setti
         if row is not None:
             s.delete(row)
     upload_part(settings, upload_id).unlink(missing_ok=True)
+    FOLLOWED.drop(upload_id)
     return Response(status_code=204)

@@ -5,6 +5,7 @@ import gzip
 import hashlib
 import json
 import os
+import socket
 import time
 from email.utils import parsedate_to_datetime
 
@@ -43,6 +44,7 @@ def test_tus_upload_becomes_a_dataset(running, tmp_path):
         ds = c.get(f"/datasets/{state['dataset_id']}").json()
         assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_episodes"] == 20
         assert ds["name"] == "station-upload"
+    assert _digest_of(running, up.url) == "followed the chunks"  # the file was not read back to hash it
 
 
 def test_tus_resumes_after_a_server_restart(running, tmp_path):
@@ -63,6 +65,97 @@ def test_tus_resumes_after_a_server_restart(running, tmp_path):
         assert state["status"] == "finished"
         ds = c.get(f"/datasets/{state['dataset_id']}").json()
         assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert _digest_of(running, url) == "read back"  # the digest of its first chunks died with the server
+
+
+def _digest_of(service, url: str) -> str:
+    """How the server came by a finished tus upload's SHA-256, from its log."""
+    upload_id = url.rsplit("/", 1)[1]
+    return next(ev["sha256"] for ev in service.server.events("dataset_upload") if ev.get("upload") == upload_id)
+
+
+def test_the_digest_that_follows_the_chunks_leaves_out_refused_and_cut_off_ones(running, tmp_path):
+    """A chunk refused for its checksum, or cut off and dropped, leaves the digest of the chunks
+    before it standing; one cut off whose bytes stay leaves the file to be hashed at the end. Both
+    uploads become the file's digest. Chunks over the 4 MiB the writer hands its threads at a time."""
+    bodies = [write_parquet(make_frames(n_episodes=400, length=300, d=14, k=14, seed=seed),
+                            tmp_path / f"{seed}.parquet").read_bytes() for seed in (0, 1)]
+    a, b = len(bodies[0]) // 4, len(bodies[0])
+    assert (b - a) // 2 > 5 << 20  # half the chunk, sent before its connection drops, holds a batch
+
+    def headers(at, chunk, checksum):
+        return {**_h(), "Content-Type": "application/offset+octet-stream", "Upload-Offset": str(at),
+                **({"Upload-Checksum": "sha1 " + base64.b64encode(hashlib.sha1(chunk).digest()).decode()}
+                   if checksum else {})}
+
+    def patch(loc, at, chunk, checksum=True):
+        return httpx.patch(loc, content=chunk, headers=headers(at, chunk, checksum), timeout=60)
+
+    def cut_off(loc, body, at, chunk, checksum):
+        """A PATCH of `chunk` whose connection drops at its middle."""
+        head = "".join(f"{k}: {v}\r\n" for k, v in headers(at, chunk, checksum).items())
+        with socket.create_connection(("127.0.0.1", running.port)) as sock:
+            sock.sendall(f"PATCH /{loc.split('/', 3)[3]} HTTP/1.1\r\nHost: x\r\nContent-Length: {len(chunk)}\r\n"
+                         f"{head}\r\n".encode() + chunk[:len(chunk) // 2])
+        for _ in range(200):  # until the server has read the disconnect and let go of the upload
+            offset = int(httpx.head(loc, headers=_h()).headers["upload-offset"])
+            r = patch(loc, offset, body[offset:])
+            if r.status_code not in (409, 423):  # 409: HEAD came while the cut-off chunk was being written
+                return offset, r
+            time.sleep(0.05)
+        raise AssertionError("the cut-off PATCH still holds the upload")
+
+    body = bodies[0]
+    dropped = _create(running, len(body))
+    assert patch(dropped, 0, body[:a]).status_code == 204
+    r = httpx.patch(dropped, content=body[a:b], headers={**headers(a, body[a:b], True), "Upload-Checksum":
+                    "sha1 " + base64.b64encode(hashlib.sha1(b"other").digest()).decode()})
+    assert r.status_code == 460
+    offset, r = cut_off(dropped, body, a, body[a:b], checksum=True)
+    assert (offset, r.status_code) == (a, 204)  # dropped whole: an unverifiable chunk
+    assert _digest_of(running, dropped) == "followed the chunks"
+
+    body = bodies[1]
+    kept = _create(running, len(body), name="cut")
+    assert patch(kept, 0, body[:a]).status_code == 204
+    offset, r = cut_off(kept, body, a, body[a:b], checksum=False)
+    assert a < offset < (a + b) // 2 and r.status_code == 204  # the batches that reached the file stay
+    assert _digest_of(running, kept) == "read back"
+    with running.client() as c:
+        stored = {ds["name"]: ds["sha256"] for ds in c.get("/projects/p/datasets").json()}
+    assert stored == {"station-upload": hashlib.sha256(bodies[0]).hexdigest(),
+                      "cut": hashlib.sha256(bodies[1]).hexdigest()}
+
+
+def test_a_followed_digest_is_only_that_of_the_file_as_it_was_left(tmp_path):
+    from app.storage import FollowedDigests
+
+    followed, path = FollowedDigests(most=2), tmp_path / "u.part"
+    with open(path, "w+b") as f:
+        h = followed.extend("u", f.fileno())  # an empty file: a new digest
+        f.write(b"first chunk,")
+        f.flush()
+        h.update(b"first chunk,")
+        followed.keep("u", f.fileno(), h)
+        h = followed.extend("u", f.fileno())
+        h.update(b"not written")  # a copy: the digest kept is the file's as it stands
+        assert followed.extend("u", f.fileno()).hexdigest() == hashlib.sha256(b"first chunk,").hexdigest()
+        f.write(b" second")
+        f.flush()
+        assert followed.extend("u", f.fileno()) is None  # bytes it did not take in
+        f.truncate(len(b"first chunk,"))
+        os.pwrite(f.fileno(), b"F", 0)  # as long as it was, but written by another since
+        os.utime(path, ns=(0, 0))
+        assert followed.extend("u", f.fileno()) is None
+    assert followed.take("u", path) is None
+    for name in ("a", "b", "c"):  # past `most`, the oldest is forgotten
+        path = tmp_path / f"{name}.part"
+        path.write_bytes(name.encode())
+        with open(path, "rb") as f:
+            followed.keep(name, f.fileno(), hashlib.sha256(name.encode()))
+    assert followed.take("a", tmp_path / "a.part") is None
+    assert followed.take("c", tmp_path / "c.part") == hashlib.sha256(b"c").hexdigest()
+    assert followed.take("c", tmp_path / "c.part") is None  # taken once
 
 
 def test_a_crash_while_the_last_chunk_is_validated_restarts_the_upload_from_zero(running, tmp_path):
