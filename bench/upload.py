@@ -1,4 +1,4 @@
-"""Ingest throughput of one-shot Parquet uploads over loopback, against `cp`.
+"""Ingest throughput of Parquet uploads over loopback, against `cp`.
 
 For each size: write a valid LeRobot-layout Parquet file, time `cp` of it to the
 data folder's disk (and cp + fsync, since the server fsyncs), then time an
@@ -8,9 +8,10 @@ RSS (its idle RSS read after it has queued a train job, as a server in use has).
 ratio cp_time / upload_time (goal ≥ 0.5) and the peak RSS
 (goal < 300 MB whatever the size), and, as the ceiling of that ratio, cp_time
 over the time the same client takes to POST the file to a bare uvicorn app that
-drops it (`discard_app.py`).
+drops it (`discard_app.py`). Clients: one POST by httpx and by curl, and `e4p upload`'s
+resumable tus upload (e4p.client).
 
-    .venv/bin/python bench/upload.py [--sizes-mib 100 1024] [--clients httpx curl] [--repeats 1] [--quick]
+    .venv/bin/python bench/upload.py [--sizes-mib 100 1024] [--clients httpx curl tus] [--repeats 1] [--quick]
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import pyarrow.parquet as pq
 from common import (ADMIN, Service, cpu_seconds_tree, discard_server, fmt_bytes, machine_line, peak_rss_mb,
                     server_pid)
 
+from e4p.client import Client
 from e4p.hashing import sha256_file
 
 
@@ -94,16 +96,24 @@ def time_sha256(path: Path) -> tuple[str, float]:
     return digest, time.perf_counter() - t0
 
 
-def server_phases(log: Path) -> tuple[float, float]:
-    """receive_s and ingest_s of the last upload, from the server's `dataset_upload` log line."""
+def server_phases(log: Path) -> tuple[float | None, float]:
+    """receive_s and ingest_s of the last upload, from the server's `dataset_upload` log line
+    (a tus upload's has no receive_s: its bytes came in chunks, with the client's pauses between)."""
     lines = [json.loads(line) for line in log.read_text().splitlines() if '"dataset_upload"' in line]
-    return lines[-1]["receive_s"], lines[-1]["ingest_s"]
+    return lines[-1].get("receive_s"), lines[-1]["ingest_s"]
 
 
 def file_chunks(path: Path, size: int = 1 << 20):
     with open(path, "rb") as f:
         while block := f.read(size):
             yield block
+
+
+def _tus(url: str, data: Path, name: str, state: Path) -> tuple[int, dict]:
+    """`e4p upload`'s way, resumable: e4p.client's tus upload in this process (the file's SHA-256
+    first, then 8 MiB chunks, each with its SHA-1); 201 and the dataset."""
+    with Client(url, ADMIN, state_dir=state) as c:
+        return 201, c.upload(data, "bench", "pt", name=name, progress=False)
 
 
 def _post(client: str, url: str, headers: dict, data: Path) -> tuple[int, dict]:
@@ -152,14 +162,17 @@ def run(size_mib: int, work: Path, clients: list[str], discard_url: str) -> list
         for n, client in enumerate(clients):
             cpu0 = cpu_seconds_tree(server_pid(svc)) + _own_cpu()
             t0 = time.perf_counter()
-            status, ds = _post(client, f"{svc.url}/api/v1/projects/bench/datasets?source=pt&name={client}-{n}",
-                               headers, data)
+            if client == "tus":
+                status, ds = _tus(svc.url, data, f"{client}-{n}", work / f"state-{n}")
+            else:
+                status, ds = _post(client, f"{svc.url}/api/v1/projects/bench/datasets?source=pt&name={client}-{n}",
+                                   headers, data)
             upload = time.perf_counter() - t0
             cpu = cpu_seconds_tree(server_pid(svc)) + _own_cpu() - cpu0
             assert status == 201, ds
             receive, ingest = server_phases(svc.server.log)
             t0 = time.perf_counter()
-            status, dropped = _post(client, discard_url, headers, data)
+            status, dropped = _post("httpx" if client == "tus" else client, discard_url, headers, data)
             discard = time.perf_counter() - t0
             assert status == 200 and dropped["n_bytes"] == size, dropped
             rows.append({"client": client, "size": size, "frames": ds["n_frames"], "cp": cp_plain,
@@ -174,11 +187,15 @@ def run(size_mib: int, work: Path, clients: list[str], discard_url: str) -> list
     return rows
 
 
+def _s(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds:.2f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes-mib", type=int, nargs="+", default=[100, 1024])
-    ap.add_argument("--clients", nargs="+", choices=["httpx", "curl"],
-                    default=["httpx", "curl"] if shutil.which("curl") else ["httpx"])
+    ap.add_argument("--clients", nargs="+", choices=["httpx", "curl", "tus"],
+                    default=["httpx", "curl", "tus"] if shutil.which("curl") else ["httpx", "tus"])
     ap.add_argument("--repeats", type=int, default=1,
                     help="upload with each client this many times in turn (into the same server)")
     ap.add_argument("--quick", action="store_true", help="one 100 MiB file")
@@ -194,7 +211,7 @@ def main() -> None:
             for s in sizes:
                 for r in run(s, work, args.clients * args.repeats, discard_url):
                     print(f"{fmt_bytes(r['size']):>9} {r['client']:>6} {r['cp']:>6.2f} {r['cp_fsync']:>9.2f} "
-                          f"{r['upload']:>8.2f} {r['receive']:>8.2f} {r['ingest']:>7.2f} "
+                          f"{r['upload']:>8.2f} {_s(r['receive']):>8} {r['ingest']:>7.2f} "
                           f"{r['size'] / r['upload'] / 1e6:>5.0f} {r['cp'] / r['upload']:>9.2f} "
                           f"{r['cp_fsync'] / r['upload']:>16.2f} {r['discard']:>9.2f} {r['cp'] / r['discard']:>10.2f} "
                           f"{r['sha256']:>8.2f} {r['cpu']:>6.2f} {r['rss_idle']:>8.0f} → {r['rss_peak']:<6.0f}")
@@ -203,7 +220,9 @@ def main() -> None:
               "the same client's POST of the same file to a bare uvicorn app that drops the body (bench/discard_app.py):\n"
               "cp/discard bounds cp/upload for any server on uvicorn here; sha256 s is hashlib alone on the file, a\n"
               "floor the contract's digest puts under any upload; CPU s is the server's and the client's CPU time during\n"
-              "the upload: on 2 cores no schedule finishes in under half of it.\n"
+              "the upload: on 2 cores no schedule finishes in under half of it. tus is e4p.client's resumable\n"
+              "upload (what `e4p upload` does): the file's SHA-256, then 8 MiB PATCHes, its ingest the last one's\n"
+              "validation; its discard is httpx's POST.\n"
               "goal cp/upload ≥ 0.5, peak RSS < 300 MB independent of size (the peak is the server's since it started)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
