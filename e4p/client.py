@@ -30,7 +30,7 @@ import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 from urllib.parse import urljoin, urlsplit
 
 try:
@@ -110,6 +110,15 @@ def pack_folder(folder: Path, dest_dir: Path) -> Path:
     folders (a Hub clone's .git/, with every file again as an LFS object)."""
     # stored, not deflated: Parquet and zarr chunks are compressed already
     return zip_folder(folder, dest_dir / f"{folder.name}.zip", compress=False, skip=never_read)
+
+
+def _pieces(chunk: bytes, size: int = 1 << 20) -> Iterator[memoryview]:
+    """`chunk` as a PATCH body, in views of `size` bytes. Given whole, httpcore sent it by
+    `buffer = buffer[n:]` after each partial socket send, copying the rest every time: a 64 MiB
+    chunk cost the client 4.4 CPU-seconds a GiB where 8 MiB ones cost 1.9 (2.2 in views)."""
+    view = memoryview(chunk)
+    for i in range(0, len(chunk), size):
+        yield view[i:i + size]
 
 
 def _file_identity(path: Path) -> str:
@@ -492,9 +501,9 @@ class Client:
                 else:
                     next_chunk = ahead.submit(load, offset + len(chunk))
                 try:
-                    last = self.http.patch(url, content=chunk, headers={
+                    last = self.http.patch(url, content=_pieces(chunk), headers={
                         **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
-                        "Upload-Checksum": f"sha1 {check}"},
+                        "Content-Length": str(len(chunk)), "Upload-Checksum": f"sha1 {check}"},
                         timeout=self._validated_answer(size) if final else USE_CLIENT_DEFAULT)
                 except httpx.TransportError:
                     last = None
@@ -745,3 +754,4 @@ def _detail(r: httpx.Response):
     if "html" in r.headers.get("content-type", "") and (m := re.search(r"<title>(.*?)</title>", r.text, re.S | re.I)):
         return f"{' '.join(m[1].split())} (a page from {r.headers.get('server') or 'something'} in front of e4p)"
     return r.text or r.reason_phrase
+
