@@ -56,6 +56,10 @@ SERVER_AWAY_GIVE_UP_S = 600.0
 log = logging.getLogger("e4p.client")
 # the station's state (in E4P_STATE_DIR): where each unfinished tus upload is, and its file's digest
 RESUME_URLS, DIGESTS = "uploads.json", "digests.json"
+# a resumable upload's PATCH size: each PATCH has its own checks and fsync on the server, so fewer
+# go faster (1 GiB over loopback: 4.2-4.5 s in 32 MiB chunks, 4.6-5.1 s in 8 MiB ones). A dropped
+# connection costs one: the server drops a chunk cut off before its checksum could be checked
+CHUNK_BYTES = 32 << 20
 MAX_STATE_ENTRIES = 256  # each file's; the oldest go first (uploads that failed and were never resumed)
 
 
@@ -268,7 +272,7 @@ class Client:
 
     # ------------------------------------------------------------ datasets
     def upload(self, path: str | Path, project: str, source: str, name: str | None = None, *,
-               task_index: int | None = None, resumable: bool = True, chunk_size: int = 8 << 20,
+               task_index: int | None = None, resumable: bool = True, chunk_size: int = CHUNK_BYTES,
                progress: bool | None = None) -> dict:
         """Upload a dataset file or folder (a folder is zipped on the fly); returns the dataset.
 
