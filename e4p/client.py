@@ -498,7 +498,7 @@ class Client:
             while offset < size or (offset == size and last is None):
                 at, chunk, check = next_chunk.result()
                 if at != offset:  # the server's offset moved elsewhere (a retry): what was read ahead is not it
-                    at, chunk, check = load(offset)
+                    _, chunk, check = load(offset)
                 final = offset + len(chunk) == size
                 if final:  # its answer waits for the server's validating read
                     bar.set_postfix_str(VALIDATING)
@@ -758,4 +758,3 @@ def _detail(r: httpx.Response):
     if "html" in r.headers.get("content-type", "") and (m := re.search(r"<title>(.*?)</title>", r.text, re.S | re.I)):
         return f"{' '.join(m[1].split())} (a page from {r.headers.get('server') or 'something'} in front of e4p)"
     return r.text or r.reason_phrase
-
