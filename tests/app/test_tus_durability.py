@@ -143,9 +143,11 @@ def test_a_followed_digest_is_only_that_of_the_file_as_it_was_left(tmp_path):
         f.write(b" second")
         f.flush()
         assert followed.extend("u", f.fileno()) is None  # bytes it did not take in
-        f.truncate(len(b"first chunk,"))
+        f.truncate(len(b"first chunk,"))  # ... dropped again, by the PATCH that wrote them
+        followed.restore("u", f.fileno())
+        assert followed.extend("u", f.fileno()).hexdigest() == hashlib.sha256(b"first chunk,").hexdigest()
         os.pwrite(f.fileno(), b"F", 0)  # as long as it was, but written by another since
-        os.utime(path, ns=(0, 0))
+        os.utime(path, ns=(0, 0))  # its mtime moved, as another writer's would, however coarse the clock
         assert followed.extend("u", f.fileno()) is None
     assert followed.take("u", path) is None
     for name in ("a", "b", "c"):  # past `most`, the oldest is forgotten
