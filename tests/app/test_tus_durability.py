@@ -92,13 +92,17 @@ def test_the_digest_that_follows_the_chunks_leaves_out_refused_and_cut_off_ones(
         return httpx.patch(loc, content=chunk, headers=headers(at, chunk, checksum), timeout=60)
 
     def cut_off(loc, body, at, chunk, checksum):
-        """A PATCH of `chunk` whose connection drops at its middle."""
+        """A PATCH of `chunk` whose connection drops at its middle, then the rest of `body` from
+        where the server says the upload stands."""
         head = "".join(f"{k}: {v}\r\n" for k, v in headers(at, chunk, checksum).items())
         with socket.create_connection(("127.0.0.1", running.port)) as sock:
             sock.sendall(f"PATCH /{loc.split('/', 3)[3]} HTTP/1.1\r\nHost: x\r\nContent-Length: {len(chunk)}\r\n"
                          f"{head}\r\n".encode() + chunk[:len(chunk) // 2])
         for _ in range(200):  # until the server has read the disconnect and let go of the upload
             offset = int(httpx.head(loc, headers=_h()).headers["upload-offset"])
+            if not checksum and offset == at:  # the batches it keeps have not reached the file yet
+                time.sleep(0.05)
+                continue
             r = patch(loc, offset, body[offset:])
             if r.status_code not in (409, 423):  # 409: HEAD came while the cut-off chunk was being written
                 return offset, r
