@@ -154,9 +154,10 @@ def test_worker_lowers_its_sessions_autogroup_only_when_the_session_is_its_own(o
         assert autogroup == Path("/proc/self/autogroup").read_text()
 
 
-def _database(tmp_path, engine):
+@pytest.fixture
+def db(tmp_path, engine):
     """A migrated Database on a SQLite file or a fresh PostgreSQL database (skipped where there is
-    none), and what drops it."""
+    none), as the test's `engine` parameter says; disposed and dropped after the test."""
     from app.db import Database, upgrade
 
     from ..helpers import pg_database_or_skip
@@ -168,7 +169,12 @@ def _database(tmp_path, engine):
         url = f"sqlite:///{tmp_path / 'e4p.sqlite3'}"
     settings = Settings(data_dir=tmp_path / "var", database_url=url)
     upgrade(settings)
-    return Database(settings.db_url), drop
+    db = Database(settings.db_url)
+    try:
+        yield db
+    finally:
+        db.dispose()  # its connections closed before PostgreSQL's database can be dropped
+        drop()
 
 
 def _project(session) -> Project:
@@ -179,7 +185,7 @@ def _project(session) -> Project:
 
 
 @pytest.mark.parametrize("engine", ["sqlite", "postgres"])
-def test_the_prepared_liveness_count_binds_its_cutoff_as_the_orm_does(tmp_path, engine, monkeypatch):
+def test_the_prepared_liveness_count_binds_its_cutoff_as_the_orm_does(db, engine, monkeypatch):
     # /healthz counts the workers seen since a cutoff datetime, run past SQLAlchemy's execution
     # with the cutoff bound as its column's type binds it: the same count at the lease's edge
     from datetime import timedelta
@@ -187,24 +193,19 @@ def test_the_prepared_liveness_count_binds_its_cutoff_as_the_orm_does(tmp_path, 
     import app.workers
     from app.models import Worker, utcnow
 
-    db, drop = _database(tmp_path, engine)
-    try:
-        now = utcnow().replace(microsecond=0)  # a whole second: the text forms differ most there
-        with db.write() as s:
-            for i, ago in enumerate([0, 5, 29.999999, 30, 30.000001, 60]):
-                s.add(Worker(id=f"w{i}", host="h", pid=i, kinds=[], started_at=now, seen_at=now - timedelta(seconds=ago)))
-        monkeypatch.setattr(app.workers, "_cutoff", lambda db, lease: now - timedelta(seconds=lease))
-        for lease, alive in ((0, 1), (5, 2), (29.999999, 3), (30, 4), (30.000001, 5), (60, 6)):
-            with db.read() as s:
-                assert app.workers.count_alive(s, db, lease) == alive
-            assert app.workers.count_alive_probe(db, lease) == alive, lease
-        db.dispose()
-    finally:
-        drop()
+    now = utcnow().replace(microsecond=0)  # a whole second: the text forms differ most there
+    with db.write() as s:
+        for i, ago in enumerate([0, 5, 29.999999, 30, 30.000001, 60]):
+            s.add(Worker(id=f"w{i}", host="h", pid=i, kinds=[], started_at=now, seen_at=now - timedelta(seconds=ago)))
+    monkeypatch.setattr(app.workers, "_cutoff", lambda db, lease: now - timedelta(seconds=lease))
+    for lease, alive in ((0, 1), (5, 2), (29.999999, 3), (30, 4), (30.000001, 5), (60, 6)):
+        with db.read() as s:
+            assert app.workers.count_alive(s, db, lease) == alive
+        assert app.workers.count_alive_probe(db, lease) == alive, lease
 
 
 @pytest.mark.parametrize("engine", ["sqlite", "postgres"])
-def test_the_prepared_poll_reads_a_job_as_the_orm_does(tmp_path, engine):
+def test_the_prepared_poll_reads_a_job_as_the_orm_does(db, engine):
     # the poll runs its compiled query on the DBAPI connection, with each column's own type
     # conversion: JSON params and results, datetimes (text in SQLite), NULLs, on both databases
     from datetime import datetime
@@ -214,36 +215,31 @@ def test_the_prepared_poll_reads_a_job_as_the_orm_does(tmp_path, engine):
 
     from app.routers.jobs import poll_job
 
-    db, drop = _database(tmp_path, engine)
-    try:
-        with db.write() as s:
-            project = _project(s)
-            done = enqueue(s, project, "describe", {"dataset_id": 1, "nested": {"x": [1.5, None, "é"]}})
-            done.status, done.progress, done.attempts, done.worker_id = "succeeded", 1.0, 2, "host:1:abc"
-            done.started_at, done.finished_at = datetime(2026, 12, 16, 1, 2, 3, 456789), datetime(2026, 12, 16, 1, 3)
-            done.result, done.error = {"t_pm": 0.8125, "curve": [0.5, 0.25]}, None
-            queued = enqueue(s, project, "describe", {"dataset_id": 2})
-            orphan = Job(kind="describe", params={}, message="queued")  # a job of no project
-            s.add(orphan)
-            s.flush()
-            ids = [done.id, queued.id, orphan.id]
-        with db.read() as s:
-            for job_id in ids:
-                job = s.get(Job, job_id)
-                name = s.scalar(select(Project.name).where(Project.id == job.project_id)) if job.project_id else None
-                assert poll_job(db, job_id) == job_out(job, name)
-        assert poll_job(db, max(ids) + 1) is None
-        with db.write() as s:  # a driver error reaches the app as SQLAlchemy's, which answers it with a 503
-            s.execute(__import__("sqlalchemy").text("ALTER TABLE jobs RENAME TO jobs_away"))
-        with pytest.raises(sqlalchemy.exc.DBAPIError):
-            poll_job(db, ids[0])
-        db.dispose()
-    finally:
-        drop()
+    with db.write() as s:
+        project = _project(s)
+        done = enqueue(s, project, "describe", {"dataset_id": 1, "nested": {"x": [1.5, None, "é"]}})
+        done.status, done.progress, done.attempts, done.worker_id = "succeeded", 1.0, 2, "host:1:abc"
+        done.started_at, done.finished_at = datetime(2026, 12, 16, 1, 2, 3, 456789), datetime(2026, 12, 16, 1, 3)
+        done.result, done.error = {"t_pm": 0.8125, "curve": [0.5, 0.25]}, None
+        queued = enqueue(s, project, "describe", {"dataset_id": 2})
+        orphan = Job(kind="describe", params={}, message="queued")  # a job of no project
+        s.add(orphan)
+        s.flush()
+        ids = [done.id, queued.id, orphan.id]
+    with db.read() as s:
+        for job_id in ids:
+            job = s.get(Job, job_id)
+            name = s.scalar(select(Project.name).where(Project.id == job.project_id)) if job.project_id else None
+            assert poll_job(db, job_id) == job_out(job, name)
+    assert poll_job(db, max(ids) + 1) is None
+    with db.write() as s:  # a driver error reaches the app as SQLAlchemy's, which answers it with a 503
+        s.execute(__import__("sqlalchemy").text("ALTER TABLE jobs RENAME TO jobs_away"))
+    with pytest.raises(sqlalchemy.exc.DBAPIError):
+        poll_job(db, ids[0])
 
 
 @pytest.mark.parametrize("engine", ["sqlite", "postgres"])
-def test_reads_on_an_event_loop_keep_one_connection_that_sees_every_commit_and_holds_no_lock(tmp_path, engine):
+def test_reads_on_an_event_loop_keep_one_connection_that_sees_every_commit_and_holds_no_lock(db, engine):
     # the poll and the liveness probe read on a connection the event loop keeps (app.db.LoopConnections):
     # each read must see what was committed since, leave no transaction open (a PostgreSQL connection
     # idle in one blocks every ALTER TABLE), survive the server closing it, and go at shutdown
@@ -254,44 +250,40 @@ def test_reads_on_an_event_loop_keep_one_connection_that_sees_every_commit_and_h
 
     from app.routers.jobs import poll_job
 
-    db, drop = _database(tmp_path, engine)
-    try:
+    with db.write() as s:
+        project = _project(s)
+        job_id = enqueue(s, project, "describe", {"dataset_id": 1}).id
+
+    def set_status(status):
         with db.write() as s:
-            project = _project(s)
-            job_id = enqueue(s, project, "describe", {"dataset_id": 1}).id
+            s.get(Job, job_id).status = status
 
-        def set_status(status):
+    async def on_the_loop():
+        for status in ("running", "succeeded", "failed"):
+            set_status(status)
+            assert poll_job(db, job_id)["status"] == status
+        assert len(db.loop_connections) == 1
+        with db.write() as s:  # waits on a lock a kept transaction would hold; fails fast instead
+            if engine == "postgres":
+                s.execute(text("SET LOCAL lock_timeout = '5s'"))
+            s.execute(text("ALTER TABLE jobs ADD COLUMN probe INTEGER"))
+        if engine == "postgres":  # the server ends every other session: a restart, as the poll sees it
             with db.write() as s:
-                s.get(Job, job_id).status = status
-
-        async def on_the_loop():
-            for status in ("running", "succeeded", "failed"):
-                set_status(status)
-                assert poll_job(db, job_id)["status"] == status
+                assert s.scalar(text("SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
+                                     "AND state LIKE 'idle in transaction%'")) == 0
+                s.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                               "WHERE datname = current_database() AND pid <> pg_backend_pid()"))
+            assert poll_job(db, job_id)["status"] == "failed"  # on a new connection, no error
             assert len(db.loop_connections) == 1
-            with db.write() as s:  # waits on a lock a kept transaction would hold; fails fast instead
-                if engine == "postgres":
-                    s.execute(text("SET LOCAL lock_timeout = '5s'"))
-                s.execute(text("ALTER TABLE jobs ADD COLUMN probe INTEGER"))
-            if engine == "postgres":  # the server ends every other session: a restart, as the poll sees it
-                with db.write() as s:
-                    assert s.scalar(text("SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
-                                         "AND state LIKE 'idle in transaction%'")) == 0
-                    s.execute(text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                                   "WHERE datname = current_database() AND pid <> pg_backend_pid()"))
-                assert poll_job(db, job_id)["status"] == "failed"  # on a new connection, no error
-                assert len(db.loop_connections) == 1
 
-        asyncio.run(on_the_loop())
-        elsewhere = []  # a thread without a loop (the threadpool's) reads on the pool's connections
-        thread = threading.Thread(target=lambda: elsewhere.append(poll_job(db, job_id)["status"]))
-        thread.start()
-        thread.join()
-        assert elsewhere == ["failed"] and len(db.loop_connections) == 1
-        db.dispose()
-        assert len(db.loop_connections) == 0
-    finally:
-        drop()
+    asyncio.run(on_the_loop())
+    elsewhere = []  # a thread without a loop (the threadpool's) reads on the pool's connections
+    thread = threading.Thread(target=lambda: elsewhere.append(poll_job(db, job_id)["status"]))
+    thread.start()
+    thread.join()
+    assert elsewhere == ["failed"] and len(db.loop_connections) == 1
+    db.dispose()
+    assert len(db.loop_connections) == 0
 
 
 @pytest.mark.parametrize("settings", [{"root_path": "/e4p"}], indirect=True)
