@@ -57,7 +57,7 @@ class JobPollFastPath:
         await send({"type": "http.response.start", "status": 200,
                     "headers": [(b"content-length", str(len(body)).encode()), (b"content-type", b"application/json")]})
         await send({"type": "http.response.body", "body": body})
-        self.recorder.record("GET", f"/api/v1/jobs/{m[1]}", ROUTE, 200, time.perf_counter() - start)
+        self.recorder.record("GET", scope["path"], ROUTE, 200, time.perf_counter() - start)
         return True
 
     def _answer(self, headers, job_id: int) -> bytes | None:

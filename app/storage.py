@@ -120,8 +120,8 @@ class FollowedDigests:
         self._lock = threading.Lock()
 
     @staticmethod
-    def _stat(fd: int) -> tuple:
-        st = os.fstat(fd)
+    def _stat(file: int | Path) -> tuple:
+        st = os.stat(file)  # an open descriptor, or a path
         return st.st_ino, st.st_size, st.st_mtime_ns
 
     def extend(self, upload_id: str, fd: int):
@@ -145,10 +145,11 @@ class FollowedDigests:
     def restore(self, upload_id: str, fd: int) -> None:
         """The part file `fd` is cut back to the size its digest was kept at (a chunk dropped
         whole): its bytes are those the digest took in, so it is noted as it is now."""
+        stat = self._stat(fd)
         with self._lock:
             kept = self._kept.get(upload_id)
-            if kept is not None and kept[0][:2] == self._stat(fd)[:2]:
-                self._kept[upload_id] = (self._stat(fd), kept[1])
+            if kept is not None and kept[0][:2] == stat[:2]:  # the same file at the same size
+                self._kept[upload_id] = (stat, kept[1])
 
     def drop(self, upload_id: str) -> None:
         with self._lock:
@@ -158,13 +159,7 @@ class FollowedDigests:
         """The hex digest of the complete part file at `path`, if kept for it as it is; forgotten."""
         with self._lock:
             kept = self._kept.pop(upload_id, None)
-        if kept is None:
-            return None
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            return kept[1].hexdigest() if self._stat(fd) == kept[0] else None
-        finally:
-            os.close(fd)
+        return kept[1].hexdigest() if kept is not None and self._stat(path) == kept[0] else None
 
 
 @dataclass

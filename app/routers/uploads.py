@@ -360,7 +360,7 @@ async def patch_upload(upload_id: str, request: Request, key: CurrentKey, db: Db
         UPLOAD_BYTES.inc(offset - start)
         if followed is not None and complete_chunk:
             FOLLOWED.keep(upload_id, f.fileno(), followed)
-        else:  # cut off, what reached the file is not known to be what the digest took in
+        else:  # none kept, or cut off: what reached the file is not known to be what the digest took in
             FOLLOWED.drop(upload_id)
     if offset < up.length:
         return Response(status_code=204, headers=_tus_headers(Upload_Offset=offset,
