@@ -26,9 +26,10 @@ import shutil
 import ssl
 import sys
 import tempfile
+import threading
 import time
 import uuid
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any, Callable, Iterator
 from urllib.parse import urljoin, urlsplit
@@ -123,6 +124,34 @@ def _pieces(chunk: bytes, size: int = 1 << 20) -> Iterator[memoryview]:
     view = memoryview(chunk)
     for i in range(0, len(chunk), size):
         yield view[i:i + size]
+
+
+class _HashBeside:
+    """A file's SHA-256 (of its first `size` bytes: those its upload was created with), hashed in a
+    thread of its own while the upload goes on."""
+
+    def __init__(self, path: Path, size: int):
+        self.path, self.size, self.hashed = path, size, 0
+        self._stop = threading.Event()
+        pool = ThreadPoolExecutor(1, thread_name_prefix="e4p-upload-hash")
+        self._digest = pool.submit(sha256_file, path, self._count, length=size, stop=self._stop)
+        pool.shutdown(wait=False)
+
+    def _count(self, n: int) -> None:
+        self.hashed += n
+
+    def result(self, progress: bool | None) -> str:
+        """The digest, waited for under a bar of its own where it is not done yet."""
+        if not self._digest.done():
+            with _progress_bar(self.size, f"hash {self.path.name}", progress) as bar:
+                while not self._digest.done():
+                    bar.update(self.hashed - bar.n)
+                    wait([self._digest], timeout=0.1)
+                bar.update(self.hashed - bar.n)
+        return self._digest.result()
+
+    def stop(self) -> None:
+        self._stop.set()
 
 
 def _file_identity(path: Path) -> str:
@@ -402,34 +431,95 @@ class Client:
         # asked the server where the upload stood
         ident = _file_identity(path) if cache_digest else None
         digest = self._state(DIGESTS).get(ident) if ident else None
-        created = None
+        created = beside = None
         if digest is None:
             # created before the file is hashed: a misspelt project, a key or source refused, a file
             # over the server's limit are told at once, not after the minutes the hash takes
             created = self._tus_create(path, size, project, source, name, task_index, tus)
-            try:
-                digest = self._hash(path, progress)
-            except BaseException:  # interrupted (Ctrl-C) or unreadable: nothing left open on the server
-                self._tus_terminate(created, tus)
-                raise
-            if ident:
-                self._remember(ident, digest, DIGESTS)
-        key = f"{self.base_url}|{project}|{source}|{digest}" + (f"|{task_index}" if task_index is not None else "")
-        url = self._resume_urls().get(key)
-        offset = None
-        if url:
-            try:
-                r = self.request("HEAD", url, headers=tus)
-                offset = int(r.headers["Upload-Offset"])
-            except E4PError as e:
-                if e.status not in (404, 410):
+            if ident is not None and not self._unfinished_of_size(project, source, task_index, size, tus):
+                # nothing this station left unfinished could hold these bytes, so their digest (which
+                # finds such an upload) is not waited for: it is hashed beside the upload, resumed
+                # meanwhile by the file's identity. Hashed first, it held the first byte back 0.66 s
+                # a GiB here, and 4-7 s on a CPU without SHA instructions.
+                beside = _HashBeside(path, size)
+            else:
+                try:
+                    digest = self._hash(path, progress)
+                except BaseException:  # interrupted (Ctrl-C) or unreadable: nothing left open on the server
+                    self._tus_terminate(created, tus)
                     raise
-                url = None  # the server forgot it (terminated, or finished and cleaned): start again
-        if url is not None and created is not None:
-            self._tus_terminate(created, tus)  # an earlier upload of these bytes goes on from its offset
-        elif url is None:
-            url, offset = created or self._tus_create(path, size, project, source, name, task_index, tus), 0
-            self._remember(key, url)
+                if ident:
+                    self._remember(ident, digest, DIGESTS)
+        key = self._resume_key(project, source, digest or f"file {ident}", task_index)
+        try:
+            url, offset = self._resumed(key, tus)
+            if url is not None and created is not None:
+                self._tus_terminate(created, tus)  # an earlier upload of these bytes goes on from its offset
+            elif url is None:
+                url, offset = created or self._tus_create(path, size, project, source, name, task_index, tus), 0
+                self._remember(key, url)
+            ds_id = self._tus_send_all(path, url, offset, size, key, tus, chunk_size, progress)
+            if beside is not None:
+                digest = beside.result(progress)
+        except E4PError:
+            if beside is not None and self._resume_urls().get(key) == url:
+                # left to resume: kept under its digest too, as a hashed file's is, so that the same
+                # bytes under another name find it and the same file resumes without a hash
+                digest = beside.result(progress)
+                self._remember(ident, digest, DIGESTS)
+                self._remember(self._resume_key(project, source, digest, task_index), url)
+                self._remember(key, None)
+            raise
+        finally:
+            if beside is not None:
+                beside.stop()  # Ctrl-C: not the minutes a 20 GiB file's hash may still take
+        self._remember(key, None)
+        if ident and beside is None:
+            self._remember(ident, None, DIGESTS)
+        # from the upload's state, which the upload scope may read: GET /datasets/{id} needs `read`,
+        # which a station's upload-only key lacks (its dataset was stored, and this raised a 403)
+        described = self._upload_state(url).get("dataset")
+        return (described if described is not None else self.dataset(int(ds_id))), digest
+
+    def _resume_key(self, project: str, source: str, digest: str, task_index: int | None) -> str:
+        """What a station's unfinished upload is kept under: where it goes and its bytes' digest
+        (or "file <identity>" while the digest is being hashed)."""
+        return f"{self.base_url}|{project}|{source}|{digest}" + (f"|{task_index}" if task_index is not None else "")
+
+    def _resumed(self, key: str, tus: dict) -> tuple[str | None, int | None]:
+        """The unfinished upload kept under `key` and the server's offset in it, or (None, None)."""
+        url = self._resume_urls().get(key)
+        if not url:
+            return None, None
+        try:
+            return url, self._tus_offset(url, tus)
+        except E4PError as e:
+            if e.status not in (404, 410):
+                raise
+            return None, None  # the server forgot it (terminated, or finished and cleaned): start again
+
+    def _unfinished_of_size(self, project: str, source: str, task_index: int | None, size: int, tus: dict) -> bool:
+        """Whether an upload this station left unfinished, to the same project and source, may hold
+        `size` bytes: ones the server forgot are forgotten here too."""
+        prefix = self._resume_key(project, source, "", None)
+        ends = re.escape(f"|{task_index}") if task_index is not None else ""
+        for key, url in self._resume_urls().items():
+            if not (key.startswith(prefix) and re.fullmatch("[0-9a-f]{64}" + ends, key[len(prefix):])):
+                continue  # elsewhere, or kept by a file's identity (which no other file shares)
+            try:
+                held = self.request("HEAD", url, headers=tus)
+            except E4PError as e:
+                if e.status in (404, 410):
+                    self._remember(key, None)
+                    continue
+                return True  # cannot tell: hashed first, as it may be these bytes
+            if held.headers.get("Upload-Length") == str(size):
+                return True
+        return False
+
+    def _tus_send_all(self, path: Path, url: str, offset: int, size: int, key: str, tus: dict, chunk_size: int,
+                      progress) -> str:
+        """The upload's bytes from `offset` on, until the server names the dataset they became."""
         bar = _progress_bar(size, f"upload {path.name}", progress)
         bar.update(offset)
         try:
@@ -442,15 +532,9 @@ class Client:
                     bar.set_postfix_str("sent again: the server restarted while it validated")
                     ds_id = self._tus_send(path, url, offset, size, key, tus, chunk_size, bar)
             bar.set_postfix_str("validated")
+            return ds_id
         finally:
             bar.close()
-        self._remember(key, None)
-        if ident:
-            self._remember(ident, None, DIGESTS)
-        # from the upload's state, which the upload scope may read: GET /datasets/{id} needs `read`,
-        # which a station's upload-only key lacks (its dataset was stored, and this raised a 403)
-        described = self._upload_state(url).get("dataset")
-        return (described if described is not None else self.dataset(int(ds_id))), digest
 
     def _tus_create(self, path: Path, size: int, project, source, name, task_index, tus: dict) -> str:
         meta = {"project": project, "source": source, "name": name, "filename": path.name,

@@ -388,8 +388,9 @@ def test_a_refused_upload_is_told_before_the_file_is_hashed(live, tmp_path, capf
             assert e.value.status == status
             assert "hash a.parquet" not in capfd.readouterr().err
     assert list((svc.data_dir / "uploads").glob("*.part")) == []
-    c.upload(path, "p", "pt", progress=True)  # and one that goes through hashes it, with its bar
-    assert "hash a.parquet" in capfd.readouterr().err
+    ds = c.upload(path, "p", "pt", progress=True)  # and one that goes through: hashed beside its bar
+    assert "upload a.parquet" in (err := capfd.readouterr().err) and "hash a.parquet" not in err
+    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_an_interrupted_upload_resumes_without_hashing_the_file_again(live, tmp_path, capfd):
@@ -398,14 +399,18 @@ def test_an_interrupted_upload_resumes_without_hashing_the_file_again(live, tmp_
     path = write_parquet(gaussian_frames(400, 300, 2, 1.0, 3), tmp_path / "big.parquet")
     size, chunk = path.stat().st_size, 256 * 1024
     state = tmp_path / "station"
+    want = hashlib.sha256(path.read_bytes()).hexdigest()
     with Client(svc.url, ADMIN, state_dir=state, backoff=0.05, retries=2, transport=DropAfterPatches(3)) as cut:
         with pytest.raises(E4PError, match="resumes from there"):
             cut.upload(path, "p", "pt", chunk_size=chunk, progress=True)
-    assert "hash big.parquet" in capfd.readouterr().err
+    assert "hash big.parquet" not in capfd.readouterr().err  # hashed beside the upload, not before it
+    # the upload left to resume is kept under the file's digest, and the digest under the file
+    assert list(json.loads((state / "digests.json").read_text()).values()) == [want]
+    assert [k.rsplit("|", 1)[1] for k in json.loads((state / "uploads.json").read_text())] == [want]
     with Client(svc.url, ADMIN, state_dir=state, backoff=0.2) as again:
         ds = again.upload(path, "p", "pt", chunk_size=chunk, progress=True)
     assert "hash big.parquet" not in capfd.readouterr().err  # it asked the server where it stood, at once
-    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["size_bytes"] == size
+    assert ds["sha256"] == want and ds["size_bytes"] == size
     assert _received(svc) <= size + chunk  # the rest of the file, not all of it again
     assert json.loads((state / "digests.json").read_text()) == {}  # kept only while it may be resumed
 
@@ -419,10 +424,45 @@ def test_an_interrupted_upload_resumes_without_hashing_the_file_again(live, tmp_
     copy.write_bytes(path2.read_bytes())
     before = _received(svc)
     with Client(svc.url, ADMIN, state_dir=state, backoff=0.2) as again:
-        ds2 = again.upload(copy, "p", "pt", chunk_size=chunk)
+        ds2 = again.upload(copy, "p", "pt", chunk_size=chunk, progress=True)
+    assert "hash big2.parquet" in capfd.readouterr().err  # first: an unfinished upload of its size may be it
     assert ds2["sha256"] == hashlib.sha256(copy.read_bytes()).hexdigest() != ds["sha256"]
     assert _received(svc) - before <= copy.stat().st_size - 2 * chunk  # the 3 chunks sent before: not again
     assert list((svc.data_dir / "uploads").glob("*.part")) == []  # the upload it made to ask first: removed
+
+
+class CtrlCAfterPatches(DropAfterPatches):
+    """A real connection whose station is stopped (Ctrl-C) during its PATCH after the `n`th."""
+
+    def handle_request(self, request):
+        try:
+            return super().handle_request(request)
+        except httpx.ConnectError:
+            raise KeyboardInterrupt from None
+
+
+def test_an_upload_stopped_before_its_digest_was_kept_resumes_by_the_file(live, tmp_path):
+    svc, c = live
+    c.create_project("p", action_horizon=2, auto_diagnose=False)
+    path = write_parquet(gaussian_frames(400, 300, 2, 1.0, 3), tmp_path / "big.parquet")
+    size, chunk = path.stat().st_size, 256 * 1024
+    state = tmp_path / "station"
+    state.mkdir()
+    # an upload of another file this size, left unfinished and forgotten by the server since: it
+    # cannot hold these bytes, so it is forgotten here too and the file is not hashed first for it
+    gone = f"{svc.url}|p|pt|{'0' * 64}"
+    (state / "uploads.json").write_text(json.dumps({gone: f"{svc.url}/api/v1/uploads/{'f' * 32}"}))
+    with Client(svc.url, ADMIN, state_dir=state, transport=CtrlCAfterPatches(3)) as stopped:
+        with pytest.raises(KeyboardInterrupt):
+            stopped.upload(path, "p", "pt", chunk_size=chunk)
+    kept = json.loads((state / "uploads.json").read_text())
+    assert list(kept) == [f"{svc.url}|p|pt|file {e4p.client._file_identity(path)}"]  # stopped before its digest
+    with Client(svc.url, ADMIN, state_dir=state, backoff=0.2) as again:
+        ds = again.upload(path, "p", "pt", chunk_size=chunk)
+    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["size_bytes"] == size
+    assert _received(svc) <= size + chunk  # the rest of the file, not all of it again
+    assert json.loads((state / "uploads.json").read_text()) == {}
+    assert list((svc.data_dir / "uploads").glob("*.part")) == []
 
 
 class CorruptSecondChunk(httpx.HTTPTransport):
@@ -756,7 +796,7 @@ def test_station_cli(live, tmp_path):
                                                                           "E4P_STATE_DIR": str(tmp_path)})
     assert r.returncode == 0, r.stderr
     assert "100%" in r.stderr and "upload pt.parquet" in r.stderr  # the progress bar
-    assert r.stderr.index("hash pt.parquet") < r.stderr.index("upload pt.parquet")  # the digest's first
+    assert "hash pt.parquet" not in r.stderr  # the digest is hashed beside the upload
     assert e4p.client.VALIDATING in r.stderr  # what the last chunk waits for
     assert "pt.parquet" in r.stdout  # the table
     (tmp_path / "bad.bin").write_bytes(b"garbage")
