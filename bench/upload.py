@@ -110,8 +110,8 @@ def file_chunks(path: Path, size: int = 1 << 20):
 
 
 def _tus(url: str, data: Path, name: str, state: Path) -> tuple[int, dict]:
-    """`e4p upload`'s way, resumable: e4p.client's tus upload in this process (the file's SHA-256
-    first, then 32 MiB chunks, each with its SHA-1); 201 and the dataset."""
+    """`e4p upload`'s way, resumable: e4p.client's tus upload in this process (32 MiB chunks, each
+    with its SHA-1, the file's SHA-256 hashed beside them); 201 and the dataset."""
     with Client(url, ADMIN, state_dir=state) as c:
         return 201, c.upload(data, "bench", "pt", name=name, progress=False)
 
@@ -221,7 +221,7 @@ def main() -> None:
               "cp/discard bounds cp/upload for any server on uvicorn here; sha256 s is hashlib alone on the file, a\n"
               "floor the contract's digest puts under any upload; CPU s is the server's and the client's CPU time during\n"
               "the upload: on 2 cores no schedule finishes in under half of it. tus is e4p.client's resumable\n"
-              "upload (what `e4p upload` does): the file's SHA-256, then 32 MiB PATCHes, its ingest the last one's\n"
+              "upload (what `e4p upload` does): 32 MiB PATCHes, the file's SHA-256 hashed beside them, its ingest the last one's\n"
               "validation; its discard is httpx's POST.\n"
               "goal cp/upload ≥ 0.5, peak RSS < 300 MB independent of size (the peak is the server's since it started)")
     finally:
