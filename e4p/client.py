@@ -150,6 +150,9 @@ class _HashBeside:
                 bar.update(self.hashed - bar.n)
         return self._digest.result()
 
+    def hashed_whole(self) -> bool:
+        return self._digest.done() and self._digest.exception() is None
+
     def stop(self) -> None:
         self._stop.set()
 
@@ -451,6 +454,7 @@ class Client:
                 if ident:
                     self._remember(ident, digest, DIGESTS)
         key = self._resume_key(project, source, digest or f"file {ident}", task_index)
+        url = None
         try:
             url, offset = self._resumed(key, tus)
             if url is not None and created is not None:
@@ -461,10 +465,12 @@ class Client:
             ds_id = self._tus_send_all(path, url, offset, size, key, tus, chunk_size, progress)
             if beside is not None:
                 digest = beside.result(progress)
-        except E4PError:
-            if beside is not None and self._resume_urls().get(key) == url:
-                # left to resume: kept under its digest too, as a hashed file's is, so that the same
-                # bytes under another name find it and the same file resumes without a hash
+        except BaseException as e:
+            # left to resume: kept under its digest too, as a hashed file's is, so that the same bytes
+            # under another name find it and the same file resumes without a hash; a Ctrl-C waits for
+            # no hash, so it is kept so only where the digest is already known
+            if (beside is not None and url is not None and self._resume_urls().get(key) == url
+                    and (isinstance(e, E4PError) or beside.hashed_whole())):
                 digest = beside.result(progress)
                 self._remember(ident, digest, DIGESTS)
                 self._remember(self._resume_key(project, source, digest, task_index), url)

@@ -432,34 +432,70 @@ def test_an_interrupted_upload_resumes_without_hashing_the_file_again(live, tmp_
 
 
 class CtrlCAfterPatches(DropAfterPatches):
-    """A real connection whose station is stopped (Ctrl-C) during its PATCH after the `n`th."""
+    """A real connection whose station is stopped (Ctrl-C) during its PATCH after the `n`th, once
+    `before` (if given) has returned."""
+
+    def __init__(self, n: int, before=None):
+        super().__init__(n)
+        self.before = before
 
     def handle_request(self, request):
         try:
             return super().handle_request(request)
         except httpx.ConnectError:
+            if self.before is not None:
+                self.before()
             raise KeyboardInterrupt from None
 
 
-def test_an_upload_stopped_before_its_digest_was_kept_resumes_by_the_file(live, tmp_path):
+class HeldHash:
+    """The client's real SHA-256 of a file, begun only once `go` is set; `done` is set as it ends."""
+
+    def __init__(self):
+        self.go, self.done = threading.Event(), threading.Event()
+        self.real = e4p.client.sha256_file
+
+    def __call__(self, *args, **kwargs):
+        self.go.wait(60)
+        try:
+            return self.real(*args, **kwargs)
+        finally:
+            self.done.set()
+
+    def finish(self) -> None:
+        self.go.set()
+        assert self.done.wait(60)
+
+
+@pytest.mark.parametrize("hashed", [False, True], ids=["before-its-digest", "after-its-digest"])
+def test_an_upload_stopped_while_its_digest_is_hashed_beside_it_resumes(live, tmp_path, monkeypatch, hashed):
     svc, c = live
     c.create_project("p", action_horizon=2, auto_diagnose=False)
     path = write_parquet(gaussian_frames(400, 300, 2, 1.0, 3), tmp_path / "big.parquet")
     size, chunk = path.stat().st_size, 256 * 1024
+    digest, ident = hashlib.sha256(path.read_bytes()).hexdigest(), e4p.client._file_identity(path)
     state = tmp_path / "station"
     state.mkdir()
     # an upload of another file this size, left unfinished and forgotten by the server since: it
     # cannot hold these bytes, so it is forgotten here too and the file is not hashed first for it
     gone = f"{svc.url}|p|pt|{'0' * 64}"
     (state / "uploads.json").write_text(json.dumps({gone: f"{svc.url}/api/v1/uploads/{'f' * 32}"}))
-    with Client(svc.url, ADMIN, state_dir=state, transport=CtrlCAfterPatches(3)) as stopped:
+    held = HeldHash()
+    monkeypatch.setattr(e4p.client, "sha256_file", held)
+    transport = CtrlCAfterPatches(3, before=held.finish if hashed else None)
+    with Client(svc.url, ADMIN, state_dir=state, transport=transport) as stopped:
         with pytest.raises(KeyboardInterrupt):
             stopped.upload(path, "p", "pt", chunk_size=chunk)
     kept = json.loads((state / "uploads.json").read_text())
-    assert list(kept) == [f"{svc.url}|p|pt|file {e4p.client._file_identity(path)}"]  # stopped before its digest
+    digests = json.loads((state / "digests.json").read_text()) if (state / "digests.json").exists() else {}
+    if hashed:  # kept as a hashed file's is: by its digest, which is kept under the file
+        assert list(kept) == [f"{svc.url}|p|pt|{digest}"] and digests == {ident: digest}
+    else:  # the Ctrl-C waited for no hash: kept by the file's identity
+        assert list(kept) == [f"{svc.url}|p|pt|file {ident}"] and digests == {}
+    held.go.set()  # the next upload's hash (the stopped one's ends at its first block)
     with Client(svc.url, ADMIN, state_dir=state, backoff=0.2) as again:
         ds = again.upload(path, "p", "pt", chunk_size=chunk)
-    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["size_bytes"] == size
+    assert ds["sha256"] == digest and ds["size_bytes"] == size
     assert _received(svc) <= size + chunk  # the rest of the file, not all of it again
     assert json.loads((state / "uploads.json").read_text()) == {}
     assert list((svc.data_dir / "uploads").glob("*.part")) == []
