@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
 import sys
 import time
 from contextlib import contextmanager
@@ -15,8 +16,8 @@ sys.path.insert(0, str(ROOT))
 
 from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
-__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "discard_server", "machine_line",
-           "peak_rss_mb", "rss_tree_mb", "ts"]
+__all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "discard_server", "in_turns",
+           "machine_line", "peak_rss_mb", "rss_tree_mb", "trees_against", "ts"]
 
 
 def ts(s: str) -> float:
@@ -96,3 +97,22 @@ def discard_server(work: Path):
         yield url
     finally:
         proc.stop(10)
+
+
+@contextmanager
+def trees_against(ref: str, work: Path):
+    """`ref` checked out in a temporary git worktree under `work` beside this working tree, for an
+    A/B bench: yields {its short hash: its folder, "working tree": ROOT}; the worktree is removed at the end."""
+    tree = work / "ref"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), ref], check=True)
+    try:
+        label = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True,
+                               text=True, check=True).stdout.strip()
+        yield {label: tree, "working tree": ROOT}
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
+
+
+def in_turns(names: list[str], round_: int) -> list[str]:
+    """The order of an A/B bench's round: A B, then B A, so that neither always goes first."""
+    return list(names) if round_ % 2 == 0 else list(names)[::-1]

@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import shutil
-import subprocess
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from common import ROOT, Service, machine_line
+from common import Service, in_turns, machine_line, trees_against
 from poll import poll, queued_job, run_busy_job
 
 
@@ -37,11 +36,15 @@ def main() -> None:
     args = ap.parse_args()
     print(machine_line())
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-poll-ab-"))
-    ref_tree = work / "ref"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(ref_tree), args.ref], check=True)
-    label = subprocess.run(["git", "-C", str(ref_tree), "rev-parse", "--short", "HEAD"], capture_output=True,
-                           text=True, check=True).stdout.strip()
-    trees = {label: ref_tree, "working tree": ROOT}
+    try:
+        with trees_against(args.ref, work) as trees:
+            compare(trees, work, args)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def compare(trees: dict[str, Path], work: Path, args) -> None:
+    label = next(iter(trees))
     services = {name: Service(work / f"var-{i}", root=tree, E4P_PLUGINS="bench.plugins.burn")
                 for i, (name, tree) in enumerate(trees.items())}
     try:
@@ -53,8 +56,7 @@ def main() -> None:
         print(f"{args.pollers} closed-loop pollers, {args.seconds:.0f} s a turn, beside a CPU-heavy job:")
         results: dict[str, list[tuple[float, float]]] = {name: [] for name in services}
         for r in range(args.rounds):
-            order = list(services) if r % 2 == 0 else list(services)[::-1]
-            for name in order:
+            for name in in_turns(list(services), r):
                 svc = services[name]
                 lat, errors = asyncio.run(poll(f"{svc.url}/api/v1/jobs/{jobs[name]}", args.pollers, args.seconds, None))
                 rps, p99 = len(lat) / args.seconds, float(np.percentile(lat, 99) * 1000)
@@ -71,8 +73,6 @@ def main() -> None:
     finally:
         for svc in services.values():
             svc.close()
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(ref_tree)], check=False)
-        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

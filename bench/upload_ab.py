@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import ADMIN, ROOT, Service, machine_line
+from common import ADMIN, Service, in_turns, machine_line, trees_against
 from upload import write_frames
 
 # run by each tree's Python: the upload as a station makes it, timed from the call to the dataset
@@ -58,11 +58,15 @@ def main() -> None:
     args = ap.parse_args()
     print(machine_line())
     work = Path(tempfile.mkdtemp(prefix="e4p-bench-upload-ab-", dir=Path.cwd()))
-    ref_tree = work / "ref"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(ref_tree), args.ref], check=True)
-    label = subprocess.run(["git", "-C", str(ref_tree), "rev-parse", "--short", "HEAD"], capture_output=True,
-                           text=True, check=True).stdout.strip()
-    trees = {label: ref_tree, "working tree": ROOT}
+    try:
+        with trees_against(args.ref, work) as trees:
+            compare(trees, work, args)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def compare(trees: dict[str, Path], work: Path, args) -> None:
+    label = next(iter(trees))
     data = work / "frames.parquet"
     write_frames(data, args.size_mib * 2**20)
     services = {name: Service(work / f"var-{i}", root=tree, E4P_MAX_UPLOAD_BYTES=4 * data.stat().st_size)
@@ -77,7 +81,7 @@ def main() -> None:
         took: dict[str, list[float]] = {name: [] for name in services}
         digests = set()
         for r in range(args.rounds):
-            for name in (list(services) if r % 2 == 0 else list(services)[::-1]):
+            for name in in_turns(list(services), r):
                 got = upload(trees[name], services[name], data, work / f"state-{name}")
                 took[name].append(got["s"])
                 digests.add(got["sha256"])
@@ -91,9 +95,6 @@ def main() -> None:
     finally:
         for svc in services.values():
             svc.close()
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(ref_tree)], check=False)
-        shutil.rmtree(work, ignore_errors=True)
-
 
 if __name__ == "__main__":
     main()
