@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import platform
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from contextlib import contextmanager
 from datetime import datetime
@@ -17,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 from tests.helpers import ADMIN, Proc, Service, free_port  # noqa: E402  (the same real-process harness the tests use)
 
 __all__ = ["ADMIN", "Proc", "Service", "ROOT", "free_port", "cpu_seconds_tree", "discard_server", "in_turns",
-           "machine_line", "peak_rss_mb", "rss_tree_mb", "trees_against", "ts"]
+           "machine_line", "peak_rss_mb", "rss_tree_mb", "servers_of", "trees_against", "ts"]
 
 
 def ts(s: str) -> float:
@@ -100,17 +102,34 @@ def discard_server(work: Path):
 
 
 @contextmanager
-def trees_against(ref: str, work: Path):
-    """`ref` checked out in a temporary git worktree under `work` beside this working tree, for an
-    A/B bench: yields {its short hash: its folder, "working tree": ROOT}; the worktree is removed at the end."""
+def trees_against(ref: str, prefix: str):
+    """`ref` checked out in a temporary git worktree beside this working tree, for an A/B bench:
+    yields ({its short hash: its folder, "working tree": ROOT}, a scratch folder); both are removed
+    at the end."""
+    work = Path(tempfile.mkdtemp(prefix=prefix, dir=Path.cwd()))
     tree = work / "ref"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), ref], check=True)
     try:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), ref], check=True)
         label = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True,
                                text=True, check=True).stdout.strip()
-        yield {label: tree, "working tree": ROOT}
+        yield {label: tree, "working tree": ROOT}, work
     finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False,
+                       capture_output=True)
+        shutil.rmtree(work, ignore_errors=True)
+
+
+@contextmanager
+def servers_of(trees: dict[str, Path], work: Path, **env):
+    """Each tree's server (no worker) on a data folder of its own under `work`: yields {name: Service}."""
+    services = {name: Service(work / f"var-{i}", root=tree, **env) for i, (name, tree) in enumerate(trees.items())}
+    try:
+        for svc in services.values():
+            svc.start_server(workers=0)
+        yield services
+    finally:
+        for svc in services.values():
+            svc.close()
 
 
 def in_turns(names: list[str], round_: int) -> list[str]:

@@ -17,13 +17,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import shutil
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
-from common import Service, in_turns, machine_line, trees_against
+from common import in_turns, machine_line, servers_of, trees_against
 from poll import poll, queued_job, run_busy_job
 
 
@@ -35,44 +32,29 @@ def main() -> None:
     ap.add_argument("--pollers", type=int, default=64)
     args = ap.parse_args()
     print(machine_line())
-    work = Path(tempfile.mkdtemp(prefix="e4p-bench-poll-ab-"))
-    try:
-        with trees_against(args.ref, work) as trees:
-            compare(trees, work, args)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-
-
-def compare(trees: dict[str, Path], work: Path, args) -> None:
-    label = next(iter(trees))
-    services = {name: Service(work / f"var-{i}", root=tree, E4P_PLUGINS="bench.plugins.burn")
-                for i, (name, tree) in enumerate(trees.items())}
-    try:
-        for svc in services.values():
-            svc.start_server(workers=0)
-        # one busy job beside both, run by this tree's worker; the other's job stays queued
-        jobs = {label: queued_job(services[label], 1),
-                "working tree": run_busy_job(services["working tree"], 2 * args.rounds * (args.seconds + 2) + 60)[0]}
-        print(f"{args.pollers} closed-loop pollers, {args.seconds:.0f} s a turn, beside a CPU-heavy job:")
-        results: dict[str, list[tuple[float, float]]] = {name: [] for name in services}
-        for r in range(args.rounds):
-            for name in in_turns(list(services), r):
-                svc = services[name]
-                lat, errors = asyncio.run(poll(f"{svc.url}/api/v1/jobs/{jobs[name]}", args.pollers, args.seconds, None))
-                rps, p99 = len(lat) / args.seconds, float(np.percentile(lat, 99) * 1000)
-                results[name].append((rps, p99))
-                print(f"  round {r + 1} {name:<13} {rps:6.0f} req/s   p99 {p99:6.1f} ms   errors {errors}")
-        runs = {name: np.array(v).T for name, v in results.items()}  # name: (req/s, p99) by round
-        for name, (rps, p99) in runs.items():
-            print(f"{name:<13} median {np.median(rps):6.0f} req/s [{rps.min():.0f}-{rps.max():.0f}]   "
-                  f"p99 median {np.median(p99):6.1f} ms [{p99.min():.1f}-{p99.max():.1f}]")
-        rps_ratio, p99_ratio = runs["working tree"] / runs[label]
-        print(f"working tree / {label}, round by round: throughput {np.median(rps_ratio):.2f} "
-              f"[{rps_ratio.min():.2f}-{rps_ratio.max():.2f}], p99 {np.median(p99_ratio):.2f} "
-              f"[{p99_ratio.min():.2f}-{p99_ratio.max():.2f}] (medians [ranges])")
-    finally:
-        for svc in services.values():
-            svc.close()
+    with trees_against(args.ref, "e4p-bench-poll-ab-") as (trees, work):
+        label = next(iter(trees))
+        with servers_of(trees, work, E4P_PLUGINS="bench.plugins.burn") as services:
+            # one busy job beside both, run by this tree's worker; the other's job stays queued
+            jobs = {label: queued_job(services[label], 1),
+                    "working tree": run_busy_job(services["working tree"], 2 * args.rounds * (args.seconds + 2) + 60)[0]}
+            print(f"{args.pollers} closed-loop pollers, {args.seconds:.0f} s a turn, beside a CPU-heavy job:")
+            results: dict[str, list[tuple[float, float]]] = {name: [] for name in services}
+            for r in range(args.rounds):
+                for name in in_turns(list(services), r):
+                    url = f"{services[name].url}/api/v1/jobs/{jobs[name]}"
+                    lat, errors = asyncio.run(poll(url, args.pollers, args.seconds, None))
+                    rps, p99 = len(lat) / args.seconds, float(np.percentile(lat, 99) * 1000)
+                    results[name].append((rps, p99))
+                    print(f"  round {r + 1} {name:<13} {rps:6.0f} req/s   p99 {p99:6.1f} ms   errors {errors}")
+    runs = {name: np.array(v).T for name, v in results.items()}  # name: (req/s, p99) by round
+    for name, (rps, p99) in runs.items():
+        print(f"{name:<13} median {np.median(rps):6.0f} req/s [{rps.min():.0f}-{rps.max():.0f}]   "
+              f"p99 median {np.median(p99):6.1f} ms [{p99.min():.1f}-{p99.max():.1f}]")
+    rps_ratio, p99_ratio = runs["working tree"] / runs[label]
+    print(f"working tree / {label}, round by round: throughput {np.median(rps_ratio):.2f} "
+          f"[{rps_ratio.min():.2f}-{rps_ratio.max():.2f}], p99 {np.median(p99_ratio):.2f} "
+          f"[{p99_ratio.min():.2f}-{p99_ratio.max():.2f}] (medians [ranges])")
 
 
 if __name__ == "__main__":

@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from common import ADMIN, Service, in_turns, machine_line, trees_against
+from common import ADMIN, Service, in_turns, machine_line, servers_of, trees_against
 from upload import write_frames
 
 # run by each tree's Python: the upload as a station makes it, timed from the call to the dataset
@@ -57,44 +55,31 @@ def main() -> None:
     ap.add_argument("--size-mib", type=int, default=1024)
     args = ap.parse_args()
     print(machine_line())
-    work = Path(tempfile.mkdtemp(prefix="e4p-bench-upload-ab-", dir=Path.cwd()))
-    try:
-        with trees_against(args.ref, work) as trees:
-            compare(trees, work, args)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+    with trees_against(args.ref, "e4p-bench-upload-ab-") as (trees, work):
+        label = next(iter(trees))
+        data = work / "frames.parquet"
+        write_frames(data, args.size_mib * 2**20)
+        with servers_of(trees, work, E4P_MAX_UPLOAD_BYTES=4 * data.stat().st_size) as services:
+            for svc in services.values():
+                with svc.client() as c:
+                    assert c.post("/projects", json={"name": "bench", "action_horizon": 50}).status_code == 201
+            print(f"each tree's client uploads {data.stat().st_size / 2**30:.2f} GiB to its own server, resumably "
+                  "(tus, as e4p upload does), in turns:")
+            took: dict[str, list[float]] = {name: [] for name in services}
+            digests = set()
+            for r in range(args.rounds):
+                for name in in_turns(list(services), r):
+                    got = upload(trees[name], services[name], data, work / f"state-{name}")
+                    took[name].append(got["s"])
+                    digests.add(got["sha256"])
+                    print(f"  round {r + 1} {name:<13} {got['s']:6.2f} s")
+    assert len(digests) == 1, digests  # both stored the file as it is
+    for name, s in took.items():
+        print(f"{name:<13} median {np.median(s):.2f} s [{min(s):.2f}-{max(s):.2f}]")
+    ratio = np.array(took["working tree"]) / np.array(took[label])
+    print(f"working tree / {label}, round by round: time {np.median(ratio):.2f} "
+          f"[{ratio.min():.2f}-{ratio.max():.2f}] (median [range])")
 
-
-def compare(trees: dict[str, Path], work: Path, args) -> None:
-    label = next(iter(trees))
-    data = work / "frames.parquet"
-    write_frames(data, args.size_mib * 2**20)
-    services = {name: Service(work / f"var-{i}", root=tree, E4P_MAX_UPLOAD_BYTES=4 * data.stat().st_size)
-                for i, (name, tree) in enumerate(trees.items())}
-    try:
-        for svc in services.values():
-            svc.start_server(workers=0)
-            with svc.client() as c:
-                assert c.post("/projects", json={"name": "bench", "action_horizon": 50}).status_code == 201
-        print(f"each tree's client uploads {data.stat().st_size / 2**30:.2f} GiB to its own server, resumably "
-              "(tus, as e4p upload does), in turns:")
-        took: dict[str, list[float]] = {name: [] for name in services}
-        digests = set()
-        for r in range(args.rounds):
-            for name in in_turns(list(services), r):
-                got = upload(trees[name], services[name], data, work / f"state-{name}")
-                took[name].append(got["s"])
-                digests.add(got["sha256"])
-                print(f"  round {r + 1} {name:<13} {got['s']:6.2f} s")
-        assert len(digests) == 1, digests  # both stored the file as it is
-        for name, s in took.items():
-            print(f"{name:<13} median {np.median(s):.2f} s [{min(s):.2f}-{max(s):.2f}]")
-        ratio = np.array(took["working tree"]) / np.array(took[label])
-        print(f"working tree / {label}, round by round: time {np.median(ratio):.2f} "
-              f"[{ratio.min():.2f}-{ratio.max():.2f}] (median [range])")
-    finally:
-        for svc in services.values():
-            svc.close()
 
 if __name__ == "__main__":
     main()
