@@ -111,7 +111,7 @@ def file_chunks(path: Path, size: int = 1 << 20):
 
 def _tus(url: str, data: Path, name: str, state: Path) -> tuple[int, dict]:
     """`e4p upload`'s way, resumable: e4p.client's tus upload in this process (32 MiB chunks, each
-    with its SHA-1, the file's SHA-256 hashed beside them); 201 and the dataset."""
+    with its checksum, CRC32C since session 43, the file's SHA-256 hashed beside them); 201 and the dataset."""
     with Client(url, ADMIN, state_dir=state) as c:
         return 201, c.upload(data, "bench", "pt", name=name, progress=False)
 

@@ -45,7 +45,7 @@ from httpx import USE_CLIENT_DEFAULT
 from .data.archive import never_read
 from .data.lerobot import not_a_dataset
 from .data.writers import zip_folder
-from .hashing import sha256_file
+from .hashing import CHUNK_CHECKSUMS, sha256_file
 
 API = "/api/v1"
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -222,6 +222,7 @@ class Client:
         self.retries, self.backoff = retries, backoff
         self.state_dir = Path(state_dir or os.environ.get("E4P_STATE_DIR") or Path.home() / ".cache" / "e4p")
         self._said_no_state = False
+        self._chunk_algorithm: str | None = None  # the chunks' checksum algorithm, once the server is asked
         self.http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {api_key}"},
                                  timeout=timeout, transport=transport)
 
@@ -310,10 +311,9 @@ class Client:
 
         Resumable uploads (tus) survive a dropped connection or a restarted
         server, and pick up where they stopped if called again with the same
-        file; every chunk carries a SHA-1 checksum (tus's own algorithm: a chunk
-        corrupted in transit is sent again, and SHA-1 costs half what SHA-256
-        does on a CPU without SHA instructions, on both ends), and the dataset's
-        SHA-256 is checked against the file's. `task_index` is the task the file's demos
+        file; every chunk carries a checksum (CRC32C where the server takes it,
+        else SHA-1, tus's own algorithm), so a chunk corrupted in transit is sent
+        again, and the dataset's SHA-256 is checked against the file's. `task_index` is the task the file's demos
         show: given to a file without a task_index column (a UMI zarr beside
         LeRobot data; pt and pm ones default to the project's pt task), or
         renumbering a file's tasks from it (its lowest becomes `task_index`).
@@ -571,14 +571,17 @@ class Client:
         last: httpx.Response | None = None
         stuck = 0  # PATCHes in a row that moved the offset nowhere
 
+        algorithm = self._chunk_checksum(tus)
+        checksum = CHUNK_CHECKSUMS[algorithm]
+
         def load(at: int) -> tuple[int, bytes, str]:
             # no further than the length the upload was created with: a file a recorder still
             # appends to sent its new bytes too, and the server refused that chunk (413) for good
             chunk = os.pread(fd, min(chunk_size, size - at), at)
-            return at, chunk, base64.b64encode(hashlib.sha1(chunk).digest()).decode()
+            return at, chunk, f"{algorithm} {base64.b64encode(checksum(chunk).digest()).decode()}"
 
-        # the next chunk is read and hashed while this one is on its way: done in turn, they were
-        # a tenth of a resumable upload's time on loopback (SHA-1 at ~2 GB/s), the server idle meanwhile
+        # the next chunk is read and checksummed while this one is on its way: done in turn, they were
+        # a tenth of a resumable upload's time on loopback (in SHA-1, ~2 GB/s), the server idle meanwhile
         with open(path, "rb") as f, ThreadPoolExecutor(1, thread_name_prefix="e4p-upload-ahead") as ahead:
             fd = f.fileno()
             next_chunk = ahead.submit(load, offset)
@@ -597,7 +600,7 @@ class Client:
                 try:
                     last = self.http.patch(url, content=_pieces(chunk), headers={
                         **tus, "Upload-Offset": str(offset), "Content-Type": "application/offset+octet-stream",
-                        "Content-Length": str(len(chunk)), "Upload-Checksum": f"sha1 {check}"},
+                        "Content-Length": str(len(chunk)), "Upload-Checksum": check},
                         timeout=self._validated_answer(size) if final else USE_CLIENT_DEFAULT)
                 except httpx.TransportError:
                     last = None
@@ -626,6 +629,21 @@ class Client:
                 if stuck:
                     time.sleep(min(self.backoff * 2 ** (stuck - 1), 10.0))
         return last.headers.get("E4P-Dataset-Id") if last is not None else None
+
+    def _chunk_checksum(self, tus: dict) -> str:
+        """What the chunks' Upload-Checksum is: the first of CHUNK_CHECKSUMS the server lists (tus
+        discovery, asked once), else SHA-1, which every tus server takes (e4p's before CRC32C, a proxy
+        that refuses OPTIONS)."""
+        if self._chunk_algorithm is None:
+            try:
+                listed = self.request("OPTIONS", "/uploads", headers=tus).headers.get("Tus-Checksum-Algorithm", "")
+            except E4PError as e:
+                if e.status is None:  # no server: the upload cannot go on either
+                    raise
+                listed = ""
+            taken = {a.strip() for a in listed.split(",")}
+            self._chunk_algorithm = next((a for a in CHUNK_CHECKSUMS if a in taken), "sha1")
+        return self._chunk_algorithm
 
     def _tus_outcome(self, url: str, key: str) -> tuple[str | None, int]:
         """What a complete upload became, asked of the server while it validates the upload (with

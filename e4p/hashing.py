@@ -1,4 +1,5 @@
-"""Content digests: the SHA-256 a dataset or checkpoint is stored and checked under."""
+"""Content digests: the SHA-256 a dataset or checkpoint is stored and checked under, and the
+checksums a resumable upload's chunks carry."""
 
 from __future__ import annotations
 
@@ -6,6 +7,20 @@ import hashlib
 import threading
 from pathlib import Path
 from typing import Callable
+
+try:
+    import google_crc32c
+except ImportError:  # a station that installed e4p without its dependencies: its chunks carry SHA-1
+    google_crc32c = None
+
+# What a tus chunk's Upload-Checksum may be, the cheapest first: it only has to catch a chunk
+# corrupted on its way (the file's SHA-256 checks the whole). SHA-1, the algorithm tus requires,
+# costs a core 0.6 s a GiB on each side, which on two cores was a sixth of a GiB's upload over
+# loopback; CRC32C (SSE4.2) ~0.07 s. Its pure-Python fallback runs at MB/s and is not offered.
+CHUNK_CHECKSUMS: dict[str, Callable] = {
+    **({"crc32c": google_crc32c.Checksum} if google_crc32c and google_crc32c.implementation == "c" else {}),
+    "sha1": hashlib.sha1,
+}
 
 
 class Stopped(Exception):

@@ -29,6 +29,8 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import delete, select
 from starlette.requests import ClientDisconnect
 
+from e4p.hashing import CHUNK_CHECKSUMS
+
 from ..autodiag import on_upload
 from ..deps import CurrentKey, DbDep, SettingsDep, get_project, require
 from ..ingest import DatasetError, dataset_out, ingest
@@ -45,7 +47,8 @@ FOLLOWED = FollowedDigests()
 
 TUS_VERSION = "1.0.0"
 EXTENSIONS = "creation,checksum,termination,expiration"
-CHECKSUMS = {"sha1": hashlib.sha1, "sha256": hashlib.sha256, "md5": hashlib.md5}
+# e4p.client takes the first of these a server lists that it has too: CRC32C where both have it
+CHECKSUMS = {**CHUNK_CHECKSUMS, "sha256": hashlib.sha256, "md5": hashlib.md5}
 
 
 def _tus_headers(**extra) -> dict:

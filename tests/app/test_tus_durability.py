@@ -14,6 +14,7 @@ import pytest
 from tusclient import client as tus
 
 from e4p.data import write_parquet
+from e4p.hashing import CHUNK_CHECKSUMS
 
 from ..helpers import ADMIN, Service, make_frames, tus_metadata, tus_url
 
@@ -201,6 +202,44 @@ def _create(service, length, **meta):
     r = httpx.post(service.url + "/api/v1/uploads", headers=headers)
     assert r.status_code == 201, r.text
     return tus_url(service.url, r.headers["location"])
+
+
+def crc32c_by_the_book(data: bytes) -> int:
+    """CRC-32C (Castagnoli, RFC 3720's), bit by bit: the reflected polynomial 0x82F63B78."""
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0x82F63B78 if crc & 1 else 0)
+    return crc ^ 0xFFFFFFFF
+
+
+def test_a_chunk_is_checked_by_crc32c_where_the_client_sends_it(running, tmp_path):
+    assert "crc32c" in httpx.options(running.url + "/api/v1/uploads").headers["tus-checksum-algorithm"].split(",")
+    crc = CHUNK_CHECKSUMS["crc32c"]
+    assert crc32c_by_the_book(b"123456789") == 0xE3069283  # the catalogue's check value
+    h = crc(b"1234")
+    h.update(memoryview(b"56789"))
+    assert h.digest() == (0xE3069283).to_bytes(4, "big")  # big-endian, as Google Cloud Storage sends it
+
+    body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
+    loc = _create(running, len(body))
+    patch = _h(**{"Content-Type": "application/offset+octet-stream"})
+
+    def checksum(chunk: bytes) -> str:
+        return "crc32c " + base64.b64encode(crc32c_by_the_book(chunk).to_bytes(4, "big")).decode()
+
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "0", "Upload-Checksum": checksum(b"x")})
+    assert r.status_code == 460 and httpx.head(loc, headers=_h()).headers["upload-offset"] == "0"
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "0", "Upload-Checksum": "crc32 AAAAAA=="})
+    assert r.status_code == 400 and "'crc32c'" in r.json()["detail"]  # what it takes, named
+    r = httpx.patch(loc, content=body[:100], headers={**patch, "Upload-Offset": "0", "Upload-Checksum": checksum(body[:100])})
+    assert r.status_code == 204 and r.headers["upload-offset"] == "100"
+    r = httpx.patch(loc, content=body[100:], headers={**patch, "Upload-Offset": "100",
+                                                      "Upload-Checksum": checksum(body[100:])}, timeout=60)
+    assert r.status_code == 204, r.text
+    with running.client() as c:
+        assert c.get(f"/datasets/{r.headers['e4p-dataset-id']}").json()["sha256"] == hashlib.sha256(body).hexdigest()
 
 
 def test_tus_protocol_errors(running, tmp_path):

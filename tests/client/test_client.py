@@ -502,15 +502,24 @@ def test_an_upload_stopped_while_its_digest_is_hashed_beside_it_resumes(live, tm
 
 
 class CorruptSecondChunk(httpx.HTTPTransport):
-    """A real connection that flips one byte of the second tus chunk on the way, once."""
+    """A real connection that flips one byte of the second tus chunk on the way, once. `listed`, where
+    given, is what the server's tus discovery (OPTIONS) is made to answer: the checksum algorithms an
+    older server lists, or None for a proxy that refuses OPTIONS (405)."""
 
-    def __init__(self):
+    def __init__(self, listed: str | None = "as served"):
         super().__init__()
-        self.patches, self.corrupted, self.refused = 0, 0, 0
+        self.listed = listed
+        self.patches, self.corrupted, self.refused, self.checksums = 0, 0, 0, set()
 
     def handle_request(self, request):
+        if request.method == "OPTIONS" and self.listed != "as served":
+            if self.listed is None:
+                return httpx.Response(405, json={"detail": "Method Not Allowed"}, request=request)
+            return httpx.Response(204, headers={"Tus-Resumable": "1.0.0", "Tus-Checksum-Algorithm": self.listed},
+                                  request=request)
         if request.method == "PATCH":
             self.patches += 1
+            self.checksums.add(request.headers["Upload-Checksum"].split()[0])
             if self.patches == 2:
                 body = bytearray(request.read())
                 body[len(body) // 2] ^= 0xFF
@@ -521,14 +530,18 @@ class CorruptSecondChunk(httpx.HTTPTransport):
         return response
 
 
-def test_a_chunk_corrupted_on_the_way_is_caught_by_its_checksum_and_sent_again(live, tmp_path):
+# CRC32C where the server lists it; SHA-1, which every tus server takes, from e4p's servers before it
+# (which listed these) and through a proxy that refuses tus discovery
+@pytest.mark.parametrize("listed, checksum", [("as served", "crc32c"), ("sha1,sha256,md5", "sha1"), (None, "sha1")])
+def test_a_chunk_corrupted_on_the_way_is_caught_by_its_checksum_and_sent_again(live, tmp_path, listed, checksum):
     svc, c = live
     c.create_project("p", action_horizon=2, auto_diagnose=False)
     path = write_parquet(gaussian_frames(40, 300, 2, 1.0, 3), tmp_path / "a.parquet")
-    flaky = Client(svc.url, ADMIN, transport=CorruptSecondChunk(), backoff=0.1, state_dir=tmp_path / "s")
+    flaky = Client(svc.url, ADMIN, transport=CorruptSecondChunk(listed), backoff=0.1, state_dir=tmp_path / "s")
     ds = flaky.upload(path, "p", "pt", chunk_size=64 * 1024)
     sent = flaky.http._transport
     assert (sent.corrupted, sent.refused) == (1, 1)  # the server's 460, and the chunk again
+    assert sent.checksums == {checksum}
     assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and ds["n_episodes"] == 40
 
 
