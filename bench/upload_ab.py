@@ -7,7 +7,9 @@ same Parquet file to its own server in turns (A B, then B A, ...), deleting the 
 each so that every upload is stored anew. The medians over the rounds and the per-round
 ratios are what to quote.
 
-    .venv/bin/python bench/upload_ab.py REF [--rounds 5] [--size-mib 1024]
+    .venv/bin/python bench/upload_ab.py REF [--rounds 5] [--size-mib 1024] [--one-shot]
+
+`--one-shot` has each client upload in one POST (`e4p upload --no-resumable`) instead.
 
 REF is any commit (`HEAD`: the working tree's changes against its last commit); it is
 checked out in a temporary worktree, removed at the end.
@@ -30,18 +32,19 @@ from upload import write_frames
 STATION = """
 import json, sys, time
 from e4p.client import Client
-url, key, path, state = sys.argv[1:]
+url, key, path, state, resumable = sys.argv[1:]
 with Client(url, key, state_dir=state) as c:
     t0 = time.perf_counter()
-    ds = c.upload(path, "bench", "pt", progress=False)
+    ds = c.upload(path, "bench", "pt", progress=False, resumable=resumable == "resumable")
     took = time.perf_counter() - t0
     c.delete_dataset(ds["id"])  # so the next round's upload is new bytes to the server, not a dedup
 print(json.dumps({"s": took, "sha256": ds["sha256"]}))
 """
 
 
-def upload(tree: Path, svc: Service, data: Path, state: Path) -> dict:
-    out = subprocess.run([sys.executable, "-c", STATION, svc.url, ADMIN, str(data), str(state)], cwd=tree,
+def upload(tree: Path, svc: Service, data: Path, state: Path, resumable: bool) -> dict:
+    out = subprocess.run([sys.executable, "-c", STATION, svc.url, ADMIN, str(data), str(state),
+                          "resumable" if resumable else "one-shot"], cwd=tree,
                          env={**svc.env, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"the upload from {tree} failed:\n{out.stderr}")
@@ -53,6 +56,7 @@ def main() -> None:
     ap.add_argument("ref", help="the commit to compare the working tree with")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--size-mib", type=int, default=1024)
+    ap.add_argument("--one-shot", action="store_true", help="upload in one POST, not resumably")
     args = ap.parse_args()
     print(machine_line())
     with trees_against(args.ref, "e4p-bench-upload-ab-") as (trees, work):
@@ -63,13 +67,13 @@ def main() -> None:
             for svc in services.values():
                 with svc.client() as c:
                     assert c.post("/projects", json={"name": "bench", "action_horizon": 50}).status_code == 201
-            print(f"each tree's client uploads {data.stat().st_size / 2**30:.2f} GiB to its own server, resumably "
-                  "(tus, as e4p upload does), in turns:")
+            how = "in one POST (e4p upload --no-resumable)" if args.one_shot else "resumably (tus, as e4p upload does)"
+            print(f"each tree's client uploads {data.stat().st_size / 2**30:.2f} GiB to its own server, {how}, in turns:")
             took: dict[str, list[float]] = {name: [] for name in services}
             digests = set()
             for r in range(args.rounds):
                 for name in in_turns(list(services), r):
-                    got = upload(trees[name], services[name], data, work / f"state-{name}")
+                    got = upload(trees[name], services[name], data, work / f"state-{name}", not args.one_shot)
                     took[name].append(got["s"])
                     digests.add(got["sha256"])
                     print(f"  round {r + 1} {name:<13} {got['s']:6.2f} s")
