@@ -302,10 +302,12 @@ def test_a_diagnosis_that_read_its_data_before_an_upload_records_a_stale_boundar
         assert c.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False}).status_code == 201
         _upload(c, tmp_path, "pt", 0.5, seed=1, n_episodes=20)
         _upload(c, tmp_path, "pm", 1.0, seed=2, n_episodes=20)
-        job = c.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {"steps": 5000}}).json()
+        job = c.post("/projects/p/jobs", json={"kind": "diagnose_pm", "params": {"steps": 5000, "folds": 1}}).json()
         wait_until(lambda: c.get(f"/jobs/{job['id']}").json()["progress"] >= 0.05, 120, "the classifier to train")
         (tmp_path / "late").mkdir()
         late = _upload(c, tmp_path / "late", "pm", 1.0, seed=3, n_episodes=20)
+        running = c.get(f"/jobs/{job['id']}").json()
+        assert running["status"] == "running", running  # or what follows would not be this race
         done = wait_job(c, job["id"], timeout=300)
         assert done["status"] == "succeeded" and done["result"]["dataset_ids"] == {"pt": [1], "pm": [2]}, done
         b = c.get("/projects/p/boundaries").json()["t_pm"]
