@@ -313,10 +313,11 @@ class Client:
         server, and pick up where they stopped if called again with the same
         file; every chunk carries a checksum (CRC32C where the server takes it,
         else SHA-1, tus's own algorithm), so a chunk corrupted in transit is sent
-        again, and the dataset's SHA-256 is checked against the file's. `task_index` is the task the file's demos
-        show: given to a file without a task_index column (a UMI zarr beside
-        LeRobot data; pt and pm ones default to the project's pt task), or
-        renumbering a file's tasks from it (its lowest becomes `task_index`).
+        again, and the dataset's SHA-256 is checked against the file's.
+        `task_index` is the task the file's demos show: given to a file without a
+        task_index column (a UMI zarr beside LeRobot data; pt and pm ones default
+        to the project's pt task), or renumbering a file's tasks from it (its
+        lowest becomes `task_index`).
         """
         path = Path(path)
         if path.is_dir() and (why := not_a_dataset(path)) is not None:

@@ -15,8 +15,9 @@ except ImportError:  # a station that installed e4p without its dependencies: it
 
 # What a tus chunk's Upload-Checksum may be, the cheapest first: it only has to catch a chunk
 # corrupted on its way (the file's SHA-256 checks the whole). SHA-1, the algorithm tus requires,
-# costs a core 0.6 s a GiB on each side, which on two cores was a sixth of a GiB's upload over
-# loopback; CRC32C (SSE4.2) ~0.07 s. Its pure-Python fallback runs at MB/s and is not offered.
+# costs a core 0.6 s a GiB on each side, 1.2 of the ~7 CPU-seconds a resumable GiB took over
+# loopback on two cores; CRC32C (SSE4.2) ~0.07 s, and the GiB went up in 0.91-0.94 of the time
+# (docs/benchmarks.md). Its pure-Python fallback runs at MB/s and is not offered.
 CHUNK_CHECKSUMS: dict[str, Callable] = {
     **({"crc32c": google_crc32c.Checksum} if google_crc32c and google_crc32c.implementation == "c" else {}),
     "sha1": hashlib.sha1,
