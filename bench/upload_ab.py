@@ -1,4 +1,5 @@
-"""`e4p upload`'s resumable upload from this working tree against another commit's, in turns.
+"""`e4p upload` from this working tree against another commit's, in turns: resumably (its
+default), or in one POST with `--one-shot`.
 
 Two runs of `bench/upload.py` minutes apart differ by as much as this VM's speed wanders
 (docs/benchmarks.md). This starts each tree's server on a data folder of its own, then has
@@ -9,7 +10,7 @@ ratios are what to quote.
 
     .venv/bin/python bench/upload_ab.py REF [--rounds 5] [--size-mib 1024] [--one-shot]
 
-`--one-shot` has each client upload in one POST (`e4p upload --no-resumable`) instead.
+`--one-shot` has each client upload as `e4p upload --no-resumable` does.
 
 REF is any commit (`HEAD`: the working tree's changes against its last commit); it is
 checked out in a temporary worktree, removed at the end.
