@@ -65,7 +65,8 @@ def on_dataset_created(session, project: Project, ds: Dataset, live: Live | None
         return
     if "t_pm" in read_by:
         _enqueue(session, project, "diagnose_pm", live)
-    if "t_tm" in read_by or (bounds["t_tm"] is None and pending_diagnosis(session, project, "t_tm") is None):
+    if "t_tm" in read_by or (ds.source == "tm" and bounds["t_tm"] is None
+                             and pending_diagnosis(session, project, "t_tm") is None):
         _enqueue(session, project, "diagnose_tm", live)  # a tm upload: t_tm is what admits it
 
 

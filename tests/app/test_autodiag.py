@@ -95,6 +95,25 @@ def test_a_diagnosis_named_on_some_data_or_another_sigma_does_not_stand_in_for_t
     assert [(j["params"]["sigma"], j["params"]["auto"]) for j in pm_jobs] == [(0.1, True), (0.05, False)]
 
 
+def test_a_pm_upload_queues_no_t_tm_and_a_tm_upload_one_only_while_there_is_none(api, tmp_path):
+    # t_tm is read from a policy trained on pt alone: a pm upload changes nothing it reads, so a
+    # station that cancelled the probe's training did not see it queued again by its pm upload
+    api.post("/projects", json={"name": "p", "action_horizon": 2})
+    _upload(api, tmp_path, "pt", 1)
+    [tm] = api.get("/jobs", params={"project": "p", "kind": "diagnose_tm"}).json()
+    assert api.post(f"/jobs/{tm['id']}/cancel").status_code == 200
+    _upload(api, tmp_path, "pm", 2)
+    assert _queued(api) == ["diagnose_pm"]
+    _upload(api, tmp_path, "tm", 3)  # no t_tm to admit it with: it is diagnosed
+    assert _queued(api) == ["diagnose_pm", "diagnose_tm"]
+    curves = {"t": [0, 0.5, 1], "d_act": [1, 0.5, 0], "d_ctx": [0, 0.4, 1]}
+    assert api.post("/projects/p/curves", json=curves).status_code == 201
+    with get_database(api.app_settings.db_url).write() as s:
+        s.execute(delete(Job).where(Job.kind == "diagnose_tm"))
+    _upload(api, tmp_path, "tm", 4)  # with one: none (the tm data is not what t_tm reads)
+    assert _queued(api) == ["diagnose_pm"]
+
+
 def test_auto_diagnose_off_queues_nothing(api, tmp_path):
     api.post("/projects", json={"name": "p", "action_horizon": 2, "auto_diagnose": False})
     _upload(api, tmp_path, "pt", 1)

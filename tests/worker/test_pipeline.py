@@ -287,9 +287,13 @@ def test_an_auto_diagnosis_of_the_data_its_boundary_was_read_from_ends_at_once(s
         assert again["result"]["curve"] == c.get(f"/jobs/{first['job_id']}").json()["result"]["curve"]
         assert len(c.get("/runs", params={"project": "p"}).json()) == n_runs  # no probe trained
         assert c.get("/projects/p/boundaries").json()["t_tm"]["id"] == first["id"]
-        # other probe training, or by hand: a new probe and a new boundary
-        for job in (diagnose(auto=True, train_steps=300), diagnose()):
-            assert "up to date" not in job["message"] and job["result"]["boundary_id"] != first["id"], job
+        # other probe training, or by hand: a new probe and a new boundary (by hand even with the
+        # params and data of the boundary the one before it read)
+        boundary_ids = []
+        for job in (diagnose(auto=True, train_steps=300), diagnose(train_steps=300)):
+            assert "up to date" not in job["message"], job
+            boundary_ids.append(job["result"]["boundary_id"])
+        assert first["id"] not in boundary_ids and len(set(boundary_ids)) == 2, boundary_ids
         assert len(c.get("/runs", params={"project": "p"}).json()) == n_runs + 2
 
 
