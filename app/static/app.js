@@ -133,10 +133,14 @@ async function refresh() {
   if (!state.project) return;
   const name = state.project;
   const p = encodeURIComponent(name);
-  const [b, win, datasets, jobs, history, runs, auc, rel, health] = await Promise.all([
-    api(`/projects/${p}/boundaries`), api(`/projects/${p}/admission`), api(`/projects/${p}/datasets`),
+  // the boundaries first: a curve is stored with its boundary, so one asked for where there is none is a
+  // 404, which the browser's console shows as an error on every refresh of a project not yet diagnosed
+  const b = await api(`/projects/${p}/boundaries`);
+  const curve = (kind, boundary) => (boundary ? optional(`/projects/${p}/curves?kind=${kind}`) : null);
+  const [win, datasets, jobs, history, runs, auc, rel, health] = await Promise.all([
+    api(`/projects/${p}/admission`), api(`/projects/${p}/datasets`),
     api(`/jobs?project=${p}&limit=50`), api(`/projects/${p}/boundaries/history`), api(`/runs?project=${p}`),
-    optional(`/projects/${p}/curves?kind=auc`), optional(`/projects/${p}/curves?kind=reliance`), api("/healthz")]);
+    curve("auc", b.t_pm), curve("reliance", b.t_tm), api("/healthz")]);
   if (state.project !== name) return; // another project was chosen while these were on their way
   boundaryCard("t_pm", b.t_pm, jobs); boundaryCard("t_tm", b.t_tm, jobs);
   $("windows").innerHTML = Object.entries(win).map(([s, w]) => `${s}: ${w ? `[${fmt(w[0])}, ${fmt(w[1])}]` : "–"}`).join("<br>");

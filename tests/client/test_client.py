@@ -24,7 +24,7 @@ from e4p.policy import FlowPolicy
 
 import e4p.client
 
-from ..helpers import ADMIN, ROOT, gaussian_frames, make_frames, wait_until
+from ..helpers import ADMIN, ROOT, cancel_the_probe, gaussian_frames, make_frames, wait_until
 
 
 @pytest.fixture
@@ -805,9 +805,7 @@ def test_a_new_sigma_marks_t_pm_stale_and_diagnoses_it_again(live, tmp_path):
     svc, c = live
     c.create_project("s", action_horizon=2)
     c.upload(write_parquet(gaussian_frames(10, 30, 2, 1.0, 1), tmp_path / "pt.parquet"), "s", "pt")
-    # t_tm is not what this reads: its auto-diagnosis would keep the one worker from t_pm's (15 s here)
-    [tm] = c.jobs("s", kind="diagnose_tm")
-    c.wait(c.cancel(tm["id"]), timeout=60)
+    cancel_the_probe(c, "s")
     c.upload(write_parquet(gaussian_frames(10, 30, 2, 1.4, 2), tmp_path / "pm.parquet"), "s", "pm")
     first = wait_until(lambda: c.boundaries("s")["t_pm"], 240, "t_pm")
     assert first["sigma"] == 0.05 and not first["stale"]

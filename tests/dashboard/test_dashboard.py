@@ -11,7 +11,7 @@ import pytest
 from e4p.client import Client
 from e4p.data import write_lerobot, write_parquet
 
-from ..helpers import ADMIN, NGINX, ROOT, Nginx, Service, gaussian_frames, wait_until
+from ..helpers import ADMIN, NGINX, ROOT, Nginx, Service, cancel_the_probe, gaussian_frames, wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = ROOT / "tests" / "artifacts"
@@ -52,6 +52,8 @@ def diagnosed(service, tmp_path):
     c.create_project("atx", action_horizon=2)
     for src, scale, seed in (("pt", 0.5, 1), ("pm", 1.0, 2)):
         c.upload(write_parquet(gaussian_frames(40, 30, 2, scale, seed), tmp_path / f"{src}.parquet"), "atx", src)
+        if src == "pt":
+            cancel_the_probe(c, "atx")
     wait_until(lambda: c.boundaries("atx")["t_pm"], 240, "t_pm")
     yield service, c
     c.close()
@@ -236,6 +238,8 @@ def test_a_missing_boundary_and_an_empty_project_say_what_is_on_its_way_or_what_
                                                            "e4p upload new FILE --source pt")
         assert page.text_content("#jobs td.empty") == "no jobs yet"
         assert page.text_content("#history td.empty") == "no boundary computed yet"
+        # and none of it in the console: no curve asked for where there is no boundary (a 404 each refresh)
+        assert page.errors == []
 
 
 def test_runs_datasets_and_a_stale_boundary_read_as_the_cli_gives_them(service, page, tmp_path):
