@@ -212,14 +212,31 @@ async function selectProject(name) {
 
 async function start() {
   showError(null);
+  // until a key that may read is in, the poll does not refresh (a bad key was a 401 every 2 s); it
+  // tries the key again where the server could not be reached, not where it refused the key
+  state.me = null;
+  state.refused = false;
+  state.starting = true;
   try {
-    state.me = await api("/whoami");
-    $("whoami").textContent = `key ${state.me.name}: ${state.me.scopes.join(", ")}`;
+    const me = await api("/whoami");
+    $("whoami").textContent = `key ${me.name}: ${me.scopes.join(", ")}`;
+    if (!me.scopes.some((s) => s === "read" || s === "admin")) {
+      // a station's upload key: every call after this one would be a 403
+      showError(`key ${me.name} may only ${me.scopes.join(", ")}; the dashboard reads, so it needs a key with ` +
+        "the read scope (e4p keys create --name NAME --scopes read)");
+      state.refused = true;
+      return;
+    }
+    state.me = me;
     const projects = await api("/projects");
     $("projects").innerHTML = projects.map((p) => `<button data-name="${esc(p.name)}">${esc(p.name)}</button>`).join("") || "no projects yet";
     const known = projects.some((p) => p.name === state.project);
     if (projects.length) await selectProject(known ? state.project : projects[0].name);
-  } catch (e) { showError(e); }
+  } catch (e) {
+    state.me = null;
+    state.refused = e.status >= 400 && e.status < 500; // answered: not the server away (a 5xx, or none)
+    showError(e);
+  } finally { state.starting = false; }
 }
 
 $("login").addEventListener("submit", (ev) => {
@@ -248,7 +265,9 @@ if (state.key) start();
 // once a poll succeeds again: it stayed up, saying the dashboard was broken long after it was not
 let pollFailed = false;
 setInterval(() => {
-  if (!state.project || document.hidden) return;
+  if (document.hidden) return;
+  if (!state.me) { if (state.key && !state.refused && !state.starting) start(); return; }
+  if (!state.project) return;
   refresh().then(() => { if (pollFailed) { pollFailed = false; showError(null); } },
     (e) => { pollFailed = true; showError(e); });
 }, 2000);

@@ -98,6 +98,14 @@ def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, pa
 def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
     svc, c = diagnosed
     job = c.train("atx", "native", steps=100000)
+    # a station's upload key: the page says what key it needs, and asks nothing it would be refused
+    _login(page, svc.url, c.create_key("station", ["upload"], ["atx"])["key"])
+    page.wait_for_selector("#error >> text=the dashboard reads, so it needs a key with the read scope", timeout=15000)
+    asked = []
+    page.on("request", asked.append)
+    page.wait_for_timeout(2500)  # one poll
+    page.remove_listener("request", asked.append)
+    assert asked == [] and page.errors == [], (asked, page.errors)
     reader = c.create_key("viewer", ["read"], ["atx"])["key"]
     _login(page, svc.url, reader)
     page.wait_for_selector("#jobs >> text=train", timeout=15000)
