@@ -211,7 +211,6 @@ async function selectProject(name) {
 }
 
 async function start() {
-  showError(null);
   // until a key that may read is in, the poll does not refresh (a bad key was a 401 every 2 s); it
   // tries the key again where the server could not be reached, not where it refused the key
   state.me = null;
@@ -219,6 +218,7 @@ async function start() {
   state.starting = true;
   try {
     const me = await api("/whoami");
+    showError(null); // here, not before: a retry's error stays up until the key is in, not flickering
     $("whoami").textContent = `key ${me.name}: ${me.scopes.join(", ")}`;
     if (!me.scopes.some((s) => s === "read" || s === "admin")) {
       // a station's upload key: every call after this one would be a 403

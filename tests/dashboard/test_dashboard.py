@@ -206,14 +206,22 @@ def test_queued_jobs_with_no_worker_a_boundarys_warnings_and_a_datasets_notes_sa
         r = subprocess.run([sys.executable, "-m", "app.cli", "boundaries", "atx"], capture_output=True, text=True,
                            cwd=ROOT, env={**os.environ, "E4P_URL": service.url, "E4P_API_KEY": ADMIN})
         assert r.returncode == 0 and f"warning: t_tm: {warning}" in r.stdout, r.stdout + r.stderr
-        # the browser reports the curves' 404 (not diagnosed yet) as failed loads; nothing else went wrong
-        assert all("404" in e and "/curves?kind=" in e for e in page.errors), page.errors
+        # nothing went wrong, t_pm's curve not asked for either (a 404 the browser reported on each refresh)
+        assert page.errors == []
     # the server restarted under the open page: the error it showed meanwhile goes once it answers
     service.server.stop()
     page.wait_for_selector("#error", state="visible", timeout=15000)
     service.start_server(workers=0)
     page.wait_for_selector("#error", state="hidden", timeout=15000)
     assert page.text_content("#jobs").count("sleep") == 1
+    # a key given while the server is away is given again until it answers
+    service.server.stop()
+    page.click("#login button")
+    page.wait_for_selector("#error", state="visible", timeout=15000)
+    page.evaluate("document.getElementById('jobs').innerHTML = ''")  # what the key's start draws again
+    service.start_server(workers=0)
+    page.wait_for_selector("#jobs >> text=sleep", timeout=15000)
+    assert page.is_hidden("#error")
 
 
 def test_a_missing_boundary_and_an_empty_project_say_what_is_on_its_way_or_what_to_do(service, page, tmp_path):
