@@ -217,14 +217,20 @@ async function start() {
   state.refused = false;
   state.starting = true;
   try {
-    const me = await api("/whoami");
+    let me;
+    try { me = await api("/whoami"); } catch (e) {
+      // refused (401): nothing a key before it could read stays up; the server away (a 5xx, or no
+      // answer): the poll gives the key again
+      if (e.status >= 400 && e.status < 500) { $("whoami").textContent = ""; refused(); }
+      throw e;
+    }
     showError(null); // here, not before: a retry's error stays up until the key is in, not flickering
     $("whoami").textContent = `key ${me.name}: ${me.scopes.join(", ")}`;
     if (!me.scopes.some((s) => s === "read" || s === "admin")) {
       // a station's upload key: every call after this one would be a 403
       showError(`key ${me.name} may only ${me.scopes.join(", ")}; the dashboard reads, so it needs a key with ` +
         "the read scope (e4p keys create --name NAME --scopes read)");
-      state.refused = true;
+      refused();
       return;
     }
     state.me = me;
@@ -232,11 +238,14 @@ async function start() {
     $("projects").innerHTML = projects.map((p) => `<button data-name="${esc(p.name)}">${esc(p.name)}</button>`).join("") || "no projects yet";
     const known = projects.some((p) => p.name === state.project);
     if (projects.length) await selectProject(known ? state.project : projects[0].name);
-  } catch (e) {
-    state.me = null;
-    state.refused = e.status >= 400 && e.status < 500; // answered: not the server away (a 5xx, or none)
-    showError(e);
-  } finally { state.starting = false; }
+  } catch (e) { showError(e); } finally { state.starting = false; } // the poll refreshes from here on
+}
+
+// a key refused (or one that may not read) shows nothing a key before it could read
+function refused() {
+  state.refused = true;
+  $("projects").innerHTML = "";
+  $("project").hidden = true;
 }
 
 $("login").addEventListener("submit", (ev) => {

@@ -65,6 +65,15 @@ def _login(page, url, key):
     page.click("#login button")
 
 
+def _asked_over_a_poll(page) -> list[str]:
+    """The addresses the page asks for over one poll's 2 s (and a half)."""
+    asked = []
+    page.on("request", asked.append)
+    page.wait_for_timeout(2500)
+    page.remove_listener("request", asked.append)
+    return [r.url for r in asked]
+
+
 def test_dashboard_shows_the_boundaries_and_curves_the_api_returns(diagnosed, page):
     svc, c = diagnosed
     _login(page, svc.url, ADMIN)
@@ -101,15 +110,17 @@ def test_cancel_buttons_follow_the_keys_scope(diagnosed, page, browser):
     # a station's upload key: the page says what key it needs, and asks nothing it would be refused
     _login(page, svc.url, c.create_key("station", ["upload"], ["atx"])["key"])
     page.wait_for_selector("#error >> text=the dashboard reads, so it needs a key with the read scope", timeout=15000)
-    asked = []
-    page.on("request", asked.append)
-    page.wait_for_timeout(2500)  # one poll
-    page.remove_listener("request", asked.append)
-    assert asked == [] and page.errors == [], (asked, page.errors)
+    assert _asked_over_a_poll(page) == [] and page.errors == [], page.errors
     reader = c.create_key("viewer", ["read"], ["atx"])["key"]
     _login(page, svc.url, reader)
     page.wait_for_selector("#jobs >> text=train", timeout=15000)
     assert page.locator("button.cancel").count() == 0  # a read-only key sees no cancel button
+    # a key refused next: what the last one read goes from the page, and the page stops asking
+    page.fill("#key", "e4p_not-a-key")
+    page.click("#login button")
+    page.wait_for_selector("#error >> text=401", timeout=15000)
+    assert page.is_hidden("#project") and page.text_content("#projects") == "" == page.text_content("#whoami")
+    assert _asked_over_a_poll(page) == []
     admin_page = browser.new_page()
     _login(admin_page, svc.url, ADMIN)
     admin_page.wait_for_selector(f"button.cancel[data-job='{job['id']}']", timeout=15000)
