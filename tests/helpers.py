@@ -262,9 +262,9 @@ def wait_job(client: httpx.Client, job_id: int, timeout: float = 120, until=("su
 
 
 def cancel_the_probe(client, project: str) -> None:
-    """Cancel the diagnose_tm a project's first pt upload queued (an e4p.client.Client's), for a
-    test that reads only t_pm: the probe policy it trains would keep the one worker from t_pm's
-    diagnosis for ~15 s."""
+    """Cancel, through an `e4p.client.Client`, the diagnose_tm that a project's first pt upload
+    queued, for a test that reads only t_pm: the probe policy it trains would keep the one worker
+    from t_pm's diagnosis for ~15 s."""
     [job] = client.jobs(project, kind="diagnose_tm")
     client.wait(client.cancel(job["id"]), timeout=60)
 
