@@ -216,14 +216,9 @@ async function start() {
   state.me = null;
   state.refused = false;
   state.starting = true;
+  let me = null;
   try {
-    let me;
-    try { me = await api("/whoami"); } catch (e) {
-      // refused (401): nothing a key before it could read stays up; the server away (a 5xx, or no
-      // answer): the poll gives the key again
-      if (e.status >= 400 && e.status < 500) { $("whoami").textContent = ""; refused(); }
-      throw e;
-    }
+    me = await api("/whoami");
     showError(null); // here, not before: a retry's error stays up until the key is in, not flickering
     $("whoami").textContent = `key ${me.name}: ${me.scopes.join(", ")}`;
     if (!me.scopes.some((s) => s === "read" || s === "admin")) {
@@ -238,7 +233,12 @@ async function start() {
     $("projects").innerHTML = projects.map((p) => `<button data-name="${esc(p.name)}">${esc(p.name)}</button>`).join("") || "no projects yet";
     const known = projects.some((p) => p.name === state.project);
     if (projects.length) await selectProject(known ? state.project : projects[0].name);
-  } catch (e) { showError(e); } finally { state.starting = false; } // the poll refreshes from here on
+  } catch (e) {
+    // the key refused (401): nothing a key before it could read stays up; the server away (a 5xx, or
+    // no answer): the poll gives the key again. Once the key is in, the poll refreshes from here on
+    if (!me && e.status >= 400 && e.status < 500) { $("whoami").textContent = ""; refused(); }
+    showError(e);
+  } finally { state.starting = false; }
 }
 
 // a key refused (or one that may not read) shows nothing a key before it could read
