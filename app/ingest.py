@@ -20,6 +20,7 @@ from e4p.data import DatasetError, Keys, Stopped, scan
 from e4p.data.rate import same_rate
 
 from .db import Database
+from .episodes import check_new_episodes, lock_name, record_prints
 from .models import Dataset, Project, Run
 from .settings import Settings
 from .storage import BlobStore, Hashing
@@ -312,9 +313,12 @@ def ingest(db: Database, settings: Settings, project: Project, source: str, name
                     raise ProjectGone(f"project {project.name!r} was deleted while this upload was validated; "
                                       "nothing of it was kept", file=label)
                 check_one_source(s, project, source, sha256, label)  # a concurrent upload as another source
+                db.lock(s, lock_name(project.id))  # a concurrent upload of the same frames in other bytes
+                check_new_episodes(s, project, desc.episode_prints, label)
                 store.place(temp, sha256)
                 s.add(row)
                 s.flush()
+                record_prints(s, row, desc.episode_prints)
                 if on_created is not None:
                     on_created(s, project, row)
         except IntegrityError:

@@ -79,6 +79,20 @@ class Dataset(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 
+class EpisodePrint(Base):
+    """One episode of a dataset by its print (`e4p.data.prints`): what finds its frames when they are
+    uploaded again in other bytes (another packaging, a collection holding an earlier session)."""
+
+    __tablename__ = "episode_prints"
+    # the lookup an upload makes: its prints among the project's
+    __table_args__ = (Index("ix_episode_prints_project_digest", "project_id", "digest"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dataset_id: Mapped[int] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"), index=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"))
+    episode: Mapped[int] = mapped_column(BigInteger)  # its episode_index in the dataset's file
+    digest: Mapped[str] = mapped_column(String(32))
+
+
 class Upload(Base):
     """A tus resumable upload; its bytes live in uploads/<id>.part until finished."""
 

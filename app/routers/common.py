@@ -86,5 +86,9 @@ def expected_sha256(content_digest: str | None) -> str | None:
     raise HTTPException(400, "Content-Digest must be 'sha-256=:<base64 of the 32-byte digest>:'")
 
 
-def dataset_error(e) -> HTTPException:
-    return HTTPException(getattr(e, "status", 422), e.to_dict())  # 422, or the 409 of an OtherSource
+def dataset_error(e, *, tus: bool = False) -> HTTPException:
+    """A refused dataset's answer: 422, or its own status (409 OtherSource, RepeatedEpisodes, …).
+    To a tus PATCH a 409 says the offset was wrong, and a client asks the offset and sends again:
+    the refusal is a 422 there, as it is once the upload has failed."""
+    status = getattr(e, "status", 422)
+    return HTTPException(422 if tus and status == 409 else status, e.to_dict())

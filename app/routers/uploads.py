@@ -389,7 +389,7 @@ async def _finish(up: Upload, proj: Project, part: Path, db, settings, key_id) -
             with db.write() as s:
                 if (row := s.get(Upload, up.id)) is not None:  # gone with its project, if that was deleted
                     row.status, row.error = "failed", e.to_dict()
-            raise dataset_error(e) from None
+            raise dataset_error(e, tus=True) from None
         with db.write() as s:
             if (row := s.get(Upload, up.id)) is not None:
                 row.status, row.dataset_id = "finished", res.dataset.id

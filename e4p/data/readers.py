@@ -33,6 +33,7 @@ from .errors import DatasetError, Stopped
 from .lerobot import lerobot_batches
 from .normalize import RunningStats
 from .parquet import parquet_batches, refuse_lfs_pointer
+from .prints import EpisodePrints, repeats
 from .rate import FrameRate
 from .replay_buffer import is_zarr, zarr_batches
 
@@ -63,9 +64,12 @@ class Description:
     # The first LISTED_TASKS of them, of n_tasks
     tasks: list[dict] = field(default_factory=list)
     n_tasks: int = 0
+    # each episode's print (`prints`), by its episode index: what finds its frames in another file.
+    # Not part of the stored description: a listing of datasets would carry one per episode
+    episode_prints: dict[int, str] = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        return {k: v for k, v in self.__dict__.items() if k != "episode_prints"}
 
 
 # ---------------------------------------------------------------- dispatch
@@ -241,10 +245,12 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         fmt, feats, task, fps = opened.format, opened.features, opened.has_task, opened.fps
         applied = task_index if task_index is not None or task else default_task_index
         numbered = task or applied is not None  # the context's last value is a task
+        prints = EpisodePrints(numbered)
         for b in opened.batches:
             if stop is not None and stop():
                 raise Stopped()
             v.check(b)
+            prints.update(b)
             if numbered and len(b.episode):
                 starts = run_bounds(b.episode)[:-1]  # an episode's task is its first frame's
                 for t, e in zip(b.context[starts, -1].astype(np.int64).tolist(), b.episode[starts].tolist()):
@@ -260,6 +266,12 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
             if collect:
                 kept.append(b)
     v.finish(horizon)
+    episode_prints = prints.digests()
+    for e, earlier in repeats(episode_prints)[:1]:
+        f, r = v.first_row[e]
+        raise DatasetError(f"episode {e} holds the same frames as episode {earlier}: one recording twice would count "
+                           "twice in training, and could sit on both sides of a held-out split; drop one of them",
+                           file=f, column=EPISODE_KEY, row=r)
     notes = []
     if fps is None and timed:
         fps, why = rate.fps()
@@ -286,7 +298,8 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
         episode_length={"min": int(lengths.min()), "max": int(lengths.max()), "mean": float(lengths.mean())},
         has_task_index=numbered, task_index=applied, fps=fps, notes=notes,
         tasks=[{"task_index": t, "task": opened.task_names.get(t), "episodes": len(task_episodes[t])}
-               for t in sorted(task_episodes)[:LISTED_TASKS]], n_tasks=len(task_episodes))
+               for t in sorted(task_episodes)[:LISTED_TASKS]], n_tasks=len(task_episodes),
+        episode_prints=episode_prints)
     frames = None
     if collect:
         frames = Frames(np.concatenate([b.actions for b in kept]), np.concatenate([b.context for b in kept]),

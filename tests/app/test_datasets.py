@@ -23,7 +23,7 @@ from app.idempotency import KEEP_HOURS
 from app.main import create_app
 from app.models import IdempotencyRecord, utcnow
 from e4p.client import Client, E4PError
-from e4p.data import write_lerobot, write_parquet, write_zarr, zip_folder
+from e4p.data import Frames, write_lerobot, write_parquet, write_zarr, zip_folder
 
 from ..helpers import ADMIN, Service, make_frames, pg_database_or_skip, tus_metadata, tus_url, wait_until
 
@@ -440,7 +440,7 @@ def test_a_umi_zarr_joins_lerobot_data_with_the_pt_task_or_the_one_given(api, tm
     assert r.status_code == 201 and [t["task_index"] for t in r.json()["tasks"]] == [9, 10], r.text
     assert (r.json()["stats"]["context_stats"]["min"][-1], r.json()["stats"]["context_stats"]["max"][-1]) == (9, 10)
     # tus metadata carries it too; a bad one is refused before any byte is sent
-    status, state = _tus_upload(api, write_zarr(make_frames(seed=5), tmp_path / "t.zarr.zip").read_bytes(),
+    status, state = _tus_upload(api, write_zarr(make_frames(seed=8), tmp_path / "t.zarr.zip").read_bytes(),
                                 project="p", source="tm", filename="t.zarr.zip", task_index=7)
     assert status == 204 and state["status"] == "finished" and state["task_index"] == 7
     assert api.get(f"/datasets/{state['dataset_id']}").json()["task_index"] == 7
@@ -484,12 +484,15 @@ def test_a_pt_dataset_of_several_lerobot_tasks_keeps_a_tm_dataset_off_each_of_th
     r = api.post("/projects/p/datasets", params={"source": "tm", "name": "others", "task_index": 3}, content=others)
     assert r.status_code == 201 and [t["task_index"] for t in r.json()["tasks"]] == [3, 4], r.text
     # a pm file of both pt tasks is pt's task; one of another task is not, and one of several cannot be renumbered
+    # (other recordings each: the same frames again would be refused as such, whatever their tasks)
+    frames = make_frames(lengths=[30, 30], d=4, k=4, seed=5)
     both = write_parquet(frames, tmp_path / "both.parquet", task_index=np.where(frames.episode < 1, 0, 1))
     assert api.post("/projects/p/datasets", params={"source": "pm"}, content=both.read_bytes()).status_code == 201
     other = write_parquet(frames, tmp_path / "other.parquet", task_index=np.where(frames.episode < 1, 0, 5))
     r = api.post("/projects/p/datasets", params={"source": "pm"}, content=other.read_bytes())
     assert r.status_code == 422 and "shows task_index [0, 5] but the project's pt data shows [0, 1]" in r.text, r.text
     assert "Renumber its task_index column to pt's tasks" in r.text  # no renumbering from one number fits
+    frames = make_frames(lengths=[30, 30], d=4, k=4, seed=6)
     moved = write_parquet(frames, tmp_path / "moved.parquet", task_index=np.where(frames.episode < 1, 5, 6))
     r = api.post("/projects/p/datasets", params={"source": "pm"}, content=moved.read_bytes())
     assert r.status_code == 422 and "Upload it with task_index=0" in r.text and "its tasks from there" in r.text
@@ -626,3 +629,78 @@ def test_a_duplicates_validating_read_stops_once_its_digest_shows_it(api, projec
     assert asked == [1]  # stopped at the first of its four batches
     blob = settings.blobs_dir / "sha256" / first["sha256"][:2] / first["sha256"]
     assert not temp.exists() and stored(api)[:2] == (1, [blob])
+
+
+def _episodes(frames: Frames, keep) -> Frames:
+    rows = np.isin(frames.episode, keep)
+    return Frames(frames.actions[rows], frames.context[rows], frames.episode[rows], frames.frame_index[rows])
+
+
+def test_recordings_already_stored_in_other_bytes_are_refused_naming_the_dataset_that_holds_them(api, project,
+                                                                                                 tmp_path):
+    """A session's folder, then the week's collection holding it, or a stored LeRobot folder's Parquet
+    export: new bytes, stored frames. Each is a 409 naming the dataset and episodes, and keeps nothing."""
+    week = make_frames(n_episodes=6, length=20, seed=21)
+
+    def exported(frames, name):  # a LeRobot Parquet export, with its task_index column
+        return write_parquet(frames, tmp_path / name, task_index=np.zeros(len(frames.episode), int)).read_bytes()
+
+    day1 = exported(_episodes(week, [0, 1, 2, 3]), "day1.parquet")
+    first = upload(api, day1, name="day1")
+    assert first.status_code == 201, first.text
+    assert stored(api)[0] == 1 and len(stored(api)[1]) == 1
+    as_lerobot = zip_folder(write_lerobot(_episodes(week, [0, 1, 2, 3]), tmp_path / "day1-lerobot"),
+                            tmp_path / "day1-lerobot.zip").read_bytes()
+    r = upload(api, as_lerobot, name="day1 again")
+    assert r.status_code == 409, r.text
+    msg = r.json()["detail"]["msg"]
+    assert msg.startswith("4 of this file's 4 episodes are recordings the project already holds"), msg
+    assert "pt dataset 1 ('day1': this file's 0–3 are its 0–3)" in msg, msg
+    assert "to replace what it holds with this file, delete dataset 1 first" in msg, msg
+    assert r.json()["detail"]["column"] == "episode_index"
+    whole = write_lerobot(week, tmp_path / "week", version="v2.1")
+    r = upload(api, zip_folder(whole, tmp_path / "week.zip").read_bytes(), name="week")
+    assert r.status_code == 409 and "4 of this file's 6 episodes" in r.json()["detail"]["msg"], r.text
+    assert "upload the other 2 (this file's 4–5) alone, or delete dataset 1 first" in r.json()["detail"]["msg"]
+    # whatever the source or task it is sent as, and over tus as well
+    r = api.post("/projects/p/datasets", params={"source": "pm", "task_index": 0}, content=as_lerobot)
+    assert r.status_code == 409 and "in pt dataset 1 ('day1'" in r.json()["detail"]["msg"], r.text
+    status, state = _tus_upload(api, as_lerobot, project="p", source="tm", filename="d.zip", task_index=4)
+    # (a 422 there: to a tus client a 409 says its offset was wrong, to be asked and sent again)
+    assert status == 422 and state["status"] == "failed" and "pt dataset 1" in state["error"]["msg"], state
+    assert stored(api) == (1, stored(api)[1], [])  # nothing of any of them kept
+    assert len(stored(api)[1]) == 1
+    # the rest of the week goes up alone; and once day1 is deleted, its frames are new again
+    assert upload(api, exported(_episodes(week, [4, 5]), "rest.parquet"), name="rest").status_code == 201
+    assert api.delete("/datasets/1").status_code == 204
+    r = upload(api, as_lerobot, name="day1 as LeRobot")
+    assert r.status_code == 201 and r.json()["n_episodes"] == 4, r.text
+
+
+@pytest.mark.parametrize("database", ["sqlite", "postgres"])
+def test_the_same_recordings_in_two_files_at_once_are_kept_once(tmp_path, database):
+    """Two stations sending one session in different packagings at the same moment: on PostgreSQL
+    the two uploads hold different blob locks, so the project's episode lock is what keeps the
+    second from checking its prints before the first has recorded them."""
+    env = {}
+    if database == "postgres":
+        env["E4P_DATABASE_URL"], drop = pg_database_or_skip()
+    svc = Service(tmp_path / "var", **env)
+    try:
+        svc.start_server(workers=0)
+        with svc.client() as c:
+            assert c.post("/projects", json={"name": "p", "action_horizon": 5, "auto_diagnose": False}).status_code == 201
+            for i in range(15):
+                frames = make_frames(n_episodes=20, length=100, seed=100 + i)
+                bodies = [write_parquet(frames, tmp_path / f"{i}-{g}.parquet", row_group_size=g).read_bytes()
+                          for g in (500, 65536)]
+                with svc.client() as c1, svc.client() as c2, ThreadPoolExecutor(2) as pool:
+                    sent = [pool.submit(cl.post, "/projects/p/datasets", params={"source": "pt", "name": f"{i}"},
+                                        content=body) for cl, body in zip((c1, c2), bodies)]
+                    statuses = sorted(f.result().status_code for f in sent)
+                assert statuses == [201, 409], [f.result().text for f in sent]
+            assert len(c.get("/projects/p/datasets").json()) == 15
+    finally:
+        svc.close()
+        if database == "postgres":
+            drop()

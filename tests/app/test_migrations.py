@@ -15,6 +15,8 @@ from app.settings import Settings
 
 from ..helpers import ROOT, pg_database_or_skip
 
+HEAD = max(p.name.split("_")[0] for p in (ROOT / "migrations" / "versions").glob("0*.py"))
+
 
 @pytest.mark.parametrize("database", ["sqlite", "postgres"])
 def test_the_migrated_schema_is_the_models_schema(tmp_path, database):
@@ -90,7 +92,7 @@ def test_processes_started_together_upgrade_one_at_a_time(tmp_path, database):
         assert [p.returncode for p in procs] == [0] * 4, [err[-500:] for _, err in outs]
         engine = create_engine(settings.db_url)
         with engine.connect() as conn:
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).all() == [("0005",)]
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).all() == [(HEAD,)]
             assert not [t for t in inspect(conn).get_table_names() if t.startswith("_alembic_tmp")]
         engine.dispose()
     finally:

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from e4p.client import Client, E4PError, pack_folder
-from e4p.data import write_lerobot, write_parquet, write_zarr
+from e4p.data import Frames, write_lerobot, write_parquet, write_zarr
 from e4p.policy import FlowPolicy
 
 import e4p.client
@@ -1007,6 +1007,13 @@ def test_e4p_upload_sends_several_paths_in_turn_and_again_makes_no_copies(live, 
     r = _cli(svc, "upload", "multi", str(day1), str(day2), "--source", "pt", "--name", "d")
     assert r.returncode == 2 and "one name for 2 datasets" in r.stderr, r.stderr
     assert len(c.datasets("multi")) == 2
+    # the week's collection, holding both days and one more: the days are named, and nothing goes up
+    week = write_parquet(Frames.concat([gaussian_frames(4, 30, 2, 1.0, s) for s in (1, 2, 4)]), tmp_path / "week.parquet")
+    r = _cli(svc, "upload", "multi", str(week), "--source", "pt")
+    assert r.returncode == 1 and "8 of this file's 12 episodes are recordings the project already holds" in r.stderr
+    assert (f"4 in pt dataset {first['id']} ('day1.parquet': this file's 0–3 are its 0–3); 4 in pt dataset "
+            f"{again[1]['id']} ('day2.parquet': this file's 4–7 are its 0–3)") in r.stderr, r.stderr
+    assert "upload the other 4 (this file's 8–11) alone" in r.stderr and len(c.datasets("multi")) == 2
 
 
 def test_a_folder_with_no_room_to_pack_it_says_where_to_make_room(live, tmp_path):

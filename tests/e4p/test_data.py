@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from e4p.data import (Chunks, DatasetError, Keys, Normalizer, RunningStats, Stopped, make_chunks, read_chunks,
+from e4p.data import (Chunks, DatasetError, Frames, Keys, Normalizer, RunningStats, Stopped, make_chunks, read_chunks,
                       scan, write_lerobot, write_parquet, write_zarr, zip_folder)
 from e4p.data.normalize import column_mean_m2, column_min_max
 
@@ -862,3 +862,51 @@ def test_a_dataset_of_more_tasks_than_a_description_lists_says_how_many(tmp_path
     desc = scan(tmp_path / "many.parquet", horizon=2)[0]
     assert desc.n_tasks == n and len(desc.tasks) == LISTED_TASKS
     assert desc.tasks[-1] == {"task_index": LISTED_TASKS - 1, "task": None, "episodes": 1}
+
+
+def test_episode_prints_are_the_frames_whatever_file_format_batches_or_task_hold_them(tmp_path, monkeypatch):
+    from e4p.data import replay_buffer
+
+    frames = make_frames(lengths=[20, 30, 25, 40], seed=11)
+    keys = Keys("action", ("observation.state",))
+
+    def prints(path, **kw):
+        return scan(path, keys, horizon=5, workdir=tmp_path, **kw)[0].episode_prints
+
+    base = prints(write_parquet(frames, tmp_path / "a.parquet"))
+    assert sorted(base) == [0, 1, 2, 3] and len(set(base.values())) == 4
+    assert all(len(d) == 32 for d in base.values())
+    assert "episode_prints" not in scan(tmp_path / "a.parquet", keys, horizon=5)[0].to_dict()  # stored apart
+    # the same frames in every format, cut into other batches, with a task column or another task
+    assert prints(write_parquet(frames, tmp_path / "groups.parquet", row_group_size=7)) == base
+    assert prints(zip_folder(write_lerobot(frames, tmp_path / "v3"), tmp_path / "v3.zip")) == base
+    assert prints(write_lerobot(frames, tmp_path / "v21", version="v2.1", task_id=3)) == base
+    assert prints(write_lerobot(frames, tmp_path / "v21b", version="v2.1"), task_index=6) == base
+    monkeypatch.setattr(replay_buffer, "BATCH_ROWS", 7)  # batches that cut episodes anywhere
+    assert prints(write_zarr(frames, tmp_path / "umi.zarr.zip")) == base
+    wide = pa.table({"action": pa.array(frames.actions.astype(np.float64).tolist()),  # float64 lists, as pandas
+                     "observation.state": pa.array(frames.context.astype(np.float64).tolist()),
+                     "episode_index": frames.episode, "frame_index": frames.frame_index})
+    pq.write_table(wide, tmp_path / "pandas.parquet")
+    assert prints(tmp_path / "pandas.parquet") == base
+    # one value one float32 step off, anywhere inside an episode, makes that episode another recording
+    actions, context = frames.actions.copy(), frames.context.copy()
+    actions[20 + 17, 1] = np.nextafter(actions[20 + 17, 1], np.float32(np.inf))  # episode 1, frame 17 of 30
+    context[50 + 11, 0] = np.nextafter(context[50 + 11, 0], np.float32(-np.inf))  # episode 2, frame 11 of 25
+    other = prints(write_parquet(replace(frames, actions=actions, context=context), tmp_path / "b.parquet"))
+    assert [e for e in base if other[e] != base[e]] == [1, 2]
+    # and so does a frame less
+    cut = np.flatnonzero(frames.episode == 3)[-1]
+    keep = np.arange(len(frames.episode)) != cut
+    shorter = Frames(frames.actions[keep], frames.context[keep], frames.episode[keep], frames.frame_index[keep])
+    assert prints(write_parquet(shorter, tmp_path / "c.parquet"))[3] != base[3]
+
+
+def test_an_episode_recorded_twice_in_one_file_is_refused(tmp_path):
+    frames = make_frames(lengths=[20, 30, 20], seed=12)
+    actions, context = frames.actions.copy(), frames.context.copy()
+    actions[50:70], context[50:70] = actions[0:20], context[0:20]  # episode 2 is episode 0 again
+    path = write_parquet(replace(frames, actions=actions, context=context), tmp_path / "twice.parquet")
+    with pytest.raises(DatasetError, match="episode 2 holds the same frames as episode 0") as e:
+        scan(path, Keys("action", ("observation.state",)), horizon=5)
+    assert (e.value.column, e.value.row) == ("episode_index", 50) and "drop one of them" in str(e.value)

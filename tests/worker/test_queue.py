@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -40,12 +41,25 @@ def test_upload_then_describe_end_to_end(service, tmp_path):
         _project(c)
         body = write_parquet(make_frames(), tmp_path / "a.parquet").read_bytes()
         ds = c.post("/projects/p/datasets", params={"source": "pt", "name": "a"}, content=body).json()
+        # as a database from before episode prints (migration 0006): the dataset has none
+        db = sqlite3.connect(service.data_dir / "e4p.sqlite3")
+        with db:
+            assert db.execute("DELETE FROM episode_prints WHERE dataset_id = ?", (ds["id"],)).rowcount == 4
         r = c.post("/projects/p/jobs", json={"kind": "describe", "params": {"dataset_id": ds["id"]}})
         assert r.status_code == 202 and r.json()["status"] == "queued"
         job = wait_job(c, r.json()["id"])
         assert job["status"] == "succeeded" and job["attempts"] == 1 and job["progress"] == 1.0
         assert job["result"]["description"]["n_frames"] == 120
+        assert "episode_prints" not in job["result"]["description"]
         assert job["message"] == "4 episodes, 120 frames"
+        # describe gave it its prints back: the same frames in other bytes are found in it again
+        assert db.execute("SELECT episode FROM episode_prints WHERE dataset_id = ? ORDER BY episode",
+                          (ds["id"],)).fetchall() == [(0,), (1,), (2,), (3,)]
+        db.close()
+        again = write_parquet(make_frames(), tmp_path / "b.parquet", row_group_size=50).read_bytes()
+        assert again != body
+        r = c.post("/projects/p/datasets", params={"source": "pt", "name": "b"}, content=again)
+        assert r.status_code == 409 and "in pt dataset 1 ('a': this file's 0–3 are its 0–3)" in r.text, r.text
         # the worker's log line of it: the outcome and how long it ran
         ended = wait_until(lambda: [e for e in service.server.events("job") if e["job_id"] == job["id"]], 10,
                            "the job's log line")

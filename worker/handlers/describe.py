@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from app.episodes import record_prints
 from app.models import Dataset
 from e4p.data import scan
 
@@ -20,5 +21,6 @@ def run(ctx) -> dict:
         row = s.get(Dataset, ds.id)
         if row is not None:
             row.n_episodes, row.n_frames, row.features, row.stats = desc.n_episodes, desc.n_frames, desc.features, d
+            record_prints(s, row, desc.episode_prints)  # a dataset stored before the prints were gets its own
     ctx.progress(1.0, f"{desc.n_episodes} episodes, {desc.n_frames} frames")
     return {"dataset_id": ds.id, "description": d}
