@@ -42,32 +42,40 @@ def _ranges(numbers: list[int]) -> str:
     return shown + (f" and {len(runs) - LISTED_RANGES} more ranges" if len(runs) > LISTED_RANGES else "")
 
 
-def check_new_episodes(s, project: Project, prints: dict[int, str], label: str) -> None:
-    """Raise RepeatedEpisodes where a dataset of `project` holds any of these episodes (`prints`:
-    episode index → print). `s` is the write session, holding `lock_name`'s lock."""
+def held_elsewhere(s, project_id: int, prints: dict[int, str],
+                   but: int | None = None) -> dict[int, list[tuple[int, int]]]:
+    """The project's datasets (other than `but`) that hold any of these episodes (`prints`: episode
+    index → print): dataset id → [(episode here, its episode there)]."""
     digests = sorted(set(prints.values()))
     found: dict[str, tuple[int, int]] = {}  # print → (dataset id, its episode)
     for i in range(0, len(digests), PER_QUERY):
-        rows = s.execute(select(EpisodePrint.digest, EpisodePrint.dataset_id, EpisodePrint.episode)
-                         .where(EpisodePrint.project_id == project.id,
-                                EpisodePrint.digest.in_(digests[i:i + PER_QUERY]))
-                         .order_by(EpisodePrint.id)).all()
-        for digest, dataset_id, episode in rows:
+        q = (select(EpisodePrint.digest, EpisodePrint.dataset_id, EpisodePrint.episode)
+             .where(EpisodePrint.project_id == project_id, EpisodePrint.digest.in_(digests[i:i + PER_QUERY]))
+             .order_by(EpisodePrint.id))
+        for digest, dataset_id, episode in s.execute(q if but is None else q.where(EpisodePrint.dataset_id != but)):
             found.setdefault(digest, (dataset_id, episode))
-    if not found:
-        return
-    held: dict[int, list[tuple[int, int]]] = {}  # dataset id → (this file's episode, its episode)
+    held: dict[int, list[tuple[int, int]]] = {}
     for mine, digest in prints.items():
         if digest in found:
             dataset_id, theirs = found[digest]
             held.setdefault(dataset_id, []).append((mine, theirs))
+    return held
+
+
+def check_new_episodes(s, project: Project, prints: dict[int, str], label: str) -> None:
+    """Raise RepeatedEpisodes where a dataset of `project` holds any of these episodes (`prints`:
+    episode index → print). `s` is the write session, holding `lock_name`'s lock."""
+    held = held_elsewhere(s, project.id, prints)
+    if not held:
+        return
     datasets = {d.id: d for d in s.scalars(select(Dataset).where(Dataset.id.in_(held)))}
     n = sum(len(pairs) for pairs in held.values())
     where = "; ".join(f"{len(pairs)} in {datasets[i].source} dataset {i} ({datasets[i].name!r}: this file's "
                       f"{_ranges([m for m, _ in pairs])} are its {_ranges([t for _, t in pairs])})"
                       for i, pairs in sorted(held.items()))
     ids = ", ".join(str(i) for i in sorted(held))
-    others = [e for e, digest in prints.items() if digest not in found]
+    shown = {m for pairs in held.values() for m, _ in pairs}
+    others = [e for e in prints if e not in shown]
     what = (f"upload the other {len(others)} (this file's {_ranges(others)}) alone, or" if others
             else "to replace what it holds with this file,")
     raise RepeatedEpisodes(
@@ -85,4 +93,4 @@ def record_prints(s, dataset: Dataset, prints: dict[int, str]) -> None:
                                                     "episode": e, "digest": d} for e, d in prints.items()])
 
 
-__all__ = ["RepeatedEpisodes", "check_new_episodes", "lock_name", "record_prints"]
+__all__ = ["RepeatedEpisodes", "check_new_episodes", "held_elsewhere", "lock_name", "record_prints"]

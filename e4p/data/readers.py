@@ -267,7 +267,8 @@ def scan(path: str | Path, keys: Keys = Keys(), *, horizon: int = 1, collect: bo
                 kept.append(b)
     v.finish(horizon)
     episode_prints = prints.digests()
-    for e, earlier in repeats(episode_prints)[:1]:
+    if twice := repeats(episode_prints):
+        e, earlier = twice[0]
         f, r = v.first_row[e]
         raise DatasetError(f"episode {e} holds the same frames as episode {earlier}: one recording twice would count "
                            "twice in training, and could sit on both sides of a held-out split; drop one of them",

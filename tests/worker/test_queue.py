@@ -55,11 +55,21 @@ def test_upload_then_describe_end_to_end(service, tmp_path):
         # describe gave it its prints back: the same frames in other bytes are found in it again
         assert db.execute("SELECT episode FROM episode_prints WHERE dataset_id = ? ORDER BY episode",
                           (ds["id"],)).fetchall() == [(0,), (1,), (2,), (3,)]
-        db.close()
+        assert job["result"]["also_held_by"] == []
         again = write_parquet(make_frames(), tmp_path / "b.parquet", row_group_size=50).read_bytes()
         assert again != body
         r = c.post("/projects/p/datasets", params={"source": "pt", "name": "b"}, content=again)
         assert r.status_code == 409 and "in pt dataset 1 ('a': this file's 0–3 are its 0–3)" in r.text, r.text
+        # two datasets stored before the prints, holding the same recordings: describing one names the other
+        with db:
+            db.execute("DELETE FROM episode_prints")
+        b = c.post("/projects/p/datasets", params={"source": "pt", "name": "b"}, content=again).json()
+        job = wait_job(c, c.post("/projects/p/jobs", json={"kind": "describe",
+                                                           "params": {"dataset_id": ds["id"]}}).json()["id"])
+        assert job["result"]["also_held_by"] == [{"dataset_id": b["id"], "episodes": 4}], job
+        assert job["message"] == (f"4 episodes, 120 frames; 4 of them also in dataset {b['id']} (stored before "
+                                  "uploads were checked for them: delete one of the two copies)"), job
+        db.close()
         # the worker's log line of it: the outcome and how long it ran
         ended = wait_until(lambda: [e for e in service.server.events("job") if e["job_id"] == job["id"]], 10,
                            "the job's log line")
