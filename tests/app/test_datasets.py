@@ -330,37 +330,41 @@ def test_a_chunked_body_that_passes_the_limit_midway_leaves_nothing(api, project
     assert stored(api) == (0, [], [])
 
 
-@pytest.mark.parametrize("database", ["sqlite", "postgres"])
-def test_deleting_a_dataset_while_its_bytes_upload_elsewhere_never_loses_the_blob(tmp_path, database):
-    # Real server, real concurrency. Without the blob lock the delete's "no dataset holds these
-    # bytes" count could fall between the upload finding the blob present and recording its row:
-    # 2 of 60 rounds here then left a dataset whose blob was gone.
+@pytest.fixture(params=["sqlite", "postgres"])
+def served(request, tmp_path):
+    """A real server (no worker) on SQLite, and on the machine's PostgreSQL where it is reachable."""
     env = {}
-    if database == "postgres":
+    if request.param == "postgres":
         env["E4P_DATABASE_URL"], drop = pg_database_or_skip()
     svc = Service(tmp_path / "var", **env)
     try:
-        svc.start_server(workers=0)
-        body = parquet_bytes(tmp_path)
-        sha = hashlib.sha256(body).hexdigest()
-        blob = svc.data_dir / "blobs" / "sha256" / sha[:2] / sha
-        with svc.client() as c:
-            for p in ("p1", "p2"):
-                r = c.post("/projects", json={"name": p, "action_horizon": 5, "auto_diagnose": False})
-                assert r.status_code == 201
-            for _ in range(60):
-                first = c.post("/projects/p1/datasets", params={"source": "pt"}, content=body).json()["id"]
-                with svc.client() as c1, svc.client() as c2, ThreadPoolExecutor(2) as pool:
-                    deleted = pool.submit(c1.delete, f"/datasets/{first}")
-                    second = pool.submit(c2.post, "/projects/p2/datasets", params={"source": "pt"}, content=body)
-                    assert deleted.result().status_code == 204 and second.result().status_code == 201
-                assert blob.exists() and hashlib.sha256(blob.read_bytes()).hexdigest() == sha
-                assert c.delete(f"/datasets/{second.result().json()['id']}").status_code == 204
-                assert not blob.exists()  # the last holder's delete does remove it
+        yield svc.start_server(workers=0)
     finally:
         svc.close()
-        if database == "postgres":
+        if request.param == "postgres":
             drop()
+
+
+def test_deleting_a_dataset_while_its_bytes_upload_elsewhere_never_loses_the_blob(served, tmp_path):
+    # Real server, real concurrency. Without the blob lock the delete's "no dataset holds these
+    # bytes" count could fall between the upload finding the blob present and recording its row:
+    # 2 of 60 rounds here then left a dataset whose blob was gone.
+    body = parquet_bytes(tmp_path)
+    sha = hashlib.sha256(body).hexdigest()
+    blob = served.data_dir / "blobs" / "sha256" / sha[:2] / sha
+    with served.client() as c:
+        for p in ("p1", "p2"):
+            r = c.post("/projects", json={"name": p, "action_horizon": 5, "auto_diagnose": False})
+            assert r.status_code == 201
+        for _ in range(60):
+            first = c.post("/projects/p1/datasets", params={"source": "pt"}, content=body).json()["id"]
+            with served.client() as c1, served.client() as c2, ThreadPoolExecutor(2) as pool:
+                deleted = pool.submit(c1.delete, f"/datasets/{first}")
+                second = pool.submit(c2.post, "/projects/p2/datasets", params={"source": "pt"}, content=body)
+                assert deleted.result().status_code == 204 and second.result().status_code == 201
+            assert blob.exists() and hashlib.sha256(blob.read_bytes()).hexdigest() == sha
+            assert c.delete(f"/datasets/{second.result().json()['id']}").status_code == 204
+            assert not blob.exists()  # the last holder's delete does remove it
 
 
 def _tus_upload(api, body: bytes, **meta) -> tuple[int, dict]:
@@ -677,30 +681,19 @@ def test_recordings_already_stored_in_other_bytes_are_refused_naming_the_dataset
     assert r.status_code == 201 and r.json()["n_episodes"] == 4, r.text
 
 
-@pytest.mark.parametrize("database", ["sqlite", "postgres"])
-def test_the_same_recordings_in_two_files_at_once_are_kept_once(tmp_path, database):
+def test_the_same_recordings_in_two_files_at_once_are_kept_once(served, tmp_path):
     """Two stations sending one session in different packagings at the same moment: on PostgreSQL
     the two uploads hold different blob locks, so the project's episode lock is what keeps the
     second from checking its prints before the first has recorded them."""
-    env = {}
-    if database == "postgres":
-        env["E4P_DATABASE_URL"], drop = pg_database_or_skip()
-    svc = Service(tmp_path / "var", **env)
-    try:
-        svc.start_server(workers=0)
-        with svc.client() as c:
-            assert c.post("/projects", json={"name": "p", "action_horizon": 5, "auto_diagnose": False}).status_code == 201
-            for i in range(15):
-                frames = make_frames(n_episodes=20, length=100, seed=100 + i)
-                bodies = [write_parquet(frames, tmp_path / f"{i}-{g}.parquet", row_group_size=g).read_bytes()
-                          for g in (500, 65536)]
-                with svc.client() as c1, svc.client() as c2, ThreadPoolExecutor(2) as pool:
-                    sent = [pool.submit(cl.post, "/projects/p/datasets", params={"source": "pt", "name": f"{i}"},
-                                        content=body) for cl, body in zip((c1, c2), bodies)]
-                    statuses = sorted(f.result().status_code for f in sent)
-                assert statuses == [201, 409], [f.result().text for f in sent]
-            assert len(c.get("/projects/p/datasets").json()) == 15
-    finally:
-        svc.close()
-        if database == "postgres":
-            drop()
+    with served.client() as c:
+        assert c.post("/projects", json={"name": "p", "action_horizon": 5, "auto_diagnose": False}).status_code == 201
+        for i in range(15):
+            frames = make_frames(n_episodes=20, length=100, seed=100 + i)
+            bodies = [write_parquet(frames, tmp_path / f"{i}-{g}.parquet", row_group_size=g).read_bytes()
+                      for g in (500, 65536)]
+            with served.client() as c1, served.client() as c2, ThreadPoolExecutor(2) as pool:
+                sent = [pool.submit(cl.post, "/projects/p/datasets", params={"source": "pt", "name": f"{i}"},
+                                    content=body) for cl, body in zip((c1, c2), bodies)]
+                statuses = sorted(f.result().status_code for f in sent)
+            assert statuses == [201, 409], [f.result().text for f in sent]
+        assert len(c.get("/projects/p/datasets").json()) == 15
