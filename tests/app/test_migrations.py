@@ -1,5 +1,6 @@
 """The migrations build exactly the schema the models declare, on SQLite and PostgreSQL."""
 
+import json
 import os
 import subprocess
 import sys
@@ -63,6 +64,13 @@ def test_an_id_once_deleted_is_never_given_again_and_upgrading_keeps_every_row(t
         with engine.begin() as conn:
             assert conn.execute(text("SELECT id, project_id, name FROM datasets ORDER BY id")).all() == [
                 (made[0], p, "d1"), (made[1], p, "d2")]
+            # 0006 queued a describe of each, below anyone's jobs, to give it its episode prints
+            queued = conn.execute(text("SELECT project_id, kind, status, priority, params, message FROM jobs "
+                                       "ORDER BY id")).all()
+            assert [(j[0], j[1], j[2], j[3], json.loads(j[4]) if isinstance(j[4], str) else j[4]) for j in queued] == [
+                (p, "describe", "queued", -1, {"dataset_id": made[0]}), (p, "describe", "queued", -1,
+                                                                          {"dataset_id": made[1]})]
+            assert queued[0][5].startswith("queued (its episode prints: it was stored before uploads were checked")
             conn.execute(text("DELETE FROM datasets WHERE id = :i"), {"i": made[1]})
             again = conn.execute(dataset, {"p": p, "n": "d3"}).scalar_one()
         engine.dispose()
