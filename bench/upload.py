@@ -38,9 +38,9 @@ from e4p.client import Client
 from e4p.hashing import sha256_file
 
 
-def write_frames(path: Path, target_bytes: int, d: int = 14, episode_len: int = 300) -> None:
+def write_frames(path: Path, target_bytes: int, d: int = 14, episode_len: int = 300, seed: int = 0) -> None:
     """A Parquet file of about `target_bytes`, written in row groups (never all in memory)."""
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     rows_per_group = 64 * episode_len
     writer, ep0, idx = None, 0, 0
     while writer is None or path.stat().st_size < target_bytes:
@@ -148,7 +148,7 @@ def run(size_mib: int, work: Path, clients: list[str], discard_url: str) -> list
             c.post("/projects", json={"name": "bench", "action_horizon": 50})
             # the server as a deployed one is, having queued a training run: checking a train job's params
             # loaded torch into the API until session 27, 412 MB where a fresh server holds 176
-            write_frames(work / "seed.parquet", 1)
+            write_frames(work / "seed.parquet", 1, seed=1)  # other recordings than the file's (one row group)
             r = c.post("/projects/bench/datasets", params={"source": "pt", "name": "seed"},
                        content=(work / "seed.parquet").read_bytes())
             assert r.status_code == 201, r.text
