@@ -39,6 +39,9 @@ def not_a_dataset(root: Path) -> str | None:
         hint = f"it holds the datasets {datasets[:8]}: upload each one on its own"
     elif root.name == "data" or any(n.startswith("chunk-") for n in entries):
         hint = "it looks like a dataset's data/ folder: upload the folder that holds data/ and meta/"
+    elif root.name.startswith("chunk-") and root.parent.name == "data":
+        hint = ("it looks like one of a dataset's data/chunk-XXX folders: upload the folder that holds data/ and "
+                "meta/, two levels up")
     else:
         hint = f"it holds {entries[:8]}" if entries else "it is empty"
     return f"no data/chunk-XXX/*.parquet files: not a LeRobot dataset folder (nor a zarr replay buffer); {hint}"

@@ -82,6 +82,8 @@ def test_a_folder_that_is_not_a_dataset_says_what_to_upload_instead(tmp_path, fr
         scan(tmp_path / "all", horizon=5)  # the folder above the datasets
     with pytest.raises(DatasetError, match="a dataset's data/ folder: upload the folder that holds data/ and meta/"):
         scan(tmp_path / "all" / "day1" / "data", horizon=5)
+    with pytest.raises(DatasetError, match="data/chunk-XXX folders: upload the folder that holds data/ and meta/, two"):
+        scan(tmp_path / "all" / "day1" / "data" / "chunk-000", horizon=5)  # it held ['file-000.parquet']
     with pytest.raises(DatasetError, match=r"it holds \['episodes', 'info.json', 'tasks.parquet'\]"):
         scan(tmp_path / "all" / "day1" / "meta", horizon=5)
 
