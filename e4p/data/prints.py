@@ -6,8 +6,8 @@ bytes that hold frames already stored. Kept twice, an episode counts twice in tr
 can sit on both sides of a held-out split (the classifiers' folds, a run's validation
 episodes), where it reads as generalisation. Byte digests cannot see it; these prints can.
 
-An episode's print is a 128-bit BLAKE2b of its length, its first and last frames, and a CRC-32
-of all of its actions and one of its context, as float32, the values every reader hands on (so the
+An episode's print is a 128-bit BLAKE2b of its length and of CRC-32s of all of its actions, of all
+of its context, and of its first and its last frame, as float32, the values every reader hands on (so the
 same frames from Parquet, a LeRobot folder or a zarr buffer print alike, however they were
 split into batches). The task column is left out: renumbering a file's tasks, or giving a tm
 file its task, leaves its recordings what they were. Timestamps and frame numbers are left out
@@ -27,9 +27,12 @@ from .chunks import run_bounds
 
 
 class _Episode:
+    # CRCs of the first and last frames, not the frames: a file's episodes are all held until its end
+    # (about 300 bytes each this way; the frames themselves, at 14 action and 14 context values, made
+    # it 520)
     __slots__ = ("n", "crc_actions", "crc_context", "first", "last")
 
-    def __init__(self, first: bytes):
+    def __init__(self, first: int):
         self.n, self.crc_actions, self.crc_context, self.first, self.last = 0, 0, 0, first, first
 
 
@@ -52,22 +55,16 @@ class EpisodePrints:
         for e, s, t in zip(b.episode[bounds[:-1]].tolist(), bounds[:-1].tolist(), bounds[1:].tolist()):
             ep = self._episodes.get(e)
             if ep is None:
-                ep = self._episodes[e] = _Episode(actions[s].tobytes() + context[s].tobytes())
+                ep = self._episodes[e] = _Episode(zlib.crc32(context[s], zlib.crc32(actions[s])))
             ep.n += t - s
             ep.crc_actions = zlib.crc32(actions[s:t], ep.crc_actions)
             ep.crc_context = zlib.crc32(context[s:t], ep.crc_context)
-            ep.last = actions[t - 1].tobytes() + context[t - 1].tobytes()
+            ep.last = zlib.crc32(context[t - 1], zlib.crc32(actions[t - 1]))
 
     def digests(self) -> dict[int, str]:
         """Each episode's print (hex), by its episode index in the file."""
-        out = {}
-        for e, ep in self._episodes.items():
-            h = hashlib.blake2b(struct.pack("<QIIQ", ep.n, ep.crc_actions, ep.crc_context, len(ep.first)),
-                                digest_size=16)
-            h.update(ep.first)
-            h.update(ep.last)
-            out[e] = h.hexdigest()
-        return out
+        return {e: hashlib.blake2b(struct.pack("<QIIII", ep.n, ep.crc_actions, ep.crc_context, ep.first, ep.last),
+                                   digest_size=16).hexdigest() for e, ep in self._episodes.items()}
 
 
 def repeats(digests: dict[int, str]) -> list[tuple[int, int]]:
