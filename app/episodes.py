@@ -69,17 +69,16 @@ def check_new_episodes(s, project: Project, prints: dict[int, str], label: str) 
     if not held:
         return
     datasets = {d.id: d for d in s.scalars(select(Dataset).where(Dataset.id.in_(held)))}
-    n = sum(len(pairs) for pairs in held.values())
+    shown = {m for pairs in held.values() for m, _ in pairs}  # this file's episodes held elsewhere
     where = "; ".join(f"{len(pairs)} in {datasets[i].source} dataset {i} ({datasets[i].name!r}: this file's "
                       f"{_ranges([m for m, _ in pairs])} are its {_ranges([t for _, t in pairs])})"
                       for i, pairs in sorted(held.items()))
     ids = ", ".join(str(i) for i in sorted(held))
-    shown = {m for pairs in held.values() for m, _ in pairs}
     others = [e for e in prints if e not in shown]
     what = (f"upload the other {len(others)} (this file's {_ranges(others)}) alone, or" if others
             else "to replace what it holds with this file,")
     raise RepeatedEpisodes(
-        f"{n} of this file's {len(prints)} episodes are recordings the project already holds, the same frames in "
+        f"{len(shown)} of this file's {len(prints)} episodes are recordings the project already holds, the same frames in "
         f"other bytes: {where}. Kept twice, an episode counts twice in training and can sit on both sides of a "
         f"held-out split; nothing of this upload was kept: {what} delete dataset{'s' * (len(held) > 1)} {ids} "
         "first", file=label, column="episode_index")

@@ -26,7 +26,9 @@ def run(ctx) -> dict:
             # which, stored before the prints were, may hold recordings another dataset holds too
             held = held_elsewhere(s, row.project_id, desc.episode_prints, but=row.id)
     also = [{"dataset_id": i, "episodes": len(pairs)} for i, pairs in sorted(held.items())]
-    ctx.progress(1.0, f"{desc.n_episodes} episodes, {desc.n_frames} frames" + "".join(
-        f"; {a['episodes']} of them also in dataset {a['dataset_id']}" for a in also)
-        + ("" if not also else " (stored before uploads were checked for them: delete one of the two copies)"))
+    message = f"{desc.n_episodes} episodes, {desc.n_frames} frames"
+    if also:
+        message += "".join(f"; {a['episodes']} of them also in dataset {a['dataset_id']}" for a in also)
+        message += " (stored before uploads were checked for them: delete one of the two copies)"
+    ctx.progress(1.0, message)
     return {"dataset_id": ds.id, "description": d, "also_held_by": also}
